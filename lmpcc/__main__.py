@@ -1,0 +1,5 @@
+import sys
+
+from lmpcc.cli import main
+
+sys.exit(main())

@@ -1,0 +1,50 @@
+"""The ``lmpcc`` command line: one subcommand per experiment module.
+
+Each module listed in :data:`COMMANDS` lives in :mod:`lmpcc.experiments` and provides
+``register(subparsers)``, which adds its parser and sets ``func`` (a callable taking the parsed
+arguments and returning an exit code). Speeds are given in km/h here and converted to SI at once.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from typing import Sequence
+
+from lmpcc import __version__
+
+COMMANDS: tuple[str, ...] = (
+    "compare_models",
+)
+"""Experiment modules that contribute a subcommand, in the order ``--help`` lists them."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="lmpcc",
+        description="Learning-based MPCC for vehicle evasive manoeuvres: models, plants, controllers, studies.",
+    )
+    parser.add_argument("--version", action="version", version=f"lmpcc {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMANDS:
+        importlib.import_module(f"lmpcc.experiments.{name}").register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "func", None) is None:
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, FileNotFoundError) as exc:
+        # Bad input reaches the user as one line naming what is wrong, not a traceback.
+        print(f"lmpcc {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,217 @@
+"""Parameter dataclasses as data: strict loading from and saving to TOML, YAML or JSON.
+
+Every parameter set in lmpcc is a frozen dataclass. This module gives them one way to become files
+and to come back, so that a run is fully described by the files in its output folder:
+
+- :func:`from_dict` builds a dataclass (nested dataclasses included) from a mapping and refuses unknown
+  keys, naming the key, the dataclass and the allowed keys;
+- :func:`to_dict` is the inverse;
+- :func:`load` / :func:`save` pick the format from the file suffix (``.toml``, ``.yaml``/``.yml``,
+  ``.json``); :func:`save` writes atomically.
+
+Validation of values belongs to each dataclass's ``__post_init__``; :func:`check_range` gives those
+checks one error format: ``ValueError("VehicleParams.mass = -3.0 is invalid: allowed range (0, inf) kg")``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import typing
+from pathlib import Path
+from typing import Any, Mapping, TypeVar
+
+from lmpcc.io import atomic_write_text
+
+T = TypeVar("T")
+
+__all__ = ["check_range", "from_dict", "to_dict", "load", "save", "replace"]
+
+
+def check_range(
+    owner: str,
+    name: str,
+    value: float,
+    low: float = -math.inf,
+    high: float = math.inf,
+    *,
+    low_open: bool = True,
+    high_open: bool = True,
+    unit: str = "",
+) -> None:
+    """Raise ``ValueError`` naming ``owner.name``, the value and the allowed interval unless it holds.
+
+    ``low_open``/``high_open`` select open or closed ends of the interval. NaN always fails.
+    """
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{owner}.{name} = {value!r} is invalid: expected a real number") from None
+    ok = not math.isnan(v)
+    if ok and low > -math.inf:
+        ok = v > low if low_open else v >= low
+    if ok and high < math.inf:
+        ok = v < high if high_open else v <= high
+    if not ok:
+        lb = "(" if low_open else "["
+        rb = ")" if high_open else "]"
+        suffix = f" {unit}" if unit else ""
+        raise ValueError(
+            f"{owner}.{name} = {value!r} is invalid: allowed range {lb}{low:g}, {high:g}{rb}{suffix}"
+        )
+
+
+def _is_dataclass_type(tp: Any) -> bool:
+    return isinstance(tp, type) and dataclasses.is_dataclass(tp)
+
+
+def _convert(tp: Any, value: Any, where: str) -> Any:
+    """Convert a plain value to the annotated field type (nested dataclasses, tuples, floats)."""
+    origin = typing.get_origin(tp)
+    if _is_dataclass_type(tp):
+        if isinstance(value, tp):
+            return value
+        if not isinstance(value, Mapping):
+            raise ValueError(f"{where} = {value!r} is invalid: expected a table of {tp.__name__} fields")
+        return from_dict(tp, value, _where=where)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, (list, tuple)):
+            raise ValueError(f"{where} = {value!r} is invalid: expected a list")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(args[0], v, f"{where}[{i}]") for i, v in enumerate(value))
+        if len(args) != len(value):
+            raise ValueError(f"{where} = {value!r} is invalid: expected {len(args)} entries")
+        return tuple(_convert(a, v, f"{where}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if value is None:
+            return None
+        if len(args) == 1:
+            return _convert(args[0], value, where)
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"{where} = {value!r} is invalid: expected a real number")
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError(f"{where} = {value!r} is invalid: expected an integer")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ValueError(f"{where} = {value!r} is invalid: expected true or false")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ValueError(f"{where} = {value!r} is invalid: expected a string")
+        return value
+    return value
+
+
+def from_dict(cls: type[T], data: Mapping[str, Any], *, _where: str | None = None) -> T:
+    """Build dataclass ``cls`` from ``data``; unknown keys raise ``ValueError`` naming them.
+
+    Missing keys take the dataclass defaults, so a file only needs the values it changes.
+    """
+    if not _is_dataclass_type(cls):
+        raise TypeError(f"{cls!r} is not a dataclass type")
+    where = _where or cls.__name__
+    if not isinstance(data, Mapping):
+        raise ValueError(f"{where}: expected a table of fields, got {type(data).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ValueError(
+            f"{where}: unknown key(s) {', '.join(map(repr, unknown))}; allowed keys: {', '.join(sorted(fields))}"
+        )
+    hints = typing.get_type_hints(cls)
+    kwargs = {k: _convert(hints.get(k, Any), v, f"{where}.{k}") for k, v in data.items()}
+    return cls(**kwargs)
+
+
+def to_dict(obj: Any) -> dict[str, Any]:
+    """Plain nested dict of a dataclass instance (tuples become lists, ready for TOML/YAML/JSON)."""
+
+    def plain(v: Any) -> Any:
+        if dataclasses.is_dataclass(v) and not isinstance(v, type):
+            return {f.name: plain(getattr(v, f.name)) for f in dataclasses.fields(v) if f.init}
+        if isinstance(v, (list, tuple)):
+            return [plain(x) for x in v]
+        if isinstance(v, dict):
+            return {k: plain(x) for k, x in v.items()}
+        return v
+
+    if not (dataclasses.is_dataclass(obj) and not isinstance(obj, type)):
+        raise TypeError(f"to_dict expects a dataclass instance, got {type(obj).__name__}")
+    return plain(obj)
+
+
+def _suffix(path: Path) -> str:
+    s = path.suffix.lower()
+    if s not in (".toml", ".yaml", ".yml", ".json"):
+        raise ValueError(f"config file {str(path)!r}: unsupported suffix {s!r}; allowed: .toml, .yaml, .yml, .json")
+    return s
+
+
+def load(cls: type[T], path: str | Path, *, section: str | None = None) -> T:
+    """Load dataclass ``cls`` from a TOML, YAML or JSON file (optionally from one top-level ``section``)."""
+    path = Path(path)
+    s = _suffix(path)
+    text = path.read_text()
+    if s == ".toml":
+        try:
+            import tomllib
+        except ModuleNotFoundError:  # Python 3.10
+            import tomli as tomllib  # type: ignore[no-redef]
+        data = tomllib.loads(text)
+    elif s in (".yaml", ".yml"):
+        import yaml
+
+        data = yaml.safe_load(text) or {}
+    else:
+        data = json.loads(text)
+    if section is not None:
+        if section not in data:
+            raise ValueError(f"config file {str(path)!r} has no section {section!r}")
+        data = data[section]
+    return from_dict(cls, data)
+
+
+def dumps(obj: Any, fmt: str) -> str:
+    """Serialise a dataclass instance as ``toml``, ``yaml`` or ``json`` text."""
+    data = to_dict(obj)
+    if fmt == "toml":
+        import tomli_w
+
+        return tomli_w.dumps(_drop_none(data))
+    if fmt in ("yaml", "yml"):
+        import yaml
+
+        return yaml.safe_dump(data, sort_keys=False)
+    if fmt == "json":
+        return json.dumps(data, indent=2) + "\n"
+    raise ValueError(f"format = {fmt!r} is invalid: allowed toml, yaml, json")
+
+
+def _drop_none(d: Any) -> Any:
+    # TOML has no null; a missing key means "default", which is what None stands for here.
+    if isinstance(d, dict):
+        return {k: _drop_none(v) for k, v in d.items() if v is not None}
+    if isinstance(d, list):
+        return [_drop_none(v) for v in d]
+    return d
+
+
+def save(obj: Any, path: str | Path) -> Path:
+    """Write a dataclass instance to ``path`` atomically, in the format given by its suffix."""
+    path = Path(path)
+    fmt = _suffix(path).lstrip(".")
+    atomic_write_text(path, dumps(obj, fmt))
+    return path
+
+
+def replace(obj: T, **changes: Any) -> T:
+    """``dataclasses.replace`` that re-runs validation (frozen dataclasses validate in ``__post_init__``)."""
+    return dataclasses.replace(obj, **changes)
