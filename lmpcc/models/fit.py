@@ -1,0 +1,424 @@
+"""Hyperparameter training: maximise ``model.log_marginal_likelihood()`` over the model's parameters.
+
+:func:`fit` minimises the loss ``-log_marginal_likelihood()`` with
+
+- ``"lbfgs"``: limited-memory BFGS (two-loop recursion, memory 10) with a backtracking Armijo line search
+  that treats a non-finite objective or gradient (``+inf`` from an indefinite Laplace point, NaN from a
+  failed factorisation) as a rejected trial point and halves the step;
+- ``"adam"``: ``torch.optim.Adam``; a non-finite objective or gradient undoes the step and halves the
+  learning rate.
+
+Both keep the parameters of the best finite objective seen, stop early when the best value has not
+improved by ``tol * max(1, |best|)`` for ``patience`` iterations (or the gradient's largest entry is
+below ``gtol``), and may restart from random re-initialisations of the hyperparameters, keeping the best
+run. A model may define ``sample_hyperparameters(generator)`` to control the re-initialisation; the
+default draws every constrained parameter around its initial value (multiplicative log-normal for
+positive-type constraints, uniform inside a two-sided interval, additive normal when unconstrained).
+
+Example::
+
+    from lmpcc.models import LaplaceGP, StudentTLikelihood, fit
+    model = LaplaceGP(train_x, train_y, likelihood=StudentTLikelihood(), transform="standardize")
+    record = fit(model, optimizer="lbfgs", max_iter=100, progress=False)
+    print(record.best_value, record.converged)
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import torch
+
+__all__ = ["FitRecord", "fit", "randomize_hyperparameters"]
+
+
+@dataclass
+class FitRecord:
+    """Outcome of :func:`fit`.
+
+    Attributes:
+        history: log marginal likelihood after each iteration of the best run (maximised quantity).
+        best_value: the best log marginal likelihood (the model holds the matching parameters).
+        iterations: optimiser iterations of the best run.
+        evaluations: objective evaluations over all runs.
+        time: wall-clock seconds over all runs.
+        restarts: number of random restarts performed (0 = only the initial values).
+        restart_values: best log marginal likelihood of each run (index 0 = initial values).
+        best_restart: index of the run whose parameters were kept.
+        converged: whether the kept run met the stopping rule (not just ``max_iter``).
+        rejected: non-finite evaluations that were rejected (all runs).
+        optimizer: ``"lbfgs"`` or ``"adam"``.
+        message: why the kept run stopped.
+        histories: ``history`` of every run.
+    """
+
+    history: list[float]
+    best_value: float
+    iterations: int
+    evaluations: int
+    time: float
+    restarts: int
+    restart_values: list[float]
+    best_restart: int
+    converged: bool
+    rejected: int
+    optimizer: str
+    message: str
+    histories: list[list[float]] = field(default_factory=list)
+
+
+class _Objective:
+    """Loss ``-lml`` and its gradient over a flat vector of the trainable parameters."""
+
+    def __init__(self, model: torch.nn.Module, params: list[torch.nn.Parameter]) -> None:
+        self.model = model
+        self.params = params
+        self.evaluations = 0
+        self.rejected = 0
+
+    def get(self) -> torch.Tensor:
+        return torch.cat([p.detach().reshape(-1) for p in self.params]).to(torch.float64).clone()
+
+    def set(self, x: torch.Tensor) -> None:
+        i = 0
+        with torch.no_grad():
+            for p in self.params:
+                k = p.numel()
+                p.copy_(x[i : i + k].view_as(p).to(p.dtype))
+                i += k
+
+    def __call__(self, x: torch.Tensor) -> tuple[float, torch.Tensor | None]:
+        self.set(x)
+        self.evaluations += 1
+        for p in self.params:
+            p.grad = None
+        try:
+            loss = -self.model.log_marginal_likelihood()
+        except (RuntimeError, ValueError, torch.linalg.LinAlgError) as err:  # a failed factorisation
+            if isinstance(err, ValueError) and "invalid" in str(err) and "allowed" in str(err):
+                raise  # a user-facing validation error, not a numerical failure
+            self.rejected += 1
+            return math.inf, None
+        value = float(loss.detach())
+        if not math.isfinite(value):
+            self.rejected += 1
+            return math.inf, None
+        if loss.requires_grad:
+            loss.backward()
+        grad = torch.cat(
+            [
+                (p.grad if p.grad is not None else torch.zeros_like(p)).detach().reshape(-1).to(torch.float64)
+                for p in self.params
+            ]
+        )
+        if not torch.isfinite(grad).all():
+            self.rejected += 1
+            return math.inf, None
+        return value, grad
+
+
+def _lbfgs(
+    obj: _Objective,
+    max_iter: int,
+    lr: float,
+    tol: float,
+    gtol: float,
+    patience: int,
+    bar: Callable[[float], None],
+) -> tuple[list[float], torch.Tensor, float, bool, str, int]:
+    x = obj.get()
+    f, g = obj(x)
+    if g is None:
+        return [], x, math.inf, False, "objective not finite at the initial hyperparameters", 0
+    history = [-f]
+    best_f, best_x = f, x.clone()
+    S: list[torch.Tensor] = []
+    Y: list[torch.Tensor] = []
+    stall = 0
+    max_step = 5.0  # largest change of any raw parameter per iteration (log-scale units)
+    it = 0
+    msg = "max_iter reached"
+    converged = False
+    while it < max_iter:
+        if float(g.abs().max()) <= gtol:
+            converged, msg = True, f"gradient below gtol = {gtol:g}"
+            break
+        # two-loop recursion for d = -H g
+        q = g.clone()
+        alphas = []
+        for s, y in zip(reversed(S), reversed(Y)):
+            rho = 1.0 / float(y @ s)
+            a = rho * float(s @ q)
+            alphas.append((rho, a))
+            q -= a * y
+        if S:
+            gamma = float(S[-1] @ Y[-1]) / float(Y[-1] @ Y[-1])
+        else:
+            gamma = lr / max(1.0, float(g.abs().max()))
+        r = gamma * q
+        for (s, y), (rho, a) in zip(zip(S, Y), reversed(alphas)):
+            b = rho * float(y @ r)
+            r += (a - b) * s
+        d = -r
+        slope = float(g @ d)
+        if not slope < 0:
+            S.clear()
+            Y.clear()
+            d = -g * (lr / max(1.0, float(g.abs().max())))
+            slope = float(g @ d)
+        t = min(1.0, max_step / max(float(d.abs().max()), 1e-300))
+        accepted = False
+        for _ in range(30):
+            x_new = x + t * d
+            f_new, g_new = obj(x_new)
+            if g_new is not None and f_new <= f + 1e-4 * t * slope:
+                accepted = True
+                break
+            if g_new is not None and math.isfinite(f_new):
+                # quadratic interpolation of the minimiser along d, safeguarded to [0.1 t, 0.5 t]
+                denom = 2.0 * (f_new - f - slope * t)
+                t_q = -slope * t * t / denom if denom > 0 else 0.5 * t
+                t = min(max(t_q, 0.1 * t), 0.5 * t)
+            else:
+                t *= 0.5
+        if not accepted:
+            if S:
+                S.clear()
+                Y.clear()
+                obj.set(x)
+                continue  # retry along steepest descent
+            obj.set(x)
+            msg = "line search failed along steepest descent"
+            converged = float(g.abs().max()) <= 1e3 * gtol
+            break
+        it += 1
+        s_vec, y_vec = x_new - x, g_new - g
+        if float(s_vec @ y_vec) > 1e-12 * float(s_vec @ s_vec):
+            S.append(s_vec)
+            Y.append(y_vec)
+            if len(S) > 10:
+                S.pop(0)
+                Y.pop(0)
+        improvement = best_f - f_new
+        x, f, g = x_new, f_new, g_new
+        history.append(-f)
+        bar(-f)
+        if f < best_f:
+            best_f, best_x = f, x.clone()
+        if improvement <= tol * max(1.0, abs(best_f)):
+            stall += 1
+            if stall >= patience:
+                converged, msg = True, f"no improvement > tol for {patience} iterations"
+                break
+        else:
+            stall = 0
+    return history, best_x, best_f, converged, msg, it
+
+
+def _adam(
+    obj: _Objective,
+    max_iter: int,
+    lr: float,
+    tol: float,
+    gtol: float,
+    patience: int,
+    bar: Callable[[float], None],
+) -> tuple[list[float], torch.Tensor, float, bool, str, int]:
+    x = obj.get()
+    best_f, best_x = math.inf, x.clone()
+    history: list[float] = []
+    # Adam works on a private copy of the flat vector; the model parameters follow via obj.set
+    xv = torch.nn.Parameter(x.clone())
+    opt = torch.optim.Adam([xv], lr=lr)
+    stall = 0
+    it = 0
+    msg = "max_iter reached"
+    converged = False
+    last_good = x.clone()
+    while it < max_iter:
+        f, g = obj(xv.detach())
+        if g is None:
+            # undo the last step and shrink the rate
+            with torch.no_grad():
+                xv.copy_(last_good)
+            for grp in opt.param_groups:
+                grp["lr"] *= 0.5
+            if opt.param_groups[0]["lr"] < 1e-10:
+                msg = "learning rate underflow after repeated non-finite objectives"
+                break
+            continue
+        last_good = xv.detach().clone()
+        it += 1
+        history.append(-f)
+        bar(-f)
+        improvement = best_f - f
+        if f < best_f:
+            best_f, best_x = f, xv.detach().clone()
+        if float(g.abs().max()) <= gtol:
+            converged, msg = True, f"gradient below gtol = {gtol:g}"
+            break
+        if improvement <= tol * max(1.0, abs(best_f)):
+            stall += 1
+            if stall >= patience:
+                converged, msg = True, f"no improvement > tol for {patience} iterations"
+                break
+        else:
+            stall = 0
+        xv.grad = g.clone()
+        opt.step()
+    return history, best_x, best_f, converged, msg, it
+
+
+def randomize_hyperparameters(model: torch.nn.Module, generator: torch.Generator, spread: float = 1.0) -> None:
+    """Draw new hyperparameters around the current ones (in place).
+
+    A model method ``sample_hyperparameters(generator)`` takes precedence. Otherwise each trainable
+    parameter with a gpytorch constraint ``c`` and value ``v = c.transform(raw)`` becomes
+    ``lower + (v - lower) * exp(spread * N(0, 1))`` for one-sided constraints, uniform in ``(lower,
+    upper)`` for finite intervals; an unconstrained parameter gets ``+ spread * N(0, 1)``.
+    """
+    hook = getattr(model, "sample_hyperparameters", None)
+    if callable(hook):
+        hook(generator)
+        return
+    with torch.no_grad():
+        for module in model.modules():
+            for pname, p in module._parameters.items():
+                if p is None or not p.requires_grad:
+                    continue
+                z = torch.randn(p.shape, generator=generator, dtype=torch.float64).to(p.dtype)
+                constraint = getattr(module, pname + "_constraint", None) if pname.startswith("raw_") else None
+                if constraint is None:
+                    p.add_(spread * z)
+                    continue
+                lower = float(constraint.lower_bound.max())
+                upper = float(constraint.upper_bound.min())
+                v = constraint.transform(p)
+                if math.isfinite(lower) and math.isfinite(upper):
+                    u = torch.rand(p.shape, generator=generator, dtype=torch.float64).to(p.dtype)
+                    new = lower + (upper - lower) * (0.02 + 0.96 * u)
+                elif math.isfinite(lower):
+                    new = lower + (v - lower).clamp_min(1e-6) * torch.exp(spread * z)
+                else:
+                    new = v + spread * z
+                p.copy_(constraint.inverse_transform(new))
+
+
+def fit(
+    model: torch.nn.Module,
+    optimizer: str = "lbfgs",
+    max_iter: int | None = None,
+    lr: float | None = None,
+    tol: float = 1e-9,
+    patience: int | None = None,
+    restarts: int = 0,
+    progress: bool = True,
+    seed: int | None = None,
+    gtol: float = 1e-6,
+) -> FitRecord:
+    """Train the hyperparameters of ``model`` by maximising ``model.log_marginal_likelihood()``.
+
+    Args:
+        model: a :class:`~lmpcc.models.base.ProbabilisticModel` (any module with a differentiable
+            ``log_marginal_likelihood()``); all parameters with ``requires_grad`` are trained.
+        optimizer: ``"lbfgs"`` or ``"adam"``.
+        max_iter: iterations per run (default 200 for L-BFGS, 1000 for Adam).
+        lr: L-BFGS: scale of the first (steepest-descent) step, default 1; Adam: learning rate, default 0.05.
+        tol: relative improvement below which an iteration counts as stalled.
+        patience: stalled iterations before stopping (default 3 for L-BFGS, 50 for Adam).
+        restarts: additional runs from random re-initialisations (see :func:`randomize_hyperparameters`).
+        progress: show a tqdm progress bar.
+        seed: seed of the re-initialisation generator.
+        gtol: stop when the largest gradient entry (raw parameters) is below this.
+
+    Returns:
+        A :class:`FitRecord`; the model is left with the parameters of the best run, in its previous
+        train/eval mode.
+
+    Raises:
+        ValueError: unknown optimiser or invalid settings.
+        RuntimeError: no run reached a finite objective.
+    """
+    opt = str(optimizer).lower()
+    if opt not in ("lbfgs", "adam"):
+        raise ValueError(f"fit: optimizer = {optimizer!r} is invalid: allowed 'lbfgs' or 'adam'")
+    if max_iter is None:
+        max_iter = 200 if opt == "lbfgs" else 1000
+    if lr is None:
+        lr = 1.0 if opt == "lbfgs" else 0.05
+    if patience is None:
+        patience = 3 if opt == "lbfgs" else 50
+    if int(max_iter) < 1:
+        raise ValueError(f"fit: max_iter = {max_iter!r} is invalid: allowed integers >= 1")
+    if not (math.isfinite(lr) and lr > 0):
+        raise ValueError(f"fit: lr = {lr!r} is invalid: allowed (0, inf)")
+    if int(patience) < 1:
+        raise ValueError(f"fit: patience = {patience!r} is invalid: allowed integers >= 1")
+    if int(restarts) < 0:
+        raise ValueError(f"fit: restarts = {restarts!r} is invalid: allowed integers >= 0")
+    params = [p for p in model.parameters() if p.requires_grad]
+    if not params:
+        raise ValueError("fit: the model has no trainable parameters (requires_grad)")
+
+    was_training = model.training
+    model.train()
+    generator = torch.Generator().manual_seed(int(seed) if seed is not None else 0)
+    initial_state = copy.deepcopy(model.state_dict())
+    obj = _Objective(model, params)
+    run = _lbfgs if opt == "lbfgs" else _adam
+    t0 = time.perf_counter()
+
+    best = None
+    restart_values: list[float] = []
+    histories: list[list[float]] = []
+    try:
+        from tqdm.auto import tqdm
+
+        for r in range(int(restarts) + 1):
+            if r > 0:
+                model.load_state_dict(initial_state)
+                randomize_hyperparameters(model, generator)
+            with tqdm(total=int(max_iter), disable=not progress, desc=f"fit {opt} run {r}", leave=False) as pbar:
+
+                def bar(v: float) -> None:
+                    pbar.update(1)
+                    pbar.set_postfix(lml=f"{v:.6g}")
+
+                hist, x_best, f_best, conv, msg, its = run(
+                    obj, int(max_iter), float(lr), float(tol), float(gtol), int(patience), bar
+                )
+            histories.append(hist)
+            restart_values.append(-f_best)
+            if math.isfinite(f_best) and (best is None or f_best < best[1]):
+                obj.set(x_best)
+                best = (r, f_best, copy.deepcopy(model.state_dict()), hist, conv, msg, its)
+    finally:
+        elapsed = time.perf_counter() - t0
+    if best is None:
+        model.load_state_dict(initial_state)
+        model.train(was_training)
+        raise RuntimeError(
+            "fit: no run reached a finite log marginal likelihood; check the data and the initial hyperparameters"
+        )
+    r, f_best, state, hist, conv, msg, its = best
+    model.load_state_dict(state)
+    model.train(was_training)
+    return FitRecord(
+        history=hist,
+        best_value=-f_best,
+        iterations=its,
+        evaluations=obj.evaluations,
+        time=elapsed,
+        restarts=int(restarts),
+        restart_values=restart_values,
+        best_restart=r,
+        converged=conv,
+        rejected=obj.rejected,
+        optimizer=opt,
+        message=msg,
+        histories=histories,
+    )
