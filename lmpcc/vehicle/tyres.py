@@ -117,8 +117,10 @@ def fiala(alpha: Any, fz: Any, fx: Any, c_alpha: Any, mu: Any, eta: Any = 0.99, 
     ops = _resolve("fiala", ops, alpha=alpha, fz=fz, fx=fx, c_alpha=c_alpha, mu=mu, eta=eta)
     fy_max = _capacity(fz, fx, mu, eta, ops)
     u = c_alpha * ops.tan(alpha) / (3.0 * fy_max)
-    m = ops.fmin(ops.fabs(u), 1.0)
-    return fy_max * ops.sign(u) * (1.0 - (1.0 - m) ** 3)
+    # The polynomial of the clamped slip equals sgn(u) [1 - (1 - min(|u|, 1))^3] and, unlike the sign
+    # form, has the correct derivative 3 at u = 0 under algorithmic differentiation.
+    uc = ops.fmax(ops.fmin(u, 1.0), -1.0)
+    return fy_max * (3.0 * uc - 3.0 * uc * ops.fabs(uc) + uc**3)
 
 
 def fiala_smooth(
