@@ -162,9 +162,9 @@ def test_jacobian_matches_finite_differences():
             hi, lo = z0.copy(), z0.copy()
             hi[k] += scale[k]
             lo[k] -= scale[k]
-            fd[:, k] = (m.rhs(hi[:6], hi[6:9], hi[9:12], ax=hi[12]) - m.rhs(lo[:6], lo[6:9], lo[9:12], ax=lo[12])) / (
-                2 * scale[k]
-            )
+            fd[:, k] = (
+                m.rhs(hi[:6], hi[6:9], hi[9:12], ax=hi[12]) - m.rhs(lo[:6], lo[6:9], lo[9:12], ax=lo[12])
+            ) / (2 * scale[k])
         np.testing.assert_allclose(j, fd, rtol=1e-5, atol=1e-6)
 
 
@@ -238,8 +238,12 @@ def test_lateral_forces_use_the_chosen_tyre_form():
         a_f, a_r = m.slip_angles(x, u[:, DELTA])
         fz_f, fz_r = m.normal_loads(ax)
         fy_f, fy_r = m.lateral_forces(x, u, ax=ax)
-        np.testing.assert_allclose(fy_f, fn(a_f, fz_f, u[:, FXF], t.c_alpha_front, t.mu, t.fx_derating), rtol=1e-14)
-        np.testing.assert_allclose(fy_r, fn(a_r, fz_r, u[:, FXR], t.c_alpha_rear, t.mu, t.fx_derating), rtol=1e-14)
+        np.testing.assert_allclose(
+            fy_f, fn(a_f, fz_f, u[:, FXF], t.c_alpha_front, t.mu, t.fx_derating), rtol=1e-14
+        )
+        np.testing.assert_allclose(
+            fy_r, fn(a_r, fz_r, u[:, FXR], t.c_alpha_rear, t.mu, t.fx_derating), rtol=1e-14
+        )
 
 
 def test_normal_loads_and_load_transfer_switch():
@@ -275,7 +279,9 @@ def test_straight_line_coast_down_follows_the_drag_law():
     assert v_exact < v0 - 1.5
     # ... and the distance travelled is its integral, ln(cos(theta0 - sqrt(a b) t) / cos(theta0)) / a.
     theta0 = math.atan(v0 * math.sqrt(a / b))
-    assert x1[X] == pytest.approx(math.log(math.cos(theta0 - math.sqrt(a * b) * t) / math.cos(theta0)) / a, rel=1e-9)
+    assert x1[X] == pytest.approx(
+        math.log(math.cos(theta0 - math.sqrt(a * b) * t) / math.cos(theta0)) / a, rel=1e-9
+    )
     assert x1[Y] == 0.0 and x1[VY] == 0.0 and x1[R] == 0.0
 
 
@@ -288,7 +294,7 @@ def test_rk4_has_fourth_order_convergence():
     order = np.log2(errs[:-1] / errs[1:])
     assert np.all((order > 3.6) & (order < 4.5)), order
     # The generic integrator gives the same numbers as the model's own step.
-    f = lambda xx, uu: m.rhs(xx, uu)  # noqa: E731
+    f = lambda xx, uu: m.rhs(xx, uu)
     np.testing.assert_allclose(rk4_step(f, x0, u, 1.0, 10), m.step(x0, u, None, 1.0, 10), rtol=1e-15)
 
 

@@ -61,7 +61,9 @@ def test_capacity_stays_finite_outside_the_circle():
 def test_odd_symmetry(form):
     alpha, fz, fx = _grid(1.0)
     f = FORMS[form]
-    np.testing.assert_allclose(f(-alpha, fz, fx, 150e3, 1.0), -f(alpha, fz, fx, 150e3, 1.0), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(
+        f(-alpha, fz, fx, 150e3, 1.0), -f(alpha, fz, fx, 150e3, 1.0), rtol=0, atol=1e-9
+    )
     assert f(0.0, 7000.0, 1500.0, 150e3, 1.0) == 0.0
 
 
@@ -85,7 +87,9 @@ def test_exact_form_matches_the_closed_form_polynomial_below_sliding():
     t = np.tan(np.linspace(-0.2, 0.2, 81))
     poly = c_alpha * t - c_alpha**2 / (3 * fmax) * np.abs(t) * t + c_alpha**3 / (27 * fmax**2) * t**3
     inside = np.abs(c_alpha * t / (3 * fmax)) < 1
-    np.testing.assert_allclose(fiala(np.arctan(t), fz, 0.0, c_alpha, mu)[inside], poly[inside], rtol=1e-12, atol=1e-8)
+    np.testing.assert_allclose(
+        fiala(np.arctan(t), fz, 0.0, c_alpha, mu)[inside], poly[inside], rtol=1e-12, atol=1e-8
+    )
 
 
 def test_smooth_vs_exact_largest_error_is_3_6_percent_near_u_0_64():
@@ -148,26 +152,29 @@ def test_smooth_form_gradient_matches_finite_differences():
             hi, lo = list(p0), list(p0)
             hi[i] += h
             lo[i] -= h
-            fd.append((fiala_smooth(*hi, 120e3, 1.0, ops=NUMPY) - fiala_smooth(*lo, 120e3, 1.0, ops=NUMPY)) / (2 * h))
+            fd.append(
+                (fiala_smooth(*hi, 120e3, 1.0, ops=NUMPY) - fiala_smooth(*lo, 120e3, 1.0, ops=NUMPY))
+                / (2 * h)
+            )
         np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-6)
 
 
 @pytest.mark.parametrize(
     "kwargs, name",
     [
-        (dict(alpha=float("nan")), "alpha"),
-        (dict(fz=-10.0), "fz"),
-        (dict(fz=np.array([1e3, 0.0])), "fz"),
-        (dict(fx=np.inf), "fx"),
-        (dict(c_alpha=0.0), "c_alpha"),
-        (dict(mu=-0.1), "mu"),
-        (dict(eta=1.5), "eta"),
-        (dict(alpha="steep"), "alpha"),
+        ({"alpha": float("nan")}, "alpha"),
+        ({"fz": -10.0}, "fz"),
+        ({"fz": np.array([1e3, 0.0])}, "fz"),
+        ({"fx": np.inf}, "fx"),
+        ({"c_alpha": 0.0}, "c_alpha"),
+        ({"mu": -0.1}, "mu"),
+        ({"eta": 1.5}, "eta"),
+        ({"alpha": "steep"}, "alpha"),
     ],
 )
 @pytest.mark.parametrize("form", sorted(FORMS))
 def test_bad_numeric_arguments_name_the_argument(form, kwargs, name):
-    args = dict(alpha=0.1, fz=5000.0, fx=0.0, c_alpha=100e3, mu=1.0, eta=ETA)
+    args = {"alpha": 0.1, "fz": 5000.0, "fx": 0.0, "c_alpha": 100e3, "mu": 1.0, "eta": ETA}
     args.update(kwargs)
     with pytest.raises(ValueError, match=name):
         FORMS[form](**args)

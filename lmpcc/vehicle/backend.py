@@ -15,13 +15,14 @@ Conventions that differ between the two worlds are hidden behind three helpers:
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import casadi as ca
 import numpy as np
 
-__all__ = ["Ops", "NUMPY", "CASADI", "ops_for", "is_casadi"]
+__all__ = ["CASADI", "NUMPY", "Ops", "is_casadi", "ops_for"]
 
 _CASADI_TYPES = (ca.SX, ca.MX, ca.DM)
 

@@ -27,14 +27,14 @@ import numpy as np
 from lmpcc.vehicle.params import VehicleParams
 
 __all__ = [
-    "understeer_gradient",
-    "stability_factor",
     "characteristic_speed",
     "critical_speed",
-    "yaw_rate_gain",
     "lateral_acceleration_gain",
     "sideslip_gain",
+    "stability_factor",
     "steering_for_lateral_acceleration",
+    "understeer_gradient",
+    "yaw_rate_gain",
 ]
 
 

@@ -7,11 +7,12 @@ CasADi SX/MX expressions.
 from __future__ import annotations
 
 import math
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from lmpcc.vehicle.backend import is_casadi
 
-__all__ = ["rk4_step", "check_step"]
+__all__ = ["check_step", "rk4_step"]
 
 
 def check_step(dt: Any, substeps: Any, where: str = "rk4_step") -> None:

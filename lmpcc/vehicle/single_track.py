@@ -42,28 +42,28 @@ from lmpcc.vehicle.integrators import check_step, rk4_step
 from lmpcc.vehicle.params import GRAVITY, VehicleParams
 
 __all__ = [
-    "X",
-    "Y",
-    "PSI",
-    "VX",
-    "VY",
-    "R",
     "DELTA",
-    "FXF",
-    "FXR",
     "DFYF",
     "DFYR",
     "DR",
-    "N_STATE",
-    "N_INPUT",
-    "N_MISMATCH",
-    "STATE_NAMES",
+    "FXF",
+    "FXR",
     "INPUT_NAMES",
     "MISMATCH_NAMES",
+    "N_INPUT",
+    "N_MISMATCH",
+    "N_STATE",
+    "PSI",
+    "STATE_NAMES",
     "TYRE_FORMS",
+    "VX",
+    "VY",
     "AxleForces",
+    "R",
     "SingleTrack",
     "SteadyState",
+    "X",
+    "Y",
     "steady_state",
     "steady_state_for_lateral_acceleration",
 ]
@@ -116,13 +116,17 @@ class SingleTrack:
         if tyre not in TYRE_FORMS:
             raise ValueError(f"SingleTrack: tyre = {tyre!r} is invalid: allowed {', '.join(TYRE_FORMS)}")
         if not isinstance(load_transfer, bool):
-            raise ValueError(f"SingleTrack: load_transfer = {load_transfer!r} is invalid: expected True or False")
+            raise ValueError(
+                f"SingleTrack: load_transfer = {load_transfer!r} is invalid: expected True or False"
+            )
         self.params = params
         self.tyre = tyre
         self.load_transfer = load_transfer
 
     def __repr__(self) -> str:
-        return f"SingleTrack(tyre={self.tyre!r}, load_transfer={self.load_transfer}, mass={self.params.mass:g})"
+        return (
+            f"SingleTrack(tyre={self.tyre!r}, load_transfer={self.load_transfer}, mass={self.params.mass:g})"
+        )
 
     # ------------------------------------------------------------------------------------------------
     # argument handling
@@ -158,7 +162,9 @@ class SingleTrack:
             np.broadcast_shapes(*batch)
         except ValueError:
             shapes = ", ".join(f"{k}: {np.shape(v)}" for k, v in out.items() if v is not None)
-            raise ValueError(f"{where}: batch shapes do not broadcast ({shapes}, ax: {np.shape(ax)})") from None
+            raise ValueError(
+                f"{where}: batch shapes do not broadcast ({shapes}, ax: {np.shape(ax)})"
+            ) from None
         return ops, out, ax
 
     # ------------------------------------------------------------------------------------------------

@@ -36,7 +36,7 @@ import numpy as np
 
 from lmpcc.vehicle.backend import Ops, ops_for
 
-__all__ = ["CAPACITY_FLOOR", "lateral_capacity", "normalised_slip", "fiala", "fiala_smooth", "sliding_angle"]
+__all__ = ["CAPACITY_FLOOR", "fiala", "fiala_smooth", "lateral_capacity", "normalised_slip", "sliding_angle"]
 
 CAPACITY_FLOOR = 1e-3
 """Smallest lateral capacity as a fraction of mu F_z, reached only outside the friction circle [-]."""
@@ -51,7 +51,9 @@ def _check_numeric(fn: str, **values: Any) -> None:
         try:
             arr = np.asarray(value, dtype=float)
         except (TypeError, ValueError):
-            raise ValueError(f"{fn}: {name} = {value!r} is invalid: expected a real number or array") from None
+            raise ValueError(
+                f"{fn}: {name} = {value!r} is invalid: expected a real number or array"
+            ) from None
         if not np.all(np.isfinite(arr)):
             raise ValueError(f"{fn}: {name} contains NaN or inf: {value!r}")
         if name in positive and not np.all(arr > 0):
@@ -99,7 +101,9 @@ def normalised_slip(
     return c_alpha * ops.tan(alpha) / (3.0 * _capacity(fz, fx, mu, eta, ops))
 
 
-def fiala(alpha: Any, fz: Any, fx: Any, c_alpha: Any, mu: Any, eta: Any = 0.99, ops: Ops | None = None) -> Any:
+def fiala(
+    alpha: Any, fz: Any, fx: Any, c_alpha: Any, mu: Any, eta: Any = 0.99, ops: Ops | None = None
+) -> Any:
     """Exact piecewise Fiala lateral force with the friction circle [N].
 
     Args:
@@ -150,4 +154,3 @@ def sliding_angle(fz: Any, fx: Any, c_alpha: Any, mu: Any, eta: Any = 0.99, ops:
     """alpha_sl = atan(3 F_y,max / C_alpha) [rad]: the slip angle beyond which the exact Fiala tyre slides."""
     ops = _resolve("sliding_angle", ops, fz=fz, fx=fx, c_alpha=c_alpha, mu=mu, eta=eta)
     return ops.atan(3.0 * _capacity(fz, fx, mu, eta, ops) / c_alpha)
-
