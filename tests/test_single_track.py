@@ -8,10 +8,12 @@ import pytest
 
 from lmpcc import config
 from lmpcc.vehicle import (
+    CASADI,
     DELTA,
     FXF,
     FXR,
     GRAVITY,
+    NUMPY,
     PSI,
     VX,
     VY,
@@ -24,6 +26,7 @@ from lmpcc.vehicle import (
     bicycle,
     fiala,
     fiala_smooth,
+    ops_for,
     rk4_step,
     steady_state,
     steady_state_for_lateral_acceleration,
@@ -132,6 +135,23 @@ def test_numpy_casadi_sx_and_mx_agree(tyre):
         np.testing.assert_allclose(m.rhs(x[i], u[i], d[i], ax=ax[i]), num[i], rtol=1e-15, atol=0)
         dm = m.rhs(ca.DM(x[i]), u[i], d[i], ax=ax[i])
         np.testing.assert_allclose(np.array(dm).ravel(), num[i], rtol=1e-12, atol=1e-12)
+
+
+def test_backend_selection_and_helpers():
+    assert ops_for(1.0, np.ones(3)) is NUMPY
+    assert ops_for(np.ones(3), ca.SX.sym("a")) is CASADI
+    assert ops_for(ca.DM(1.0)) is CASADI
+    assert ops_for([0.0, ca.MX.sym("b")]) is CASADI
+    # numpy stacking broadcasts constant entries against per-sample ones, along the last axis.
+    st = NUMPY.stack([np.arange(3.0), 2.0])
+    np.testing.assert_array_equal(st, [[0, 2], [1, 2], [2, 2]])
+    np.testing.assert_array_equal(NUMPY.component(st, 1), [2, 2, 2])
+    np.testing.assert_array_equal(NUMPY.if_else(np.array([1.0, -1.0]) > 0, 3.0, 4.0), [3.0, 4.0])
+    a = ca.SX.sym("a")
+    e = CASADI.if_else(a > 0, CASADI.sign(a) * CASADI.fmin(a, 2.0), CASADI.fabs(a))
+    f = ca.Function("f", [a], [CASADI.vertcat([e, CASADI.component(CASADI.stack([a, 2 * a]), 1)])])
+    np.testing.assert_array_equal(np.array(f(3.0)).ravel(), [2.0, 6.0])
+    np.testing.assert_array_equal(np.array(f(-1.5)).ravel(), [1.5, -3.0])
 
 
 def test_rhs_accepts_symbolic_mixtures_and_broadcasting():
@@ -317,6 +337,8 @@ def test_rk4_has_fourth_order_convergence():
         (lambda m: m.casadi_function("XX"), r"kind = 'XX'"),
         (lambda m: m.slip_angles(np.ones(6), float("nan")), r"delta contains NaN"),
         (lambda m: m.normal_loads(float("inf")), r"ax contains NaN or inf"),
+        (lambda m: m.normal_loads(-25.0), r"ax = -25.0 is invalid: allowed range \(-21.4, 26.75\)"),
+        (lambda m: m.rhs(np.ones(6), np.zeros(3), ax=[0.0, 30.0]), r"ax = .* is invalid"),
     ],
 )
 def test_bad_inputs_raise_value_errors_naming_the_argument(call, match):

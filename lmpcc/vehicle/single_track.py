@@ -155,8 +155,7 @@ class SingleTrack:
             out[name] = arr
             batch.append(arr.shape[:-1])
         if ax is not None:
-            ax = _as_float_array(where, "ax", ax)
-            _check_finite(where, "ax", ax)
+            ax = self._check_ax(where, ax)
             batch.append(ax.shape)
         try:
             np.broadcast_shapes(*batch)
@@ -166,6 +165,24 @@ class SingleTrack:
                 f"{where}: batch shapes do not broadcast ({shapes}, ax: {np.shape(ax)})"
             ) from None
         return ops, out, ax
+
+    def ax_range(self) -> tuple[float, float]:
+        """Open interval of a_x [m/s^2] with both normal loads positive: (-g l_f / h, g l_r / h)."""
+        p = self.params
+        if p.cg_height == 0.0:
+            return -np.inf, np.inf
+        return -GRAVITY * p.l_f / p.cg_height, GRAVITY * p.l_r / p.cg_height
+
+    def _check_ax(self, where: str, ax: Any) -> np.ndarray:
+        arr = _as_float_array(where, "ax", ax)
+        _check_finite(where, "ax", arr)
+        lo, hi = self.ax_range()
+        if self.load_transfer and not np.all((arr > lo) & (arr < hi)):
+            raise ValueError(
+                f"{where}: ax = {ax!r} is invalid: allowed range ({lo:.4g}, {hi:.4g}) m/s^2 "
+                "(a normal load would not be positive)"
+            )
+        return arr
 
     # ------------------------------------------------------------------------------------------------
     # the equations (written once; no validation below this line)
@@ -276,8 +293,7 @@ class SingleTrack:
             if is_casadi(ax):
                 ax = _as_casadi_scalar("SingleTrack.normal_loads", ax)
             else:
-                ax = _as_float_array("SingleTrack.normal_loads", "ax", ax)
-                _check_finite("SingleTrack.normal_loads", "ax", ax)
+                ax = self._check_ax("SingleTrack.normal_loads", ax)
         return self._loads(ax)
 
     def axle_forces(self, x: Any, u: Any, ax: Any = None) -> AxleForces:
@@ -306,8 +322,8 @@ class SingleTrack:
         ops, v, ax = self._prepare("SingleTrack.lateral_acceleration", ax, x=x, u=u, d=d)
         return self._body_forces(v["x"], v["u"], v["d"], ax, ops)[1] / self.params.mass
 
-    def step(self, x: Any, u: Any, d: Any = None, dt: Any = 0.05, substeps: int = 1, ax: Any = None) -> Any:
-        """State after ``dt`` [s] of RK4 (``substeps`` sub-steps) with u, d and a_x held constant."""
+    def step(self, x: Any, u: Any, d: Any, dt: Any, substeps: int = 1, ax: Any = None) -> Any:
+        """State after ``dt`` [s] of RK4 (``substeps`` sub-steps) with u, d (``None``: zero) and a_x held."""
         check_step(dt, substeps, "SingleTrack.step")
         ops, v, ax = self._prepare("SingleTrack.step", ax, x=x, u=u, d=d)
         dd = v["d"]
