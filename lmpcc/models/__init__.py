@@ -1,1 +1,42 @@
-"""lmpcc.models."""
+"""lmpcc.models: probabilistic models of the vehicle-model mismatch.
+
+Public API (single-output models share :class:`ProbabilisticModel`): :class:`LaplaceGP` (GP prior +
+Student-t likelihood + Laplace: the paper's STP), :class:`ExactGP` (Gaussian baseline), the likelihoods,
+:func:`fit` (hyperparameter training), :class:`Standardize`, :class:`Posterior` (frozen a/C export form).
+"""
+
+from lmpcc.models.base import Prediction, ProbabilisticModel
+from lmpcc.models.exact_gp import ExactGP
+from lmpcc.models.fit import FitRecord, fit
+from lmpcc.models.kernels import default_kernel, kernel_spec
+from lmpcc.models.laplace import (
+    LaplaceConvergenceWarning,
+    LaplaceDiagnostics,
+    LaplaceModeError,
+    LaplaceOptions,
+)
+from lmpcc.models.laplace_gp import LaplaceGP
+from lmpcc.models.likelihoods import GaussianLikelihood, NoVarianceError, StudentTLikelihood
+from lmpcc.models.posterior import KernelSpec, Posterior
+from lmpcc.models.transforms import Standardize
+
+__all__ = [
+    "ExactGP",
+    "FitRecord",
+    "GaussianLikelihood",
+    "KernelSpec",
+    "LaplaceConvergenceWarning",
+    "LaplaceDiagnostics",
+    "LaplaceGP",
+    "LaplaceModeError",
+    "LaplaceOptions",
+    "NoVarianceError",
+    "Posterior",
+    "Prediction",
+    "ProbabilisticModel",
+    "Standardize",
+    "StudentTLikelihood",
+    "default_kernel",
+    "fit",
+    "kernel_spec",
+]

@@ -20,7 +20,7 @@ import math
 
 import torch
 
-__all__ = ["Standardize", "as_transform"]
+__all__ = ["Standardize", "as_transform", "check_training_data", "check_inputs"]
 
 
 class Standardize(torch.nn.Module):
@@ -184,3 +184,52 @@ def as_transform(transform: "Standardize | str | None", train_x: torch.Tensor, t
     if not transform.is_fitted:
         transform.fit(train_x, train_y)
     return transform
+
+
+def _as_float64(value, name: str) -> torch.Tensor:
+    try:
+        t = torch.as_tensor(value)
+    except (TypeError, ValueError, RuntimeError) as err:
+        raise ValueError(f"{name} could not be converted to a tensor: {err}") from None
+    if t.dtype == torch.bool or t.is_complex():
+        raise ValueError(f"{name} has dtype {t.dtype}; expected real numbers")
+    return t.detach().to(torch.float64)
+
+
+def _check_finite(t: torch.Tensor, name: str) -> None:
+    bad = ~torch.isfinite(t)
+    if bool(bad.any()):
+        idx = torch.nonzero(bad)[0].tolist()
+        raise ValueError(f"{name} contains {int(bad.sum())} NaN/inf value(s), the first at index {tuple(idx)}")
+
+
+def check_training_data(train_x, train_y) -> tuple[torch.Tensor, torch.Tensor]:
+    """Validate and convert training data: ``train_x`` (n, d), ``train_y`` (n,), finite, n >= 1, float64.
+
+    Raises ``ValueError`` saying what is wrong (shape mix-ups, empty data, NaN/inf, mismatched n).
+    """
+    x = _as_float64(train_x, "train_x")
+    y = _as_float64(train_y, "train_y")
+    if x.ndim != 2:
+        hint = " (for one input use train_x[:, None])" if x.ndim == 1 else ""
+        raise ValueError(f"train_x must have shape (n, d); got {tuple(x.shape)}{hint}")
+    if y.ndim != 1:
+        hint = " (use train_y.reshape(-1) for a single output)" if y.ndim == 2 and 1 in y.shape else ""
+        raise ValueError(f"train_y must have shape (n,); got {tuple(y.shape)}{hint}")
+    if x.shape[0] == 0 or x.shape[1] == 0:
+        raise ValueError(f"train_x is empty: shape {tuple(x.shape)}; need at least one point and one input")
+    if y.shape[0] != x.shape[0]:
+        raise ValueError(f"train_x has {x.shape[0]} rows but train_y has {y.shape[0]} values")
+    _check_finite(x, "train_x")
+    _check_finite(y, "train_y")
+    return x, y
+
+
+def check_inputs(x, input_dim: int, name: str = "x") -> torch.Tensor:
+    """Validate query inputs: shape (q, input_dim), finite; returns float64."""
+    t = _as_float64(x, name)
+    if t.ndim != 2 or t.shape[1] != input_dim:
+        hint = " (for one input use x[:, None])" if t.ndim == 1 and input_dim == 1 else ""
+        raise ValueError(f"{name} must have shape (q, {input_dim}); got {tuple(t.shape)}{hint}")
+    _check_finite(t, name)
+    return t

@@ -1,0 +1,167 @@
+"""ExactGP: the Gaussian-likelihood baseline, with gpytorch's exact inference underneath.
+
+    log p(y) = -1/2 (y - m)^T K_y^-1 (y - m) - 1/2 log|K_y| - n/2 log(2 pi),     K_y = K + sigma_n^2 I
+
+computed by ``gpytorch.mlls.ExactMarginalLogLikelihood`` (which returns it divided by n; here times n, the
+total) under ``max_cholesky_size`` large enough that gpytorch always uses a Cholesky factorisation (no
+iterative solver). Predictions use gpytorch's exact predictive distribution; the export form is
+a = K_y^-1 (y - m), C = K_y^-1, observation variance sigma_n^2.
+"""
+
+from __future__ import annotations
+
+import gpytorch
+import torch
+
+from lmpcc.models.base import Prediction, ProbabilisticModel
+from lmpcc.models.kernels import default_kernel, kernel_spec
+from lmpcc.models.laplace_gp import _dense, mean_constant, parameter_key
+from lmpcc.models.likelihoods import GaussianLikelihood
+from lmpcc.models.posterior import Posterior
+from lmpcc.models.transforms import Standardize, as_transform, check_inputs, check_training_data
+
+__all__ = ["ExactGP"]
+
+_EXACT = 10**9  # max_cholesky_size: always Cholesky
+
+
+class _GpytorchExactGP(gpytorch.models.ExactGP):
+    def __init__(self, x, y, likelihood, mean_module, covar_module) -> None:
+        super().__init__(x, y, likelihood)
+        self.mean_module = mean_module
+        self.covar_module = covar_module
+
+    def forward(self, x):
+        m = self.mean_module(x)
+        if m.ndim == 0 or m.shape[-1] != x.shape[0]:
+            m = m.expand(x.shape[0])
+        return gpytorch.distributions.MultivariateNormal(m, self.covar_module(x))
+
+
+class ExactGP(ProbabilisticModel):
+    """Exact GP regression with Gaussian noise.
+
+    Args:
+        train_x: (n, d) inputs; train_y: (n,) targets (physical units).
+        likelihood: a gpytorch ``GaussianLikelihood`` (default :class:`lmpcc.models.GaussianLikelihood`,
+            noise 0.1 in model units).
+        covar_module: default ``ScaleKernel(MaternKernel(nu=2.5, ard_num_dims=d))``.
+        mean_module: default ``ZeroMean``.
+        transform: ``None``, ``"standardize"`` or a :class:`Standardize`.
+    """
+
+    def __init__(
+        self,
+        train_x: torch.Tensor,
+        train_y: torch.Tensor,
+        likelihood: gpytorch.likelihoods.GaussianLikelihood | None = None,
+        covar_module: gpytorch.kernels.Kernel | None = None,
+        mean_module: gpytorch.means.Mean | None = None,
+        transform: Standardize | str | None = None,
+    ) -> None:
+        super().__init__()
+        x, y = check_training_data(train_x, train_y)
+        likelihood = likelihood if likelihood is not None else GaussianLikelihood()
+        if not isinstance(likelihood, gpytorch.likelihoods.GaussianLikelihood):
+            raise ValueError(
+                f"ExactGP.likelihood must be a GaussianLikelihood; got {type(likelihood).__name__} "
+                "(use LaplaceGP for a Student-t likelihood)"
+            )
+        self.transform = as_transform(transform, x, y)
+        self.register_buffer("train_x", x)
+        self.register_buffer("train_y", y)
+        xs = self.transform.transform_inputs(x)
+        ys = self.transform.transform_outputs(y)
+        covar_module = covar_module if covar_module is not None else default_kernel(x.shape[1])
+        mean_module = mean_module if mean_module is not None else gpytorch.means.ZeroMean()
+        self.gp = _GpytorchExactGP(xs, ys, likelihood, mean_module, covar_module)
+        self.mll = gpytorch.mlls.ExactMarginalLogLikelihood(likelihood, self.gp)
+        self.double()
+        self._key = None
+
+    @property
+    def likelihood(self) -> gpytorch.likelihoods.GaussianLikelihood:
+        return self.gp.likelihood
+
+    @property
+    def covar_module(self) -> gpytorch.kernels.Kernel:
+        return self.gp.covar_module
+
+    @property
+    def mean_module(self) -> gpytorch.means.Mean:
+        return self.gp.mean_module
+
+    @property
+    def input_dim(self) -> int:
+        return int(self.train_x.shape[1])
+
+    @property
+    def num_data(self) -> int:
+        return int(self.train_x.shape[0])
+
+    def log_marginal_likelihood(self) -> torch.Tensor:
+        """Total exact log marginal likelihood of the physical targets (gpytorch's value times n)."""
+        xs = self.gp.train_inputs[0]
+        was = self.gp.training
+        self.gp.train()
+        try:
+            with gpytorch.settings.max_cholesky_size(_EXACT):
+                out = self.gp(xs)
+                val = self.mll(out, self.gp.train_targets) * self.num_data
+        finally:
+            self.gp.train(was)
+        return val + self.transform.log_jacobian(self.num_data)
+
+    def train(self, mode: bool = True) -> "ExactGP":
+        super().train(mode)
+        self._key = None
+        return self
+
+    def predict(self, x: torch.Tensor) -> Prediction:
+        """Exact predictive moments at physical inputs ``x`` (q, d) in physical units."""
+        xq = check_inputs(x, self.input_dim)
+        zq = self.transform.transform_inputs(xq)
+        key = parameter_key(self)
+        was = self.gp.training
+        if was or self._key != key:
+            self.gp.train()  # drops gpytorch's prediction cache
+        self.gp.eval()
+        try:
+            with torch.no_grad(), gpytorch.settings.max_cholesky_size(_EXACT), gpytorch.settings.fast_pred_var(False):
+                post = self.gp(zq)
+                mean = post.mean
+                var = post.variance.clamp_min(0.0)
+        finally:
+            if was:
+                self.gp.train()
+        self._key = None if was else key
+        noise = self.likelihood.noise.reshape(()).detach()
+        t = self.transform
+        return Prediction(
+            mean=t.untransform_mean(mean),
+            variance=t.untransform_variance(var),
+            observed_variance=t.untransform_variance(var + noise),
+        )
+
+    def posterior(self) -> Posterior:
+        """a = K_y^-1 (y - m), C = K_y^-1 (numpy), with the transforms and sigma_n^2."""
+        with torch.no_grad():
+            xs = self.gp.train_inputs[0]
+            ys = self.gp.train_targets
+            K = _dense(self.covar_module(xs))
+            m = self.mean_module(xs).reshape(-1).expand(xs.shape[0])
+            noise = self.likelihood.noise.reshape(())
+            Ky = K + noise * torch.eye(xs.shape[0], dtype=K.dtype)
+            L = torch.linalg.cholesky(Ky)
+            a = torch.cholesky_solve((ys - m)[:, None], L)[:, 0]
+            C = torch.cholesky_inverse(L)
+        return Posterior(
+            inputs=xs.cpu().numpy(),
+            a=a.cpu().numpy(),
+            C=C.cpu().numpy(),
+            kernel=kernel_spec(self.covar_module, self.input_dim),
+            mean_constant=mean_constant(self.mean_module),
+            observation_variance=float(noise),
+            **self.transform.numpy_terms(self.input_dim),
+            meta={"model": "ExactGP", "likelihood": type(self.likelihood).__name__, "noise": float(noise)},
+        )

@@ -1,0 +1,504 @@
+"""Laplace approximation for GP regression with a non-Gaussian (Student-t) likelihood.
+
+Notation (reference ``laplace-student-t.md``): K the latent prior covariance (no noise), m the prior mean,
+f = K alpha + m, lp_i = log p(y_i | f_i), W = -d2lp (may be negative: the Student-t is not log-concave).
+
+**Mode** (§2.3) of Psi(alpha) = 1/2 alpha^T K alpha - sum lp(K alpha + m):
+
+1. start from the Gaussian solution alpha_0 = (K + s_g^2 I)^-1 (y - m) (s_g^2 the likelihood's
+   Gaussian-equivalent variance); a warm start alpha_last is used only if Psi(alpha_last) < Psi(alpha_0),
+   and a warm start that does not converge is retried cold;
+2. EM phase: the generic step with positive EM weights w, until ||alpha - dlp||_inf <= em_tol max(1, ||dlp||);
+3. Newton phase: exact, unclipped W, backtracking on Psi, an EM step whenever K^-1 + W is not positive
+   definite; stop when ||alpha - dlp||_inf <= newton_tol max(1, ||dlp||_inf).
+
+Every step solves with (I + W~ K) for a curvature vector W~, written as the correction
+``delta = (I + W~ K)^-1 (dlp - alpha)`` (the Newton step in alpha). :class:`Curvature` factorises once per
+iteration: with W+ = max(W, 0) and the set N of negative entries (s_N = sqrt(-W_N)),
+
+    B = I + S+ K S+ = L L^T                    (Cholesky, O(n^3/3), always positive definite)
+    Sigma+ = (K^-1 + W+)^-1 = K - K Z+ K,      Z+ = S+ B^-1 S+
+    C_N = I - s_N Sigma+[N, N] s_N             (|N| x |N|, Woodbury capacitance)
+
+so that K^-1 + W > 0 <=> C_N > 0, log|I + K W| = log|B| + log|C_N| (Sylvester) and (I + W K)^-1 is B^-1
+plus a rank-|N| correction: one O(n^3) factorisation per iteration and no jitter on K.
+
+**Evidence** (§3): nlZ = Psi(alpha_hat) + 1/2 log|I + K W|, W unclipped. A point where K^-1 + W is not
+positive definite is not a maximum: the log marginal likelihood is -inf (``det < 0`` or a saddle) and the
+failure is reported (warning or :class:`LaplaceModeError`, per :attr:`LaplaceOptions.on_failure`).
+
+**Gradient** (§4): with Z = (K + W^-1)^-1 = diag(W)(I + KW)^-1, Sigma_hat = (K^-1 + W)^-1,
+dW = 1/2 diag(Sigma_hat), g = dW * d3lp, g_hat = (I + W K)^-1 g, u = K g_hat,
+
+    d nlZ = sum(dK o M) - sum_i [lp_i' + dW_i d2lp_i' + u_i dlp_i'] - dm^T (alpha + g_hat),
+    M = 1/2 Z - 1/2 alpha alpha^T - g_hat dlp^T,
+
+where ' is the derivative in the likelihood hyperparameters at fixed f_hat. The engine returns
+``nlZ_value + (S(theta) - S(theta).detach())`` with S the bracketed surrogate built from K(theta), m(theta)
+and the likelihood terms, so autograd produces the exact gradient (explicit and implicit terms) at O(n^2 d)
+extra cost, without differentiating through any factorisation or loop. ``gradient="newton_step"`` uses
+instead the one-unclipped-Newton-step construction of §4.1 (autograd through one solve and a slogdet).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass, field
+
+import torch
+
+from lmpcc.config import check_range
+from lmpcc.models import likelihoods as L
+
+__all__ = [
+    "LaplaceOptions",
+    "LaplaceDiagnostics",
+    "LaplaceResult",
+    "LaplaceModeError",
+    "LaplaceConvergenceWarning",
+    "Curvature",
+    "find_mode",
+    "laplace_evidence",
+]
+
+
+class LaplaceModeError(RuntimeError):
+    """The Laplace mode search did not converge, or stopped at a point that is not a maximum."""
+
+    def __init__(self, message: str, diagnostics: "LaplaceDiagnostics | None" = None) -> None:
+        super().__init__(message)
+        self.diagnostics = diagnostics
+
+
+class LaplaceConvergenceWarning(RuntimeWarning):
+    """Warning counterpart of :class:`LaplaceModeError` (``on_failure="warn"``)."""
+
+
+@dataclass(frozen=True)
+class LaplaceOptions:
+    """Settings of the mode search and of the gradient.
+
+    Attributes:
+        em_max_iter: iterations of the EM phase (0 skips it).
+        em_tol: leave EM once ||alpha - dlp||_inf <= em_tol * max(1, ||dlp||_inf).
+        em_psi_tol: ... or once an EM step lowers Psi by less than this.
+        newton_max_iter: iterations of the exact-Newton phase.
+        newton_tol: converged when ||alpha - dlp||_inf <= newton_tol * max(1, ||dlp||_inf).
+        w_floor: ``None`` (default) uses the exact, unclipped W for the Newton direction; a number uses
+            max(W, w_floor) (GPML's ``irls_Wmin``; slower, linear convergence). The evidence, gradient and
+            variance always use the unclipped W.
+        max_backtracks: step halvings of the line search.
+        warm_start: reuse the previous mode when it has a lower Psi than the Gaussian start.
+        gradient: ``"analytic"`` (§4 surrogate) or ``"newton_step"`` (§4.1).
+        on_failure: ``"warn"`` (:class:`LaplaceConvergenceWarning`) or ``"raise"`` (:class:`LaplaceModeError`)
+            when the mode search does not converge or ends at a non-maximum.
+    """
+
+    em_max_iter: int = 200
+    em_tol: float = 1e-3
+    em_psi_tol: float = 1e-8
+    newton_max_iter: int = 50
+    newton_tol: float = 1e-10
+    w_floor: float | None = None
+    max_backtracks: int = 30
+    warm_start: bool = True
+    gradient: str = "analytic"
+    on_failure: str = "warn"
+
+    def __post_init__(self) -> None:
+        o = "LaplaceOptions"
+        check_range(o, "em_max_iter", self.em_max_iter, 0, low_open=False)
+        check_range(o, "em_tol", self.em_tol, 0)
+        check_range(o, "em_psi_tol", self.em_psi_tol, 0, low_open=False)
+        check_range(o, "newton_max_iter", self.newton_max_iter, 1, low_open=False)
+        check_range(o, "newton_tol", self.newton_tol, 0)
+        check_range(o, "max_backtracks", self.max_backtracks, 1, low_open=False)
+        if self.w_floor is not None:
+            check_range(o, "w_floor", self.w_floor, 0, low_open=False)
+        if self.gradient not in ("analytic", "newton_step"):
+            raise ValueError(f"{o}.gradient = {self.gradient!r} is invalid: allowed 'analytic', 'newton_step'")
+        if self.on_failure not in ("warn", "raise"):
+            raise ValueError(f"{o}.on_failure = {self.on_failure!r} is invalid: allowed 'warn', 'raise'")
+
+
+@dataclass(frozen=True)
+class LaplaceDiagnostics:
+    """What the mode search did (one evidence evaluation).
+
+    Attributes:
+        start: ``"gaussian"`` or ``"warm"``.
+        em_iterations, newton_iterations: iterations per phase (of the accepted search).
+        em_fallbacks: Newton-phase iterations that took an EM step (indefinite K^-1 + W or failed line search).
+        psi: Psi at the returned point.
+        residual: ||alpha - dlp(f_hat)||_inf.
+        n_negative_w: number of W_i < 0 at the returned point.
+        positive_definite: K^-1 + W > 0 there (a strict local maximum).
+        converged: residual below the tolerance and positive definite.
+        log_det: 1/2 log|I + K W| (``inf`` when not positive definite).
+        message: empty, or what went wrong.
+    """
+
+    start: str
+    em_iterations: int
+    newton_iterations: int
+    em_fallbacks: int
+    psi: float
+    residual: float
+    n_negative_w: int
+    positive_definite: bool
+    converged: bool
+    log_det: float
+    message: str = ""
+
+
+class Curvature:
+    """Factorisation of I + W K for a curvature vector W of any sign (see the module docstring)."""
+
+    def __init__(self, K: torch.Tensor, W: torch.Tensor) -> None:
+        n = K.shape[0]
+        self.K = K
+        self.W = W
+        Wp = W.clamp_min(0.0)
+        self.sp = Wp.sqrt()
+        B = torch.eye(n, dtype=K.dtype) + self.sp[:, None] * K * self.sp[None, :]
+        self.LB, info = torch.linalg.cholesky_ex(B)
+        if int(info) != 0:
+            raise torch.linalg.LinAlgError("I + S K S is not positive definite: K is not a covariance matrix")
+        self.neg = torch.nonzero(W < 0).reshape(-1)
+        self.k = int(self.neg.numel())
+        self.logdet_B = float(torch.log(torch.diagonal(self.LB)).sum()) * 2.0
+        self.positive_definite = True
+        self.sign = 1.0
+        self.logdet_C = 0.0
+        self._Z = None
+        if self.k:
+            self.sn = (-W[self.neg]).sqrt()
+            KN = K[:, self.neg]  # (n, k)
+            # Sigma+[:, N] = (I + K W+)^-1 K[:, N] = K[:, N] - K Z+ K[:, N]
+            self.SigN = KN - K @ self._zplus_mv(KN)
+            SNN = 0.5 * (self.SigN[self.neg] + self.SigN[self.neg].T)
+            C = torch.eye(self.k, dtype=K.dtype) - self.sn[:, None] * SNN * self.sn[None, :]
+            self.LC, info = torch.linalg.cholesky_ex(C)
+            if int(info) != 0:
+                self.positive_definite = False
+                sign, logabs = torch.linalg.slogdet(C)
+                self.sign = float(sign)
+                self.logdet_C = float(logabs)
+            else:
+                self.logdet_C = float(torch.log(torch.diagonal(self.LC)).sum()) * 2.0
+
+    def _zplus_mv(self, V: torch.Tensor) -> torch.Tensor:
+        """Z+ V = S+ B^-1 S+ V for a vector or matrix V."""
+        vec = V.ndim == 1
+        X = V[:, None] if vec else V
+        X = self.sp[:, None] * torch.cholesky_solve(self.sp[:, None] * X, self.LB)
+        return X[:, 0] if vec else X
+
+    @property
+    def half_logdet(self) -> float:
+        """1/2 log|I + K W|; ``inf`` if K^-1 + W is not positive definite."""
+        if not self.positive_definite:
+            return math.inf
+        return 0.5 * (self.logdet_B + self.logdet_C)
+
+    def solve(self, v: torch.Tensor) -> torch.Tensor:
+        """(I + W K)^-1 v (requires positive definiteness when W has negative entries)."""
+        # (I + W+ K)^-1 v = v - Z+ K v
+        p = v - self._zplus_mv(self.K @ v)
+        if not self.k:
+            return p
+        if not self.positive_definite:
+            raise torch.linalg.LinAlgError("K^-1 + W is not positive definite")
+        # Woodbury over N: add P^-1 E s C^-1 s (Sigma+ v)_N with (Sigma+ v)_N = K[N, :] p
+        t = self.K[self.neg] @ p
+        c = self.sn * torch.cholesky_solve((self.sn * t)[:, None], self.LC)[:, 0]
+        e = torch.zeros_like(v)
+        e[self.neg] = c
+        return p + e - self._zplus_mv(self.K @ e)
+
+    def dense_terms(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(Z, diag Sigma_hat): Z = diag(W)(I + K W)^-1 (symmetric, dense) and diag((K^-1 + W)^-1)."""
+        if self._Z is not None:
+            return self._Z, self._dS
+        if not self.positive_definite:
+            raise torch.linalg.LinAlgError("K^-1 + W is not positive definite: no Laplace posterior")
+        n = self.K.shape[0]
+        Binv = torch.cholesky_inverse(self.LB)
+        Zp = self.sp[:, None] * Binv * self.sp[None, :]
+        KZp = self.K @ Zp
+        dS = torch.diagonal(self.K) - (KZp * self.K).sum(1)  # diag(Sigma+) (K, Z+ symmetric)
+        Z = Zp
+        if self.k:
+            N = self.neg
+            # rows N of Q^-1 = (I + K W+)^-1 = I - K Z+
+            R = -KZp[N]
+            R[torch.arange(self.k), N] += 1.0
+            Cinv = torch.cholesky_inverse(self.LC)
+            G = self.sn[:, None] * Cinv * self.sn[None, :]  # s C^-1 s  (k, k)
+            # Z = Z+ - E D R + W Sigma+[:, N] G R
+            corr = (self.W[:, None] * self.SigN) @ (G @ R)
+            Z = Zp + corr
+            Z[N] -= (self.sn**2)[:, None] * R
+            # diag(Sigma_hat) = diag(Sigma+) + rowsum((Sigma+[:, N] G) o Sigma+[:, N])
+            dS = dS + ((self.SigN @ G) * self.SigN).sum(1)
+        Z = 0.5 * (Z + Z.T)
+        self._Z, self._dS = Z, dS
+        return Z, dS
+
+
+@dataclass
+class LaplaceResult:
+    """Outcome of :func:`laplace_evidence`.
+
+    Attributes:
+        nlz: approximate negative log marginal likelihood (differentiable surrogate; ``inf`` if failed).
+        alpha: (n,) alpha = dlp(f_hat) = K^-1 (f_hat - m) at the mode.
+        f: (n,) the mode f_hat.
+        W: (n,) unclipped -d2lp at the mode.
+        Z: (n, n) (K + W^-1)^-1, the C of the a/C prediction form (``None`` if not positive definite).
+        diagnostics: :class:`LaplaceDiagnostics`.
+    """
+
+    nlz: torch.Tensor
+    alpha: torch.Tensor
+    f: torch.Tensor
+    W: torch.Tensor
+    Z: torch.Tensor | None
+    diagnostics: LaplaceDiagnostics
+    extra: dict = field(default_factory=dict)
+
+
+class _State:
+    __slots__ = ("alpha", "f", "lp", "dlp", "d2lp", "psi", "resid", "scale")
+
+    def __init__(self, alpha, f, terms, K):
+        self.alpha = alpha
+        self.f = f
+        self.lp, self.dlp, self.d2lp = terms[0], terms[1], terms[2]
+        self.psi = math.inf
+        self.resid = float((alpha - self.dlp).abs().max()) if alpha.numel() else 0.0
+        self.scale = max(1.0, float(self.dlp.abs().max())) if alpha.numel() else 1.0
+
+
+def _make_state(alpha, K, m, y, lik) -> _State:
+    Ka = K @ alpha
+    f = Ka + m
+    terms = L.laplace_terms(lik, y, f)
+    st = _State(alpha, f, terms, K)
+    psi = 0.5 * float(alpha @ Ka) - float(terms[0].sum())
+    st.psi = psi if math.isfinite(psi) else math.inf
+    return st
+
+
+def _line_search(st: _State, delta, K, m, y, lik, max_backtracks: int, strict: bool = False) -> _State | None:
+    """Backtracking on s in (0, 1]: accept the first s with a lower Psi.
+
+    Near the mode Psi changes at round-off level; a step that does not raise Psi by more than round-off
+    and lowers the optimality residual is then accepted too (``strict`` turns this off).
+    """
+    slack = 1e-13 * (1.0 + abs(st.psi))
+    s = 1.0
+    for _ in range(max_backtracks):
+        new = _make_state(st.alpha + s * delta, K, m, y, lik)
+        if new.psi < st.psi:
+            return new
+        if not strict and new.psi <= st.psi + slack and new.resid < st.resid:
+            return new
+        s *= 0.5
+    return None
+
+
+def _search(alpha0, start, K, m, y, lik, opt: LaplaceOptions) -> tuple[_State, dict]:
+    st = _make_state(alpha0, K, m, y, lik)
+    info = {"start": start, "em": 0, "newton": 0, "fallbacks": 0, "message": ""}
+    # ---- EM phase: positive weights, monotone in Psi ----
+    while info["em"] < opt.em_max_iter and st.resid > opt.em_tol * st.scale:
+        w = L.em_weights(lik, y, st.f)
+        delta = Curvature(K, w).solve(st.dlp - st.alpha)
+        new = _line_search(st, delta, K, m, y, lik, opt.max_backtracks, strict=True)
+        info["em"] += 1
+        if new is None:
+            break
+        gain = st.psi - new.psi
+        st = new
+        if gain < opt.em_psi_tol:
+            break
+    # ---- Newton phase: exact W ----
+    while info["newton"] < opt.newton_max_iter:
+        if st.resid <= opt.newton_tol * st.scale:
+            break
+        info["newton"] += 1
+        W = -st.d2lp
+        if opt.w_floor is not None:
+            W = W.clamp_min(opt.w_floor)
+        new = None
+        try:
+            curv = Curvature(K, W)
+            if curv.positive_definite:
+                new = _line_search(st, curv.solve(st.dlp - st.alpha), K, m, y, lik, opt.max_backtracks)
+        except torch.linalg.LinAlgError:
+            new = None
+        if new is None:
+            info["fallbacks"] += 1
+            w = L.em_weights(lik, y, st.f)
+            new = _line_search(st, Curvature(K, w).solve(st.dlp - st.alpha), K, m, y, lik, opt.max_backtracks)
+            if new is None:
+                info["message"] = "line search failed in both the Newton and the EM direction"
+                break
+        st = new
+    return st, info
+
+
+def find_mode(
+    K: torch.Tensor,
+    m: torch.Tensor,
+    y: torch.Tensor,
+    likelihood,
+    options: LaplaceOptions = LaplaceOptions(),
+    alpha_init: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, Curvature, LaplaceDiagnostics]:
+    """Mode of the Laplace approximation (no gradient tracking). Returns (alpha, curvature at f_hat, diagnostics)."""
+    with torch.no_grad():
+        K = K.detach()
+        m = m.detach()
+        y = y.detach()
+        n = y.shape[0]
+        s2 = float(L.gaussian_equivalent_variance(likelihood))
+        Ky = K + s2 * torch.eye(n, dtype=K.dtype)
+        Lg, info = torch.linalg.cholesky_ex(Ky)
+        if int(info) != 0:
+            raise torch.linalg.LinAlgError("K + s^2 I is not positive definite: check the kernel")
+        alpha0 = torch.cholesky_solve((y - m)[:, None], Lg)[:, 0]
+        start, a_start = "gaussian", alpha0
+        if (
+            options.warm_start
+            and alpha_init is not None
+            and alpha_init.shape == alpha0.shape
+            and bool(torch.isfinite(alpha_init).all())
+        ):
+            if _make_state(alpha_init, K, m, y, likelihood).psi < _make_state(alpha0, K, m, y, likelihood).psi:
+                start, a_start = "warm", alpha_init.detach().to(K.dtype)
+
+        def run(a, s):
+            st, inf = _search(a, s, K, m, y, likelihood, options)
+            curv = Curvature(K, -st.d2lp)
+            ok = st.resid <= options.newton_tol * st.scale and curv.positive_definite
+            return st, inf, curv, ok
+
+        st, inf, curv, ok = run(a_start, start)
+        if not ok and start == "warm":
+            st2, inf2, curv2, ok2 = run(alpha0, "gaussian")
+            if ok2 or st2.psi < st.psi:
+                st, inf, curv, ok = st2, inf2, curv2, ok2
+        msg = inf["message"]
+        if not ok and not msg:
+            if not curv.positive_definite:
+                msg = "the returned point is not a maximum (K^-1 + W is not positive definite)"
+            else:
+                msg = (
+                    f"no convergence: residual {st.resid:.3g} > {options.newton_tol:g} * {st.scale:.3g} after "
+                    f"{inf['em']} EM and {inf['newton']} Newton iterations"
+                )
+        diag = LaplaceDiagnostics(
+            start=inf["start"],
+            em_iterations=inf["em"],
+            newton_iterations=inf["newton"],
+            em_fallbacks=inf["fallbacks"],
+            psi=st.psi,
+            residual=st.resid,
+            n_negative_w=curv.k,
+            positive_definite=curv.positive_definite,
+            converged=bool(ok),
+            log_det=curv.half_logdet,
+            message="" if ok else msg,
+        )
+        return st.alpha, curv, diag
+
+
+def _report(diag: LaplaceDiagnostics, options: LaplaceOptions) -> None:
+    if diag.converged:
+        return
+    text = f"Laplace mode search failed: {diag.message} (diagnostics: {diag})"
+    if options.on_failure == "raise":
+        raise LaplaceModeError(text, diag)
+    warnings.warn(text, LaplaceConvergenceWarning, stacklevel=3)
+
+
+def laplace_evidence(
+    K: torch.Tensor,
+    m: torch.Tensor,
+    y: torch.Tensor,
+    likelihood,
+    options: LaplaceOptions = LaplaceOptions(),
+    alpha_init: torch.Tensor | None = None,
+) -> LaplaceResult:
+    """Approximate negative log marginal likelihood, differentiable in K, m and the likelihood's parameters.
+
+    Args:
+        K: (n, n) prior covariance of f (may require grad).
+        m: (n,) prior mean (may require grad).
+        y: (n,) targets.
+        likelihood: an lmpcc or gpytorch Gaussian / Student-t likelihood.
+        options: :class:`LaplaceOptions`.
+        alpha_init: previous alpha for the warm start.
+
+    Returns:
+        :class:`LaplaceResult`; ``nlz`` is ``+inf`` (without gradient information) when the search ended at
+        a point that is not a maximum.
+    """
+    alpha, curv, diag = find_mode(K, m, y, likelihood, options, alpha_init)
+    _report(diag, options)
+    with torch.no_grad():
+        f = K.detach() @ alpha + m.detach()
+        terms = L.laplace_terms(likelihood, y, f)
+        W = -terms[2]
+    if not curv.positive_definite:
+        zero = 0.0 * (K.sum() + m.sum())  # keeps the graph connected; fit() treats inf as a rejected point
+        nlz = zero + math.inf
+        return LaplaceResult(nlz, alpha, f, W, None, diag)
+    nlz_value = diag.psi + curv.half_logdet
+    Z, dS = curv.dense_terms()
+    if options.gradient == "analytic":
+        with torch.no_grad():
+            Kd = K.detach()
+            dW = 0.5 * dS
+            g = dW * terms[3]
+            g_hat = g - Z @ (Kd @ g)
+            u = Kd @ g_hat
+            dlp = terms[1]
+            M = 0.5 * Z - 0.5 * torch.outer(alpha, alpha) - torch.outer(g_hat, dlp)
+            mean_w = alpha + g_hat
+        parts = []
+        if K.requires_grad:
+            parts.append((K * M).sum())
+        if m.requires_grad:
+            parts.append(-(m * mean_w).sum())
+        lp_t, dlp_t, d2lp_t, _ = L.laplace_terms(likelihood, y, f)
+        if lp_t.requires_grad:
+            parts.append(-(lp_t.sum() + (dW * d2lp_t).sum() + (u * dlp_t).sum()))
+        if parts:
+            S = sum(parts)
+            nlz = (S - S.detach()) + nlz_value
+        else:
+            nlz = torch.tensor(nlz_value, dtype=K.dtype)
+    else:
+        nlz = _newton_step_nlz(K, m, y, likelihood, f)
+        nlz = nlz - nlz.detach() + nlz_value
+    return LaplaceResult(nlz, alpha, f, W, Z, diag, extra={"dS": dS})
+
+
+def _newton_step_nlz(K, m, y, likelihood, f_hat) -> torch.Tensor:
+    """§4.1: nlZ through one unclipped Newton step from the detached mode (autograd through LU)."""
+    n = y.shape[0]
+    eye = torch.eye(n, dtype=K.dtype)
+    _, g0, d2, _ = L.laplace_terms(likelihood, y, f_hat)
+    W0 = -d2
+    a_t = torch.linalg.solve(eye + W0[:, None] * K, W0 * (f_hat - m) + g0)
+    Ka = K @ a_t
+    f_t = m + Ka
+    lp, _, d2t, _ = L.laplace_terms(likelihood, y, f_t)
+    sign, logabs = torch.linalg.slogdet(eye + K * (-d2t)[None, :])
+    if float(sign) <= 0:
+        return 0.0 * logabs + math.inf
+    return 0.5 * (a_t @ Ka) - lp.sum() + 0.5 * logabs

@@ -1,0 +1,228 @@
+"""LaplaceGP: a GP prior with a non-Gaussian likelihood under the Laplace approximation (the paper's "STP").
+
+With a :class:`~lmpcc.models.likelihoods.StudentTLikelihood` this is the model the paper calls STP: GP prior
+f ~ GP(m, k), Student-t observations y_i | f_i ~ t_nu(f_i, sigma^2), and a Gaussian approximation of
+p(f | y) at its mode (GPML ``likT`` + ``infLaplace`` semantics, ARD Matern 5/2 by default). It is **not** the
+Student-t process of Shah, Wilson & Ghahramani (2014), whose prior itself is multivariate t
+(:class:`lmpcc.models.StudentTProcess`). With a Gaussian likelihood the Laplace approximation is exact and
+LaplaceGP equals :class:`~lmpcc.models.exact_gp.ExactGP`.
+
+Prediction at a standardised input z (k = K(X, z), reference §5):
+
+    mean   = m(z) + k^T alpha,                 alpha = dlp(f_hat)
+    var_f  = k(z, z) - k^T Z k,                Z = (K + W^-1)^-1 (indefinite when some W_i < 0)
+    var_y  = var_f + sigma^2 nu/(nu - 2)       (``inf`` for nu <= 2)
+
+then mapped to physical units by the stored :class:`~lmpcc.models.transforms.Standardize`.
+
+Example: train a mismatch model, then swap kernel and likelihood::
+
+    import gpytorch
+    from lmpcc.models import LaplaceGP, ExactGP, StudentTLikelihood, GaussianLikelihood, fit
+
+    # x: (n, 3) [v_x, v_y, r] features, y: (n,) a mismatch target, e.g. the front lateral force error [N]
+    stp = LaplaceGP(x, y, likelihood=StudentTLikelihood(deg_free=4.0), transform="standardize")
+    record = fit(stp, optimizer="lbfgs", max_iter=100, progress=False)
+    stp.eval()
+    pred = stp.predict(x_test)                      # Prediction(mean, variance, observed_variance)
+    post = stp.posterior()                          # numpy a/C form for the CasADi export
+
+    rbf = gpytorch.kernels.ScaleKernel(gpytorch.kernels.RBFKernel(ard_num_dims=3))
+    gauss = LaplaceGP(x, y, likelihood=GaussianLikelihood(), covar_module=rbf, transform="standardize")
+    baseline = ExactGP(x, y, transform="standardize")   # the same model through gpytorch's exact inference
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import gpytorch
+import torch
+
+from lmpcc.models.base import Prediction, ProbabilisticModel
+from lmpcc.models.kernels import default_kernel, kernel_spec
+from lmpcc.models.laplace import LaplaceDiagnostics, LaplaceOptions, LaplaceResult, laplace_evidence
+from lmpcc.models.likelihoods import StudentTLikelihood, observation_variance
+from lmpcc.models.posterior import Posterior
+from lmpcc.models.transforms import Standardize, as_transform, check_inputs, check_training_data
+
+__all__ = ["LaplaceGP", "mean_constant", "parameter_key"]
+
+log = logging.getLogger(__name__)
+
+
+def parameter_key(module: torch.nn.Module) -> tuple:
+    """Identity and in-place version of every parameter and buffer: changes whenever any of them changes."""
+    return tuple((id(t), t._version) for t in list(module.parameters()) + list(module.buffers()))
+
+
+def mean_constant(mean_module: gpytorch.means.Mean) -> float:
+    """The constant of a ZeroMean (0) or ConstantMean, for export; other means raise ``ValueError``."""
+    if isinstance(mean_module, gpytorch.means.ZeroMean):
+        return 0.0
+    if isinstance(mean_module, gpytorch.means.ConstantMean):
+        return float(mean_module.constant.detach().reshape(()))
+    raise ValueError(
+        f"mean_module {type(mean_module).__name__} cannot be exported: the posterior supports ZeroMean and ConstantMean"
+    )
+
+
+def _dense(t) -> torch.Tensor:
+    return t.to_dense() if hasattr(t, "to_dense") else t
+
+
+class LaplaceGP(ProbabilisticModel):
+    """GP regression with a Laplace approximation of a non-Gaussian likelihood (the paper's STP).
+
+    Not the Shah et al. Student-t process: the prior is a GP; only the noise is Student-t.
+
+    Args:
+        train_x: (n, d) training inputs (physical units).
+        train_y: (n,) targets (physical units).
+        likelihood: :class:`StudentTLikelihood` (default ``StudentTLikelihood()``: nu = 4, sigma^2 = 0.1 in
+            standardised units) or a Gaussian likelihood.
+        covar_module: gpytorch kernel; default ``ScaleKernel(MaternKernel(nu=2.5, ard_num_dims=d))``.
+        mean_module: gpytorch mean; default ``ZeroMean`` (``ConstantMean`` is exportable too).
+        transform: ``None`` (identity), ``"standardize"`` or a :class:`Standardize`.
+        options: :class:`LaplaceOptions` (mode search, gradient, failure policy).
+
+    Attributes:
+        diagnostics: :class:`LaplaceDiagnostics` of the latest evidence evaluation (``None`` before).
+    """
+
+    def __init__(
+        self,
+        train_x: torch.Tensor,
+        train_y: torch.Tensor,
+        likelihood=None,
+        covar_module: gpytorch.kernels.Kernel | None = None,
+        mean_module: gpytorch.means.Mean | None = None,
+        transform: Standardize | str | None = None,
+        options: LaplaceOptions | None = None,
+    ) -> None:
+        super().__init__()
+        x, y = check_training_data(train_x, train_y)
+        if options is not None and not isinstance(options, LaplaceOptions):
+            raise ValueError(f"LaplaceGP.options must be a LaplaceOptions; got {type(options).__name__}")
+        self.options = options or LaplaceOptions()
+        self.transform = as_transform(transform, x, y)
+        self.register_buffer("train_x", x)
+        self.register_buffer("train_y", y)
+        self.likelihood = likelihood if likelihood is not None else StudentTLikelihood()
+        self.covar_module = covar_module if covar_module is not None else default_kernel(x.shape[1])
+        self.mean_module = mean_module if mean_module is not None else gpytorch.means.ZeroMean()
+        self.double()
+        self.diagnostics: LaplaceDiagnostics | None = None
+        self._alpha_last: torch.Tensor | None = None
+        self._cache: tuple | None = None
+
+    # ---- data in model coordinates -----------------------------------------------------------
+    @property
+    def input_dim(self) -> int:
+        return int(self.train_x.shape[1])
+
+    @property
+    def num_data(self) -> int:
+        return int(self.train_x.shape[0])
+
+    def _xy_std(self) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.transform.transform_inputs(self.train_x), self.transform.transform_outputs(self.train_y)
+
+    def _prior(self, xs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        K = _dense(self.covar_module(xs))
+        m = self.mean_module(xs).reshape(-1)
+        if m.numel() != xs.shape[0]:
+            m = m.expand(xs.shape[0])
+        return K, m
+
+    # ---- evidence ----------------------------------------------------------------------------
+    def laplace(self) -> LaplaceResult:
+        """Run the Laplace approximation at the current hyperparameters (differentiable ``nlz``)."""
+        xs, ys = self._xy_std()
+        K, m = self._prior(xs)
+        res = laplace_evidence(K, m, ys, self.likelihood, self.options, alpha_init=self._alpha_last)
+        self.diagnostics = res.diagnostics
+        if res.diagnostics.positive_definite and bool(torch.isfinite(res.alpha).all()):
+            self._alpha_last = res.alpha.detach()
+        return res
+
+    def log_marginal_likelihood(self) -> torch.Tensor:
+        """Approximate total log marginal likelihood of the physical targets (Laplace; ``-inf`` on failure).
+
+        Equal to -nlZ of the standardised targets plus ``-n log(output_scale)``; differentiable in every
+        kernel, likelihood and mean hyperparameter (exact gradient including the implicit terms).
+        """
+        res = self.laplace()
+        return -res.nlz + self.transform.log_jacobian(self.num_data)
+
+    # ---- prediction ----------------------------------------------------------------------------
+    def train(self, mode: bool = True) -> "LaplaceGP":
+        super().train(mode)
+        self._cache = None
+        return self
+
+    def _terms(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(alpha, Z, x_std) at the current hyperparameters; cached in eval mode."""
+        key = parameter_key(self)
+        if self._cache is not None and self._cache[0] == key:
+            return self._cache[1]
+        with torch.no_grad():
+            res = self.laplace()
+            if res.Z is None:
+                raise RuntimeError(
+                    "LaplaceGP: no Laplace posterior at these hyperparameters (the mode search ended at a point "
+                    f"that is not a maximum): {res.diagnostics}"
+                )
+            terms = (res.alpha.detach(), res.Z.detach(), self._xy_std()[0])
+        if not self.training:
+            self._cache = (parameter_key(self), terms)
+        return terms
+
+    def predict(self, x: torch.Tensor) -> Prediction:
+        """Predictive moments at physical inputs ``x`` (q, d), in physical output units.
+
+        ``observed_variance`` is ``inf`` for a Student-t likelihood with nu <= 2 (no finite variance).
+        """
+        xq = check_inputs(x, self.input_dim)
+        alpha, Z, xs = self._terms()
+        with torch.no_grad():
+            zq = self.transform.transform_inputs(xq)
+            Ks = _dense(self.covar_module(xs, zq))  # (n, q)
+            kss = _dense(self.covar_module(zq, diag=True)).reshape(-1)
+            mq = self.mean_module(zq).reshape(-1).expand(zq.shape[0])
+            mean = mq + Ks.T @ alpha
+            var = kss - ((Z @ Ks) * Ks).sum(0)
+            n_neg = int((var < 0).sum())
+            if n_neg:
+                log.debug("LaplaceGP.predict: clamped %d negative latent variances (min %.3g)", n_neg, float(var.min()))
+            var = var.clamp_min(0.0)
+            obs = observation_variance(self.likelihood, allow_inf=True)
+            t = self.transform
+            return Prediction(
+                mean=t.untransform_mean(mean),
+                variance=t.untransform_variance(var),
+                observed_variance=t.untransform_variance(var + obs),
+            )
+
+    def posterior(self) -> Posterior:
+        """Frozen a/C terms: a = alpha, C = (K + W^-1)^-1 (dense, possibly indefinite), with transforms."""
+        alpha, Z, xs = self._terms()
+        obs = float(observation_variance(self.likelihood, allow_inf=True))
+        lik = self.likelihood
+        meta = {"model": "LaplaceGP", "likelihood": type(lik).__name__}
+        if hasattr(lik, "deg_free"):
+            meta["deg_free"] = float(lik.deg_free.reshape(()))
+        meta["noise"] = float(lik.noise.reshape(()))
+        if self.diagnostics is not None:
+            meta["n_negative_w"] = self.diagnostics.n_negative_w
+        return Posterior(
+            inputs=xs.detach().cpu().numpy(),
+            a=alpha.cpu().numpy(),
+            C=Z.cpu().numpy(),
+            kernel=kernel_spec(self.covar_module, self.input_dim),
+            mean_constant=mean_constant(self.mean_module),
+            observation_variance=obs if math.isfinite(obs) else math.inf,
+            **self.transform.numpy_terms(self.input_dim),
+            meta=meta,
+        )
