@@ -1,0 +1,419 @@
+"""The MPCC controller: measurement in, actuator command out, with warm start and a safe fallback.
+
+Per call (``solve(measurement, t)``):
+
+1. build the augmented initial state x_0 = [X, Y, psi, v_x, v_y, r, theta, delta, F_xF, F_xR]: the pose and
+   velocities from the measurement, theta by projecting (X, Y) onto the path (Newton from the previous
+   plan's theta_1, global search as fallback), and the actuator states from the previous command (the
+   model has no actuator lag; ``actuator_source="measured"`` takes the measured ones instead);
+2. prioritisation lambda from the TTC with the nearest obstacle ahead in the vehicle's lateral band,
+   effective weights q_con (1 - 0.95 lambda) and q_obs lambda (when prioritisation is on);
+3. edges per stage at the x positions of the shifted previous plan, obstacle slots, hook parameters;
+4. solve the pre-built NLP from the shifted previous primal-dual solution;
+5. on success send (delta, F_xF, F_xR) of the predicted x_1. On a failed, non-finite, raising or late
+   solve send the same entries of the shifted previous plan instead (``fallback=True``, the status says
+   why); after ``max_consecutive_failures`` such calls in a row raise :class:`ControllerFailure` (the
+   closed loop records it as a failed run with the reason).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from lmpcc.control import costs
+from lmpcc.control.mpcc import (
+    IDELTA,
+    IFXF,
+    IFXR,
+    IPSI,
+    ITHETA,
+    IVTHETA,
+    IVX,
+    IX,
+    IY,
+    NX,
+    STATE_NAMES,
+    WEIGHT_NAMES,
+    COST_TERMS,
+    MismatchHook,
+    MPCCFormulation,
+    VarianceHook,
+)
+from lmpcc.control.params import MPCCParams
+from lmpcc.control.path import ReferencePath
+from lmpcc.control.solvers import NLPSolver, SolveOutput
+
+__all__ = ["Command", "ControlResult", "ControllerFailure", "MPCCController"]
+
+
+@dataclass(frozen=True)
+class Command:
+    """Actuator command for the plant: road-wheel angle [rad], axle longitudinal forces [N]."""
+
+    delta: float
+    fx_front: float
+    fx_rear: float
+
+    def as_array(self) -> np.ndarray:
+        return np.array([self.delta, self.fx_front, self.fx_rear])
+
+
+@dataclass(frozen=True)
+class ControlResult:
+    """Outcome of one controller call.
+
+    Attributes:
+        command: what the plant should apply until the next call.
+        status: ``"ok"`` / ``"ok:max_iter (...)"`` on success; on fallback the reason: ``"failed: <solver
+            status>"``, ``"late: <time> s"``, ``"exception: <message>"``.
+        solve_time: wall time of the solver call [s].
+        iterations: solver iterations.
+        predicted: (N+1, 10) predicted augmented states (:data:`STATE_NAMES`) of the plan in use.
+        fallback: True when the command comes from the shifted previous plan.
+        cost_terms: value of each term of :data:`COST_TERMS` at the plan in use.
+        inputs: (N, 4) planned inputs [delta_dot, F_xF_dot, F_xR_dot, v_theta].
+        theta: projected arc length of the measurement [m].
+        e_con: contouring error of the measurement [m].
+        prioritisation: lambda in [0, 1].
+        ttc: time to collision used for lambda [s] (inf without an obstacle ahead).
+        consecutive_failures: fallbacks in a row including this call.
+        wall_time: wall time of the whole call (projection, parameters, solve) [s].
+    """
+
+    command: Command
+    status: str
+    solve_time: float
+    iterations: int
+    predicted: np.ndarray
+    fallback: bool
+    cost_terms: dict[str, float] = field(default_factory=dict)
+    inputs: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+    theta: float = math.nan
+    e_con: float = math.nan
+    prioritisation: float = 0.0
+    ttc: float = math.inf
+    consecutive_failures: int = 0
+    wall_time: float = 0.0
+
+
+class ControllerFailure(RuntimeError):
+    """Raised by :meth:`MPCCController.solve` after too many consecutive failed solves.
+
+    Attributes:
+        reason: what the last failures were.
+        t: time of the call [s].
+    """
+
+    def __init__(self, reason: str, t: float) -> None:
+        super().__init__(f"MPCC terminal failure at t = {t:.3f} s: {reason}")
+        self.reason = reason
+        self.t = t
+
+
+def _meas(m: Any, name: str, default: float | None = None) -> float:
+    v = getattr(m, name, default)
+    if v is None:
+        raise ValueError(f"MPCCController: measurement has no field {name!r}")
+    v = float(v)
+    if not math.isfinite(v):
+        raise ValueError(f"MPCCController: measurement.{name} = {v!r} is invalid: must be finite")
+    return v
+
+
+class MPCCController:
+    """Model predictive contouring controller over a scenario's reference path.
+
+    Args:
+        model: prediction model (see :class:`lmpcc.control.mpcc.PredictionModel`).
+        params: MPCC parameters (defaults: vehicle-mpcc.md §7).
+        mismatch, uncertainty: L-MPCC hooks (None for the baseline).
+        name: label for logs.
+        path_resolution: arc-length spacing of the reference spline [m].
+        path_method: ``"pchip"`` (default; no overshoot between gate centres) or ``"cubic"``.
+        actuator_source: ``"command"`` (x_0's delta, F_x = last command) or ``"measured"``.
+
+    The NLP is built in :meth:`reset` (once per distinct reference path; later resets on the same path
+    reuse it).
+    """
+
+    state_names = STATE_NAMES
+
+    def __init__(
+        self,
+        model: Any,
+        params: MPCCParams | None = None,
+        mismatch: MismatchHook | None = None,
+        uncertainty: VarianceHook | None = None,
+        *,
+        name: str = "mpcc",
+        path_resolution: float = 0.5,
+        path_method: str = "pchip",
+        actuator_source: str = "command",
+    ) -> None:
+        self.params = MPCCParams() if params is None else params
+        if not isinstance(self.params, MPCCParams):
+            raise ValueError(f"MPCCController: params = {params!r} is invalid: expected MPCCParams")
+        if actuator_source not in ("command", "measured"):
+            raise ValueError(
+                f"MPCCController: actuator_source = {actuator_source!r} is invalid: allowed 'command', 'measured'"
+            )
+        if path_method not in ("pchip", "cubic"):
+            raise ValueError(f"MPCCController: path_method = {path_method!r} is invalid: allowed 'pchip', 'cubic'")
+        self.model = model
+        self.mismatch = mismatch
+        self.uncertainty = uncertainty
+        self.name = name
+        self.path_resolution = path_resolution
+        self.path_method = path_method
+        self.actuator_source = actuator_source
+        self.formulation: MPCCFormulation | None = None
+        self.solver: NLPSolver | None = None
+        self._path_key: tuple | None = None
+        self.scenario: Any = None
+        self.path: ReferencePath | None = None
+
+    # ------------------------------------------------------------------------------------------------
+    @property
+    def vehicle(self):
+        return self.model.params
+
+    def build(self, path: ReferencePath) -> None:
+        """Build the formulation and the solver for ``path`` (called by :meth:`reset`)."""
+        self.path = path
+        self.formulation = MPCCFormulation(self.model, path, self.params, self.mismatch, self.uncertainty)
+        f = self.formulation
+        self.solver = NLPSolver(f.nlp, f.lbg, f.ubg, self.params.solver)
+
+    def reset(self, scenario: Any, measurement: Any) -> None:
+        """Start a run: (re)build for the scenario's reference if needed, initialise the plan."""
+        ref = np.asarray(scenario.reference, dtype=float)
+        key = (tuple(map(tuple, ref)), self.path_resolution, self.path_method)
+        if key != self._path_key or self.formulation is None:
+            path = ReferencePath(ref[:, 0], ref[:, 1], resolution=self.path_resolution, method=self.path_method)
+            self.build(path)
+            self._path_key = key
+        self.scenario = scenario
+        self.v_ref = float(scenario.v_ref)
+        self.obstacles = tuple(getattr(scenario, "obstacles", ()) or ())
+        self.edges = tuple(getattr(scenario, "edges", ()) or ())
+        prio = self.params.prioritisation
+        self.prioritise = bool(getattr(scenario, "prioritisation", False)) if prio is None else prio
+        veh = self.vehicle
+        self._obstacle_slots = costs.obstacle_slots(
+            self.obstacles, self.params.max_obstacles, veh.length, veh.width, self.params.obstacle_margin
+        )
+        self._last_command = np.array(
+            [
+                _meas(measurement, "delta", 0.0),
+                min(_meas(measurement, "fx_front", 0.0), 0.0),
+                _meas(measurement, "fx_rear", 0.0),
+            ]
+        )
+        self._failures = 0
+        self._last_status = ""
+        self._lam: tuple[np.ndarray, np.ndarray] | None = None
+        self._theta: float | None = None
+        self._X = None
+        x0 = self._initial_state(measurement)
+        self._X, self._U, self._S = self._initial_guess(x0)
+
+    # ------------------------------------------------------------------------------------------------
+    def _initial_state(self, m: Any) -> np.ndarray:
+        path = self.path
+        X, Y = _meas(m, "X"), _meas(m, "Y")
+        guess = None if self._theta is None else self._theta
+        proj = path.project(X, Y, guess)
+        self._theta = proj.theta
+        self._e_con = proj.e_con
+        psi = _meas(m, "psi")
+        ref_psi = float(self._X[1, IPSI]) if getattr(self, "_X", None) is not None else float(path.heading(proj.theta))
+        psi = psi + 2.0 * math.pi * round((ref_psi - psi) / (2.0 * math.pi))
+        if self.actuator_source == "measured":
+            act = np.array([_meas(m, "delta", 0.0), _meas(m, "fx_front", 0.0), _meas(m, "fx_rear", 0.0)])
+        else:
+            act = self._last_command
+        return np.array(
+            [X, Y, psi, _meas(m, "vx"), _meas(m, "vy", 0.0), _meas(m, "r", 0.0), proj.theta, act[0], act[1], act[2]]
+        )
+
+    def _initial_guess(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        f = self.formulation
+        N, ts = f.N, f.ts
+        v = max(x0[IVX], self.params.vx_min)
+        th = np.clip(x0[ITHETA] + v * ts * np.arange(N + 1), 0.0, self.path.length)
+        xr, yr = self.path.position(th)
+        phi = self.path.heading(th)
+        phi = phi + 2.0 * math.pi * np.round((x0[IPSI] - phi[0]) / (2.0 * math.pi))
+        Xg = np.zeros((N + 1, NX))
+        Xg[:, IX], Xg[:, IY], Xg[:, IPSI] = xr, yr, phi
+        Xg[:, IVX] = v
+        Xg[:, ITHETA] = th
+        Xg[:, IDELTA] = np.clip(self.vehicle.L * self.path.curvature(th), -self.vehicle.limits.steer_max, self.vehicle.limits.steer_max)
+        Xg[:, IFXF] = x0[IFXF]
+        Xg[:, IFXR] = x0[IFXR]
+        Xg[0] = x0
+        Ug = np.zeros((N, 4))
+        Ug[:, IVTHETA] = v
+        return Xg, Ug, np.zeros((N, f.ns))
+
+    def _shift(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The previous plan advanced by one stage; the last stage repeats the last input."""
+        f = self.formulation
+        X, U, S = self._X, self._U, self._S
+        x_last = np.asarray(f.stage_map(X[-1], U[-1], np.zeros(f.n_md))).reshape(-1)
+        Xs = np.vstack([X[1:], x_last[None, :]])
+        Us = np.vstack([U[1:], U[-1:]])
+        Ss = np.vstack([S[1:], S[-1:]]) if S.size else S
+        return Xs, Us, Ss
+
+    def _shift_duals(self) -> tuple[np.ndarray, np.ndarray] | None:
+        if self._lam is None:
+            return None
+        f = self.formulation
+        lam_x, lam_g = self._lam
+        ss, N = f.stage_size, f.N
+        stages = lam_x[: N * ss].reshape(N, ss)
+        lx = np.concatenate([stages[1:].reshape(-1), stages[-1], lam_x[N * ss :]])
+        ng_stage = (f.n_g - NX) // N
+        gst = lam_g[NX:].reshape(N, ng_stage)
+        lg = np.concatenate([lam_g[:NX], gst[1:].reshape(-1), gst[-1]])
+        return lx, lg
+
+    def _weights(self, lam: float) -> dict[str, float]:
+        w = self.params.weights
+        out = {n: float(getattr(w, n)) for n in WEIGHT_NAMES}
+        if self.prioritise:
+            out["q_con"] = w.q_con * (1.0 - self.params.con_reduction * lam)
+            out["q_obs"] = w.q_obs * lam
+        return out
+
+    def _hook_params(self, hook: Any, X: np.ndarray, U: np.ndarray) -> np.ndarray | None:
+        if hook is None or hook.n_params == 0:
+            return None
+        return np.asarray(hook.parameters(X[:-1], U), dtype=float)
+
+    # ------------------------------------------------------------------------------------------------
+    def solve(self, measurement: Any, t: float | None = None) -> ControlResult:
+        """One control step; see the module docstring."""
+        if self.formulation is None or self.solver is None:
+            raise RuntimeError("MPCCController.solve called before reset(scenario, measurement)")
+        t_call = time.perf_counter()
+        t = float(getattr(measurement, "t", 0.0) if t is None else t)
+        f, prm = self.formulation, self.params
+        x0 = self._initial_state(measurement)
+        Xs, Us, Ss = self._shift()
+        Xw = Xs.copy()
+        Xw[0] = x0
+        veh = self.vehicle
+        ttc = costs.time_to_collision(x0[IX], x0[IY], x0[IVX], self.obstacles, veh.length, veh.width)
+        lam = costs.prioritisation_lambda(ttc, prm.ttc_threshold, prm.ttc_scale) if self.prioritise else 0.0
+        edges = costs.edge_slots(self.edges, Xw[:, IX], prm.max_edges, 0.5 * veh.length)
+        p = f.parameters(
+            x0,
+            self.v_ref,
+            self._weights(lam),
+            self._obstacle_slots,
+            edges,
+            self._hook_params(self.mismatch, Xw, Us),
+            self._hook_params(self.uncertainty, Xw, Us),
+        )
+        lbw, ubw = f.bounds(self.v_ref)
+        w0 = np.clip(f.pack(Xw, Us, Ss), lbw, ubw)
+        duals = self._shift_duals()
+        out: SolveOutput | None = None
+        status = ""
+        try:
+            out = self.solver.solve(w0, p, lbw, ubw, *(duals if duals is not None else (None, None)))
+            ok = out.success
+            status = "ok" if out.status in ("Solve_Succeeded", "Solved To Acceptable Level", "Success", "success") else out.status
+            if out.success and out.status.startswith("ok"):
+                status = out.status
+            elif not out.success:
+                status = f"failed: {out.status}"
+            if ok and out.solve_time > prm.solver.max_solve_time:
+                ok, status = False, f"late: {out.solve_time:.4f} s > {prm.solver.max_solve_time:g} s"
+        except Exception as exc:  # noqa: BLE001 -- a raising back-end is one more failed solve
+            ok, status = False, f"exception: {type(exc).__name__}: {exc}"
+
+        if ok:
+            assert out is not None
+            X, U, S = f.unpack(out.w)
+            self._X, self._U, self._S = X, U, S
+            self._lam = (out.lam_x, out.lam_g)
+            self._failures = 0
+            w_used = out.w
+        else:
+            self._failures += 1
+            self._X, self._U, self._S = Xs, Us, Ss
+            w_used = f.pack(Xs, Us, Ss)
+        self._last_status = status
+        x1 = self._X[1]
+        lim = veh.limits
+        cmd = np.array(
+            [
+                float(np.clip(x1[IDELTA], -lim.steer_max, lim.steer_max)),
+                float(min(x1[IFXF], 0.0)),
+                float(min(x1[IFXR], lim.fx_rear_drive_max)),
+            ]
+        )
+        self._last_command = cmd
+        self._theta = float(self._X[1, ITHETA])
+        terms = np.asarray(f.cost_terms(w_used, p)).reshape(-1)
+        result = ControlResult(
+            command=Command(*cmd),
+            status=status,
+            solve_time=float(out.solve_time) if out is not None else 0.0,
+            iterations=int(out.iterations) if out is not None else 0,
+            predicted=self._X.copy(),
+            fallback=not ok,
+            cost_terms={n: float(v) for n, v in zip(COST_TERMS, terms)},
+            inputs=self._U.copy(),
+            theta=float(x0[ITHETA]),
+            e_con=float(self._e_con),
+            prioritisation=float(lam),
+            ttc=float(ttc),
+            consecutive_failures=self._failures,
+            wall_time=time.perf_counter() - t_call,
+        )
+        if self._failures >= prm.solver.max_consecutive_failures:
+            raise ControllerFailure(
+                f"{self._failures} consecutive failed solves (limit {prm.solver.max_consecutive_failures}); "
+                f"last status: {status}",
+                t,
+            )
+        return result
+
+    # ------------------------------------------------------------------------------------------------
+    def model_lateral_forces(self, measurement: Any, command: Any = None) -> tuple[float, float] | None:
+        """The prediction model's (F_y,F, F_y,R) [N] at the measured state and actuator values.
+
+        Includes the learned mean when a parameter-free mismatch hook is plugged in (the forces the
+        controller's model predicts). None when the model has no ``lateral_forces``.
+        """
+        fn = getattr(self.model, "lateral_forces", None)
+        if not callable(fn):
+            return None
+        x6 = np.array([_meas(measurement, n, 0.0) for n in ("X", "Y", "psi", "vx", "vy", "r")])
+        if command is not None and getattr(measurement, "delta", None) is None:
+            u3 = np.array([float(command.delta), float(command.fx_front), float(command.fx_rear)])
+        else:
+            u3 = np.array([_meas(measurement, "delta", 0.0), _meas(measurement, "fx_front", 0.0), _meas(measurement, "fx_rear", 0.0)])
+        ax = getattr(measurement, "ax", None)
+        ax = float(ax) if ax is not None and math.isfinite(float(ax)) and self.params.load_transfer != "static" else None
+        fy_f, fy_r = fn(x6, u3, ax)
+        fy_f, fy_r = float(fy_f), float(fy_r)
+        if self.mismatch is not None and self.mismatch.n_params == 0:
+            d = np.asarray(self.mismatch.function(x6, u3)).reshape(-1) if self.mismatch.function.n_out() == 1 else \
+                np.asarray(self.mismatch.function(x6, u3)[0]).reshape(-1)
+            fy_f, fy_r = fy_f + float(d[0]), fy_r + float(d[1])
+        return fy_f, fy_r
+
+    @property
+    def plan(self) -> tuple[np.ndarray, np.ndarray]:
+        """Current plan: states (N+1, 10) and inputs (N, 4)."""
+        return self._X.copy(), self._U.copy()

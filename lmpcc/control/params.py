@@ -1,0 +1,226 @@
+"""Parameters of the MPCC: horizon, weights, constraint options and solver settings (SI units).
+
+Defaults follow ``shared/reference/vehicle-mpcc.md`` §7. All dataclasses are frozen and validated on
+construction; invalid values raise ``ValueError`` naming the field, the value and the allowed range.
+Load from a file with ``lmpcc.config.load(MPCCParams, path)`` (unknown keys are refused).
+
+The stage cost (paper eq. 2) with these weights, summed over stages i = 1..N, is
+
+    q_obs,eff sum_j e_Obs,j^2 + q_edge sum_k e_Edg,k^2 + q_steer_rate delta_dot^2
+    + q_fx_rate (FxF_dot^2 + FxR_dot^2) + q_con,eff e_Con^2 + q_lag e_Lag^2 + q_vel e_Vel^2
+    + slack_quadratic s^2 + slack_linear s
+
+plus sum_{j=1..N_prob} (q_sigma_r sigma_r,j^2 + q_sigma_vy sigma_vy,j^2) when a variance model is plugged
+in. With prioritisation the controller sets q_con,eff = q_con (1 - con_reduction lambda) and
+q_obs,eff = q_obs lambda, lambda = sigmoid((ttc_threshold - TTC) / ttc_scale); without it
+q_con,eff = q_con and q_obs,eff = q_obs.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from lmpcc.config import check_range
+
+__all__ = ["MPCCWeights", "SolverParams", "MPCCParams", "SOLVERS", "LOAD_TRANSFER"]
+
+SOLVERS = ("ipopt", "sqp", "fatrop")
+"""Names of the solver back-ends (:mod:`lmpcc.control.solvers`)."""
+
+LOAD_TRANSFER = ("force_states", "static")
+"""How the prediction model's normal loads get a_x (see :class:`MPCCParams`)."""
+
+QPSOLVERS = ("qrqp", "osqp", "hpipm")
+
+
+@dataclass(frozen=True)
+class MPCCWeights:
+    """Cost weights; each term of the stage cost is dimensionless.
+
+    Attributes:
+        q_con: contouring error e_Con^2 [1/m^2].
+        q_lag: lag error e_Lag^2 [1/m^2].
+        q_vel: velocity error (v_x - v_ref)^2 [s^2/m^2].
+        q_steer_rate: steering rate delta_dot^2 [s^2/rad^2].
+        q_fx_rate: longitudinal force rate F_x_dot^2, per axle [s^2/N^2].
+        q_obs: obstacle term e_Obs^2 (before prioritisation) [-].
+        q_edge: road-edge term e_Edg^2 [-].
+        q_sigma_vy: propagated lateral-velocity variance, sigma_vy^2 squared [s^4/m^4].
+        q_sigma_r: propagated yaw-rate variance, sigma_r^2 squared [s^4/rad^4].
+        q_v_theta: progress-rate regulariser (v_theta - v_x)^2 [s^2/m^2]; small, it only keeps v_theta
+            determined where the lag error is flat (not in the paper, 0 disables it).
+        slack_quadratic: quadratic weight on each soft-constraint slack [1/unit^2].
+        slack_linear: linear weight on each slack (exact penalty for small violations) [1/unit].
+        friction_slack: quadratic weight on the friction-circle slack, per (kN)^2 [1/kN^2].
+    """
+
+    q_con: float = 5.0
+    q_lag: float = 200.0
+    q_vel: float = 1.0
+    q_steer_rate: float = 5.0
+    q_fx_rate: float = 1e-8
+    q_obs: float = 50.0
+    q_edge: float = 50.0
+    q_sigma_vy: float = 1e2
+    q_sigma_r: float = 1e2
+    q_v_theta: float = 1e-3
+    slack_quadratic: float = 1e4
+    slack_linear: float = 1e3
+    friction_slack: float = 1e2
+
+    def __post_init__(self) -> None:
+        o = type(self).__name__
+        for name in (
+            "q_con",
+            "q_lag",
+            "q_vel",
+            "q_steer_rate",
+            "q_fx_rate",
+            "q_obs",
+            "q_edge",
+            "q_sigma_vy",
+            "q_sigma_r",
+            "q_v_theta",
+            "slack_quadratic",
+            "slack_linear",
+            "friction_slack",
+        ):
+            check_range(o, name, getattr(self, name), 0.0, 1e12, low_open=False)
+
+
+@dataclass(frozen=True)
+class SolverParams:
+    """Solver back-end and its limits.
+
+    Attributes:
+        name: ``"ipopt"`` (interior point, MUMPS; robust reference), ``"sqp"`` (CasADi sqpmethod, RTI-style
+            with few iterations) or ``"fatrop"`` (structure-exploiting interior point).
+        max_iter: iteration limit (IPOPT/FATROP iterations, or SQP iterations) [-]; 0 makes every solve fail,
+            which the tests use to exercise the fallback.
+        tol: convergence tolerance of IPOPT/FATROP [-].
+        qpsol: QP solver of ``sqp``: ``"qrqp"``, ``"osqp"`` or ``"hpipm"``.
+        sqp_accept_max_iter: with ``sqp`` the iteration limit is the RTI design, so a solve that used all
+            ``max_iter`` iterations with finite cost and a primal infeasibility below ``sqp_max_infeasibility``
+            is accepted (status ``ok:max_iter``) [-].
+        sqp_max_infeasibility: largest constraint violation (inf-norm, scaled units) accepted then [-].
+        max_solve_time: a solve taking longer than this wall time is treated as late and falls back to
+            the shifted previous plan [s]; ``inf`` disables the check.
+        max_consecutive_failures: failed/late solves in a row after which the controller reports a terminal
+            failure [-].
+        print_level: solver verbosity (0 = silent) [-].
+        warm_start_dual: warm start the multipliers from the shifted previous solution (IPOPT uses
+            ``warm_start_init_point``) [-].
+    """
+
+    name: str = "ipopt"
+    max_iter: int = 200
+    tol: float = 1e-6
+    qpsol: str = "qrqp"
+    sqp_accept_max_iter: bool = True
+    sqp_max_infeasibility: float = 1e-2
+    max_solve_time: float = math.inf
+    max_consecutive_failures: int = 5
+    print_level: int = 0
+    warm_start_dual: bool = True
+
+    def __post_init__(self) -> None:
+        o = type(self).__name__
+        if self.name not in SOLVERS:
+            raise ValueError(f"{o}.name = {self.name!r} is invalid: allowed {', '.join(SOLVERS)}")
+        if self.qpsol not in QPSOLVERS:
+            raise ValueError(f"{o}.qpsol = {self.qpsol!r} is invalid: allowed {', '.join(QPSOLVERS)}")
+        _check_int(o, "max_iter", self.max_iter, 0, 100000)
+        check_range(o, "tol", self.tol, 0.0, 1.0)
+        check_range(o, "sqp_max_infeasibility", self.sqp_max_infeasibility, 0.0)
+        if not (self.max_solve_time > 0):
+            raise ValueError(f"{o}.max_solve_time = {self.max_solve_time!r} is invalid: allowed range (0, inf] s")
+        _check_int(o, "max_consecutive_failures", self.max_consecutive_failures, 1, 100000)
+        _check_int(o, "print_level", self.print_level, 0, 12)
+
+
+def _check_int(owner: str, name: str, value: object, low: int, high: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or not (low <= value <= high):
+        raise ValueError(f"{owner}.{name} = {value!r} is invalid: expected an integer in [{low}, {high}]")
+
+
+@dataclass(frozen=True)
+class MPCCParams:
+    """Horizon, constraint and prioritisation settings of the MPCC, with its weights and solver.
+
+    Attributes:
+        horizon: number of stages N [-].
+        ts: stage length T_s [s] (one explicit RK4 step per stage).
+        n_prob: stages over which a variance model propagates and penalises Sigma (N_prob <= N) [-].
+        vx_min: lower bound on v_x over the horizon [m/s].
+        v_theta_max_factor: upper bound v_theta <= factor * v_ref [-].
+        friction_fraction: |F_x,i| <= friction_fraction * mu * F_z,i per axle [-].
+        friction_circle: add the soft constraint F_x,i^2 + (F_y,i + dF_y,i)^2 <= (mu F_z,i)^2 [-].
+        load_transfer: ``"force_states"`` -- F_z from a_x = (F_xF cos(delta) + F_xR - F_drag)/m of the same
+            stage (the force states make it explicit, so stages stay decoupled); ``"static"`` -- static
+            loads. (The reference's "previous stage of the iterate" would couple neighbouring stages and
+            break the stage structure that FATROP/HPIPM exploit.)
+        obstacle_margin: clearance added to both ellipse semi-axes [m].
+        obstacle_decay: rate c in e_Obs = exp(-c (sqrt(h) - 1)) [-].
+        edge_decay: rate c in e_Edg = exp(-c d) [1/m].
+        max_obstacles: obstacle slots in the NLP (unused slots are switched off) [-].
+        max_edges: road-edge slots per stage in the NLP [-].
+        ttc_threshold: TTC at which the prioritisation lambda = 0.5 [s].
+        ttc_scale: width of the sigmoid in lambda [s].
+        con_reduction: q_con,eff = q_con (1 - con_reduction lambda) [-].
+        prioritisation: ``None`` follows the scenario's flag; True/False overrides it.
+        weights: cost weights.
+        solver: solver back-end and limits.
+    """
+
+    horizon: int = 30
+    ts: float = 0.05
+    n_prob: int = 20
+    vx_min: float = 3.0
+    v_theta_max_factor: float = 1.2
+    friction_fraction: float = 0.99
+    friction_circle: bool = False
+    load_transfer: str = "force_states"
+    obstacle_margin: float = 0.3
+    obstacle_decay: float = 3.0
+    edge_decay: float = 2.0
+    max_obstacles: int = 2
+    max_edges: int = 2
+    ttc_threshold: float = 2.0
+    ttc_scale: float = 0.2
+    con_reduction: float = 0.95
+    prioritisation: bool | None = None
+    weights: MPCCWeights = field(default_factory=MPCCWeights)
+    solver: SolverParams = field(default_factory=SolverParams)
+
+    def __post_init__(self) -> None:
+        o = type(self).__name__
+        _check_int(o, "horizon", self.horizon, 2, 500)
+        check_range(o, "ts", self.ts, 0.0, 1.0, unit="s")
+        _check_int(o, "n_prob", self.n_prob, 0, self.horizon)
+        check_range(o, "vx_min", self.vx_min, 0.0, 50.0, unit="m/s")
+        check_range(o, "v_theta_max_factor", self.v_theta_max_factor, 1.0, 5.0, low_open=False)
+        check_range(o, "friction_fraction", self.friction_fraction, 0.0, 1.0, high_open=False)
+        if self.load_transfer not in LOAD_TRANSFER:
+            raise ValueError(
+                f"{o}.load_transfer = {self.load_transfer!r} is invalid: allowed {', '.join(LOAD_TRANSFER)}"
+            )
+        check_range(o, "obstacle_margin", self.obstacle_margin, 0.0, 10.0, low_open=False, unit="m")
+        check_range(o, "obstacle_decay", self.obstacle_decay, 0.0, 100.0)
+        check_range(o, "edge_decay", self.edge_decay, 0.0, 100.0, unit="1/m")
+        _check_int(o, "max_obstacles", self.max_obstacles, 0, 50)
+        _check_int(o, "max_edges", self.max_edges, 0, 20)
+        check_range(o, "ttc_threshold", self.ttc_threshold, 0.0, 60.0, unit="s")
+        check_range(o, "ttc_scale", self.ttc_scale, 0.0, 60.0, unit="s")
+        check_range(o, "con_reduction", self.con_reduction, 0.0, 1.0, low_open=False, high_open=False)
+        if self.prioritisation is not None and not isinstance(self.prioritisation, bool):
+            raise ValueError(f"{o}.prioritisation = {self.prioritisation!r} is invalid: expected true, false or none")
+        if not isinstance(self.weights, MPCCWeights):
+            raise ValueError(f"{o}.weights = {self.weights!r} is invalid: expected MPCCWeights")
+        if not isinstance(self.solver, SolverParams):
+            raise ValueError(f"{o}.solver = {self.solver!r} is invalid: expected SolverParams")
+
+    @property
+    def horizon_time(self) -> float:
+        """N T_s [s]."""
+        return self.horizon * self.ts

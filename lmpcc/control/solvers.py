@@ -1,0 +1,186 @@
+"""Solver back-ends for the MPCC NLP: one ``casadi.nlpsol`` built once, called every step.
+
+- ``ipopt``: interior point with MUMPS, exact Hessian; the robust reference. Warm start from the shifted
+  primal-dual solution (``warm_start_init_point``, small initial barrier).
+- ``sqp``: CasADi ``sqpmethod`` (exact Hessian, regularised to convexity) with a QP solver (``qrqp``,
+  ``osqp`` or ``hpipm``) and a small iteration limit: a real-time-iteration-like scheme. Reaching the limit
+  with a nearly feasible iterate is accepted (``ok:max_iter``), since the limit is the design.
+- ``fatrop``: structure-exploiting interior point (``structure_detection='auto'``).
+
+Every call returns a :class:`SolveOutput` with the wall time of the solver call alone [s].
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from lmpcc.control.params import SolverParams
+
+__all__ = ["SolveOutput", "NLPSolver"]
+
+
+@dataclass(frozen=True)
+class SolveOutput:
+    """One solver call.
+
+    Attributes:
+        w: primal solution (scaled decision vector).
+        lam_x, lam_g: bound and constraint multipliers.
+        cost: objective value.
+        success: the back-end's success flag (or accepted at the SQP iteration limit).
+        status: the back-end's return status (prefixed ``ok:`` when accepted at the iteration limit).
+        iterations: iterations used.
+        solve_time: wall time of the call [s].
+        infeasibility: largest constraint or bound violation at ``w`` (scaled units).
+    """
+
+    w: np.ndarray
+    lam_x: np.ndarray
+    lam_g: np.ndarray
+    cost: float
+    success: bool
+    status: str
+    iterations: int
+    solve_time: float
+    infeasibility: float
+
+
+class NLPSolver:
+    """A built ``nlpsol`` for a formulation's NLP (dict x, p, f, g) and its constraint bounds.
+
+    Args:
+        nlp: ``{"x", "p", "f", "g"}`` SX expressions.
+        lbg, ubg: constraint bounds.
+        params: solver choice and limits.
+    """
+
+    def __init__(self, nlp: dict[str, Any], lbg: np.ndarray, ubg: np.ndarray, params: SolverParams) -> None:
+        if not isinstance(params, SolverParams):
+            raise ValueError(f"NLPSolver: params = {params!r} is invalid: expected SolverParams")
+        self.params = params
+        self.lbg = np.asarray(lbg, dtype=float)
+        self.ubg = np.asarray(ubg, dtype=float)
+        self._g = ca.Function("g", [nlp["x"], nlp["p"]], [nlp["g"]])
+        self.name = params.name
+        self.solver = ca.nlpsol("mpcc_" + params.name, self._plugin(), nlp, self._options())
+
+    def _plugin(self) -> str:
+        return {"ipopt": "ipopt", "sqp": "sqpmethod", "fatrop": "fatrop"}[self.params.name]
+
+    def _options(self) -> dict[str, Any]:
+        p = self.params
+        common: dict[str, Any] = {"print_time": False, "error_on_fail": False}
+        if p.name == "ipopt":
+            ipopt = {
+                "print_level": p.print_level,
+                "max_iter": p.max_iter,
+                "tol": p.tol,
+                "acceptable_tol": 1e-4,
+                "acceptable_iter": 5,
+                "linear_solver": "mumps",
+                "sb": "yes",
+                "mu_strategy": "adaptive",
+            }
+            if p.warm_start_dual:
+                ipopt.update(
+                    {
+                        "warm_start_init_point": "yes",
+                        "warm_start_bound_push": 1e-6,
+                        "warm_start_bound_frac": 1e-6,
+                        "warm_start_slack_bound_push": 1e-6,
+                        "warm_start_slack_bound_frac": 1e-6,
+                        "warm_start_mult_bound_push": 1e-6,
+                        "mu_init": 1e-3,
+                    }
+                )
+            return {**common, "ipopt": ipopt}
+        if p.name == "sqp":
+            qp_opts: dict[str, Any] = {"error_on_fail": False}
+            if p.qpsol == "qrqp":
+                qp_opts.update({"print_iter": False, "print_header": False, "print_info": False})
+            elif p.qpsol == "osqp":
+                qp_opts.update({"osqp": {"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 4000}})
+            elif p.qpsol == "hpipm":
+                qp_opts.update({"hpipm": {"warm_start": 0}})
+            return {
+                **common,
+                "qpsol": p.qpsol,
+                "qpsol_options": qp_opts,
+                "max_iter": p.max_iter,
+                "hessian_approximation": "exact",
+                "convexify_strategy": "regularize",
+                "convexify_margin": 1e-6,
+                "print_header": False,
+                "print_iteration": p.print_level > 0,
+                "print_status": p.print_level > 0,
+                "tol_pr": 1e-6,
+                "tol_du": 1e-6,
+                "min_step_size": 1e-12,
+            }
+        return {
+            **common,
+            "structure_detection": "auto",
+            "expand": True,
+            "debug": False,
+            "fatrop": {"print_level": p.print_level, "max_iter": p.max_iter, "tol": p.tol, "mu_init": 1e-2},
+        }
+
+    def infeasibility(self, w: np.ndarray, p: np.ndarray, lbw: np.ndarray, ubw: np.ndarray) -> float:
+        """max(0, lbg - g, g - ubg, lbw - w, w - ubw) at ``w`` (scaled units)."""
+        g = np.asarray(self._g(w, p)).reshape(-1)
+        viol = [np.maximum(self.lbg - g, 0.0), np.maximum(g - self.ubg, 0.0), np.maximum(lbw - w, 0.0), np.maximum(w - ubw, 0.0)]
+        return float(max(np.max(v) if v.size else 0.0 for v in viol))
+
+    def solve(
+        self,
+        w0: np.ndarray,
+        p: np.ndarray,
+        lbw: np.ndarray,
+        ubw: np.ndarray,
+        lam_x0: np.ndarray | None = None,
+        lam_g0: np.ndarray | None = None,
+    ) -> SolveOutput:
+        """Solve from the initial guess ``w0`` (and multipliers, if given)."""
+        args: dict[str, Any] = {"x0": w0, "p": p, "lbx": lbw, "ubx": ubw, "lbg": self.lbg, "ubg": self.ubg}
+        if lam_x0 is not None and lam_g0 is not None and self.params.warm_start_dual:
+            args["lam_x0"] = lam_x0
+            args["lam_g0"] = lam_g0
+        t0 = time.perf_counter()
+        sol = self.solver(**args)
+        dt = time.perf_counter() - t0
+        stats = self.solver.stats()
+        w = np.asarray(sol["x"]).reshape(-1)
+        cost = float(sol["f"])
+        status = str(stats.get("return_status", "unknown"))
+        success = bool(stats.get("success", False))
+        iterations = int(stats.get("iter_count", 0) or 0)
+        finite = np.all(np.isfinite(w)) and np.isfinite(cost)
+        infeas = self.infeasibility(w, p, lbw, ubw) if finite else float("inf")
+        if (
+            not success
+            and finite
+            and self.params.name == "sqp"
+            and self.params.sqp_accept_max_iter
+            and self.params.max_iter > 0
+            and iterations >= self.params.max_iter
+            and infeas <= self.params.sqp_max_infeasibility
+        ):
+            success, status = True, f"ok:max_iter ({status})"
+        if success and not finite:
+            success, status = False, f"non-finite solution ({status})"
+        return SolveOutput(
+            w=w,
+            lam_x=np.asarray(sol["lam_x"]).reshape(-1),
+            lam_g=np.asarray(sol["lam_g"]).reshape(-1),
+            cost=cost,
+            success=success,
+            status=status,
+            iterations=iterations,
+            solve_time=dt,
+            infeasibility=infeas,
+        )
