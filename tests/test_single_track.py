@@ -105,6 +105,12 @@ def test_steady_state_for_lateral_acceleration():
     assert big.fy_front * math.cos(big.delta) + big.fy_rear == pytest.approx(P.mass * 8.0, rel=1e-8)
     with pytest.raises(ValueError, match="no steady state"):
         steady_state_for_lateral_acceleration(P, v, 1.05 * P.tyre.mu * GRAVITY)
+    # On a lower friction road the reachable a_y scales with mu.
+    low = config.replace(P, tyre=FialaParams(mu=0.8))
+    near = steady_state_for_lateral_acceleration(low, v, 0.9 * 0.8 * GRAVITY)
+    assert near.fy_front / (0.8 * near.fz_front) > 0.88
+    with pytest.raises(ValueError, match="no steady state"):
+        steady_state_for_lateral_acceleration(low, v, 0.8 * GRAVITY)
     with pytest.raises(ValueError, match="speed"):
         steady_state(P, -3.0, 0.01)
     with pytest.raises(ValueError, match="delta"):
