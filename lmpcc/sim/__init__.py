@@ -1,1 +1,37 @@
-"""lmpcc.sim."""
+"""Simulated plants behind one interface: the double-track plant (default) and the commonroad
+multi-body adapter; actuators and sensors.
+
+See :mod:`lmpcc.sim.plant` for the interface (:class:`Plant`, :class:`Measurement`,
+:class:`ActuatorCommand`, :class:`PlantInitialState`, :class:`PlantFailure`).
+"""
+
+from lmpcc.sim.actuators import ActuatorParams
+from lmpcc.sim.double_track import DoubleTrack
+from lmpcc.sim.double_track_plant import DoubleTrackPlant, DoubleTrackTruth
+from lmpcc.sim.params import DoubleTrackParams
+from lmpcc.sim.plant import (
+    SIGNALS,
+    ActuatorCommand,
+    Measurement,
+    Plant,
+    PlantFailure,
+    PlantInitialState,
+)
+from lmpcc.sim.sensors import ChannelNoise, SensorParams, Sensors
+
+__all__ = [
+    "SIGNALS",
+    "ActuatorCommand",
+    "ActuatorParams",
+    "ChannelNoise",
+    "DoubleTrack",
+    "DoubleTrackParams",
+    "DoubleTrackPlant",
+    "DoubleTrackTruth",
+    "Measurement",
+    "Plant",
+    "PlantFailure",
+    "PlantInitialState",
+    "SensorParams",
+    "Sensors",
+]
