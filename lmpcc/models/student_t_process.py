@@ -1,0 +1,362 @@
+"""The true Student-t process of Shah, Wilson & Ghahramani (2014), exact inference.
+
+**Not the paper's "STP".** The L-MPCC paper's STP is a GP prior with a Student-t *likelihood* and Laplace
+inference (:class:`lmpcc.models.LaplaceGP` with :class:`lmpcc.models.StudentTLikelihood`); its latent
+posterior is Gaussian and each training point is down-weighted by its own residual. The model here puts a
+multivariate-t *prior* on the whole target vector (reference ``laplace-student-t.md`` §7):
+
+    y ~ MVT_n(nu, m, K_y),   K_y = K(X, X) + sigma_n^2 I   (covariance parameterisation, nu > 2)
+
+so the noise is folded into the covariance (a t process plus independent noise is not a t process). With
+r = y - m, alpha = K_y^{-1} r, beta = r^T alpha:
+
+    log p(y) = lnG((nu+n)/2) - lnG(nu/2) - (n/2) ln((nu-2) pi) - 1/2 ln|K_y| - (nu+n)/2 ln(1 + beta/(nu-2))
+
+and the predictive distribution is y* | y ~ MVT(nu + n, mu*, Cov*):
+
+    mu*  = m* + K*^T alpha
+    Cov* = (nu + beta - 2)/(nu + n - 2) * (K** - K*^T K_y^{-1} K*)      (K** with the noise diagonal for y*)
+
+The mean is the GP mean; the variance is the GP variance times one scalar that depends on the training
+data only through beta (it grows when the targets are less likely under the prior than expected). As
+nu -> inf the model becomes the exact GP with noise sigma_n^2.
+
+Parameterisation: nu = 2 + softplus(raw_nu) + 1e-6 (so the covariance exists), sigma_n^2 > 1e-8 via a
+gpytorch ``GreaterThan`` constraint. All maths in float64, in the coordinates of the model's
+:class:`~lmpcc.models.transforms.Standardize` transform; :meth:`StudentTProcess.log_marginal_likelihood`
+adds the transform's log-Jacobian so it is the density of the targets as given.
+"""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+from typing import Any
+
+import gpytorch
+import numpy as np
+import torch
+from gpytorch.constraints import GreaterThan
+
+from lmpcc.models.base import Prediction, ProbabilisticModel
+from lmpcc.models.posterior import Posterior
+from lmpcc.models.transforms import Standardize, as_transform
+
+__all__ = ["StudentTProcess", "mvt_log_density"]
+
+_NU_EPS = 1e-6
+
+
+# ---- helpers shared by the lmpcc baselines (student_t_process, sparse, sparse_student_t) -------------
+def check_training_data(owner: str, train_x: Any, train_y: Any) -> tuple[torch.Tensor, torch.Tensor]:
+    """Validate and convert training data to float64 tensors (n, d) and (n,)."""
+    x = torch.as_tensor(train_x, dtype=torch.float64)
+    y = torch.as_tensor(train_y, dtype=torch.float64)
+    if x.ndim == 1:
+        x = x[:, None]
+    if x.ndim != 2 or x.shape[0] == 0 or x.shape[1] == 0:
+        raise ValueError(f"{owner}: train_x must have shape (n, d) with n, d >= 1; got {tuple(x.shape)}")
+    if y.ndim == 2 and y.shape[1] == 1:
+        y = y[:, 0]
+    if y.ndim != 1 or y.shape[0] != x.shape[0]:
+        raise ValueError(f"{owner}: train_y must have shape ({x.shape[0]},) to match train_x; got {tuple(y.shape)}")
+    if not torch.isfinite(x).all():
+        raise ValueError(f"{owner}: train_x contains NaN or inf")
+    if not torch.isfinite(y).all():
+        raise ValueError(f"{owner}: train_y contains NaN or inf")
+    return x.detach().clone(), y.detach().clone()
+
+
+def check_query(owner: str, x: Any, d: int) -> torch.Tensor:
+    """Validate prediction inputs: (q, d) or a single point (d,); float64 tensor (q, d)."""
+    z = torch.as_tensor(x, dtype=torch.float64)
+    if z.ndim == 1 and z.numel() == d:
+        z = z[None, :]
+    if z.ndim != 2 or z.shape[1] != d:
+        raise ValueError(f"{owner}.predict: x must have shape (q, {d}); got {tuple(z.shape)}")
+    if not torch.isfinite(z).all():
+        raise ValueError(f"{owner}.predict: x contains NaN or inf")
+    return z
+
+
+def dense(k: Any) -> torch.Tensor:
+    """A gpytorch lazy kernel result (or a tensor) as a dense tensor."""
+    return k.to_dense() if hasattr(k, "to_dense") else k
+
+
+def kernel_diag(kernel: gpytorch.kernels.Kernel, x: torch.Tensor) -> torch.Tensor:
+    return dense(kernel(x, x, diag=True)).reshape(-1)
+
+
+def cross_kernel(kernel: gpytorch.kernels.Kernel, U: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+    """K(U, z) (M, q) for prediction, evaluated exactly as :func:`lmpcc.models.posterior.kernel_matrix` does.
+
+    gpytorch forms distances as |u|^2 + |z|^2 - 2 u.z, which loses about 1e-12 relative accuracy; the
+    frozen Posterior uses explicit differences (and the 1e-12 distance floor). Evaluating prediction the
+    same way makes ``predict`` and ``posterior()`` agree to round-off. Kernels that
+    :func:`~lmpcc.models.kernels.kernel_spec` does not describe fall back to gpytorch. No gradient.
+    """
+    from lmpcc.models.kernels import kernel_spec
+    from lmpcc.models.posterior import _profile
+
+    try:
+        spec = kernel_spec(kernel, U.shape[1])
+    except ValueError:
+        with torch.no_grad():
+            return dense(kernel(U, z))
+    ls = torch.as_tensor(spec.lengthscale, dtype=torch.float64)
+    Us, zs = U.detach() / ls, z.detach() / ls
+    ops = _TORCH_OPS
+    out = torch.empty(U.shape[0], z.shape[0], dtype=torch.float64)
+    step = max(1, int(4_000_000 // max(1, U.shape[0] * U.shape[1])))
+    for i in range(0, z.shape[0], step):
+        diff = Us[:, None, :] - zs[None, i : i + step, :]
+        out[:, i : i + step] = spec.outputscale * _profile(spec.kind, (diff * diff).sum(-1), ops)
+    return out
+
+
+_TORCH_OPS = SimpleNamespace(exp=torch.exp, sqrt=torch.sqrt)
+
+
+def mean_values(mean: gpytorch.means.Mean | None, x: torch.Tensor) -> torch.Tensor:
+    if mean is None:
+        return torch.zeros(x.shape[0], dtype=x.dtype)
+    return mean(x).reshape(-1)
+
+
+def mean_constant(owner: str, mean: gpytorch.means.Mean | None) -> float:
+    """The constant of a zero or constant mean (the only means a :class:`Posterior` can carry)."""
+    if mean is None or isinstance(mean, gpytorch.means.ZeroMean):
+        return 0.0
+    if isinstance(mean, gpytorch.means.ConstantMean):
+        return float(mean.constant.detach().reshape(()))
+    raise ValueError(
+        f"{owner}.posterior(): mean {type(mean).__name__} is not supported by the frozen Posterior "
+        "(allowed: None, gpytorch ZeroMean or ConstantMean)"
+    )
+
+
+def resolve_kernel(kernel: gpytorch.kernels.Kernel | None, d: int) -> gpytorch.kernels.Kernel:
+    """The given gpytorch kernel in float64, or the project default ScaleKernel(Matern 5/2 ARD)."""
+    if kernel is None:
+        from lmpcc.models.kernels import default_kernel
+
+        kernel = default_kernel(d)
+    if not isinstance(kernel, gpytorch.kernels.Kernel):
+        raise ValueError(f"kernel = {kernel!r} is invalid: expected a gpytorch.kernels.Kernel")
+    return kernel.double()
+
+
+def resolve_mean(mean: gpytorch.means.Mean | None) -> gpytorch.means.Mean | None:
+    if mean is None:
+        return None
+    if not isinstance(mean, gpytorch.means.Mean):
+        raise ValueError(f"mean = {mean!r} is invalid: expected a gpytorch.means.Mean or None")
+    return mean.double()
+
+
+def posterior_kernel_spec(kernel: gpytorch.kernels.Kernel, input_dim: int):
+    from lmpcc.models.kernels import kernel_spec
+
+    return kernel_spec(kernel, input_dim)
+
+
+def versions_meta() -> dict[str, str]:
+    import lmpcc
+
+    return {"lmpcc": lmpcc.__version__, "torch": torch.__version__, "gpytorch": gpytorch.__version__}
+
+
+# ---- the model ------------------------------------------------------------------------------------
+def mvt_log_density(r: torch.Tensor, K_y: torch.Tensor, nu: torch.Tensor | float) -> torch.Tensor:
+    """log MVT_n(r; nu, 0, K_y) in the covariance parameterisation (shape matrix (nu-2)/nu K_y), nu > 2.
+
+    Differentiable in ``r``, ``K_y`` and ``nu`` (Cholesky of K_y; raises ``torch.linalg.LinAlgError`` when
+    K_y is not positive definite).
+    """
+    nu = torch.as_tensor(nu, dtype=K_y.dtype)
+    n = r.shape[0]
+    L = torch.linalg.cholesky(K_y)
+    v = torch.linalg.solve_triangular(L, r[:, None], upper=False)[:, 0]
+    beta = v @ v
+    logdet = 2.0 * torch.log(torch.diagonal(L)).sum()
+    return (
+        torch.lgamma(0.5 * (nu + n))
+        - torch.lgamma(0.5 * nu)
+        - 0.5 * n * torch.log((nu - 2.0) * math.pi)
+        - 0.5 * logdet
+        - 0.5 * (nu + n) * torch.log1p(beta / (nu - 2.0))
+    )
+
+
+class StudentTProcess(ProbabilisticModel):
+    """Exact Student-t process regression (Shah et al. 2014); see the module docstring for the maths.
+
+    Args:
+        train_x: (n, d) training inputs (physical units).
+        train_y: (n,) targets.
+        kernel: a gpytorch kernel on standardised inputs; default ``ScaleKernel(MaternKernel(nu=2.5,
+            ard_num_dims=d))`` from :func:`lmpcc.models.kernels.default_kernel`.
+        mean: optional gpytorch mean (zero when ``None``; the Posterior supports zero/constant means).
+        nu: initial degrees of freedom (> 2).
+        noise: initial noise variance sigma_n^2 folded into K_y (standardised output units).
+        learn_nu: train nu with the other hyperparameters (otherwise it stays fixed).
+        transform: ``"standardize"`` (default), ``None`` or a :class:`Standardize`.
+        jitter: added to the diagonal of K_y for the factorisation (part of the model, so prediction and
+            the Posterior include it in the noise).
+    """
+
+    def __init__(
+        self,
+        train_x: torch.Tensor,
+        train_y: torch.Tensor,
+        kernel: gpytorch.kernels.Kernel | None = None,
+        mean: gpytorch.means.Mean | None = None,
+        *,
+        nu: float = 5.0,
+        noise: float = 0.1,
+        learn_nu: bool = True,
+        transform: Standardize | str | None = "standardize",
+        jitter: float = 1e-8,
+    ) -> None:
+        super().__init__()
+        x, y = check_training_data("StudentTProcess", train_x, train_y)
+        if not (math.isfinite(float(nu)) and float(nu) > 2.0 + _NU_EPS):
+            raise ValueError(f"StudentTProcess.nu = {nu!r} is invalid: allowed (2, inf)")
+        if not (math.isfinite(float(noise)) and float(noise) > 1e-8):
+            raise ValueError(f"StudentTProcess.noise = {noise!r} is invalid: allowed (1e-8, inf) (sigma_n^2)")
+        if not (math.isfinite(float(jitter)) and float(jitter) >= 0):
+            raise ValueError(f"StudentTProcess.jitter = {jitter!r} is invalid: allowed [0, inf)")
+        self.transform = as_transform(transform, x, y)
+        self.register_buffer("train_x", x)
+        self.register_buffer("train_y", y)
+        self.kernel = resolve_kernel(kernel, x.shape[1])
+        self.mean_module = resolve_mean(mean)
+        self.jitter = float(jitter)
+        self.raw_nu = torch.nn.Parameter(torch.zeros((), dtype=torch.float64), requires_grad=bool(learn_nu))
+        self.raw_noise = torch.nn.Parameter(torch.zeros((), dtype=torch.float64))
+        self.register_constraint("raw_noise", GreaterThan(1e-8))
+        self.nu = float(nu)
+        self.noise = float(noise)
+        self._cache: dict[str, torch.Tensor] | None = None
+
+    # ---- hyperparameters -----------------------------------------------------------------
+    def register_constraint(self, name: str, constraint) -> None:
+        self.add_module(name + "_constraint", constraint)
+
+    @property
+    def nu(self) -> torch.Tensor:
+        return 2.0 + torch.nn.functional.softplus(self.raw_nu) + _NU_EPS
+
+    @nu.setter
+    def nu(self, value: float) -> None:
+        v = float(value) - 2.0 - _NU_EPS
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError(f"StudentTProcess.nu = {value!r} is invalid: allowed (2, inf)")
+        raw = v + math.log(-math.expm1(-v))  # inverse softplus, stable for large v
+        with torch.no_grad():
+            self.raw_nu.fill_(raw)
+        self._cache = None
+
+    @property
+    def noise(self) -> torch.Tensor:
+        return self.raw_noise_constraint.transform(self.raw_noise)
+
+    @noise.setter
+    def noise(self, value: float) -> None:
+        if not (math.isfinite(float(value)) and float(value) > 1e-8):
+            raise ValueError(f"StudentTProcess.noise = {value!r} is invalid: allowed (1e-8, inf)")
+        with torch.no_grad():
+            self.raw_noise.copy_(self.raw_noise_constraint.inverse_transform(torch.tensor(float(value), dtype=torch.float64)))
+        self._cache = None
+
+    @property
+    def num_data(self) -> int:
+        return int(self.train_x.shape[0])
+
+    @property
+    def input_dim(self) -> int:
+        return int(self.train_x.shape[1])
+
+    def train(self, mode: bool = True) -> "StudentTProcess":
+        self._cache = None
+        return super().train(mode)
+
+    # ---- evidence ------------------------------------------------------------------------
+    def _std_data(self) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.transform.transform_inputs(self.train_x), self.transform.transform_outputs(self.train_y)
+
+    def _K_y(self, xs: torch.Tensor) -> torch.Tensor:
+        K = dense(self.kernel(xs, xs))
+        n = xs.shape[0]
+        return K + (self.noise + self.jitter) * torch.eye(n, dtype=K.dtype)
+
+    def log_marginal_likelihood(self) -> torch.Tensor:
+        """Exact log p(y) of the targets (physical units), differentiable in nu, sigma_n^2, kernel and mean."""
+        xs, ys = self._std_data()
+        r = ys - mean_values(self.mean_module, xs)
+        return mvt_log_density(r, self._K_y(xs), self.nu) + self.transform.log_jacobian(self.num_data)
+
+    # ---- prediction ----------------------------------------------------------------------
+    def _terms(self) -> dict[str, torch.Tensor]:
+        if self._cache is None or self.training:
+            with torch.no_grad():
+                xs, ys = self._std_data()
+                r = ys - mean_values(self.mean_module, xs)
+                L = torch.linalg.cholesky(self._K_y(xs))
+                a = torch.cholesky_solve(r[:, None], L)[:, 0]
+                C = torch.cholesky_inverse(L)
+                beta = r @ a
+                nu = self.nu.detach()
+                n = self.num_data
+                scale = (nu + beta - 2.0) / (nu + n - 2.0)
+                cache = {"xs": xs, "a": a, "C": 0.5 * (C + C.T), "beta": beta, "scale": scale,
+                         "noise": self.noise.detach() + self.jitter}
+            if not self.training:
+                self._cache = cache
+            return cache
+        return self._cache
+
+    def predict(self, x: torch.Tensor) -> Prediction:
+        """Mean, latent variance Cov*(f) and observed variance Cov*(y) at physical inputs ``x`` (q, d).
+
+        Both variances carry the data-dependent factor (nu + beta - 2)/(nu + n - 2); they are the
+        diagonal of the multivariate-t covariance (not of its shape matrix).
+        """
+        z = check_query("StudentTProcess", x, self.input_dim)
+        t = self._terms()
+        with torch.no_grad():
+            zs = self.transform.transform_inputs(z)
+            Ku = cross_kernel(self.kernel, t["xs"], zs)
+            mean = mean_values(self.mean_module, zs) + Ku.T @ t["a"]
+            kss = kernel_diag(self.kernel, zs).detach()
+            var = (t["scale"] * (kss - torch.einsum("iq,ij,jq->q", Ku, t["C"], Ku))).clamp_min(0.0)
+            obs = var + t["scale"] * t["noise"]
+            return Prediction(
+                mean=self.transform.untransform_mean(mean),
+                variance=self.transform.untransform_variance(var),
+                observed_variance=self.transform.untransform_variance(obs),
+            )
+
+    def variance_scale(self) -> float:
+        """The factor (nu + beta - 2)/(nu + n - 2) of the predictive covariance at the current state."""
+        return float(self._terms()["scale"])
+
+    def posterior(self) -> Posterior:
+        """a = K_y^{-1}(y - m), C = K_y^{-1}, variance_scale (nu+beta-2)/(nu+n-2), noise times that scale."""
+        t = self._terms()
+        return Posterior(
+            inputs=t["xs"].numpy().copy(),
+            a=t["a"].numpy().copy(),
+            C=t["C"].numpy().copy(),
+            kernel=posterior_kernel_spec(self.kernel, self.input_dim),
+            mean_constant=mean_constant("StudentTProcess", self.mean_module),
+            observation_variance=float(t["scale"] * t["noise"]),
+            variance_scale=float(t["scale"]),
+            **self.transform.numpy_terms(self.input_dim),
+            meta={"model": "StudentTProcess", "nu": float(self.nu.detach()), "noise": float(self.noise.detach()),
+                  "num_data": self.num_data, **versions_meta()},
+        )
+
+    def extra_repr(self) -> str:
+        return f"n={self.num_data}, d={self.input_dim}, nu={float(self.nu.detach()):.4g}, noise={float(self.noise.detach()):.4g}"
