@@ -20,8 +20,8 @@ def _data(n=25, d=2, seed=0):
 
 
 def _set_kernel(model, ls, os):
-    model.kernel.base_kernel.lengthscale = torch.as_tensor(ls, dtype=torch.float64)
-    model.kernel.outputscale = torch.tensor(os, dtype=torch.float64)
+    model.covar_module.base_kernel.lengthscale = torch.as_tensor(ls, dtype=torch.float64)
+    model.covar_module.outputscale = torch.tensor(os, dtype=torch.float64)
 
 
 def _gp_reference(model, xq):
@@ -29,14 +29,14 @@ def _gp_reference(model, xq):
     xs = model.transform.transform_inputs(model.train_x)
     ys = model.transform.transform_outputs(model.train_y)
     with torch.no_grad():
-        K = model.kernel(xs, xs).to_dense()
+        K = model.covar_module(xs, xs).to_dense()
         Ky = K + (model.noise + model.jitter) * torch.eye(len(ys), dtype=torch.float64)
         lml = torch.distributions.MultivariateNormal(torch.zeros_like(ys), Ky).log_prob(ys)
         lml = lml + model.transform.log_jacobian(len(ys))
         zs = model.transform.transform_inputs(xq)
-        Ks = model.kernel(xs, zs).to_dense()
+        Ks = model.covar_module(xs, zs).to_dense()
         mean = Ks.T @ torch.linalg.solve(Ky, ys)
-        var = model.kernel(zs, zs, diag=True) - (Ks * torch.linalg.solve(Ky, Ks)).sum(0)
+        var = model.covar_module(zs, zs, diag=True) - (Ks * torch.linalg.solve(Ky, Ks)).sum(0)
     s = model.transform.output_scale
     return lml, model.transform.untransform_mean(mean), var * s**2
 
@@ -47,7 +47,7 @@ def test_log_density_matches_scipy_multivariate_t():
     _set_kernel(model, [0.7, 1.3], 1.8)
     with torch.no_grad():
         lml = float(model.log_marginal_likelihood())
-        K = model.kernel(x, x).to_dense().numpy()
+        K = model.covar_module(x, x).to_dense().numpy()
     nu = float(model.nu)
     Ky = K + (0.05 + model.jitter) * np.eye(len(y))
     ref = scipy.stats.multivariate_t(loc=np.zeros(len(y)), shape=(nu - 2) / nu * Ky, df=nu).logpdf(y.numpy())
@@ -57,12 +57,12 @@ def test_log_density_matches_scipy_multivariate_t():
 def test_log_density_with_standardize_and_constant_mean_is_physical_density():
     x, y = _data(seed=3)
     mean = gpytorch.means.ConstantMean()
-    model = StudentTProcess(x, y, mean=mean, nu=3.5, noise=0.1)
+    model = StudentTProcess(x, y, mean_module=mean, transform="standardize", nu=3.5, noise=0.1)
     with torch.no_grad():
         model.mean_module.constant.fill_(0.4)
         lml = float(model.log_marginal_likelihood())
         xs = model.transform.transform_inputs(x)
-        K = model.kernel(xs, xs).to_dense().numpy()
+        K = model.covar_module(xs, xs).to_dense().numpy()
     s, m = float(model.transform.output_scale), float(model.transform.output_shift)
     nu = float(model.nu)
     Ky = (K + (0.1 + model.jitter) * np.eye(len(y))) * s**2  # covariance of the physical targets
@@ -74,7 +74,7 @@ def test_log_density_with_standardize_and_constant_mean_is_physical_density():
 def test_large_nu_reduces_to_exact_gp():
     x, y = _data()
     xq = torch.linspace(-2, 2, 7, dtype=torch.float64)[:, None].repeat(1, 2)
-    model = StudentTProcess(x, y, nu=1e8, noise=0.02, learn_nu=False)
+    model = StudentTProcess(x, y, transform="standardize", nu=1e8, noise=0.02, learn_nu=False)
     _set_kernel(model, [0.8, 1.1], 1.2)
     model.eval()
     lml_gp, mean_gp, var_gp = _gp_reference(model, xq)
@@ -95,13 +95,13 @@ def test_large_nu_reduces_to_exact_gp():
 def test_variance_scale_factor():
     x, y = _data(n=30)
     xq = torch.randn(9, 2, dtype=torch.float64)
-    model = StudentTProcess(x, y, nu=4.0, noise=0.03)
+    model = StudentTProcess(x, y, transform="standardize", nu=4.0, noise=0.03)
     model.eval()
     _, _, var_gp = _gp_reference(model, xq)
     xs = model.transform.transform_inputs(x)
     ys = model.transform.transform_outputs(y)
     with torch.no_grad():
-        Ky = model.kernel(xs, xs).to_dense() + (model.noise + model.jitter) * torch.eye(30, dtype=torch.float64)
+        Ky = model.covar_module(xs, xs).to_dense() + (model.noise + model.jitter) * torch.eye(30, dtype=torch.float64)
         beta = float(ys @ torch.linalg.solve(Ky, ys))
     factor = (4.0 + beta - 2.0) / (4.0 + 30 - 2.0)
     assert model.variance_scale() == pytest.approx(factor, rel=1e-9)
@@ -137,15 +137,15 @@ def test_gradient_finite_differences_nu_noise_kernel():
     x, y = _data(n=20, seed=5)
     y = y.clone()
     y[3] += 8.0  # an outlier makes beta (and the nu gradient) non-trivial
-    model = StudentTProcess(x, y, mean=gpytorch.means.ConstantMean(), nu=3.3, noise=0.07)
-    params = [model.raw_nu, model.raw_noise, model.kernel.raw_outputscale,
-              model.kernel.base_kernel.raw_lengthscale, model.mean_module.raw_constant]
+    model = StudentTProcess(x, y, mean_module=gpytorch.means.ConstantMean(), transform="standardize", nu=3.3, noise=0.07)
+    params = [model.raw_nu, model.raw_noise, model.covar_module.raw_outputscale,
+              model.covar_module.base_kernel.raw_lengthscale, model.mean_module.raw_constant]
     _fd_check(model, params)
 
 
 def test_posterior_matches_predict_and_fit_improves():
     x, y = _data(n=40, d=3, seed=2)
-    model = StudentTProcess(x, y, mean=gpytorch.means.ConstantMean(), nu=5.0, noise=0.1)
+    model = StudentTProcess(x, y, mean_module=gpytorch.means.ConstantMean(), transform="standardize", nu=5.0, noise=0.1)
     before = float(model.log_marginal_likelihood())
     rec = fit(model, max_iter=60, progress=False)
     assert rec.best_value > before
@@ -176,8 +176,8 @@ def test_bad_input_raises_clear_errors():
     y_nan[0] = math.nan
     with pytest.raises(ValueError, match="NaN"):
         StudentTProcess(x, y_nan)
-    with pytest.raises(ValueError, match="kernel"):
-        StudentTProcess(x, y, kernel="matern")
+    with pytest.raises(ValueError, match="covar_module"):
+        StudentTProcess(x, y, covar_module="matern")
     model = StudentTProcess(x, y).eval()
     with pytest.raises(ValueError, match=r"\(q, 2\)"):
         model.predict(torch.zeros(3, 5))

@@ -40,7 +40,9 @@ from gpytorch.constraints import GreaterThan
 
 from lmpcc.models.base import Prediction, ProbabilisticModel
 from lmpcc.models.posterior import Posterior
-from lmpcc.models.transforms import Standardize, as_transform
+from lmpcc.models.kernels import default_kernel, kernel_spec
+from lmpcc.models.laplace_gp import mean_constant
+from lmpcc.models.transforms import Standardize, as_transform, check_inputs, check_training_data
 
 __all__ = ["StudentTProcess", "mvt_log_density"]
 
@@ -48,37 +50,6 @@ _NU_EPS = 1e-6
 
 
 # ---- helpers shared by the lmpcc baselines (student_t_process, sparse, sparse_student_t) -------------
-def check_training_data(owner: str, train_x: Any, train_y: Any) -> tuple[torch.Tensor, torch.Tensor]:
-    """Validate and convert training data to float64 tensors (n, d) and (n,)."""
-    x = torch.as_tensor(train_x, dtype=torch.float64)
-    y = torch.as_tensor(train_y, dtype=torch.float64)
-    if x.ndim == 1:
-        x = x[:, None]
-    if x.ndim != 2 or x.shape[0] == 0 or x.shape[1] == 0:
-        raise ValueError(f"{owner}: train_x must have shape (n, d) with n, d >= 1; got {tuple(x.shape)}")
-    if y.ndim == 2 and y.shape[1] == 1:
-        y = y[:, 0]
-    if y.ndim != 1 or y.shape[0] != x.shape[0]:
-        raise ValueError(f"{owner}: train_y must have shape ({x.shape[0]},) to match train_x; got {tuple(y.shape)}")
-    if not torch.isfinite(x).all():
-        raise ValueError(f"{owner}: train_x contains NaN or inf")
-    if not torch.isfinite(y).all():
-        raise ValueError(f"{owner}: train_y contains NaN or inf")
-    return x.detach().clone(), y.detach().clone()
-
-
-def check_query(owner: str, x: Any, d: int) -> torch.Tensor:
-    """Validate prediction inputs: (q, d) or a single point (d,); float64 tensor (q, d)."""
-    z = torch.as_tensor(x, dtype=torch.float64)
-    if z.ndim == 1 and z.numel() == d:
-        z = z[None, :]
-    if z.ndim != 2 or z.shape[1] != d:
-        raise ValueError(f"{owner}.predict: x must have shape (q, {d}); got {tuple(z.shape)}")
-    if not torch.isfinite(z).all():
-        raise ValueError(f"{owner}.predict: x contains NaN or inf")
-    return z
-
-
 def dense(k: Any) -> torch.Tensor:
     """A gpytorch lazy kernel result (or a tensor) as a dense tensor."""
     return k.to_dense() if hasattr(k, "to_dense") else k
@@ -96,7 +67,6 @@ def cross_kernel(kernel: gpytorch.kernels.Kernel, U: torch.Tensor, z: torch.Tens
     same way makes ``predict`` and ``posterior()`` agree to round-off. Kernels that
     :func:`~lmpcc.models.kernels.kernel_spec` does not describe fall back to gpytorch. No gradient.
     """
-    from lmpcc.models.kernels import kernel_spec
     from lmpcc.models.posterior import _profile
 
     try:
@@ -118,47 +88,22 @@ def cross_kernel(kernel: gpytorch.kernels.Kernel, U: torch.Tensor, z: torch.Tens
 _TORCH_OPS = SimpleNamespace(exp=torch.exp, sqrt=torch.sqrt)
 
 
-def mean_values(mean: gpytorch.means.Mean | None, x: torch.Tensor) -> torch.Tensor:
-    if mean is None:
-        return torch.zeros(x.shape[0], dtype=x.dtype)
-    return mean(x).reshape(-1)
+def mean_values(mean: gpytorch.means.Mean, x: torch.Tensor) -> torch.Tensor:
+    m = mean(x).reshape(-1)
+    return m if m.numel() == x.shape[0] else m.expand(x.shape[0])
 
 
-def mean_constant(owner: str, mean: gpytorch.means.Mean | None) -> float:
-    """The constant of a zero or constant mean (the only means a :class:`Posterior` can carry)."""
-    if mean is None or isinstance(mean, gpytorch.means.ZeroMean):
-        return 0.0
-    if isinstance(mean, gpytorch.means.ConstantMean):
-        return float(mean.constant.detach().reshape(()))
-    raise ValueError(
-        f"{owner}.posterior(): mean {type(mean).__name__} is not supported by the frozen Posterior "
-        "(allowed: None, gpytorch ZeroMean or ConstantMean)"
-    )
-
-
-def resolve_kernel(kernel: gpytorch.kernels.Kernel | None, d: int) -> gpytorch.kernels.Kernel:
-    """The given gpytorch kernel in float64, or the project default ScaleKernel(Matern 5/2 ARD)."""
-    if kernel is None:
-        from lmpcc.models.kernels import default_kernel
-
-        kernel = default_kernel(d)
-    if not isinstance(kernel, gpytorch.kernels.Kernel):
-        raise ValueError(f"kernel = {kernel!r} is invalid: expected a gpytorch.kernels.Kernel")
-    return kernel.double()
-
-
-def resolve_mean(mean: gpytorch.means.Mean | None) -> gpytorch.means.Mean | None:
-    if mean is None:
-        return None
-    if not isinstance(mean, gpytorch.means.Mean):
-        raise ValueError(f"mean = {mean!r} is invalid: expected a gpytorch.means.Mean or None")
-    return mean.double()
-
-
-def posterior_kernel_spec(kernel: gpytorch.kernels.Kernel, input_dim: int):
-    from lmpcc.models.kernels import kernel_spec
-
-    return kernel_spec(kernel, input_dim)
+def resolve_modules(owner: str, covar_module, mean_module, d: int):
+    """The given gpytorch kernel and mean, or the defaults ScaleKernel(Matern 5/2 ARD) and ZeroMean."""
+    if covar_module is None:
+        covar_module = default_kernel(d)
+    if not isinstance(covar_module, gpytorch.kernels.Kernel):
+        raise ValueError(f"{owner}.covar_module = {covar_module!r} is invalid: expected a gpytorch.kernels.Kernel")
+    if mean_module is None:
+        mean_module = gpytorch.means.ZeroMean()
+    if not isinstance(mean_module, gpytorch.means.Mean):
+        raise ValueError(f"{owner}.mean_module = {mean_module!r} is invalid: expected a gpytorch.means.Mean")
+    return covar_module, mean_module
 
 
 def versions_meta() -> dict[str, str]:
@@ -195,13 +140,13 @@ class StudentTProcess(ProbabilisticModel):
     Args:
         train_x: (n, d) training inputs (physical units).
         train_y: (n,) targets.
-        kernel: a gpytorch kernel on standardised inputs; default ``ScaleKernel(MaternKernel(nu=2.5,
+        covar_module: a gpytorch kernel on standardised inputs; default ``ScaleKernel(MaternKernel(nu=2.5,
             ard_num_dims=d))`` from :func:`lmpcc.models.kernels.default_kernel`.
-        mean: optional gpytorch mean (zero when ``None``; the Posterior supports zero/constant means).
+        mean_module: gpytorch mean; default ``ZeroMean`` (``ConstantMean`` is exportable too).
         nu: initial degrees of freedom (> 2).
         noise: initial noise variance sigma_n^2 folded into K_y (standardised output units).
         learn_nu: train nu with the other hyperparameters (otherwise it stays fixed).
-        transform: ``"standardize"`` (default), ``None`` or a :class:`Standardize`.
+        transform: ``None`` (identity), ``"standardize"`` or a :class:`Standardize`.
         jitter: added to the diagonal of K_y for the factorisation (part of the model, so prediction and
             the Posterior include it in the noise).
     """
@@ -210,17 +155,17 @@ class StudentTProcess(ProbabilisticModel):
         self,
         train_x: torch.Tensor,
         train_y: torch.Tensor,
-        kernel: gpytorch.kernels.Kernel | None = None,
-        mean: gpytorch.means.Mean | None = None,
+        covar_module: gpytorch.kernels.Kernel | None = None,
+        mean_module: gpytorch.means.Mean | None = None,
+        transform: Standardize | str | None = None,
         *,
         nu: float = 5.0,
         noise: float = 0.1,
         learn_nu: bool = True,
-        transform: Standardize | str | None = "standardize",
         jitter: float = 1e-8,
     ) -> None:
         super().__init__()
-        x, y = check_training_data("StudentTProcess", train_x, train_y)
+        x, y = check_training_data(train_x, train_y)
         if not (math.isfinite(float(nu)) and float(nu) > 2.0 + _NU_EPS):
             raise ValueError(f"StudentTProcess.nu = {nu!r} is invalid: allowed (2, inf)")
         if not (math.isfinite(float(noise)) and float(noise) > 1e-8):
@@ -230,14 +175,14 @@ class StudentTProcess(ProbabilisticModel):
         self.transform = as_transform(transform, x, y)
         self.register_buffer("train_x", x)
         self.register_buffer("train_y", y)
-        self.kernel = resolve_kernel(kernel, x.shape[1])
-        self.mean_module = resolve_mean(mean)
+        self.covar_module, self.mean_module = resolve_modules("StudentTProcess", covar_module, mean_module, x.shape[1])
         self.jitter = float(jitter)
         self.raw_nu = torch.nn.Parameter(torch.zeros((), dtype=torch.float64), requires_grad=bool(learn_nu))
         self.raw_noise = torch.nn.Parameter(torch.zeros((), dtype=torch.float64))
         self.register_constraint("raw_noise", GreaterThan(1e-8))
         self.nu = float(nu)
         self.noise = float(noise)
+        self.double()
         self._cache: dict[str, torch.Tensor] | None = None
 
     # ---- hyperparameters -----------------------------------------------------------------
@@ -287,7 +232,7 @@ class StudentTProcess(ProbabilisticModel):
         return self.transform.transform_inputs(self.train_x), self.transform.transform_outputs(self.train_y)
 
     def _K_y(self, xs: torch.Tensor) -> torch.Tensor:
-        K = dense(self.kernel(xs, xs))
+        K = dense(self.covar_module(xs, xs))
         n = xs.shape[0]
         return K + (self.noise + self.jitter) * torch.eye(n, dtype=K.dtype)
 
@@ -323,13 +268,13 @@ class StudentTProcess(ProbabilisticModel):
         Both variances carry the data-dependent factor (nu + beta - 2)/(nu + n - 2); they are the
         diagonal of the multivariate-t covariance (not of its shape matrix).
         """
-        z = check_query("StudentTProcess", x, self.input_dim)
+        z = check_inputs(x, self.input_dim)
         t = self._terms()
         with torch.no_grad():
             zs = self.transform.transform_inputs(z)
-            Ku = cross_kernel(self.kernel, t["xs"], zs)
+            Ku = cross_kernel(self.covar_module, t["xs"], zs)
             mean = mean_values(self.mean_module, zs) + Ku.T @ t["a"]
-            kss = kernel_diag(self.kernel, zs).detach()
+            kss = kernel_diag(self.covar_module, zs).detach()
             var = (t["scale"] * (kss - torch.einsum("iq,ij,jq->q", Ku, t["C"], Ku))).clamp_min(0.0)
             obs = var + t["scale"] * t["noise"]
             return Prediction(
@@ -349,8 +294,8 @@ class StudentTProcess(ProbabilisticModel):
             inputs=t["xs"].numpy().copy(),
             a=t["a"].numpy().copy(),
             C=t["C"].numpy().copy(),
-            kernel=posterior_kernel_spec(self.kernel, self.input_dim),
-            mean_constant=mean_constant("StudentTProcess", self.mean_module),
+            kernel=kernel_spec(self.covar_module, self.input_dim),
+            mean_constant=mean_constant(self.mean_module),
             observation_variance=float(t["scale"] * t["noise"]),
             variance_scale=float(t["scale"]),
             **self.transform.numpy_terms(self.input_dim),
