@@ -8,8 +8,9 @@ forces (the package's numbers stay SI; only the axis scaling changes).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 from matplotlib.axes import Axes
@@ -18,7 +19,7 @@ from matplotlib.patches import Polygon, Rectangle
 
 from lmpcc.io import atomic_path
 
-__all__ = ["new_figure", "save_figure", "draw_scenario", "draw_footprints", "plot_force_vs_slip", "plot_xy"]
+__all__ = ["draw_footprints", "draw_scenario", "new_figure", "plot_force_vs_slip", "plot_xy", "save_figure"]
 
 
 def new_figure(nrows: int = 1, ncols: int = 1, *, width: float = 6.4, height: float = 4.0,

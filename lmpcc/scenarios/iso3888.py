@@ -36,7 +36,7 @@ from dataclasses import dataclass
 from lmpcc.config import check_range
 from lmpcc.scenarios.scenario import Edge, Gate, Obstacle, Scenario, StartState
 
-__all__ = ["Iso3888Layout", "iso3888_2_layout", "dlc", "dlc_ca", "get_scenario", "SCENARIO_NAMES"]
+__all__ = ["SCENARIO_NAMES", "Iso3888Layout", "dlc", "dlc_ca", "get_scenario", "iso3888_2_layout"]
 
 SCENARIO_NAMES: tuple[str, ...] = ("dlc", "dlc-ca")
 """Names accepted by :func:`get_scenario`."""

@@ -26,7 +26,7 @@ import numpy as np
 from lmpcc.config import check_range
 from lmpcc.vehicle.params import GRAVITY
 
-__all__ = ["SteadyStateTarget", "ConstantSpeedCircle", "ConstantRadiusCircle", "StepSteer"]
+__all__ = ["ConstantRadiusCircle", "ConstantSpeedCircle", "SteadyStateTarget", "StepSteer"]
 
 
 @dataclass(frozen=True)
@@ -104,7 +104,7 @@ class ConstantSpeedCircle:
     @classmethod
     def up_to_limit(
         cls, speed: float, mu: float = 1.0, *, step_g: float = 0.1, max_fraction: float = 1.0, **kwargs: Any
-    ) -> "ConstantSpeedCircle":
+    ) -> ConstantSpeedCircle:
         """Levels step_g*g, 2 step_g*g, ... up to max_fraction * mu * g (the closed loop finds the real limit)."""
         return cls(speed, _ladder(mu, step_g, max_fraction), **kwargs)
 
@@ -137,7 +137,7 @@ class ConstantRadiusCircle:
     @classmethod
     def up_to_limit(
         cls, radius: float, mu: float = 1.0, *, step_g: float = 0.1, max_fraction: float = 1.0, **kwargs: Any
-    ) -> "ConstantRadiusCircle":
+    ) -> ConstantRadiusCircle:
         """Levels step_g*g ... max_fraction * mu * g on a circle of ``radius`` [m]."""
         return cls(radius, _ladder(mu, step_g, max_fraction), **kwargs)
 

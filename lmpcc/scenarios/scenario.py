@@ -23,7 +23,7 @@ import numpy as np
 from lmpcc import config
 from lmpcc.config import check_range
 
-__all__ = ["Gate", "Edge", "Obstacle", "StartState", "Scenario"]
+__all__ = ["Edge", "Gate", "Obstacle", "Scenario", "StartState"]
 
 _SIDES = ("left", "right")
 
@@ -165,7 +165,7 @@ class Obstacle:
         check_range(o, "heading", self.heading, -2 * math.pi, 2 * math.pi, unit="rad")
 
     @classmethod
-    def from_bounds(cls, name: str, x_min: float, x_max: float, y_min: float, y_max: float) -> "Obstacle":
+    def from_bounds(cls, name: str, x_min: float, x_max: float, y_min: float, y_max: float) -> Obstacle:
         """Axis-aligned obstacle covering ``[x_min, x_max] x [y_min, y_max]``."""
         return cls(name, 0.5 * (x_min + x_max), 0.5 * (y_min + y_max), x_max - x_min, y_max - y_min)
 

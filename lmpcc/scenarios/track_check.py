@@ -41,7 +41,7 @@ import numpy as np
 from lmpcc.config import check_range
 from lmpcc.scenarios.scenario import Edge, Gate, Obstacle, Scenario
 
-__all__ = ["TrackCheck", "footprint_corners", "check_footprint", "GATE_RULES"]
+__all__ = ["GATE_RULES", "TrackCheck", "check_footprint", "footprint_corners"]
 
 GATE_RULES = ("clipped", "footprint", "corners")
 
