@@ -16,6 +16,7 @@ from lmpcc.sim.plant import (
     Plant,
     PlantFailure,
     PlantInitialState,
+    PlantTruth,
 )
 from lmpcc.sim.sensors import ChannelNoise, SensorParams, Sensors
 
@@ -32,6 +33,7 @@ __all__ = [
     "Plant",
     "PlantFailure",
     "PlantInitialState",
+    "PlantTruth",
     "SensorParams",
     "Sensors",
 ]

@@ -14,8 +14,6 @@ evaluates the same equations with numpy (slow, used to cross-check).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -27,7 +25,9 @@ from lmpcc.sim.plant import (
     Measurement,
     PlantFailure,
     PlantInitialState,
+    PlantTruth,
     check_command,
+    find_failure,
     check_dt,
 )
 from lmpcc.sim.sensors import Sensors
@@ -38,43 +38,9 @@ from lmpcc.vehicle.params import VehicleParams
 __all__ = ["DoubleTrackPlant", "DoubleTrackTruth"]
 
 
-@dataclass(frozen=True)
-class DoubleTrackTruth:
-    """Noise-free state and derived quantities at time ``t`` (per-wheel tuples in fl, fr, rl, rr order).
-
-    The first fields mirror :class:`~lmpcc.sim.plant.Measurement`; ``beta = atan2(v_y, v_x)``,
-    ``state`` is the full 15-vector (:data:`lmpcc.sim.double_track.STATE_NAMES`).
-    """
-
-    t: float
-    X: float
-    Y: float
-    psi: float
-    vx: float
-    vy: float
-    r: float
-    ax: float
-    ay: float
-    delta: float
-    fx_front: float
-    fx_rear: float
-    fy_front: float
-    fy_rear: float
-    beta: float
-    fz: tuple[float, float, float, float]
-    kappa: tuple[float, float, float, float]
-    alpha: tuple[float, float, float, float]
-    fx_wheel: tuple[float, float, float, float]
-    fy_wheel: tuple[float, float, float, float]
-    omega: tuple[float, float, float, float]
-    command: tuple[float, float, float]
-    state: np.ndarray
-
-    def signals(self) -> dict[str, float]:
-        """The Measurement-named true signals."""
-        from lmpcc.sim.plant import SIGNALS
-
-        return {n: float(getattr(self, n)) for n in SIGNALS}
+DoubleTrackTruth = PlantTruth
+"""The double-track plant's truth (:class:`~lmpcc.sim.plant.PlantTruth`; ``state`` is the 15-vector of
+:data:`lmpcc.sim.double_track.STATE_NAMES`)."""
 
 
 def _named_state(x: np.ndarray) -> dict[str, float]:
@@ -175,14 +141,14 @@ class DoubleTrackPlant:
         """Sensor values at the current time (a fresh noise draw)."""
         return self.sensors.noisy(self._t, self.true_state().signals())
 
-    def true_state(self) -> DoubleTrackTruth:
+    def true_state(self) -> PlantTruth:
         """Noise-free state, forces and slips at the current time."""
         if self._truth is None:
             self._truth = self._evaluate_truth()
         return self._truth
 
     # ------------------------------------------------------------------------------------------------
-    def _evaluate_truth(self) -> DoubleTrackTruth:
+    def _evaluate_truth(self) -> PlantTruth:
         x, u = self._x, self._u
         if self.config.engine == "casadi":
             y = np.array(self._outputs(x, u)).ravel()
@@ -192,7 +158,7 @@ class DoubleTrackPlant:
             out = self.model.evaluate(x, u, NUMPY)
             fz, kap, alp, fx, fy = (tuple(float(v) for v in q) for q in (out.fz, out.kappa, out.alpha, out.fx, out.fy))
             ax, ay = float(out.ax), float(out.ay)
-        return DoubleTrackTruth(
+        return PlantTruth(
             t=self._t,
             X=float(x[dtm.X]),
             Y=float(x[dtm.Y]),
@@ -221,33 +187,22 @@ class DoubleTrackPlant:
     def _check(self, traj: np.ndarray, t0: float, h: float) -> None:
         """Raise PlantFailure at the first sub-step of ``traj`` (rows at t0 + (k+1) h) that fails."""
         c = self.config
-        vx, vy, r = traj[:, dtm.VX], traj[:, dtm.VY], traj[:, dtm.R]
-        wheel_speed = np.abs(traj[:, dtm.OMEGA_FL: dtm.OMEGA_RR + 1]) * self.params.wheel_radius
+        wheel_speed = np.max(np.abs(traj[:, dtm.OMEGA_FL: dtm.OMEGA_RR + 1]), axis=1) * self.params.wheel_radius
         with np.errstate(all="ignore"):
             finite = np.all(np.isfinite(traj), axis=1)
-            speed = np.hypot(vx, vy)
-            beta = np.arctan2(vy, vx)
-            spin = (speed > c.spin_check_speed) & (np.abs(beta) > c.spin_beta)
-            diverge = (np.abs(r) > c.max_yaw_rate) | (np.maximum(np.abs(vx), np.abs(vy)) > c.max_speed) | np.any(
-                wheel_speed > c.max_speed, axis=1
-            )
-        bad = ~finite | spin | diverge
-        if not np.any(bad):
+        found = find_failure(
+            traj[:, dtm.VX], traj[:, dtm.VY], traj[:, dtm.R], finite, wheel_speed,
+            spin_beta=c.spin_beta, spin_check_speed=c.spin_check_speed, max_yaw_rate=c.max_yaw_rate,
+            max_speed=c.max_speed,
+        )
+        if found is None:
             return
-        k = int(np.argmax(bad))
+        k, reason = found
         t = t0 + (k + 1) * h if h > 0 else t0
         state = _named_state(traj[k])
         if not finite[k]:
             names = [n for n, v in zip(dtm.STATE_NAMES, traj[k]) if not np.isfinite(v)]
-            reason = f"non-finite state ({', '.join(names)})"
-        elif diverge[k]:
-            reason = (
-                f"divergence: |r| = {abs(r[k]):.3g} rad/s (max {c.max_yaw_rate:g}), speed "
-                f"{max(abs(vx[k]), abs(vy[k])):.3g} m/s, wheel surface speed {np.max(wheel_speed[k]):.3g} m/s "
-                f"(max {c.max_speed:g})"
-            )
-        else:
-            reason = f"spin: |beta| = {abs(beta[k]):.3f} rad > {c.spin_beta:g} rad"
+            reason = f"{reason} ({', '.join(names)})"
         self._failure = PlantFailure(t, reason, state)
         # Keep the last good state for inspection.
         if k > 0:

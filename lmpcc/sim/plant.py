@@ -20,12 +20,16 @@ import math
 from dataclasses import dataclass, fields
 from typing import Any, Mapping, Protocol, runtime_checkable
 
+import numpy as np
+
 __all__ = [
     "ActuatorCommand",
     "Measurement",
     "PlantInitialState",
     "PlantFailure",
+    "PlantTruth",
     "Plant",
+    "find_failure",
     "SIGNALS",
     "check_command",
     "check_dt",
@@ -175,6 +179,83 @@ class PlantFailure(RuntimeError):
             f"{k}={self.state[k]:.4g}" for k in ("X", "Y", "psi", "vx", "vy", "r", "beta") if k in self.state
         )
         super().__init__(f"plant failure at t = {self.t:.4f} s: {self.reason} [{shown}]")
+
+
+@dataclass(frozen=True)
+class PlantTruth:
+    """Noise-free state and derived quantities of a plant at time ``t``.
+
+    The first fields mirror :class:`Measurement`; ``beta = atan2(v_y, v_x)``. Per-wheel tuples are in
+    (front-left, front-right, rear-left, rear-right) order and in the wheel frames; ``command`` is the
+    command being held and ``state`` the plant's full state vector (its layout is plant-specific).
+    """
+
+    t: float
+    X: float
+    Y: float
+    psi: float
+    vx: float
+    vy: float
+    r: float
+    ax: float
+    ay: float
+    delta: float
+    fx_front: float
+    fx_rear: float
+    fy_front: float
+    fy_rear: float
+    beta: float
+    fz: tuple[float, float, float, float]
+    kappa: tuple[float, float, float, float]
+    alpha: tuple[float, float, float, float]
+    fx_wheel: tuple[float, float, float, float]
+    fy_wheel: tuple[float, float, float, float]
+    omega: tuple[float, float, float, float]
+    command: tuple[float, float, float]
+    state: np.ndarray
+
+    def signals(self) -> dict[str, float]:
+        """The Measurement-named true signals."""
+        return {n: float(getattr(self, n)) for n in SIGNALS}
+
+
+def find_failure(
+    vx: np.ndarray,
+    vy: np.ndarray,
+    r: np.ndarray,
+    finite: np.ndarray,
+    wheel_speed: np.ndarray,
+    *,
+    spin_beta: float,
+    spin_check_speed: float,
+    max_yaw_rate: float,
+    max_speed: float,
+) -> tuple[int, str] | None:
+    """Index and reason of the first failing sample of a trajectory, or None.
+
+    ``finite`` flags samples whose whole state is finite; ``wheel_speed`` is the largest wheel surface
+    speed per sample [m/s]. Non-finite beats divergence beats spin when several hold at once.
+    """
+    with np.errstate(all="ignore"):
+        speed = np.hypot(vx, vy)
+        beta = np.arctan2(vy, vx)
+        spin = (speed > spin_check_speed) & (np.abs(beta) > spin_beta)
+        diverge = (np.abs(r) > max_yaw_rate) | (np.maximum(np.abs(vx), np.abs(vy)) > max_speed) | (
+            wheel_speed > max_speed
+        )
+    bad = ~finite | spin | diverge
+    if not np.any(bad):
+        return None
+    k = int(np.argmax(bad))
+    if not finite[k]:
+        return k, "non-finite state"
+    if diverge[k]:
+        return k, (
+            f"divergence: |r| = {abs(r[k]):.3g} rad/s (max {max_yaw_rate:g}), speed "
+            f"{max(abs(vx[k]), abs(vy[k])):.3g} m/s, wheel surface speed {wheel_speed[k]:.3g} m/s "
+            f"(max {max_speed:g})"
+        )
+    return k, f"spin: |beta| = {abs(beta[k]):.3f} rad > {spin_beta:g} rad"
 
 
 @runtime_checkable
