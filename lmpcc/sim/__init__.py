@@ -6,6 +6,7 @@ See :mod:`lmpcc.sim.plant` for the interface (:class:`Plant`, :class:`Measuremen
 """
 
 from lmpcc.sim.actuators import ActuatorParams
+from lmpcc.sim.commonroad import CommonRoadParams, CommonRoadPlant, commonroad_vehicle_params
 from lmpcc.sim.double_track import DoubleTrack
 from lmpcc.sim.double_track_plant import DoubleTrackPlant, DoubleTrackTruth
 from lmpcc.sim.params import DoubleTrackParams
@@ -25,6 +26,9 @@ __all__ = [
     "ActuatorCommand",
     "ActuatorParams",
     "ChannelNoise",
+    "CommonRoadParams",
+    "CommonRoadPlant",
+    "commonroad_vehicle_params",
     "DoubleTrack",
     "DoubleTrackParams",
     "DoubleTrackPlant",
