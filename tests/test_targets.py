@@ -1,0 +1,242 @@
+"""Mismatch targets and features: zero on the nominal model's own log, recovery of a known force error,
+one feature function for numpy and CasADi.
+
+``synthetic_log`` (also used by test_dataset.py and test_train_cli.py) simulates the nominal single-track
+model -- optionally with a known additive mismatch d(x, u) and sensor noise with outliers -- and writes the
+result as a run log of the :mod:`lmpcc.data.log` schema, through the public APIs only.
+"""
+
+from __future__ import annotations
+
+import math
+
+import casadi as ca
+import numpy as np
+import pandas as pd
+import pytest
+
+from lmpcc.data.features import FeatureSpec, feature_function, features, features_from_log
+from lmpcc.data.log import RunLog, column_names, validate_log
+from lmpcc.data.targets import TARGET_NAMES, TargetOptions, compute_targets
+from lmpcc.vehicle.params import VehicleParams
+from lmpcc.vehicle.single_track import SingleTrack
+
+PARAMS = VehicleParams()
+
+
+def known_mismatch(x: np.ndarray, u: np.ndarray, ax: np.ndarray | float | None = None) -> np.ndarray:
+    """A structural mismatch: front axle 12 % weaker than the model, a rear force growing with r [N]."""
+    fy_f, _ = SingleTrack(PARAMS).lateral_forces(x, u, ax)
+    d_f = -0.12 * fy_f
+    d_r = 600.0 * np.tanh(np.asarray(x)[..., 5] / 0.2)
+    return np.stack([d_f, d_r, np.zeros_like(d_f)], axis=-1)
+
+
+def synthetic_log(
+    n_steps: int = 120,
+    ts: float = 0.05,
+    speed: float = 20.0,
+    *,
+    amplitude: float = 0.06,
+    mismatch=None,
+    noise: bool = False,
+    outlier_prob: float = 0.05,
+    profile: str = "linear",
+    substeps: int = 20,
+    seed: int = 0,
+    scenario: str = "dlc",
+    speed_kmh: float | None = None,
+) -> RunLog:
+    """Simulate the nominal model (+ ``mismatch(x, u, ax)``) under a steering sweep and log it.
+
+    The actuators reach their commands with ``profile`` ``"linear"`` (ramp from u_k to u_k+1 over the step,
+    integrated with ``substeps`` midpoint-held RK4 sub-steps) or ``"hold"`` (u_k held, one RK4 step).
+    a_x is the model's body-frame specific force at the step start (load transfer with the previous a_x).
+    Noise: sigma 150 N on F_y, 0.005 rad/s on r, 0.05 m/s on v_x, v_y, with ``outlier_prob`` outliers of
+    +-(5-15) sigma per channel.
+    """
+    rng = np.random.default_rng(seed)
+    model = SingleTrack(PARAMS)
+    t = np.arange(n_steps + 1) * ts
+    # Steering sweep with growing amplitude and frequency; a brake pulse and rear drive against drag.
+    env = np.minimum(1.0, t / (0.6 * t[-1]))
+    delta = amplitude * env * np.sin(2.0 * np.pi * (0.3 + 0.4 * t / t[-1]) * t)
+    fx_f = np.where((t > 0.3 * t[-1]) & (t < 0.45 * t[-1]), -2500.0, 0.0)
+    fx_r = np.full_like(t, 450.0)
+    u = np.column_stack([delta, fx_f, fx_r])
+
+    def dfun(xx, uu, axx):
+        return None if mismatch is None else mismatch(xx, uu, axx)
+
+    x = np.zeros((n_steps + 1, 6))
+    x[0] = [0.0, 0.0, 0.0, speed, 0.0, 0.0]
+    ax = np.zeros(n_steps + 1)
+    for k in range(n_steps + 1):
+        a = 0.0 if k == 0 else ax[k - 1]
+        for _ in range(3):  # a_x enters the loads: a few fixed-point passes
+            a = float(model.longitudinal_acceleration(x[k], u[k], dfun(x[k], u[k], a), a))
+        ax[k] = a
+        if k == n_steps:
+            break
+        if profile == "hold":
+            x[k + 1] = model.step(x[k], u[k], dfun(x[k], u[k], a), ts, 1, ax=a)
+        else:
+            xs = x[k]
+            h = ts / substeps
+            for j in range(substeps):
+                um = u[k] + (j + 0.5) / substeps * (u[k + 1] - u[k])
+                xs = model.step(xs, um, dfun(xs, um, a), h, 1, ax=a)
+            x[k + 1] = xs
+    fy_f, fy_r = model.lateral_forces(x, u, ax)
+    if mismatch is not None:
+        d = mismatch(x, u, ax)
+        fy_f, fy_r = fy_f + d[:, 0], fy_r + d[:, 1]
+    ay = np.array([float(model.lateral_acceleration(x[k], u[k], dfun(x[k], u[k], ax[k]), ax[k])) for k in range(len(t))])
+
+    true = {"X": x[:, 0], "Y": x[:, 1], "psi": x[:, 2], "vx": x[:, 3], "vy": x[:, 4], "r": x[:, 5], "ax": ax,
+            "ay": ay, "delta": delta, "fx_front": fx_f, "fx_rear": fx_r, "fy_front": fy_f, "fy_rear": fy_r}
+    meas = {k: v.copy() for k, v in true.items()}
+    if noise:
+        for name, sigma in (("fy_front", 150.0), ("fy_rear", 150.0), ("r", 0.005), ("vx", 0.05), ("vy", 0.05)):
+            e = sigma * rng.standard_normal(len(t))
+            hit = rng.random(len(t)) < outlier_prob
+            e[hit] += rng.choice([-1.0, 1.0], hit.sum()) * rng.uniform(5.0, 15.0, hit.sum()) * sigma
+            meas[name] = meas[name] + e
+    n = len(t)
+    frame = pd.DataFrame({"t": t, "step": np.arange(n)})
+    for k, v in true.items():
+        frame[f"true_{k}"] = v
+    frame["true_beta"] = np.arctan2(x[:, 4], x[:, 3])
+    for k, v in meas.items():
+        frame[f"meas_{k}"] = v
+    frame["cmd_delta"], frame["cmd_fx_front"], frame["cmd_fx_rear"] = delta, fx_f, fx_r
+    frame["predicted"] = [np.zeros(0)] * n
+    frame["predicted_nx"] = 0
+    for c in ("model_fy_front", "model_fy_rear", "model_r_next"):
+        frame[c] = math.nan
+    frame["status"], frame["solve_time"], frame["iterations"], frame["fallback"] = "synthetic", 0.0, 0, False
+    frame = frame[column_names()]
+    validate_log(frame)
+    meta = {"scenario": scenario, "controller": "open-loop sweep", "plant": "single-track (synthetic)",
+            "speed_kmh": speed * 3.6 if speed_kmh is None else speed_kmh, "ts": ts}
+    return RunLog(frame=frame, metadata=meta)
+
+
+# ----------------------------------------------------------------------------------------------------
+def test_targets_vanish_on_the_nominal_models_own_log_hold_profile():
+    log = synthetic_log(profile="hold")
+    tg = compute_targets(log.frame, PARAMS, TargetOptions(input_profile="hold"))
+    assert list(tg.columns[:3]) == list(TARGET_NAMES)
+    assert np.max(np.abs(tg["dfy_front"])) < 1e-6
+    assert np.max(np.abs(tg["dfy_rear"])) < 1e-6
+    dr = tg["dr"].to_numpy()
+    assert np.isnan(dr[-1]) and np.all(np.isfinite(dr[:-1]))
+    assert np.max(np.abs(dr[:-1])) < 1e-10
+    # The manoeuvre is not trivial: the model forces and yaw rate are large.
+    assert np.max(np.abs(tg["fy_front_model"])) > 3000.0
+    assert np.max(np.abs(log.frame["meas_r"])) > 0.2
+
+
+def test_targets_vanish_with_linear_inputs_up_to_the_rk4_error():
+    log = synthetic_log(profile="linear")
+    tg = compute_targets(log.frame, PARAMS)  # default: linear profile
+    assert np.max(np.abs(tg["dfy_front"])) < 1e-6
+    assert np.nanmax(np.abs(tg["dr"])) < 1e-4
+    # Holding u_k instead is visibly wrong on a steering ramp: the profile matters.
+    held = compute_targets(log.frame, PARAMS, TargetOptions(input_profile="hold"))
+    assert np.nanmax(np.abs(held["dr"])) > 20 * np.nanmax(np.abs(tg["dr"]))
+
+
+def test_targets_recover_a_known_additive_force_error():
+    log = synthetic_log(mismatch=known_mismatch)
+    f = log.frame
+    tg = compute_targets(f, PARAMS)
+    x = f[[f"meas_{n}" for n in ("X", "Y", "psi", "vx", "vy", "r")]].to_numpy()
+    u = f[["meas_delta", "meas_fx_front", "meas_fx_rear"]].to_numpy()
+    d = known_mismatch(x, u, f["meas_ax"].to_numpy())
+    np.testing.assert_allclose(tg["dfy_front"], d[:, 0], atol=1e-6)
+    np.testing.assert_allclose(tg["dfy_rear"], d[:, 1], atol=1e-6)
+    assert np.max(np.abs(d[:, 0])) > 300.0 and np.max(np.abs(d[:, 1])) > 300.0
+    # The yaw-rate target is the effect of the force error over one step: to first order
+    # T_s (dF_F cos(delta) l_f - dF_R l_r) / I_zz, averaged over the step.
+    yaw = (d[:, 0] * np.cos(u[:, 0]) * PARAMS.l_f - d[:, 1] * PARAMS.l_r) / PARAMS.yaw_inertia
+    expected = 0.05 * 0.5 * (yaw[:-1] + yaw[1:])
+    got = tg["dr"].to_numpy()[:-1]
+    assert np.max(np.abs(expected)) > 5e-3
+    # Within the step the changed v_y and r feed back into the slip angles, which damps the effect.
+    assert np.corrcoef(got, expected)[0, 1] > 0.98
+    slope = float(got @ expected / (expected @ expected))
+    assert 0.6 < slope < 1.05
+    # Exactly: r_meas,k+1 minus the nominal one-step prediction, here recomputed by fine sub-stepping of
+    # SingleTrack.step with the actuator ramp (an independent path to the same quantity).
+    model = SingleTrack(PARAMS)
+    ax = f["meas_ax"].to_numpy()
+    for k in (10, 60, 110):
+        xs = x[k]
+        for j in range(200):
+            um = u[k] + (j + 0.5) / 200 * (u[k + 1] - u[k])
+            xs = model.step(xs, um, None, 0.05 / 200, 1, ax=ax[k])
+        assert got[k] == pytest.approx(x[k + 1, 5] - xs[5], abs=2e-5)
+
+
+def test_targets_nan_for_invalid_rows_and_gaps():
+    f = synthetic_log(n_steps=20).frame.copy()
+    f.loc[5, "meas_vy"] = np.nan
+    f.loc[9, "meas_vx"] = 0.5  # below min_speed
+    f.loc[14, "meas_fy_rear"] = np.nan
+    f = f.drop(index=17)  # a gap: row 16's next row is step 18
+    tg = compute_targets(f, PARAMS)
+    assert tg.index.equals(f.index)
+    assert tg.loc[5].isna().all() and tg.loc[9].isna().all()
+    assert np.isfinite(tg.loc[14, "dfy_front"]) and np.isnan(tg.loc[14, "dfy_rear"])
+    # row 4 -> 5: r_5 is finite, so dr_4 is defined; row 16 -> 18 is a gap.
+    assert np.isfinite(tg.loc[4, "dr"]) and np.isnan(tg.loc[16, "dr"]) and np.isfinite(tg.loc[15, "dr"])
+
+
+def test_target_options_and_bad_logs_raise_clear_errors():
+    with pytest.raises(ValueError, match="input_profile"):
+        TargetOptions(input_profile="cubic")
+    with pytest.raises(ValueError, match="min_speed"):
+        TargetOptions(min_speed=-1.0)
+    f = synthetic_log(n_steps=5).frame.drop(columns=["meas_fy_front"])
+    with pytest.raises(ValueError, match="meas_fy_front"):
+        compute_targets(f, PARAMS)
+
+
+# ----------------------------------------------------------------------------------------------------
+def test_features_same_function_for_numpy_and_casadi():
+    rng = np.random.default_rng(1)
+    x = np.column_stack([rng.normal(size=(6, 3)), 15 + 5 * rng.random(6), rng.normal(0, 0.5, 6), rng.normal(0, 0.3, 6)])
+    u = np.column_stack([rng.normal(0, 0.1, 6), -1000 * rng.random(6), 1000 * rng.random(6)])
+    z = features(x, u, PARAMS)
+    assert z.shape == (6, 7)
+    fn = feature_function(PARAMS)
+    for i in range(6):
+        np.testing.assert_allclose(np.asarray(fn(x[i], u[i])).ravel(), z[i], rtol=1e-13, atol=1e-13)
+    xs, us = ca.SX.sym("x", 6), ca.SX.sym("u", 3)
+    expr = features(xs, us, PARAMS, FeatureSpec(("alpha_rear", "vx", "beta")))
+    assert expr.shape == (3, 1)
+    f2 = ca.Function("f", [xs, us], [expr])
+    np.testing.assert_allclose(np.asarray(f2(x[0], u[0])).ravel(), features(x[0], u[0], PARAMS, FeatureSpec(("alpha_rear", "vx", "beta"))))
+    # Physical meaning of the default order [alpha_F, alpha_R, vx, r, delta, FxF, FxR].
+    a_f, a_r = SingleTrack(PARAMS).slip_angles(x, u[:, 0])
+    np.testing.assert_allclose(z[:, 0], a_f)
+    np.testing.assert_allclose(z[:, 1], a_r)
+    np.testing.assert_allclose(z[:, 2:], np.column_stack([x[:, 3], x[:, 5], u]))
+
+
+def test_features_from_log_marks_nonfinite_rows():
+    f = synthetic_log(n_steps=10).frame.copy()
+    f.loc[3, "meas_delta"] = np.nan
+    z = features_from_log(f, PARAMS)
+    assert np.isnan(z[3]).all() and np.isfinite(np.delete(z, 3, axis=0)).all()
+
+
+def test_feature_spec_validation():
+    assert FeatureSpec().dim == 7
+    with pytest.raises(ValueError, match="'slip'"):
+        FeatureSpec(("vx", "slip"))
+    with pytest.raises(ValueError, match="more than once"):
+        FeatureSpec(("vx", "vx"))
+    with pytest.raises(ValueError, match="shape"):
+        features(np.zeros(5), np.zeros(3))
