@@ -95,6 +95,19 @@ def test_rhs_is_symbolic_and_batched():
     assert np.all(np.isfinite(np.array(jac(x0, u))))
 
 
+def test_discrete_function_matches_the_plant():
+    cfg = DoubleTrackParams(sensors=SensorParams.noise_free())
+    plant = DoubleTrackPlant(cfg)
+    plant.reset(PlantInitialState(vx=20.0, r=0.05))
+    x0 = plant.true_state().state.copy()
+    u = np.array([0.04, -300.0, 600.0])
+    plant.step(ActuatorCommand(*u), 0.05)
+    F = plant.model.discrete_function(0.05, 50)
+    np.testing.assert_allclose(np.array(F(x0, u)).ravel(), plant.true_state().state, rtol=1e-10, atol=1e-8)
+    with pytest.raises(ValueError, match="params.step"):
+        plant.model.discrete_function(0.05, 5)
+
+
 def test_cruise_initial_state_is_an_equilibrium(plant):
     plant.reset(PlantInitialState(vx=20.0))
     x0 = plant.true_state().state.copy()

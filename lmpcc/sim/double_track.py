@@ -61,6 +61,7 @@ from lmpcc.sim.params import DoubleTrackParams
 from lmpcc.sim.plant import PlantInitialState
 from lmpcc.vehicle import magic_formula as mf
 from lmpcc.vehicle.backend import NUMPY, Ops, ops_for
+from lmpcc.vehicle.integrators import check_step, rk4_step
 from lmpcc.vehicle.params import GRAVITY
 
 __all__ = [
@@ -294,6 +295,21 @@ class DoubleTrack:
         sym = getattr(ca, kind)
         x, u = sym.sym("x", N_STATE), sym.sym("u", N_INPUT)
         return ca.Function("double_track_rhs", [x, u], [self.rhs(x, u)], ["x", "u"], ["xdot"])
+
+    def discrete_function(self, dt: float, substeps: int = 1, kind: str = "SX") -> ca.Function:
+        """``F(x, u) -> x_next``: ``substeps`` RK4 steps over ``dt`` [s] with the command held (for an
+        oracle predictor that uses the plant's own model). Keep ``dt / substeps`` <= ``params.step``:
+        the wheel-spin mode is only RK4-stable at the plant's step (see the module docstring)."""
+        check_step(dt, substeps, "DoubleTrack.discrete_function")
+        if float(dt) / substeps > self.params.step * (1.0 + 1e-9):
+            raise ValueError(
+                f"DoubleTrack.discrete_function: dt / substeps = {float(dt) / substeps:g} s is invalid: must be "
+                f"<= params.step = {self.params.step:g} s (RK4 stability of the wheel-spin mode)"
+            )
+        sym = getattr(ca, kind)
+        x, u = sym.sym("x", N_STATE), sym.sym("u", N_INPUT)
+        xn = rk4_step(lambda s, c: self.rhs(s, c), x, u, dt, substeps)
+        return ca.Function("double_track_step", [x, u], [xn], ["x", "u"], ["x_next"])
 
     def casadi_outputs(self) -> ca.Function:
         """``g(x, u) -> [fz(4), kappa(4), alpha(4), fx(4), fy(4), ax, ay]`` (22-vector) as a CasADi function."""
