@@ -1,0 +1,414 @@
+"""Mismatch data sets: features z and the three targets of many run logs, with provenance, splits and files.
+
+A :class:`MismatchDataset` holds, per kept log row, the feature vector z (:mod:`lmpcc.data.features`),
+the targets ``dfy_front`` [N], ``dfy_rear`` [N], ``dr`` [rad/s] (:mod:`lmpcc.data.targets`; NaN where
+a channel is undefined, e.g. dr in a run's last row), the run it came from and its time. Each run's
+:class:`RunInfo` records the source, scenario, controller, plant and entry speed from the log metadata.
+
+Rows whose features are not finite, or whose three targets are all undefined, are dropped when the set is
+built; :attr:`MismatchDataset.dropped` counts them by reason, and the per-channel accessor
+:meth:`MismatchDataset.channel` drops the rows where that channel's target is NaN.
+
+Splits: by run (:meth:`split_by_run`, :meth:`split_paper` with the paper's train = DLC 55 + DLC 80 +
+DLC-CA 55 km/h, test = DLC 60 + DLC-CA 60 km/h) or random by row (:meth:`random_split`). Dictionaries:
+:meth:`dictionary`, farthest-point subsampling to n <= 300 per output in standardised z
+(:mod:`lmpcc.data.subsample`). Files: :meth:`save` / :meth:`load`, Parquet written atomically with the
+feature spec, runs, drop counts and options as JSON metadata.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from lmpcc import config
+from lmpcc.data.features import FeatureSpec, features_from_log
+from lmpcc.data.log import RunLog, read_log
+from lmpcc.data.subsample import farthest_point_indices
+from lmpcc.data.targets import TARGET_NAMES, TargetOptions, compute_targets
+from lmpcc.io import atomic_path
+from lmpcc.vehicle.params import VehicleParams
+
+__all__ = [
+    "DATASET_VERSION",
+    "PAPER_TEST_RUNS",
+    "PAPER_TRAIN_RUNS",
+    "MismatchDataset",
+    "RunInfo",
+    "RunKey",
+]
+
+DATASET_VERSION = 1
+_META_KEY = b"lmpcc_dataset"
+_SPEED_TOL_KMH = 0.5
+
+
+@dataclass(frozen=True)
+class RunKey:
+    """A scenario at an entry speed, e.g. ``RunKey("dlc-ca", 60.0)``; speeds match within 0.5 km/h."""
+
+    scenario: str
+    speed_kmh: float
+
+    def matches(self, run: "RunInfo") -> bool:
+        return run.scenario == self.scenario and abs(run.speed_kmh - self.speed_kmh) <= _SPEED_TOL_KMH
+
+    def __str__(self) -> str:
+        return f"{self.scenario} {self.speed_kmh:g} km/h"
+
+
+PAPER_TRAIN_RUNS: tuple[RunKey, ...] = (RunKey("dlc", 55.0), RunKey("dlc", 80.0), RunKey("dlc-ca", 55.0))
+"""The paper's training manoeuvres: double lane changes at 55 and 80 km/h, the prioritised one at 55."""
+PAPER_TEST_RUNS: tuple[RunKey, ...] = (RunKey("dlc", 60.0), RunKey("dlc-ca", 60.0))
+"""The paper's test manoeuvres: the double lane change at 60 km/h and the prioritised one at 60."""
+
+
+@dataclass(frozen=True)
+class RunInfo:
+    """Provenance of one run in a data set.
+
+    Attributes:
+        run: run index (the value of :attr:`MismatchDataset.run` for its rows).
+        source: where it came from (log path or a name).
+        scenario, controller, plant: from the log metadata (``""`` when absent).
+        speed_kmh: entry speed [km/h] (NaN when absent).
+        n_rows: rows in the log; n_kept: rows kept in the data set.
+    """
+
+    run: int
+    source: str
+    scenario: str = ""
+    controller: str = ""
+    plant: str = ""
+    speed_kmh: float = math.nan
+    n_rows: int = 0
+    n_kept: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["speed_kmh"] = None if not math.isfinite(self.speed_kmh) else self.speed_kmh
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "RunInfo":
+        d = dict(d)
+        d["speed_kmh"] = math.nan if d.get("speed_kmh") is None else float(d["speed_kmh"])
+        return cls(**d)
+
+
+def _speed_kmh(metadata: dict[str, Any]) -> float:
+    if metadata.get("speed_kmh") is not None:
+        return float(metadata["speed_kmh"])
+    if metadata.get("speed") is not None:
+        return float(metadata["speed"]) * 3.6
+    return math.nan
+
+
+@dataclass
+class MismatchDataset:
+    """Features, targets and provenance of the mismatch learning problem.
+
+    Attributes:
+        features: (n, d) feature vectors z in SI units (order ``spec.names``).
+        targets: (n, 3) targets ``[dfy_front [N], dfy_rear [N], dr [rad/s]]``; NaN where undefined.
+        run: (n,) run index of each row (see ``runs``).
+        t: (n,) time of each row within its run [s].
+        spec: the :class:`FeatureSpec` of ``features``.
+        runs: one :class:`RunInfo` per run index.
+        dropped: rows dropped while building, by reason (``nonfinite_features``, ``no_target``).
+        meta: how the set was built (vehicle parameters, target options), JSON-serialisable.
+    """
+
+    features: np.ndarray
+    targets: np.ndarray
+    run: np.ndarray
+    t: np.ndarray
+    spec: FeatureSpec = field(default_factory=FeatureSpec)
+    runs: tuple[RunInfo, ...] = ()
+    dropped: dict[str, int] = field(default_factory=dict)
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.features = np.asarray(self.features, dtype=float)
+        self.targets = np.asarray(self.targets, dtype=float)
+        self.run = np.asarray(self.run, dtype=np.int64)
+        self.t = np.asarray(self.t, dtype=float)
+        n = self.features.shape[0] if self.features.ndim == 2 else -1
+        if self.features.ndim != 2 or self.features.shape[1] != self.spec.dim:
+            raise ValueError(
+                f"MismatchDataset.features has shape {self.features.shape}, expected (n, {self.spec.dim}) "
+                f"for features {', '.join(self.spec.names)}"
+            )
+        if self.targets.shape != (n, len(TARGET_NAMES)):
+            raise ValueError(f"MismatchDataset.targets has shape {self.targets.shape}, expected ({n}, 3)")
+        for name in ("run", "t"):
+            if getattr(self, name).shape != (n,):
+                raise ValueError(f"MismatchDataset.{name} has shape {getattr(self, name).shape}, expected ({n},)")
+        known = {r.run for r in self.runs}
+        unknown = sorted(set(self.run.tolist()) - known)
+        if unknown:
+            raise ValueError(f"MismatchDataset.run refers to run(s) {unknown} without a RunInfo")
+        self.runs = tuple(self.runs)
+
+    # ------------------------------------------------------------------------------------------------
+    # construction
+    @classmethod
+    def from_logs(
+        cls,
+        logs: Iterable[RunLog | str | Path],
+        params: VehicleParams | None = None,
+        spec: FeatureSpec | None = None,
+        options: TargetOptions | None = None,
+        sources: Sequence[str] | None = None,
+    ) -> "MismatchDataset":
+        """Build a data set from run logs (paths of Parquet logs or :class:`RunLog` objects).
+
+        Args:
+            logs: the runs, in order (run index = position).
+            params: nominal vehicle parameters of the MPC model (default ``VehicleParams()``).
+            spec: features (default :class:`FeatureSpec()`).
+            options: :class:`TargetOptions` of the targets.
+            sources: names for the runs (default: the paths, or ``run<i>`` for in-memory logs).
+        """
+        params = VehicleParams() if params is None else params
+        spec = FeatureSpec() if spec is None else spec
+        options = TargetOptions() if options is None else options
+        logs = list(logs)
+        if not logs:
+            raise ValueError("MismatchDataset.from_logs: logs is empty: give at least one run log")
+        if sources is not None and len(sources) != len(logs):
+            raise ValueError(f"MismatchDataset.from_logs: {len(sources)} sources for {len(logs)} logs")
+        zs, ys, rs, ts, runs = [], [], [], [], []
+        dropped = {"nonfinite_features": 0, "no_target": 0}
+        for i, item in enumerate(logs):
+            if isinstance(item, (str, Path)):
+                log = read_log(item)
+                source = str(item)
+            elif isinstance(item, RunLog):
+                log = item
+                source = f"run{i}"
+            else:
+                raise ValueError(
+                    f"MismatchDataset.from_logs: logs[{i}] = {type(item).__name__} is invalid: expected a path or RunLog"
+                )
+            if sources is not None:
+                source = str(sources[i])
+            frame = log.frame
+            z = features_from_log(frame, params, spec)
+            tg = compute_targets(frame, params, options)[list(TARGET_NAMES)].to_numpy(dtype=float)
+            ok_z = np.all(np.isfinite(z), axis=1)
+            ok_y = np.any(np.isfinite(tg), axis=1)
+            dropped["nonfinite_features"] += int((~ok_z).sum())
+            dropped["no_target"] += int((ok_z & ~ok_y).sum())
+            keep = ok_z & ok_y
+            zs.append(z[keep])
+            ys.append(tg[keep])
+            rs.append(np.full(int(keep.sum()), i, dtype=np.int64))
+            ts.append(frame["t"].to_numpy(dtype=float)[keep])
+            md = log.metadata or {}
+            runs.append(
+                RunInfo(
+                    run=i,
+                    source=source,
+                    scenario=str(md.get("scenario", "")),
+                    controller=str(md.get("controller", "")),
+                    plant=str(md.get("plant", "")),
+                    speed_kmh=_speed_kmh(md),
+                    n_rows=len(frame),
+                    n_kept=int(keep.sum()),
+                )
+            )
+        meta = {"params": config.to_dict(params), "target_options": asdict(options), "version": DATASET_VERSION}
+        return cls(
+            np.concatenate(zs), np.concatenate(ys), np.concatenate(rs), np.concatenate(ts), spec, tuple(runs),
+            dropped, meta,
+        )
+
+    # ------------------------------------------------------------------------------------------------
+    # access
+    def __len__(self) -> int:
+        return int(self.features.shape[0])
+
+    @property
+    def channels(self) -> tuple[str, ...]:
+        return TARGET_NAMES
+
+    def _channel_index(self, name: str) -> int:
+        if name not in TARGET_NAMES:
+            raise ValueError(f"MismatchDataset: channel = {name!r} is invalid: allowed {', '.join(TARGET_NAMES)}")
+        return TARGET_NAMES.index(name)
+
+    def target(self, name: str) -> np.ndarray:
+        """(n,) targets of channel ``name`` (NaN where undefined)."""
+        return self.targets[:, self._channel_index(name)]
+
+    def valid(self, name: str) -> np.ndarray:
+        """(n,) mask of the rows with a finite target in channel ``name``."""
+        return np.isfinite(self.target(name))
+
+    def channel(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """(z (m, d), y (m,)) of channel ``name`` over its rows with a finite target."""
+        ok = self.valid(name)
+        return self.features[ok], self.target(name)[ok]
+
+    def subset(self, rows: np.ndarray) -> "MismatchDataset":
+        """The rows given by a boolean mask or an index array (runs and metadata kept)."""
+        rows = np.asarray(rows)
+        if rows.dtype == bool and rows.shape != (len(self),):
+            raise ValueError(f"MismatchDataset.subset: mask has shape {rows.shape}, expected ({len(self)},)")
+        return MismatchDataset(
+            self.features[rows], self.targets[rows], self.run[rows], self.t[rows], self.spec, self.runs,
+            dict(self.dropped), dict(self.meta),
+        )
+
+    # ------------------------------------------------------------------------------------------------
+    # splits
+    def select_runs(self, which: Callable[[RunInfo], bool] | Iterable[int | RunKey]) -> "MismatchDataset":
+        """Rows of the runs chosen by a predicate on :class:`RunInfo`, or by run indices / :class:`RunKey`."""
+        return self.subset(np.isin(self.run, self._run_ids(which)))
+
+    def _run_ids(self, which: Callable[[RunInfo], bool] | Iterable[int | RunKey]) -> list[int]:
+        if callable(which):
+            return [r.run for r in self.runs if which(r)]
+        ids: list[int] = []
+        for w in which:
+            if isinstance(w, RunKey):
+                hit = [r.run for r in self.runs if w.matches(r)]
+                if not hit:
+                    have = ", ".join(f"{r.scenario or '?'} {r.speed_kmh:g} km/h" for r in self.runs)
+                    raise ValueError(f"MismatchDataset: no run matches {w} (runs: {have})")
+                ids.extend(hit)
+            elif isinstance(w, (int, np.integer)) and not isinstance(w, bool):
+                if int(w) not in {r.run for r in self.runs}:
+                    raise ValueError(f"MismatchDataset: run = {w!r} is invalid: allowed {[r.run for r in self.runs]}")
+                ids.append(int(w))
+            else:
+                raise ValueError(f"MismatchDataset: run selector {w!r} is invalid: expected an int or RunKey")
+        return ids
+
+    def split_by_run(
+        self, test: Callable[[RunInfo], bool] | Iterable[int | RunKey]
+    ) -> tuple["MismatchDataset", "MismatchDataset"]:
+        """(train, test): the test runs chosen by ``test`` (as in :meth:`select_runs`), the rest for training."""
+        in_test = np.isin(self.run, self._run_ids(test))
+        return self.subset(~in_test), self.subset(in_test)
+
+    def split_paper(self) -> tuple["MismatchDataset", "MismatchDataset"]:
+        """(train, test) of the paper: :data:`PAPER_TRAIN_RUNS` and :data:`PAPER_TEST_RUNS`.
+
+        Runs of other manoeuvres are in neither; a missing manoeuvre raises ``ValueError`` naming it.
+        """
+        return self.select_runs(PAPER_TRAIN_RUNS), self.select_runs(PAPER_TEST_RUNS)
+
+    def random_split(self, test_fraction: float = 0.2, seed: int = 0) -> tuple["MismatchDataset", "MismatchDataset"]:
+        """(train, test) with a random ``test_fraction`` of the rows (seeded) in the test set."""
+        config.check_range("MismatchDataset.random_split", "test_fraction", test_fraction, 0.0, 1.0)
+        rng = np.random.default_rng(seed)
+        n_test = int(round(test_fraction * len(self)))
+        perm = rng.permutation(len(self))
+        mask = np.zeros(len(self), dtype=bool)
+        mask[perm[:n_test]] = True
+        return self.subset(~mask), self.subset(mask)
+
+    # ------------------------------------------------------------------------------------------------
+    # dictionaries
+    def dictionary(self, n_max: int = 300, channels: Sequence[str] | None = None) -> dict[str, np.ndarray]:
+        """Row indices of a farthest-point dictionary of at most ``n_max`` points per channel.
+
+        Distances are measured in z standardised with the channel's own rows (mean and std over the rows
+        with a finite target). Returns ``{channel: indices into this data set}`` in selection order.
+        """
+        channels = TARGET_NAMES if channels is None else tuple(channels)
+        out: dict[str, np.ndarray] = {}
+        for name in channels:
+            rows = np.flatnonzero(self.valid(name))
+            if rows.size == 0:
+                raise ValueError(f"MismatchDataset.dictionary: channel {name!r} has no finite targets")
+            out[name] = rows[farthest_point_indices(self.features[rows], n_max)]
+        return out
+
+    # ------------------------------------------------------------------------------------------------
+    # summary and files
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready description: sizes, per-channel counts/mean/std, runs, drop counts."""
+        chans = {}
+        for name in TARGET_NAMES:
+            v = self.target(name)
+            v = v[np.isfinite(v)]
+            chans[name] = {
+                "n": int(v.size),
+                "mean": float(v.mean()) if v.size else None,
+                "std": float(v.std()) if v.size else None,
+                "rms": float(np.sqrt(np.mean(v * v))) if v.size else None,
+            }
+        used = sorted(set(self.run.tolist()))
+        return {
+            "n": len(self),
+            "features": list(self.spec.names),
+            "channels": chans,
+            "runs": [r.to_dict() for r in self.runs if r.run in used],
+            "dropped": dict(self.dropped),
+        }
+
+    def save(self, path: str | Path) -> Path:
+        """Write to ``path`` (Parquet; columns ``z_<feature>``, the targets, ``run``, ``t``) atomically."""
+        cols: dict[str, Any] = {f"z_{n}": self.features[:, i] for i, n in enumerate(self.spec.names)}
+        cols.update({n: self.targets[:, i] for i, n in enumerate(TARGET_NAMES)})
+        cols["run"] = self.run
+        cols["t"] = self.t
+        table = pa.table(cols)
+        meta = {
+            "version": DATASET_VERSION,
+            "spec": self.spec.to_dict(),
+            "runs": [r.to_dict() for r in self.runs],
+            "dropped": self.dropped,
+            "meta": self.meta,
+        }
+        table = table.replace_schema_metadata({_META_KEY: json.dumps(meta).encode("utf-8")})
+        path = Path(path)
+        with atomic_path(path) as tmp:
+            pq.write_table(table, tmp)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> "MismatchDataset":
+        """Read a file written by :meth:`save`; refuses other files with a ``ValueError``."""
+        path = Path(path)
+        if not path.exists():
+            raise FileNotFoundError(f"data set file {str(path)!r} does not exist")
+        table = pq.read_table(path)
+        raw = (table.schema.metadata or {}).get(_META_KEY)
+        if raw is None:
+            raise ValueError(f"data set file {str(path)!r} has no lmpcc_dataset metadata (not written by save)")
+        meta = json.loads(raw.decode("utf-8"))
+        if meta.get("version") != DATASET_VERSION:
+            raise ValueError(
+                f"data set file {str(path)!r} has version {meta.get('version')!r}; this lmpcc reads {DATASET_VERSION}"
+            )
+        spec = FeatureSpec.from_dict(meta["spec"])
+        need = [f"z_{n}" for n in spec.names] + list(TARGET_NAMES) + ["run", "t"]
+        missing = [c for c in need if c not in table.column_names]
+        if missing:
+            raise ValueError(f"data set file {str(path)!r}: missing column(s) {', '.join(missing)}")
+
+        def col(name: str) -> np.ndarray:
+            return table.column(name).to_numpy()
+
+        return cls(
+            features=np.column_stack([col(f"z_{n}") for n in spec.names]) if table.num_rows else np.zeros((0, spec.dim)),
+            targets=np.column_stack([col(n) for n in TARGET_NAMES]) if table.num_rows else np.zeros((0, 3)),
+            run=col("run"),
+            t=col("t"),
+            spec=spec,
+            runs=tuple(RunInfo.from_dict(r) for r in meta["runs"]),
+            dropped={k: int(v) for k, v in meta["dropped"].items()},
+            meta=meta["meta"],
+        )
