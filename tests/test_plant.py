@@ -253,6 +253,21 @@ def test_bad_input_gives_clear_errors(plant):
         ActuatorParams(steer_tau=0.0)
 
 
+def test_make_plant_by_name():
+    from lmpcc.sim import PLANTS, CommonRoadPlant, make_plant
+
+    p = make_plant("double_track", seed=3, mu=0.8)
+    assert isinstance(p, DoubleTrackPlant) and p.config.road_mu == 0.8 and p.config.sensors.seed == 3
+    clean = make_plant("double_track", noise=False, spin_beta=0.3)
+    assert clean.config.sensors.fy_front.sigma == 0.0 and clean.config.spin_beta == 0.3
+    assert isinstance(make_plant("commonroad_mb", noise=False), CommonRoadPlant)
+    assert PLANTS == ("double_track", "commonroad_mb")
+    with pytest.raises(ValueError, match="name"):
+        make_plant("carsim")
+    with pytest.raises(ValueError, match="mu"):
+        make_plant("commonroad_mb", mu=0.8)
+
+
 def test_params_round_trip_through_a_file(tmp_path):
     cfg = DoubleTrackParams(mu=0.8, roll_stiffness_front=0.6, sensors=SensorParams(seed=7))
     path = config.save(cfg, tmp_path / "plant.toml")

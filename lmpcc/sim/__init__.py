@@ -9,6 +9,7 @@ from lmpcc.sim.actuators import ActuatorParams
 from lmpcc.sim.commonroad import CommonRoadParams, CommonRoadPlant, commonroad_vehicle_params
 from lmpcc.sim.double_track import DoubleTrack
 from lmpcc.sim.double_track_plant import DoubleTrackPlant, DoubleTrackTruth
+from lmpcc.sim.factory import PLANTS, make_plant
 from lmpcc.sim.params import DoubleTrackParams
 from lmpcc.sim.plant import (
     SIGNALS,
@@ -22,6 +23,7 @@ from lmpcc.sim.plant import (
 from lmpcc.sim.sensors import ChannelNoise, SensorParams, Sensors
 
 __all__ = [
+    "PLANTS",
     "SIGNALS",
     "ActuatorCommand",
     "ActuatorParams",
@@ -40,4 +42,5 @@ __all__ = [
     "PlantTruth",
     "SensorParams",
     "Sensors",
+    "make_plant",
 ]

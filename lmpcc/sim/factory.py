@@ -1,0 +1,51 @@
+"""Build a plant by name, as experiments and the CLI ask for one."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from lmpcc import config
+from lmpcc.sim.commonroad import CommonRoadParams, CommonRoadPlant
+from lmpcc.sim.double_track_plant import DoubleTrackPlant
+from lmpcc.sim.params import DoubleTrackParams
+from lmpcc.sim.sensors import SensorParams
+from lmpcc.vehicle.params import VehicleParams
+
+__all__ = ["PLANTS", "make_plant"]
+
+PLANTS = ("double_track", "commonroad_mb")
+"""Plant names accepted by :func:`make_plant`."""
+
+
+def make_plant(
+    name: str = "double_track",
+    *,
+    seed: int = 0,
+    noise: bool = True,
+    vehicle: VehicleParams | None = None,
+    mu: float | None = None,
+    **overrides: Any,
+) -> Any:
+    """A plant with default sensors (or noise-free ones), seeded.
+
+    Args:
+        name: ``"double_track"`` (the project's plant) or ``"commonroad_mb"`` (BMW 320i multi-body).
+        seed: sensor noise seed.
+        noise: False gives exact sensors.
+        vehicle: nominal vehicle of the double-track plant (default the sedan); not for commonroad.
+        mu: road friction of the double-track plant (default the vehicle's); not for commonroad, whose
+            tyre data fix the friction.
+        overrides: further fields of :class:`DoubleTrackParams` / :class:`CommonRoadParams`.
+    """
+    sensors = SensorParams(seed=seed) if noise else SensorParams.noise_free(seed=seed)
+    if name == "double_track":
+        cfg = DoubleTrackParams(sensors=sensors, mu=mu, **({"vehicle": vehicle} if vehicle is not None else {}))
+        return DoubleTrackPlant(config.replace(cfg, **overrides) if overrides else cfg)
+    if name == "commonroad_mb":
+        if vehicle is not None or mu is not None:
+            raise ValueError(
+                "make_plant: vehicle and mu are invalid for 'commonroad_mb' (its parameter set and tyre data fix "
+                "them); use vehicle_id in the overrides"
+            )
+        return CommonRoadPlant(CommonRoadParams(sensors=sensors, **overrides))
+    raise ValueError(f"make_plant: name = {name!r} is invalid: allowed {', '.join(PLANTS)}")
