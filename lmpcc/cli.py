@@ -16,6 +16,8 @@ from lmpcc import __version__
 
 COMMANDS: tuple[str, ...] = (
     "compare_models",
+    "simulate",
+    "sweep",
 )
 """Experiment modules that contribute a subcommand, in the order ``--help`` lists them."""
 

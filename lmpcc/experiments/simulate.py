@@ -1,0 +1,310 @@
+"""``lmpcc simulate``: one closed-loop run of a controller on a plant through a scenario.
+
+Example::
+
+    lmpcc simulate --scenario dlc-ca --speed 60 --controller mpcc --plant highfidelity --out runs/ca60
+
+Output folder:
+
+- ``log.parquet``: one row per controller step (schema :mod:`lmpcc.data.log`, metadata included);
+- ``summary.json``: the keys below;
+- ``run.png``: the trajectory with cones, lanes, edges, obstacles and the footprint at the first
+  violation; speeds; steering and longitudinal forces.
+
+``summary.json`` keys (SI units unless the key says ``_kmh``):
+
+- ``scenario``, ``controller``, ``plant``: names; ``speed_kmh`` (entry speed as given), ``speed`` [m/s];
+  ``seed``; ``ts`` [s] controller sampling time; ``t_max`` [s].
+- ``status`` (``completed`` | ``loss_of_control`` | ``failed`` | ``timeout``), ``reason``, ``passed``
+  (completed and the footprint stayed on the track and off the obstacles), ``t_end`` [s].
+- ``track``: the footprint check (``passed``, ``x_first`` [m] CG x at the first violation,
+  ``boundary``, ``kind`` gate/edge/obstacle, ``side``, ``index``, ``excess`` [m], ``n_violating``).
+- ``metrics``: :class:`lmpcc.control.metrics.RunMetrics` (peak sideslip [rad], peak lateral
+  acceleration [m/s^2], RMS/max contouring error [m], minimum obstacle clearance [m], solve-time
+  median/p95/max [s], fallbacks, mean speed in the manoeuvre section [m/s], model-mismatch RMS per
+  channel [N, N, rad/s]).
+- ``wall_time`` [s]; ``versions`` (lmpcc, python, numpy, casadi); ``files`` (paths written).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import platform
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from lmpcc.config import check_range
+
+__all__ = ["SimulationSpec", "CONTROLLERS", "PLANTS", "SCENARIOS", "make_plant", "make_controller",
+           "simulate", "plot_run", "register", "run"]
+
+CONTROLLERS = ("mpcc", "pursuit", "oracle")
+PLANTS = ("highfidelity", "commonroad")
+SCENARIOS = ("dlc", "dlc-ca")
+
+
+@dataclass(frozen=True)
+class SimulationSpec:
+    """Everything that defines one run (km/h only in ``speed_kmh``; the rest SI).
+
+    Attributes:
+        scenario: ``dlc`` or ``dlc-ca``.
+        speed_kmh: entry (reference) speed [km/h].
+        controller: ``mpcc``, ``pursuit`` or ``oracle``.
+        plant: ``highfidelity`` (the project's double-track plant) or ``commonroad`` (multi-body).
+        seed: sensor-noise seed.
+        t_max: simulated-time limit [s]; ``None``: 1.5 x the course length at the entry speed + 5 s.
+        ts: controller sampling time [s].
+        mu: tyre-road friction of the plant; ``None`` keeps the plant's default.
+    """
+
+    scenario: str = "dlc"
+    speed_kmh: float = 55.0
+    controller: str = "mpcc"
+    plant: str = "highfidelity"
+    seed: int = 0
+    t_max: float | None = None
+    ts: float = 0.05
+    mu: float | None = None
+
+    def __post_init__(self) -> None:
+        o = type(self).__name__
+        for name, allowed in (("scenario", SCENARIOS), ("controller", CONTROLLERS), ("plant", PLANTS)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(
+                    f"{o}.{name} = {getattr(self, name)!r} is invalid: allowed {', '.join(map(repr, allowed))}"
+                )
+        check_range(o, "speed_kmh", self.speed_kmh, 10.0, 250.0, high_open=False, unit="km/h")
+        if self.t_max is not None:
+            check_range(o, "t_max", self.t_max, 0.0, 1e4, unit="s")
+        check_range(o, "ts", self.ts, 0.0, 1.0, unit="s")
+        if self.mu is not None:
+            check_range(o, "mu", self.mu, 0.0, 2.0, high_open=False)
+
+    @property
+    def speed(self) -> float:
+        """Entry speed [m/s]."""
+        return self.speed_kmh / 3.6
+
+
+def make_plant(name: str, *, mu: float | None = None) -> Any:
+    """The plant ``name`` (``highfidelity`` | ``commonroad``) with its default configuration."""
+    from lmpcc.config import replace
+    from lmpcc.vehicle.params import VehicleParams
+
+    vehicle = VehicleParams()
+    if mu is not None:
+        # The road friction is part of the nominal parameters the MPC is given (the mismatch stays structural).
+        vehicle = replace(vehicle, tyre=replace(vehicle.tyre, mu=float(mu)))
+    if name == "highfidelity":
+        from lmpcc.sim import DoubleTrackParams, DoubleTrackPlant
+
+        return DoubleTrackPlant(DoubleTrackParams(vehicle=vehicle))
+    if name == "commonroad":
+        from lmpcc.sim.commonroad import CommonRoadPlant
+
+        return CommonRoadPlant(mu=mu)
+    raise ValueError(f"plant = {name!r} is invalid: allowed {', '.join(map(repr, PLANTS))}")
+
+
+def make_controller(name: str, plant: Any, *, ts: float = 0.05) -> Any:
+    """The controller ``name`` set up for ``plant`` (its nominal parameters; the oracle its physics)."""
+    if name == "pursuit":
+        from lmpcc.control.pursuit import PursuitController
+
+        return PursuitController(plant.params, ts=ts)
+    if name == "mpcc":
+        from lmpcc.control.controller import MPCCController
+        from lmpcc.control.params import MPCCParams
+        from lmpcc.vehicle.single_track import SingleTrack
+
+        return MPCCController(SingleTrack(plant.params, tyre="smooth"), MPCCParams(ts=ts), name="mpcc")
+    if name == "oracle":
+        from lmpcc.control.oracle import oracle_controller
+
+        return oracle_controller(plant, ts=ts)
+    raise ValueError(f"controller = {name!r} is invalid: allowed {', '.join(map(repr, CONTROLLERS))}")
+
+
+def _versions() -> dict[str, str]:
+    import casadi
+    import numpy
+
+    from lmpcc import __version__
+
+    return {"lmpcc": __version__, "python": platform.python_version(), "numpy": numpy.__version__,
+            "casadi": casadi.__version__}
+
+
+def simulate(spec: SimulationSpec, out: str | Path | None = None, *, progress: bool = True,
+             figure: bool = True) -> dict[str, Any]:
+    """Run ``spec``; with ``out`` write log.parquet, summary.json and run.png there. Returns the summary."""
+    from lmpcc.control.closed_loop import run as closed_loop
+    from lmpcc.control.metrics import scenario_metrics
+    from lmpcc.data.log import write_log, write_summary
+    from lmpcc.scenarios import get_scenario
+
+    plant = make_plant(spec.plant, mu=spec.mu)
+    scenario = get_scenario(spec.scenario, spec.speed, plant.params)
+    controller = make_controller(spec.controller, plant, ts=spec.ts)
+    meta = {"scenario": spec.scenario, "controller": spec.controller, "plant": spec.plant,
+            "speed_kmh": spec.speed_kmh, "speed": spec.speed, "seed": spec.seed, "mu": spec.mu,
+            "versions": _versions()}
+    result = closed_loop(controller, plant, scenario, ts=spec.ts, t_max=spec.t_max, seed=spec.seed,
+                         progress=progress, metadata=meta)
+    metrics = scenario_metrics(result, scenario, length=plant.params.length, width=plant.params.width)
+    summary: dict[str, Any] = {
+        "scenario": spec.scenario,
+        "controller": spec.controller,
+        "plant": spec.plant,
+        "speed_kmh": spec.speed_kmh,
+        "speed": spec.speed,
+        "seed": spec.seed,
+        "mu": spec.mu,
+        "ts": spec.ts,
+        "t_max": spec.t_max,
+        "status": result.status,
+        "reason": result.reason,
+        "passed": result.passed,
+        "t_end": result.t_end,
+        "track": result.track.to_dict(),
+        "metrics": metrics.to_dict(),
+        "wall_time": result.wall_time,
+        "versions": meta["versions"],
+        "files": {},
+    }
+    if out is not None:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        write_log(out / "log.parquet", result.log, result.metadata)
+        summary["files"]["log"] = "log.parquet"
+        if figure:
+            plot_run(result, scenario, out / "run.png", title=f"{spec.controller} on {spec.plant}, "
+                     f"{spec.scenario} at {spec.speed_kmh:g} km/h: {result.status}"
+                     f"{'' if result.passed else ' (not passed)'}", length=plant.params.length,
+                     width=plant.params.width)
+            summary["files"]["figure"] = "run.png"
+        summary["files"]["summary"] = "summary.json"
+        write_summary(out / "summary.json", summary)
+    return summary
+
+
+def plot_run(result: Any, scenario: Any, path: str | Path, *, title: str = "", length: float = 4.8,
+             width: float = 1.85) -> Path:
+    """Figure of a run: course and trajectory (top), speeds, steering, axle forces; written atomically."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    from matplotlib.patches import Polygon
+
+    from lmpcc.io import atomic_path
+    from lmpcc.scenarios import footprint_corners
+
+    log, traj = result.log, result.trajectory
+    fig, axes = plt.subplots(4, 1, figsize=(10, 11), gridspec_kw={"height_ratios": [2.2, 1, 1, 1]})
+    ax = axes[0]
+    x_lo = float(min(traj["X"].min(), scenario.x_start)) if len(traj) else scenario.x_start
+    x_hi = float(scenario.x_end)
+    for lane in getattr(scenario, "lanes", ()):
+        ax.fill_between([lane.x_start, lane.x_end], lane.y_right, lane.y_left, color="0.92", zorder=0)
+    for edge in scenario.edges:
+        xa = max(edge.x_start, x_lo) if math.isfinite(edge.x_start) else x_lo
+        xb = min(edge.x_end, x_hi) if math.isfinite(edge.x_end) else x_hi
+        ax.plot([xa, xb], [edge.y, edge.y], color="0.35", lw=1.0)
+    cones = scenario.cone_array()
+    if len(cones):
+        ax.plot(cones[:, 0], cones[:, 1], "^", color="tab:orange", ms=4, label="cones")
+    for ob in scenario.obstacles:
+        ax.add_patch(Polygon(ob.corners(), closed=True, color="tab:red", alpha=0.5))
+        ax.text(ob.x_centre, ob.y_centre, ob.name, ha="center", va="center", fontsize=8)
+    ref = np.asarray(scenario.reference, dtype=float)
+    ax.plot(ref[:, 0], ref[:, 1], ":", color="0.5", lw=1, label="reference waypoints")
+    ax.plot(traj["X"], traj["Y"], color="tab:blue", lw=1.5, label="CG (plant)")
+    track = result.track
+    if track is not None and not track.passed and 0 <= track.index < len(traj):
+        row = traj.iloc[int(track.index)]
+        c = footprint_corners(row["X"], row["Y"], row["psi"], length, width)[0]
+        ax.add_patch(Polygon(c, closed=True, fill=False, color="tab:red", lw=1.5))
+        ax.annotate(f"{track.kind}: {track.boundary} ({track.side})", (row["X"], row["Y"]), fontsize=8,
+                    xytext=(5, 12), textcoords="offset points", color="tab:red")
+    ax.set_xlim(x_lo, x_hi)
+    ax.set_xlabel("X [m]")
+    ax.set_ylabel("Y [m]")
+    ax.legend(loc="upper left", fontsize=7)
+    ax.set_title(title, fontsize=10)
+
+    t = log["t"].to_numpy(float)
+    axes[1].plot(t, log["true_vx"] * 3.6, label="v_x true")
+    axes[1].plot(t, log["meas_vx"] * 3.6, lw=0.6, alpha=0.7, label="v_x measured")
+    axes[1].plot(t, log["true_vy"] * 3.6, label="v_y true")
+    axes[1].axhline(scenario.v_ref * 3.6, color="0.5", ls="--", lw=0.8, label="v_ref")
+    axes[1].set_ylabel("speed [km/h]")
+    axes[1].legend(fontsize=7, ncol=4)
+    axes[2].plot(t, np.degrees(log["cmd_delta"]), label="delta command")
+    axes[2].plot(t, np.degrees(log["true_delta"]), label="delta actual")
+    axes[2].plot(t, np.degrees(log["true_beta"]), label="sideslip beta")
+    axes[2].set_ylabel("angle [deg]")
+    axes[2].legend(fontsize=7, ncol=3)
+    axes[3].plot(t, log["cmd_fx_front"] / 1e3, label="F_x,F command")
+    axes[3].plot(t, log["cmd_fx_rear"] / 1e3, label="F_x,R command")
+    axes[3].plot(t, log["true_fy_front"] / 1e3, lw=0.8, label="F_y,F true")
+    axes[3].plot(t, log["true_fy_rear"] / 1e3, lw=0.8, label="F_y,R true")
+    axes[3].set_ylabel("force [kN]")
+    axes[3].set_xlabel("t [s]")
+    axes[3].legend(fontsize=7, ncol=4)
+    fb = log["fallback"].to_numpy(bool)
+    for a in axes[1:]:
+        for tf in t[fb]:
+            a.axvline(tf, color="tab:red", alpha=0.2, lw=0.8)
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    return path
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "simulate",
+        help="one closed-loop run of a controller on a plant through a scenario",
+        description=(
+            "Simulate one closed-loop run and write log.parquet, summary.json (keys in "
+            "lmpcc.experiments.simulate) and run.png to --out."
+        ),
+    )
+    p.add_argument("--scenario", choices=SCENARIOS, default="dlc", help="course (default: dlc)")
+    p.add_argument("--speed", type=float, required=True, help="entry speed [km/h]")
+    p.add_argument("--controller", choices=CONTROLLERS, default="mpcc", help="controller (default: mpcc)")
+    p.add_argument("--plant", choices=PLANTS, default="highfidelity", help="plant (default: highfidelity)")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--seed", type=int, default=0, help="sensor-noise seed (default: 0)")
+    p.add_argument("--t-max", type=float, default=None, help="simulated-time limit [s] (default: from the course)")
+    p.add_argument("--ts", type=float, default=0.05, help="controller sampling time [s] (default: 0.05)")
+    p.add_argument("--mu", type=float, default=None, help="plant tyre-road friction (default: the plant's)")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    spec = SimulationSpec(scenario=args.scenario, speed_kmh=args.speed, controller=args.controller,
+                          plant=args.plant, seed=args.seed, t_max=args.t_max, ts=args.ts, mu=args.mu)
+    summary = simulate(spec, args.out, progress=not args.no_progress)
+    m = summary["metrics"]
+    tr = summary["track"]
+    where = "" if tr["passed"] else f"; left at x = {tr['x_first']} m ({tr['kind']} {tr['boundary']!r}, {tr['side']})"
+    print(
+        f"{spec.controller} / {spec.plant} / {spec.scenario} @ {spec.speed_kmh:g} km/h: "
+        f"{'PASSED' if summary['passed'] else 'FAILED'} [{summary['status']}: {summary['reason']}{where}]\n"
+        f"  peak |beta| {math.degrees(m['peak_sideslip'] or 0.0):.2f} deg, peak |a_y| "
+        f"{m['peak_lateral_acceleration'] or 0.0:.2f} m/s^2, RMS e_con {m['rms_contouring_error'] or 0.0:.3f} m, "
+        f"solve median/p95/max {1e3 * (m['solve_time_median'] or 0.0):.1f}/"
+        f"{1e3 * (m['solve_time_p95'] or 0.0):.1f}/{1e3 * (m['solve_time_max'] or 0.0):.1f} ms, "
+        f"fallbacks {m['n_fallbacks']}\n  wrote {args.out}"
+    )
+    return 0

@@ -1,0 +1,67 @@
+"""``lmpcc simulate`` and ``lmpcc sweep`` through the command line."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from lmpcc.cli import main
+from lmpcc.data.log import read_log
+from lmpcc.experiments.sweep import limit_speed, parse_speeds
+
+
+def test_simulate_short_pursuit_run_writes_log_summary_and_figure(tmp_path, capsys):
+    out = tmp_path / "run"
+    code = main(["simulate", "--scenario", "dlc-ca", "--speed", "50", "--controller", "pursuit",
+                 "--plant", "highfidelity", "--out", str(out), "--t-max", "1", "--seed", "3", "--no-progress"])
+    assert code == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "timeout" and summary["passed"] is False
+    assert summary["speed_kmh"] == 50 and summary["speed"] == pytest.approx(50 / 3.6)
+    assert summary["scenario"] == "dlc-ca" and summary["controller"] == "pursuit" and summary["seed"] == 3
+    assert summary["track"]["passed"] is True  # 1 s of the run-up stays on the road
+    assert summary["metrics"]["n_steps"] == 20
+    assert set(summary["files"]) == {"log", "figure", "summary"}
+    assert (out / "run.png").stat().st_size > 10_000
+    log = read_log(out / "log.parquet")
+    assert len(log.frame) == 20
+    assert log.metadata["controller"] == "pursuit" and log.metadata["speed_kmh"] == 50
+    assert log.frame["true_vx"].iloc[0] == pytest.approx(50 / 3.6, rel=1e-6)
+    assert "PASSED" not in capsys.readouterr().out
+
+
+def test_simulate_refuses_bad_input(tmp_path, capsys):
+    assert main(["simulate", "--speed", "5", "--controller", "pursuit", "--out", str(tmp_path)]) == 2
+    assert "speed_kmh = 5.0 is invalid" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["simulate", "--speed", "50", "--controller", "nonsense", "--out", str(tmp_path)])
+
+
+def test_speed_grid_and_limit_logic():
+    assert parse_speeds("50:80:5") == [50, 55, 60, 65, 70, 75, 80]
+    assert parse_speeds("60,55, 72") == [55, 60, 72]
+    with pytest.raises(ValueError, match="--speeds"):
+        parse_speeds("80:50:5")
+    with pytest.raises(ValueError, match="allowed range"):
+        parse_speeds("5:20:5")
+    assert limit_speed({50: True, 55: True, 60: False, 65: True}) == (55, 60, 65)
+    assert limit_speed({50: False, 55: True}) == (None, 50, 55)
+    assert limit_speed({50: True, 55: True}) == (55, None, 55)
+
+
+def test_sweep_bisects_the_pursuit_limit(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    code = main(["sweep", "--scenario", "dlc", "--controller", "pursuit", "--speeds", "35,55", "--bisect",
+                 "--resolution", "10", "--jobs", "2", "--out", str(out), "--no-progress"])
+    assert code == 0
+    summary = json.loads((out / "summary.json").read_text())
+    (res,) = summary["results"]
+    speeds = [r["speed_kmh"] for r in res["runs"]]
+    # 35 passes, 55 fails; one bisection step at 45 km/h (resolution 10 km/h) decides the limit.
+    assert speeds == [35, 45, 55]
+    assert res["runs"][0]["passed"] and not res["runs"][2]["passed"]
+    assert res["limit_kmh"] in (35, 45) and res["first_fail_kmh"] in (45, 55)
+    assert (out / "dlc" / "pursuit" / "45kmh" / "summary.json").exists()
+    assert "pursuit" in (out / "table.txt").read_text()
+    assert "limit" in capsys.readouterr().out
