@@ -6,8 +6,9 @@ f = K alpha + m, lp_i = log p(y_i | f_i), W = -d2lp (may be negative: the Studen
 **Mode** (§2.3) of Psi(alpha) = 1/2 alpha^T K alpha - sum lp(K alpha + m):
 
 1. start from the Gaussian solution alpha_0 = (K + s_g^2 I)^-1 (y - m) (s_g^2 the likelihood's
-   Gaussian-equivalent variance); a warm start alpha_last is used only if Psi(alpha_last) < Psi(alpha_0),
-   and a warm start that does not converge is retried cold;
+   Gaussian-equivalent variance; other or several cold starts via :attr:`LaplaceOptions.start`); a warm
+   start alpha_last is used only if Psi(alpha_last) < Psi(alpha_0), and a warm start that does not converge
+   is retried cold;
 2. EM phase: the generic step with positive EM weights w, until ||alpha - dlp||_inf <= em_tol max(1, ||dlp||);
 3. Newton phase: exact, unclipped W, backtracking on Psi, an EM step whenever K^-1 + W is not positive
    definite; stop when ||alpha - dlp||_inf <= newton_tol max(1, ||dlp||_inf).
@@ -75,6 +76,9 @@ class LaplaceConvergenceWarning(RuntimeWarning):
     """Warning counterpart of :class:`LaplaceModeError` (``on_failure="warn"``)."""
 
 
+_STARTS = ("gaussian", "zero", "smooth")
+
+
 @dataclass(frozen=True)
 class LaplaceOptions:
     """Settings of the mode search and of the gradient.
@@ -84,12 +88,19 @@ class LaplaceOptions:
         em_tol: leave EM once ||alpha - dlp||_inf <= em_tol * max(1, ||dlp||_inf).
         em_psi_tol: ... or once an EM step lowers Psi by less than this.
         newton_max_iter: iterations of the exact-Newton phase.
-        newton_tol: converged when ||alpha - dlp||_inf <= newton_tol * max(1, ||dlp||_inf).
+        newton_tol: converged when ||alpha - dlp||_inf <= newton_tol * max(1, ||dlp||_inf), or below the
+            round-off level of evaluating the residual, 100 eps (max|K| ||alpha||_1 + max|m|) max|W| (reached
+            only for tiny sigma^2, where float64 cannot resolve 1e-8).
         w_floor: ``None`` (default) uses the exact, unclipped W for the Newton direction; a number uses
             max(W, w_floor) (GPML's ``irls_Wmin``; slower, linear convergence). The evidence, gradient and
             variance always use the unclipped W.
         max_backtracks: step halvings of the line search.
-        warm_start: reuse the previous mode when it has a lower Psi than the Gaussian start.
+        warm_start: reuse the previous mode when it has a lower Psi than the cold start.
+        start: the cold start(s): ``"gaussian"`` (alpha_0 = (K + s_g^2 I)^-1 (y - m), the default),
+            ``"zero"`` (alpha_0 = 0, f = m: GPML's start) or ``"smooth"`` (the Gaussian solution with the
+            target variance as noise). Several (a tuple) run one search each and keep the lowest Psi: the
+            posterior can be multimodal when sigma is small and outliers are many (each outlier may be fitted
+            or rejected), and different starts can then reach different local modes. Costs one search each.
         gradient: ``"analytic"`` (§4 surrogate) or ``"newton_step"`` (§4.1).
         on_failure: ``"warn"`` (:class:`LaplaceConvergenceWarning`) or ``"raise"`` (:class:`LaplaceModeError`)
             when the mode search does not converge or ends at a non-maximum.
@@ -99,10 +110,11 @@ class LaplaceOptions:
     em_tol: float = 1e-3
     em_psi_tol: float = 1e-8
     newton_max_iter: int = 50
-    newton_tol: float = 1e-10
+    newton_tol: float = 1e-8
     w_floor: float | None = None
     max_backtracks: int = 30
     warm_start: bool = True
+    start: tuple[str, ...] | str = ("gaussian",)
     gradient: str = "analytic"
     on_failure: str = "warn"
 
@@ -116,6 +128,10 @@ class LaplaceOptions:
         check_range(o, "max_backtracks", self.max_backtracks, 1, low_open=False)
         if self.w_floor is not None:
             check_range(o, "w_floor", self.w_floor, 0, low_open=False)
+        starts = (self.start,) if isinstance(self.start, str) else tuple(self.start)
+        if not starts or any(st not in _STARTS for st in starts):
+            raise ValueError(f"{o}.start = {self.start!r} is invalid: allowed one or more of {', '.join(_STARTS)}")
+        object.__setattr__(self, "start", starts)
         if self.gradient not in ("analytic", "newton_step"):
             raise ValueError(f"{o}.gradient = {self.gradient!r} is invalid: allowed 'analytic', 'newton_step'")
         if self.on_failure not in ("warn", "raise"):
@@ -127,7 +143,7 @@ class LaplaceDiagnostics:
     """What the mode search did (one evidence evaluation).
 
     Attributes:
-        start: ``"gaussian"`` or ``"warm"``.
+        start: the start of the accepted search: ``"gaussian"``, ``"zero"``, ``"smooth"`` or ``"warm"``.
         em_iterations, newton_iterations: iterations per phase (of the accepted search).
         em_fallbacks: Newton-phase iterations that took an EM step (indefinite K^-1 + W or failed line search).
         psi: Psi at the returned point.
@@ -269,8 +285,11 @@ class LaplaceResult:
     extra: dict = field(default_factory=dict)
 
 
+_EPS = float(torch.finfo(torch.float64).eps)
+
+
 class _State:
-    __slots__ = ("alpha", "f", "lp", "dlp", "d2lp", "psi", "resid", "scale")
+    __slots__ = ("alpha", "f", "lp", "dlp", "d2lp", "psi", "resid", "scale", "floor", "psi_noise")
 
     def __init__(self, alpha, f, terms, K):
         self.alpha = alpha
@@ -279,6 +298,10 @@ class _State:
         self.psi = math.inf
         self.resid = float((alpha - self.dlp).abs().max()) if alpha.numel() else 0.0
         self.scale = max(1.0, float(self.dlp.abs().max())) if alpha.numel() else 1.0
+        self.floor = 0.0
+
+    def target(self, tol: float) -> float:
+        return max(tol * self.scale, self.floor)
 
 
 def _make_state(alpha, K, m, y, lik) -> _State:
@@ -287,6 +310,11 @@ def _make_state(alpha, K, m, y, lik) -> _State:
     terms = L.laplace_terms(lik, y, f)
     st = _State(alpha, f, terms, K)
     psi = 0.5 * float(alpha @ Ka) - float(terms[0].sum())
+    # round-off level of the residual alpha - dlp(K alpha + m): the error of f times the curvature
+    ferr = float(torch.diagonal(K).abs().max()) * float(alpha.abs().sum()) + float(m.abs().max())
+    st.floor = 100.0 * _EPS * (ferr * float(terms[2].abs().max()) + st.scale)
+    # worst-case round-off of Psi itself (through f and alpha^T K alpha)
+    st.psi_noise = _EPS * (ferr * float(alpha.abs().sum() + terms[1].abs().sum()) + abs(psi) + 1.0)
     st.psi = psi if math.isfinite(psi) else math.inf
     return st
 
@@ -294,10 +322,11 @@ def _make_state(alpha, K, m, y, lik) -> _State:
 def _line_search(st: _State, delta, K, m, y, lik, max_backtracks: int, strict: bool = False) -> _State | None:
     """Backtracking on s in (0, 1]: accept the first s with a lower Psi.
 
-    Near the mode Psi changes at round-off level; a step that does not raise Psi by more than round-off
-    and lowers the optimality residual is then accepted too (``strict`` turns this off).
+    Near the mode Psi changes at round-off level (for small sigma^2 and large alpha that level is well
+    above eps |Psi|); a step that does not raise Psi by more than its estimated round-off and lowers the
+    optimality residual is then accepted too (``strict`` turns this off).
     """
-    slack = 1e-13 * (1.0 + abs(st.psi))
+    slack = 2.0 * st.psi_noise
     s = 1.0
     for _ in range(max_backtracks):
         new = _make_state(st.alpha + s * delta, K, m, y, lik)
@@ -326,7 +355,7 @@ def _search(alpha0, start, K, m, y, lik, opt: LaplaceOptions) -> tuple[_State, d
             break
     # ---- Newton phase: exact W ----
     while info["newton"] < opt.newton_max_iter:
-        if st.resid <= opt.newton_tol * st.scale:
+        if st.resid <= st.target(opt.newton_tol):
             break
         info["newton"] += 1
         W = -st.d2lp
@@ -364,40 +393,51 @@ def find_mode(
         m = m.detach()
         y = y.detach()
         n = y.shape[0]
-        s2 = float(L.gaussian_equivalent_variance(likelihood))
-        Ky = K + s2 * torch.eye(n, dtype=K.dtype)
-        Lg, info = torch.linalg.cholesky_ex(Ky)
-        if int(info) != 0:
-            raise torch.linalg.LinAlgError("K + s^2 I is not positive definite: check the kernel")
-        alpha0 = torch.cholesky_solve((y - m)[:, None], Lg)[:, 0]
-        start, a_start = "gaussian", alpha0
+        colds = [(name, _cold_start(name, K, m, y, likelihood)) for name in options.start]
+        cold_states = [_make_state(a, K, m, y, likelihood) for _, a in colds]
+        best_cold = min(st.psi for st in cold_states)
+        candidates = list(colds)
         if (
             options.warm_start
             and alpha_init is not None
-            and alpha_init.shape == alpha0.shape
+            and alpha_init.shape == (n,)
             and bool(torch.isfinite(alpha_init).all())
+            and _make_state(alpha_init.detach().to(K.dtype), K, m, y, likelihood).psi < best_cold
         ):
-            if _make_state(alpha_init, K, m, y, likelihood).psi < _make_state(alpha0, K, m, y, likelihood).psi:
-                start, a_start = "warm", alpha_init.detach().to(K.dtype)
+            # the warm start replaces the cold starts only when it is better than all of them at the start
+            candidates = [("warm", alpha_init.detach().to(K.dtype))]
 
         def run(a, s):
             st, inf = _search(a, s, K, m, y, likelihood, options)
             curv = Curvature(K, -st.d2lp)
-            ok = st.resid <= options.newton_tol * st.scale and curv.positive_definite
+            ok = st.resid <= st.target(options.newton_tol) and curv.positive_definite
             return st, inf, curv, ok
 
-        st, inf, curv, ok = run(a_start, start)
-        if not ok and start == "warm":
-            st2, inf2, curv2, ok2 = run(alpha0, "gaussian")
-            if ok2 or st2.psi < st.psi:
-                st, inf, curv, ok = st2, inf2, curv2, ok2
+        def better(new, old):
+            if old is None:
+                return True
+            if new[3] != old[3]:
+                return new[3]  # a converged search beats a failed one
+            return new[0].psi < old[0].psi
+
+        best = None
+        for name, a in candidates:
+            out = run(a, name)
+            if better(out, best):
+                best = out
+        if not best[3] and candidates[0][0] == "warm":
+            for name, a in colds:  # a warm start that fails is retried cold
+                out = run(a, name)
+                if better(out, best):
+                    best = out
+        st, inf, curv, ok = best
         msg = inf["message"]
         if not ok and not msg:
             if not curv.positive_definite:
                 msg = "the returned point is not a maximum (K^-1 + W is not positive definite)"
             else:
                 msg = (
-                    f"no convergence: residual {st.resid:.3g} > {options.newton_tol:g} * {st.scale:.3g} after "
+                    f"no convergence: residual {st.resid:.3g} > {st.target(options.newton_tol):.3g} after "
                     f"{inf['em']} EM and {inf['newton']} Newton iterations"
                 )
         diag = LaplaceDiagnostics(
@@ -414,6 +454,20 @@ def find_mode(
             message="" if ok else msg,
         )
         return st.alpha, curv, diag
+
+
+def _cold_start(name: str, K, m, y, likelihood) -> torch.Tensor:
+    n = y.shape[0]
+    if name == "zero":
+        return torch.zeros(n, dtype=K.dtype)
+    if name == "gaussian":
+        s2 = float(L.gaussian_equivalent_variance(likelihood))
+    else:  # "smooth": the Gaussian solution with the target variance as noise (a heavily smoothed start)
+        s2 = max(float(y.var()) if n > 1 else 1.0, float(L.gaussian_equivalent_variance(likelihood)))
+    Lg, info = torch.linalg.cholesky_ex(K + s2 * torch.eye(n, dtype=K.dtype))
+    if int(info) != 0:
+        raise torch.linalg.LinAlgError("K + s^2 I is not positive definite: check the kernel")
+    return torch.cholesky_solve((y - m)[:, None], Lg)[:, 0]
 
 
 def _report(diag: LaplaceDiagnostics, options: LaplaceOptions) -> None:
@@ -499,6 +553,6 @@ def _newton_step_nlz(K, m, y, likelihood, f_hat) -> torch.Tensor:
     f_t = m + Ka
     lp, _, d2t, _ = L.laplace_terms(likelihood, y, f_t)
     sign, logabs = torch.linalg.slogdet(eye + K * (-d2t)[None, :])
-    if float(sign) <= 0:
+    if float(sign.detach()) <= 0:
         return 0.0 * logabs + math.inf
     return 0.5 * (a_t @ Ka) - lp.sum() + 0.5 * logabs

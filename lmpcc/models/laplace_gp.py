@@ -52,9 +52,30 @@ __all__ = ["LaplaceGP", "mean_constant", "parameter_key"]
 log = logging.getLogger(__name__)
 
 
-def parameter_key(module: torch.nn.Module) -> tuple:
-    """Identity and in-place version of every parameter and buffer: changes whenever any of them changes."""
-    return tuple((id(t), t._version) for t in list(module.parameters()) + list(module.buffers()))
+class _Key:
+    """Snapshot of a module's parameter values and buffer identities, for prediction caches.
+
+    Values rather than autograd versions, because gpytorch's setters write through ``.data`` (no version
+    bump); buffers (training data, transform) are compared by identity and version.
+    """
+
+    def __init__(self, module: torch.nn.Module) -> None:
+        ps = [p.detach().reshape(-1) for p in module.parameters()]
+        self.values = torch.cat(ps).clone() if ps else torch.zeros(0)
+        self.buffers = tuple((id(b), b._version, tuple(b.shape)) for b in module.buffers())
+
+    def __eq__(self, other: object) -> bool:
+        return (
+            isinstance(other, _Key)
+            and self.buffers == other.buffers
+            and self.values.shape == other.values.shape
+            and bool(torch.equal(self.values, other.values))
+        )
+
+
+def parameter_key(module: torch.nn.Module) -> _Key:
+    """A key that compares equal as long as no parameter value and no buffer of ``module`` changed."""
+    return _Key(module)
 
 
 def mean_constant(mean_module: gpytorch.means.Mean) -> float:

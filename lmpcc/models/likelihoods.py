@@ -85,6 +85,8 @@ class StudentTLikelihood(gpytorch.likelihoods.StudentTLikelihood):
         noise: initial squared scale sigma^2 (> 0), in the model's (standardised) output units.
         min_deg_free: lower bound of nu (default 2, the project rule: a finite observation variance;
             must be >= 1). Ignored when ``deg_free_constraint`` is given.
+        deg_free_margin: the constraint is ``nu > min_deg_free + deg_free_margin`` so that a raw parameter
+            driven to -inf cannot reach the bound in floating point (nu = 2 exactly has no variance).
         deg_free_constraint, noise_constraint: gpytorch constraints overriding the defaults
             ``GreaterThan(min_deg_free)`` and ``Positive()``.
 
@@ -97,6 +99,7 @@ class StudentTLikelihood(gpytorch.likelihoods.StudentTLikelihood):
         noise: float = 0.1,
         *,
         min_deg_free: float = 2.0,
+        deg_free_margin: float = 1e-3,
         deg_free_constraint: Interval | None = None,
         noise_constraint: Interval | None = None,
         deg_free_prior=None,
@@ -107,7 +110,11 @@ class StudentTLikelihood(gpytorch.likelihoods.StudentTLikelihood):
                 raise ValueError(
                     f"StudentTLikelihood.min_deg_free = {min_deg_free!r} is invalid: allowed [1, inf)"
                 )
-            deg_free_constraint = GreaterThan(float(min_deg_free))
+            if not (math.isfinite(deg_free_margin) and deg_free_margin >= 0.0):
+                raise ValueError(
+                    f"StudentTLikelihood.deg_free_margin = {deg_free_margin!r} is invalid: allowed [0, inf)"
+                )
+            deg_free_constraint = GreaterThan(float(min_deg_free) + float(deg_free_margin))
         super().__init__(
             deg_free_prior=deg_free_prior,
             deg_free_constraint=deg_free_constraint,
@@ -179,7 +186,7 @@ class StudentTLikelihood(gpytorch.likelihoods.StudentTLikelihood):
     def gaussian_equivalent_variance(self) -> torch.Tensor:
         """sigma^2 nu/(nu-2) for nu > 2, else sigma^2: the noise of the Gaussian start of the mode search."""
         nu, s2 = self._nu_s2()
-        if float(nu) > 2.0:
+        if float(nu.detach()) > 2.0:
             return s2 * nu / (nu - 2.0)
         return s2
 
@@ -190,11 +197,11 @@ class StudentTLikelihood(gpytorch.likelihoods.StudentTLikelihood):
         returns ``inf`` instead.
         """
         nu, s2 = self._nu_s2()
-        if not float(nu) > 2.0:
+        if not float(nu.detach()) > 2.0:
             if allow_inf:
                 return torch.full((), math.inf, dtype=s2.dtype)
             raise NoVarianceError(
-                f"StudentTLikelihood.deg_free = {float(nu):g}: the observation variance sigma^2 nu/(nu-2) "
+                f"StudentTLikelihood.deg_free = {float(nu.detach()):g}: the observation variance sigma^2 nu/(nu-2) "
                 "needs nu > 2 (it is infinite for 1 < nu <= 2); constrain min_deg_free=2 or use allow_inf=True"
             )
         return s2 * nu / (nu - 2.0)
@@ -283,7 +290,7 @@ def gaussian_equivalent_variance(likelihood) -> torch.Tensor:
     if isinstance(likelihood, gpytorch.likelihoods.StudentTLikelihood):
         nu = likelihood.deg_free.reshape(())
         s2 = likelihood.noise.reshape(())
-        return s2 * nu / (nu - 2.0) if float(nu) > 2 else s2
+        return s2 * nu / (nu - 2.0) if float(nu.detach()) > 2 else s2
     raise TypeError(f"likelihood {type(likelihood).__name__} has no Gaussian-equivalent variance")
 
 
@@ -296,9 +303,9 @@ def observation_variance(likelihood, allow_inf: bool = False) -> torch.Tensor:
     if isinstance(likelihood, gpytorch.likelihoods.StudentTLikelihood):
         nu = likelihood.deg_free.reshape(())
         s2 = likelihood.noise.reshape(())
-        if not float(nu) > 2:
+        if not float(nu.detach()) > 2:
             if allow_inf:
                 return torch.full((), math.inf, dtype=s2.dtype)
-            raise NoVarianceError(f"StudentTLikelihood.deg_free = {float(nu):g}: the variance needs nu > 2")
+            raise NoVarianceError(f"StudentTLikelihood.deg_free = {float(nu.detach()):g}: the variance needs nu > 2")
         return s2 * nu / (nu - 2.0)
     raise TypeError(f"likelihood {type(likelihood).__name__} has no observation variance")
