@@ -7,7 +7,12 @@ import numpy as np
 import pytest
 
 from lmpcc.sim import ActuatorCommand, Plant, PlantFailure, PlantInitialState, SensorParams
-from lmpcc.sim.commonroad import CommonRoadParams, CommonRoadPlant, commonroad_parameters, commonroad_vehicle_params
+from lmpcc.sim.commonroad import (
+    CommonRoadParams,
+    CommonRoadPlant,
+    commonroad_parameters,
+    commonroad_vehicle_params,
+)
 from lmpcc.vehicle.single_track import SingleTrack
 
 V60 = 60 / 3.6

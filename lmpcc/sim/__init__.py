@@ -30,7 +30,6 @@ __all__ = [
     "ChannelNoise",
     "CommonRoadParams",
     "CommonRoadPlant",
-    "commonroad_vehicle_params",
     "DoubleTrack",
     "DoubleTrackParams",
     "DoubleTrackPlant",
@@ -42,5 +41,6 @@ __all__ = [
     "PlantTruth",
     "SensorParams",
     "Sensors",
+    "commonroad_vehicle_params",
     "make_plant",
 ]

@@ -26,7 +26,7 @@ from lmpcc.config import check_range
 from lmpcc.vehicle.backend import Ops
 from lmpcc.vehicle.params import VehicleParams
 
-__all__ = ["ActuatorParams", "command_ranges", "saturate_command", "actuator_rates"]
+__all__ = ["ActuatorParams", "actuator_rates", "command_ranges", "saturate_command"]
 
 
 @dataclass(frozen=True)

@@ -68,12 +68,12 @@ from lmpcc.vehicle.backend import NUMPY
 from lmpcc.vehicle.params import GRAVITY, FialaParams, InputLimits, VehicleParams
 
 __all__ = [
+    "MB_STATE_NAMES",
+    "N_MB",
     "CommonRoadParams",
     "CommonRoadPlant",
     "commonroad_parameters",
     "commonroad_vehicle_params",
-    "MB_STATE_NAMES",
-    "N_MB",
 ]
 
 log = logging.getLogger(__name__)

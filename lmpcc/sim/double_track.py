@@ -65,16 +65,28 @@ from lmpcc.vehicle.integrators import check_step, rk4_step
 from lmpcc.vehicle.params import GRAVITY
 
 __all__ = [
-    "STATE_NAMES",
+    "AX_LT",
+    "AY_LT",
+    "DELTA",
+    "FXF",
+    "FXR",
     "INPUT_NAMES",
-    "WHEELS",
-    "N_STATE",
     "N_INPUT",
-    "X", "Y", "PSI", "VX", "VY", "R",
-    "OMEGA_FL", "OMEGA_FR", "OMEGA_RL", "OMEGA_RR",
-    "DELTA", "FXF", "FXR", "AX_LT", "AY_LT",
-    "DoubleTrackOutputs",
+    "N_STATE",
+    "OMEGA_FL",
+    "OMEGA_FR",
+    "OMEGA_RL",
+    "OMEGA_RR",
+    "PSI",
+    "STATE_NAMES",
+    "VX",
+    "VY",
+    "WHEELS",
     "DoubleTrack",
+    "DoubleTrackOutputs",
+    "R",
+    "X",
+    "Y",
 ]
 
 STATE_NAMES = (

@@ -27,8 +27,8 @@ from lmpcc.sim.plant import (
     PlantInitialState,
     PlantTruth,
     check_command,
-    find_failure,
     check_dt,
+    find_failure,
 )
 from lmpcc.sim.sensors import Sensors
 from lmpcc.vehicle.backend import NUMPY

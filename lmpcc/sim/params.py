@@ -18,7 +18,7 @@ from lmpcc.sim.sensors import SensorParams
 from lmpcc.vehicle import magic_formula as mf
 from lmpcc.vehicle.params import VehicleParams
 
-__all__ = ["DoubleTrackParams", "ENGINES", "RK4_STABILITY_MARGIN"]
+__all__ = ["ENGINES", "RK4_STABILITY_MARGIN", "DoubleTrackParams"]
 
 ENGINES = ("casadi", "numpy")
 

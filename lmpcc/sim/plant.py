@@ -17,22 +17,23 @@ the same failure again) until :meth:`Plant.reset`.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, fields
-from typing import Any, Mapping, Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
 __all__ = [
+    "SIGNALS",
     "ActuatorCommand",
     "Measurement",
-    "PlantInitialState",
-    "PlantFailure",
-    "PlantTruth",
     "Plant",
-    "find_failure",
-    "SIGNALS",
+    "PlantFailure",
+    "PlantInitialState",
+    "PlantTruth",
     "check_command",
     "check_dt",
+    "find_failure",
 ]
 
 SIGNALS: tuple[str, ...] = (
@@ -121,7 +122,7 @@ class Measurement:
         return {f.name: float(getattr(self, f.name)) for f in fields(self)}
 
     @classmethod
-    def from_mapping(cls, t: float, values: Mapping[str, float]) -> "Measurement":
+    def from_mapping(cls, t: float, values: Mapping[str, float]) -> Measurement:
         return cls(t=float(t), **{n: float(values[n]) for n in SIGNALS})
 
 

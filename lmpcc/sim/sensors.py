@@ -19,8 +19,8 @@ seed given to :meth:`Sensors.reset`), so a run is reproducible draw for draw.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
-from typing import Mapping
 
 import numpy as np
 
@@ -93,7 +93,7 @@ class SensorParams:
             raise ValueError(f"SensorParams.seed = {self.seed!r} is invalid: expected an integer >= 0")
 
     @classmethod
-    def noise_free(cls, seed: int = 0) -> "SensorParams":
+    def noise_free(cls, seed: int = 0) -> SensorParams:
         """Every channel exact (sigma = bias = 0, no outliers)."""
         return cls(**{n: ChannelNoise() for n in SIGNALS}, seed=seed)
 

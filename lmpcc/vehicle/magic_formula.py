@@ -57,13 +57,13 @@ from lmpcc.vehicle.params import VehicleParams
 
 __all__ = [
     "MagicFormulaParams",
-    "pure_lateral",
-    "pure_longitudinal",
     "combined",
     "cornering_stiffness",
-    "slip_stiffness",
     "peak_lateral",
+    "pure_lateral",
+    "pure_longitudinal",
     "sedan_tyres",
+    "slip_stiffness",
 ]
 
 
@@ -144,7 +144,7 @@ class MagicFormulaParams:
     @classmethod
     def from_cornering_stiffness(
         cls, c_alpha: float, fz_nominal: float, **overrides: Any
-    ) -> "MagicFormulaParams":
+    ) -> MagicFormulaParams:
         """Tyre whose cornering stiffness at ``fz_nominal`` is ``c_alpha`` [N/rad] (one wheel).
 
         ``overrides`` sets any other coefficient (``p_ky2`` included, it enters the fit).
