@@ -187,7 +187,7 @@ class MPCCController:
         self.path = path
         self.formulation = MPCCFormulation(self.model, path, self.params, self.mismatch, self.uncertainty)
         f = self.formulation
-        self.solver = NLPSolver(f.nlp, f.lbg, f.ubg, self.params.solver)
+        self.solver = NLPSolver(f.nlp, f.lbg, f.ubg, self.params.solver, f.structure)
 
     def reset(self, scenario: Any, measurement: Any) -> None:
         """Start a run: (re)build for the scenario's reference if needed, initialise the plan."""
@@ -279,9 +279,12 @@ class MPCCController:
         ss, N = f.stage_size, f.N
         stages = lam_x[: N * ss].reshape(N, ss)
         lx = np.concatenate([stages[1:].reshape(-1), stages[-1], lam_x[N * ss :]])
-        ng_stage = (f.n_g - NX) // N
-        gst = lam_g[NX:].reshape(N, ng_stage)
-        lg = np.concatenate([lam_g[:NX], gst[1:].reshape(-1), gst[-1]])
+        # g = [gap_0, init, path_0, gap_1, path_1, ...]: drop the init block, shift, put it back
+        b = NX + f.ng_path
+        init = lam_g[NX : 2 * NX]
+        gst = np.concatenate([lam_g[:NX], lam_g[2 * NX :]]).reshape(N, b)
+        gst = np.vstack([gst[1:], gst[-1:]])
+        lg = np.concatenate([gst[0, :NX], init, gst[0, NX:], gst[1:].reshape(-1)])
         return lx, lg
 
     def _weights(self, lam: float) -> dict[str, float]:
@@ -312,6 +315,9 @@ class MPCCController:
         veh = self.vehicle
         ttc = costs.time_to_collision(x0[IX], x0[IY], x0[IVX], self.obstacles, veh.length, veh.width)
         lam = costs.prioritisation_lambda(ttc, prm.ttc_threshold, prm.ttc_scale) if self.prioritise else 0.0
+        # Expansion points of the local path model: the shifted plan's theta, re-anchored at the projection.
+        theta_bar = np.clip(Xs[:, ITHETA] - Xs[0, ITHETA] + x0[ITHETA], 0.0, self.path.length)
+        Xw[:, ITHETA] = theta_bar
         edges = costs.edge_slots(self.edges, Xw[:, IX], prm.max_edges, 0.5 * veh.length)
         p = f.parameters(
             x0,
@@ -321,8 +327,9 @@ class MPCCController:
             edges,
             self._hook_params(self.mismatch, Xw, Us),
             self._hook_params(self.uncertainty, Xw, Us),
+            theta_bar,
         )
-        lbw, ubw = f.bounds(self.v_ref)
+        lbw, ubw = f.bounds(self.v_ref, theta_bar)
         w0 = np.clip(f.pack(Xw, Us, Ss), lbw, ubw)
         duals = self._shift_duals()
         out: SolveOutput | None = None

@@ -7,10 +7,10 @@ a_j = L_o/2 + l_veh/2 + margin and b_j = W_o/2 + w/2 + margin. For a CG position
     e_Obs,j = exp(-c_obs (sqrt(h_j) - 1))               (= 1 on the inflated boundary)
 
 and the soft constraint h_j >= 1 - s_obs. Road edge k is a line with unit normal n_k pointing into the
-road and offset c_k; the signed clearance of the body side is
+road and offset c_k; the signed clearance of the body footprint (length l, width w, heading psi) is
 
-    d_k = n_k . p - c_k - w/2                           (> 0 inside),
-    e_Edg,k = exp(-c_edg d_k)
+    d_k = n_k . p - c_k - (l/2 |n_k . e_x| + w/2 |n_k . e_y|)    (> 0: all corners inside),
+    e_Edg,k = exp(-c_edg d_k)   (continued linearly, 1 - c_edg d_k, for d_k < 0)
 
 with the soft constraint d_k >= -s_edg. The collision-avoidance prioritisation
 
@@ -67,15 +67,33 @@ def obstacle_error(h: Any, decay: float) -> Any:
     return exp(-decay * (sqrt(h + 1e-6) - 1.0))
 
 
-def edge_clearance(x: Any, y: Any, p: Any, half_width: float) -> Any:
-    """d = n . (x, y) - c - w/2 [m] for edge parameters ``p`` (4 entries)."""
-    return p[0] * x + p[1] * y - p[2] - half_width
+def edge_clearance(x: Any, y: Any, psi: Any, p: Any, half_width: float, half_length: float) -> Any:
+    """Clearance [m] of the body footprint to the edge with parameters ``p`` (4 entries).
+
+    d = n . (x, y) - c - r(psi): the CG distance minus the footprint's extent along the edge normal n,
+    r = (l/2) |n . e_x(psi)| + (w/2) |n . e_y(psi)| with the body axes e_x = (cos psi, sin psi) and
+    e_y = (-sin psi, cos psi), so d >= 0 keeps all four corners inside. |.| is smoothed as
+    sqrt(.^2 + 1e-4), which overestimates the extent by at most 1 cm.
+    """
+    sym = any(isinstance(v, (ca.SX, ca.MX, ca.DM)) for v in (x, y, psi, p))
+    sin, cos, sqrt = (ca.sin, ca.cos, ca.sqrt) if sym else (np.sin, np.cos, np.sqrt)
+    c, s = cos(psi), sin(psi)
+    along = p[0] * c + p[1] * s
+    across = -p[0] * s + p[1] * c
+    extent = half_length * sqrt(along * along + 1e-4) + half_width * sqrt(across * across + 1e-4)
+    return p[0] * x + p[1] * y - p[2] - extent
 
 
 def edge_error(d: Any, decay: float) -> Any:
-    """e_Edg = exp(-decay d)."""
-    exp = ca.exp if isinstance(d, (ca.SX, ca.MX, ca.DM)) else np.exp
-    return exp(-decay * d)
+    """e_Edg = exp(-decay d) inside the road (d >= 0), continued linearly as 1 - decay d outside.
+
+    The linear continuation (same value and slope at d = 0) keeps the cost quadratic instead of
+    exponential for plan stages far outside a lane, e.g. a shifted plan that has not yet turned into a
+    lane ahead; exp(-2 d)^2 would reach 1e5 at d = -3 m and wreck the conditioning of the QP.
+    """
+    sym = isinstance(d, (ca.SX, ca.MX, ca.DM))
+    exp, fmax, fmin = (ca.exp, ca.fmax, ca.fmin) if sym else (np.exp, np.maximum, np.minimum)
+    return exp(-decay * fmax(d, 0.0)) - decay * fmin(d, 0.0)
 
 
 def obstacle_slots(

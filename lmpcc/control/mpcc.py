@@ -11,6 +11,8 @@ and the mismatch d_k held over the stage:
 
     x_{k+1} = RK4(f(., u_k, d_k), x_k, T_s),    d_k = mismatch(x_k, u_k) (zero for the baseline).
 
+Constraints are ordered stage by stage, ``[gap_0, x_0 - x_meas, path_0, gap_1, path_1, ...]`` with
+gap_k = F(x_k, u_k) - x_{k+1} and path_k the friction and soft constraints at stage k.
 Decision variables, stage by stage (the order FATROP/HPIPM expect):
 ``w = [x_0, u_0, s_0, x_1, u_1, s_1, ..., x_{N-1}, u_{N-1}, s_{N-1}, x_N]`` in scaled units
 (forces in kN, force rates in 10 kN/s), with s_k >= 0 the slacks of the soft constraints at x_k.
@@ -43,7 +45,7 @@ import numpy as np
 
 from lmpcc.control import costs
 from lmpcc.control.params import MPCCParams
-from lmpcc.control.path import ReferencePath
+from lmpcc.control.path import LOCAL_FIELDS, ReferencePath, local_errors
 from lmpcc.vehicle.integrators import rk4_step
 from lmpcc.vehicle.params import VehicleParams
 
@@ -247,6 +249,7 @@ class MPCCFormulation:
             ("weights", len(WEIGHT_NAMES)),
             ("obstacles", self.n_obs * len(costs.OBSTACLE_FIELDS)),
             ("edges", (self.N + 1) * self.n_edge * len(costs.EDGE_FIELDS)),
+            ("path", (self.N + 1) * len(LOCAL_FIELDS) if self.params.path_model == "local" else 0),
             ("mismatch", self.N * self.n_md),
             ("variance", self.N * self.n_vd),
         ]
@@ -329,8 +332,8 @@ class MPCCFormulation:
                 "mpcc_sigma_terms", [xs_, us_, pm_, pv_], [A_, B_, ca.vec(var_out)], ["x", "u", "p_mismatch", "p_var"], ["A", "B", "var"]
             )
 
-        fpath = self.path.casadi_functions()
         half_w = 0.5 * veh.width
+        half_l = 0.5 * veh.length
         mu = veh.tyre.mu
         ff = prm.friction_fraction
         lim = veh.limits
@@ -368,11 +371,6 @@ class MPCCFormulation:
         xphys = [self.x_scale * Xs[k] for k in range(N + 1)]
         uphys = [self.u_scale * Us[k] for k in range(N)]
 
-        # initial condition (an equality on a parameter, as FATROP wants)
-        g_parts.append((xphys[0] - x0) / self.x_scale)
-        lbg.append(np.zeros(NX))
-        ubg.append(np.zeros(NX))
-
         for k in range(N):
             xk, uk, sk = xphys[k], uphys[k], Ss[k]
             pm_k = P[lay["mismatch"]][k * self.n_md : (k + 1) * self.n_md]
@@ -380,6 +378,11 @@ class MPCCFormulation:
             g_parts.append((self.stage_map(xk, uk, pm_k) - xphys[k + 1]) / self.x_scale)
             lbg.append(np.zeros(NX))
             ubg.append(np.zeros(NX))
+            if k == 0:
+                # initial condition: an equality on a parameter (as FATROP wants), a stage-0 constraint
+                g_parts.append((xphys[0] - x0) / self.x_scale)
+                lbg.append(np.zeros(NX))
+                ubg.append(np.zeros(NX))
             # friction limits |F_x,i| <= ff mu F_z,i (kN)
             u3 = ca.vertcat(xk[IDELTA], xk[IFXF], xk[IFXR])
             dk = self._mismatch(xk[0:6], u3, pm_k)
@@ -388,7 +391,9 @@ class MPCCFormulation:
             g_parts.append(
                 ca.vertcat(xk[IFXF] + ff * mu * fzf, xk[IFXR] + ff * mu * fzr, ff * mu * fzr - xk[IFXR]) / 1e3
             )
-            lbg.append(np.zeros(3))
+            # x_0 is fixed by the measurement: its friction rows stay in g (uniform stage structure) but
+            # are not enforced, or a measured state just past the limit would make the NLP infeasible.
+            lbg.append(np.zeros(3) if k > 0 else np.full(3, -np.inf))
             ubg.append(np.full(3, np.inf))
             # soft obstacle constraints at x_k
             for j in range(self.n_obs):
@@ -399,7 +404,7 @@ class MPCCFormulation:
                 ubg.append(np.full(1, np.inf))
             for e in range(self.n_edge):
                 pe = edg[(k * self.n_edge + e) * nef : (k * self.n_edge + e + 1) * nef]
-                d = costs.edge_clearance(xk[IX], xk[IY], pe, half_w)
+                d = costs.edge_clearance(xk[IX], xk[IY], xk[IPSI], pe, half_w, half_l)
                 g_parts.append(pe[3] * d + sk[self.n_obs + e])
                 lbg.append(np.zeros(1))
                 ubg.append(np.full(1, np.inf))
@@ -431,7 +436,11 @@ class MPCCFormulation:
         for i in range(1, N + 1):
             xi = xphys[i]
             th = xi[ITHETA]
-            e_con, e_lag = self.path.casadi_errors(xi[IX], xi[IY], th)
+            if prm.path_model == "local":
+                nl = len(LOCAL_FIELDS)
+                e_con, e_lag = local_errors(xi[IX], xi[IY], th, P[lay["path"]][i * nl : (i + 1) * nl])
+            else:
+                e_con, e_lag = self.path.casadi_errors(xi[IX], xi[IY], th)
             terms["contouring"] += W["q_con"] * e_con**2
             terms["lag"] += W["q_lag"] * e_lag**2
             terms["velocity"] += W["q_vel"] * (xi[IVX] - v_ref) ** 2
@@ -441,7 +450,7 @@ class MPCCFormulation:
                 terms["obstacle"] += W["q_obs"] * pj[6] * e**2
             for e_ in range(self.n_edge):
                 pe = edg[(i * self.n_edge + e_) * nef : (i * self.n_edge + e_ + 1) * nef]
-                d = costs.edge_clearance(xi[IX], xi[IY], pe, half_w)
+                d = costs.edge_clearance(xi[IX], xi[IY], xi[IPSI], pe, half_w, half_l)
                 terms["edge"] += W["q_edge"] * pe[3] * costs.edge_error(d, prm.edge_decay) ** 2
 
         # propagated variance (paper: over the first N_prob stages)
@@ -463,6 +472,15 @@ class MPCCFormulation:
         self.lbg = np.concatenate(lbg)
         self.ubg = np.concatenate(ubg)
         self.n_g = int(g.shape[0])
+        self.ng_path = (self.n_g - NX * (N + 1)) // N
+        """Constraints per stage besides the dynamics gap (and the stage-0 initial condition)."""
+        self.structure = {
+            "N": N,
+            "nx": [NX] * (N + 1),
+            "nu": [NU + self.ns] * N + [0],
+            "ng": [NX + self.ng_path] + [self.ng_path] * (N - 1) + [0],
+        }
+        """OCP block structure for HPIPM: slacks count as controls."""
         term_vec = ca.vertcat(*[ca.SX(terms[t]) if not isinstance(terms[t], ca.SX) else terms[t] for t in COST_TERMS])
         self.cost_terms = ca.Function("mpcc_cost_terms", [w, P], [term_vec], ["w", "p"], ["terms"])
         self.constraint_function = ca.Function("mpcc_g", [w, P], [g], ["w", "p"], ["g"])
@@ -513,6 +531,7 @@ class MPCCFormulation:
         edges: np.ndarray,
         mismatch: np.ndarray | None = None,
         variance: np.ndarray | None = None,
+        theta_bar: np.ndarray | None = None,
     ) -> np.ndarray:
         """NLP parameter vector.
 
@@ -523,6 +542,7 @@ class MPCCFormulation:
             obstacles: (max_obstacles, 7) from :func:`costs.obstacle_slots`.
             edges: (N+1, max_edges, 4) from :func:`costs.edge_slots`.
             mismatch, variance: (N, n_params) per-stage hook parameters (when the hooks have any).
+            theta_bar: (N+1,) expansion points of the local path model [m] (required with it).
         """
         p = np.zeros(self.n_p)
         L = self.layout
@@ -545,6 +565,13 @@ class MPCCFormulation:
                 f"MPCCFormulation.parameters: edges have shape {edges.shape}, expected ({self.N + 1}, {self.n_edge}, 4)"
             )
         p[L["edges"]] = edges.reshape(-1)
+        if self.params.path_model == "local":
+            tb = None if theta_bar is None else np.asarray(theta_bar, dtype=float).reshape(-1)
+            if tb is None or tb.shape != (self.N + 1,) or not np.all(np.isfinite(tb)):
+                raise ValueError(
+                    f"MPCCFormulation.parameters: theta_bar = {theta_bar!r} is invalid: expected {self.N + 1} finite values"
+                )
+            p[L["path"]] = self.path.local_parameters(tb).reshape(-1)
         for name, n, val in (("mismatch", self.n_md, mismatch), ("variance", self.n_vd, variance)):
             if n:
                 arr = np.asarray(val, dtype=float)
@@ -553,11 +580,18 @@ class MPCCFormulation:
                 p[L[name]] = arr.reshape(-1)
         return p
 
-    def bounds(self, v_ref: float) -> tuple[np.ndarray, np.ndarray]:
-        """Variable bounds (scaled) with 0 <= v_theta <= v_theta_max_factor v_ref."""
-        ubw = self.ubw.copy()
+    def bounds(self, v_ref: float, theta_bar: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Variable bounds (scaled): 0 <= v_theta <= v_theta_max_factor v_ref and, with the local path
+        model, |theta_k - theta_bar_k| <= path_window for k >= 1."""
+        lbw, ubw = self.lbw.copy(), self.ubw.copy()
         ubw[self.v_theta_index] = self.params.v_theta_max_factor * v_ref / self.u_scale[IVTHETA]
-        return self.lbw.copy(), ubw
+        if self.params.path_model == "local" and theta_bar is not None:
+            win = self.params.path_window
+            for k in range(1, self.N + 1):
+                i = self.x_index(k).start + ITHETA
+                lbw[i] = max(lbw[i], theta_bar[k] - win)
+                ubw[i] = min(ubw[i], theta_bar[k] + win)
+        return lbw, ubw
 
     def rollout(self, x0: np.ndarray, U: np.ndarray, p_mismatch: np.ndarray | None = None) -> np.ndarray:
         """States (len(U)+1, 10) from x0 under inputs U with the stage map (the model the NLP sees)."""

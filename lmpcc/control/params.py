@@ -23,12 +23,13 @@ from dataclasses import dataclass, field
 
 from lmpcc.config import check_range
 
-__all__ = ["MPCCWeights", "SolverParams", "MPCCParams", "SOLVERS", "LOAD_TRANSFER"]
+__all__ = ["MPCCWeights", "SolverParams", "MPCCParams", "SOLVERS", "LOAD_TRANSFER", "PATH_MODELS"]
 
 SOLVERS = ("ipopt", "sqp", "fatrop")
 """Names of the solver back-ends (:mod:`lmpcc.control.solvers`)."""
 
 LOAD_TRANSFER = ("force_states", "static")
+PATH_MODELS = ("local", "global")
 """How the prediction model's normal loads get a_x (see :class:`MPCCParams`)."""
 
 QPSOLVERS = ("qrqp", "osqp", "hpipm")
@@ -100,6 +101,10 @@ class SolverParams:
             which the tests use to exercise the fallback.
         tol: convergence tolerance of IPOPT/FATROP [-].
         qpsol: QP solver of ``sqp``: ``"qrqp"``, ``"osqp"`` or ``"hpipm"``.
+        sqp_hessian: ``"exact"`` -- the Hessian of the Lagrangian (default); ``"objective"`` -- the exact
+            Hessian of the cost only (constraint curvature dropped, Gauss-Newton-like; about 10x cheaper
+            to evaluate, but with 2 iterations it failed the 60 km/h DLC on the nominal plant: 154 of
+            280 solves rejected, measured; kept for experiments).
         sqp_accept_max_iter: with ``sqp`` the iteration limit is the RTI design, so a solve that used all
             ``max_iter`` iterations with finite cost and a primal infeasibility below ``sqp_max_infeasibility``
             is accepted (status ``ok:max_iter``) [-].
@@ -117,6 +122,7 @@ class SolverParams:
     max_iter: int = 200
     tol: float = 1e-6
     qpsol: str = "qrqp"
+    sqp_hessian: str = "exact"
     sqp_accept_max_iter: bool = True
     sqp_max_infeasibility: float = 1e-2
     max_solve_time: float = math.inf
@@ -130,6 +136,8 @@ class SolverParams:
             raise ValueError(f"{o}.name = {self.name!r} is invalid: allowed {', '.join(SOLVERS)}")
         if self.qpsol not in QPSOLVERS:
             raise ValueError(f"{o}.qpsol = {self.qpsol!r} is invalid: allowed {', '.join(QPSOLVERS)}")
+        if self.sqp_hessian not in ("objective", "exact"):
+            raise ValueError(f"{o}.sqp_hessian = {self.sqp_hessian!r} is invalid: allowed 'objective', 'exact'")
         _check_int(o, "max_iter", self.max_iter, 0, 100000)
         check_range(o, "tol", self.tol, 0.0, 1.0)
         check_range(o, "sqp_max_infeasibility", self.sqp_max_infeasibility, 0.0)
@@ -160,6 +168,10 @@ class MPCCParams:
             stage (the force states make it explicit, so stages stay decoupled); ``"static"`` -- static
             loads. (The reference's "previous stage of the iterate" would couple neighbouring stages and
             break the stage structure that FATROP/HPIPM exploit.)
+        path_model: ``"local"`` -- per stage, a cubic Taylor model of the spline around the shifted previous
+            plan's theta (NLP parameters; cheap derivatives), with theta kept within +-``path_window`` of
+            the expansion point; ``"global"`` -- CasADi B-spline interpolants of the whole path.
+        path_window: half-width of the theta box around each expansion point with the local model [m].
         obstacle_margin: clearance added to both ellipse semi-axes [m].
         obstacle_decay: rate c in e_Obs = exp(-c (sqrt(h) - 1)) [-].
         edge_decay: rate c in e_Edg = exp(-c d) [1/m].
@@ -181,6 +193,8 @@ class MPCCParams:
     friction_fraction: float = 0.99
     friction_circle: bool = False
     load_transfer: str = "force_states"
+    path_model: str = "local"
+    path_window: float = 4.0
     obstacle_margin: float = 0.3
     obstacle_decay: float = 3.0
     edge_decay: float = 2.0
@@ -205,6 +219,9 @@ class MPCCParams:
             raise ValueError(
                 f"{o}.load_transfer = {self.load_transfer!r} is invalid: allowed {', '.join(LOAD_TRANSFER)}"
             )
+        if self.path_model not in PATH_MODELS:
+            raise ValueError(f"{o}.path_model = {self.path_model!r} is invalid: allowed {', '.join(PATH_MODELS)}")
+        check_range(o, "path_window", self.path_window, 0.0, 100.0, unit="m")
         check_range(o, "obstacle_margin", self.obstacle_margin, 0.0, 10.0, low_open=False, unit="m")
         check_range(o, "obstacle_decay", self.obstacle_decay, 0.0, 100.0)
         check_range(o, "edge_decay", self.edge_decay, 0.0, 100.0, unit="1/m")

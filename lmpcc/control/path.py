@@ -33,7 +33,28 @@ import casadi as ca
 import numpy as np
 from scipy.interpolate import CubicSpline, PchipInterpolator
 
-__all__ = ["ReferencePath", "Projection", "contouring_lag"]
+__all__ = ["ReferencePath", "Projection", "contouring_lag", "LOCAL_FIELDS", "local_errors"]
+
+LOCAL_FIELDS = ("theta", "x", "dx", "ddx", "dddx", "y", "dy", "ddy", "dddy", "phi", "kappa", "dkappa")
+"""Per-stage parameters of the local path model: expansion point theta_bar [m], X_ref and its first three
+theta-derivatives, the same for Y_ref, heading [rad], curvature [1/m] and its derivative [1/m^2]."""
+
+
+def local_errors(x: Any, y: Any, theta: Any, p: Any) -> tuple[Any, Any]:
+    """(e_Con, e_Lag) against the local path model with parameters ``p`` (:data:`LOCAL_FIELDS`).
+
+    With D = theta - theta_bar the path is the cubic Taylor polynomial of the spline,
+    X_ref = X + dX D + ddX D^2/2 + dddX D^3/6 (same for Y; exact within one spline segment), and
+    phi = phi_bar + kappa D + dkappa D^2/2. Pure polynomial/trigonometric expressions, so the NLP's
+    derivatives are cheap; valid while |D| stays a few metres (the NLP bounds it).
+    """
+    d = theta - p[0]
+    d2 = d * d
+    d3 = d2 * d
+    xr = p[1] + p[2] * d + p[3] * d2 / 2.0 + p[4] * d3 / 6.0
+    yr = p[5] + p[6] * d + p[7] * d2 / 2.0 + p[8] * d3 / 6.0
+    phi = p[9] + p[10] * d + p[11] * d2 / 2.0
+    return contouring_lag(x, y, xr, yr, phi)
 
 # 5-point Gauss-Legendre nodes/weights on [0, 1] for the arc length of each spline segment.
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(5)
@@ -240,6 +261,17 @@ class ReferencePath:
         """Symbolic (e_Con, e_Lag) for CasADi expressions x, y, theta."""
         f = self.casadi_functions()
         return contouring_lag(x, y, f["x_ref"](theta), f["y_ref"](theta), f["phi"](theta))
+
+    def local_parameters(self, theta_bar: Any) -> np.ndarray:
+        """(n, 12) local path-model parameters (:data:`LOCAL_FIELDS`) at expansion points theta_bar [m]."""
+        th = np.atleast_1d(self._clip(theta_bar))
+        h = 1e-3
+        dk = (self.curvature(th + h) - self.curvature(th - h)) / (2.0 * h)
+        cols = [th]
+        for spl in (self._sx, self._sy):
+            cols += [spl(th), spl(th, 1), spl(th, 2), spl(th, 3)]
+        cols += [self.heading(th), self.curvature(th), dk]
+        return np.column_stack(cols)
 
     # --- projection -------------------------------------------------------------------------------
     def project(

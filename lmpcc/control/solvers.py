@@ -57,9 +57,17 @@ class NLPSolver:
         nlp: ``{"x", "p", "f", "g"}`` SX expressions.
         lbg, ubg: constraint bounds.
         params: solver choice and limits.
+        structure: the OCP block structure ``{"N", "nx", "nu", "ng"}`` (lists per stage) for HPIPM.
     """
 
-    def __init__(self, nlp: dict[str, Any], lbg: np.ndarray, ubg: np.ndarray, params: SolverParams) -> None:
+    def __init__(
+        self,
+        nlp: dict[str, Any],
+        lbg: np.ndarray,
+        ubg: np.ndarray,
+        params: SolverParams,
+        structure: dict[str, Any] | None = None,
+    ) -> None:
         if not isinstance(params, SolverParams):
             raise ValueError(f"NLPSolver: params = {params!r} is invalid: expected SolverParams")
         self.params = params
@@ -67,12 +75,13 @@ class NLPSolver:
         self.ubg = np.asarray(ubg, dtype=float)
         self._g = ca.Function("g", [nlp["x"], nlp["p"]], [nlp["g"]])
         self.name = params.name
-        self.solver = ca.nlpsol("mpcc_" + params.name, self._plugin(), nlp, self._options())
+        self._nlp = nlp
+        self.solver = ca.nlpsol("mpcc_" + params.name, self._plugin(), nlp, self._options(structure))
 
     def _plugin(self) -> str:
         return {"ipopt": "ipopt", "sqp": "sqpmethod", "fatrop": "fatrop"}[self.params.name]
 
-    def _options(self) -> dict[str, Any]:
+    def _options(self, structure: dict[str, Any] | None) -> dict[str, Any]:
         p = self.params
         common: dict[str, Any] = {"print_time": False, "error_on_fail": False}
         if p.name == "ipopt":
@@ -106,9 +115,22 @@ class NLPSolver:
             elif p.qpsol == "osqp":
                 qp_opts.update({"osqp": {"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 4000}})
             elif p.qpsol == "hpipm":
-                qp_opts.update({"hpipm": {"warm_start": 0}})
+                if structure is None:
+                    raise ValueError("SolverParams.qpsol = 'hpipm' needs the OCP structure (N, nx, nu, ng)")
+                qp_opts.update(structure)
+                qp_opts["hpipm"] = {"warm_start": 0, "mode": "speed", "iter_max": 100}
+            extra: dict[str, Any] = {}
+            if p.sqp_hessian == "objective":
+                w, par = self._nlp["x"], self._nlp["p"]
+                lam_f = ca.SX.sym("lam_f")
+                lam_g = ca.SX.sym("lam_g", self._nlp["g"].shape[0])
+                hess = lam_f * ca.hessian(self._nlp["f"], w)[0]
+                extra["hess_lag"] = ca.Function(
+                    "nlp_hess_l", [w, par, lam_f, lam_g], [hess], ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"]
+                )
             return {
                 **common,
+                **extra,
                 "qpsol": p.qpsol,
                 "qpsol_options": qp_opts,
                 "max_iter": p.max_iter,
