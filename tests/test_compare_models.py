@@ -84,3 +84,19 @@ def test_bad_input_is_reported():
     with pytest.raises(ValueError, match="strictly increasing"):
         CompareSettings(speed=V60, ay_levels=(4.0, 2.0))
     assert main(["compare-models", "--speed", "500", "--no-progress"]) == 2
+
+
+def test_commonroad_mu_is_fixed_by_its_tyre_data():
+    with pytest.raises(ValueError, match="commonroad"):
+        compare_models(V60, ("commonroad",), None, progress=False, mu=0.8)
+
+
+@pytest.mark.slow
+def test_commonroad_low_resolution(tmp_path):
+    summary = compare_models(V60, ("commonroad",), tmp_path, progress=False, ay_levels=(2.0,), hold_time=2.0,
+                             refine=0, step_duration=2.0)
+    res = summary["plants"]["commonroad"]
+    assert res["vehicle"]["mass"] == pytest.approx(1093.3, rel=1e-3)
+    assert res["steady_state"][0]["ay"] == pytest.approx(2.0, rel=0.03)
+    assert abs(res["agreement"]["max_abs_pct_linear"]["r"]) < 5.0
+    assert (tmp_path / "compare_models.png").exists()

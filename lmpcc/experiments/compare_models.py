@@ -28,7 +28,7 @@ Manoeuvres (:mod:`lmpcc.scenarios.manoeuvres`):
    controller. Both models receive the same commanded angle (the plant then applies its actuator lag).
    Yaw-rate metrics: steady value (mean of the last 0.5 s), peak, overshoot (peak / steady - 1), rise
    time (10 % -> 90 % of steady), response time (50 % steering -> 90 % yaw rate) and peak time (50 %
-   steering -> peak).
+   steering -> peak; ``null`` when the overshoot is below 0.5 %, i.e. there is no distinct peak).
 
 Outputs in ``--out`` (default ``results/compare-models``), written atomically:
 
@@ -71,6 +71,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import re
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
@@ -166,20 +167,22 @@ class CompareSettings:
 # ----------------------------------------------------------------------------------------------------
 # plants
 def _make_plant(name: str, mu: float | None) -> Any:
-    """A noise-free plant ``name`` on friction ``mu`` (``None``: nominal), and its nominal VehicleParams."""
-    if name == "highfidelity":
-        from lmpcc.sim.double_track_plant import DoubleTrackPlant
-        from lmpcc.sim.params import DoubleTrackParams
-        from lmpcc.sim.sensors import SensorParams
+    """A noise-free plant ``name`` on friction ``mu`` (``None``: nominal); ``plant.params`` is its nominal car."""
+    from lmpcc.sim.factory import make_plant
 
+    if name == "highfidelity":
         vehicle = VehicleParams()
         if mu is not None:
+            # Model and plant share the road friction: the comparison is about structure, not a wrong mu.
             vehicle = config.replace(vehicle, tyre=config.replace(vehicle.tyre, mu=float(mu)))
-        return DoubleTrackPlant(DoubleTrackParams(vehicle=vehicle, sensors=SensorParams.noise_free()))
+        return make_plant("double_track", noise=False, vehicle=vehicle, mu=mu)
     if name == "commonroad":
-        from lmpcc.sim import commonroad
-
-        return commonroad.make_comparison_plant(mu)
+        if mu is not None:
+            raise ValueError(
+                f"mu = {mu!r} is invalid for plant 'commonroad': its tyre data fix the friction; "
+                "omit --mu or use --plant highfidelity"
+            )
+        return make_plant("commonroad_mb", noise=False)
     raise ValueError(f"plant = {name!r} is invalid: allowed {', '.join(PLANTS)} or all")
 
 
@@ -418,13 +421,16 @@ def step_response_metrics(t: np.ndarray, r: np.ndarray, ay: np.ndarray, manoeuvr
         return float(t[k - 1] + (abs(level) - r0) / (r1 - r0) * (t[k] - t[k - 1])) if r1 != r0 else float(t[k])
 
     t10, t90 = crossing(0.1 * r_ss), crossing(0.9 * r_ss)
+    overshoot = 100.0 * (abs(r_peak) / abs(r_ss) - 1.0) if r_ss != 0 else math.nan
+    # A monotone response has no distinct peak: its "peak" is wherever noise puts the maximum.
+    has_peak = math.isfinite(overshoot) and overshoot >= 0.5
     return {
         "r_steady": r_ss,
         "r_peak": r_peak,
-        "overshoot_pct": 100.0 * (abs(r_peak) / abs(r_ss) - 1.0) if r_ss != 0 else math.nan,
+        "overshoot_pct": overshoot,
         "rise_time": t90 - t10,
         "response_time": t90 - manoeuvre.t_half,
-        "peak_time": float(t[k_peak]) - manoeuvre.t_half,
+        "peak_time": float(t[k_peak]) - manoeuvre.t_half if has_peak else math.nan,
         "ay_steady": float(np.mean(ay[tail])),
     }
 
@@ -560,8 +566,11 @@ def _compare_plant(name: str, s: CompareSettings, progress_enabled: bool) -> dic
 
 # ----------------------------------------------------------------------------------------------------
 # report
-def _f(v: float, fmt: str) -> str:
-    return "n/a" if v is None or not math.isfinite(v) else format(v, fmt)
+def _f(v: float | None, fmt: str) -> str:
+    if v is not None and math.isfinite(v):
+        return format(v, fmt)
+    width = re.match(r"[+\- ]?(\d*)", fmt).group(1)
+    return "n/a".rjust(int(width) if width else 0)
 
 
 def format_report(summary: dict[str, Any]) -> str:
