@@ -250,12 +250,12 @@ def _nominal_limit(params: VehicleParams, tyre: str, speed: float) -> float:
     return lo
 
 
-def _hold_level(plant: Any, driver: _Driver, target: SteadyStateTarget, hold: float, s: CompareSettings,
-                tyre: str) -> dict[str, Any]:
+def _hold_level(plant: Any, driver: _Driver, target: SteadyStateTarget, hold: float,
+                s: CompareSettings) -> dict[str, Any]:
     """Drive one level; return the averaged truth over the window, or the reason it was not reached."""
     from lmpcc.sim.plant import ActuatorCommand, PlantFailure
 
-    ff = _nominal_delta(driver.p, tyre, target.speed, target.ay)
+    ff = _nominal_delta(driver.p, s.tyre, target.speed, target.ay)
     if ff is not None:
         # Keep the learned integral part: only the feed-forward changes between levels.
         driver.delta_ff = ff
@@ -295,7 +295,7 @@ def _plant_point(rows: Sequence[Any], model: SingleTrack, params: VehicleParams,
     ax = np.array([t.ax for t in rows])
     a_f, a_r = model.slip_angles(x, u[:, 0])
     # The same-state forces are the learning targets: evaluated per sample with the measured a_x.
-    f_model = model.axle_forces(x, u, ax=np.clip(ax, -5.0, 5.0)) if model.load_transfer else model.axle_forces(x, u)
+    f_model = model.axle_forces(x, u, ax=ax)
     m = lambda v: float(np.mean(v))
     pt: dict[str, Any] = {
         "ay_target": float(ay_target),
@@ -357,7 +357,7 @@ def _steady_sweep(plant: Any, params: VehicleParams, s: CompareSettings, mu: flo
     failed: dict[str, Any] | None = None
     first = True
     for target in progress(ladder.targets()):
-        res = _hold_level(plant, driver, target, s.hold_time * (1.5 if first else 1.0), s, s.tyre)
+        res = _hold_level(plant, driver, target, s.hold_time * (1.5 if first else 1.0), s)
         first = False
         attempts.append({"ay_target": target.ay, "reached": res["reached"], "reason": res["reason"]})
         if not res["reached"]:
@@ -377,7 +377,7 @@ def _steady_sweep(plant: Any, params: VehicleParams, s: CompareSettings, mu: flo
             driver.i_r = last_integral
             driver.delta_ff = float(points[-1]["delta"]) - driver.ki_r * last_integral
             target = SteadyStateTarget(s.speed, mid)
-            res = _hold_level(plant, driver, target, s.hold_time, s, s.tyre)
+            res = _hold_level(plant, driver, target, s.hold_time, s)
             attempts.append({"ay_target": mid, "reached": res["reached"], "reason": res["reason"]})
             if res["reached"]:
                 points.append(_plant_point(res["rows"], model, params, s.tyre, mid))
