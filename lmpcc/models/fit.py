@@ -5,8 +5,8 @@
 - ``"lbfgs"``: limited-memory BFGS (two-loop recursion, memory 10) with a backtracking Armijo line search
   that treats a non-finite objective or gradient (``+inf`` from an indefinite Laplace point, NaN from a
   failed factorisation) as a rejected trial point and halves the step;
-- ``"adam"``: ``torch.optim.Adam``; a non-finite objective or gradient undoes the step and halves the
-  learning rate.
+- ``"adam"``: Adam (beta = 0.9, 0.999); a non-finite objective or gradient undoes the step, resets the
+  moments and halves the learning rate.
 
 Both keep the parameters of the best finite objective seen, stop early when the best value has not
 improved by ``tol * max(1, |best|)`` for ``patience`` iterations (or the gradient's largest entry is
@@ -228,36 +228,40 @@ def _adam(
     patience: int,
     bar: Callable[[float], None],
 ) -> tuple[list[float], torch.Tensor, float, bool, str, int]:
+    # Adam (Kingma & Ba 2015, beta = (0.9, 0.999)) on the flat parameter vector; written out rather than
+    # torch.optim.Adam, whose first use imports torch._dynamo (seconds of start-up).
+    b1, b2, eps = 0.9, 0.999, 1e-8
     x = obj.get()
     best_f, best_x = math.inf, x.clone()
     history: list[float] = []
-    # Adam works on a private copy of the flat vector; the model parameters follow via obj.set
-    xv = torch.nn.Parameter(x.clone())
-    opt = torch.optim.Adam([xv], lr=lr)
+    m1 = torch.zeros_like(x)
+    m2 = torch.zeros_like(x)
+    t = 0
     stall = 0
     it = 0
     msg = "max_iter reached"
     converged = False
     last_good = x.clone()
     while it < max_iter:
-        f, g = obj(xv.detach())
+        f, g = obj(x)
         if g is None:
-            # undo the last step and shrink the rate
-            with torch.no_grad():
-                xv.copy_(last_good)
-            for grp in opt.param_groups:
-                grp["lr"] *= 0.5
-            if opt.param_groups[0]["lr"] < 1e-10:
+            # undo the last step, forget the momentum that led there, and shrink the rate
+            x = last_good.clone()
+            m1.zero_()
+            m2.zero_()
+            t = 0
+            lr *= 0.5
+            if lr < 1e-10:
                 msg = "learning rate underflow after repeated non-finite objectives"
                 break
             continue
-        last_good = xv.detach().clone()
+        last_good = x.clone()
         it += 1
         history.append(-f)
         bar(-f)
         improvement = best_f - f
         if f < best_f:
-            best_f, best_x = f, xv.detach().clone()
+            best_f, best_x = f, x.clone()
         if float(g.abs().max()) <= gtol:
             converged, msg = True, f"gradient below gtol = {gtol:g}"
             break
@@ -268,8 +272,10 @@ def _adam(
                 break
         else:
             stall = 0
-        xv.grad = g.clone()
-        opt.step()
+        t += 1
+        m1 = b1 * m1 + (1 - b1) * g
+        m2 = b2 * m2 + (1 - b2) * g * g
+        x = x - lr * (m1 / (1 - b1**t)) / ((m2 / (1 - b2**t)).sqrt() + eps)
     return history, best_x, best_f, converged, msg, it
 
 

@@ -229,12 +229,12 @@ class LaplaceGP(ProbabilisticModel):
     def posterior(self) -> Posterior:
         """Frozen a/C terms: a = alpha, C = (K + W^-1)^-1 (dense, possibly indefinite), with transforms."""
         alpha, Z, xs = self._terms()
-        obs = float(observation_variance(self.likelihood, allow_inf=True))
+        obs = float(observation_variance(self.likelihood, allow_inf=True).detach())
         lik = self.likelihood
         meta = {"model": "LaplaceGP", "likelihood": type(lik).__name__}
         if hasattr(lik, "deg_free"):
-            meta["deg_free"] = float(lik.deg_free.reshape(()))
-        meta["noise"] = float(lik.noise.reshape(()))
+            meta["deg_free"] = float(lik.deg_free.detach().reshape(()))
+        meta["noise"] = float(lik.noise.detach().reshape(()))
         if self.diagnostics is not None:
             meta["n_negative_w"] = self.diagnostics.n_negative_w
         return Posterior(

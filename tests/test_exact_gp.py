@@ -1,0 +1,225 @@
+"""ExactGP baseline, Laplace = exact GP for a Gaussian likelihood, transforms, kernels, bad input."""
+
+import math
+
+import gpytorch
+import numpy as np
+import pytest
+import torch
+
+from lmpcc.models import (
+    ExactGP,
+    GaussianLikelihood,
+    LaplaceGP,
+    NoVarianceError,
+    Standardize,
+    StudentTLikelihood,
+    default_kernel,
+    kernel_spec,
+)
+
+torch.set_default_dtype(torch.float64)
+
+
+def data(n=40, d=2, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(n, d, generator=g) * 4 - 2
+    y = torch.sin(2 * x[:, 0]) + 0.5 * x[:, -1] + 0.1 * torch.randn(n, generator=g)
+    return x, y
+
+
+def kernel(d, ls=(0.7, 1.4), os=1.3):
+    k = default_kernel(d)
+    k.base_kernel.lengthscale = torch.tensor(ls[:d])
+    k.outputscale = os
+    return k
+
+
+def constant_mean(c=0.2):
+    m = gpytorch.means.ConstantMean()
+    m.constant = torch.tensor(c)
+    return m
+
+
+def test_exact_lml_equals_cholesky_formula_total():
+    x, y = data()
+    model = ExactGP(x, y, likelihood=GaussianLikelihood(noise=0.03), covar_module=kernel(2), mean_module=constant_mean())
+    lml = float(model.log_marginal_likelihood().detach())
+    K = model.covar_module(x).to_dense().detach() + 0.03 * torch.eye(40)
+    r = y - 0.2
+    L = torch.linalg.cholesky(K)
+    ref = -0.5 * float(r @ torch.cholesky_solve(r[:, None], L)[:, 0]) - float(torch.log(torch.diagonal(L)).sum())
+    ref -= 20 * math.log(2 * math.pi)
+    assert lml == pytest.approx(ref, rel=1e-12)
+
+
+def _pair(transform=None, noise=0.03):
+    x, y = data(seed=1)
+    lap = LaplaceGP(x, y, likelihood=GaussianLikelihood(noise=noise), covar_module=kernel(2),
+                    mean_module=constant_mean(), transform=transform)
+    ex = ExactGP(x, y, likelihood=GaussianLikelihood(noise=noise), covar_module=kernel(2),
+                 mean_module=constant_mean(), transform=transform)
+    return lap, ex
+
+
+@pytest.mark.parametrize("transform", [None, "standardize"])
+def test_laplace_with_gaussian_likelihood_equals_exact_gp(transform):
+    lap, ex = _pair(transform)
+    a = lap.log_marginal_likelihood()
+    b = ex.log_marginal_likelihood()
+    assert float(a.detach()) == pytest.approx(float(b.detach()), rel=1e-8)
+    a.backward()
+    b.backward()
+    grads_l = {n: p.grad for n, p in lap.named_parameters()}
+    grads_e = {n.replace("gp.", "", 1): p.grad for n, p in ex.named_parameters()}
+    assert grads_l.keys() == grads_e.keys()
+    for n in grads_l:
+        torch.testing.assert_close(grads_l[n], grads_e[n], rtol=1e-7, atol=1e-9, msg=n)
+    lap.eval()
+    ex.eval()
+    xq = torch.rand(30, 2, generator=torch.Generator().manual_seed(2)) * 5 - 2.5
+    pl, pe = lap.predict(xq), ex.predict(xq)
+    for field in ("mean", "variance", "observed_variance"):
+        torch.testing.assert_close(getattr(pl, field), getattr(pe, field), rtol=1e-8, atol=1e-10, msg=field)
+
+
+def test_student_t_with_huge_nu_approaches_exact_gp():
+    x, y = data(seed=3)
+    s2 = 0.03
+    st = LaplaceGP(x, y, likelihood=StudentTLikelihood(deg_free=1e6, noise=s2), covar_module=kernel(2))
+    ex = ExactGP(x, y, likelihood=GaussianLikelihood(noise=s2), covar_module=kernel(2))
+    a = float(st.log_marginal_likelihood().detach())
+    b = float(ex.log_marginal_likelihood().detach())
+    assert a == pytest.approx(b, rel=1e-4)
+    assert a != b
+    st.eval()
+    ex.eval()
+    xq = torch.rand(10, 2, generator=torch.Generator().manual_seed(4)) * 4 - 2
+    torch.testing.assert_close(st.predict(xq).mean, ex.predict(xq).mean, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(st.predict(xq).variance, ex.predict(xq).variance, rtol=1e-4, atol=1e-6)
+
+
+def test_exact_posterior_equals_predict():
+    x, y = data(seed=5)
+    ex = ExactGP(5.0 * x, 3.0 * y + 1.0, likelihood=GaussianLikelihood(noise=0.02), covar_module=kernel(2),
+                 mean_module=constant_mean(-0.1), transform="standardize")
+    ex.eval()
+    xq = torch.cat([torch.rand(15, 2, generator=torch.Generator().manual_seed(6)) * 20 - 10, ex.train_x[:2]])
+    p = ex.predict(xq)
+    post = ex.posterior()
+    np.testing.assert_allclose(post.mean(xq.numpy()), p.mean.numpy(), rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(post.variance(xq.numpy()), p.variance.numpy(), rtol=1e-9, atol=1e-10)
+    np.testing.assert_allclose(post.variance(xq.numpy(), observed=True), p.observed_variance.numpy(), rtol=1e-9, atol=1e-10)
+    assert post.observation_variance == pytest.approx(0.02)
+    assert post.meta["model"] == "ExactGP"
+
+
+def test_standardize_is_undone_at_prediction():
+    x, y = data(seed=7)
+    scale, shift = 250.0, -40.0
+    a = ExactGP(x, y, covar_module=kernel(2), transform="standardize")
+    b = ExactGP(3.0 * x + 2.0, scale * y + shift, covar_module=kernel(2), transform="standardize")
+    a.eval()
+    b.eval()
+    xq = torch.rand(8, 2, generator=torch.Generator().manual_seed(8)) * 4 - 2
+    pa, pb = a.predict(xq), b.predict(3.0 * xq + 2.0)
+    torch.testing.assert_close(pb.mean, scale * pa.mean + shift, rtol=1e-10, atol=1e-8)
+    torch.testing.assert_close(pb.variance, scale**2 * pa.variance, rtol=1e-10, atol=1e-8)
+    # the evidence is that of the physical targets: the Jacobian -n log(scale) separates the two
+    la = float(a.log_marginal_likelihood().detach())
+    lb = float(b.log_marginal_likelihood().detach())
+    assert lb == pytest.approx(la - 40 * math.log(scale), rel=1e-10)
+    # the transform is stored with the model
+    state = b.state_dict()
+    assert "transform.output_scale" in state and "transform.input_shift" in state
+    t = Standardize()
+    t.load_state_dict({k.split("transform.", 1)[1]: v for k, v in state.items() if k.startswith("transform.")})
+    torch.testing.assert_close(t.transform_inputs(b.train_x), b.transform.transform_inputs(b.train_x))
+
+
+@pytest.mark.parametrize(
+    "base,kind",
+    [
+        (gpytorch.kernels.MaternKernel(nu=0.5, ard_num_dims=2), "matern12"),
+        (gpytorch.kernels.MaternKernel(nu=1.5), "matern32"),
+        (gpytorch.kernels.RBFKernel(ard_num_dims=2), "rbf"),
+    ],
+)
+def test_kernel_conversion_and_swap(base, kind):
+    x, y = data(seed=9)
+    k = gpytorch.kernels.ScaleKernel(base)
+    model = LaplaceGP(x, y, likelihood=StudentTLikelihood(deg_free=4.0, noise=0.02), covar_module=k)
+    spec = kernel_spec(model.covar_module, 2)
+    assert spec.kind == kind and spec.lengthscale.shape == (2,)
+    model.eval()
+    xq = torch.rand(10, 2, generator=torch.Generator().manual_seed(10)) * 4 - 2
+    p = model.predict(xq)
+    post = model.posterior()
+    # matern12 is not differentiable at d = 0 so the export's sqrt(d^2 + eps) shows at ~1e-6 near inputs;
+    # these queries are away from the training inputs
+    np.testing.assert_allclose(post.mean(xq.numpy()), p.mean.numpy(), rtol=1e-8, atol=1e-8)
+    np.testing.assert_allclose(post.variance(xq.numpy()), p.variance.numpy(), rtol=1e-8, atol=1e-8)
+
+
+def test_unsupported_kernels_raise():
+    with pytest.raises(ValueError, match="PeriodicKernel.*unsupported"):
+        kernel_spec(gpytorch.kernels.ScaleKernel(gpytorch.kernels.PeriodicKernel()), 1)
+    with pytest.raises(ValueError, match="LinearKernel"):
+        kernel_spec(gpytorch.kernels.LinearKernel(), 1)
+    with pytest.raises(ValueError, match="lengthscales"):
+        kernel_spec(default_kernel(3), 2)
+    with pytest.raises(ValueError, match="active_dims"):
+        kernel_spec(gpytorch.kernels.ScaleKernel(gpytorch.kernels.RBFKernel(active_dims=[0])), 1)
+    with pytest.raises(ValueError, match="nu"):
+        default_kernel(2, nu=3.5)
+    x, y = data(n=10, seed=11)
+    model = LaplaceGP(x, y, mean_module=gpytorch.means.LinearMean(2))
+    model.eval()
+    model.predict(x[:2])  # predicting works with any mean
+    with pytest.raises(ValueError, match="LinearMean cannot be exported"):
+        model.posterior()
+
+
+@pytest.mark.parametrize("cls", [LaplaceGP, ExactGP])
+def test_bad_training_data_raise(cls):
+    x, y = data(n=10, seed=12)
+    bad_y = y.clone()
+    bad_y[3] = float("nan")
+    with pytest.raises(ValueError, match=r"train_y contains 1 NaN/inf value\(s\), the first at index \(3,\)"):
+        cls(x, bad_y)
+    bad_x = x.clone()
+    bad_x[2, 1] = float("inf")
+    with pytest.raises(ValueError, match="train_x contains"):
+        cls(bad_x, y)
+    with pytest.raises(ValueError, match=r"train_x must have shape \(n, d\); got \(10,\)"):
+        cls(x[:, 0], y)
+    with pytest.raises(ValueError, match=r"train_y must have shape \(n,\); got \(10, 1\)"):
+        cls(x, y[:, None])
+    with pytest.raises(ValueError, match="10 rows but train_y has 9"):
+        cls(x, y[:9])
+    with pytest.raises(ValueError, match="empty"):
+        cls(torch.zeros(0, 2), torch.zeros(0))
+    model = cls(x, y)
+    model.eval()
+    with pytest.raises(ValueError, match=r"x must have shape \(q, 2\); got \(5, 3\)"):
+        model.predict(torch.zeros(5, 3))
+    with pytest.raises(ValueError, match="x contains"):
+        model.predict(torch.tensor([[0.0, float("nan")]]))
+
+
+def test_exact_gp_rejects_student_t():
+    x, y = data(n=10)
+    with pytest.raises(ValueError, match="GaussianLikelihood"):
+        ExactGP(x, y, likelihood=StudentTLikelihood())
+
+
+def test_variance_for_nu_at_most_two_is_infinite_and_documented():
+    x, y = data(n=20, seed=13)
+    lik = StudentTLikelihood(deg_free=1.5, noise=0.01, min_deg_free=1.0, deg_free_margin=0.0)
+    model = LaplaceGP(x, y, likelihood=lik)
+    model.eval()
+    p = model.predict(x[:4])
+    assert bool(torch.isfinite(p.variance).all()) and bool(torch.isinf(p.observed_variance).all())
+    assert math.isinf(model.posterior().observation_variance)
+    with pytest.raises(NoVarianceError, match="needs nu > 2"):
+        model.likelihood.observation_variance()
