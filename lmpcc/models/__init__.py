@@ -19,8 +19,28 @@ from lmpcc.models.laplace_gp import LaplaceGP
 from lmpcc.models.likelihoods import GaussianLikelihood, NoVarianceError, StudentTLikelihood
 from lmpcc.models.posterior import KernelSpec, Posterior
 from lmpcc.models.transforms import Standardize
+from lmpcc.models.inducing import greedy_inducing, kmeans_inducing, select_inducing
+from lmpcc.models.multi_output import IndependentMultiOutput
+from lmpcc.models.persistence import CorruptModelFileError, ModelFileError, ModelMismatchError, load, save
+from lmpcc.models.sparse import SVGP, SparseGP, train_minibatch
+from lmpcc.models.sparse_student_t import SparseStudentT
+from lmpcc.models.student_t_process import StudentTProcess
 
 __all__ = [
+    "CorruptModelFileError",
+    "IndependentMultiOutput",
+    "ModelFileError",
+    "ModelMismatchError",
+    "SVGP",
+    "SparseGP",
+    "SparseStudentT",
+    "StudentTProcess",
+    "greedy_inducing",
+    "kmeans_inducing",
+    "load",
+    "save",
+    "select_inducing",
+    "train_minibatch",
     "ExactGP",
     "FitRecord",
     "GaussianLikelihood",

@@ -109,7 +109,7 @@ def resolve_modules(owner: str, covar_module, mean_module, d: int):
 def versions_meta() -> dict[str, str]:
     import lmpcc
 
-    return {"lmpcc": lmpcc.__version__, "torch": torch.__version__, "gpytorch": gpytorch.__version__}
+    return {"lmpcc": str(lmpcc.__version__), "torch": str(torch.__version__), "gpytorch": str(gpytorch.__version__)}
 
 
 # ---- the model ------------------------------------------------------------------------------------

@@ -1,0 +1,426 @@
+"""Saving and loading trained models: ``save(model, path)`` / ``load(path)``.
+
+A model file is a ``torch.save`` of plain data only (dicts, lists, strings, numbers, tensors), read back
+with ``torch.load(weights_only=True)``, so loading a file never runs code from it. It holds
+
+- ``format`` ``"lmpcc-model"``, ``format_version``, ``kind`` (``"single"`` or ``"multi"``);
+- per model: ``class`` (e.g. ``"LaplaceGP"``), the constructor settings that are not parameters
+  (``init``), descriptions of the kernel, mean, likelihood and transform (``kernel``, ``mean``,
+  ``likelihood``, ``transform``), every gpytorch constraint (type and bounds), which parameters are
+  trainable, the training data (``train_x``, ``train_y``), the complete ``state_dict`` and the
+  ``input_dim`` / ``num_data``;
+- ``meta``: lmpcc, torch and gpytorch versions and the save time (informative);
+- ``digest``: SHA-256 over everything above, so a flipped byte is detected even where the zip container
+  does not notice.
+
+:func:`load` rebuilds the model from the descriptions, loads the state strictly and checks the digest;
+the file is written atomically (:func:`lmpcc.io.atomic_path`). Errors are typed:
+:class:`CorruptModelFileError` (unreadable, truncated, bad digest, missing keys, inconsistent shapes) and
+:class:`ModelMismatchError` (an unknown class or a class other than ``expected``); both derive from
+:class:`ModelFileError` (a ``ValueError``).
+
+Supported: :class:`~lmpcc.models.LaplaceGP`, :class:`~lmpcc.models.ExactGP`,
+:class:`~lmpcc.models.StudentTProcess`, :class:`~lmpcc.models.SparseGP`, :class:`~lmpcc.models.SVGP`,
+:class:`~lmpcc.models.SparseStudentT` and :class:`~lmpcc.models.IndependentMultiOutput` of them, with
+``ScaleKernel`` / ``MaternKernel`` / ``RBFKernel`` kernels, ``ZeroMean`` / ``ConstantMean`` and the lmpcc
+Gaussian / Student-t likelihoods. Constraint bounds are restored; custom constraint transform
+functions are not (the gpytorch defaults are used).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import hashlib
+import math
+import pickle
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import gpytorch
+import torch
+
+from lmpcc.io import atomic_path
+
+__all__ = ["save", "load", "ModelFileError", "CorruptModelFileError", "ModelMismatchError", "FORMAT_VERSION"]
+
+FORMAT = "lmpcc-model"
+FORMAT_VERSION = 1
+
+
+class ModelFileError(ValueError):
+    """A model file cannot be used."""
+
+
+class CorruptModelFileError(ModelFileError):
+    """The file is unreadable, truncated, fails its digest, or its content is inconsistent."""
+
+
+class ModelMismatchError(ModelFileError):
+    """The file holds a different (or unknown) model class than the one asked for."""
+
+
+# ---- descriptions of the gpytorch building blocks ----------------------------------------------
+def _describe_kernel(k: gpytorch.kernels.Kernel) -> dict:
+    if getattr(k, "active_dims", None) is not None or len(getattr(k, "batch_shape", torch.Size())):
+        raise ValueError(f"save: kernel {type(k).__name__} with active_dims or a batch shape cannot be saved")
+    if type(k) is gpytorch.kernels.ScaleKernel:
+        return {"type": "ScaleKernel", "base": _describe_kernel(k.base_kernel)}
+    if type(k) is gpytorch.kernels.MaternKernel:
+        return {"type": "MaternKernel", "nu": float(k.nu), "ard_num_dims": k.ard_num_dims}
+    if type(k) is gpytorch.kernels.RBFKernel:
+        return {"type": "RBFKernel", "ard_num_dims": k.ard_num_dims}
+    raise ValueError(
+        f"save: kernel {type(k).__name__} is not supported: use ScaleKernel, MaternKernel or RBFKernel"
+    )
+
+
+def _build_kernel(desc: dict) -> gpytorch.kernels.Kernel:
+    t = desc.get("type")
+    if t == "ScaleKernel":
+        return gpytorch.kernels.ScaleKernel(_build_kernel(desc["base"]))
+    if t == "MaternKernel":
+        return gpytorch.kernels.MaternKernel(nu=float(desc["nu"]), ard_num_dims=desc["ard_num_dims"])
+    if t == "RBFKernel":
+        return gpytorch.kernels.RBFKernel(ard_num_dims=desc["ard_num_dims"])
+    raise CorruptModelFileError(f"model file: unknown kernel type {t!r}")
+
+
+def _describe_mean(m: gpytorch.means.Mean) -> dict:
+    if type(m) in (gpytorch.means.ZeroMean, gpytorch.means.ConstantMean):
+        return {"type": type(m).__name__}
+    raise ValueError(f"save: mean {type(m).__name__} is not supported: use ZeroMean or ConstantMean")
+
+
+def _build_mean(desc: dict) -> gpytorch.means.Mean:
+    t = desc.get("type")
+    if t == "ZeroMean":
+        return gpytorch.means.ZeroMean()
+    if t == "ConstantMean":
+        return gpytorch.means.ConstantMean()
+    raise CorruptModelFileError(f"model file: unknown mean type {t!r}")
+
+
+def _describe_likelihood(lik) -> dict:
+    from lmpcc.models.likelihoods import GaussianLikelihood, StudentTLikelihood
+
+    if type(lik) in (GaussianLikelihood, StudentTLikelihood):
+        return {"type": type(lik).__name__}
+    raise ValueError(
+        f"save: likelihood {type(lik).__name__} is not supported: use lmpcc.models.GaussianLikelihood or "
+        "StudentTLikelihood"
+    )
+
+
+def _build_likelihood(desc: dict | None):
+    from lmpcc.models.likelihoods import GaussianLikelihood, StudentTLikelihood
+
+    if desc is None:
+        return None
+    t = desc.get("type")
+    if t == "GaussianLikelihood":
+        return GaussianLikelihood()
+    if t == "StudentTLikelihood":
+        # the constraint (and so nu's lower bound) is restored afterwards; start from a value valid for any
+        return StudentTLikelihood(deg_free=1e3, min_deg_free=1.0)
+    raise CorruptModelFileError(f"model file: unknown likelihood type {t!r}")
+
+
+def _describe_transform(t) -> dict:
+    return {"type": "Standardize", "inputs": bool(t.inputs), "outputs": bool(t.outputs), "min_scale": float(t.min_scale)}
+
+
+def _build_transform(desc: dict):
+    from lmpcc.models.transforms import Standardize
+
+    if desc.get("type") != "Standardize":
+        raise CorruptModelFileError(f"model file: unknown transform {desc.get('type')!r}")
+    return Standardize(inputs=bool(desc["inputs"]), outputs=bool(desc["outputs"]), min_scale=float(desc["min_scale"]))
+
+
+def _constraints(model: torch.nn.Module) -> dict:
+    out = {}
+    for path, mod in model.named_modules():
+        if isinstance(mod, gpytorch.constraints.Interval) and path.endswith("_constraint"):
+            out[path] = {"type": type(mod).__name__, "lower": float(mod.lower_bound.max()),
+                         "upper": float(mod.upper_bound.min())}
+    return out
+
+
+def _make_constraint(desc: dict):
+    t, lo, hi = desc["type"], float(desc["lower"]), float(desc["upper"])
+    c = gpytorch.constraints
+    if t == "Positive":
+        return c.Positive()
+    if t == "GreaterThan":
+        return c.GreaterThan(lo)
+    if t == "LessThan":
+        return c.LessThan(hi)
+    if t == "Interval":
+        return c.Interval(lo, hi)
+    raise CorruptModelFileError(f"model file: unknown constraint type {t!r}")
+
+
+def _restore_constraints(model: torch.nn.Module, saved: dict) -> None:
+    current = _constraints(model)
+    if set(current) != set(saved):
+        raise CorruptModelFileError(
+            f"model file: constraints {sorted(saved)} do not match the rebuilt model's {sorted(current)}"
+        )
+    modules = dict(model.named_modules())
+    for path, desc in saved.items():
+        if current[path] == desc:
+            continue
+        parent_path, _, attr = path.rpartition(".")
+        parent = modules[parent_path] if parent_path else model
+        new = _make_constraint(desc).to(torch.float64)
+        if isinstance(parent, gpytorch.Module) and attr[: -len("_constraint")] in parent._parameters:
+            parent.register_constraint(attr[: -len("_constraint")], new, replace=True)
+        else:
+            setattr(parent, attr, new)
+
+
+# ---- per-class settings ------------------------------------------------------------------------
+def _classes() -> dict[str, type]:
+    from lmpcc.models.exact_gp import ExactGP
+    from lmpcc.models.laplace_gp import LaplaceGP
+    from lmpcc.models.sparse import SVGP, SparseGP
+    from lmpcc.models.sparse_student_t import SparseStudentT
+    from lmpcc.models.student_t_process import StudentTProcess
+
+    return {c.__name__: c for c in (LaplaceGP, ExactGP, StudentTProcess, SparseGP, SVGP, SparseStudentT)}
+
+
+def _init_settings(model) -> dict:
+    name = type(model).__name__
+    if name == "LaplaceGP":
+        opts = dataclasses.asdict(model.options)
+        opts = {k: (list(v) if isinstance(v, tuple) else v) for k, v in opts.items()}
+        return {"options": opts}
+    if name == "StudentTProcess":
+        return {"jitter": float(model.jitter)}
+    if name == "SparseGP":
+        return {"method": model.method, "jitter": float(model.jitter), "num_inducing": model.num_inducing}
+    if name in ("SVGP", "SparseStudentT"):
+        return {"jitter": float(model.jitter), "num_inducing": model.num_inducing}
+    return {}
+
+
+def _construct(cls: type, entry: dict, x: torch.Tensor, y: torch.Tensor):
+    name = cls.__name__
+    init = entry["init"]
+    kernel = _build_kernel(entry["kernel"]).double()
+    mean = _build_mean(entry["mean"]).double()
+    lik = _build_likelihood(entry["likelihood"])
+    transform = _build_transform(entry["transform"])
+    d = x.shape[1]
+    if name == "LaplaceGP":
+        from lmpcc.models.laplace import LaplaceOptions
+
+        opts = dict(init["options"])
+        if isinstance(opts.get("start"), list):
+            opts["start"] = tuple(opts["start"])
+        return cls(x, y, likelihood=lik, covar_module=kernel, mean_module=mean, transform=transform,
+                   options=LaplaceOptions(**opts))
+    if name == "ExactGP":
+        return cls(x, y, likelihood=lik, covar_module=kernel, mean_module=mean, transform=transform)
+    if name == "StudentTProcess":
+        return cls(x, y, covar_module=kernel, mean_module=mean, transform=transform, jitter=float(init["jitter"]))
+    # sparse models: Z and q(u) come from the state; build with cheap placeholders of the right shape
+    M = int(init["num_inducing"])
+    Z = torch.linspace(-1.0, 1.0, M, dtype=torch.float64)[:, None].expand(M, d).clone()
+    kw = dict(likelihood=lik, covar_module=kernel, mean_module=mean, transform=transform,
+              inducing_points=Z, jitter=float(init["jitter"]))
+    if name == "SparseGP":
+        return cls(x, y, method=init["method"], **kw)
+    return cls(x, y, init_variational=False, **kw)
+
+
+# ---- payload ------------------------------------------------------------------------------------
+def _entry(model) -> dict:
+    classes = _classes()
+    name = type(model).__name__
+    if classes.get(name) is not type(model):
+        raise ValueError(
+            f"save: model class {type(model).__name__} is not supported: allowed {', '.join(classes)} "
+            "or IndependentMultiOutput"
+        )
+    lik = getattr(model, "likelihood", None)
+    state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    return {
+        "class": name,
+        "init": _init_settings(model),
+        "kernel": _describe_kernel(model.covar_module),
+        "mean": _describe_mean(model.mean_module),
+        "likelihood": None if lik is None else _describe_likelihood(lik),
+        "transform": _describe_transform(model.transform),
+        "constraints": _constraints(model),
+        "trainable": {k: bool(p.requires_grad) for k, p in model.named_parameters()},
+        "input_dim": int(model.input_dim),
+        "num_data": int(model.num_data),
+        "train_x": model.train_x.detach().clone(),
+        "train_y": model.train_y.detach().clone(),
+        "state": state,
+        "extra": _extra_state(model),
+    }
+
+
+def _extra_state(model) -> dict:
+    # the Laplace warm start: with it, the reloaded model's first mode search starts where the saved one ended
+    alpha = getattr(model, "_alpha_last", None) if type(model).__name__ == "LaplaceGP" else None
+    return {"alpha_last": alpha.detach().clone()} if isinstance(alpha, torch.Tensor) else {}
+
+
+def _rebuild(entry: Any, where: str):
+    if not isinstance(entry, dict):
+        raise CorruptModelFileError(f"model file: {where} is not a model entry")
+    need = ("class", "init", "kernel", "mean", "likelihood", "transform", "constraints", "trainable",
+            "input_dim", "num_data", "train_x", "train_y", "state", "extra")
+    missing = [k for k in need if k not in entry]
+    if missing:
+        raise CorruptModelFileError(f"model file: {where} lacks the keys {missing}")
+    classes = _classes()
+    cls = classes.get(entry["class"])
+    if cls is None:
+        raise ModelMismatchError(f"model file: {where} has unknown model class {entry['class']!r}; known {sorted(classes)}")
+    x, y = entry["train_x"], entry["train_y"]
+    if not (isinstance(x, torch.Tensor) and isinstance(y, torch.Tensor) and x.ndim == 2 and y.ndim == 1
+            and x.shape[0] == y.shape[0] == int(entry["num_data"]) and x.shape[1] == int(entry["input_dim"])):
+        raise CorruptModelFileError(f"model file: {where} training data have inconsistent shapes")
+    try:
+        model = _construct(cls, entry, x, y)
+    except (KeyError, TypeError) as err:
+        raise CorruptModelFileError(f"model file: {where} settings are incomplete: {err!r}") from err
+    _restore_constraints(model, entry["constraints"])
+    state = entry["state"]
+    if not isinstance(state, dict):
+        raise CorruptModelFileError(f"model file: {where} state is not a dict")
+    own = model.state_dict()
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    if missing or unexpected:
+        raise CorruptModelFileError(f"model file: {where} state: missing keys {missing}, unexpected keys {unexpected}")
+    # buffers created empty (transform input statistics) resize on load; everything else must match
+    bad = [k for k in own if own[k].numel() and tuple(own[k].shape) != tuple(state[k].shape)]
+    if bad:
+        raise CorruptModelFileError(
+            f"model file: {where} state shapes disagree with the model: "
+            + ", ".join(f"{k} {tuple(state[k].shape)} vs {tuple(own[k].shape)}" for k in bad)
+        )
+    try:
+        model.load_state_dict(state, strict=True)
+    except RuntimeError as err:
+        raise CorruptModelFileError(f"model file: {where} state does not load: {err}") from err
+    for k, p in model.named_parameters():
+        if k in entry["trainable"]:
+            p.requires_grad_(bool(entry["trainable"][k]))
+    alpha = entry["extra"].get("alpha_last") if isinstance(entry["extra"], dict) else None
+    if alpha is not None and hasattr(model, "_alpha_last"):
+        model._alpha_last = alpha
+    model.eval()
+    return model
+
+
+def _digest(obj: Any, h=None) -> str:
+    h = h or hashlib.sha256()
+    if isinstance(obj, dict):
+        h.update(b"{")
+        for k in sorted(obj, key=str):
+            h.update(repr(k).encode())
+            _digest(obj[k], h)
+        h.update(b"}")
+    elif isinstance(obj, (list, tuple)):
+        h.update(b"[")
+        for v in obj:
+            _digest(v, h)
+        h.update(b"]")
+    elif isinstance(obj, torch.Tensor):
+        t = obj.detach().cpu().contiguous()
+        h.update(f"T{t.dtype}{tuple(t.shape)}".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    elif isinstance(obj, float) and math.isnan(obj):
+        h.update(b"nan")
+    else:
+        h.update(repr(obj).encode())
+    return h.hexdigest()
+
+
+def save(model, path: str | Path) -> Path:
+    """Write ``model`` (a supported single-output model or an IndependentMultiOutput) to ``path`` atomically.
+
+    Raises ``ValueError`` for unsupported model classes, kernels, means or likelihoods (before writing).
+    """
+    import lmpcc
+    from lmpcc.models.multi_output import IndependentMultiOutput
+
+    if isinstance(model, IndependentMultiOutput):
+        body = {"kind": "multi", "names": model.names,
+                "models": {n: _entry(m) for n, m in model.items()}}
+        cls_name = "IndependentMultiOutput"
+    else:
+        body = {"kind": "single", "model": _entry(model)}
+        cls_name = type(model).__name__
+    body["format"] = FORMAT
+    body["format_version"] = FORMAT_VERSION
+    body["class"] = cls_name
+    body["meta"] = {
+        "lmpcc": lmpcc.__version__,
+        "torch": str(torch.__version__),
+        "gpytorch": str(gpytorch.__version__),
+        "saved_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+    }
+    payload = {"body": body, "digest": _digest(body)}
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
+    return path
+
+
+def load(path: str | Path, expected: type | None = None):
+    """Read a model written by :func:`save`; the model is returned in eval mode.
+
+    Args:
+        path: the file.
+        expected: optional class the file must hold (e.g. ``LaplaceGP`` or ``IndependentMultiOutput``).
+
+    Raises:
+        FileNotFoundError: no such file.
+        CorruptModelFileError: unreadable, truncated, altered or inconsistent content.
+        ModelMismatchError: another class than ``expected``, or an unknown class.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"model file {path} does not exist")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except (RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile, pickle.UnpicklingError, KeyError) as err:
+        raise CorruptModelFileError(f"model file {path} is unreadable (corrupt or truncated): {err}") from err
+    if not isinstance(payload, dict) or set(payload) != {"body", "digest"} or not isinstance(payload["body"], dict):
+        raise CorruptModelFileError(f"model file {path} is not an lmpcc model file (unexpected top-level content)")
+    body = payload["body"]
+    if body.get("format") != FORMAT:
+        raise CorruptModelFileError(f"model file {path}: format {body.get('format')!r}, expected {FORMAT!r}")
+    if body.get("format_version") != FORMAT_VERSION:
+        raise CorruptModelFileError(
+            f"model file {path}: format_version {body.get('format_version')!r}; this lmpcc reads {FORMAT_VERSION}"
+        )
+    if _digest(body) != payload["digest"]:
+        raise CorruptModelFileError(f"model file {path}: content does not match its SHA-256 digest (altered file)")
+    cls_name = body.get("class")
+    if expected is not None and cls_name != expected.__name__:
+        raise ModelMismatchError(f"model file {path} holds a {cls_name}, not a {expected.__name__}")
+    kind = body.get("kind")
+    if kind == "single":
+        model = _rebuild(body.get("model"), "model")
+        if type(model).__name__ != cls_name:
+            raise CorruptModelFileError(f"model file {path}: class {cls_name!r} disagrees with its model entry")
+        return model
+    if kind == "multi":
+        from lmpcc.models.multi_output import IndependentMultiOutput
+
+        names, entries = body.get("names"), body.get("models")
+        if not isinstance(names, list) or not isinstance(entries, dict) or list(entries) != names:
+            raise CorruptModelFileError(f"model file {path}: multi-output names and models disagree")
+        return IndependentMultiOutput({n: _rebuild(entries[n], f"output {n!r}") for n in names}).eval()
+    raise CorruptModelFileError(f"model file {path}: unknown kind {kind!r}")
