@@ -133,3 +133,20 @@ def test_step_steer_programme():
     assert st.t_half == pytest.approx(0.55)
     with pytest.raises(ValueError, match="amplitude"):
         StepSteer(V60, 0.0)
+
+
+def test_draw_scenario_saves_a_figure(tmp_path):
+    from lmpcc.plotting import draw_footprints, draw_scenario, new_figure, save_figure
+
+    fig, (a, b) = new_figure(2, 1)
+    draw_scenario(a, dlc(1.85, V60))
+    sc = dlc_ca(1.85, V60)
+    draw_scenario(b, sc, x_range=(90.0, 175.0))
+    x = np.linspace(90.0, 175.0, 20)
+    draw_footprints(b, x, np.zeros_like(x), np.zeros_like(x), 4.8, 1.85, every=2)
+    assert b.get_xlim() == (90.0, 175.0)
+    # 3 lane outlines + 2 obstacles + 10 footprints
+    assert len(b.patches) == 15
+    path = save_figure(fig, tmp_path / "course.png")
+    assert path.stat().st_size > 5_000
+    assert not list(tmp_path.glob(".*.tmp*"))
