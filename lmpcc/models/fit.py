@@ -8,6 +8,8 @@
 - ``"adam"``: Adam (beta = 0.9, 0.999); a non-finite objective or gradient undoes the step, resets the
   moments and halves the learning rate.
 
+A :class:`~lmpcc.models.laplace.LaplaceModeError` (``LaplaceOptions(on_failure="raise")``) or any other
+``RuntimeError``/``LinAlgError`` raised by the objective counts as a rejected (non-finite) point too.
 Both keep the parameters of the best finite objective seen, stop early when the best value has not
 improved by ``tol * max(1, |best|)`` for ``patience`` iterations (or the gradient's largest entry is
 below ``gtol``), and may restart from random re-initialisations of the hyperparameters, keeping the best

@@ -25,8 +25,14 @@ so that K^-1 + W > 0 <=> C_N > 0, log|I + K W| = log|B| + log|C_N| (Sylvester) a
 plus a rank-|N| correction: one O(n^3) factorisation per iteration and no jitter on K.
 
 **Evidence** (§3): nlZ = Psi(alpha_hat) + 1/2 log|I + K W|, W unclipped. A point where K^-1 + W is not
-positive definite is not a maximum: the log marginal likelihood is -inf (``det < 0`` or a saddle) and the
-failure is reported (warning or :class:`LaplaceModeError`, per :attr:`LaplaceOptions.on_failure`).
+positive definite is not a maximum: the log marginal likelihood is -inf and the failure is reported
+(warning or :class:`LaplaceModeError`, per :attr:`LaplaceOptions.on_failure`). The sign of det C_N
+(:attr:`Curvature.sign`, from an LU ``slogdet``) tells an odd number of negative eigenvalues (det(I + KW) < 0,
+GPML's +Inf) from a saddle with an even number (GPML would return a finite value there; we do not).
+
+GPML v4.2 ``infLaplace`` defaults are reproduced by ``LaplaceOptions(start="zero", em_max_iter=0,
+newton_max_iter=20, w_floor=0.0, warm_start=False)`` (clipped-W Newton from alpha = 0; the line search is
+backtracking rather than Brent), which stalls on outlier-heavy data where the default search converges.
 
 **Gradient** (§4): with Z = (K + W^-1)^-1 = diag(W)(I + KW)^-1, Sigma_hat = (K^-1 + W)^-1,
 dW = 1/2 diag(Sigma_hat), g = dW * d3lp, g_hat = (I + W K)^-1 g, u = K g_hat,
@@ -177,7 +183,8 @@ class Curvature:
         self.W = W
         Wp = W.clamp_min(0.0)
         self.sp = Wp.sqrt()
-        B = torch.eye(n, dtype=K.dtype) + self.sp[:, None] * K * self.sp[None, :]
+        B = K * torch.outer(self.sp, self.sp)
+        B.diagonal().add_(1.0)
         self.LB, info = torch.linalg.cholesky_ex(B)
         if int(info) != 0:
             raise torch.linalg.LinAlgError("I + S K S is not positive definite: K is not a covariance matrix")
@@ -192,7 +199,8 @@ class Curvature:
             self.sn = (-W[self.neg]).sqrt()
             KN = K[:, self.neg]  # (n, k)
             # Sigma+[:, N] = (I + K W+)^-1 K[:, N] = K[:, N] - K Z+ K[:, N]
-            self.SigN = KN - K @ self._zplus_mv(KN)
+            self.ZpKN = self._zplus_mv(KN)  # Z+ K[:, N]
+            self.SigN = KN - K @ self.ZpKN
             SNN = 0.5 * (self.SigN[self.neg] + self.SigN[self.neg].T)
             C = torch.eye(self.k, dtype=K.dtype) - self.sn[:, None] * SNN * self.sn[None, :]
             self.LC, info = torch.linalg.cholesky_ex(C)
@@ -239,16 +247,16 @@ class Curvature:
             return self._Z, self._dS
         if not self.positive_definite:
             raise torch.linalg.LinAlgError("K^-1 + W is not positive definite: no Laplace posterior")
-        n = self.K.shape[0]
         Binv = torch.cholesky_inverse(self.LB)
         Zp = self.sp[:, None] * Binv * self.sp[None, :]
-        KZp = self.K @ Zp
-        dS = torch.diagonal(self.K) - (KZp * self.K).sum(1)  # diag(Sigma+) (K, Z+ symmetric)
+        # diag(Sigma+) = diag(K - K Z+ K) = diag(K) - colsum(V o V),  V = L_B^-1 S+ K
+        V = torch.linalg.solve_triangular(self.LB, self.sp[:, None] * self.K, upper=False)
+        dS = torch.diagonal(self.K) - (V * V).sum(0)
         Z = Zp
         if self.k:
             N = self.neg
-            # rows N of Q^-1 = (I + K W+)^-1 = I - K Z+
-            R = -KZp[N]
+            # rows N of Q^-1 = (I + K W+)^-1 = I - K Z+ ; (K Z+)[N, :] = (Z+ K[:, N])^T
+            R = -self.ZpKN.T.clone()
             R[torch.arange(self.k), N] += 1.0
             Cinv = torch.cholesky_inverse(self.LC)
             G = self.sn[:, None] * Cinv * self.sn[None, :]  # s C^-1 s  (k, k)
