@@ -18,6 +18,8 @@ COMMANDS: tuple[str, ...] = (
     "compare_models",
     "simulate",
     "sweep",
+    "train",
+    "evaluate_models",
 )
 """Experiment modules that contribute a subcommand, in the order ``--help`` lists them."""
 

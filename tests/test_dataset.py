@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_targets import PARAMS, known_mismatch, synthetic_log
 
 from lmpcc.data.dataset import PAPER_TEST_RUNS, PAPER_TRAIN_RUNS, MismatchDataset, RunKey
 from lmpcc.data.features import FeatureSpec, features_from_log
 from lmpcc.data.log import write_log
 from lmpcc.data.subsample import farthest_point_indices, standardise
 from lmpcc.data.targets import compute_targets
-from test_targets import PARAMS, known_mismatch, synthetic_log
 
 PAPER_RUNS = [("dlc", 55.0), ("dlc", 80.0), ("dlc-ca", 55.0), ("dlc", 60.0), ("dlc-ca", 60.0)]
 
@@ -44,7 +44,7 @@ def test_build_from_logs_with_provenance_and_nan_drops(paper_logs, tmp_path):
     np.testing.assert_array_equal(ds.target("dfy_rear")[ds.run == 0], tg["dfy_rear"].to_numpy()[keep])
     # Per-channel access drops that channel's NaN only (row 12 front force, each run's last dr).
     zf, yf = ds.channel("dfy_front")
-    zr, yr = ds.channel("dr")
+    _, yr = ds.channel("dr")
     assert len(yf) == len(ds) - 1 and len(yr) == len(ds) - 2
     assert np.isfinite(zf).all() and np.isfinite(yf).all()
     with pytest.raises(ValueError, match="channel"):
@@ -76,7 +76,7 @@ def test_paper_split_by_scenario_and_speed(paper_logs):
 def test_random_split_is_seeded_and_disjoint(paper_logs):
     ds = MismatchDataset.from_logs(paper_logs, PARAMS)
     a_train, a_test = ds.random_split(0.25, seed=3)
-    b_train, b_test = ds.random_split(0.25, seed=3)
+    _, b_test = ds.random_split(0.25, seed=3)
     c_train, _ = ds.random_split(0.25, seed=4)
     assert len(a_test) == round(0.25 * len(ds)) and len(a_train) + len(a_test) == len(ds)
     np.testing.assert_array_equal(a_test.t, b_test.t)

@@ -46,6 +46,7 @@ def synthetic_log(
     seed: int = 0,
     scenario: str = "dlc",
     speed_kmh: float | None = None,
+    noisy: tuple[str, ...] = ("fy_front", "fy_rear", "r", "vx", "vy"),
 ) -> RunLog:
     """Simulate the nominal model (+ ``mismatch(x, u, ax)``) under a steering sweep and log it.
 
@@ -53,7 +54,7 @@ def synthetic_log(
     integrated with ``substeps`` midpoint-held RK4 sub-steps) or ``"hold"`` (u_k held, one RK4 step).
     a_x is the model's body-frame specific force at the step start (load transfer with the previous a_x).
     Noise: sigma 150 N on F_y, 0.005 rad/s on r, 0.05 m/s on v_x, v_y, with ``outlier_prob`` outliers of
-    +-(5-15) sigma per channel.
+    +-(5-15) sigma per channel, on the channels in ``noisy``.
     """
     rng = np.random.default_rng(seed)
     model = SingleTrack(PARAMS)
@@ -98,6 +99,8 @@ def synthetic_log(
     meas = {k: v.copy() for k, v in true.items()}
     if noise:
         for name, sigma in (("fy_front", 150.0), ("fy_rear", 150.0), ("r", 0.005), ("vx", 0.05), ("vy", 0.05)):
+            if name not in noisy:
+                continue
             e = sigma * rng.standard_normal(len(t))
             hit = rng.random(len(t)) < outlier_prob
             e[hit] += rng.choice([-1.0, 1.0], hit.sum()) * rng.uniform(5.0, 15.0, hit.sum()) * sigma

@@ -58,7 +58,7 @@ class RunKey:
     scenario: str
     speed_kmh: float
 
-    def matches(self, run: "RunInfo") -> bool:
+    def matches(self, run: RunInfo) -> bool:
         return run.scenario == self.scenario and abs(run.speed_kmh - self.speed_kmh) <= _SPEED_TOL_KMH
 
     def __str__(self) -> str:
@@ -98,7 +98,7 @@ class RunInfo:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "RunInfo":
+    def from_dict(cls, d: dict[str, Any]) -> RunInfo:
         d = dict(d)
         d["speed_kmh"] = math.nan if d.get("speed_kmh") is None else float(d["speed_kmh"])
         return cls(**d)
@@ -168,7 +168,7 @@ class MismatchDataset:
         spec: FeatureSpec | None = None,
         options: TargetOptions | None = None,
         sources: Sequence[str] | None = None,
-    ) -> "MismatchDataset":
+    ) -> MismatchDataset:
         """Build a data set from run logs (paths of Parquet logs or :class:`RunLog` objects).
 
         Args:
@@ -259,7 +259,7 @@ class MismatchDataset:
         ok = self.valid(name)
         return self.features[ok], self.target(name)[ok]
 
-    def subset(self, rows: np.ndarray) -> "MismatchDataset":
+    def subset(self, rows: np.ndarray) -> MismatchDataset:
         """The rows given by a boolean mask or an index array (runs and metadata kept)."""
         rows = np.asarray(rows)
         if rows.dtype == bool and rows.shape != (len(self),):
@@ -271,7 +271,7 @@ class MismatchDataset:
 
     # ------------------------------------------------------------------------------------------------
     # splits
-    def select_runs(self, which: Callable[[RunInfo], bool] | Iterable[int | RunKey]) -> "MismatchDataset":
+    def select_runs(self, which: Callable[[RunInfo], bool] | Iterable[int | RunKey]) -> MismatchDataset:
         """Rows of the runs chosen by a predicate on :class:`RunInfo`, or by run indices / :class:`RunKey`."""
         return self.subset(np.isin(self.run, self._run_ids(which)))
 
@@ -296,23 +296,23 @@ class MismatchDataset:
 
     def split_by_run(
         self, test: Callable[[RunInfo], bool] | Iterable[int | RunKey]
-    ) -> tuple["MismatchDataset", "MismatchDataset"]:
+    ) -> tuple[MismatchDataset, MismatchDataset]:
         """(train, test): the test runs chosen by ``test`` (as in :meth:`select_runs`), the rest for training."""
         in_test = np.isin(self.run, self._run_ids(test))
         return self.subset(~in_test), self.subset(in_test)
 
-    def split_paper(self) -> tuple["MismatchDataset", "MismatchDataset"]:
+    def split_paper(self) -> tuple[MismatchDataset, MismatchDataset]:
         """(train, test) of the paper: :data:`PAPER_TRAIN_RUNS` and :data:`PAPER_TEST_RUNS`.
 
         Runs of other manoeuvres are in neither; a missing manoeuvre raises ``ValueError`` naming it.
         """
         return self.select_runs(PAPER_TRAIN_RUNS), self.select_runs(PAPER_TEST_RUNS)
 
-    def random_split(self, test_fraction: float = 0.2, seed: int = 0) -> tuple["MismatchDataset", "MismatchDataset"]:
+    def random_split(self, test_fraction: float = 0.2, seed: int = 0) -> tuple[MismatchDataset, MismatchDataset]:
         """(train, test) with a random ``test_fraction`` of the rows (seeded) in the test set."""
         config.check_range("MismatchDataset.random_split", "test_fraction", test_fraction, 0.0, 1.0)
         rng = np.random.default_rng(seed)
-        n_test = int(round(test_fraction * len(self)))
+        n_test = round(test_fraction * len(self))
         perm = rng.permutation(len(self))
         mask = np.zeros(len(self), dtype=bool)
         mask[perm[:n_test]] = True
@@ -379,7 +379,7 @@ class MismatchDataset:
         return path
 
     @classmethod
-    def load(cls, path: str | Path) -> "MismatchDataset":
+    def load(cls, path: str | Path) -> MismatchDataset:
         """Read a file written by :meth:`save`; refuses other files with a ``ValueError``."""
         path = Path(path)
         if not path.exists():

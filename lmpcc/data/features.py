@@ -30,7 +30,7 @@ import pandas as pd
 
 from lmpcc.vehicle.backend import Ops, ops_for
 from lmpcc.vehicle.params import VehicleParams
-from lmpcc.vehicle.single_track import DELTA, FXF, FXR, R, VX, VY, SingleTrack
+from lmpcc.vehicle.single_track import DELTA, FXF, FXR, VX, VY, R, SingleTrack
 
 __all__ = [
     "DEFAULT_FEATURES",
@@ -100,7 +100,7 @@ class FeatureSpec:
         return {"names": list(self.names)}
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "FeatureSpec":
+    def from_dict(cls, data: dict[str, Any]) -> FeatureSpec:
         if not isinstance(data, dict) or set(data) != {"names"}:
             raise ValueError(f"FeatureSpec.from_dict: {data!r} is invalid: expected {{'names': [...]}}")
         return cls(tuple(data["names"]))

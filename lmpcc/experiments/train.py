@@ -1,0 +1,505 @@
+"""``lmpcc train``: fit one probabilistic model per mismatch channel from run logs and save it.
+
+Pipeline: logs -> :class:`~lmpcc.data.dataset.MismatchDataset` (targets dF_y,F, dF_y,R, dr and features z,
+:mod:`lmpcc.data`) -> per channel a dictionary of at most ``--n-dict`` points by farthest-point
+subsampling in standardised z -> one model per channel, hyperparameters by maximising its (approximate)
+log marginal likelihood with :func:`lmpcc.models.fit` -> a model directory.
+
+Models (``--model``):
+
+- ``stp``: the paper's STP -- GP prior, Student-t likelihood, Laplace (:class:`lmpcc.models.LaplaceGP` +
+  :class:`~lmpcc.models.StudentTLikelihood`, nu initialised at 4, sigma at 0.1 std(target)); dictionary.
+- ``gp``: exact GP with Gaussian noise (:class:`~lmpcc.models.ExactGP`); dictionary.
+- ``tp``: Student-t process of Shah et al. (:class:`~lmpcc.models.student_t_process.StudentTProcess`); dictionary.
+- ``sgpr``: collapsed sparse GP (VFE) on all training rows, the dictionary as inducing inputs.
+- ``svgp-t``: sparse variational GP with a Student-t likelihood on all rows, the dictionary as inducing inputs.
+
+Kernel (``--kernel``): ARD ``matern52`` (paper, default), ``matern32`` or ``rbf``, each with an output scale.
+
+Model directory (``--out``):
+
+- ``model.json``: format, model kind, kernel, feature names, vehicle parameters, target options, and per
+  channel the training rows (indices into ``train.parquet``) and the file names below;
+- ``train.parquet``: the training :class:`MismatchDataset` (all rows of the selected runs);
+- ``<channel>.pt``: the fitted model's ``state_dict`` (rebuilt on load from the same rows and spec);
+- ``<channel>.posterior.json``: the frozen :class:`~lmpcc.models.Posterior` (a, C, inputs, kernel, transform)
+  for the CasADi export without torch;
+- ``summary.json``: ``command``, ``model``, ``kernel``, ``features``, ``n_dict``, ``logs``, ``dataset``
+  (:meth:`MismatchDataset.summary`) and ``channels.<name>`` with ``n`` (training points of the model),
+  ``n_available`` (rows with a finite target), ``hyperparameters`` (kernel lengthscales and output scale,
+  likelihood noise / degrees of freedom, in standardised units), ``log_marginal_likelihood`` (total, nats),
+  ``fit_time`` [s], ``iterations``, ``converged``, ``message``; ``wall_time`` [s].
+
+:class:`MismatchModel` loads a directory, predicts all channels at features z and builds the CasADi
+function ``(x, u) -> (mean, var)`` of the three mismatches that the MPC's hooks take.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gpytorch
+import numpy as np
+import torch
+
+from lmpcc import config
+from lmpcc.data.dataset import PAPER_TEST_RUNS, PAPER_TRAIN_RUNS, MismatchDataset
+from lmpcc.data.features import DEFAULT_FEATURES, FEATURES, FeatureSpec, features
+from lmpcc.data.targets import INPUT_PROFILES, TARGET_NAMES, TargetOptions
+from lmpcc.io import atomic_path, write_json
+from lmpcc.vehicle.params import VehicleParams
+
+__all__ = [
+    "KERNELS",
+    "MODEL_KINDS",
+    "MismatchModel",
+    "TrainSpec",
+    "build_model",
+    "collect_logs",
+    "hyperparameters",
+    "register",
+    "run",
+    "train",
+]
+
+MODEL_KINDS: tuple[str, ...] = ("stp", "gp", "sgpr", "svgp-t", "tp")
+KERNELS: tuple[str, ...] = ("matern52", "matern32", "rbf")
+SPARSE_KINDS = ("sgpr", "svgp-t")
+FORMAT = "lmpcc-mismatch-model"
+FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class TrainSpec:
+    """What to train.
+
+    Attributes:
+        model: one of :data:`MODEL_KINDS`.
+        kernel: one of :data:`KERNELS`.
+        n_dict: dictionary size per channel (inducing inputs for the sparse models), 1..5000.
+        channels: which mismatch channels get a model (default all three).
+        max_iter: optimiser iterations per run; restarts: extra random restarts.
+        optimizer: ``"lbfgs"`` or ``"adam"``.
+        seed: seed of the restarts and of the sparse models' initialisation.
+        noise_fraction: initial noise standard deviation as a fraction of the target's std (paper: 0.1).
+        deg_free: initial Student-t degrees of freedom (> 2; paper: 4).
+        min_deg_free: lower bound of the Student-t likelihood's nu (>= 2). Near 2 the Gaussian-equivalent
+            variance sigma^2 nu / (nu - 2) the MPC propagates grows without bound; e.g. 2.5 caps it at 5 sigma^2.
+    """
+
+    model: str = "stp"
+    kernel: str = "matern52"
+    n_dict: int = 300
+    channels: tuple[str, ...] = TARGET_NAMES
+    max_iter: int = 100
+    restarts: int = 0
+    optimizer: str = "lbfgs"
+    seed: int = 0
+    noise_fraction: float = 0.1
+    deg_free: float = 4.0
+    min_deg_free: float = 2.0
+
+    def __post_init__(self) -> None:
+        o = type(self).__name__
+        if self.model not in MODEL_KINDS:
+            raise ValueError(f"{o}: model = {self.model!r} is invalid: allowed {', '.join(MODEL_KINDS)}")
+        if self.kernel not in KERNELS:
+            raise ValueError(f"{o}: kernel = {self.kernel!r} is invalid: allowed {', '.join(KERNELS)}")
+        for name, lo, hi in (("n_dict", 1, 5000), ("max_iter", 1, 100000), ("restarts", 0, 100)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+                raise ValueError(f"{o}: {name} = {v!r} is invalid: allowed integers {lo} to {hi}")
+        chans = tuple(self.channels)
+        object.__setattr__(self, "channels", chans)
+        bad = [c for c in chans if c not in TARGET_NAMES]
+        if bad or not chans or len(set(chans)) != len(chans):
+            raise ValueError(f"{o}: channels = {chans!r} is invalid: a non-empty subset of {', '.join(TARGET_NAMES)}")
+        if self.optimizer not in ("lbfgs", "adam"):
+            raise ValueError(f"{o}: optimizer = {self.optimizer!r} is invalid: allowed lbfgs, adam")
+        config.check_range(o, "noise_fraction", self.noise_fraction, 0.0, 10.0)
+        config.check_range(o, "min_deg_free", self.min_deg_free, 2.0, 100.0, low_open=False)
+        config.check_range(o, "deg_free", self.deg_free, max(2.0, self.min_deg_free), 1000.0)
+
+
+# ----------------------------------------------------------------------------------------------------
+# models
+def _kernel(name: str, d: int) -> gpytorch.kernels.Kernel:
+    from lmpcc.models.kernels import default_kernel
+
+    if name == "matern52":
+        return default_kernel(d, 2.5)
+    if name == "matern32":
+        return default_kernel(d, 1.5)
+    return gpytorch.kernels.ScaleKernel(gpytorch.kernels.RBFKernel(ard_num_dims=d)).double()
+
+
+def build_model(spec: TrainSpec, z: np.ndarray, y: np.ndarray, inducing: np.ndarray | None = None) -> torch.nn.Module:
+    """The untrained model of ``spec.model`` on inputs ``z`` (n, d) and targets ``y`` (n,), standardised.
+
+    The noise starts at ``spec.noise_fraction`` of the target's standard deviation (variance
+    noise_fraction^2 in standardised units); ``inducing`` (M, d) are the sparse models' inducing inputs.
+    """
+    from lmpcc.models import ExactGP, GaussianLikelihood, LaplaceGP, StudentTLikelihood
+
+    x = torch.as_tensor(z, dtype=torch.float64)
+    t = torch.as_tensor(y, dtype=torch.float64)
+    d = x.shape[1]
+    s2 = spec.noise_fraction**2
+    kernel = _kernel(spec.kernel, d)
+    if spec.model == "stp":
+        lik = StudentTLikelihood(deg_free=spec.deg_free, noise=s2, min_deg_free=spec.min_deg_free)
+        return LaplaceGP(x, t, likelihood=lik, covar_module=kernel, transform="standardize")
+    if spec.model == "gp":
+        return ExactGP(x, t, likelihood=GaussianLikelihood(noise=s2), covar_module=kernel, transform="standardize")
+    if spec.model == "tp":
+        from lmpcc.models.student_t_process import StudentTProcess
+
+        return StudentTProcess(x, t, covar_module=kernel, transform="standardize", nu=spec.deg_free, noise=s2)
+    z_ind = None if inducing is None else torch.as_tensor(inducing, dtype=torch.float64)
+    m = int(min(spec.n_dict, x.shape[0])) if z_ind is None else int(z_ind.shape[0])
+    if spec.model == "sgpr":
+        from lmpcc.models.sparse import SparseGP
+
+        return SparseGP(x, t, likelihood=GaussianLikelihood(noise=s2), covar_module=kernel, transform="standardize",
+                        num_inducing=m, inducing_points=z_ind, seed=spec.seed)
+    from lmpcc.models.sparse_student_t import SparseStudentT
+
+    return SparseStudentT(x, t, likelihood=StudentTLikelihood(deg_free=spec.deg_free, noise=s2, min_deg_free=spec.min_deg_free),
+                          covar_module=kernel,
+                          transform="standardize", num_inducing=m, inducing_points=z_ind, seed=spec.seed)
+
+
+def _scalar(v: Any) -> float:
+    return float(torch.as_tensor(v).detach().reshape(-1)[0])
+
+
+def hyperparameters(model: torch.nn.Module) -> dict[str, Any]:
+    """Kernel and noise hyperparameters of a fitted model (standardised units), JSON-ready."""
+    from lmpcc.models.kernels import kernel_spec
+
+    out: dict[str, Any] = {}
+    cov = getattr(model, "covar_module", None)
+    if cov is not None:
+        ks = kernel_spec(cov, int(model.train_x.shape[1]))
+        out["kernel"] = ks.kind
+        out["lengthscale"] = [float(v) for v in ks.lengthscale]
+        out["outputscale"] = float(ks.outputscale)
+    lik = getattr(model, "likelihood", None)
+    if lik is not None:
+        out["likelihood"] = type(lik).__name__
+        if hasattr(lik, "noise"):
+            out["noise"] = _scalar(lik.noise)
+        if hasattr(lik, "deg_free"):
+            out["deg_free"] = _scalar(lik.deg_free)
+    else:
+        for name in ("noise", "nu"):
+            if hasattr(model, name):
+                out["deg_free" if name == "nu" else name] = _scalar(getattr(model, name))
+    transform = getattr(model, "transform", None)
+    if transform is not None:
+        out["output_scale"] = float(transform.output_scale)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------
+# the trained set of channel models
+@dataclass
+class MismatchModel:
+    """One trained model per mismatch channel and everything needed to evaluate it on new data.
+
+    Attributes:
+        models: ``{channel: model}`` (any :class:`lmpcc.models.ProbabilisticModel`), in eval mode.
+        spec: the :class:`TrainSpec` used.
+        params: nominal vehicle parameters of the targets and features.
+        feature_spec: the features z the models take.
+        target_options: how the targets were computed.
+        train_set: the training data set; ``rows[channel]`` are each model's training rows in it.
+    """
+
+    models: dict[str, torch.nn.Module]
+    spec: TrainSpec
+    params: VehicleParams
+    feature_spec: FeatureSpec
+    target_options: TargetOptions
+    train_set: MismatchDataset
+    rows: dict[str, np.ndarray]
+    records: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    @property
+    def channels(self) -> tuple[str, ...]:
+        return tuple(self.models)
+
+    def predict(self, z: np.ndarray) -> dict[str, dict[str, np.ndarray]]:
+        """``{channel: {"mean", "variance", "observed_variance"}}`` (physical units) at features z (q, d)."""
+        z = np.asarray(z, dtype=float)
+        if z.ndim != 2 or z.shape[1] != self.feature_spec.dim:
+            raise ValueError(
+                f"MismatchModel.predict: z has shape {z.shape}, expected (q, {self.feature_spec.dim}) "
+                f"[{', '.join(self.feature_spec.names)}]"
+            )
+        out = {}
+        for name, model in self.models.items():
+            model.eval()
+            p = model.predict(torch.as_tensor(z, dtype=torch.float64))
+            out[name] = {
+                "mean": p.mean.detach().numpy().astype(float),
+                "variance": p.variance.detach().numpy().astype(float),
+                "observed_variance": p.observed_variance.detach().numpy().astype(float),
+            }
+        return out
+
+    def posteriors(self) -> dict[str, Any]:
+        """``{channel: Posterior}``: the frozen terms of each model for the CasADi export."""
+        for m in self.models.values():
+            m.eval()
+        return {name: m.posterior() for name, m in self.models.items()}
+
+    def casadi_function(self, kind: str = "SX", observed: bool = True) -> Any:
+        """``casadi.Function`` ``(x[6], u[3]) -> (mean[3], var[3])`` of ``[dF_yF, dF_yR, dr]``.
+
+        The features z(x, u) (:func:`lmpcc.data.features.features`) composed with the stacked closed-form
+        posterior means and variances; channels without a model contribute 0 mean and 0 variance. The mean
+        output is what :class:`lmpcc.control.mpcc.MismatchHook` takes.
+        """
+        import casadi as ca
+
+        from lmpcc.export import stack_closed_form
+
+        sym = ca.SX.sym if kind == "SX" else ca.MX.sym
+        x, u = sym("x", 6), sym("u", 3)
+        z = features(x, u, self.params, self.feature_spec)
+        posts = self.posteriors()
+        stacked = stack_closed_form(posts, kind=kind, observed=observed)
+        mean_p, var_p = stacked(z)
+        means, vars_ = [], []
+        for name in TARGET_NAMES:
+            if name in posts:
+                i = list(posts).index(name)
+                means.append(mean_p[i])
+                vars_.append(var_p[i])
+            else:
+                means.append(0)
+                vars_.append(0)
+        return ca.Function("learned_mismatch", [x, u], [ca.vertcat(*means), ca.vertcat(*vars_)], ["x", "u"],
+                           ["mean", "var"])
+
+    # ---- files --------------------------------------------------------------------------------
+    def save(self, out: str | Path) -> Path:
+        """Write the model directory (module docstring); every file atomically."""
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        self.train_set.save(out / "train.parquet")
+        chans: dict[str, Any] = {}
+        posts = self.posteriors()
+        for name, model in self.models.items():
+            with atomic_path(out / f"{name}.pt") as tmp:
+                torch.save(model.state_dict(), tmp)
+            write_json(out / f"{name}.posterior.json", posts[name].to_state())
+            chans[name] = {"rows": self.rows[name].tolist(), "state": f"{name}.pt",
+                           "posterior": f"{name}.posterior.json"}
+        write_json(out / "model.json", {
+            "format": FORMAT,
+            "version": FORMAT_VERSION,
+            "spec": asdict(self.spec),
+            "params": config.to_dict(self.params),
+            "features": self.feature_spec.to_dict(),
+            "target_options": asdict(self.target_options),
+            "channels": chans,
+            "records": self.records,
+        })
+        return out
+
+    @classmethod
+    def load(cls, path: str | Path) -> MismatchModel:
+        """Read a model directory written by :meth:`save` (models rebuilt and their state loaded)."""
+        path = Path(path)
+        meta_file = path / "model.json"
+        if not meta_file.exists():
+            raise FileNotFoundError(f"model directory {str(path)!r} has no model.json (not written by lmpcc train)")
+        meta = json.loads(meta_file.read_text())
+        if meta.get("format") != FORMAT or meta.get("version") != FORMAT_VERSION:
+            raise ValueError(
+                f"{str(meta_file)!r}: format {meta.get('format')!r} version {meta.get('version')!r} is invalid: "
+                f"this lmpcc reads {FORMAT} version {FORMAT_VERSION}"
+            )
+        sp = dict(meta["spec"])
+        sp["channels"] = tuple(sp["channels"])
+        spec = TrainSpec(**sp)
+        params = config.from_dict(VehicleParams, meta["params"])
+        fspec = FeatureSpec.from_dict(meta["features"])
+        topt = TargetOptions(**meta["target_options"])
+        train_set = MismatchDataset.load(path / "train.parquet")
+        models, rows = {}, {}
+        for name, info in meta["channels"].items():
+            idx = np.asarray(info["rows"], dtype=np.int64)
+            inducing = _inducing_from_state(path / info["state"])
+            model = build_model(spec, train_set.features[idx], train_set.target(name)[idx], inducing)
+            state = torch.load(path / info["state"], weights_only=True)
+            model.load_state_dict(state)
+            model.eval()
+            models[name], rows[name] = model, idx
+        return cls(models, spec, params, fspec, topt, train_set, rows, meta.get("records", {}))
+
+
+def _inducing_from_state(path: Path) -> np.ndarray | None:
+    """Sparse models: inducing inputs in physical units from a saved state (so shapes match on load)."""
+    state = torch.load(path, weights_only=True)
+    z = state.get("inducing_points")
+    if z is None:
+        return None
+    shift, scale = state.get("transform.input_shift"), state.get("transform.input_scale")
+    z = z.detach()
+    if shift is not None and scale is not None and shift.numel():
+        z = z * scale + shift
+    return z.numpy()
+
+
+# ----------------------------------------------------------------------------------------------------
+def train(dataset: MismatchDataset, spec: TrainSpec, params: VehicleParams, options: TargetOptions,
+          *, log: Any = print) -> MismatchModel:
+    """Fit one model per channel of ``spec.channels`` on ``dataset`` (module docstring)."""
+    from lmpcc.models import fit
+
+    if len(dataset) == 0:
+        raise ValueError("train: the data set is empty (no log row has finite features and targets)")
+    dicts = dataset.dictionary(spec.n_dict, spec.channels)
+    models, rows, records = {}, {}, {}
+    for name in spec.channels:
+        valid = np.flatnonzero(dataset.valid(name))
+        if valid.size < 2:
+            raise ValueError(f"train: channel {name!r} has {valid.size} finite target(s); at least 2 are needed")
+        if spec.model in SPARSE_KINDS:
+            idx, inducing = valid, dataset.features[dicts[name]]
+        else:
+            idx, inducing = np.sort(dicts[name]), None
+        torch.manual_seed(spec.seed)
+        model = build_model(spec, dataset.features[idx], dataset.target(name)[idx], inducing)
+        rec = fit(model, optimizer=spec.optimizer, max_iter=spec.max_iter, restarts=spec.restarts,
+                  progress=False, seed=spec.seed)
+        model.eval()
+        models[name], rows[name] = model, idx
+        records[name] = {
+            "n": int(idx.size),
+            "n_available": int(valid.size),
+            "hyperparameters": hyperparameters(model),
+            "log_marginal_likelihood": float(rec.best_value),
+            "fit_time": float(rec.time),
+            "iterations": int(rec.iterations),
+            "converged": bool(rec.converged),
+            "message": str(rec.message),
+        }
+        log(f"  {name:10s} n = {idx.size:5d}  log ML = {rec.best_value:12.3f}  "
+            f"fit {rec.time:6.2f} s  ({rec.iterations} iterations, {rec.message})")
+    return MismatchModel(models, spec, params, dataset.spec, options, dataset, rows, records)
+
+
+def collect_logs(paths: Sequence[str | Path]) -> list[Path]:
+    """Log files from ``--logs`` arguments: files as given, directories searched for ``*.parquet``."""
+    out: list[Path] = []
+    for p in paths:
+        p = Path(p)
+        if p.is_dir():
+            found = sorted(q for q in p.rglob("*.parquet") if not q.name.startswith("."))
+            if not found:
+                raise ValueError(f"--logs: directory {str(p)!r} holds no .parquet log")
+            out.extend(found)
+        elif p.exists():
+            out.append(p)
+        else:
+            raise FileNotFoundError(f"--logs: {str(p)!r} does not exist")
+    if not out:
+        raise ValueError("--logs: give at least one run log")
+    return out
+
+
+def load_dataset(args: argparse.Namespace, params: VehicleParams, spec: FeatureSpec,
+                 options: TargetOptions, part: str) -> tuple[MismatchDataset, list[Path]]:
+    """The data set of ``--logs`` (``--split paper``: the paper's ``part`` = train or test runs)."""
+    paths = collect_logs(args.logs)
+    ds = MismatchDataset.from_logs(paths, params, spec, options)
+    if getattr(args, "split", "all") == "paper":
+        ds = ds.select_runs(PAPER_TRAIN_RUNS if part == "train" else PAPER_TEST_RUNS)
+    return ds, paths
+
+
+def add_common_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--logs", nargs="+", required=True, metavar="PATH",
+                   help="run logs (Parquet, lmpcc.data.log schema) or directories searched for *.parquet")
+    p.add_argument("--split", choices=("all", "paper"), default="all",
+                   help="'all' uses every log; 'paper' keeps the paper's runs (train: DLC 55/80 + DLC-CA 55 km/h, "
+                        "test: DLC 60 + DLC-CA 60 km/h) by the logs' scenario and speed metadata")
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "train",
+        help="fit one probabilistic model per mismatch channel (dF_yF, dF_yR, dr) from run logs",
+        description=__doc__.split("\n\n")[0] + " Writes the model directory and summary.json "
+        "(see lmpcc.experiments.train).",
+    )
+    add_common_arguments(p)
+    p.add_argument("--model", choices=MODEL_KINDS, default="stp",
+                   help="stp: GP + Student-t likelihood + Laplace (paper); gp: exact GP; tp: Student-t process; "
+                        "sgpr: sparse GP (VFE); svgp-t: sparse variational Student-t (default stp)")
+    p.add_argument("--kernel", choices=KERNELS, default="matern52", help="ARD kernel (default matern52, the paper's)")
+    p.add_argument("--n-dict", type=int, default=300, help="dictionary / inducing points per channel (default 300)")
+    p.add_argument("--channels", nargs="+", choices=TARGET_NAMES, default=list(TARGET_NAMES),
+                   help="mismatch channels to model (default all)")
+    p.add_argument("--features", nargs="+", choices=FEATURES, default=list(DEFAULT_FEATURES),
+                   help=f"feature vector z (default {' '.join(DEFAULT_FEATURES)})")
+    p.add_argument("--input-profile", choices=INPUT_PROFILES, default="linear",
+                   help="actuator values over the one-step yaw-rate prediction of the dr target (default linear)")
+    p.add_argument("--vehicle", metavar="FILE", help="vehicle parameters (TOML/YAML/JSON; default: the sedan)")
+    p.add_argument("--deg-free", type=float, default=4.0, help="initial Student-t degrees of freedom (default 4)")
+    p.add_argument("--min-deg-free", type=float, default=2.0,
+                   help="lower bound of the Student-t nu (default 2; >2 bounds the Gaussian-equivalent variance)")
+    p.add_argument("--max-iter", type=int, default=100, help="optimiser iterations per run (default 100)")
+    p.add_argument("--restarts", type=int, default=0, help="random restarts of the hyperparameters (default 0)")
+    p.add_argument("--optimizer", choices=("lbfgs", "adam"), default="lbfgs")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", metavar="DIR", help="model directory (default out/train/<model>)")
+    p.set_defaults(func=run)
+
+
+def vehicle_params(path: str | None) -> VehicleParams:
+    return VehicleParams() if path is None else VehicleParams.load(path)
+
+
+def run(args: argparse.Namespace) -> int:
+    wall0 = time.perf_counter()
+    spec = TrainSpec(model=args.model, kernel=args.kernel, n_dict=args.n_dict, channels=tuple(args.channels),
+                     max_iter=args.max_iter, restarts=args.restarts, optimizer=args.optimizer, seed=args.seed,
+                     deg_free=args.deg_free, min_deg_free=args.min_deg_free)
+    params = vehicle_params(args.vehicle)
+    fspec = FeatureSpec(tuple(args.features))
+    options = TargetOptions(input_profile=args.input_profile)
+    out = Path(args.out) if args.out else Path("out") / "train" / args.model
+    ds, paths = load_dataset(args, params, fspec, options, "train")
+    print(f"lmpcc train: {spec.model} ({spec.kernel}) on {len(ds)} rows from {len(paths)} log(s); "
+          f"dropped {ds.dropped}")
+    model = train(ds, spec, params, options)
+    model.save(out)
+    summary = {
+        "command": "train",
+        "model": spec.model,
+        "kernel": spec.kernel,
+        "features": list(fspec.names),
+        "n_dict": spec.n_dict,
+        "logs": [str(p) for p in paths],
+        "split": args.split,
+        "dataset": ds.summary(),
+        "channels": model.records,
+        "wall_time": time.perf_counter() - wall0,
+        "files": {"model": "model.json", "train_set": "train.parquet",
+                  **{f"{c}_state": f"{c}.pt" for c in model.channels},
+                  **{f"{c}_posterior": f"{c}.posterior.json" for c in model.channels}},
+    }
+    write_json(out / "summary.json", summary)
+    print(f"lmpcc train: wrote {out} (summary.json, model.json) in {summary['wall_time']:.1f} s")
+    return 0

@@ -1,0 +1,178 @@
+"""``lmpcc train`` / ``lmpcc evaluate-models`` end to end on small synthetic logs with a known mismatch,
+Gaussian noise and outliers; model directories load, predict and export to CasADi consistently."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from test_targets import PARAMS, known_mismatch, synthetic_log
+
+from lmpcc.cli import main
+from lmpcc.data.dataset import MismatchDataset
+from lmpcc.data.features import features
+from lmpcc.data.log import write_log
+from lmpcc.data.targets import TargetOptions
+from lmpcc.experiments.evaluate_models import evaluate
+from lmpcc.experiments.train import MismatchModel, TrainSpec, train
+from lmpcc.models.posterior import Posterior
+
+RUNS = [("dlc", 55.0, 0.05), ("dlc", 80.0, 0.07), ("dlc-ca", 55.0, 0.06), ("dlc", 60.0, 0.065)]
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("logs")
+    paths = []
+    for i, (scen, v, amp) in enumerate(RUNS):
+        log = synthetic_log(n_steps=80, speed=v / 3.6, amplitude=amp, mismatch=known_mismatch, noise=True,
+                            seed=10 + i, scenario=scen, speed_kmh=v)
+        paths.append(write_log(root / f"{scen}_{v:g}.parquet", log.frame, log.metadata))
+    return paths
+
+
+@pytest.fixture(scope="module")
+def trained(logs, tmp_path_factory):
+    out = tmp_path_factory.mktemp("model") / "stp"
+    code = main(["train", "--logs", str(logs[0]), str(logs[1]), str(logs[2]), "--model", "stp",
+                 "--n-dict", "100", "--max-iter", "25", "--min-deg-free", "2.5", "--out", str(out)])
+    assert code == 0
+    return out
+
+
+def test_train_cli_writes_a_model_that_loads_and_predicts(trained, logs):
+    summary = json.loads((trained / "summary.json").read_text())
+    assert summary["model"] == "stp" and summary["kernel"] == "matern52"
+    assert summary["dataset"]["n"] == 3 * 81
+    for name in ("dfy_front", "dfy_rear", "dr"):
+        ch = summary["channels"][name]
+        assert ch["n"] == 100 and ch["n_available"] >= 240
+        assert np.isfinite(ch["log_marginal_likelihood"]) and ch["fit_time"] > 0
+        hp = ch["hyperparameters"]
+        assert len(hp["lengthscale"]) == 7 and hp["deg_free"] >= 2.5 and hp["noise"] > 0
+    model = MismatchModel.load(trained)
+    assert model.channels == ("dfy_front", "dfy_rear", "dr")
+    # On an unseen run the learned mean removes a good part of the (noisy) force targets.
+    test = MismatchDataset.from_logs([logs[3]], PARAMS)
+    z = test.features
+    x = _log_state(logs[3])
+    pred = model.predict(z)
+    for name in ("dfy_front", "dfy_rear"):
+        y = test.target(name)
+        assert np.sqrt(np.mean((pred[name]["mean"] - y) ** 2)) < 0.75 * np.sqrt(np.mean(y**2)), name
+        assert np.all(pred[name]["observed_variance"] > pred[name]["variance"])
+    # The frozen posterior files and the CasADi function give the torch model's prediction.
+    post = Posterior.from_state(json.loads((trained / "dfy_front.posterior.json").read_text()))
+    np.testing.assert_allclose(post.mean(z[:20]), pred["dfy_front"]["mean"][:20], rtol=1e-7, atol=1e-6)
+    fn = model.casadi_function()
+    xs, us = x[0][:5], x[1][:5]
+    for k in range(5):
+        mean, var = fn(xs[k], us[k])
+        zk = features(xs[k], us[k], PARAMS)[None, :]
+        pk = model.predict(zk)
+        np.testing.assert_allclose(np.asarray(mean).ravel(), [pk[c]["mean"][0] for c in model.channels],
+                                   rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(var).ravel(), [pk[c]["observed_variance"][0] for c in model.channels],
+                                   rtol=1e-5)
+
+
+def test_log_state_helper_matches_dataset_rows(logs):
+    x, u, _ = _log_state(logs[3])
+    ds = MismatchDataset.from_logs([logs[3]], PARAMS)
+    np.testing.assert_allclose(ds.features, features(x, u, PARAMS))
+
+
+def _log_state(path):
+    """(x, u, a_x) of the measured signals of a log file (rows with finite targets are all rows here)."""
+    from lmpcc.data.log import read_log
+
+    f = read_log(path).frame
+    x = f[[f"meas_{n}" for n in ("X", "Y", "psi", "vx", "vy", "r")]].to_numpy()
+    u = f[["meas_delta", "meas_fx_front", "meas_fx_rear"]].to_numpy()
+    return x, u, f["meas_ax"].to_numpy()
+
+
+def test_evaluate_models_prints_and_writes_the_table(trained, logs, tmp_path, capsys):
+    out = tmp_path / "eval"
+    code = main(["evaluate-models", "--model", str(trained), "--logs", str(logs[3]), "--out", str(out)])
+    assert code == 0
+    text = capsys.readouterr().out
+    for word in ("dfy_front", "dfy_rear", "dr", "RMSE", "MPLD", "2σ cover"):
+        assert word in text
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["channel_order"] == ["dfy_front", "dfy_rear", "dr"]
+    m = summary["channels"]
+    # The numbers are the ones the API computes, and they are sensible.
+    again = evaluate(MismatchModel.load(trained), MismatchDataset.from_logs([logs[3]], PARAMS))
+    for name in m:
+        assert m[name]["rmse"] == pytest.approx(again[name]["rmse"], rel=1e-9)
+        assert m[name]["rmse"] < m[name]["rms_nominal"]
+        assert 0.5 <= m[name]["coverage_2sigma"] <= 1.0
+        assert np.isfinite(m[name]["mpld"]) and np.isfinite(m[name]["mpld_likelihood"])
+    assert m["dfy_front"]["rmse_reduction_pct"] > 20.0
+    assert m["dfy_front"]["n"] == 81 and m["dr"]["n"] == 80
+
+
+def test_paper_split_trains_and_tests_on_the_papers_runs(logs, tmp_path):
+    out = tmp_path / "gp"
+    assert main(["train", "--logs", str(logs[0].parent), "--split", "paper", "--model", "gp", "--n-dict", "40",
+                 "--max-iter", "5", "--channels", "dfy_front", "--out", str(out)]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert sorted((r["scenario"], r["speed_kmh"]) for r in s["dataset"]["runs"]) == [
+        ("dlc", 55.0), ("dlc", 80.0), ("dlc-ca", 55.0)]
+    assert list(s["channels"]) == ["dfy_front"]
+    # The test half needs DLC-CA 60, which these logs do not have: a clear error, exit code 2.
+    assert main(["evaluate-models", "--model", str(out), "--logs", str(logs[0].parent), "--split", "paper"]) == 2
+
+
+@pytest.mark.parametrize("kind", ["gp", "tp", "sgpr", "svgp-t", "stp"])
+def test_every_model_kind_round_trips_through_its_directory(kind, logs, tmp_path):
+    ds = MismatchDataset.from_logs(logs[:2], PARAMS)
+    spec = TrainSpec(model=kind, kernel="matern32" if kind == "gp" else "rbf" if kind == "tp" else "matern52",
+                     n_dict=30, max_iter=5, channels=("dfy_rear", "dr"))
+    model = train(ds, spec, PARAMS, TargetOptions(), log=lambda *_: None)
+    z = ds.features[::7]
+    before = model.predict(z)
+    model.save(tmp_path / kind)
+    back = MismatchModel.load(tmp_path / kind)
+    after = back.predict(z)
+    for name in ("dfy_rear", "dr"):
+        for key in ("mean", "variance", "observed_variance"):
+            np.testing.assert_allclose(after[name][key], before[name][key], rtol=1e-6, atol=1e-10)
+    assert back.records["dr"]["n"] == (len(ds) - 2 if kind in ("sgpr", "svgp-t") else 30)
+    assert back.records["dr"]["hyperparameters"]["kernel"] == spec.kernel
+
+
+def test_bad_arguments_fail_with_clear_messages(logs, tmp_path, capsys):
+    assert main(["train", "--logs", str(tmp_path / "missing.parquet"), "--out", str(tmp_path / "m")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["train", "--logs", str(logs[0]), "--model", "nn"])
+    assert main(["train", "--logs", str(logs[0]), "--n-dict", "0", "--out", str(tmp_path / "m")]) == 2
+    assert "n_dict = 0" in capsys.readouterr().err
+    assert main(["evaluate-models", "--model", str(tmp_path), "--logs", str(logs[0])]) == 2
+    assert "model.json" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="min_deg_free"):
+        TrainSpec(min_deg_free=1.5)
+
+
+def test_stp_recovers_the_true_mismatch_through_force_outliers_where_the_gp_does_not():
+    """Clean state features, force sensors with 150 N noise and 5 % outliers of 5-15 sigma: the Student-t
+    likelihood ignores the outliers and finds the structural error; the Gaussian GP is dragged by them."""
+    runs = [synthetic_log(n_steps=80, speed=v / 3.6, amplitude=a, mismatch=known_mismatch, noise=True, seed=10 + i,
+                          scenario=s, speed_kmh=v, noisy=("fy_front", "fy_rear"))
+            for i, (s, v, a) in enumerate(RUNS)]
+    train_set = MismatchDataset.from_logs(runs[:3], PARAMS)
+    test_set = MismatchDataset.from_logs(runs[3:], PARAMS)
+    f = runs[3].frame
+    truth = known_mismatch(f[[f"true_{n}" for n in ("X", "Y", "psi", "vx", "vy", "r")]].to_numpy(),
+                           f[["true_delta", "true_fx_front", "true_fx_rear"]].to_numpy(), f["true_ax"].to_numpy())
+    errors = {}
+    for kind in ("stp", "gp"):
+        spec = TrainSpec(model=kind, n_dict=100, max_iter=25, min_deg_free=2.5, channels=("dfy_front",))
+        m = train(train_set, spec, PARAMS, TargetOptions(), log=lambda *_: None)
+        errors[kind] = float(np.sqrt(np.mean((m.predict(test_set.features)["dfy_front"]["mean"] - truth[:, 0]) ** 2)))
+    scale = float(np.sqrt(np.mean(truth[:, 0] ** 2)))
+    assert errors["stp"] < 0.25 * scale
+    assert errors["gp"] > 2.0 * errors["stp"]
