@@ -110,3 +110,65 @@ def test_bad_arguments_are_named(plant):
         FaultInjector(PursuitController(plant.params), [1], mode="explode")
     with pytest.raises(ValueError, match="PursuitParams.lookahead_min"):
         PursuitParams(lookahead_min=-1.0)
+
+
+# --- oracle prediction model ------------------------------------------------------------------------
+
+def _cornering_and_braking_state(plant):
+    from lmpcc.sim import PlantInitialState
+
+    plant.reset(PlantInitialState(vx=20.0))
+    for k in range(40):
+        plant.step(ActuatorCommand(0.04 + 0.001 * k, -1500.0, 800.0), 0.05)
+    truth = plant.true_state()
+    return truth, truth.state[:6], truth.state[[10, 11, 12]]
+
+
+def test_oracle_predicts_the_plant_better_than_the_single_track(plant):
+    import casadi as ca
+
+    from lmpcc.control.oracle import OracleModel, OracleOptions
+    from lmpcc.vehicle.single_track import SingleTrack
+
+    truth, x6, u3 = _cornering_and_braking_state(plant)
+    plant_xdot = np.asarray(plant.model.rhs(truth.state, np.array(truth.command)))[:6]
+    oracle = OracleModel(plant.config)
+    nominal = SingleTrack(plant.params)
+    for model in (oracle, OracleModel(plant.config, OracleOptions(newton_steps=2, load_passes=2))):
+        xdot = model.rhs(x6, u3, None, float(truth.ax))
+        err = np.abs(xdot - plant_xdot)[3:]
+        err_st = np.abs(nominal.rhs(x6, u3, None, float(truth.ax)) - plant_xdot)[3:]
+        # v_y_dot and r_dot (the lateral dynamics the mismatch models learn) are several times closer.
+        assert err[1] < 0.3 * err_st[1] and err[2] < 0.3 * err_st[2], (err, err_st)
+        fyf, fyr = model.lateral_forces(x6, u3, float(truth.ax))
+        assert fyf == pytest.approx(truth.fy_front, rel=0.01) and fyr == pytest.approx(truth.fy_rear, rel=0.01)
+    # The same function serves CasADi symbols (what the MPCC builds its NLP from).
+    xs, us = ca.SX.sym("x", 6), ca.SX.sym("u", 3)
+    f = ca.Function("f", [xs, us], [oracle.rhs(xs, us, None, None)])
+    np.testing.assert_allclose(np.asarray(f(x6, u3)).ravel(), oracle.rhs(x6, u3), rtol=1e-12)
+    # The mismatch d enters exactly as in the single-track model (paper eq. 1).
+    d = np.array([300.0, -200.0, 0.01])
+    np.testing.assert_allclose(oracle.rhs(x6, u3, d) - oracle.rhs(x6, u3),
+                               nominal.rhs(x6, u3, d) - nominal.rhs(x6, u3), rtol=1e-9, atol=1e-12)
+    fzf, fzr = oracle.normal_loads(-2.0)
+    assert fzf + fzr == pytest.approx(plant.params.mass * 9.81)
+    assert fzf == pytest.approx(nominal.normal_loads(-2.0)[0])
+
+
+def test_oracle_mpcc_runs_in_the_loop_and_refuses_other_plants(plant):
+    from lmpcc.control.oracle import OracleOptions, oracle_controller
+    from lmpcc.control.params import MPCCParams
+
+    with pytest.raises(ValueError, match="double-track"):
+        oracle_controller(object())
+    with pytest.raises(ValueError, match="OracleOptions.newton_steps"):
+        OracleOptions(newton_steps=-1)
+    sc = get_scenario("dlc", 50 / 3.6, plant.params)
+    ctrl = oracle_controller(plant, params=MPCCParams(horizon=10, n_prob=5))
+    res = run(ctrl, plant, sc, t_max=0.25, progress=False)
+    log = res.log
+    assert res.status == "timeout" and len(log) == 5
+    assert (~log["fallback"]).all() and log["predicted_nx"].iloc[0] == 10
+    # The controller's model is the oracle: its force prediction is logged for the mismatch metric.
+    assert np.all(np.isfinite(log["model_fy_front"])) and np.all(np.isfinite(log["model_r_next"]))
+    assert res.metadata["controller"] == "oracle"

@@ -89,23 +89,27 @@ class SimulationSpec:
         return self.speed_kmh / 3.6
 
 
-def make_plant(name: str, *, mu: float | None = None) -> Any:
-    """The plant ``name`` (``highfidelity`` | ``commonroad``) with its default configuration."""
-    from lmpcc.config import replace
-    from lmpcc.vehicle.params import VehicleParams
+def make_plant(name: str, *, mu: float | None = None, seed: int = 0) -> Any:
+    """The plant ``name`` (``highfidelity`` | ``commonroad``) with default sensors seeded by ``seed``.
 
-    vehicle = VehicleParams()
-    if mu is not None:
-        # The road friction is part of the nominal parameters the MPC is given (the mismatch stays structural).
-        vehicle = replace(vehicle, tyre=replace(vehicle.tyre, mu=float(mu)))
+    ``mu`` (double-track plant only) sets the road friction *and* the nominal ``tyre.mu`` of the
+    vehicle parameters the controllers are given: the MPC knows the road, the mismatch stays structural.
+    """
+    from lmpcc.sim.factory import make_plant as build
+
     if name == "highfidelity":
-        from lmpcc.sim import DoubleTrackParams, DoubleTrackPlant
+        vehicle = None
+        if mu is not None:
+            from lmpcc.config import replace
+            from lmpcc.vehicle.params import VehicleParams
 
-        return DoubleTrackPlant(DoubleTrackParams(vehicle=vehicle))
+            base = VehicleParams()
+            vehicle = replace(base, tyre=replace(base.tyre, mu=float(mu)))
+        return build("double_track", seed=seed, vehicle=vehicle)
     if name == "commonroad":
-        from lmpcc.sim.commonroad import CommonRoadPlant
-
-        return CommonRoadPlant(mu=mu)
+        if mu is not None:
+            raise ValueError("--mu is invalid with --plant commonroad: its tyre data fix the friction")
+        return build("commonroad_mb", seed=seed)
     raise ValueError(f"plant = {name!r} is invalid: allowed {', '.join(map(repr, PLANTS))}")
 
 
@@ -146,7 +150,7 @@ def simulate(spec: SimulationSpec, out: str | Path | None = None, *, progress: b
     from lmpcc.data.log import write_log, write_summary
     from lmpcc.scenarios import get_scenario
 
-    plant = make_plant(spec.plant, mu=spec.mu)
+    plant = make_plant(spec.plant, mu=spec.mu, seed=spec.seed)
     scenario = get_scenario(spec.scenario, spec.speed, plant.params)
     controller = make_controller(spec.controller, plant, ts=spec.ts)
     meta = {"scenario": spec.scenario, "controller": spec.controller, "plant": spec.plant,
