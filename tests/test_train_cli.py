@@ -16,6 +16,8 @@ from lmpcc.data.log import write_log
 from lmpcc.data.targets import TargetOptions
 from lmpcc.experiments.evaluate_models import evaluate
 from lmpcc.experiments.train import MismatchModel, TrainSpec, train
+from lmpcc.models import IndependentMultiOutput, LaplaceGP
+from lmpcc.models.persistence import load as load_model
 from lmpcc.models.posterior import Posterior
 
 RUNS = [("dlc", 55.0, 0.05), ("dlc", 80.0, 0.07), ("dlc-ca", 55.0, 0.06), ("dlc", 60.0, 0.065)]
@@ -53,6 +55,9 @@ def test_train_cli_writes_a_model_that_loads_and_predicts(trained, logs):
         assert len(hp["lengthscale"]) == 7 and hp["deg_free"] >= 2.5 and hp["noise"] > 0
     model = MismatchModel.load(trained)
     assert model.channels == ("dfy_front", "dfy_rear", "dr")
+    # model.pt is an ordinary lmpcc model file: the three channel models as one IndependentMultiOutput.
+    multi = load_model(trained / "model.pt", expected=IndependentMultiOutput)
+    assert multi.names == ["dfy_front", "dfy_rear", "dr"] and isinstance(multi["dr"], LaplaceGP)
     # On an unseen run the learned mean removes a good part of the (noisy) force targets.
     test = MismatchDataset.from_logs([logs[3]], PARAMS)
     z = test.features

@@ -1,7 +1,14 @@
 """lmpcc.data: run-log schema and Parquet I/O (:mod:`lmpcc.data.log`), mismatch targets and data sets."""
 
 from lmpcc.data.dataset import PAPER_TEST_RUNS, PAPER_TRAIN_RUNS, MismatchDataset, RunInfo, RunKey
-from lmpcc.data.features import DEFAULT_FEATURES, FEATURES, FeatureSpec, feature_function, features, features_from_log
+from lmpcc.data.features import (
+    DEFAULT_FEATURES,
+    FEATURES,
+    FeatureSpec,
+    feature_function,
+    features,
+    features_from_log,
+)
 from lmpcc.data.subsample import farthest_point_indices
 from lmpcc.data.targets import TARGET_NAMES, TargetOptions, compute_targets
 

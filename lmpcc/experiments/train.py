@@ -18,10 +18,11 @@ Kernel (``--kernel``): ARD ``matern52`` (paper, default), ``matern32`` or ``rbf`
 
 Model directory (``--out``):
 
-- ``model.json``: format, model kind, kernel, feature names, vehicle parameters, target options, and per
-  channel the training rows (indices into ``train.parquet``) and the file names below;
-- ``train.parquet``: the training :class:`MismatchDataset` (all rows of the selected runs);
-- ``<channel>.pt``: the fitted model's ``state_dict`` (rebuilt on load from the same rows and spec);
+- ``model.pt``: the fitted :class:`~lmpcc.models.IndependentMultiOutput` (one model per channel, named by
+  channel) written by :func:`lmpcc.models.persistence.save` (training data, settings, state, digest);
+- ``model.json``: format, model kind, kernel, feature names, vehicle parameters, target options, fit
+  records, and per channel the training rows (indices into ``train.parquet``) and file names;
+- ``train.parquet``: the training :class:`MismatchDataset` (all rows of the selected runs; provenance);
 - ``<channel>.posterior.json``: the frozen :class:`~lmpcc.models.Posterior` (a, C, inputs, kernel, transform)
   for the CasADi export without torch;
 - ``summary.json``: ``command``, ``model``, ``kernel``, ``features``, ``n_dict``, ``logs``, ``dataset``
@@ -52,7 +53,7 @@ from lmpcc import config
 from lmpcc.data.dataset import PAPER_TEST_RUNS, PAPER_TRAIN_RUNS, MismatchDataset
 from lmpcc.data.features import DEFAULT_FEATURES, FEATURES, FeatureSpec, features
 from lmpcc.data.targets import INPUT_PROFILES, TARGET_NAMES, TargetOptions
-from lmpcc.io import atomic_path, write_json
+from lmpcc.io import write_json
 from lmpcc.vehicle.params import VehicleParams
 
 __all__ = [
@@ -295,17 +296,19 @@ class MismatchModel:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
         self.train_set.save(out / "train.parquet")
+        from lmpcc.models import IndependentMultiOutput
+        from lmpcc.models.persistence import save as save_model
+
+        save_model(IndependentMultiOutput(dict(self.models)), out / "model.pt")
         chans: dict[str, Any] = {}
         posts = self.posteriors()
-        for name, model in self.models.items():
-            with atomic_path(out / f"{name}.pt") as tmp:
-                torch.save(model.state_dict(), tmp)
+        for name in self.models:
             write_json(out / f"{name}.posterior.json", posts[name].to_state())
-            chans[name] = {"rows": self.rows[name].tolist(), "state": f"{name}.pt",
-                           "posterior": f"{name}.posterior.json"}
+            chans[name] = {"rows": self.rows[name].tolist(), "posterior": f"{name}.posterior.json"}
         write_json(out / "model.json", {
             "format": FORMAT,
             "version": FORMAT_VERSION,
+            "model_file": "model.pt",
             "spec": asdict(self.spec),
             "params": config.to_dict(self.params),
             "features": self.feature_spec.to_dict(),
@@ -317,7 +320,7 @@ class MismatchModel:
 
     @classmethod
     def load(cls, path: str | Path) -> MismatchModel:
-        """Read a model directory written by :meth:`save` (models rebuilt and their state loaded)."""
+        """Read a model directory written by :meth:`save` (:func:`lmpcc.models.persistence.load`)."""
         path = Path(path)
         meta_file = path / "model.json"
         if not meta_file.exists():
@@ -334,30 +337,18 @@ class MismatchModel:
         params = config.from_dict(VehicleParams, meta["params"])
         fspec = FeatureSpec.from_dict(meta["features"])
         topt = TargetOptions(**meta["target_options"])
+        from lmpcc.models import IndependentMultiOutput
+        from lmpcc.models.persistence import load as load_model
+
         train_set = MismatchDataset.load(path / "train.parquet")
-        models, rows = {}, {}
-        for name, info in meta["channels"].items():
-            idx = np.asarray(info["rows"], dtype=np.int64)
-            inducing = _inducing_from_state(path / info["state"])
-            model = build_model(spec, train_set.features[idx], train_set.target(name)[idx], inducing)
-            state = torch.load(path / info["state"], weights_only=True)
-            model.load_state_dict(state)
-            model.eval()
-            models[name], rows[name] = model, idx
+        multi = load_model(path / meta.get("model_file", "model.pt"), expected=IndependentMultiOutput)
+        if list(multi.names) != list(meta["channels"]):
+            raise ValueError(
+                f"{str(path)!r}: model.pt holds outputs {multi.names}, model.json lists {list(meta['channels'])}"
+            )
+        models = {name: m.eval() for name, m in multi.items()}
+        rows = {name: np.asarray(info["rows"], dtype=np.int64) for name, info in meta["channels"].items()}
         return cls(models, spec, params, fspec, topt, train_set, rows, meta.get("records", {}))
-
-
-def _inducing_from_state(path: Path) -> np.ndarray | None:
-    """Sparse models: inducing inputs in physical units from a saved state (so shapes match on load)."""
-    state = torch.load(path, weights_only=True)
-    z = state.get("inducing_points")
-    if z is None:
-        return None
-    shift, scale = state.get("transform.input_shift"), state.get("transform.input_scale")
-    z = z.detach()
-    if shift is not None and scale is not None and shift.numel():
-        z = z * scale + shift
-    return z.numpy()
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -496,8 +487,7 @@ def run(args: argparse.Namespace) -> int:
         "dataset": ds.summary(),
         "channels": model.records,
         "wall_time": time.perf_counter() - wall0,
-        "files": {"model": "model.json", "train_set": "train.parquet",
-                  **{f"{c}_state": f"{c}.pt" for c in model.channels},
+        "files": {"model": "model.pt", "model_json": "model.json", "train_set": "train.parquet",
                   **{f"{c}_posterior": f"{c}.posterior.json" for c in model.channels}},
     }
     write_json(out / "summary.json", summary)
