@@ -197,48 +197,30 @@ def simulate(spec: SimulationSpec, out: str | Path | None = None, *, progress: b
 
 def plot_run(result: Any, scenario: Any, path: str | Path, *, title: str = "", length: float = 4.8,
              width: float = 1.85) -> Path:
-    """Figure of a run: course and trajectory (top), speeds, steering, axle forces; written atomically."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    """Figure of a run: course and trajectory (top, the footprint at the first violation in red),
+    speeds, angles (steering command and actual, sideslip), forces; written atomically."""
     import numpy as np
-    from matplotlib.patches import Polygon
 
-    from lmpcc.io import atomic_path
-    from lmpcc.scenarios import footprint_corners
+    from lmpcc.plotting import draw_footprints, draw_scenario, new_figure, save_figure
 
     log, traj = result.log, result.trajectory
-    fig, axes = plt.subplots(4, 1, figsize=(10, 11), gridspec_kw={"height_ratios": [2.2, 1, 1, 1]})
+    fig, axes = new_figure(4, 1, width=10.0, height=2.6, gridspec_kw={"height_ratios": [2.0, 1, 1, 1]})
     ax = axes[0]
-    x_lo = float(min(traj["X"].min(), scenario.x_start)) if len(traj) else scenario.x_start
-    x_hi = float(scenario.x_end)
-    for lane in getattr(scenario, "lanes", ()):
-        ax.fill_between([lane.x_start, lane.x_end], lane.y_right, lane.y_left, color="0.92", zorder=0)
-    for edge in scenario.edges:
-        xa = max(edge.x_start, x_lo) if math.isfinite(edge.x_start) else x_lo
-        xb = min(edge.x_end, x_hi) if math.isfinite(edge.x_end) else x_hi
-        ax.plot([xa, xb], [edge.y, edge.y], color="0.35", lw=1.0)
-    cones = scenario.cone_array()
-    if len(cones):
-        ax.plot(cones[:, 0], cones[:, 1], "^", color="tab:orange", ms=4, label="cones")
-    for ob in scenario.obstacles:
-        ax.add_patch(Polygon(ob.corners(), closed=True, color="tab:red", alpha=0.5))
-        ax.text(ob.x_centre, ob.y_centre, ob.name, ha="center", va="center", fontsize=8)
-    ref = np.asarray(scenario.reference, dtype=float)
-    ax.plot(ref[:, 0], ref[:, 1], ":", color="0.5", lw=1, label="reference waypoints")
+    lanes = tuple(getattr(scenario, "lanes", ()) or ())
+    # The manoeuvre with some run-up and run-out: where the track can be left.
+    x_lo = (min(g.x_start for g in lanes) - 30.0) if lanes else float(scenario.x_start)
+    x_hi = (max(g.x_end for g in lanes) + 30.0) if lanes else float(scenario.x_end)
+    draw_scenario(ax, scenario, x_range=(max(x_lo, float(scenario.x_start)), min(x_hi, float(scenario.x_end))))
     ax.plot(traj["X"], traj["Y"], color="tab:blue", lw=1.5, label="CG (plant)")
+    if len(traj):
+        draw_footprints(ax, traj["X"], traj["Y"], traj["psi"], length, width, every=25)
     track = result.track
     if track is not None and not track.passed and 0 <= track.index < len(traj):
         row = traj.iloc[int(track.index)]
-        c = footprint_corners(row["X"], row["Y"], row["psi"], length, width)[0]
-        ax.add_patch(Polygon(c, closed=True, fill=False, color="tab:red", lw=1.5))
+        draw_footprints(ax, [row["X"]], [row["Y"]], [row["psi"]], length, width, every=1, color="tab:red", alpha=1.0)
         ax.annotate(f"{track.kind}: {track.boundary} ({track.side})", (row["X"], row["Y"]), fontsize=8,
                     xytext=(5, 12), textcoords="offset points", color="tab:red")
-    ax.set_xlim(x_lo, x_hi)
-    ax.set_xlabel("X [m]")
-    ax.set_ylabel("Y [m]")
-    ax.legend(loc="upper left", fontsize=7)
+    ax.legend(loc="upper left", fontsize=7, ncol=3)
     ax.set_title(title, fontsize=10)
 
     t = log["t"].to_numpy(float)
@@ -247,30 +229,23 @@ def plot_run(result: Any, scenario: Any, path: str | Path, *, title: str = "", l
     axes[1].plot(t, log["true_vy"] * 3.6, label="v_y true")
     axes[1].axhline(scenario.v_ref * 3.6, color="0.5", ls="--", lw=0.8, label="v_ref")
     axes[1].set_ylabel("speed [km/h]")
-    axes[1].legend(fontsize=7, ncol=4)
     axes[2].plot(t, np.degrees(log["cmd_delta"]), label="delta command")
     axes[2].plot(t, np.degrees(log["true_delta"]), label="delta actual")
     axes[2].plot(t, np.degrees(log["true_beta"]), label="sideslip beta")
     axes[2].set_ylabel("angle [deg]")
-    axes[2].legend(fontsize=7, ncol=3)
     axes[3].plot(t, log["cmd_fx_front"] / 1e3, label="F_x,F command")
     axes[3].plot(t, log["cmd_fx_rear"] / 1e3, label="F_x,R command")
     axes[3].plot(t, log["true_fy_front"] / 1e3, lw=0.8, label="F_y,F true")
     axes[3].plot(t, log["true_fy_rear"] / 1e3, lw=0.8, label="F_y,R true")
     axes[3].set_ylabel("force [kN]")
     axes[3].set_xlabel("t [s]")
-    axes[3].legend(fontsize=7, ncol=4)
     fb = log["fallback"].to_numpy(bool)
     for a in axes[1:]:
         for tf in t[fb]:
             a.axvline(tf, color="tab:red", alpha=0.2, lw=0.8)
         a.grid(alpha=0.3)
-    fig.tight_layout()
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
-    return path
+        a.legend(fontsize=7, ncol=4)
+    return save_figure(fig, path, dpi=110)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
