@@ -62,6 +62,13 @@ class Command:
     def as_array(self) -> np.ndarray:
         return np.array([self.delta, self.fx_front, self.fx_rear])
 
+    def as_tuple(self) -> tuple[float, float, float]:
+        return (float(self.delta), float(self.fx_front), float(self.fx_rear))
+
+    def __iter__(self):
+        # plants accept any (delta, fx_front, fx_rear) sequence; control does not import the plant's type
+        return iter(self.as_tuple())
+
 
 @dataclass(frozen=True)
 class ControlResult:

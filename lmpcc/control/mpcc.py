@@ -12,7 +12,7 @@ and the mismatch d_k held over the stage:
     x_{k+1} = RK4(f(., u_k, d_k), x_k, T_s),    d_k = mismatch(x_k, u_k) (zero for the baseline).
 
 Constraints are ordered stage by stage, ``[gap_0, x_0 - x_meas, path_0, gap_1, path_1, ...]`` with
-gap_k = F(x_k, u_k) - x_{k+1} and path_k the friction and soft constraints at stage k.
+gap_k = x_{k+1} - F(x_k, u_k) (the form FATROP detects) and path_k the friction and soft constraints at stage k.
 Decision variables, stage by stage (the order FATROP/HPIPM expect):
 ``w = [x_0, u_0, s_0, x_1, u_1, s_1, ..., x_{N-1}, u_{N-1}, s_{N-1}, x_N]`` in scaled units
 (forces in kN, force rates in 10 kN/s), with s_k >= 0 the slacks of the soft constraints at x_k.
@@ -375,7 +375,7 @@ class MPCCFormulation:
             xk, uk, sk = xphys[k], uphys[k], Ss[k]
             pm_k = P[lay["mismatch"]][k * self.n_md : (k + 1) * self.n_md]
             # dynamics gap
-            g_parts.append((self.stage_map(xk, uk, pm_k) - xphys[k + 1]) / self.x_scale)
+            g_parts.append((xphys[k + 1] - self.stage_map(xk, uk, pm_k)) / self.x_scale)
             lbg.append(np.zeros(NX))
             ubg.append(np.zeros(NX))
             if k == 0:

@@ -243,18 +243,22 @@ class ReferencePath:
 
     # --- CasADi evaluation ------------------------------------------------------------------------
     def casadi_functions(self) -> dict[str, ca.Function]:
-        """CasADi B-spline functions ``x_ref``, ``y_ref``, ``phi`` of theta (built once, cached).
+        """CasADi functions ``x_ref``, ``y_ref``, ``phi`` of theta (built once, cached).
 
-        They interpolate the numpy spline on ``theta_grid`` exactly and are C2 in theta. Outside
-        [0, length] they extrapolate the end polynomial; the NLP keeps theta in range by bounds.
+        x_ref and y_ref are cubic B-spline interpolants of the numpy spline on ``theta_grid`` (they agree
+        with it to about 1 mm between grid points); phi = atan2(y_ref', x_ref') is derived from them, so
+        heading and position stay consistent and every derivative the NLP needs exists. Outside
+        [0, length] the B-splines extrapolate; the NLP keeps theta in range by bounds.
         """
         if self._ca is None:
             g = [self.theta_grid]
-            self._ca = {
-                "x_ref": ca.interpolant("path_x", "bspline", g, self._sx(self.theta_grid)),
-                "y_ref": ca.interpolant("path_y", "bspline", g, self._sy(self.theta_grid)),
-                "phi": ca.interpolant("path_phi", "bspline", g, self._phi_grid),
-            }
+            fx = ca.interpolant("path_x", "bspline", g, self._sx(self.theta_grid))
+            fy = ca.interpolant("path_y", "bspline", g, self._sy(self.theta_grid))
+            # an SX function holding call nodes to the B-splines' derivatives (an MX one would be inlined
+            # into SX callers, which B-splines do not support)
+            th = ca.SX.sym("theta")
+            phi = ca.atan2(ca.jacobian(fy(th), th), ca.jacobian(fx(th), th))
+            self._ca = {"x_ref": fx, "y_ref": fy, "phi": ca.Function("path_phi", [th], [phi])}
         return self._ca
 
     def casadi_errors(self, x: Any, y: Any, theta: Any) -> tuple[Any, Any]:

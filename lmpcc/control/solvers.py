@@ -147,6 +147,7 @@ class NLPSolver:
         return {
             **common,
             "structure_detection": "auto",
+            "equality": [bool(v) for v in (self.lbg == self.ubg)],
             "expand": True,
             "debug": False,
             "fatrop": {"print_level": p.print_level, "max_iter": p.max_iter, "tol": p.tol, "mu_init": 1e-2},

@@ -1,0 +1,264 @@
+"""MPCC: closed-loop tracking on the nominal model, fallback on failed solves, hooks, parameter validation."""
+
+import math
+from types import SimpleNamespace
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from lmpcc.control import costs
+from lmpcc.control.controller import ControllerFailure, MPCCController
+from lmpcc.control.mpcc import COST_TERMS, MismatchHook, MPCCFormulation, VarianceHook
+from lmpcc.control.params import MPCCParams, MPCCWeights, SolverParams
+from lmpcc.control.path import ReferencePath
+from lmpcc.scenarios import Edge, Obstacle, Scenario, StartState
+from lmpcc.vehicle.params import VehicleParams
+from lmpcc.vehicle.single_track import SingleTrack
+
+TS = 0.05
+VEH = VehicleParams()
+
+
+def measurement(t, x, u):
+    return SimpleNamespace(t=t, X=x[0], Y=x[1], psi=x[2], vx=x[3], vy=x[4], r=x[5],
+                           delta=u[0], fx_front=u[1], fx_rear=u[2], ax=0.0)
+
+
+def scenario(reference, v_ref, start, edges=(), obstacles=(), prioritisation=False):
+    return Scenario(name="test", gates=(), edges=tuple(edges), obstacles=tuple(obstacles),
+                    reference=tuple(map(tuple, reference)), v_ref=v_ref, start=start,
+                    x_end=float(reference[-1][0]), prioritisation=prioritisation)
+
+
+def run_loop(ctrl, sc, x0, steps):
+    """Nominal single-track plant (exact Fiala) stepped with the controller's commands."""
+    plant = SingleTrack(VEH, tyre="exact")
+    x, u = np.asarray(x0, float), np.zeros(3)
+    ctrl.reset(sc, measurement(0.0, x, u))
+    results, states = [], []
+    for k in range(steps):
+        res = ctrl.solve(measurement(k * TS, x, u), k * TS)
+        u = res.command.as_array()
+        x = np.asarray(plant.step(x, u, None, TS, substeps=5))
+        results.append(res)
+        states.append(x)
+    return results, np.array(states)
+
+
+@pytest.fixture(scope="module")
+def ipopt_ctrl():
+    return MPCCController(SingleTrack(VEH, tyre="smooth"), MPCCParams())
+
+
+def test_tracks_straight_path_from_lateral_offset(ipopt_ctrl):
+    v = 15.0
+    sc = scenario([(0.0, 0.0), (300.0, 0.0)], v, StartState(0.0, 0.8, 0.0, v))
+    results, states = run_loop(ipopt_ctrl, sc, [0.0, 0.8, 0.0, v, 0.0, 0.0], 50)
+    assert not any(r.fallback for r in results)
+    assert abs(states[0, 1]) > 0.5  # starts off the path
+    # converges to the line within 2.5 s, no oscillation, and holds the speed
+    assert np.max(np.abs(states[-10:, 1])) < 0.05
+    assert np.max(np.abs(states[:, 1])) < 0.85
+    assert abs(states[-1, 3] - v) < 0.3
+    r = results[-1]
+    assert r.predicted.shape == (31, 10)
+    assert r.inputs.shape == (30, 4)
+    assert r.status == "ok" and r.iterations > 0 and r.solve_time > 0
+    assert set(r.cost_terms) >= {"contouring", "lag", "velocity", "steer_rate", "edge", "obstacle"}
+    assert abs(r.e_con) < 0.05
+
+
+def test_tracks_constant_curvature_path(ipopt_ctrl):
+    R, v = 60.0, 14.0  # a_y = 3.3 m/s^2
+    a = np.linspace(0.0, 1.4, 60)
+    ref = np.column_stack([R * np.sin(a), R * (1.0 - np.cos(a))])
+    sc = scenario(ref, v, StartState(0.0, 0.0, 0.0, v))
+    results, states = run_loop(ipopt_ctrl, sc, [0.0, 0.0, 0.0, v, 0.0, 0.0], 60)
+    assert not any(r.fallback for r in results)
+    radius = np.hypot(states[:, 0], states[:, 1] - R)
+    assert np.max(np.abs(radius[20:] - R)) < 0.15  # contouring error after the entry transient
+    assert abs(np.mean(states[-20:, 5]) - v / R) < 0.02  # steady yaw rate v/R
+    assert abs(states[-1, 3] - v) < 0.5
+
+
+def test_fast_path_tracks_straight_path():
+    fast = SolverParams(name="sqp", qpsol="hpipm", max_iter=1, sqp_max_infeasibility=0.1)
+    ctrl = MPCCController(SingleTrack(VEH), MPCCParams(solver=fast))
+    v = 15.0
+    sc = scenario([(0.0, 0.0), (300.0, 0.0)], v, StartState(0.0, 0.8, 0.0, v))
+    results, states = run_loop(ctrl, sc, [0.0, 0.8, 0.0, v, 0.0, 0.0], 50)
+    assert sum(r.fallback for r in results) == 0
+    assert np.max(np.abs(states[-10:, 1])) < 0.05
+    assert all(r.iterations <= 1 for r in results)
+
+
+def test_failed_solve_falls_back_to_shifted_plan_then_terminal_failure():
+    params = MPCCParams(horizon=15, n_prob=10, solver=SolverParams(max_consecutive_failures=3))
+    ctrl = MPCCController(SingleTrack(VEH), params)
+    v = 15.0
+    sc = scenario([(0.0, 0.0), (300.0, 0.0)], v, StartState(0.0, 0.3, 0.0, v))
+    x, u = np.array([0.0, 0.3, 0.0, v, 0.0, 0.0]), np.zeros(3)
+    ctrl.reset(sc, measurement(0.0, x, u))
+    ok = ctrl.solve(measurement(0.0, x, u), 0.0)
+    assert not ok.fallback
+    plan = ok.predicted
+
+    def boom(*args, **kwargs):
+        raise RuntimeError("injected solver crash")
+
+    ctrl.solver.solve = boom
+    r1 = ctrl.solve(measurement(TS, x, u), TS)
+    assert r1.fallback and r1.status.startswith("exception:") and "injected" in r1.status
+    # the command is the previous plan one stage further on (its x_2 actuator states)
+    assert r1.command.delta == pytest.approx(plan[2, 7], abs=1e-12)
+    assert r1.command.fx_rear == pytest.approx(plan[2, 9], abs=1e-9)
+    np.testing.assert_allclose(r1.predicted[:-1], plan[1:], atol=1e-12)
+    r2 = ctrl.solve(measurement(2 * TS, x, u), 2 * TS)
+    assert r2.fallback and r2.consecutive_failures == 2
+    with pytest.raises(ControllerFailure, match="3 consecutive failed solves"):
+        ctrl.solve(measurement(3 * TS, x, u), 3 * TS)
+
+
+def test_max_iter_zero_is_flagged_failure():
+    ctrl = MPCCController(SingleTrack(VEH), MPCCParams(horizon=10, n_prob=5, solver=SolverParams(max_iter=0)))
+    v = 15.0
+    sc = scenario([(0.0, 0.0), (300.0, 0.0)], v, StartState(0.0, 0.0, 0.0, v))
+    x = np.array([0.0, 0.0, 0.0, v, 0.0, 0.0])
+    ctrl.reset(sc, measurement(0.0, x, np.zeros(3)))
+    r = ctrl.solve(measurement(0.0, x, np.zeros(3)), 0.0)
+    assert r.fallback and r.status.startswith("failed:")
+    assert np.all(np.isfinite(r.command.as_array()))
+
+
+def test_mismatch_hook_enters_the_prediction():
+    d_const = np.array([800.0, -500.0, 0.01])
+    xs, us = ca.SX.sym("x", 6), ca.SX.sym("u", 3)
+    hook = MismatchHook(ca.Function("d", [xs, us], [ca.DM(d_const)]))
+    path = ReferencePath([0.0, 100.0], [0.0, 0.0])
+    model = SingleTrack(VEH)
+    form = MPCCFormulation(model, path, MPCCParams(horizon=5, n_prob=5), mismatch=hook)
+    x = np.array([1.0, 0.2, 0.05, 15.0, 0.3, 0.1, 61.0, 0.03, -200.0, 500.0])
+    u = np.array([0.1, 100.0, -50.0, 15.0])
+    got = np.asarray(form.stage_map(x, u, np.zeros(0))).ravel()
+    # reference: RK4 of the augmented model with the same constant mismatch
+    def f(xa):
+        body = np.asarray(model.rhs(xa[:6], xa[7:10], d_const, model.longitudinal_acceleration(xa[:6], xa[7:10], d_const)))
+        return np.concatenate([body, [u[3], u[0], u[1], u[2]]])
+    k1 = f(x); k2 = f(x + TS / 2 * k1); k3 = f(x + TS / 2 * k2); k4 = f(x + TS * k3)
+    np.testing.assert_allclose(got, x + TS / 6 * (k1 + 2 * k2 + 2 * k3 + k4), rtol=1e-10, atol=1e-10)
+    nominal = np.asarray(MPCCFormulation(model, path, MPCCParams(horizon=5, n_prob=5)).stage_map(x, u, np.zeros(0))).ravel()
+    assert abs(got[4] - nominal[4]) > 1e-3  # the lateral velocity sees the force offset
+
+
+def test_variance_hook_propagates_sigma():
+    sig2 = np.array([4e4, 9e4])  # (200 N)^2, (300 N)^2
+    xs, us = ca.SX.sym("x", 6), ca.SX.sym("u", 3)
+    hook = VarianceHook(ca.Function("v", [xs, us], [ca.DM(sig2)]))
+    path = ReferencePath([0.0, 100.0], [0.0, 0.0])
+    prm = MPCCParams(horizon=6, n_prob=4, weights=MPCCWeights(q_sigma_vy=1.0, q_sigma_r=2.0))
+    form = MPCCFormulation(SingleTrack(VEH), path, prm, uncertainty=hook)
+    N = prm.horizon
+    X = np.zeros((N + 1, 10)); X[:, 3] = 15.0; X[:, 0] = 15.0 * TS * np.arange(N + 1); X[:, 6] = 60 + X[:, 0]
+    X[:, 4], X[:, 5], X[:, 7] = 0.1, 0.05, 0.02
+    U = np.zeros((N, 4)); U[:, 3] = 15.0
+    w = form.pack(X, U)
+    weights = {n: float(getattr(prm.weights, n)) for n in MPCCWeights.__dataclass_fields__}
+    p = form.parameters(X[0], 15.0, weights, costs.obstacle_slots((), 2, 4.8, 1.85, 0.3),
+                        costs.edge_slots((), X[:, 0], 2, 2.4), theta_bar=X[:, 6])
+    value = float(np.asarray(form.cost_terms(w, p)).ravel()[COST_TERMS.index("variance")])
+    # numpy reference: finite-difference Jacobians of the stage map, Sigma_{k+1} = A S A' + B Sd B'
+    S, expect = np.zeros((2, 2)), 0.0
+    idx = [4, 5]
+    for k in range(prm.n_prob):
+        h = 1e-6
+        A = np.zeros((2, 2))
+        for j, i in enumerate(idx):
+            e = np.zeros(10); e[i] = h
+            A[:, j] = (np.asarray(form.stage_map(X[k] + e, U[k], np.zeros(0))).ravel()[idx]
+                       - np.asarray(form.stage_map(X[k] - e, U[k], np.zeros(0))).ravel()[idx]) / (2 * h)
+        Bd = np.asarray(form.variance_jac(X[k], U[k], np.zeros(0), np.zeros(0))[1])
+        S = A @ S @ A.T + Bd @ np.diag(sig2) @ Bd.T
+        expect += 1.0 * S[0, 0] ** 2 + 2.0 * S[1, 1] ** 2
+    assert value == pytest.approx(expect, rel=1e-5)
+    # B_d is the sensitivity of the stage map to [dF_yF, dF_yR]: check it by finite differences of a
+    # formulation whose mismatch is a per-stage parameter
+    ps = ca.SX.sym("p", 3)
+    param_hook = MismatchHook(ca.Function("d", [xs, us, ps], [ps]), n_params=3, parameters=lambda X, U: np.zeros((len(U), 3)))
+    form_d = MPCCFormulation(SingleTrack(VEH), path, MPCCParams(horizon=6, n_prob=4), mismatch=param_hook)
+    Bd0 = np.asarray(form.variance_jac(X[0], U[0], np.zeros(0), np.zeros(0))[1])
+    fd = np.zeros((2, 2))
+    for j in range(2):
+        e = np.zeros(3); e[j] = 1.0
+        hi = np.asarray(form_d.stage_map(X[0], U[0], e)).ravel()[idx]
+        lo = np.asarray(form_d.stage_map(X[0], U[0], -e)).ravel()[idx]
+        fd[:, j] = (hi - lo) / 2.0
+    np.testing.assert_allclose(Bd0, fd, rtol=1e-6, atol=1e-12)
+    assert Bd0[0, 1] == pytest.approx(TS / VEH.mass, rel=0.3)  # ~ T_s / m (vehicle-mpcc.md §8)
+
+
+def test_prioritisation_and_scene_parameters():
+    ob = Obstacle.from_bounds("O1", 125.5, 136.5, -1.1425, 1.1425)
+    ttc = costs.time_to_collision(100.0, 0.0, 15.0, [ob], 4.8, 1.85)
+    assert ttc == pytest.approx((125.5 - 102.4) / 15.0)
+    assert costs.time_to_collision(100.0, 4.0, 15.0, [ob], 4.8, 1.85) == math.inf  # not in the band
+    assert costs.prioritisation_lambda(2.0, 2.0, 0.2) == pytest.approx(0.5)
+    assert costs.prioritisation_lambda(1.0, 2.0, 0.2) > 0.99
+    assert costs.prioritisation_lambda(math.inf, 2.0, 0.2) == 0.0
+    slots = costs.obstacle_slots([ob], 2, 4.8, 1.85, 0.3)
+    assert slots[0, 4] == pytest.approx(5.5 + 2.4 + 0.3) and slots[0, 6] == 1.0 and slots[1, 6] == 0.0
+    edges = [Edge("l", 4.99, "left"), Edge("r", -1.14, "right", 0.0, 50.0)]
+    e = costs.edge_slots(edges, np.array([10.0, 60.0]), 2, 2.4)
+    assert e[0, 0, 3] == 1.0 and e[0, 1, 3] == 1.0 and e[1, 1, 3] == 0.0
+    # clearance of a car at y = 0 heading along the road to the left edge: 4.99 - w/2 (to 1 cm)
+    d = costs.edge_clearance(0.0, 0.0, 0.0, e[0, 0], 0.925, 2.4)
+    assert d == pytest.approx(4.99 - 0.925, abs=0.03)
+    # weights: q_con reduced and q_obs raised by lambda when prioritisation is on
+    ctrl = MPCCController(SingleTrack(VEH), MPCCParams(horizon=5, n_prob=5))
+    ctrl.prioritise = True
+    w = ctrl._weights(1.0)
+    assert w["q_con"] == pytest.approx(5.0 * 0.05) and w["q_obs"] == pytest.approx(50.0)
+
+
+def test_obstacle_is_avoided_with_prioritisation(ipopt_ctrl):
+    v = 12.0
+    ob = Obstacle.from_bounds("O1", 40.0, 50.0, -1.1, 1.1)
+    sc = scenario([(0.0, 0.0), (300.0, 0.0)], v, StartState(0.0, 0.0, 0.0, v),
+                  edges=[Edge("right", -1.5, "right"), Edge("left", 5.0, "left")], obstacles=[ob],
+                  prioritisation=True)
+    results, states = run_loop(ipopt_ctrl, sc, [0.0, 0.0, 0.0, v, 0.0, 0.0], 65)
+    beside = (states[:, 0] > 40.0 - 2.4) & (states[:, 0] < 50.0 + 2.4)
+    assert beside.any()
+    assert np.min(states[beside, 1]) > 1.1 + 0.925  # passed on the left, body clear of the obstacle
+    assert max(r.prioritisation for r in results) > 0.5
+
+
+@pytest.mark.parametrize(
+    "make, field",
+    [
+        (lambda: MPCCParams(horizon=0), "horizon"),
+        (lambda: MPCCParams(n_prob=40), "n_prob"),
+        (lambda: MPCCParams(ts=-0.1), "ts"),
+        (lambda: MPCCParams(load_transfer="dynamic"), "load_transfer"),
+        (lambda: MPCCWeights(q_con=-1.0), "q_con"),
+        (lambda: SolverParams(name="snopt"), "name"),
+        (lambda: SolverParams(qpsol="gurobi"), "qpsol"),
+        (lambda: SolverParams(max_consecutive_failures=0), "max_consecutive_failures"),
+    ],
+)
+def test_bad_parameters_raise_named_errors(make, field):
+    with pytest.raises(ValueError, match=field):
+        make()
+
+
+def test_bad_model_and_hooks_raise():
+    path = ReferencePath([0.0, 10.0], [0.0, 0.0])
+    with pytest.raises(ValueError, match="model"):
+        MPCCFormulation(object(), path)
+    xs = ca.SX.sym("x", 6)
+    with pytest.raises(ValueError, match="inputs"):
+        MismatchHook(ca.Function("d", [xs], [ca.DM.zeros(3)]))
+    with pytest.raises(ValueError, match="return 3"):
+        MismatchHook(ca.Function("d", [xs, ca.SX.sym("u", 3)], [ca.DM.zeros(2)]))
+    with pytest.raises(ValueError, match="too many|obstacles"):
+        costs.obstacle_slots([Obstacle("a", 0, 0, 1, 1)] * 3, 2, 4.8, 1.85, 0.3)
