@@ -39,20 +39,20 @@ import os
 for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_v] = "1"
 
-import argparse  # noqa: E402
-import json  # noqa: E402
-import math  # noqa: E402
-import statistics  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
+import argparse
+import json
+import math
+import statistics
+import time
+from pathlib import Path
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+import numpy as np
+import torch
 
 torch.set_num_threads(1)
 
-from lmpcc.io import write_json  # noqa: E402
-from lmpcc.models import LaplaceGP, SparseStudentT, StudentTLikelihood, SVGP, fit, train_minibatch  # noqa: E402
+from lmpcc.io import write_json
+from lmpcc.models import SVGP, LaplaceGP, SparseStudentT, StudentTLikelihood, fit, train_minibatch
 
 D = 5
 LENGTHSCALES = np.array([1.0, 1.5, 2.0, 3.0, 5.0])

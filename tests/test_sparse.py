@@ -1,7 +1,5 @@
 """Sparse models: SGPR (VFE/FITC), SVGP, the sparse Student-t model, inducing-point selection."""
 
-import copy
-import math
 
 import gpytorch
 import numpy as np

@@ -13,11 +13,11 @@ standardised inputs).
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 
-__all__ = ["kmeans_inducing", "greedy_inducing", "select_inducing", "INDUCING_METHODS"]
+__all__ = ["INDUCING_METHODS", "greedy_inducing", "kmeans_inducing", "select_inducing"]
 
 INDUCING_METHODS = ("kmeans", "greedy", "random")
 

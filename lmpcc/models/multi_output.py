@@ -22,9 +22,9 @@ Example::
 
 from __future__ import annotations
 
-import math
 import re
-from typing import Any, Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
 
 import torch
 
@@ -32,7 +32,7 @@ from lmpcc.models.base import Prediction, ProbabilisticModel
 from lmpcc.models.fit import FitRecord, fit
 from lmpcc.models.posterior import Posterior
 
-__all__ = ["IndependentMultiOutput", "DEFAULT_OUTPUT_NAMES"]
+__all__ = ["DEFAULT_OUTPUT_NAMES", "IndependentMultiOutput"]
 
 DEFAULT_OUTPUT_NAMES = ("dFyF", "dFyR", "dr")
 _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
@@ -104,7 +104,7 @@ class IndependentMultiOutput(torch.nn.Module):
         names: Sequence[str] | None = None,
         factory: Callable[[torch.Tensor, torch.Tensor], ProbabilisticModel] | None = None,
         **kwargs: Any,
-    ) -> "IndependentMultiOutput":
+    ) -> IndependentMultiOutput:
         """One model per column of ``train_y`` (n, k), built by ``factory(train_x, train_y[:, j])``.
 
         ``factory`` is a model class or any callable (default :class:`lmpcc.models.LaplaceGP`, i.e. the
@@ -167,7 +167,8 @@ class IndependentMultiOutput(torch.nn.Module):
             try:
                 records[name] = tr(model, **fit_kwargs)
             except (RuntimeError, ValueError) as err:
-                raise type(err)(f"IndependentMultiOutput.fit: output {name!r}: {err}") from err
+                kind = ValueError if isinstance(err, ValueError) else RuntimeError
+                raise kind(f"IndependentMultiOutput.fit: output {name!r}: {err}") from err
         return records
 
     def predict(self, x: torch.Tensor) -> dict[str, Prediction]:

@@ -43,7 +43,7 @@ import torch
 
 from lmpcc.io import atomic_path
 
-__all__ = ["save", "load", "ModelFileError", "CorruptModelFileError", "ModelMismatchError", "FORMAT_VERSION"]
+__all__ = ["FORMAT_VERSION", "CorruptModelFileError", "ModelFileError", "ModelMismatchError", "load", "save"]
 
 FORMAT = "lmpcc-model"
 FORMAT_VERSION = 1

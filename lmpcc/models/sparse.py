@@ -63,7 +63,7 @@ from lmpcc.models.student_t_process import (
 )
 from lmpcc.models.transforms import Standardize, as_transform, check_inputs, check_training_data
 
-__all__ = ["SparseGP", "SVGP", "train_minibatch", "SPARSE_METHODS"]
+__all__ = ["SPARSE_METHODS", "SVGP", "SparseGP", "train_minibatch"]
 
 SPARSE_METHODS = ("vfe", "fitc")
 _LOG_2PI = math.log(2.0 * math.pi)

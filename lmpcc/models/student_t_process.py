@@ -34,14 +34,13 @@ from types import SimpleNamespace
 from typing import Any
 
 import gpytorch
-import numpy as np
 import torch
 from gpytorch.constraints import GreaterThan
 
 from lmpcc.models.base import Prediction, ProbabilisticModel
-from lmpcc.models.posterior import Posterior
 from lmpcc.models.kernels import default_kernel, kernel_spec
 from lmpcc.models.laplace_gp import mean_constant
+from lmpcc.models.posterior import Posterior
 from lmpcc.models.transforms import Standardize, as_transform, check_inputs, check_training_data
 
 __all__ = ["StudentTProcess", "mvt_log_density"]
@@ -223,7 +222,7 @@ class StudentTProcess(ProbabilisticModel):
     def input_dim(self) -> int:
         return int(self.train_x.shape[1])
 
-    def train(self, mode: bool = True) -> "StudentTProcess":
+    def train(self, mode: bool = True) -> StudentTProcess:
         self._cache = None
         return super().train(mode)
 
