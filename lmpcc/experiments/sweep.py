@@ -31,7 +31,7 @@ import math
 import multiprocessing as mp
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
@@ -118,13 +118,24 @@ def _worker(args: tuple[SimulationSpec, str | None]) -> dict[str, Any]:
     }
 
 
-def _map(fn: Callable, items: list, jobs: int) -> list:
+def _map(fn: Callable, items: list, jobs: int, bar: Any = None) -> list:
+    """``[fn(i) for i in items]`` over ``jobs`` worker processes (one pool), in item order."""
+    results: list = [None] * len(items)
     if jobs <= 1 or len(items) <= 1:
-        return [fn(i) for i in items]
+        for k, item in enumerate(items):
+            results[k] = fn(item)
+            if bar is not None:
+                bar.update(1)
+        return results
     # spawn: CasADi and torch state must not be shared through fork.
     ctx = mp.get_context("spawn")
     with ProcessPoolExecutor(max_workers=min(jobs, len(items)), mp_context=ctx) as pool:
-        return list(pool.map(fn, items))
+        futures = {pool.submit(fn, item): k for k, item in enumerate(items)}
+        for fut in as_completed(futures):
+            results[futures[fut]] = fut.result()
+            if bar is not None:
+                bar.update(1)
+    return results
 
 
 def run_sweep(
@@ -158,21 +169,16 @@ def run_sweep(
         specs = [SimulationSpec(scenario=s, speed_kmh=v, controller=c, plant=plant, seed=seed, t_max=t_max, mu=mu)
                  for s, c, v in keys_speeds]
         items = [(sp, str(_folder(out_path, sp)) if out_path else None) for sp in specs]
+        bar = None
         if progress:
             from tqdm import tqdm
 
             bar = tqdm(total=len(items), desc="sweep", unit="run")
-        else:
-            bar = None
-        results = []
-        # Batches of `jobs` runs so the bar moves as runs finish.
-        for i in range(0, len(items), jobs):
-            chunk = _map(worker, items[i:i + jobs], jobs)
-            results.extend(chunk)
+        try:
+            results = _map(worker, items, jobs, bar)
+        finally:
             if bar is not None:
-                bar.update(len(chunk))
-        if bar is not None:
-            bar.close()
+                bar.close()
         for (s, c, v), res in zip(keys_speeds, results):
             runs[(s, c)][v] = res
 
