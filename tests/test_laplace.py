@@ -195,6 +195,30 @@ def test_curvature_dense_terms_match_dense_algebra():
     torch.testing.assert_close(curv.solve(v), torch.linalg.solve(torch.eye(n) + W[:, None] * K, v), rtol=1e-9, atol=1e-9)
 
 
+def test_signed_curvature_newton_solver_matches_dense_algebra():
+    from lmpcc.models.laplace import SignedCurvature
+
+    x, y = outlier_data(n=40, d=1, seed=4)
+    model = stp(x, y)
+    xs, _ = model._xy_std()
+    K = model._prior(xs)[0].detach()
+    W = model.laplace().W
+    assert int((W < 0).sum()) > 0
+    n = K.shape[0]
+    v = torch.randn(n, generator=torch.Generator().manual_seed(1))
+    for scale in (1.0, 30.0, 300.0):  # more and more negative curvature: PD until it is not
+        Ws = torch.where(W < 0, scale * W, W)
+        sc, wc = SignedCurvature(K, Ws), Curvature(K, Ws)
+        eig = torch.linalg.eigvalsh(torch.linalg.inv(K + 1e-9 * torch.eye(n)) + torch.diag(Ws))
+        assert sc.positive_definite == wc.positive_definite == bool(eig.min() > 0), scale
+        if sc.positive_definite:
+            ref = torch.linalg.solve(torch.eye(n) + Ws[:, None] * K, v)
+            torch.testing.assert_close(sc.solve(v), ref, rtol=1e-9, atol=1e-9)
+        else:
+            with pytest.raises(torch.linalg.LinAlgError):
+                sc.solve(v)
+
+
 def test_negative_w_predictive_variance_equals_dense_computation():
     # an evenly spaced design and a short lengthscale keep K well conditioned for the explicit K^-1
     x = torch.linspace(-3, 3, 25)[:, None]

@@ -65,6 +65,7 @@ __all__ = [
     "LaplaceModeError",
     "LaplaceConvergenceWarning",
     "Curvature",
+    "SignedCurvature",
     "find_mode",
     "laplace_evidence",
 ]
@@ -93,6 +94,8 @@ class LaplaceOptions:
         em_max_iter: iterations of the EM phase (0 skips it).
         em_tol: leave EM once ||alpha - dlp||_inf <= em_tol * max(1, ||dlp||_inf).
         em_psi_tol: ... or once an EM step lowers Psi by less than this.
+        em_expand: EM steps that succeed at s = 1 also try s = 2, ..., 2^em_expand (keep the lowest Psi);
+            0 gives plain EM.
         newton_max_iter: iterations of the exact-Newton phase.
         newton_tol: converged when ||alpha - dlp||_inf <= newton_tol * max(1, ||dlp||_inf), or below the
             round-off level of evaluating the residual, 100 eps (max|K| ||alpha||_1 + max|m|) max|W| (reached
@@ -115,6 +118,7 @@ class LaplaceOptions:
     em_max_iter: int = 200
     em_tol: float = 1e-3
     em_psi_tol: float = 1e-8
+    em_expand: int = 2
     newton_max_iter: int = 50
     newton_tol: float = 1e-8
     w_floor: float | None = None
@@ -129,6 +133,7 @@ class LaplaceOptions:
         check_range(o, "em_max_iter", self.em_max_iter, 0, low_open=False)
         check_range(o, "em_tol", self.em_tol, 0)
         check_range(o, "em_psi_tol", self.em_psi_tol, 0, low_open=False)
+        check_range(o, "em_expand", self.em_expand, 0, low_open=False)
         check_range(o, "newton_max_iter", self.newton_max_iter, 1, low_open=False)
         check_range(o, "newton_tol", self.newton_tol, 0)
         check_range(o, "max_backtracks", self.max_backtracks, 1, low_open=False)
@@ -271,6 +276,55 @@ class Curvature:
         return Z, dS
 
 
+class SignedCurvature:
+    """Newton-step factorisation for W of mixed sign: one symmetric indefinite LDL^T (Bunch-Kaufman).
+
+    With S = diag(sqrt|W|) and D = diag(sign W) (+1 where W = 0), B~ = D + S K S generalises GPML's
+    B = I + S K S:
+
+        Z = (K + W^-1)^-1 = S B~^-1 S,      (I + W K)^-1 v = v - S B~^-1 S K v,
+
+    and K^-1 + W > 0 exactly when B~ has as many negative eigenvalues as W has negative entries (Haynsworth
+    inertia additivity on [[(SKS)^-1, I], [I, -D]]), read off the 1x1 and 2x2 blocks of the LDL^T factor.
+    Cost n^3/3 per iteration, against O(n^2 |N|) extra for the Woodbury form of :class:`Curvature` (which
+    the final evidence, gradient and dense terms use).
+    """
+
+    def __init__(self, K: torch.Tensor, W: torch.Tensor) -> None:
+        self.K = K
+        self.s = W.abs().sqrt()
+        d = torch.where(W < 0, -torch.ones_like(W), torch.ones_like(W))
+        B = K * torch.outer(self.s, self.s)
+        B.diagonal().add_(d)
+        self.LD, self.piv, info = torch.linalg.ldl_factor_ex(B)
+        self.k = int((W < 0).sum())
+        self.positive_definite = int(info) == 0 and _ldl_negative_count(self.LD, self.piv) == self.k
+
+    def solve(self, v: torch.Tensor) -> torch.Tensor:
+        """(I + W K)^-1 v."""
+        if not self.positive_definite:
+            raise torch.linalg.LinAlgError("K^-1 + W is not positive definite")
+        t = torch.linalg.ldl_solve(self.LD, self.piv, (self.s * (self.K @ v))[:, None])[:, 0]
+        return v - self.s * t
+
+
+def _ldl_negative_count(LD: torch.Tensor, piv: torch.Tensor) -> int:
+    """Number of negative eigenvalues of A from its LDL^T factor (LAPACK sytrf pivots, lower storage)."""
+    d = torch.diagonal(LD).tolist()
+    sub = torch.diagonal(LD, -1).tolist()
+    p = piv.tolist()
+    n, i, neg = len(d), 0, 0
+    while i < n:
+        if p[i] > 0:
+            neg += d[i] < 0
+            i += 1
+        else:  # 2x2 block [[d_i, l], [l, d_i+1]]
+            det = d[i] * d[i + 1] - sub[i] * sub[i]
+            neg += 1 if det < 0 else (2 if d[i] < 0 else 0)
+            i += 2
+    return int(neg)
+
+
 @dataclass
 class LaplaceResult:
     """Outcome of :func:`laplace_evidence`.
@@ -327,18 +381,31 @@ def _make_state(alpha, K, m, y, lik) -> _State:
     return st
 
 
-def _line_search(st: _State, delta, K, m, y, lik, max_backtracks: int, strict: bool = False) -> _State | None:
+def _line_search(
+    st: _State, delta, K, m, y, lik, max_backtracks: int, strict: bool = False, expand: int = 0
+) -> _State | None:
     """Backtracking on s in (0, 1]: accept the first s with a lower Psi.
 
     Near the mode Psi changes at round-off level (for small sigma^2 and large alpha that level is well
     above eps |Psi|); a step that does not raise Psi by more than its estimated round-off and lowers the
     optimality residual is then accepted too (``strict`` turns this off).
+
+    ``expand`` > 0 (EM steps): when the full step s = 1 lowers Psi, also try s = 2, 4, ... (up to 2^expand)
+    and keep the lowest Psi. EM steps are short in directions of heavy missing information (outliers);
+    the extrapolation costs O(n^2) per trial against an O(n^3) factorisation per step.
     """
     slack = 2.0 * st.psi_noise
     s = 1.0
     for _ in range(max_backtracks):
         new = _make_state(st.alpha + s * delta, K, m, y, lik)
         if new.psi < st.psi:
+            if s == 1.0:
+                for _ in range(expand):
+                    s *= 2.0
+                    trial = _make_state(st.alpha + s * delta, K, m, y, lik)
+                    if not trial.psi < new.psi:
+                        break
+                    new = trial
             return new
         if not strict and new.psi <= st.psi + slack and new.resid < st.resid:
             return new
@@ -353,7 +420,7 @@ def _search(alpha0, start, K, m, y, lik, opt: LaplaceOptions) -> tuple[_State, d
     while info["em"] < opt.em_max_iter and st.resid > opt.em_tol * st.scale:
         w = L.em_weights(lik, y, st.f)
         delta = Curvature(K, w).solve(st.dlp - st.alpha)
-        new = _line_search(st, delta, K, m, y, lik, opt.max_backtracks, strict=True)
+        new = _line_search(st, delta, K, m, y, lik, opt.max_backtracks, strict=True, expand=opt.em_expand)
         info["em"] += 1
         if new is None:
             break
@@ -371,7 +438,7 @@ def _search(alpha0, start, K, m, y, lik, opt: LaplaceOptions) -> tuple[_State, d
             W = W.clamp_min(opt.w_floor)
         new = None
         try:
-            curv = Curvature(K, W)
+            curv = SignedCurvature(K, W) if bool((W < 0).any()) else Curvature(K, W)
             if curv.positive_definite:
                 new = _line_search(st, curv.solve(st.dlp - st.alpha), K, m, y, lik, opt.max_backtracks)
         except torch.linalg.LinAlgError:
