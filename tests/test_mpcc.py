@@ -142,8 +142,10 @@ def test_mismatch_hook_enters_the_prediction():
     u = np.array([0.1, 100.0, -50.0, 15.0])
     got = np.asarray(form.stage_map(x, u, np.zeros(0))).ravel()
     # reference: RK4 of the augmented model with the same constant mismatch
+    ax = model.longitudinal_acceleration(x[:6], x[7:10], d_const)  # held over the stage
+
     def f(xa):
-        body = np.asarray(model.rhs(xa[:6], xa[7:10], d_const, model.longitudinal_acceleration(xa[:6], xa[7:10], d_const)))
+        body = np.asarray(model.rhs(xa[:6], xa[7:10], d_const, ax))
         return np.concatenate([body, [u[3], u[0], u[1], u[2]]])
     k1 = f(x); k2 = f(x + TS / 2 * k1); k3 = f(x + TS / 2 * k2); k4 = f(x + TS * k3)
     np.testing.assert_allclose(got, x + TS / 6 * (k1 + 2 * k2 + 2 * k3 + k4), rtol=1e-10, atol=1e-10)

@@ -90,6 +90,8 @@ class ControlResult:
         ttc: time to collision used for lambda [s] (inf without an obstacle ahead).
         consecutive_failures: fallbacks in a row including this call.
         wall_time: wall time of the whole call (projection, parameters, solve) [s].
+        solve_cpu_time: process CPU time of the solver call [s].
+        infeasibility: largest constraint violation of the solver's result (scaled units; NaN if none).
     """
 
     command: Command
@@ -106,6 +108,8 @@ class ControlResult:
     ttc: float = math.inf
     consecutive_failures: int = 0
     wall_time: float = 0.0
+    solve_cpu_time: float = 0.0
+    infeasibility: float = math.nan
 
 
 class ControllerFailure(RuntimeError):
@@ -393,6 +397,8 @@ class MPCCController:
             ttc=float(ttc),
             consecutive_failures=self._failures,
             wall_time=time.perf_counter() - t_call,
+            solve_cpu_time=float(out.cpu_time) if out is not None else 0.0,
+            infeasibility=float(out.infeasibility) if out is not None else math.nan,
         )
         if self._failures >= prm.solver.max_consecutive_failures:
             raise ControllerFailure(

@@ -9,7 +9,9 @@ The body part follows the prediction model's ``rhs(x6, [delta, F_xF, F_xR], d, a
 rest is theta_dot = v_theta, delta_dot, F_x_dot. One explicit RK4 step per stage of length T_s, with u
 and the mismatch d_k held over the stage:
 
-    x_{k+1} = RK4(f(., u_k, d_k), x_k, T_s),    d_k = mismatch(x_k, u_k) (zero for the baseline).
+    x_{k+1} = RK4(f(., u_k, d_k, a_x,k), x_k, T_s),    d_k = mismatch(x_k, u_k) (zero for the baseline),
+
+with d_k and the load-transfer acceleration a_x,k evaluated at the stage start and held over the step.
 
 Constraints are ordered stage by stage, ``[gap_0, x_0 - x_meas, path_0, gap_1, path_1, ...]`` with
 gap_k = x_{k+1} - F(x_k, u_k) (the form FATROP detects) and path_k the friction and soft constraints at stage k.
@@ -280,11 +282,11 @@ class MPCCFormulation:
             return None
         return fn(x6, u3, d, None)
 
-    def augmented_rhs(self, x: Any, u: Any, d: Any) -> Any:
-        """Derivative of the 10-state augmented model for physical x (10), u (4), mismatch d (3 or None)."""
+    def augmented_rhs(self, x: Any, u: Any, d: Any, ax: Any = None) -> Any:
+        """Derivative of the 10-state augmented model for physical x (10), u (4), mismatch d (3 or None)
+        and a_x [m/s^2] for the load transfer (None: static loads)."""
         x6 = x[0:6]
         u3 = ca.vertcat(x[IDELTA], x[IFXF], x[IFXR])
-        ax = self._ax(x6, u3, d)
         body = self.model.rhs(x6, u3, d, ax)
         return ca.vertcat(body, u[IVTHETA], u[IDDELTA], u[IDFXF], u[IDFXR])
 
@@ -308,7 +310,10 @@ class MPCCFormulation:
         pm_ = ca.SX.sym("pm", self.n_md)
         u3_ = ca.vertcat(xs_[IDELTA], xs_[IFXF], xs_[IFXR])
         d_ = self._mismatch(xs_[0:6], u3_, pm_)
-        x_next = rk4_step(lambda xx, uu: self.augmented_rhs(xx, uu, d_), xs_, us_, ts, 1)
+        # d and a_x are evaluated at the stage start and held over the RK4 step (one extra tyre evaluation
+        # per stage instead of one per RK4 sub-stage)
+        ax_ = self._ax(xs_[0:6], u3_, d_)
+        x_next = rk4_step(lambda xx, uu: self.augmented_rhs(xx, uu, d_, ax_), xs_, us_, ts, 1)
         self.stage_map = ca.Function("mpcc_stage", [xs_, us_, pm_], [x_next], ["x", "u", "p_mismatch"], ["x_next"])
         zero_d = d_ if d_ is not None else ca.DM.zeros(3)
         self.mismatch_function = ca.Function("mpcc_mismatch", [xs_, pm_], [zero_d], ["x", "p_mismatch"], ["d"])
@@ -317,7 +322,8 @@ class MPCCFormulation:
         if self.uncertainty is not None:
             dd_ = ca.SX.sym("dd", 2)
             d_full = ca.vertcat(dd_, 0.0) if d_ is None else d_ + ca.vertcat(dd_, 0.0)
-            xn_d = rk4_step(lambda xx, uu: self.augmented_rhs(xx, uu, d_full), xs_, us_, ts, 1)
+            ax_d = self._ax(xs_[0:6], u3_, d_full)
+            xn_d = rk4_step(lambda xx, uu: self.augmented_rhs(xx, uu, d_full, ax_d), xs_, us_, ts, 1)
             sidx = [IVY, IR]
             A_ = ca.jacobian(xn_d[sidx], xs_[sidx])
             B_ = ca.jacobian(xn_d[sidx], dd_)

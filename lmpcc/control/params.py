@@ -164,9 +164,10 @@ class MPCCParams:
         v_theta_max_factor: upper bound v_theta <= factor * v_ref [-].
         friction_fraction: |F_x,i| <= friction_fraction * mu * F_z,i per axle [-].
         friction_circle: add the soft constraint F_x,i^2 + (F_y,i + dF_y,i)^2 <= (mu F_z,i)^2 [-].
-        load_transfer: ``"force_states"`` -- F_z from a_x = (F_xF cos(delta) + F_xR - F_drag)/m of the same
-            stage (the force states make it explicit, so stages stay decoupled); ``"static"`` -- static
-            loads. (The reference's "previous stage of the iterate" would couple neighbouring stages and
+        load_transfer: ``"force_states"`` -- F_z from the model's a_x at the start of each stage (its
+            ``longitudinal_acceleration`` with static loads inside, i.e. (F_xF cos delta - F_yF sin delta
+            + F_xR - F_drag)/m; the force states make it explicit), held over the stage, so stages stay
+            decoupled; ``"static"`` -- static loads. (The reference's "previous stage of the iterate" would couple neighbouring stages and
             break the stage structure that FATROP/HPIPM exploit.)
         path_model: ``"local"`` -- per stage, a cubic Taylor model of the spline around the shifted previous
             plan's theta (NLP parameters; cheap derivatives), with theta kept within +-``path_window`` of

@@ -36,6 +36,8 @@ class SolveOutput:
         status: the back-end's return status (prefixed ``ok:`` when accepted at the iteration limit).
         iterations: iterations used.
         solve_time: wall time of the call [s].
+        cpu_time: process CPU time of the call [s] (single-threaded solvers: less sensitive than the
+            wall time to other processes on a shared machine).
         infeasibility: largest constraint or bound violation at ``w`` (scaled units).
     """
 
@@ -48,6 +50,7 @@ class SolveOutput:
     iterations: int
     solve_time: float
     infeasibility: float
+    cpu_time: float = float("nan")
 
 
 class NLPSolver:
@@ -173,9 +176,11 @@ class NLPSolver:
         if lam_x0 is not None and lam_g0 is not None and self.params.warm_start_dual:
             args["lam_x0"] = lam_x0
             args["lam_g0"] = lam_g0
+        c0 = time.process_time()
         t0 = time.perf_counter()
         sol = self.solver(**args)
         dt = time.perf_counter() - t0
+        dc = time.process_time() - c0
         stats = self.solver.stats()
         w = np.asarray(sol["x"]).reshape(-1)
         cost = float(sol["f"])
@@ -206,4 +211,5 @@ class NLPSolver:
             iterations=iterations,
             solve_time=dt,
             infeasibility=infeas,
+            cpu_time=dc,
         )
