@@ -97,8 +97,8 @@ def test_curvature_range_and_em_weights():
 def test_gpml_converters_are_exact_inverses():
     hyp = [math.log(3.5 - 1.0), math.log(0.2)]
     lik = StudentTLikelihood.from_gpml(hyp)
-    assert float(lik.deg_free) == pytest.approx(3.5, rel=1e-14)
-    assert float(lik.noise) == pytest.approx(0.04, rel=1e-14)
+    assert float(lik.deg_free.detach()) == pytest.approx(3.5, rel=1e-14)
+    assert float(lik.noise.detach()) == pytest.approx(0.04, rel=1e-14)
     np.testing.assert_allclose(lik.to_gpml(), hyp, rtol=1e-13, atol=1e-14)
     lik2 = StudentTLikelihood(deg_free=7.0, noise=2.0)
     np.testing.assert_allclose(lik2.to_gpml(), [math.log(6.0), 0.5 * math.log(2.0)], rtol=1e-14)
@@ -106,7 +106,7 @@ def test_gpml_converters_are_exact_inverses():
     with pytest.raises(ValueError, match="deg_free"):
         StudentTLikelihood.from_gpml([math.log(0.5), 0.0])
     lik3 = StudentTLikelihood.from_gpml([math.log(0.5), 0.0], min_deg_free=1.0)
-    assert float(lik3.deg_free) == pytest.approx(1.5)
+    assert float(lik3.deg_free.detach()) == pytest.approx(1.5)
     with pytest.raises(ValueError, match="likT"):
         lik3.set_gpml([1.0])
 
@@ -125,7 +125,7 @@ def test_constraints_and_variance_rules():
     # the raw parameter cannot leave nu > 2 whatever the optimiser does
     with torch.no_grad():
         lik.raw_deg_free.fill_(-50.0)
-    assert float(lik.deg_free) >= 2.001
+    assert float(lik.deg_free.detach()) >= 2.001
     assert math.isfinite(float(lik.observation_variance()))
     heavy = StudentTLikelihood(deg_free=1.5, noise=0.3, min_deg_free=1.0, deg_free_margin=0.0)
     with pytest.raises(NoVarianceError, match="nu > 2"):
@@ -151,7 +151,7 @@ def test_gaussian_terms_match_gpytorch_log_prob():
 def test_plain_gpytorch_student_t_dispatch_matches():
     ref = gpytorch.likelihoods.StudentTLikelihood()
     ref.double()
-    ours = StudentTLikelihood(deg_free=float(ref.deg_free), noise=float(ref.noise))
+    ours = StudentTLikelihood(deg_free=float(ref.deg_free.detach()), noise=float(ref.noise.detach()))
     y, f = _data()
     for a, b in zip(L.laplace_terms(ref, y, f), ours.laplace_terms(y, f)):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)

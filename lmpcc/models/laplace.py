@@ -11,7 +11,7 @@ f = K alpha + m, lp_i = log p(y_i | f_i), W = -d2lp (may be negative: the Studen
    is retried cold;
 2. EM phase: the generic step with positive EM weights w, until ||alpha - dlp||_inf <= em_tol max(1, ||dlp||);
 3. Newton phase: exact, unclipped W, backtracking on Psi, an EM step whenever K^-1 + W is not positive
-   definite; stop when ||alpha - dlp||_inf <= newton_tol max(1, ||dlp||_inf).
+   definite; stop when ||alpha - dlp||_inf <= newton_tol (or its round-off level, if larger).
 
 Every step solves with (I + W~ K) for a curvature vector W~, written as the correction
 ``delta = (I + W~ K)^-1 (dlp - alpha)`` (the Newton step in alpha). :class:`Curvature` factorises once per
@@ -100,9 +100,9 @@ class LaplaceOptions:
         em_expand: EM steps that succeed at s = 1 also try s = 2, ..., 2^em_expand (keep the lowest Psi);
             0 gives plain EM.
         newton_max_iter: iterations of the exact-Newton phase.
-        newton_tol: converged when ||alpha - dlp||_inf <= newton_tol * max(1, ||dlp||_inf), or below the
-            round-off level of evaluating the residual, 100 eps (max|K| ||alpha||_1 + max|m|) max|W| (reached
-            only for tiny sigma^2, where float64 cannot resolve 1e-8).
+        newton_tol: converged when ||alpha - dlp||_inf <= newton_tol, or below the round-off level of
+            evaluating the residual, 100 eps ((max K_ii ||alpha||_1 + max|m|) max|W| + max(1, ||dlp||_inf))
+            (which binds only for tiny sigma^2 and large alpha, where float64 cannot resolve 1e-8).
         w_floor: ``None`` (default) uses the exact, unclipped W for the Newton direction; a number uses
             max(W, w_floor) (GPML's ``irls_Wmin``; slower, linear convergence). The evidence, gradient and
             variance always use the unclipped W.
@@ -366,7 +366,7 @@ class _State:
         self.floor = 0.0
 
     def target(self, tol: float) -> float:
-        return max(tol * self.scale, self.floor)
+        return max(tol, self.floor)
 
 
 def _make_state(alpha, K, m, y, lik) -> _State:
