@@ -102,6 +102,8 @@ class FaultInjector:
 
     def __getattr__(self, item: str) -> Any:
         # Everything else (state_names, model hooks, ...) is the wrapped controller's.
+        if item == "controller":  # not yet set (copy, unpickling): no recursion
+            raise AttributeError(item)
         return getattr(self.controller, item)
 
     def reset(self, scenario: Any, measurement: Any) -> None:

@@ -233,14 +233,14 @@ def scenario_metrics(result: Any, scenario: Any, *, length: float, width: float,
                      reference: Any = None) -> RunMetrics:
     """:func:`compute_metrics` of a :class:`lmpcc.control.closed_loop.RunResult` on ``scenario``.
 
-    The contouring error is taken against ``reference`` (default: the arc-length spline through the
-    scenario's reference waypoints, as the controllers build it); obstacles and the manoeuvre section
-    come from the scenario.
+    The contouring error is taken against ``reference`` (default: the shape-preserving arc-length
+    spline through the scenario's reference waypoints, as the controllers build it); obstacles and the
+    manoeuvre section come from the scenario.
     """
     from lmpcc.control.path import ReferencePath
 
     if reference is None:
-        reference = ReferencePath(scenario.reference_x, scenario.reference_y)
+        reference = ReferencePath(scenario.reference_x, scenario.reference_y, method="pchip")
     return compute_metrics(
         result.log,
         status=result.status,
