@@ -121,17 +121,17 @@ def test_constraints_and_variance_rules():
     with pytest.raises(ValueError, match="min_deg_free"):
         StudentTLikelihood(min_deg_free=0.5)
     lik = StudentTLikelihood(deg_free=5.0, noise=0.3)
-    assert float(lik.observation_variance()) == pytest.approx(0.3 * 5 / 3)
+    assert float(lik.observation_variance().detach()) == pytest.approx(0.3 * 5 / 3)
     # the raw parameter cannot leave nu > 2 whatever the optimiser does
     with torch.no_grad():
         lik.raw_deg_free.fill_(-50.0)
     assert float(lik.deg_free.detach()) >= 2.001
-    assert math.isfinite(float(lik.observation_variance()))
+    assert math.isfinite(float(lik.observation_variance().detach()))
     heavy = StudentTLikelihood(deg_free=1.5, noise=0.3, min_deg_free=1.0, deg_free_margin=0.0)
     with pytest.raises(NoVarianceError, match="nu > 2"):
         heavy.observation_variance()
     assert math.isinf(float(heavy.observation_variance(allow_inf=True)))
-    assert float(heavy.gaussian_equivalent_variance()) == pytest.approx(0.3)
+    assert float(heavy.gaussian_equivalent_variance().detach()) == pytest.approx(0.3)
 
 
 def test_gaussian_terms_match_gpytorch_log_prob():

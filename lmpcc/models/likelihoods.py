@@ -147,8 +147,8 @@ class StudentTLikelihood(gpytorch.likelihoods.StudentTLikelihood):
 
     def to_gpml(self) -> np.ndarray:
         """GPML ``likT`` hyperparameters ``[log(nu - 1), log sigma]``."""
-        nu = float(self.deg_free.reshape(()))
-        s2 = float(self.noise.reshape(()))
+        nu = float(self.deg_free.detach().reshape(()))
+        s2 = float(self.noise.detach().reshape(()))
         return np.array([math.log(nu - 1.0), 0.5 * math.log(s2)])
 
     def set_gpml(self, hyp: Sequence[float]) -> "StudentTLikelihood":
