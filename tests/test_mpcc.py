@@ -264,3 +264,50 @@ def test_bad_model_and_hooks_raise():
         MismatchHook(ca.Function("d", [xs, ca.SX.sym("u", 3)], [ca.DM.zeros(2)]))
     with pytest.raises(ValueError, match="too many|obstacles"):
         costs.obstacle_slots([Obstacle("a", 0, 0, 1, 1)] * 3, 2, 4.8, 1.85, 0.3)
+
+
+def test_reset_on_another_path_reuses_the_solver():
+    ctrl = MPCCController(SingleTrack(VEH), MPCCParams(horizon=10, n_prob=5))
+    v = 15.0
+    x = np.array([0.0, 0.0, 0.0, v, 0.0, 0.0])
+    ctrl.reset(scenario([(0.0, 0.0), (300.0, 0.0)], v, StartState(0.0, 0.0, 0.0, v)), measurement(0.0, x, np.zeros(3)))
+    solver = ctrl.solver
+    sc2 = scenario([(0.0, 1.0), (300.0, 1.0)], v, StartState(0.0, 0.0, 0.0, v))
+    ctrl.reset(sc2, measurement(0.0, x, np.zeros(3)))
+    assert ctrl.solver is solver
+    r = ctrl.solve(measurement(0.0, x, np.zeros(3)), 0.0)
+    assert r.e_con == pytest.approx(-1.0, abs=1e-6)  # measured against the new path (1 m to the left)
+    assert not r.fallback
+    assert r.predicted[-1, 1] > 0.3  # and the plan heads for it
+
+
+def _friction_use(friction_circle):
+    """Largest (F_x^2 + (F_y + dF_y)^2) / (mu F_z)^2 over a plan in a too-tight turn with a +4 kN front mismatch."""
+    d = np.array([4000.0, 0.0, 0.0])
+    xs, us = ca.SX.sym("x", 6), ca.SX.sym("u", 3)
+    hook = MismatchHook(ca.Function("d", [xs, us], [ca.DM(d)]))
+    model = SingleTrack(VEH)
+    ctrl = MPCCController(model, MPCCParams(horizon=10, n_prob=5, friction_circle=friction_circle), mismatch=hook)
+    v = 16.0
+    a = np.linspace(0.0, 1.2, 40)
+    sc = scenario(np.column_stack([18.0 * np.sin(a), 18.0 * (1.0 - np.cos(a))]), v, StartState(0.0, 0.0, 0.0, v))
+    x = np.array([0.0, 0.0, 0.0, v, 0.0, 0.0])
+    ctrl.reset(sc, measurement(0.0, x, np.zeros(3)))
+    use = 0.0
+    for k in range(3):
+        r = ctrl.solve(measurement(k * TS, x, np.zeros(3)), k * TS)
+        assert not r.fallback
+        for xk in r.predicted[1:-1]:
+            u3 = xk[7:10]
+            ax = model.longitudinal_acceleration(xk[:6], u3, d)
+            fzf, _ = model.normal_loads(ax)
+            fyf, _ = model.lateral_forces(xk[:6], u3, ax)
+            use = max(use, (xk[8] ** 2 + (fyf + d[0]) ** 2) / (VEH.tyre.mu * fzf) ** 2)
+    return use
+
+
+def test_friction_circle_soft_constraint_holds_in_the_plan():
+    # without the constraint the mismatch pushes the front axle beyond its friction circle ...
+    assert _friction_use(False) > 1.05
+    # ... with it the plan stays inside, up to the penalised slack
+    assert _friction_use(True) < 1.02

@@ -148,8 +148,9 @@ class MPCCController:
         path_method: ``"pchip"`` (default; no overshoot between gate centres) or ``"cubic"``.
         actuator_source: ``"command"`` (x_0's delta, F_x = last command) or ``"measured"``.
 
-    The NLP is built in :meth:`reset` (once per distinct reference path; later resets on the same path
-    reuse it).
+    The NLP and its solver are built in the first :meth:`reset`. With the local path model (default) they
+    do not depend on the path, so later resets, on any scenario, reuse them; with the global model a new
+    reference path means a rebuild.
     """
 
     state_names = STATE_NAMES
@@ -206,7 +207,12 @@ class MPCCController:
         key = (tuple(map(tuple, ref)), self.path_resolution, self.path_method)
         if key != self._path_key or self.formulation is None:
             path = ReferencePath(ref[:, 0], ref[:, 1], resolution=self.path_resolution, method=self.path_method)
-            self.build(path)
+            if self.formulation is not None and self.params.path_model == "local":
+                # the NLP does not contain the path: keep the built solver
+                self.formulation.set_path(path)
+                self.path = path
+            else:
+                self.build(path)
             self._path_key = key
         self.scenario = scenario
         self.v_ref = float(scenario.v_ref)
@@ -362,7 +368,10 @@ class MPCCController:
             assert out is not None
             X, U, S = f.unpack(out.w)
             self._X, self._U, self._S = X, U, S
-            self._lam = (out.lam_x, out.lam_g)
+            # a QP solver that lost its way can return finite primal iterates with absurd multipliers;
+            # warm starting from those would poison the next solves, so such duals are dropped
+            lam_ok = all(np.all(np.isfinite(v)) and np.max(np.abs(v), initial=0.0) < 1e8 for v in (out.lam_x, out.lam_g))
+            self._lam = (out.lam_x, out.lam_g) if lam_ok else None
             self._failures = 0
             w_used = out.w
         else:

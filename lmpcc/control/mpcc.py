@@ -340,6 +340,9 @@ class MPCCFormulation:
 
         half_w = 0.5 * veh.width
         half_l = 0.5 * veh.length
+        # the edge terms see the body inflated by edge_margin on each side
+        half_w_e = half_w + prm.edge_margin
+        half_l_e = half_l + prm.edge_margin
         mu = veh.tyre.mu
         ff = prm.friction_fraction
         lim = veh.limits
@@ -358,7 +361,7 @@ class MPCCFormulation:
             lo[IDELTA], hi[IDELTA] = -lim.steer_max, lim.steer_max
             lo[IFXF], hi[IFXF] = -np.inf, 0.0
             hi[IFXR] = lim.fx_rear_drive_max
-            lo[ITHETA], hi[ITHETA] = 0.0, self.path.length
+            lo[ITHETA] = 0.0  # the upper bound, the path length, is set per call in bounds()
             if k > 0:
                 lo[IVX] = prm.vx_min
             lbw.append(lo / self.x_scale)
@@ -410,7 +413,7 @@ class MPCCFormulation:
                 ubg.append(np.full(1, np.inf))
             for e in range(self.n_edge):
                 pe = edg[(k * self.n_edge + e) * nef : (k * self.n_edge + e + 1) * nef]
-                d = costs.edge_clearance(xk[IX], xk[IY], xk[IPSI], pe, half_w, half_l)
+                d = costs.edge_clearance(xk[IX], xk[IY], xk[IPSI], pe, half_w_e, half_l_e)
                 g_parts.append(pe[3] * d + sk[self.n_obs + e])
                 lbg.append(np.zeros(1))
                 ubg.append(np.full(1, np.inf))
@@ -456,7 +459,7 @@ class MPCCFormulation:
                 terms["obstacle"] += W["q_obs"] * pj[6] * e**2
             for e_ in range(self.n_edge):
                 pe = edg[(i * self.n_edge + e_) * nef : (i * self.n_edge + e_ + 1) * nef]
-                d = costs.edge_clearance(xi[IX], xi[IY], xi[IPSI], pe, half_w, half_l)
+                d = costs.edge_clearance(xi[IX], xi[IY], xi[IPSI], pe, half_w_e, half_l_e)
                 terms["edge"] += W["q_edge"] * pe[3] * costs.edge_error(d, prm.edge_decay) ** 2
 
         # propagated variance (paper: over the first N_prob stages)
@@ -492,6 +495,15 @@ class MPCCFormulation:
         self.constraint_function = ca.Function("mpcc_g", [w, P], [g], ["w", "p"], ["g"])
         # v_theta bounds depend on v_ref: index of every v_theta in w
         self.v_theta_index = np.array([self.u_index(k).start + IVTHETA for k in range(N)])
+
+    def set_path(self, path: ReferencePath) -> None:
+        """Use another reference path without rebuilding: possible with the local path model, where the
+        path enters the NLP only through parameters. Raises ``ValueError`` with the global model."""
+        if not isinstance(path, ReferencePath):
+            raise ValueError(f"MPCCFormulation.set_path: path = {path!r} is invalid: expected ReferencePath")
+        if self.params.path_model != "local":
+            raise ValueError("MPCCFormulation.set_path needs MPCCParams.path_model = 'local' (the global model is built in)")
+        self.path = path
 
     def _normal_loads(self, ax: Any) -> tuple[Any, Any]:
         fn = getattr(self.model, "normal_loads", None)
@@ -591,6 +603,8 @@ class MPCCFormulation:
         model, |theta_k - theta_bar_k| <= path_window for k >= 1."""
         lbw, ubw = self.lbw.copy(), self.ubw.copy()
         ubw[self.v_theta_index] = self.params.v_theta_max_factor * v_ref / self.u_scale[IVTHETA]
+        for k in range(self.N + 1):
+            ubw[self.x_index(k).start + ITHETA] = self.path.length / self.x_scale[ITHETA]
         if self.params.path_model == "local" and theta_bar is not None:
             win = self.params.path_window
             for k in range(1, self.N + 1):

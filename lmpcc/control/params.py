@@ -174,6 +174,9 @@ class MPCCParams:
             the expansion point; ``"global"`` -- CasADi B-spline interpolants of the whole path.
         path_window: half-width of the theta box around each expansion point with the local model [m].
         obstacle_margin: clearance added to both ellipse semi-axes [m].
+        edge_margin: clearance the soft edge constraint keeps between the body footprint and an edge [m]
+            (the constraint is soft and a real-time iteration is not converged, so a few centimetres of
+            margin keep the footprint check clean).
         obstacle_decay: rate c in e_Obs = exp(-c (sqrt(h) - 1)) [-].
         edge_decay: rate c in e_Edg = exp(-c d) [1/m].
         max_obstacles: obstacle slots in the NLP (unused slots are switched off) [-].
@@ -197,6 +200,7 @@ class MPCCParams:
     path_model: str = "local"
     path_window: float = 4.0
     obstacle_margin: float = 0.3
+    edge_margin: float = 0.05
     obstacle_decay: float = 3.0
     edge_decay: float = 2.0
     max_obstacles: int = 2
@@ -224,6 +228,7 @@ class MPCCParams:
             raise ValueError(f"{o}.path_model = {self.path_model!r} is invalid: allowed {', '.join(PATH_MODELS)}")
         check_range(o, "path_window", self.path_window, 0.0, 100.0, unit="m")
         check_range(o, "obstacle_margin", self.obstacle_margin, 0.0, 10.0, low_open=False, unit="m")
+        check_range(o, "edge_margin", self.edge_margin, 0.0, 5.0, low_open=False, unit="m")
         check_range(o, "obstacle_decay", self.obstacle_decay, 0.0, 100.0)
         check_range(o, "edge_decay", self.edge_decay, 0.0, 100.0, unit="1/m")
         _check_int(o, "max_obstacles", self.max_obstacles, 0, 50)
