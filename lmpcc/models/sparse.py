@@ -344,7 +344,7 @@ class SVGP(_InducingBase):
             self.variational_chol.copy_(R)
         self._cache = None
 
-    def initialize_variational(self, em_iterations: int = 10, chunk: int = 20000) -> None:
+    def initialize_variational(self, em_iterations: int = 5, chunk: int = 20000) -> None:
         """q(v) = the Gaussian optimum at the current hyperparameters (Titsias), in O(n M^2).
 
         With per-point precisions w_i (1/sigma^2 for a Gaussian): S~ = (I + A W A^T)^{-1},
@@ -354,7 +354,7 @@ class SVGP(_InducingBase):
         """
         self._variational_sweeps(em_iterations, chunk, start_from_q=False)
 
-    def update_variational(self, em_iterations: int = 3, chunk: int = 20000) -> bool:
+    def update_variational(self, em_iterations: int = 1, chunk: int = 20000) -> bool:
         """Re-optimise q(v) in closed form at the current hyperparameters; returns whether it was accepted.
 
         Gaussian likelihood: the exact maximiser of the ELBO over q (the collapsed VFE solution).
@@ -365,6 +365,7 @@ class SVGP(_InducingBase):
         return self._variational_sweeps(em_iterations, chunk, start_from_q=True)
 
     def _variational_sweeps(self, em_iterations: int, chunk: int, start_from_q: bool) -> bool:
+        # one kernel evaluation and one triangular solve per call; every ELBO below reuses A
         self._cache = None
         with torch.no_grad():
             xs, ys = self._std_data()
@@ -373,9 +374,9 @@ class SVGP(_InducingBase):
             n, M = xs.shape[0], self.num_inducing
             A = torch.cat([torch.linalg.solve_triangular(Lu, dense(self.covar_module(self.inducing_points, xs[i:i + chunk])),
                                                          upper=False) for i in range(0, n, chunk)], 1)
+            prior_var = kernel_diag(self.covar_module, xs) - (A * A).sum(0)
             gaussian = isinstance(self.likelihood, gpytorch.likelihoods.GaussianLikelihood)
-            old = (self.variational_mean.detach().clone(), self.variational_chol.detach().clone())
-            old_elbo = float(self.elbo()) if (start_from_q and not gaussian) else -math.inf
+            eye = torch.eye(M, dtype=torch.float64)
 
             def weights(mean_f: torch.Tensor, var_f: torch.Tensor) -> torch.Tensor:
                 # E_q[w(f)] by Gauss-Hermite: positive, and small for points far from the current mean
@@ -383,31 +384,34 @@ class SVGP(_InducingBase):
                 w = lik_mod.em_weights(self.likelihood, r[:, None], f)
                 return (w * torch.exp(self._gh_logw)).sum(-1)
 
+            def elbo(mean_f, var_f, kl) -> float:
+                return float(self._expected_log_lik(r, mean_f, var_f.clamp_min(1e-12)).sum() - kl)
+
             if gaussian:
                 w = torch.ones(n, dtype=torch.float64) / self.likelihood.noise.reshape(()).detach()
                 iters = 1
             elif start_from_q:
-                LS = self._LS()
-                SA = LS.T @ A
-                var_f = kernel_diag(self.covar_module, xs) - (A * A).sum(0) + (SA * SA).sum(0)
-                w = weights(A.T @ self.variational_mean, var_f)
+                SA = self._LS().T @ A
+                mean_f, var_f = A.T @ self.variational_mean, prior_var + (SA * SA).sum(0)
+                old_elbo = elbo(mean_f, var_f, self.kl_divergence())
+                w = weights(mean_f, var_f)
                 iters = max(1, int(em_iterations))
             else:
                 w = torch.ones(n, dtype=torch.float64) / lik_mod.gaussian_equivalent_variance(self.likelihood).detach()
                 iters = max(1, int(em_iterations))
             for _ in range(iters):
-                LP = torch.linalg.cholesky(torch.eye(M, dtype=torch.float64) + (A * w) @ A.T)
-                S = torch.cholesky_inverse(LP)
-                m = S @ (A @ (w * r))
+                LP = torch.linalg.cholesky(eye + (A * w) @ A.T)
+                m = torch.cholesky_solve((A @ (w * r))[:, None], LP)[:, 0]
                 if not gaussian:
                     SA = torch.linalg.solve_triangular(LP, A, upper=False)  # S = LP^-T LP^-1
-                    w = weights(A.T @ m, kernel_diag(self.covar_module, xs) - (A * A).sum(0) + (SA * SA).sum(0))
-            self._set_variational(m, S)
-            if start_from_q and not gaussian and not float(self.elbo()) > old_elbo:
-                self.variational_mean.copy_(old[0])
-                self.variational_chol.copy_(old[1])
-                self._cache = None
-                return False
+                    mean_f, var_f = A.T @ m, prior_var + (SA * SA).sum(0)
+                    w = weights(mean_f, var_f)
+            if start_from_q and not gaussian:
+                LPi = torch.linalg.solve_triangular(LP, eye, upper=False)
+                kl = 0.5 * ((LPi * LPi).sum() + m @ m - M + 2.0 * torch.log(torch.diagonal(LP)).sum())
+                if not elbo(mean_f, var_f, kl) > old_elbo:
+                    return False
+            self._set_variational(m, torch.cholesky_inverse(LP))
         return True
 
     # ---- ELBO -------------------------------------------------------------------------------
