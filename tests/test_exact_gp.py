@@ -223,3 +223,32 @@ def test_variance_for_nu_at_most_two_is_infinite_and_documented():
     assert math.isinf(model.posterior().observation_variance)
     with pytest.raises(NoVarianceError, match="needs nu > 2"):
         model.likelihood.observation_variance()
+
+
+@pytest.mark.parametrize("nu", [0.5, 1.5, 2.5, None])
+@pytest.mark.parametrize("ard", [True, False])
+@pytest.mark.parametrize("scaled", [True, False])
+def test_stationary_gram_matches_gpytorch_value_and_gradient(nu, ard, scaled):
+    from lmpcc.models.kernels import StationaryGram
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(25, 3, generator=g) * 3
+    x[5] = x[2]  # a duplicated input (d = 0 off the diagonal)
+    dims = 3 if ard else None
+    base = gpytorch.kernels.RBFKernel(ard_num_dims=dims) if nu is None else gpytorch.kernels.MaternKernel(nu=nu, ard_num_dims=dims)
+    k = (gpytorch.kernels.ScaleKernel(base) if scaled else base).double()
+    with torch.no_grad():
+        base.lengthscale = torch.tensor([0.6, 1.1, 1.7])[: (3 if ard else 1)]
+        if scaled:
+            k.outputscale = 1.7
+    assert StationaryGram.supports(k, x)
+    M = torch.randn(25, 25, generator=g)
+    gram = StationaryGram(k, x)
+    K_ref = k(x).to_dense()
+    torch.testing.assert_close(gram.K, K_ref.detach(), rtol=1e-12, atol=1e-12)
+    params = [p for p in k.parameters()]
+    ref = torch.autograd.grad((K_ref * M).sum(), params)
+    got = torch.autograd.grad(gram.contraction(M), params)
+    for a, b in zip(got, ref):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-10)
+    assert not StationaryGram.supports(gpytorch.kernels.ScaleKernel(gpytorch.kernels.PeriodicKernel()), x)

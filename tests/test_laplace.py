@@ -333,3 +333,26 @@ def test_evidence_function_direct_use():
     res = laplace_evidence(K, torch.zeros(25), y, StudentTLikelihood(deg_free=4.0, noise=0.01))
     assert res.diagnostics.converged and torch.isfinite(res.nlz)
     assert res.Z.shape == (25, 25) and res.alpha.shape == (25,)
+
+
+def test_gradient_generic_kernel_path_matches_central_differences():
+    """A kernel without the closed-form contraction uses autograd through sum(K o M): same exactness."""
+    x, y = outlier_data(n=40, d=1, frac=0.1, seed=12)
+    kern = gpytorch.kernels.ScaleKernel(gpytorch.kernels.PeriodicKernel())
+    model = LaplaceGP(x, y, likelihood=StudentTLikelihood(deg_free=3.0, noise=0.01), covar_module=kern,
+                      options=LaplaceOptions(warm_start=False))
+    lml = model.log_marginal_likelihood()
+    assert model.diagnostics.n_negative_w > 0 and model.diagnostics.converged
+    lml.backward()
+    for name, p in model.named_parameters():
+        h = 1e-5
+        with torch.no_grad():
+            p.view(-1)[0] += h
+        fp = _lml_cold(model)
+        with torch.no_grad():
+            p.view(-1)[0] -= 2 * h
+        fm = _lml_cold(model)
+        with torch.no_grad():
+            p.view(-1)[0] += h
+        fd = (fp - fm) / (2 * h)
+        assert float(p.grad.view(-1)[0]) == pytest.approx(fd, rel=1e-5, abs=1e-7), name

@@ -11,13 +11,15 @@ lengthscale; a bare base kernel has s_f^2 = 1) into the export description used 
 
 from __future__ import annotations
 
+import math
+
 import gpytorch
 import numpy as np
 import torch
 
 from lmpcc.models.posterior import KernelSpec
 
-__all__ = ["default_kernel", "kernel_spec"]
+__all__ = ["default_kernel", "kernel_spec", "StationaryGram"]
 
 _MATERN_KIND = {0.5: "matern12", 1.5: "matern32", 2.5: "matern52"}
 
@@ -74,3 +76,101 @@ def kernel_spec(covar_module: gpytorch.kernels.Kernel, input_dim: int) -> Kernel
             f"kernel_spec: the kernel has {ls.size} lengthscales but the inputs have {input_dim} dimensions"
         )
     return KernelSpec(kind=kind, lengthscale=ls, outputscale=outputscale)
+
+
+class StationaryGram:
+    """K(X, X) of a supported kernel with a cheap analytic contraction gradient.
+
+    For ``ScaleKernel(MaternKernel | RBFKernel)`` (or a bare base kernel), K = s_f^2 p(d2) with
+    d2_ab = sum_j (z_aj - z_bj)^2, z = x / l. The Laplace gradient needs d/dtheta sum(K o M) for a fixed
+    (detached) matrix M; with G = s_f^2 M o p'(d2),
+
+        d/d s_f^2 = sum(M o p(d2)),
+        d/d l_j   = -(2 / l_j) sum_ab G_ab (z_aj - z_bj)^2
+                  = -(2 / l_j) [ (z_j^2)^T (G 1 + G^T 1) - 2 z_j^T G z_j ],
+
+    O(n^2 d) with matrix products, instead of autograd through the kernel's n^2 x d graph.
+    :meth:`contraction` returns a scalar, linear in the constrained hyperparameters with those
+    coefficients, so that autograd carries the gradient on to the raw parameters through the constraints.
+    """
+
+    def __init__(self, covar_module: gpytorch.kernels.Kernel, x: torch.Tensor) -> None:
+        k = covar_module
+        self.scale_module = None
+        if isinstance(k, gpytorch.kernels.ScaleKernel):
+            self.scale_module = k
+            k = k.base_kernel
+        if isinstance(k, gpytorch.kernels.MaternKernel):
+            self.kind = _MATERN_KIND[float(k.nu)]
+        else:
+            self.kind = "rbf"
+        self.base = k
+        with torch.no_grad():
+            ls = k.lengthscale.detach().reshape(-1)
+            self.ls = ls
+            z = x / ls
+            sq = (z * z).sum(1)
+            d2 = (sq[:, None] + sq[None, :] - 2.0 * (z @ z.T)).clamp_min(0.0)
+            d2.diagonal().zero_()
+            self.z = z
+            self.d2 = d2
+            self.os = (
+                self.scale_module.outputscale.detach().reshape(()) if self.scale_module is not None else None
+            )
+            self.p, self.dp = _profile_and_slope(self.kind, d2)
+            self.K = self.p * self.os if self.os is not None else self.p.clone()
+
+    @staticmethod
+    def supports(covar_module: gpytorch.kernels.Kernel, x: torch.Tensor) -> bool:
+        k = covar_module
+        if isinstance(k, gpytorch.kernels.ScaleKernel):
+            if k.active_dims is not None or len(k.batch_shape) or k.outputscale.numel() != 1:
+                return False
+            k = k.base_kernel
+        if isinstance(k, gpytorch.kernels.MaternKernel):
+            if float(k.nu) not in _MATERN_KIND:
+                return False
+        elif type(k) is not gpytorch.kernels.RBFKernel:
+            return False
+        if k.active_dims is not None or len(k.batch_shape):
+            return False
+        return k.lengthscale.numel() in (1, x.shape[1])
+
+    def contraction(self, M: torch.Tensor) -> torch.Tensor:
+        """A scalar whose gradient in the kernel hyperparameters equals that of sum(K(theta) o M)."""
+        parts = []
+        with torch.no_grad():
+            s = self.os if self.os is not None else torch.ones((), dtype=M.dtype)
+            G = s * (M * self.dp)
+            r = G.sum(1) + G.sum(0)
+            z2 = self.z * self.z
+            quad = ((G @ self.z) * self.z).sum(0)  # z_j^T G z_j per column j
+            per_column = z2.T @ r - 2.0 * quad
+            if self.ls.numel() == 1:  # one shared lengthscale: sum over the input columns
+                per_column = per_column.sum().reshape(1)
+            gl = -(2.0 / self.ls) * per_column
+            g_os = (M * self.p).sum()
+        ls_t = self.base.lengthscale.reshape(-1)
+        parts.append((ls_t * gl).sum())
+        if self.scale_module is not None:
+            parts.append(self.scale_module.outputscale.reshape(()) * g_os)
+        return sum(parts)
+
+
+def _profile_and_slope(kind: str, d2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Unit-variance kernel profile p(d2) and dp/d(d2) (0 where d2 = 0, whose weight (z_a - z_b)^2 is 0)."""
+    if kind == "rbf":
+        p = torch.exp(-0.5 * d2)
+        return p, -0.5 * p
+    d = d2.sqrt()
+    if kind == "matern12":
+        e = torch.exp(-d)
+        slope = torch.where(d > 0, -e / (2.0 * d.clamp_min(1e-300)), torch.zeros_like(d))
+        return e, slope
+    if kind == "matern32":
+        s3 = math.sqrt(3.0) * d
+        e = torch.exp(-s3)
+        return (1.0 + s3) * e, -1.5 * e
+    s5 = math.sqrt(5.0) * d
+    e = torch.exp(-s5)
+    return (1.0 + s5 + 5.0 / 3.0 * d2) * e, -(5.0 / 6.0) * (1.0 + s5) * e

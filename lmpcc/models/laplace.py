@@ -564,6 +564,7 @@ def laplace_evidence(
     likelihood,
     options: LaplaceOptions = LaplaceOptions(),
     alpha_init: torch.Tensor | None = None,
+    kernel_contraction=None,
 ) -> LaplaceResult:
     """Approximate negative log marginal likelihood, differentiable in K, m and the likelihood's parameters.
 
@@ -574,6 +575,9 @@ def laplace_evidence(
         likelihood: an lmpcc or gpytorch Gaussian / Student-t likelihood.
         options: :class:`LaplaceOptions`.
         alpha_init: previous alpha for the warm start.
+        kernel_contraction: optional callable M -> scalar whose gradient in the kernel hyperparameters equals
+            that of sum(K(theta) o M) (:class:`lmpcc.models.kernels.StationaryGram`); K is then taken as
+            detached and the kernel part of the analytic gradient comes from it.
 
     Returns:
         :class:`LaplaceResult`; ``nlz`` is ``+inf`` (without gradient information) when the search ended at
@@ -602,7 +606,9 @@ def laplace_evidence(
             M = 0.5 * Z - 0.5 * torch.outer(alpha, alpha) - torch.outer(g_hat, dlp)
             mean_w = alpha + g_hat
         parts = []
-        if K.requires_grad:
+        if kernel_contraction is not None:
+            parts.append(kernel_contraction(M))
+        elif K.requires_grad:
             parts.append((K * M).sum())
         if m.requires_grad:
             parts.append(-(m * mean_w).sum())

@@ -41,7 +41,7 @@ import gpytorch
 import torch
 
 from lmpcc.models.base import Prediction, ProbabilisticModel
-from lmpcc.models.kernels import default_kernel, kernel_spec
+from lmpcc.models.kernels import StationaryGram, default_kernel, kernel_spec
 from lmpcc.models.laplace import LaplaceDiagnostics, LaplaceOptions, LaplaceResult, laplace_evidence
 from lmpcc.models.likelihoods import StudentTLikelihood, observation_variance
 from lmpcc.models.posterior import Posterior
@@ -161,8 +161,18 @@ class LaplaceGP(ProbabilisticModel):
     def laplace(self) -> LaplaceResult:
         """Run the Laplace approximation at the current hyperparameters (differentiable ``nlz``)."""
         xs, ys = self._xy_std()
-        K, m = self._prior(xs)
-        res = laplace_evidence(K, m, ys, self.likelihood, self.options, alpha_init=self._alpha_last)
+        contraction = None
+        if self.options.gradient == "analytic" and StationaryGram.supports(self.covar_module, xs):
+            # closed-form kernel matrix and kernel-gradient contraction (no autograd through n^2 d terms)
+            gram = StationaryGram(self.covar_module, xs)
+            K = gram.K
+            m = self.mean_module(xs).reshape(-1).expand(xs.shape[0])
+            contraction = gram.contraction if torch.is_grad_enabled() else None
+        else:
+            K, m = self._prior(xs)
+        res = laplace_evidence(
+            K, m, ys, self.likelihood, self.options, alpha_init=self._alpha_last, kernel_contraction=contraction
+        )
         self.diagnostics = res.diagnostics
         if res.diagnostics.positive_definite and bool(torch.isfinite(res.alpha).all()):
             self._alpha_last = res.alpha.detach()
