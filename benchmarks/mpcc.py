@@ -2,7 +2,7 @@
 
 Not part of the test run (about 1-3 minutes). Run from the repository root::
 
-    PYTHONPATH=. /work/venv/bin/python benchmarks/mpcc.py --out runs/bench_mpcc
+    PYTHONPATH=. /work/venv/bin/python benchmarks/mpcc.py --out results/bench_mpcc
     PYTHONPATH=. /work/venv/bin/python benchmarks/mpcc.py --speed-kmh 60 --candidates   # + sqp/osqp/qrqp/FATROP
 
 Set-up: the ISO 3888-2 double lane change (``lmpcc.scenarios.dlc``) at ``--speed-kmh`` on the nominal
@@ -59,7 +59,7 @@ TARGET_MAX_MS = 50.0
 
 def solver_set(args: argparse.Namespace) -> dict[str, SolverParams]:
     """The driving fast path first, then IPOPT, then (optionally) the other candidates."""
-    fast = SolverParams(name="sqp", qpsol=args.qpsol, max_iter=args.fast_iter, sqp_max_infeasibility=0.1)
+    fast = SolverParams.rti(qpsol=args.qpsol, max_iter=args.fast_iter)
     out = {"fast": fast, "ipopt": SolverParams(name="ipopt")}
     if args.candidates:
         out.update(
@@ -91,7 +91,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--fast-iter", type=int, default=1, help="SQP iterations of the fast path (default 1: RTI)")
     ap.add_argument("--candidates", action="store_true", help="also shadow-run the other fast-path options")
     ap.add_argument("--max-steps", type=int, default=0, help="stop after this many steps (0: run to x_end)")
-    ap.add_argument("--out", default="runs/bench_mpcc", help="output directory for summary.json")
+    ap.add_argument("--out", default="results/bench_mpcc", help="output directory for summary.json")
     args = ap.parse_args(argv)
 
     veh = VehicleParams()

@@ -83,7 +83,7 @@ def test_tracks_constant_curvature_path(ipopt_ctrl):
 
 
 def test_fast_path_tracks_straight_path():
-    fast = SolverParams(name="sqp", qpsol="hpipm", max_iter=1, sqp_max_infeasibility=0.1)
+    fast = SolverParams.rti()
     ctrl = MPCCController(SingleTrack(VEH), MPCCParams(solver=fast))
     v = 15.0
     sc = scenario([(0.0, 0.0), (300.0, 0.0)], v, StartState(0.0, 0.8, 0.0, v))

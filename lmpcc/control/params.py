@@ -33,6 +33,7 @@ PATH_MODELS = ("local", "global")
 """How the prediction model's normal loads get a_x (see :class:`MPCCParams`)."""
 
 QPSOLVERS = ("qrqp", "osqp", "hpipm")
+HPIPM_MODES = ("speed_abs", "speed", "balance", "robust")
 
 
 @dataclass(frozen=True)
@@ -101,6 +102,9 @@ class SolverParams:
             which the tests use to exercise the fallback.
         tol: convergence tolerance of IPOPT/FATROP [-].
         qpsol: QP solver of ``sqp``: ``"qrqp"``, ``"osqp"`` or ``"hpipm"``.
+        hpipm_mode: HPIPM's mode (``"speed_abs"``, ``"speed"``, ``"balance"``, ``"robust"``); measured on the
+            60 km/h DLC (RTI, CPU time per step): speed_abs 5.9 ms median / 8.1 ms max, speed 6.2 / 21 ms,
+            balance 6.4 / 24 ms, all passing the track.
         sqp_hessian: ``"exact"`` -- the Hessian of the Lagrangian (default); ``"objective"`` -- the exact
             Hessian of the cost only (constraint curvature dropped, Gauss-Newton-like; about 10x cheaper
             to evaluate, but with 2 iterations it failed the 60 km/h DLC on the nominal plant: 154 of
@@ -122,6 +126,7 @@ class SolverParams:
     max_iter: int = 200
     tol: float = 1e-6
     qpsol: str = "qrqp"
+    hpipm_mode: str = "speed_abs"
     sqp_hessian: str = "exact"
     sqp_accept_max_iter: bool = True
     sqp_max_infeasibility: float = 1e-2
@@ -136,6 +141,8 @@ class SolverParams:
             raise ValueError(f"{o}.name = {self.name!r} is invalid: allowed {', '.join(SOLVERS)}")
         if self.qpsol not in QPSOLVERS:
             raise ValueError(f"{o}.qpsol = {self.qpsol!r} is invalid: allowed {', '.join(QPSOLVERS)}")
+        if self.hpipm_mode not in HPIPM_MODES:
+            raise ValueError(f"{o}.hpipm_mode = {self.hpipm_mode!r} is invalid: allowed {', '.join(HPIPM_MODES)}")
         if self.sqp_hessian not in ("objective", "exact"):
             raise ValueError(f"{o}.sqp_hessian = {self.sqp_hessian!r} is invalid: allowed 'objective', 'exact'")
         _check_int(o, "max_iter", self.max_iter, 0, 100000)
@@ -145,6 +152,15 @@ class SolverParams:
             raise ValueError(f"{o}.max_solve_time = {self.max_solve_time!r} is invalid: allowed range (0, inf] s")
         _check_int(o, "max_consecutive_failures", self.max_consecutive_failures, 1, 100000)
         _check_int(o, "print_level", self.print_level, 0, 12)
+
+
+    @classmethod
+    def rti(cls, qpsol: str = "hpipm", **kwargs) -> "SolverParams":
+        """The fast path: one SQP iteration per call (real-time iteration) with HPIPM, an iterate with a
+        constraint violation up to 0.1 (scaled units) accepted."""
+        opts = {"name": "sqp", "qpsol": qpsol, "max_iter": 1, "sqp_max_infeasibility": 0.1}
+        opts.update(kwargs)
+        return cls(**opts)
 
 
 def _check_int(owner: str, name: str, value: object, low: int, high: int) -> None:

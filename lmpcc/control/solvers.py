@@ -121,7 +121,7 @@ class NLPSolver:
                 if structure is None:
                     raise ValueError("SolverParams.qpsol = 'hpipm' needs the OCP structure (N, nx, nu, ng)")
                 qp_opts.update(structure)
-                qp_opts["hpipm"] = {"warm_start": 0, "mode": "speed", "iter_max": 100}
+                qp_opts["hpipm"] = {"warm_start": 0, "mode": p.hpipm_mode, "iter_max": 100}
             extra: dict[str, Any] = {}
             if p.sqp_hessian == "objective":
                 w, par = self._nlp["x"], self._nlp["p"]
