@@ -311,3 +311,18 @@ def test_friction_circle_soft_constraint_holds_in_the_plan():
     assert _friction_use(False) > 1.05
     # ... with it the plan stays inside, up to the penalised slack
     assert _friction_use(True) < 1.02
+
+
+def test_model_lateral_forces_include_the_learned_mean():
+    d_const = np.array([800.0, -500.0, 0.0])
+    xs, us = ca.SX.sym("x", 6), ca.SX.sym("u", 3)
+    hook = MismatchHook(ca.Function("d", [xs, us], [ca.DM(d_const)]))
+    model = SingleTrack(VEH)
+    ctrl = MPCCController(model, MPCCParams(horizon=5, n_prob=5), mismatch=hook)
+    x = np.array([0.0, 0.0, 0.0, 15.0, 0.2, 0.1])
+    u = np.array([0.05, -100.0, 500.0])
+    m = measurement(0.0, x, u)
+    ctrl.reset(scenario([(0.0, 0.0), (100.0, 0.0)], 15.0, StartState(0.0, 0.0, 0.0, 15.0)), m)
+    ax = model.longitudinal_acceleration(x, u, d_const)
+    expect = np.array(model.lateral_forces(x, u, ax)) + d_const[:2]
+    np.testing.assert_allclose(ctrl.model_lateral_forces(m, None), expect, rtol=1e-12)

@@ -354,10 +354,9 @@ class MPCCController:
         try:
             out = self.solver.solve(w0, p, lbw, ubw, *(duals if duals is not None else (None, None)))
             ok = out.success
-            status = "ok" if out.status in ("Solve_Succeeded", "Solved To Acceptable Level", "Success", "success") else out.status
-            if out.success and out.status.startswith("ok"):
-                status = out.status
-            elif not out.success:
+            if ok:
+                status = out.status if out.status.startswith("ok") else "ok"
+            else:
                 status = f"failed: {out.status}"
             if ok and out.solve_time > prm.solver.max_solve_time:
                 ok, status = False, f"late: {out.solve_time:.4f} s > {prm.solver.max_solve_time:g} s"
@@ -421,8 +420,9 @@ class MPCCController:
     def model_lateral_forces(self, measurement: Any, command: Any = None) -> tuple[float, float] | None:
         """The prediction model's (F_y,F, F_y,R) [N] at the measured state and actuator values.
 
-        Includes the learned mean when a parameter-free mismatch hook is plugged in (the forces the
-        controller's model predicts). None when the model has no ``lateral_forces``.
+        Uses the load transfer the NLP uses (the model's a_x at that state) and includes the learned mean
+        when a parameter-free mismatch hook is plugged in, i.e. the forces the controller's model
+        predicts. None when the model has no ``lateral_forces``.
         """
         fn = getattr(self.model, "lateral_forces", None)
         if not callable(fn):
@@ -432,13 +432,15 @@ class MPCCController:
             u3 = np.array([float(command.delta), float(command.fx_front), float(command.fx_rear)])
         else:
             u3 = np.array([_meas(measurement, "delta", 0.0), _meas(measurement, "fx_front", 0.0), _meas(measurement, "fx_rear", 0.0)])
-        ax = getattr(measurement, "ax", None)
-        ax = float(ax) if ax is not None and math.isfinite(float(ax)) and self.params.load_transfer != "static" else None
-        fy_f, fy_r = fn(x6, u3, ax)
-        fy_f, fy_r = float(fy_f), float(fy_r)
+        d = None
         if self.mismatch is not None and self.mismatch.n_params == 0:
-            d = np.asarray(self.mismatch.function(x6, u3)).reshape(-1) if self.mismatch.function.n_out() == 1 else \
-                np.asarray(self.mismatch.function(x6, u3)[0]).reshape(-1)
+            out = self.mismatch.function(x6, u3)
+            d = np.asarray(out[0] if isinstance(out, (list, tuple)) else out, dtype=float).reshape(-1)
+        # the load transfer as the NLP computes it (the model's own a_x), not the measured a_x
+        ax = self.formulation._ax(x6, u3, d) if self.formulation is not None else None
+        fy_f, fy_r = fn(x6, u3, None if ax is None else float(ax))
+        fy_f, fy_r = float(fy_f), float(fy_r)
+        if d is not None:
             fy_f, fy_r = fy_f + float(d[0]), fy_r + float(d[1])
         return fy_f, fy_r
 

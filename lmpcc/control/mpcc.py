@@ -291,7 +291,7 @@ class MPCCFormulation:
         return ca.vertcat(body, u[IVTHETA], u[IDDELTA], u[IDFXF], u[IDFXR])
 
     def _build(self) -> None:
-        N, ts, prm, w8 = self.N, self.ts, self.params, self.params.weights
+        N, ts, prm = self.N, self.ts, self.params
         veh = self.vehicle
         lay = self._param_layout()
         self.layout = lay
