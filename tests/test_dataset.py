@@ -146,3 +146,16 @@ def test_construction_validates_shapes():
         MismatchDataset(np.zeros((3, 7)), np.zeros((3, 3)), np.zeros(3), np.zeros(3))
     with pytest.raises(ValueError, match="logs is empty"):
         MismatchDataset.from_logs([], PARAMS)
+
+
+def test_true_signals_give_the_noise_free_data_set():
+    noisy = synthetic_log(n_steps=30, mismatch=known_mismatch, noise=True, seed=5)
+    clean = synthetic_log(n_steps=30, mismatch=known_mismatch, noise=False, seed=5)
+    a = MismatchDataset.from_logs([noisy], PARAMS, signals="true")
+    b = MismatchDataset.from_logs([clean], PARAMS)
+    np.testing.assert_allclose(a.features, b.features)
+    np.testing.assert_allclose(a.targets, b.targets, equal_nan=True)
+    assert a.meta["signals"] == "true"
+    assert not np.allclose(MismatchDataset.from_logs([noisy], PARAMS).features, b.features)
+    with pytest.raises(ValueError, match="signals"):
+        MismatchDataset.from_logs([noisy], PARAMS, signals="estimated")

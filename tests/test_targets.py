@@ -17,7 +17,7 @@ import pytest
 
 from lmpcc.data.features import FeatureSpec, feature_function, features, features_from_log
 from lmpcc.data.log import RunLog, column_names, validate_log
-from lmpcc.data.targets import TARGET_NAMES, TargetOptions, compute_targets
+from lmpcc.data.targets import TARGET_NAMES, TargetOptions, compute_targets, smooth_state
 from lmpcc.vehicle.params import VehicleParams
 from lmpcc.vehicle.single_track import SingleTrack
 
@@ -243,3 +243,26 @@ def test_feature_spec_validation():
         FeatureSpec(("vx", "vx"))
     with pytest.raises(ValueError, match="shape"):
         features(np.zeros(5), np.zeros(3))
+
+
+def test_state_median_reduces_the_errors_in_variables_of_a_noisy_vy():
+    log = synthetic_log(mismatch=known_mismatch, noise=True, noisy=("vy",), seed=4)
+    f = log.frame
+    true_x = f[[f"true_{n}" for n in ("X", "Y", "psi", "vx", "vy", "r")]].to_numpy()
+    true_u = f[["true_delta", "true_fx_front", "true_fx_rear"]].to_numpy()
+    d = known_mismatch(true_x, true_u, f["true_ax"].to_numpy())
+    err = {}
+    for w in (1, 5):
+        tg = compute_targets(f, PARAMS, TargetOptions(state_median=w))
+        err[w] = float(np.sqrt(np.mean((tg["dfy_front"] - d[:, 0]) ** 2)))
+        z = features_from_log(f, PARAMS, state_median=w)
+        assert np.isfinite(z).all()
+    assert err[5] < 0.6 * err[1]
+    # The running median is NaN-aware and leaves the force channels alone.
+    g = f.copy()
+    g.loc[7, "meas_vy"] = np.nan
+    sm = smooth_state(g, 5)
+    assert np.isfinite(sm["meas_vy"]).all()
+    pd.testing.assert_series_equal(sm["meas_fy_front"], g["meas_fy_front"])
+    with pytest.raises(ValueError, match="state_median"):
+        TargetOptions(state_median=4)

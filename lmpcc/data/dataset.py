@@ -31,7 +31,7 @@ import pyarrow.parquet as pq
 
 from lmpcc import config
 from lmpcc.data.features import FeatureSpec, features_from_log
-from lmpcc.data.log import RunLog, read_log
+from lmpcc.data.log import MEASURED_SIGNALS, RunLog, read_log
 from lmpcc.data.subsample import farthest_point_indices
 from lmpcc.data.targets import TARGET_NAMES, TargetOptions, compute_targets
 from lmpcc.io import atomic_path
@@ -41,12 +41,15 @@ __all__ = [
     "DATASET_VERSION",
     "PAPER_TEST_RUNS",
     "PAPER_TRAIN_RUNS",
+    "SIGNAL_SOURCES",
     "MismatchDataset",
     "RunInfo",
     "RunKey",
+    "true_signal_frame",
 ]
 
 DATASET_VERSION = 1
+SIGNAL_SOURCES = ("measured", "true")
 _META_KEY = b"lmpcc_dataset"
 _SPEED_TOL_KMH = 0.5
 
@@ -102,6 +105,17 @@ class RunInfo:
         d = dict(d)
         d["speed_kmh"] = math.nan if d.get("speed_kmh") is None else float(d["speed_kmh"])
         return cls(**d)
+
+
+def true_signal_frame(frame: Any) -> Any:
+    """A copy of a log frame whose ``meas_<s>`` columns hold the plant's ``true_<s>`` values."""
+    missing = [f"true_{n}" for n in MEASURED_SIGNALS if f"true_{n}" not in frame.columns]
+    if missing:
+        raise ValueError(f"true_signal_frame: the log has no column(s) {', '.join(missing)}")
+    out = frame.copy()
+    for n in MEASURED_SIGNALS:
+        out[f"meas_{n}"] = frame[f"true_{n}"]
+    return out
 
 
 def _speed_kmh(metadata: dict[str, Any]) -> float:
@@ -168,6 +182,7 @@ class MismatchDataset:
         spec: FeatureSpec | None = None,
         options: TargetOptions | None = None,
         sources: Sequence[str] | None = None,
+        signals: str = "measured",
     ) -> MismatchDataset:
         """Build a data set from run logs (paths of Parquet logs or :class:`RunLog` objects).
 
@@ -177,10 +192,17 @@ class MismatchDataset:
             spec: features (default :class:`FeatureSpec()`).
             options: :class:`TargetOptions` of the targets.
             sources: names for the runs (default: the paths, or ``run<i>`` for in-memory logs).
+            signals: ``"measured"`` (the ``meas_*`` columns: what a controller sees, the default) or
+                ``"true"`` (the plant's ``true_*`` columns: noise-free features and targets, the real
+                mismatch of a simulated plant, for evaluation).
         """
         params = VehicleParams() if params is None else params
         spec = FeatureSpec() if spec is None else spec
         options = TargetOptions() if options is None else options
+        if signals not in SIGNAL_SOURCES:
+            raise ValueError(
+                f"MismatchDataset.from_logs: signals = {signals!r} is invalid: allowed {', '.join(SIGNAL_SOURCES)}"
+            )
         logs = list(logs)
         if not logs:
             raise ValueError("MismatchDataset.from_logs: logs is empty: give at least one run log")
@@ -201,8 +223,8 @@ class MismatchDataset:
                 )
             if sources is not None:
                 source = str(sources[i])
-            frame = log.frame
-            z = features_from_log(frame, params, spec)
+            frame = log.frame if signals == "measured" else true_signal_frame(log.frame)
+            z = features_from_log(frame, params, spec, options.state_median)
             tg = compute_targets(frame, params, options)[list(TARGET_NAMES)].to_numpy(dtype=float)
             ok_z = np.all(np.isfinite(z), axis=1)
             ok_y = np.any(np.isfinite(tg), axis=1)
@@ -226,7 +248,8 @@ class MismatchDataset:
                     n_kept=int(keep.sum()),
                 )
             )
-        meta = {"params": config.to_dict(params), "target_options": asdict(options), "version": DATASET_VERSION}
+        meta = {"params": config.to_dict(params), "target_options": asdict(options), "version": DATASET_VERSION,
+                "signals": signals}
         return cls(
             np.concatenate(zs), np.concatenate(ys), np.concatenate(rs), np.concatenate(ts), spec, tuple(runs),
             dropped, meta,

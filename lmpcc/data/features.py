@@ -165,13 +165,18 @@ def feature_function(
 
 
 def features_from_log(
-    frame: pd.DataFrame, params: VehicleParams | None = None, spec: FeatureSpec | None = None
+    frame: pd.DataFrame,
+    params: VehicleParams | None = None,
+    spec: FeatureSpec | None = None,
+    state_median: int = 1,
 ) -> np.ndarray:
     """Features (n, d) of every log row from the measured state and actuator values; NaN rows where a
-    needed measurement is not finite."""
-    from lmpcc.data.targets import measured_inputs, measured_state
+    needed measurement is not finite. ``state_median``: as :attr:`lmpcc.data.targets.TargetOptions.state_median`
+    (pass the targets' value so features and targets see the same state estimate)."""
+    from lmpcc.data.targets import measured_inputs, measured_state, smooth_state
 
     spec = FeatureSpec() if spec is None else spec
+    frame = smooth_state(frame, int(state_median))
     x, u = measured_state(frame), measured_inputs(frame)
     z = np.full((len(x), spec.dim), np.nan)
     ok = np.all(np.isfinite(x), axis=1) & np.all(np.isfinite(u), axis=1)

@@ -17,6 +17,14 @@ x_hat_k = [X, Y, psi, v_x, v_y, r]_meas,k and the measured actuator values u_k =
   the one at k+1 -- the MPC's own discretisation, whose states delta, F_x move with constant rates over a
   stage; ``"hold"`` keeps u_k constant (zero-order hold).
 
+Optional pre-filter (``state_median``): training is offline, so the state estimate may be smoothed
+non-causally. A centred running median over ``state_median`` samples of the measured v_x, v_y and r
+(per log, NaN-aware) reduces the errors-in-variables effect of a noisy v_y: a slip-angle error n_alpha
+enters the features *and* the force targets (as -C_alpha n_alpha, several hundred newtons for
+sigma_vy = 0.05 m/s), so a model fitted on raw estimates partly learns the estimator noise. The force
+and yaw-rate measurements themselves are not filtered (outliers are the likelihood's job). Default 1
+(off), which is the paper's raw-data definition.
+
 A row gets NaN targets when an input it needs is not finite, v_x is below ``min_speed`` (slip angles
 are meaningless at standstill) or a_x would make a normal load non-positive; dr is also NaN in the last
 row and where the next row is not the next controller step (a gap). The data-set builder drops NaN rows
@@ -44,6 +52,7 @@ __all__ = [
     "compute_targets",
     "measured_inputs",
     "measured_state",
+    "smooth_state",
     "target_summary",
 ]
 
@@ -67,12 +76,15 @@ class TargetOptions:
         load_transfer: use the measured a_x for the normal loads (False: static loads).
         min_speed: rows with measured v_x below this [m/s] get NaN targets.
         substeps: RK4 sub-steps of the one-step prediction (the MPC uses 1).
+        state_median: window (odd number of samples, 1 = off) of the centred running median applied to
+            the measured v_x, v_y, r before targets and features (module docstring).
     """
 
     input_profile: str = "linear"
     load_transfer: bool = True
     min_speed: float = 1.0
     substeps: int = 1
+    state_median: int = 1
 
     def __post_init__(self) -> None:
         o = type(self).__name__
@@ -85,6 +97,24 @@ class TargetOptions:
         check_range(o, "min_speed", self.min_speed, 0.0, 100.0, low_open=False, unit="m/s")
         if isinstance(self.substeps, bool) or not isinstance(self.substeps, int) or not 1 <= self.substeps <= 100:
             raise ValueError(f"{o}: substeps = {self.substeps!r} is invalid: allowed integers 1 to 100")
+        w = self.state_median
+        if isinstance(w, bool) or not isinstance(w, int) or not 1 <= w <= 101 or w % 2 == 0:
+            raise ValueError(f"{o}: state_median = {w!r} is invalid: allowed odd integers 1 to 101")
+
+
+_FILTERED = ("meas_vx", "meas_vy", "meas_r")
+
+
+def smooth_state(frame: pd.DataFrame, window: int) -> pd.DataFrame:
+    """A copy of ``frame`` with the centred running median of ``window`` samples on the measured v_x, v_y, r
+    (NaN-aware: a window's finite values; ``window`` 1 returns the frame unchanged)."""
+    if window <= 1:
+        return frame
+    _columns(frame, _FILTERED, "smooth_state")
+    out = frame.copy()
+    for c in _FILTERED:
+        out[c] = frame[c].astype(float).rolling(window, center=True, min_periods=1).median().to_numpy()
+    return out
 
 
 def _columns(frame: pd.DataFrame, names: tuple[str, ...], where: str) -> np.ndarray:
@@ -127,6 +157,7 @@ def compute_targets(
     if not isinstance(options, TargetOptions):
         raise ValueError(f"{where}: options = {options!r} is invalid: expected TargetOptions")
     model = SingleTrack(params, tyre="smooth", load_transfer=options.load_transfer)
+    frame = smooth_state(frame, options.state_median)
     x = measured_state(frame)
     u = measured_inputs(frame)
     other = _columns(frame, ("meas_fy_front", "meas_fy_rear", "meas_ax", "t", "step"), where)

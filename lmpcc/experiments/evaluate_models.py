@@ -16,8 +16,12 @@ variance plus the observation variance; Student-t: sigma^2 nu / (nu - 2)):
 - ``mean_std``: mean predicted standard deviation s_i;
 - ``n``: m.
 
+With ``--signals true`` the test targets and features come from a simulated plant's ``true_*`` columns, so
+the metrics measure how well the learned mean matches the real, noise-free mismatch; the default
+``measured`` scores against the noisy targets a controller would see.
+
 ``summary.json`` (in ``--out``, default ``<model>/evaluation``) holds ``command``, ``model_dir``, ``model``,
-``logs``, ``split``, ``dataset`` (:meth:`MismatchDataset.summary`) and ``channels.<name>`` with the keys above.
+``logs``, ``split``, ``signals``, ``dataset`` (:meth:`MismatchDataset.summary`) and ``channels.<name>`` with the keys above.
 """
 
 from __future__ import annotations
@@ -118,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
     ds, paths = load_dataset(args, model.params, model.feature_spec, model.target_options, "test")
     metrics = evaluate(model, ds)
     print(f"lmpcc evaluate-models: {model.spec.model} ({model.spec.kernel}) from {args.model} on {len(ds)} rows "
-          f"of {len(paths)} log(s)")
+          f"of {len(set(ds.run.tolist()))} run(s) ({args.signals} signals)")
     print(format_table(metrics))
     out = Path(args.out) if args.out else Path(args.model) / "evaluation"
     write_json(out / "summary.json", {
@@ -128,6 +132,7 @@ def run(args: argparse.Namespace) -> int:
         "kernel": model.spec.kernel,
         "logs": [str(p) for p in paths],
         "split": args.split,
+        "signals": args.signals,
         "dataset": ds.summary(),
         "channels": metrics,
         "channel_order": [c for c in TARGET_NAMES if c in metrics],

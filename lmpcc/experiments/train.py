@@ -50,7 +50,7 @@ import numpy as np
 import torch
 
 from lmpcc import config
-from lmpcc.data.dataset import PAPER_TEST_RUNS, PAPER_TRAIN_RUNS, MismatchDataset
+from lmpcc.data.dataset import PAPER_TEST_RUNS, PAPER_TRAIN_RUNS, SIGNAL_SOURCES, MismatchDataset
 from lmpcc.data.features import DEFAULT_FEATURES, FEATURES, FeatureSpec, features
 from lmpcc.data.targets import INPUT_PROFILES, TARGET_NAMES, TargetOptions
 from lmpcc.io import write_json
@@ -413,7 +413,7 @@ def load_dataset(args: argparse.Namespace, params: VehicleParams, spec: FeatureS
                  options: TargetOptions, part: str) -> tuple[MismatchDataset, list[Path]]:
     """The data set of ``--logs`` (``--split paper``: the paper's ``part`` = train or test runs)."""
     paths = collect_logs(args.logs)
-    ds = MismatchDataset.from_logs(paths, params, spec, options)
+    ds = MismatchDataset.from_logs(paths, params, spec, options, signals=getattr(args, "signals", "measured"))
     if getattr(args, "split", "all") == "paper":
         ds = ds.select_runs(PAPER_TRAIN_RUNS if part == "train" else PAPER_TEST_RUNS)
     return ds, paths
@@ -425,6 +425,9 @@ def add_common_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--split", choices=("all", "paper"), default="all",
                    help="'all' uses every log; 'paper' keeps the paper's runs (train: DLC 55/80 + DLC-CA 55 km/h, "
                         "test: DLC 60 + DLC-CA 60 km/h) by the logs' scenario and speed metadata")
+    p.add_argument("--signals", choices=SIGNAL_SOURCES, default="measured",
+                   help="'measured': targets and features from the meas_* columns (what the controller sees); "
+                        "'true': from the simulated plant's true_* columns (the noise-free mismatch)")
 
 
 def register(subparsers: Any) -> None:
@@ -446,6 +449,9 @@ def register(subparsers: Any) -> None:
                    help=f"feature vector z (default {' '.join(DEFAULT_FEATURES)})")
     p.add_argument("--input-profile", choices=INPUT_PROFILES, default="linear",
                    help="actuator values over the one-step yaw-rate prediction of the dr target (default linear)")
+    p.add_argument("--state-median", type=int, default=1, metavar="N",
+                   help="centred running median over N samples (odd) of the measured v_x, v_y, r before targets "
+                        "and features (offline de-noising of the state estimate; default 1 = off)")
     p.add_argument("--vehicle", metavar="FILE", help="vehicle parameters (TOML/YAML/JSON; default: the sedan)")
     p.add_argument("--deg-free", type=float, default=4.0, help="initial Student-t degrees of freedom (default 4)")
     p.add_argument("--min-deg-free", type=float, default=2.0,
@@ -469,10 +475,11 @@ def run(args: argparse.Namespace) -> int:
                      deg_free=args.deg_free, min_deg_free=args.min_deg_free)
     params = vehicle_params(args.vehicle)
     fspec = FeatureSpec(tuple(args.features))
-    options = TargetOptions(input_profile=args.input_profile)
+    options = TargetOptions(input_profile=args.input_profile, state_median=args.state_median)
     out = Path(args.out) if args.out else Path("out") / "train" / args.model
     ds, paths = load_dataset(args, params, fspec, options, "train")
-    print(f"lmpcc train: {spec.model} ({spec.kernel}) on {len(ds)} rows from {len(paths)} log(s); "
+    print(f"lmpcc train: {spec.model} ({spec.kernel}) on {len(ds)} rows of {len(set(ds.run.tolist()))} run(s) "
+          f"from {len(paths)} log file(s); "
           f"dropped {ds.dropped}")
     model = train(ds, spec, params, options)
     model.save(out)
@@ -484,6 +491,7 @@ def run(args: argparse.Namespace) -> int:
         "n_dict": spec.n_dict,
         "logs": [str(p) for p in paths],
         "split": args.split,
+        "signals": args.signals,
         "dataset": ds.summary(),
         "channels": model.records,
         "wall_time": time.perf_counter() - wall0,
