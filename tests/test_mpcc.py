@@ -120,15 +120,20 @@ def test_failed_solve_falls_back_to_shifted_plan_then_terminal_failure():
         ctrl.solve(measurement(3 * TS, x, u), 3 * TS)
 
 
-def test_max_iter_zero_is_flagged_failure():
-    ctrl = MPCCController(SingleTrack(VEH), MPCCParams(horizon=10, n_prob=5, solver=SolverParams(max_iter=0)))
+@pytest.mark.parametrize(
+    "solver, prefix",
+    [(SolverParams(max_iter=0), "failed:"), (SolverParams(max_solve_time=1e-9), "late:")],
+)
+def test_failed_or_late_solve_is_flagged(solver, prefix):
+    ctrl = MPCCController(SingleTrack(VEH), MPCCParams(horizon=10, n_prob=5, solver=solver))
     v = 15.0
     sc = scenario([(0.0, 0.0), (300.0, 0.0)], v, StartState(0.0, 0.0, 0.0, v))
     x = np.array([0.0, 0.0, 0.0, v, 0.0, 0.0])
     ctrl.reset(sc, measurement(0.0, x, np.zeros(3)))
     r = ctrl.solve(measurement(0.0, x, np.zeros(3)), 0.0)
-    assert r.fallback and r.status.startswith("failed:")
+    assert r.fallback and r.status.startswith(prefix)
     assert np.all(np.isfinite(r.command.as_array()))
+    assert r.consecutive_failures == 1
 
 
 def test_mismatch_hook_enters_the_prediction():
