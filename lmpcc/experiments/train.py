@@ -290,6 +290,33 @@ class MismatchModel:
         return ca.Function("learned_mismatch", [x, u], [ca.vertcat(*means), ca.vertcat(*vars_)], ["x", "u"],
                            ["mean", "var"])
 
+    def mismatch_hook(self, kind: str = "SX") -> Any:
+        """:class:`lmpcc.control.mpcc.MismatchHook` of the learned mean ``(x6, u3) -> [dF_yF, dF_yR, dr]``."""
+        import casadi as ca
+
+        from lmpcc.control.mpcc import MismatchHook
+
+        fn = self.casadi_function(kind, observed=True)
+        x, u = (ca.SX.sym if kind == "SX" else ca.MX.sym)("x", 6), (ca.SX.sym if kind == "SX" else ca.MX.sym)("u", 3)
+        mean = ca.Function("learned_mismatch_mean", [x, u], [fn(x, u)[0]], ["x", "u"], ["d"])
+        return MismatchHook(mean)
+
+    def variance_hook(self, kind: str = "SX", observed: bool = True) -> Any:
+        """:class:`lmpcc.control.mpcc.VarianceHook` ``(x6, u3) -> [sigma^2_FyF, sigma^2_FyR]`` [N^2]: the observed
+        (Gaussian-equivalent, ``observed``) or latent predictive variances of the two force channels."""
+        import casadi as ca
+
+        from lmpcc.control.mpcc import VarianceHook
+
+        missing = [c for c in TARGET_NAMES[:2] if c not in self.models]
+        if missing:
+            raise ValueError(f"MismatchModel.variance_hook: no model for {', '.join(missing)} (train those channels)")
+        fn = self.casadi_function(kind, observed=observed)
+        sym = ca.SX.sym if kind == "SX" else ca.MX.sym
+        x, u = sym("x", 6), sym("u", 3)
+        var = fn(x, u)[1]
+        return VarianceHook(ca.Function("learned_force_variance", [x, u], [var[0:2]], ["x", "u"], ["var"]))
+
     # ---- files --------------------------------------------------------------------------------
     def save(self, out: str | Path) -> Path:
         """Write the model directory (module docstring); every file atomically."""
