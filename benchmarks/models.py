@@ -173,9 +173,9 @@ def main(argv=None) -> dict:
                     help="L-BFGS iterations at each --large-n (one value for all, or one per size)")
     ap.add_argument("--sparse-n", type=int, default=50000, help="size for the sparse Student-t model (0 skips)")
     ap.add_argument("--sparse-inducing", type=int, default=200)
-    ap.add_argument("--sparse-epochs", type=int, default=30)
+    ap.add_argument("--sparse-epochs", type=int, default=20)
     ap.add_argument("--sparse-batch", type=int, default=1000)
-    ap.add_argument("--sparse-max-time", type=float, default=110.0, help="training time budget [s]")
+    ap.add_argument("--sparse-max-time", type=float, default=100.0, help="training time budget [s]")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
 
