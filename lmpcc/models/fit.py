@@ -174,7 +174,12 @@ def _lbfgs(
             slope = float(g @ d)
         t = min(1.0, max_step / max(float(d.abs().max()), 1e-300))
         accepted = False
+        noise = 1e-12 * (1.0 + abs(f))  # round-off level of the objective
+        flat = False
         for _ in range(30):
+            if t * abs(slope) < noise:
+                flat = True  # the predicted decrease is below round-off: nothing left to gain along d
+                break
             x_new = x + t * d
             f_new, g_new = obj(x_new)
             if g_new is not None and f_new <= f + 1e-4 * t * slope:
@@ -194,8 +199,12 @@ def _lbfgs(
                 obj.set(x)
                 continue  # retry along steepest descent
             obj.set(x)
-            msg = "line search failed along steepest descent"
-            converged = float(g.abs().max()) <= 1e3 * gtol
+            if flat:
+                msg = "objective flat at round-off level along the steepest descent"
+                converged = True
+            else:
+                msg = "line search failed along steepest descent"
+                converged = float(g.abs().max()) <= 1e3 * gtol
             break
         it += 1
         s_vec, y_vec = x_new - x, g_new - g
