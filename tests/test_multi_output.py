@@ -74,6 +74,8 @@ def test_bad_configurations_raise():
         IndependentMultiOutput([m, m], names=["a", "a"])
     with pytest.raises(ValueError, match="invalid"):
         IndependentMultiOutput([m], names=["bad name"])
+    with pytest.raises(ValueError, match="reserved"):
+        IndependentMultiOutput([m], names=["train"])
     with pytest.raises(ValueError, match="input dimensions"):
         IndependentMultiOutput({"a": m, "b": ExactGP(x[:, :2], Y[:, 1])})
     with pytest.raises(ValueError, match="ProbabilisticModel"):

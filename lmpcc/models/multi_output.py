@@ -47,6 +47,9 @@ def _check_names(names: Sequence[str]) -> list[str]:
             raise ValueError(
                 f"IndependentMultiOutput: output name {n!r} is invalid: allowed identifiers (letters, digits, _)"
             )
+    reserved = [n for n in names if hasattr(torch.nn.ModuleDict(), n)]
+    if reserved:
+        raise ValueError(f"IndependentMultiOutput: output names {reserved} are reserved (torch.nn.Module attributes)")
     if len(set(names)) != len(names):
         raise ValueError(f"IndependentMultiOutput: output names {names} are not unique")
     return names
