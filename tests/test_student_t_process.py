@@ -183,3 +183,14 @@ def test_bad_input_raises_clear_errors():
         model.predict(torch.zeros(3, 5))
     with pytest.raises(ValueError, match="NaN"):
         model.predict(torch.full((1, 2), math.nan))
+
+
+def test_eval_cache_follows_parameter_changes():
+    x, y = _data()
+    model = StudentTProcess(x, y, transform="standardize").eval()
+    xq = torch.zeros(1, 2, dtype=torch.float64)
+    v1 = model.predict(xq).variance
+    assert torch.equal(model.predict(xq).variance, v1)  # cached
+    with torch.no_grad():
+        model.covar_module.base_kernel.raw_lengthscale.add_(1.0)
+    assert not torch.allclose(model.predict(xq).variance, v1)

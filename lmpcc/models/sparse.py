@@ -50,7 +50,7 @@ from lmpcc.models.base import Prediction, ProbabilisticModel
 from lmpcc.models.fit import FitRecord
 from lmpcc.models.inducing import INDUCING_METHODS, select_inducing
 from lmpcc.models.kernels import kernel_spec
-from lmpcc.models.laplace_gp import mean_constant
+from lmpcc.models.laplace_gp import mean_constant, parameter_key
 from lmpcc.models.likelihoods import GaussianLikelihood
 from lmpcc.models.posterior import Posterior
 from lmpcc.models.student_t_process import (
@@ -135,13 +135,15 @@ class _InducingBase(ProbabilisticModel):
         return torch.linalg.cholesky(Kuu + self.jitter * torch.eye(Z.shape[0], dtype=Kuu.dtype))
 
     def _cached(self, build):
-        if self._cache is None or self.training:
+        # eval mode keeps the prediction terms until any parameter or buffer changes (parameter_key)
+        key = parameter_key(self)
+        if self._cache is None or self.training or self._cache[0] != key:
             with torch.no_grad():
                 c = build()
             if not self.training:
-                self._cache = c
+                self._cache = (parameter_key(self), c)
             return c
-        return self._cache
+        return self._cache[1]
 
     def _predict_from(self, x, a: torch.Tensor, C: torch.Tensor, obs: torch.Tensor) -> Prediction:
         xq = check_inputs(x, self.input_dim)

@@ -39,7 +39,7 @@ from gpytorch.constraints import GreaterThan
 
 from lmpcc.models.base import Prediction, ProbabilisticModel
 from lmpcc.models.kernels import default_kernel, kernel_spec
-from lmpcc.models.laplace_gp import mean_constant
+from lmpcc.models.laplace_gp import mean_constant, parameter_key
 from lmpcc.models.posterior import Posterior
 from lmpcc.models.transforms import Standardize, as_transform, check_inputs, check_training_data
 
@@ -182,7 +182,7 @@ class StudentTProcess(ProbabilisticModel):
         self.nu = float(nu)
         self.noise = float(noise)
         self.double()
-        self._cache: dict[str, torch.Tensor] | None = None
+        self._cache: tuple | None = None
 
     # ---- hyperparameters -----------------------------------------------------------------
     def register_constraint(self, name: str, constraint) -> None:
@@ -243,7 +243,8 @@ class StudentTProcess(ProbabilisticModel):
 
     # ---- prediction ----------------------------------------------------------------------
     def _terms(self) -> dict[str, torch.Tensor]:
-        if self._cache is None or self.training:
+        key = parameter_key(self)
+        if self._cache is None or self.training or self._cache[0] != key:
             with torch.no_grad():
                 xs, ys = self._std_data()
                 r = ys - mean_values(self.mean_module, xs)
@@ -257,9 +258,9 @@ class StudentTProcess(ProbabilisticModel):
                 cache = {"xs": xs, "a": a, "C": 0.5 * (C + C.T), "beta": beta, "scale": scale,
                          "noise": self.noise.detach() + self.jitter}
             if not self.training:
-                self._cache = cache
+                self._cache = (parameter_key(self), cache)
             return cache
-        return self._cache
+        return self._cache[1]
 
     def predict(self, x: torch.Tensor) -> Prediction:
         """Mean, latent variance Cov*(f) and observed variance Cov*(y) at physical inputs ``x`` (q, d).
