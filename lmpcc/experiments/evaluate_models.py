@@ -30,15 +30,17 @@ import argparse
 import math
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
 
 from lmpcc.data.dataset import MismatchDataset
 from lmpcc.data.targets import TARGET_NAMES
 from lmpcc.experiments.train import MismatchModel, add_common_arguments, load_dataset
 from lmpcc.io import write_json
+
+if TYPE_CHECKING:
+    import torch
 
 __all__ = ["evaluate", "format_table", "register", "run"]
 
@@ -47,6 +49,8 @@ _UNITS = {"dfy_front": "N", "dfy_rear": "N", "dr": "rad/s"}
 
 def _likelihood_lpd(model: torch.nn.Module, y: np.ndarray, mean: np.ndarray, var: np.ndarray) -> float | None:
     """Mean log predictive density under the model's Student-t likelihood (physical units), or None."""
+    import torch
+
     lik = getattr(model, "likelihood", None)
     if lik is None or not hasattr(lik, "deg_free") or not hasattr(lik, "log_predictive_density"):
         return None

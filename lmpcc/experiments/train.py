@@ -43,11 +43,9 @@ import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import gpytorch
 import numpy as np
-import torch
 
 from lmpcc import config
 from lmpcc.data.dataset import PAPER_TEST_RUNS, PAPER_TRAIN_RUNS, SIGNAL_SOURCES, MismatchDataset
@@ -55,6 +53,10 @@ from lmpcc.data.features import DEFAULT_FEATURES, FEATURES, FeatureSpec, feature
 from lmpcc.data.targets import INPUT_PROFILES, TARGET_NAMES, TargetOptions
 from lmpcc.io import write_json
 from lmpcc.vehicle.params import VehicleParams
+
+if TYPE_CHECKING:  # torch and gpytorch load on first use: ``lmpcc --help`` and other commands stay fast
+    import gpytorch
+    import torch
 
 __all__ = [
     "KERNELS",
@@ -131,6 +133,8 @@ class TrainSpec:
 # ----------------------------------------------------------------------------------------------------
 # models
 def _kernel(name: str, d: int) -> gpytorch.kernels.Kernel:
+    import gpytorch
+
     from lmpcc.models.kernels import default_kernel
 
     if name == "matern52":
@@ -146,6 +150,8 @@ def build_model(spec: TrainSpec, z: np.ndarray, y: np.ndarray, inducing: np.ndar
     The noise starts at ``spec.noise_fraction`` of the target's standard deviation (variance
     noise_fraction^2 in standardised units); ``inducing`` (M, d) are the sparse models' inducing inputs.
     """
+    import torch
+
     from lmpcc.models import ExactGP, GaussianLikelihood, LaplaceGP, StudentTLikelihood
 
     x = torch.as_tensor(z, dtype=torch.float64)
@@ -177,6 +183,8 @@ def build_model(spec: TrainSpec, z: np.ndarray, y: np.ndarray, inducing: np.ndar
 
 
 def _scalar(v: Any) -> float:
+    import torch
+
     return float(torch.as_tensor(v).detach().reshape(-1)[0])
 
 
@@ -244,6 +252,8 @@ class MismatchModel:
                 f"MismatchModel.predict: z has shape {z.shape}, expected (q, {self.feature_spec.dim}) "
                 f"[{', '.join(self.feature_spec.names)}]"
             )
+        import torch
+
         out = {}
         for name, model in self.models.items():
             model.eval()
@@ -382,6 +392,8 @@ class MismatchModel:
 def train(dataset: MismatchDataset, spec: TrainSpec, params: VehicleParams, options: TargetOptions,
           *, log: Any = print) -> MismatchModel:
     """Fit one model per channel of ``spec.channels`` on ``dataset`` (module docstring)."""
+    import torch
+
     from lmpcc.models import fit
 
     if len(dataset) == 0:
