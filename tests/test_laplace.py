@@ -356,3 +356,23 @@ def test_gradient_generic_kernel_path_matches_central_differences():
             p.view(-1)[0] += h
         fd = (fp - fm) / (2 * h)
         assert float(p.grad.view(-1)[0]) == pytest.approx(fd, rel=1e-5, abs=1e-7), name
+
+
+def test_log_predictive_density_gaussian_limit_and_outlier_robustness():
+    from lmpcc.models import GaussianLikelihood
+
+    x, y = outlier_data(n=40, seed=13)
+    xq = torch.linspace(-2, 2, 6)[:, None]
+    yq = torch.sin(xq[:, 0]) + 0.3 * xq[:, 0]
+    yq[2] += 50.0  # a far outlier: its log density stays finite thanks to the log-space quadrature
+    g = stp(x, 10 * y, likelihood=GaussianLikelihood(noise=0.01), transform="standardize")
+    t = stp(x, 10 * y, likelihood=StudentTLikelihood(deg_free=1e6, noise=0.01), transform="standardize")
+    g.eval()
+    t.eval()
+    lg, lt = g.log_predictive_density(xq, 10 * yq), t.log_predictive_density(xq, 10 * yq)
+    assert bool(torch.isfinite(lt).all())
+    keep = torch.arange(6) != 2  # nu = 1e6 is Gaussian up to O(1/nu) away from the far tail
+    torch.testing.assert_close(lt[keep], lg[keep], rtol=1e-3, atol=1e-3)
+    heavy = stp(x, 10 * y, likelihood=StudentTLikelihood(deg_free=3.0, noise=0.01), transform="standardize")
+    heavy.eval()
+    assert float(heavy.log_predictive_density(xq, 10 * yq)[2]) > float(lg[2]) + 100

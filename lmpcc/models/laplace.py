@@ -186,7 +186,6 @@ class Curvature:
     """Factorisation of I + W K for a curvature vector W of any sign (see the module docstring)."""
 
     def __init__(self, K: torch.Tensor, W: torch.Tensor) -> None:
-        n = K.shape[0]
         self.K = K
         self.W = W
         Wp = W.clamp_min(0.0)

@@ -236,6 +236,26 @@ class LaplaceGP(ProbabilisticModel):
                 observed_variance=t.untransform_variance(var + obs),
             )
 
+    def log_predictive_density(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """Per-point log p(y_i* | data) at physical (x, y): 20-point Gauss-Hermite over the latent Gaussian
+        (in log space, so far outliers do not underflow), in physical units (Jacobian of the transform
+        included). Gaussian likelihoods use the closed form."""
+        yq = torch.as_tensor(y, dtype=torch.float64).reshape(-1)
+        pred = self.predict(x)
+        if yq.shape[0] != pred.mean.shape[0]:
+            raise ValueError(f"y has {yq.shape[0]} values but x has {pred.mean.shape[0]} rows")
+        t = self.transform
+        s = t.output_scale
+        mu, var = (pred.mean - t.output_shift) / s, pred.variance / s**2
+        ys = t.transform_outputs(yq)
+        with torch.no_grad():
+            if isinstance(self.likelihood, gpytorch.likelihoods.GaussianLikelihood):
+                v = var + self.likelihood.noise.reshape(())
+                lp = -0.5 * (torch.log(2 * math.pi * v) + (ys - mu) ** 2 / v)
+            else:
+                lp = self.likelihood.log_predictive_density(ys, mu, var)
+        return lp - torch.log(s)
+
     def posterior(self) -> Posterior:
         """Frozen a/C terms: a = alpha, C = (K + W^-1)^-1 (dense, possibly indefinite), with transforms."""
         alpha, Z, xs = self._terms()
