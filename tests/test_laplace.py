@@ -376,3 +376,9 @@ def test_log_predictive_density_gaussian_limit_and_outlier_robustness():
     heavy = stp(x, 10 * y, likelihood=StudentTLikelihood(deg_free=3.0, noise=0.01), transform="standardize")
     heavy.eval()
     assert float(heavy.log_predictive_density(xq, 10 * yq)[2]) > float(lg[2]) + 100
+    from lmpcc.models import ExactGP
+
+    e = ExactGP(x, 10 * y, likelihood=GaussianLikelihood(noise=0.01), covar_module=g.covar_module,
+                mean_module=g.mean_module, transform="standardize")
+    e.eval()
+    torch.testing.assert_close(e.log_predictive_density(xq, 10 * yq), lg, rtol=1e-8, atol=1e-8)

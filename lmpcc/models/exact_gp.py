@@ -143,6 +143,15 @@ class ExactGP(ProbabilisticModel):
             observed_variance=t.untransform_variance(var + noise),
         )
 
+    def log_predictive_density(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """Per-point log N(y_i* | mean, observed variance) at physical (x, y)."""
+        yq = torch.as_tensor(y, dtype=torch.float64).reshape(-1)
+        p = self.predict(x)
+        if yq.shape[0] != p.mean.shape[0]:
+            raise ValueError(f"y has {yq.shape[0]} values but x has {p.mean.shape[0]} rows")
+        v = p.observed_variance
+        return -0.5 * (torch.log(2 * torch.pi * v) + (yq - p.mean) ** 2 / v)
+
     def posterior(self) -> Posterior:
         """a = K_y^-1 (y - m), C = K_y^-1 (numpy), with the transforms and sigma_n^2."""
         with torch.no_grad():
