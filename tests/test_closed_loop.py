@@ -57,6 +57,8 @@ def test_pursuit_passes_a_slow_dlc_and_the_log_is_complete(plant):
     assert np.std(log["meas_vx"] - log["true_vx"]) > 0.01
     assert log["fallback"].sum() == 0 and (log["status"] == "ok").all()
     assert res.metadata["scenario"] == "dlc" and res.metadata["status"] == "completed"
+    summary = res.summary()
+    assert summary["passed"] is True and summary["n_steps"] == len(log) and summary["track"]["passed"] is True
 
 
 def test_injected_solver_failures_are_flagged_and_the_run_continues(plant):
@@ -91,7 +93,7 @@ def test_plant_failure_ends_the_run_with_loss_of_control(plant):
     ctrl = OpenLoop(plant.params, start=10, command=ActuatorCommand(0.15, 0.0, -6000.0))
     res = run(ctrl, plant, sc, progress=False)
     assert res.status == "loss_of_control" and not res.passed
-    assert "spin" in res.reason
+    assert "spin" in res.reason and res.summary()["status"] == "loss_of_control"
     t_fail = float(res.reason.split("t = ")[1].split(" s")[0])
     assert 0.5 < t_fail < 3.0 and res.t_end == pytest.approx(t_fail, abs=1e-6)
     # The log holds the steps before the failure; the trajectory reaches the failing time.

@@ -78,6 +78,20 @@ class RunResult:
         """Completed, and the footprint stayed on the track and off the obstacles."""
         return self.status == "completed" and bool(getattr(self.track, "passed", False))
 
+    def summary(self) -> dict[str, Any]:
+        """How the run ended: ``status``, ``reason``, ``passed``, ``t_end`` [s], ``n_steps``,
+        ``n_fallbacks``, ``track`` (the footprint check as a dict) and ``wall_time`` [s]."""
+        return {
+            "status": self.status,
+            "reason": self.reason,
+            "passed": self.passed,
+            "t_end": self.t_end,
+            "n_steps": int(len(self.log)),
+            "n_fallbacks": int(self.log["fallback"].astype(bool).sum()) if len(self.log) else 0,
+            "track": self.track.to_dict() if hasattr(self.track, "to_dict") else None,
+            "wall_time": self.wall_time,
+        }
+
 
 class FaultInjector:
     """Wrap a controller and make chosen steps fail, to test how a closed loop copes.
