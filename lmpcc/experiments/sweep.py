@@ -20,7 +20,8 @@ Limit speed. Passing need not be monotone in speed, so two numbers are reported 
 ``bisect``, ``resolution_kmh``, ``seed``, ``jobs``, ``wall_time`` [s], and ``results``: a list with,
 per (scenario, controller): ``scenario``, ``controller``, ``limit_kmh``, ``first_fail_kmh``,
 ``highest_pass_kmh`` (null when nothing passed / failed), and ``runs``: per speed ``speed_kmh``,
-``passed``, ``status``, ``reason``, ``x_first`` [m], ``boundary``, ``side``, ``peak_sideslip`` [rad],
+``passed``, ``status`` (a run status of :mod:`lmpcc.control.closed_loop`, or ``error`` when the run
+raised; ``reason`` then holds the exception), ``reason``, ``x_first`` [m], ``boundary``, ``side``, ``peak_sideslip`` [rad],
 ``mean_speed_dlc`` [m/s], ``solve_time_median`` [s], ``n_fallbacks``, ``folder``.
 """
 
