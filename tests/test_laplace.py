@@ -292,8 +292,11 @@ def test_non_convergence_is_reported():
     opts = LaplaceOptions(em_max_iter=0, newton_max_iter=1, start="zero", warm_start=False)
     model = stp(x, y, options=opts)
     with pytest.warns(LaplaceConvergenceWarning, match="mode search failed"):
-        model.log_marginal_likelihood()
+        lml = model.log_marginal_likelihood()
     assert not model.diagnostics.converged and model.diagnostics.residual > 1e-8
+    # one Newton step from f = m on this data ends where K^-1 + W is indefinite: no evidence, -inf
+    assert not model.diagnostics.positive_definite and math.isinf(model.diagnostics.log_det)
+    assert float(lml.detach()) == -math.inf
     model.options = dataclasses.replace(opts, on_failure="raise")
     with pytest.raises(LaplaceModeError) as err:
         model.log_marginal_likelihood()
