@@ -385,3 +385,57 @@ def test_log_predictive_density_gaussian_limit_and_outlier_robustness():
                 mean_module=g.mean_module, transform="standardize")
     e.eval()
     torch.testing.assert_close(e.log_predictive_density(xq, 10 * yq), lg, rtol=1e-8, atol=1e-8)
+
+
+@pytest.mark.slow
+def test_laplace_agrees_with_elliptical_slice_sampling_on_neals_data():
+    """Reference test 7: at fixed hyperparameters the Laplace mean and variance of f match MCMC over f
+    (elliptical slice sampling) in the bulk; the approximation is not exact at the outliers."""
+    g = torch.Generator().manual_seed(0)
+    n = 60
+    x = torch.randn(n, 1, generator=g)
+    f_true = 0.3 + 0.4 * x[:, 0] + 0.5 * torch.sin(2.7 * x[:, 0]) + 1.1 / (1 + x[:, 0] ** 2)
+    sd = torch.full((n,), 0.1)
+    sd[torch.rand(n, generator=g) < 0.05] = 1.0
+    y = f_true + sd * torch.randn(n, generator=g)
+    model = LaplaceGP(x, y, likelihood=StudentTLikelihood(deg_free=3.0, noise=0.01))
+    with torch.no_grad():
+        model.covar_module.outputscale = 1.0
+        model.covar_module.base_kernel.lengthscale = 1.0
+    model.eval()
+    res = model.laplace()
+    assert res.diagnostics.converged and res.diagnostics.n_negative_w > 0
+    pred = model.predict(x)
+
+    K = model.covar_module(x).to_dense().detach().numpy()
+    Lc = np.linalg.cholesky(K + 1e-8 * np.eye(n))
+    yn, nu, s2 = y.numpy(), 3.0, 0.01
+
+    def loglik(f):
+        return float(-0.5 * (nu + 1) * np.log1p((yn - f) ** 2 / (nu * s2)).sum())
+
+    rng = np.random.default_rng(0)
+    f = res.f.numpy().copy()
+    cur = loglik(f)
+    samples = []
+    for it in range(30000):
+        prior = Lc @ rng.standard_normal(n)
+        level = cur + math.log(rng.random())
+        th = rng.uniform(0, 2 * math.pi)
+        lo, hi = th - 2 * math.pi, th
+        while True:
+            prop = f * math.cos(th) + prior * math.sin(th)
+            c = loglik(prop)
+            if c > level:
+                f, cur = prop, c
+                break
+            lo, hi = (th, hi) if th < 0 else (lo, th)
+            th = rng.uniform(lo, hi)
+        if it >= 2000 and it % 5 == 0:
+            samples.append(f)
+    S = np.array(samples)
+    mc_mean, mc_var = S.mean(0), S.var(0)
+    rel_mean = np.abs(pred.mean.numpy() - mc_mean) / np.sqrt(mc_var)
+    ratio = pred.variance.numpy() / mc_var
+    assert np.median(rel_mean) < 0.3, np.median(rel_mean)
+    assert 0.8 < np.median(ratio) < 1.25, np.median(ratio)
