@@ -43,7 +43,7 @@ import torch
 from lmpcc.models.base import Prediction, ProbabilisticModel
 from lmpcc.models.kernels import StationaryGram, default_kernel, kernel_spec
 from lmpcc.models.laplace import LaplaceDiagnostics, LaplaceOptions, LaplaceResult, laplace_evidence
-from lmpcc.models.likelihoods import StudentTLikelihood, observation_variance
+from lmpcc.models.likelihoods import StudentTLikelihood, log_predictive_density, observation_variance
 from lmpcc.models.posterior import Posterior
 from lmpcc.models.transforms import Standardize, as_transform, check_inputs, check_training_data
 
@@ -253,7 +253,7 @@ class LaplaceGP(ProbabilisticModel):
                 v = var + self.likelihood.noise.reshape(())
                 lp = -0.5 * (torch.log(2 * math.pi * v) + (ys - mu) ** 2 / v)
             else:
-                lp = self.likelihood.log_predictive_density(ys, mu, var)
+                lp = log_predictive_density(self.likelihood, ys, mu, var)
         return lp - torch.log(s)
 
     def posterior(self) -> Posterior:

@@ -41,6 +41,7 @@ __all__ = [
     "em_weights",
     "gaussian_equivalent_variance",
     "observation_variance",
+    "log_predictive_density",
     "NoVarianceError",
 ]
 
@@ -210,12 +211,7 @@ class StudentTLikelihood(gpytorch.likelihoods.StudentTLikelihood):
         self, y: torch.Tensor, mean: torch.Tensor, variance: torch.Tensor, points: int = 20
     ) -> torch.Tensor:
         """log int t(y | f) N(f | mean, variance) df by Gauss-Hermite quadrature in log space (per point)."""
-        x, w = np.polynomial.hermite.hermgauss(points)
-        x = torch.as_tensor(x, dtype=mean.dtype)
-        logw = torch.as_tensor(np.log(w) - 0.5 * math.log(math.pi), dtype=mean.dtype)
-        f = mean[..., None] + math.sqrt(2.0) * variance.clamp_min(0).sqrt()[..., None] * x
-        lp = self.laplace_terms(y[..., None], f)[0]
-        return torch.logsumexp(lp + logw, dim=-1)
+        return log_predictive_density(self, y, mean, variance, points)
 
 
 class GaussianLikelihood(gpytorch.likelihoods.GaussianLikelihood):
@@ -309,3 +305,14 @@ def observation_variance(likelihood, allow_inf: bool = False) -> torch.Tensor:
             raise NoVarianceError(f"StudentTLikelihood.deg_free = {float(nu.detach()):g}: the variance needs nu > 2")
         return s2 * nu / (nu - 2.0)
     raise TypeError(f"likelihood {type(likelihood).__name__} has no observation variance")
+
+
+def log_predictive_density(likelihood, y: torch.Tensor, mean: torch.Tensor, variance: torch.Tensor, points: int = 20):
+    """log int p(y | f) N(f | mean, variance) df per point: ``points``-point Gauss-Hermite in log space
+    (log-sum-exp, so a far outlier does not underflow to -inf as a quadrature of probabilities would)."""
+    x, w = np.polynomial.hermite.hermgauss(points)
+    x = torch.as_tensor(x, dtype=mean.dtype)
+    logw = torch.as_tensor(np.log(w) - 0.5 * math.log(math.pi), dtype=mean.dtype)
+    f = mean[..., None] + math.sqrt(2.0) * variance.clamp_min(0).sqrt()[..., None] * x
+    lp = laplace_terms(likelihood, y[..., None], f)[0]
+    return torch.logsumexp(lp + logw, dim=-1)
