@@ -216,10 +216,17 @@ def test_prioritisation_and_scene_parameters():
     assert slots[0, 4] == pytest.approx(5.5 + 2.4 + 0.3) and slots[0, 6] == 1.0 and slots[1, 6] == 0.0
     edges = [Edge("l", 4.99, "left"), Edge("r", -1.14, "right", 0.0, 50.0)]
     e = costs.edge_slots(edges, np.array([10.0, 60.0]), 2, 2.4)
-    assert e[0, 0, 3] == 1.0 and e[0, 1, 3] == 1.0 and e[1, 1, 3] == 0.0
-    # clearance of a car at y = 0 heading along the road to the left edge: 4.99 - w/2 (to 1 cm)
-    d = costs.edge_clearance(0.0, 0.0, 0.0, e[0, 0], 0.925, 2.4)
-    assert d == pytest.approx(4.99 - 0.925, abs=0.03)
+    assert e[0, 0, 4] == 1.0 and e[0, 1, 4] == 1.0 and e[1, 1, 4] == 0.0
+    # clearance of the left corners of a car at y = 0 heading along the road to the left edge: 4.99 - w/2
+    d_f, d_r = costs.edge_clearances(0.0, 0.0, 0.0, e[0, 0], 0.925, 2.4)
+    assert (d_f, d_r) == pytest.approx((4.99 - 0.925, 4.99 - 0.925), abs=1e-12)
+    # yawed left by 0.1 rad: the front-left corner rises by l/2 sin + w/2 (cos - 1), the rear-left one drops
+    d_f, d_r = costs.edge_clearances(0.0, 0.0, 0.1, e[0, 0], 0.925, 2.4)
+    assert d_f == pytest.approx(4.99 - (2.4 * math.sin(0.1) + 0.925 * math.cos(0.1)), abs=1e-12)
+    assert d_r == pytest.approx(4.99 - (-2.4 * math.sin(0.1) + 0.925 * math.cos(0.1)), abs=1e-12)
+    # the right edge sees the right corners
+    d_f, d_r = costs.edge_clearances(0.0, 0.0, 0.1, e[0, 1], 0.925, 2.4)
+    assert d_r == pytest.approx(0.0 + 1.14 - 2.4 * math.sin(0.1) - 0.925 * math.cos(0.1), abs=1e-12)
     # weights: q_con reduced and q_obs raised by lambda when prioritisation is on
     ctrl = MPCCController(SingleTrack(VEH), MPCCParams(horizon=5, n_prob=5))
     ctrl.prioritise = True

@@ -7,12 +7,14 @@ a_j = L_o/2 + l_veh/2 + margin and b_j = W_o/2 + w/2 + margin. For a CG position
     e_Obs,j = exp(-c_obs (sqrt(h_j) - 1))               (= 1 on the inflated boundary)
 
 and the soft constraint h_j >= 1 - s_obs. Road edge k is a line with unit normal n_k pointing into the
-road and offset c_k; the signed clearance of the body footprint (length l, width w, heading psi) is
+road and offset c_k; the signed clearances of the front and rear body corners on the edge's side
+(length l, width w, heading psi) are
 
-    d_k = n_k . p - c_k - (l/2 |n_k . e_x| + w/2 |n_k . e_y|)    (> 0: all corners inside),
-    e_Edg,k = exp(-c_edg d_k)   (continued linearly, 1 - c_edg d_k, for d_k < 0)
+    d_k,f/r = n_k . (p +- (l/2) e_x + side (w/2) e_y) - c_k     (> 0: the corner is inside),
+    e_Edg,k = exp(-c_edg d_k)   (continued as 1 - c_edg d_k + (c_edg d_k)^2/2 for d_k < 0)
 
-with the soft constraint d_k >= -s_edg. The collision-avoidance prioritisation
+with the soft constraints d_k,f >= -s_edg and d_k,r >= -s_edg (one slack) and the cost term the mean
+of e_Edg^2 over the two corners. The collision-avoidance prioritisation
 
     lambda = sigmoid((TTC_0 - TTC) / tau),   q_Con,eff = q_Con (1 - 0.95 lambda),   q_Obs,eff = q_Obs lambda
 
@@ -35,7 +37,7 @@ __all__ = [
     "EDGE_FIELDS",
     "obstacle_h",
     "obstacle_error",
-    "edge_clearance",
+    "edge_clearances",
     "edge_error",
     "obstacle_slots",
     "edge_slots",
@@ -45,8 +47,9 @@ __all__ = [
 
 OBSTACLE_FIELDS = ("x", "y", "cos", "sin", "a", "b", "active")
 """Per-obstacle NLP parameters: centre [m], heading cosine/sine, inflated semi-axes [m], on/off flag."""
-EDGE_FIELDS = ("nx", "ny", "c", "active")
-"""Per-stage, per-edge NLP parameters: inward unit normal, offset [m] (d = n.p - c - w/2), on/off flag."""
+EDGE_FIELDS = ("nx", "ny", "c", "side", "active")
+"""Per-stage, per-edge NLP parameters: inward unit normal, offset [m] (d = n.p - c), the body side whose
+corners face the edge (+1 left, -1 right), on/off flag."""
 
 _FAR = 1e5  # an inactive obstacle slot sits here, far from any course
 
@@ -67,33 +70,36 @@ def obstacle_error(h: Any, decay: float) -> Any:
     return exp(-decay * (sqrt(h + 1e-6) - 1.0))
 
 
-def edge_clearance(x: Any, y: Any, psi: Any, p: Any, half_width: float, half_length: float) -> Any:
-    """Clearance [m] of the body footprint to the edge with parameters ``p`` (4 entries).
+def edge_clearances(x: Any, y: Any, psi: Any, p: Any, half_width: float, half_length: float) -> tuple[Any, Any]:
+    """Clearances [m] of the front and rear body corners on the edge's side, for edge parameters ``p``.
 
-    d = n . (x, y) - c - r(psi): the CG distance minus the footprint's extent along the edge normal n,
-    r = (l/2) |n . e_x(psi)| + (w/2) |n . e_y(psi)| with the body axes e_x = (cos psi, sin psi) and
-    e_y = (-sin psi, cos psi), so d >= 0 keeps all four corners inside. |.| is smoothed as
-    sqrt(.^2 + 1e-4), which overestimates the extent by at most 1 cm.
+    The corners are c = (x, y) + (+-l/2) e_x(psi) + side (w/2) e_y(psi) with e_x = (cos psi, sin psi),
+    e_y = (-sin psi, cos psi) and ``side`` = +1 (left corners, for a left edge) or -1; each clearance is
+    d = n . c - c_0. Two smooth rows instead of the footprint's extent (l/2)|n.e_x| + (w/2)|n.e_y|, whose
+    kink at psi = psi_edge (weighted by large slack multipliers) made IPOPT stall near gates.
     """
     sym = any(isinstance(v, (ca.SX, ca.MX, ca.DM)) for v in (x, y, psi, p))
-    sin, cos, sqrt = (ca.sin, ca.cos, ca.sqrt) if sym else (np.sin, np.cos, np.sqrt)
+    sin, cos = (ca.sin, ca.cos) if sym else (np.sin, np.cos)
     c, s = cos(psi), sin(psi)
-    along = p[0] * c + p[1] * s
-    across = -p[0] * s + p[1] * c
-    extent = half_length * sqrt(along * along + 1e-4) + half_width * sqrt(across * across + 1e-4)
-    return p[0] * x + p[1] * y - p[2] - extent
+    n_ex = p[0] * c + p[1] * s
+    n_ey = -p[0] * s + p[1] * c
+    centre = p[0] * x + p[1] * y - p[2] + p[3] * half_width * n_ey
+    return centre + half_length * n_ex, centre - half_length * n_ex
 
 
 def edge_error(d: Any, decay: float) -> Any:
-    """e_Edg = exp(-decay d) inside the road (d >= 0), continued linearly as 1 - decay d outside.
+    """e_Edg = exp(-decay d) inside the road (d >= 0), continued outside by its second-order Taylor
+    polynomial 1 - decay d + (decay d)^2 / 2.
 
-    The linear continuation (same value and slope at d = 0) keeps the cost quadratic instead of
-    exponential for plan stages far outside a lane, e.g. a shifted plan that has not yet turned into a
-    lane ahead; exp(-2 d)^2 would reach 1e5 at d = -3 m and wreck the conditioning of the QP.
+    The continuation (same value, slope and curvature at d = 0, so the cost is C2 for the exact-Hessian
+    solvers) grows polynomially instead of exponentially for plan stages far outside a lane, e.g. a
+    shifted plan that has not yet turned into a lane ahead: exp(-2 d)^2 would reach 1e5 at d = -3 m and
+    wreck the conditioning of the QP (the polynomial gives 169).
     """
     sym = isinstance(d, (ca.SX, ca.MX, ca.DM))
     exp, fmax, fmin = (ca.exp, ca.fmax, ca.fmin) if sym else (np.exp, np.maximum, np.minimum)
-    return exp(-decay * fmax(d, 0.0)) - decay * fmin(d, 0.0)
+    z = decay * fmin(d, 0.0)
+    return exp(-decay * fmax(d, 0.0)) - z + 0.5 * z * z
 
 
 def obstacle_slots(
@@ -127,7 +133,7 @@ def obstacle_slots(
 
 
 def edge_slots(edges: Sequence[Any], xs: np.ndarray, n_slots: int, reach: float) -> np.ndarray:
-    """(len(xs), n_slots, 4) edge parameters at the predicted CG positions ``xs`` along the road.
+    """(len(xs), n_slots, 5) edge parameters at the predicted CG positions ``xs`` along the road.
 
     Edges are the scenario's straight edges y = const (``y``, ``side``, ``x_start``, ``x_end``). At each
     stage the nearest active left and right edges fill the slots (left first, then right, alternating
@@ -151,8 +157,8 @@ def edge_slots(edges: Sequence[Any], xs: np.ndarray, n_slots: int, reach: float)
             if i < len(right):
                 order.append(right[i])
         for j, e in enumerate(order[:n_slots]):
-            # left edge: road where y <= e.y, d = e.y - Y; right edge: d = Y - e.y
-            out[k, j] = (0.0, -1.0, -e.y, 1.0) if e.side == "left" else (0.0, 1.0, e.y, 1.0)
+            # left edge: road where y <= e.y, d = e.y - y_corner (left corners); right edge: d = y_corner - e.y
+            out[k, j] = (0.0, -1.0, -e.y, 1.0, 1.0) if e.side == "left" else (0.0, 1.0, e.y, -1.0, 1.0)
     return out
 
 

@@ -23,6 +23,7 @@ Cost (paper eq. 2), i = 1..N on the states and i = 0..N-1 on the inputs:
 
     J = sum_i [ q_obs,eff sum_j a_j e_Obs,j^2 + q_edge sum_k a_k e_Edg,k^2 + q_con,eff e_Con^2 + q_lag e_Lag^2
                + q_vel (v_x - v_ref)^2 ]
+      (e_Edg,k^2: the mean over the front and rear corners on the edge's side)
       + sum_k [ q_steer_rate delta_dot_k^2 + q_fx_rate (F_xF_dot_k^2 + F_xR_dot_k^2) + q_v_theta (v_theta,k - v_x,k)^2
                + sum (slack_quadratic s_k^2 + slack_linear s_k) ]
       + sum_{j=1..N_prob} (q_sigma_vy Sigma_j[0,0]^2 + q_sigma_r Sigma_j[1,1]^2)      (only with a variance hook)
@@ -31,7 +32,9 @@ with a_j the active flags. Constraints: x_0 = measured x (equality on a paramete
 |delta| <= delta_max, |delta_dot| <= rate_max, F_x,F in [-, 0], F_x,R <= drive_max, |F_x_dot| <= rate_max,
 v_x >= vx_min, 0 <= v_theta <= factor v_ref (set per call in the variable bounds), the friction limits
 |F_x,i| <= friction_fraction mu F_z,i (as stage constraints, F_z with load transfer), the soft obstacle
-constraints a_j (h_j - 1) + s >= 0 and soft edge constraints a_k d_k + s >= 0 at x_0..x_{N-1}, and
+constraints a_j (h_j - 1) + s >= 0 and soft edge constraints a_k d_k,f/r + s >= 0 (front and rear corner,
+one slack) at x_0..x_{N-1} (an inactive
+slot, a = 0, gets a constant offset instead so that its row never duplicates the bound s >= 0), and
 optionally the soft friction circle F_x,i^2 + (F_y,i + dF_y,i)^2 <= (mu F_z,i)^2 (+ s, in kN^2).
 
 All weights, v_ref, the obstacles and the per-stage edges are NLP parameters, so the solver is built once.
@@ -85,6 +88,10 @@ WEIGHT_NAMES = (
     "friction_slack",
 )
 COST_TERMS = ("contouring", "lag", "velocity", "steer_rate", "fx_rate", "obstacle", "edge", "slack", "variance", "v_theta")
+
+# An inactive obstacle/edge slot keeps its row in g (fixed structure) as a * g + (1 - a) * _OFF + s >= 0:
+# far from active, instead of the row s >= 0 that would duplicate the slack's bound (degenerate for IPOPT).
+_OFF = 10.0
 
 # Decision-variable scaling: physical = scale * scaled. Forces in kN, force rates in 10 kN/s.
 _X_SCALE = np.array([1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1e3, 1e3])
@@ -408,15 +415,17 @@ class MPCCFormulation:
             for j in range(self.n_obs):
                 pj = obs[:, j]
                 h = costs.obstacle_h(xk[IX], xk[IY], pj)
-                g_parts.append(pj[6] * (h - 1.0) + sk[j])
+                g_parts.append(pj[6] * (h - 1.0) + (1.0 - pj[6]) * _OFF + sk[j])
                 lbg.append(np.zeros(1))
                 ubg.append(np.full(1, np.inf))
             for e in range(self.n_edge):
                 pe = edg[(k * self.n_edge + e) * nef : (k * self.n_edge + e + 1) * nef]
-                d = costs.edge_clearance(xk[IX], xk[IY], xk[IPSI], pe, half_w_e, half_l_e)
-                g_parts.append(pe[3] * d + sk[self.n_obs + e])
-                lbg.append(np.zeros(1))
-                ubg.append(np.full(1, np.inf))
+                a = pe[4]
+                d_f, d_r = costs.edge_clearances(xk[IX], xk[IY], xk[IPSI], pe, half_w_e, half_l_e)
+                s_e = sk[self.n_obs + e]
+                g_parts.append(ca.vertcat(a * d_f, a * d_r) + (1.0 - a) * _OFF + s_e)
+                lbg.append(np.zeros(2))
+                ubg.append(np.full(2, np.inf))
             if self.n_fc:
                 fyf, fyr = self._lateral_forces(xk[0:6], u3, ax)
                 if dk is not None:
@@ -459,8 +468,9 @@ class MPCCFormulation:
                 terms["obstacle"] += W["q_obs"] * pj[6] * e**2
             for e_ in range(self.n_edge):
                 pe = edg[(i * self.n_edge + e_) * nef : (i * self.n_edge + e_ + 1) * nef]
-                d = costs.edge_clearance(xi[IX], xi[IY], xi[IPSI], pe, half_w_e, half_l_e)
-                terms["edge"] += W["q_edge"] * pe[3] * costs.edge_error(d, prm.edge_decay) ** 2
+                d_f, d_r = costs.edge_clearances(xi[IX], xi[IY], xi[IPSI], pe, half_w_e, half_l_e)
+                e2 = costs.edge_error(d_f, prm.edge_decay) ** 2 + costs.edge_error(d_r, prm.edge_decay) ** 2
+                terms["edge"] += W["q_edge"] * pe[4] * 0.5 * e2
 
         # propagated variance (paper: over the first N_prob stages)
         if self.uncertainty is not None and prm.n_prob > 0:
@@ -558,7 +568,7 @@ class MPCCFormulation:
             v_ref: reference speed [m/s].
             weights: every name of :data:`WEIGHT_NAMES` (effective, after prioritisation).
             obstacles: (max_obstacles, 7) from :func:`costs.obstacle_slots`.
-            edges: (N+1, max_edges, 4) from :func:`costs.edge_slots`.
+            edges: (N+1, max_edges, 5) from :func:`costs.edge_slots`.
             mismatch, variance: (N, n_params) per-stage hook parameters (when the hooks have any).
             theta_bar: (N+1,) expansion points of the local path model [m] (required with it).
         """
@@ -580,7 +590,7 @@ class MPCCFormulation:
         edges = np.asarray(edges, dtype=float)
         if edges.shape != (self.N + 1, self.n_edge, len(costs.EDGE_FIELDS)):
             raise ValueError(
-                f"MPCCFormulation.parameters: edges have shape {edges.shape}, expected ({self.N + 1}, {self.n_edge}, 4)"
+                f"MPCCFormulation.parameters: edges have shape {edges.shape}, expected ({self.N + 1}, {self.n_edge}, 5)"
             )
         p[L["edges"]] = edges.reshape(-1)
         if self.params.path_model == "local":

@@ -101,6 +101,17 @@ class SolverParams:
         max_iter: iteration limit (IPOPT/FATROP iterations, or SQP iterations) [-]; 0 makes every solve fail,
             which the tests use to exercise the fallback.
         tol: convergence tolerance of IPOPT/FATROP [-].
+        acceptable_tol: IPOPT stops at "solved to acceptable level" after ``acceptable_iter`` iterations with
+            a scaled NLP error below this [-]. When the horizon reaches a gate it cannot fully meet (soft
+            constraints active), the exact optimum can take IPOPT hundreds of iterations while a plan
+            within 1e-2 is as good for control (measured on the 60 km/h DLC: with 1e-4, 1-10 of 270
+            solves hit 200 iterations).
+        acceptable_iter: see ``acceptable_tol`` [-].
+        ipopt_mu_strategy: IPOPT's barrier update, ``"monotone"`` or ``"adaptive"``. Measured on the 60 km/h
+            DLC (270 warm-started solves, CPU time): adaptive 12.6 ms median but 1 solve stalled at 200
+            iterations (1.0 s) where the horizon first reaches the lane-3 gate; monotone with
+            ``ipopt_mu_init`` = 1e-2: 21.6 ms median, at most 39 iterations / 186 ms, no failure.
+        ipopt_mu_init: initial barrier parameter of a warm-started IPOPT solve [-].
         qpsol: QP solver of ``sqp``: ``"qrqp"``, ``"osqp"`` or ``"hpipm"``.
         hpipm_mode: HPIPM's mode (``"speed_abs"``, ``"speed"``, ``"balance"``, ``"robust"``); measured on the
             60 km/h DLC (RTI, CPU time per step): speed_abs 5.9 ms median / 8.1 ms max, speed 6.2 / 21 ms,
@@ -125,6 +136,10 @@ class SolverParams:
     name: str = "ipopt"
     max_iter: int = 200
     tol: float = 1e-6
+    acceptable_tol: float = 1e-2
+    acceptable_iter: int = 3
+    ipopt_mu_strategy: str = "monotone"
+    ipopt_mu_init: float = 1e-2
     qpsol: str = "qrqp"
     hpipm_mode: str = "speed_abs"
     sqp_hessian: str = "exact"
@@ -147,6 +162,13 @@ class SolverParams:
             raise ValueError(f"{o}.sqp_hessian = {self.sqp_hessian!r} is invalid: allowed 'objective', 'exact'")
         _check_int(o, "max_iter", self.max_iter, 0, 100000)
         check_range(o, "tol", self.tol, 0.0, 1.0)
+        check_range(o, "acceptable_tol", self.acceptable_tol, 0.0, 1.0)
+        _check_int(o, "acceptable_iter", self.acceptable_iter, 0, 1000)
+        if self.ipopt_mu_strategy not in ("monotone", "adaptive"):
+            raise ValueError(
+                f"{o}.ipopt_mu_strategy = {self.ipopt_mu_strategy!r} is invalid: allowed 'monotone', 'adaptive'"
+            )
+        check_range(o, "ipopt_mu_init", self.ipopt_mu_init, 0.0, 1e3)
         check_range(o, "sqp_max_infeasibility", self.sqp_max_infeasibility, 0.0)
         if not (self.max_solve_time > 0):
             raise ValueError(f"{o}.max_solve_time = {self.max_solve_time!r} is invalid: allowed range (0, inf] s")

@@ -92,11 +92,12 @@ class NLPSolver:
                 "print_level": p.print_level,
                 "max_iter": p.max_iter,
                 "tol": p.tol,
-                "acceptable_tol": 1e-4,
-                "acceptable_iter": 5,
+                "acceptable_tol": p.acceptable_tol,
+                "acceptable_iter": p.acceptable_iter,
+                "acceptable_constr_viol_tol": 1e-3,
                 "linear_solver": "mumps",
                 "sb": "yes",
-                "mu_strategy": "adaptive",
+                "mu_strategy": p.ipopt_mu_strategy,
             }
             if p.warm_start_dual:
                 ipopt.update(
@@ -107,7 +108,7 @@ class NLPSolver:
                         "warm_start_slack_bound_push": 1e-6,
                         "warm_start_slack_bound_frac": 1e-6,
                         "warm_start_mult_bound_push": 1e-6,
-                        "mu_init": 1e-3,
+                        "mu_init": p.ipopt_mu_init,
                     }
                 )
             return {**common, "ipopt": ipopt}
