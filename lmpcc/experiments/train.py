@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
@@ -390,8 +391,10 @@ class MismatchModel:
 
 # ----------------------------------------------------------------------------------------------------
 def train(dataset: MismatchDataset, spec: TrainSpec, params: VehicleParams, options: TargetOptions,
-          *, log: Any = print) -> MismatchModel:
-    """Fit one model per channel of ``spec.channels`` on ``dataset`` (module docstring)."""
+          *, log: Any = print, progress: bool = False) -> MismatchModel:
+    """Fit one model per channel of ``spec.channels`` on ``dataset`` (module docstring).
+
+    ``log`` receives one line per fitted channel; ``progress`` shows the optimiser's progress bar."""
     import torch
 
     from lmpcc.models import fit
@@ -411,7 +414,7 @@ def train(dataset: MismatchDataset, spec: TrainSpec, params: VehicleParams, opti
         torch.manual_seed(spec.seed)
         model = build_model(spec, dataset.features[idx], dataset.target(name)[idx], inducing)
         rec = fit(model, optimizer=spec.optimizer, max_iter=spec.max_iter, restarts=spec.restarts,
-                  progress=False, seed=spec.seed)
+                  progress=progress, seed=spec.seed)
         model.eval()
         models[name], rows[name] = model, idx
         records[name] = {
@@ -500,6 +503,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--optimizer", choices=("lbfgs", "adam"), default="lbfgs")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", metavar="DIR", help="model directory (default out/train/<model>)")
+    p.add_argument("--no-progress", action="store_true", help="hide the optimiser's progress bar")
     p.set_defaults(func=run)
 
 
@@ -520,7 +524,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"lmpcc train: {spec.model} ({spec.kernel}) on {len(ds)} rows of {len(set(ds.run.tolist()))} run(s) "
           f"from {len(paths)} log file(s); "
           f"dropped {ds.dropped}")
-    model = train(ds, spec, params, options)
+    model = train(ds, spec, params, options, progress=not args.no_progress and sys.stderr.isatty())
     model.save(out)
     summary = {
         "command": "train",
