@@ -391,7 +391,7 @@ class MPCCController:
         self._theta = float(self._X[1, ITHETA])
         terms = np.asarray(f.cost_terms(w_used, p)).reshape(-1)
         result = ControlResult(
-            command=Command(*cmd),
+            command=Command(*(float(v) for v in cmd)),
             status=status,
             solve_time=float(out.solve_time) if out is not None else 0.0,
             iterations=int(out.iterations) if out is not None else 0,

@@ -25,6 +25,7 @@ Cost (paper eq. 2), i = 1..N on the states and i = 0..N-1 on the inputs:
                + q_vel (v_x - v_ref)^2 ]
       (e_Edg,k^2: the mean over the front and rear corners on the edge's side)
       + sum_k [ q_steer_rate delta_dot_k^2 + q_fx_rate (F_xF_dot_k^2 + F_xR_dot_k^2) + q_v_theta (v_theta,k - v_x,k)^2
+               + q_fx (F_xF,k^2 + F_xR,k^2)
                + sum (slack_quadratic s_k^2 + slack_linear s_k) ]
       + sum_{j=1..N_prob} (q_sigma_vy Sigma_j[0,0]^2 + q_sigma_r Sigma_j[1,1]^2)      (only with a variance hook)
 
@@ -83,11 +84,14 @@ WEIGHT_NAMES = (
     "q_sigma_vy",
     "q_sigma_r",
     "q_v_theta",
+    "q_fx",
     "slack_quadratic",
     "slack_linear",
     "friction_slack",
 )
-COST_TERMS = ("contouring", "lag", "velocity", "steer_rate", "fx_rate", "obstacle", "edge", "slack", "variance", "v_theta")
+COST_TERMS = (
+    "contouring", "lag", "velocity", "steer_rate", "fx_rate", "obstacle", "edge", "slack", "variance", "v_theta", "fx"
+)
 
 # An inactive obstacle/edge slot keeps its row in g (fixed structure) as a * g + (1 - a) * _OFF + s >= 0:
 # far from active, instead of the row s >= 0 that would duplicate the slack's bound (degenerate for IPOPT).
@@ -444,6 +448,7 @@ class MPCCFormulation:
             terms["steer_rate"] += W["q_steer_rate"] * uk[IDDELTA] ** 2
             terms["fx_rate"] += W["q_fx_rate"] * (uk[IDFXF] ** 2 + uk[IDFXR] ** 2)
             terms["v_theta"] += W["q_v_theta"] * (uk[IVTHETA] - xk[IVX]) ** 2
+            terms["fx"] += W["q_fx"] * (xk[IFXF] ** 2 + xk[IFXR] ** 2)
             if self.ns:
                 s_soft = sk[: self.n_obs + self.n_edge]
                 terms["slack"] += W["slack_quadratic"] * ca.sumsqr(s_soft) + W["slack_linear"] * ca.sum1(s_soft)

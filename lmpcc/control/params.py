@@ -52,6 +52,9 @@ class MPCCWeights:
         q_sigma_r: propagated yaw-rate variance, sigma_r^2 squared [s^4/rad^4].
         q_v_theta: progress-rate regulariser (v_theta - v_x)^2 [s^2/m^2]; small, it only keeps v_theta
             determined where the lag error is flat (not in the paper, 0 disables it).
+        q_fx: axle-force regulariser F_xF^2 + F_xR^2 [1/N^2]; tiny, not in the paper: without it the split
+            of a net force between front braking and rear driving is undetermined (the plans held -330 N
+            front against +640 N rear on a straight), 0 disables it.
         slack_quadratic: quadratic weight on each soft-constraint slack [1/unit^2].
         slack_linear: linear weight on each slack (exact penalty for small violations) [1/unit].
         friction_slack: quadratic weight on the friction-circle slack, per (kN)^2 [1/kN^2].
@@ -67,6 +70,7 @@ class MPCCWeights:
     q_sigma_vy: float = 1e2
     q_sigma_r: float = 1e2
     q_v_theta: float = 1e-3
+    q_fx: float = 1e-9
     slack_quadratic: float = 1e4
     slack_linear: float = 1e3
     friction_slack: float = 1e2
@@ -84,6 +88,7 @@ class MPCCWeights:
             "q_sigma_vy",
             "q_sigma_r",
             "q_v_theta",
+            "q_fx",
             "slack_quadratic",
             "slack_linear",
             "friction_slack",
