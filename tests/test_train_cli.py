@@ -189,3 +189,23 @@ def test_stp_recovers_the_true_mismatch_through_force_outliers_where_the_gp_does
     scale = float(np.sqrt(np.mean(truth[:, 0] ** 2)))
     assert errors["stp"] < 0.25 * scale
     assert errors["gp"] > 2.0 * errors["stp"]
+
+
+@pytest.mark.slow
+def test_paper_protocol_on_closed_loop_logs_of_the_high_fidelity_plant(tmp_path):
+    """The paper's protocol end to end on real closed-loop logs (pure-pursuit driver, double-track plant with
+    noisy sensors): train on DLC 55/80 + DLC-CA 55 km/h, test on DLC 60 + DLC-CA 60 km/h."""
+    from lmpcc.experiments.simulate import SimulationSpec, simulate
+
+    for i, (scen, v) in enumerate([("dlc", 55.0), ("dlc", 80.0), ("dlc-ca", 55.0), ("dlc", 60.0), ("dlc-ca", 60.0)]):
+        simulate(SimulationSpec(scenario=scen, speed_kmh=v, controller="pursuit", seed=i),
+                 tmp_path / "logs" / f"{scen}_{v:g}", progress=False, figure=False)
+    model_dir = tmp_path / "stp"
+    assert main(["train", "--logs", str(tmp_path / "logs"), "--split", "paper", "--model", "stp", "--n-dict", "150",
+                 "--max-iter", "60", "--min-deg-free", "2.5", "--no-progress", "--out", str(model_dir)]) == 0
+    assert main(["evaluate-models", "--model", str(model_dir), "--logs", str(tmp_path / "logs"), "--split", "paper",
+                 "--out", str(tmp_path / "eval")]) == 0
+    m = json.loads((tmp_path / "eval" / "summary.json").read_text())["channels"]
+    for name in ("dfy_front", "dfy_rear"):
+        assert m[name]["rmse_reduction_pct"] > 20.0, name
+        assert 0.9 <= m[name]["coverage_2sigma"] <= 1.0
