@@ -114,6 +114,11 @@ def test_farthest_point_dictionary_covers_the_feature_space(paper_logs):
     sel = farthest_point_indices(small, 3)
     assert sorted(np.unique(small[sel], axis=0).tolist()) == [[0.0, 0.0], [0.0, 1.0], [1.0, 0.0]]
     assert sorted(farthest_point_indices(small, 10).tolist()) == [0, 1, 2, 3]
+    rnd = ds.dictionary(n_max=30, method="random", seed=2)["dr"]
+    assert len(set(rnd.tolist())) == 30 and ds.valid("dr")[rnd].all()
+    np.testing.assert_array_equal(rnd, ds.dictionary(n_max=30, method="random", seed=2)["dr"])
+    with pytest.raises(ValueError, match="method"):
+        ds.dictionary(method="kmeans")
     with pytest.raises(ValueError, match="NaN"):
         farthest_point_indices(np.array([[np.nan, 0.0]]), 1)
     with pytest.raises(ValueError, match="n = 0"):

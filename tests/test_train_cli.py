@@ -143,7 +143,7 @@ def test_paper_split_trains_and_tests_on_the_papers_runs(logs, tmp_path):
 def test_every_model_kind_round_trips_through_its_directory(kind, logs, tmp_path):
     ds = MismatchDataset.from_logs(logs[:2], PARAMS)
     spec = TrainSpec(model=kind, kernel="matern32" if kind == "gp" else "rbf" if kind == "tp" else "matern52",
-                     n_dict=30, max_iter=5, channels=("dfy_rear", "dr"))
+                     n_dict=30, max_iter=5, channels=("dfy_rear", "dr"), dictionary="random" if kind == "tp" else "fps")
     model = train(ds, spec, PARAMS, TargetOptions(), log=lambda *_: None)
     z = ds.features[::7]
     before = model.predict(z)

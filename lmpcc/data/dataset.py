@@ -39,6 +39,7 @@ from lmpcc.vehicle.params import VehicleParams
 
 __all__ = [
     "DATASET_VERSION",
+    "DICTIONARY_METHODS",
     "PAPER_TEST_RUNS",
     "PAPER_TRAIN_RUNS",
     "SIGNAL_SOURCES",
@@ -50,6 +51,7 @@ __all__ = [
 
 DATASET_VERSION = 1
 SIGNAL_SOURCES = ("measured", "true")
+DICTIONARY_METHODS = ("fps", "random")
 _META_KEY = b"lmpcc_dataset"
 _SPEED_TOL_KMH = 0.5
 
@@ -343,19 +345,32 @@ class MismatchDataset:
 
     # ------------------------------------------------------------------------------------------------
     # dictionaries
-    def dictionary(self, n_max: int = 300, channels: Sequence[str] | None = None) -> dict[str, np.ndarray]:
-        """Row indices of a farthest-point dictionary of at most ``n_max`` points per channel.
+    def dictionary(
+        self, n_max: int = 300, channels: Sequence[str] | None = None, method: str = "fps", seed: int = 0
+    ) -> dict[str, np.ndarray]:
+        """Row indices of a dictionary of at most ``n_max`` points per channel.
 
-        Distances are measured in z standardised with the channel's own rows (mean and std over the rows
-        with a finite target). Returns ``{channel: indices into this data set}`` in selection order.
+        ``method="fps"`` (default, §9): farthest-point subsampling, distances in z standardised with the
+        channel's own rows (mean and std over the rows with a finite target); it covers the feature space
+        but also picks isolated points first, e.g. rows whose v_y estimate carries an outlier.
+        ``method="random"``: a uniform random subset (``seed``), which follows the data density instead.
+        Returns ``{channel: indices into this data set}`` (selection order for fps).
         """
+        if method not in DICTIONARY_METHODS:
+            raise ValueError(
+                f"MismatchDataset.dictionary: method = {method!r} is invalid: allowed {', '.join(DICTIONARY_METHODS)}"
+            )
         channels = TARGET_NAMES if channels is None else tuple(channels)
         out: dict[str, np.ndarray] = {}
         for name in channels:
             rows = np.flatnonzero(self.valid(name))
             if rows.size == 0:
                 raise ValueError(f"MismatchDataset.dictionary: channel {name!r} has no finite targets")
-            out[name] = rows[farthest_point_indices(self.features[rows], n_max)]
+            if method == "fps":
+                out[name] = rows[farthest_point_indices(self.features[rows], n_max)]
+            else:
+                rng = np.random.default_rng(seed)
+                out[name] = rng.choice(rows, size=min(int(n_max), rows.size), replace=False)
         return out
 
     # ------------------------------------------------------------------------------------------------

@@ -49,7 +49,13 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from lmpcc import config
-from lmpcc.data.dataset import PAPER_TEST_RUNS, PAPER_TRAIN_RUNS, SIGNAL_SOURCES, MismatchDataset
+from lmpcc.data.dataset import (
+    DICTIONARY_METHODS,
+    PAPER_TEST_RUNS,
+    PAPER_TRAIN_RUNS,
+    SIGNAL_SOURCES,
+    MismatchDataset,
+)
 from lmpcc.data.features import DEFAULT_FEATURES, FEATURES, FeatureSpec, features
 from lmpcc.data.targets import INPUT_PROFILES, TARGET_NAMES, TargetOptions
 from lmpcc.io import write_json
@@ -93,6 +99,7 @@ class TrainSpec:
         seed: seed of the restarts and of the sparse models' initialisation.
         noise_fraction: initial noise standard deviation as a fraction of the target's std (paper: 0.1).
         deg_free: initial Student-t degrees of freedom (> 2; paper: 4).
+        dictionary: ``"fps"`` (farthest-point, default) or ``"random"`` (:meth:`MismatchDataset.dictionary`).
         min_deg_free: lower bound of the Student-t likelihood's nu (>= 2). Near 2 the Gaussian-equivalent
             variance sigma^2 nu / (nu - 2) the MPC propagates grows without bound; e.g. 2.5 caps it at 5 sigma^2.
     """
@@ -108,6 +115,7 @@ class TrainSpec:
     noise_fraction: float = 0.1
     deg_free: float = 4.0
     min_deg_free: float = 2.0
+    dictionary: str = "fps"
 
     def __post_init__(self) -> None:
         o = type(self).__name__
@@ -127,6 +135,10 @@ class TrainSpec:
         if self.optimizer not in ("lbfgs", "adam"):
             raise ValueError(f"{o}: optimizer = {self.optimizer!r} is invalid: allowed lbfgs, adam")
         config.check_range(o, "noise_fraction", self.noise_fraction, 0.0, 10.0)
+        if self.dictionary not in DICTIONARY_METHODS:
+            raise ValueError(
+                f"{o}: dictionary = {self.dictionary!r} is invalid: allowed {', '.join(DICTIONARY_METHODS)}"
+            )
         config.check_range(o, "min_deg_free", self.min_deg_free, 2.0, 100.0, low_open=False)
         config.check_range(o, "deg_free", self.deg_free, max(2.0, self.min_deg_free), 1000.0)
 
@@ -401,7 +413,7 @@ def train(dataset: MismatchDataset, spec: TrainSpec, params: VehicleParams, opti
 
     if len(dataset) == 0:
         raise ValueError("train: the data set is empty (no log row has finite features and targets)")
-    dicts = dataset.dictionary(spec.n_dict, spec.channels)
+    dicts = dataset.dictionary(spec.n_dict, spec.channels, method=spec.dictionary, seed=spec.seed)
     models, rows, records = {}, {}, {}
     for name in spec.channels:
         valid = np.flatnonzero(dataset.valid(name))
@@ -485,6 +497,8 @@ def register(subparsers: Any) -> None:
                         "sgpr: sparse GP (VFE); svgp-t: sparse variational Student-t (default stp)")
     p.add_argument("--kernel", choices=KERNELS, default="matern52", help="ARD kernel (default matern52, the paper's)")
     p.add_argument("--n-dict", type=int, default=300, help="dictionary / inducing points per channel (default 300)")
+    p.add_argument("--dictionary", choices=DICTIONARY_METHODS, default="fps",
+                   help="dictionary selection: fps (farthest-point in standardised z, default) or random")
     p.add_argument("--channels", nargs="+", choices=TARGET_NAMES, default=list(TARGET_NAMES),
                    help="mismatch channels to model (default all)")
     p.add_argument("--features", nargs="+", choices=FEATURES, default=list(DEFAULT_FEATURES),
@@ -515,7 +529,7 @@ def run(args: argparse.Namespace) -> int:
     wall0 = time.perf_counter()
     spec = TrainSpec(model=args.model, kernel=args.kernel, n_dict=args.n_dict, channels=tuple(args.channels),
                      max_iter=args.max_iter, restarts=args.restarts, optimizer=args.optimizer, seed=args.seed,
-                     deg_free=args.deg_free, min_deg_free=args.min_deg_free)
+                     deg_free=args.deg_free, min_deg_free=args.min_deg_free, dictionary=args.dictionary)
     params = vehicle_params(args.vehicle)
     fspec = FeatureSpec(tuple(args.features))
     options = TargetOptions(input_profile=args.input_profile, state_median=args.state_median)
@@ -532,6 +546,7 @@ def run(args: argparse.Namespace) -> int:
         "kernel": spec.kernel,
         "features": list(fspec.names),
         "n_dict": spec.n_dict,
+        "dictionary": spec.dictionary,
         "logs": [str(p) for p in paths],
         "split": args.split,
         "signals": args.signals,
