@@ -131,3 +131,33 @@ def test_fit_keeps_train_eval_mode_and_progress_bar_runs():
         warnings.simplefilter("ignore")  # tqdm may warn about the missing terminal
         rec = fit(m, max_iter=5, progress=True)
     assert not m.training and rec.iterations <= 5
+
+
+def test_lbfgs_follows_a_lengthscale_running_off_to_infinity():
+    """An irrelevant input's lengthscale runs to infinity slowly (LML ~ L - c / l^2): step capping would
+    throttle every parameter; the fit must still converge and match scipy's L-BFGS-B on the same objective."""
+    import importlib
+
+    import numpy as np
+    import scipy.optimize
+
+    fit_mod = importlib.import_module("lmpcc.models.fit")
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(80, 2, generator=g)
+    y = torch.sin(2 * x[:, 0]) + 0.1 * torch.randn(80, generator=g)
+    y[:4] += 3.0
+    ours = LaplaceGP(x, y, transform="standardize")
+    rec = fit(ours, progress=False)
+    assert rec.converged, rec.message
+    ls = ours.covar_module.base_kernel.lengthscale.detach().reshape(-1)
+    assert float(ls[1]) > 100 * float(ls[0])  # the second input is irrelevant
+
+    ref = LaplaceGP(x, y, transform="standardize")
+    obj = fit_mod._Objective(ref, [p for p in ref.parameters()])
+
+    def fg(v):
+        f, grad = obj(torch.from_numpy(v))
+        return f, grad.numpy()
+
+    res = scipy.optimize.minimize(fg, obj.get().numpy(), jac=True, method="L-BFGS-B", options={"maxiter": 300})
+    assert rec.best_value >= -res.fun - 1e-4

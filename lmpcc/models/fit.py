@@ -2,9 +2,10 @@
 
 :func:`fit` minimises the loss ``-log_marginal_likelihood()`` with
 
-- ``"lbfgs"``: limited-memory BFGS (two-loop recursion, memory 10) with a backtracking Armijo line search
-  that treats a non-finite objective or gradient (``+inf`` from an indefinite Laplace point, NaN from a
-  failed factorisation) as a rejected trial point and halves the step;
+- ``"lbfgs"``: limited-memory BFGS (two-loop recursion, memory 10) with a weak-Wolfe bracketing line
+  search (Armijo c1 = 1e-4, curvature c2 = 0.9, expansion x2) that treats a non-finite objective or
+  gradient (``+inf`` from an indefinite Laplace point, NaN from a failed factorisation) as a rejected
+  trial point and shrinks the bracket;
 - ``"adam"``: Adam (beta = 0.9, 0.999); a non-finite objective or gradient undoes the step, resets the
   moments and halves the learning rate.
 
@@ -141,7 +142,8 @@ def _lbfgs(
     S: list[torch.Tensor] = []
     Y: list[torch.Tensor] = []
     stall = 0
-    max_step = 5.0  # largest change of any raw parameter per iteration (log-scale units)
+    max_step = 5.0  # largest change of any raw parameter in a steepest-descent trial step
+    max_expand = 1e4  # largest change of a raw parameter after expansion along a still-falling direction
     it = 0
     msg = "max_iter reached"
     converged = False
@@ -172,26 +174,46 @@ def _lbfgs(
             Y.clear()
             d = -g * (lr / max(1.0, float(g.abs().max())))
             slope = float(g @ d)
-        t = min(1.0, max_step / max(float(d.abs().max()), 1e-300))
+        # Steepest-descent steps (no curvature memory yet) change no raw parameter by more than max_step;
+        # quasi-Newton steps start at t = 1 unscaled: a parameter running off towards a flat limit (an
+        # irrelevant input's lengthscale -> inf) needs long steps, and capping the whole step would
+        # throttle every other parameter with it. Non-finite trial points only shrink the bracket.
+        dmax = max(float(d.abs().max()), 1e-300)
+        t = min(1.0, max_step / dmax) if not S else 1.0
+        t_max = max(t, max_expand / dmax)
         accepted = False
         noise = 1e-12 * (1.0 + abs(f))  # round-off level of the objective
         flat = False
+        # weak Wolfe line search by bracketing (Lewis & Overton): a step that satisfies Armijo but along
+        # which the objective still falls steeply is expanded (x2), one that fails Armijo or is
+        # non-finite shrinks the bracket; a sufficient-decrease point found on the way is kept.
+        lo, hi = 0.0, math.inf
+        best_trial = None
         for _ in range(30):
             if t * abs(slope) < noise:
-                flat = True  # the predicted decrease is below round-off: nothing left to gain along d
+                flat = best_trial is None  # the predicted decrease is below round-off
                 break
             x_new = x + t * d
             f_new, g_new = obj(x_new)
-            if g_new is not None and f_new <= f + 1e-4 * t * slope:
-                accepted = True
-                break
-            if g_new is not None and math.isfinite(f_new):
-                # quadratic interpolation of the minimiser along d, safeguarded to [0.1 t, 0.5 t]
-                denom = 2.0 * (f_new - f - slope * t)
-                t_q = -slope * t * t / denom if denom > 0 else 0.5 * t
-                t = min(max(t_q, 0.1 * t), 0.5 * t)
-            else:
-                t *= 0.5
+            if g_new is None or not f_new <= f + 1e-4 * t * slope:
+                hi = t
+                if g_new is not None and math.isfinite(f_new) and best_trial is None:
+                    # quadratic interpolation of the minimiser along d, safeguarded inside the bracket
+                    denom = 2.0 * (f_new - f - slope * t)
+                    t_q = -slope * t * t / denom if denom > 0 else 0.5 * t
+                    t = min(max(t_q, lo + 0.1 * (hi - lo)), lo + 0.5 * (hi - lo))
+                else:
+                    t = 0.5 * (lo + hi)
+                continue
+            if best_trial is None or f_new < best_trial[1]:
+                best_trial = (x_new, f_new, g_new)
+            if float(g_new @ d) >= 0.9 * slope or t >= t_max:
+                break  # curvature condition met (or the expansion limit reached)
+            lo = t
+            t = 2.0 * t if math.isinf(hi) else 0.5 * (lo + hi)
+        if best_trial is not None:
+            accepted = True
+            x_new, f_new, g_new = best_trial
         if not accepted:
             if S:
                 S.clear()
