@@ -157,6 +157,26 @@ def test_oracle_predicts_the_plant_better_than_the_single_track(plant):
     assert fzf == pytest.approx(nominal.normal_loads(-2.0)[0])
 
 
+def test_oracle_axle_forces_track_the_plant_in_a_slalom(plant):
+    from lmpcc.control.oracle import OracleModel
+    from lmpcc.sim import PlantInitialState
+    from lmpcc.vehicle.single_track import SingleTrack
+
+    oracle, nominal = OracleModel(plant.config), SingleTrack(plant.params)
+    plant.reset(PlantInitialState(vx=28.0))
+    err_o, err_st = [], []
+    for k in range(60):
+        plant.step(ActuatorCommand(0.06 * math.sin(math.pi * 0.05 * k), 0.0, 600.0), 0.05)
+        tr = plant.true_state()
+        x6, u3 = tr.state[:6], tr.state[[10, 11, 12]]
+        for model, err in ((oracle, err_o), (nominal, err_st)):
+            f, r = model.lateral_forces(x6, u3, tr.ax)
+            err.append((tr.fy_front - float(f), tr.fy_rear - float(r)))
+    rms_o = np.sqrt(np.mean(np.square(err_o), axis=0))
+    rms_st = np.sqrt(np.mean(np.square(err_st), axis=0))
+    assert np.all(rms_o < 0.25 * rms_st), (rms_o, rms_st)
+
+
 def test_oracle_mpcc_runs_in_the_loop_and_refuses_other_plants(plant):
     from lmpcc.control.oracle import OracleOptions, oracle_controller
     from lmpcc.control.params import MPCCParams

@@ -60,13 +60,14 @@ class OracleOptions:
             r v_x) [-].
 
     The defaults keep the NLP affordable (every extra pass multiplies the size of the stage
-    expression and its Hessian); the model error they leave is small next to the single-track
-    model's (see the module tests).
+    expression and its Hessian). One load pass matters: in a 0.5 Hz slalom at 100 km/h a_y differs
+    from r v_x by 20 %, and without the pass the axle forces err by about 240 N RMS (the single
+    track: about 180 N); with it by about 20 N. Newton steps change them by a few newtons.
         max_slip_step: largest slip-ratio change of one Newton step [-].
     """
 
     newton_steps: int = 0
-    load_passes: int = 0
+    load_passes: int = 1
     max_slip_step: float = 0.05
 
     def __post_init__(self) -> None:
