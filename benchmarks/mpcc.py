@@ -8,8 +8,8 @@ Not part of the test run (about 1-3 minutes). Run from the repository root::
 Set-up: the ISO 3888-2 double lane change (``lmpcc.scenarios.dlc``) at ``--speed-kmh`` on the nominal
 plant, i.e. the single-track model with the *exact* piecewise Fiala tyre (the MPC predicts with the
 smooth one), RK4 with 5 sub-steps per 50 ms controller step; no noise, so any difference between the
-solvers is theirs. The **driving** controller is the fast path (default: CasADi ``sqpmethod`` with
-HPIPM and one iteration, i.e. real-time iteration); its command goes to the plant. Every other solver
+solvers is theirs. The **driving** controller is the fast path (default: ``SolverParams.rti()``,
+CasADi ``sqpmethod`` with HPIPM, one iteration per call and more only while infeasible); its command goes to the plant. Every other solver
 (IPOPT, and with ``--candidates`` the other fast-path options) runs as a **shadow** on exactly the same
 measurement at every step, with its own warm start from its own previous solution; its command is only
 compared with the driving one. Both take the actuator states from the measurement
@@ -64,6 +64,7 @@ def solver_set(args: argparse.Namespace) -> dict[str, SolverParams]:
     if args.candidates:
         out.update(
             {
+                "rti_fixed_1": SolverParams(name="sqp", qpsol="hpipm", max_iter=1, sqp_max_infeasibility=0.1),
                 "sqp_hpipm_2": SolverParams(name="sqp", qpsol="hpipm", max_iter=2),
                 "sqp_osqp_2": SolverParams(name="sqp", qpsol="osqp", max_iter=2),
                 "sqp_qrqp_2": SolverParams(name="sqp", qpsol="qrqp", max_iter=2),
@@ -88,7 +89,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--speed-kmh", type=float, default=60.0, help="DLC entry speed [km/h] (default 60)")
     ap.add_argument("--qpsol", default="hpipm", choices=("hpipm", "osqp", "qrqp"), help="fast-path QP solver")
-    ap.add_argument("--fast-iter", type=int, default=1, help="SQP iterations of the fast path (default 1: RTI)")
+    ap.add_argument("--fast-iter", type=int, default=3,
+                    help="largest number of SQP iterations of the fast path (default 3; it stops at feasibility)")
     ap.add_argument("--candidates", action="store_true", help="also shadow-run the other fast-path options")
     ap.add_argument("--max-steps", type=int, default=0, help="stop after this many steps (0: run to x_end)")
     ap.add_argument("--out", default="results/bench_mpcc", help="output directory for summary.json")

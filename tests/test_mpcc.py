@@ -90,7 +90,8 @@ def test_fast_path_tracks_straight_path():
     results, states = run_loop(ctrl, sc, [0.0, 0.8, 0.0, v, 0.0, 0.0], 50)
     assert sum(r.fallback for r in results) == 0
     assert np.max(np.abs(states[-10:, 1])) < 0.05
-    assert all(r.iterations <= 1 for r in results)
+    its = [r.iterations for r in results]
+    assert max(its) <= 3 and np.mean(its) < 1.5  # a real-time iteration: mostly one SQP step per call
 
 
 def test_failed_solve_falls_back_to_shifted_plan_then_terminal_failure():

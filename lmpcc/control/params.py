@@ -125,6 +125,11 @@ class SolverParams:
             Hessian of the cost only (constraint curvature dropped, Gauss-Newton-like; about 10x cheaper
             to evaluate, but with 2 iterations it failed the 60 km/h DLC on the nominal plant: 154 of
             280 solves rejected, measured; kept for experiments).
+        sqp_tol_pr: sqpmethod stops once the constraint violation (inf-norm, scaled units) is below this
+            and the dual infeasibility below ``sqp_tol_du`` [-].
+        sqp_tol_du: see ``sqp_tol_pr``; the fast path sets it huge so that only feasibility decides [-].
+        sqp_min_iter: SQP iterations always taken [-] (the convergence test at the warm start alone would
+            otherwise stop before any step).
         sqp_accept_max_iter: with ``sqp`` the iteration limit is the RTI design, so a solve that used all
             ``max_iter`` iterations with finite cost and a primal infeasibility below ``sqp_max_infeasibility``
             is accepted (status ``ok:max_iter``) [-].
@@ -148,6 +153,9 @@ class SolverParams:
     qpsol: str = "qrqp"
     hpipm_mode: str = "speed_abs"
     sqp_hessian: str = "exact"
+    sqp_tol_pr: float = 1e-6
+    sqp_tol_du: float = 1e-6
+    sqp_min_iter: int = 0
     sqp_accept_max_iter: bool = True
     sqp_max_infeasibility: float = 1e-2
     max_solve_time: float = math.inf
@@ -175,6 +183,9 @@ class SolverParams:
             )
         check_range(o, "ipopt_mu_init", self.ipopt_mu_init, 0.0, 1e3)
         check_range(o, "sqp_max_infeasibility", self.sqp_max_infeasibility, 0.0)
+        check_range(o, "sqp_tol_pr", self.sqp_tol_pr, 0.0)
+        check_range(o, "sqp_tol_du", self.sqp_tol_du, 0.0)
+        _check_int(o, "sqp_min_iter", self.sqp_min_iter, 0, 1000)
         if not (self.max_solve_time > 0):
             raise ValueError(f"{o}.max_solve_time = {self.max_solve_time!r} is invalid: allowed range (0, inf] s")
         _check_int(o, "max_consecutive_failures", self.max_consecutive_failures, 1, 100000)
@@ -183,9 +194,23 @@ class SolverParams:
 
     @classmethod
     def rti(cls, qpsol: str = "hpipm", **kwargs) -> "SolverParams":
-        """The fast path: one SQP iteration per call (real-time iteration) with HPIPM, an iterate with a
-        constraint violation up to 0.1 (scaled units) accepted."""
-        opts = {"name": "sqp", "qpsol": qpsol, "max_iter": 1, "sqp_max_infeasibility": 0.1}
+        """The fast path: an adaptive real-time iteration. One SQP step (HPIPM, exact Hessian) from the
+        shifted previous solution; a second and third only while the constraint violation exceeds 0.02
+        (scaled units); an iterate with a violation up to 0.1 is accepted at the limit.
+
+        Measured on the 60 km/h DLC (nominal plant): 1.01 iterations per call on average, no fallback,
+        track passed. A fixed single iteration let the dynamics violation build up to 0.2 near the
+        lane-3 gate (24 of 280 calls rejected and the run failed the gate).
+        """
+        opts = {
+            "name": "sqp",
+            "qpsol": qpsol,
+            "max_iter": 3,
+            "sqp_min_iter": 1,
+            "sqp_tol_pr": 0.02,
+            "sqp_tol_du": 1e12,
+            "sqp_max_infeasibility": 0.1,
+        }
         opts.update(kwargs)
         return cls(**opts)
 

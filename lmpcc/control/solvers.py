@@ -144,8 +144,9 @@ class NLPSolver:
                 "print_header": False,
                 "print_iteration": p.print_level > 0,
                 "print_status": p.print_level > 0,
-                "tol_pr": 1e-6,
-                "tol_du": 1e-6,
+                "tol_pr": p.sqp_tol_pr,
+                "tol_du": p.sqp_tol_du,
+                "min_iter": p.sqp_min_iter,
                 "min_step_size": 1e-12,
             }
         return {
