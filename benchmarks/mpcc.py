@@ -76,8 +76,19 @@ def solver_set(args: argparse.Namespace) -> dict[str, SolverParams]:
 
 
 def measurement(t: float, x: np.ndarray, u: np.ndarray) -> SimpleNamespace:
-    return SimpleNamespace(t=t, X=x[0], Y=x[1], psi=x[2], vx=x[3], vy=x[4], r=x[5],
-                           delta=u[0], fx_front=u[1], fx_rear=u[2], ax=float("nan"))
+    return SimpleNamespace(
+        t=t,
+        X=x[0],
+        Y=x[1],
+        psi=x[2],
+        vx=x[3],
+        vy=x[4],
+        r=x[5],
+        delta=u[0],
+        fx_front=u[1],
+        fx_rear=u[2],
+        ax=float("nan"),
+    )
 
 
 def stats_ms(times: list[float]) -> dict[str, float]:
@@ -89,8 +100,12 @@ def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--speed-kmh", type=float, default=60.0, help="DLC entry speed [km/h] (default 60)")
     ap.add_argument("--qpsol", default="hpipm", choices=("hpipm", "osqp", "qrqp"), help="fast-path QP solver")
-    ap.add_argument("--fast-iter", type=int, default=3,
-                    help="largest number of SQP iterations of the fast path (default 3; it stops at feasibility)")
+    ap.add_argument(
+        "--fast-iter",
+        type=int,
+        default=3,
+        help="largest number of SQP iterations of the fast path (default 3; it stops at feasibility)",
+    )
     ap.add_argument("--candidates", action="store_true", help="also shadow-run the other fast-path options")
     ap.add_argument("--max-steps", type=int, default=0, help="stop after this many steps (0: run to x_end)")
     ap.add_argument("--out", default="results/bench_mpcc", help="output directory for summary.json")
@@ -181,8 +196,12 @@ def main(argv: list[str] | None = None) -> dict:
             continue
         err = np.array(cmd_err[name]) if cmd_err[name] else np.zeros((1, 3))
         summary_solvers[name] = {
-            "settings": {"name": sp.name, "qpsol": sp.qpsol if sp.name == "sqp" else None, "max_iter": sp.max_iter,
-                         "load_transfer": "static" if name == "sqp_static_loads" else base.load_transfer},
+            "settings": {
+                "name": sp.name,
+                "qpsol": sp.qpsol if sp.name == "sqp" else None,
+                "max_iter": sp.max_iter,
+                "load_transfer": "static" if name == "sqp_static_loads" else base.load_transfer,
+            },
             "build_time_s": t_build[name],
             "n": len(times[name]),
             **stats_ms(times[name]),
@@ -190,8 +209,9 @@ def main(argv: list[str] | None = None) -> dict:
             "mean_iterations": float(np.mean(iters[name])),
             "fallbacks": fallbacks[name],
             "statuses": dict(status[name]),
-            "command_rms_vs_driver": dict(zip(("delta", "fx_front", "fx_rear"),
-                                              np.sqrt(np.mean(err**2, axis=0)).tolist())),
+            "command_rms_vs_driver": dict(
+                zip(("delta", "fx_front", "fx_rear"), np.sqrt(np.mean(err**2, axis=0)).tolist())
+            ),
         }
     fast, ipopt = summary_solvers.get("fast"), summary_solvers.get("ipopt")
     ratio = {}
@@ -199,7 +219,12 @@ def main(argv: list[str] | None = None) -> dict:
         ratio = {k_: ipopt[k_] / fast[k_] for k_ in ("median_ms", "p95_ms", "max_ms")}
         ratio["cpu"] = {k_: ipopt["cpu"][k_] / fast["cpu"][k_] for k_ in ("median_ms", "p95_ms", "max_ms")}
     summary = {
-        "config": {**vars(args), "horizon": base.horizon, "ts": base.ts, "plant": "single-track, exact Fiala, RK4 5x10 ms"},
+        "config": {
+            **vars(args),
+            "horizon": base.horizon,
+            "ts": base.ts,
+            "plant": "single-track, exact Fiala, RK4 5x10 ms",
+        },
         "run": {
             "steps": k,
             "status": run_status,
@@ -224,17 +249,25 @@ def main(argv: list[str] | None = None) -> dict:
     write_json(out / "summary.json", summary)
 
     print(f"\nDLC at {args.speed_kmh:g} km/h, {k} steps, run {run_status}, track passed: {track.passed}")
-    print(f"{'solver [ms]':18s} {'median':>8s} {'p95':>8s} {'max':>8s} {'cpu med':>8s} {'iters':>6s} {'fallb':>5s}"
-          "  cmd RMS vs driver")
+    print(
+        f"{'solver [ms]':18s} {'median':>8s} {'p95':>8s} {'max':>8s} {'cpu med':>8s} {'iters':>6s} {'fallb':>5s}"
+        "  cmd RMS vs driver"
+    )
     for name, s in summary_solvers.items():
         c = s["command_rms_vs_driver"]
-        print(f"{name:18s} {s['median_ms']:8.2f} {s['p95_ms']:8.2f} {s['max_ms']:8.2f} {s['cpu']['median_ms']:8.2f} "
-              f"{s['mean_iterations']:6.2f} "
-              f"{s['fallbacks']:5d}  delta {c['delta']:.4f} rad, Fx {c['fx_front']:.0f}/{c['fx_rear']:.0f} N")
+        print(
+            f"{name:18s} {s['median_ms']:8.2f} {s['p95_ms']:8.2f} {s['max_ms']:8.2f} {s['cpu']['median_ms']:8.2f} "
+            f"{s['mean_iterations']:6.2f} "
+            f"{s['fallbacks']:5d}  delta {c['delta']:.4f} rad, Fx {c['fx_front']:.0f}/{c['fx_rear']:.0f} N"
+        )
     if ratio:
-        print(f"IPOPT / fast: median {ratio['median_ms']:.2f}x, p95 {ratio['p95_ms']:.2f}x, max {ratio['max_ms']:.2f}x")
-    print(f"targets: median <= {TARGET_MEDIAN_MS:g} ms: {summary['targets']['met_median']}, "
-          f"max < {TARGET_MAX_MS:g} ms: {summary['targets']['met_max']}")
+        print(
+            f"IPOPT / fast: median {ratio['median_ms']:.2f}x, p95 {ratio['p95_ms']:.2f}x, max {ratio['max_ms']:.2f}x"
+        )
+    print(
+        f"targets: median <= {TARGET_MEDIAN_MS:g} ms: {summary['targets']['met_median']}, "
+        f"max < {TARGET_MAX_MS:g} ms: {summary['targets']['met_max']}"
+    )
     print(f"wrote {out / 'summary.json'}")
     return summary
 

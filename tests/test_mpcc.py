@@ -21,14 +21,33 @@ VEH = VehicleParams()
 
 
 def measurement(t, x, u):
-    return SimpleNamespace(t=t, X=x[0], Y=x[1], psi=x[2], vx=x[3], vy=x[4], r=x[5],
-                           delta=u[0], fx_front=u[1], fx_rear=u[2], ax=0.0)
+    return SimpleNamespace(
+        t=t,
+        X=x[0],
+        Y=x[1],
+        psi=x[2],
+        vx=x[3],
+        vy=x[4],
+        r=x[5],
+        delta=u[0],
+        fx_front=u[1],
+        fx_rear=u[2],
+        ax=0.0,
+    )
 
 
 def scenario(reference, v_ref, start, edges=(), obstacles=(), prioritisation=False):
-    return Scenario(name="test", gates=(), edges=tuple(edges), obstacles=tuple(obstacles),
-                    reference=tuple(map(tuple, reference)), v_ref=v_ref, start=start,
-                    x_end=float(reference[-1][0]), prioritisation=prioritisation)
+    return Scenario(
+        name="test",
+        gates=(),
+        edges=tuple(edges),
+        obstacles=tuple(obstacles),
+        reference=tuple(map(tuple, reference)),
+        v_ref=v_ref,
+        start=start,
+        x_end=float(reference[-1][0]),
+        prioritisation=prioritisation,
+    )
 
 
 def run_loop(ctrl, sc, x0, steps):
@@ -153,9 +172,15 @@ def test_mismatch_hook_enters_the_prediction():
     def f(xa):
         body = np.asarray(model.rhs(xa[:6], xa[7:10], d_const, ax))
         return np.concatenate([body, [u[3], u[0], u[1], u[2]]])
-    k1 = f(x); k2 = f(x + TS / 2 * k1); k3 = f(x + TS / 2 * k2); k4 = f(x + TS * k3)
+
+    k1 = f(x)
+    k2 = f(x + TS / 2 * k1)
+    k3 = f(x + TS / 2 * k2)
+    k4 = f(x + TS * k3)
     np.testing.assert_allclose(got, x + TS / 6 * (k1 + 2 * k2 + 2 * k3 + k4), rtol=1e-10, atol=1e-10)
-    nominal = np.asarray(MPCCFormulation(model, path, MPCCParams(horizon=5, n_prob=5)).stage_map(x, u, np.zeros(0))).ravel()
+    nominal = np.asarray(
+        MPCCFormulation(model, path, MPCCParams(horizon=5, n_prob=5)).stage_map(x, u, np.zeros(0))
+    ).ravel()
     assert abs(got[4] - nominal[4]) > 1e-3  # the lateral velocity sees the force offset
 
 
@@ -167,13 +192,23 @@ def test_variance_hook_propagates_sigma():
     prm = MPCCParams(horizon=6, n_prob=4, weights=MPCCWeights(q_sigma_vy=1.0, q_sigma_r=2.0))
     form = MPCCFormulation(SingleTrack(VEH), path, prm, uncertainty=hook)
     N = prm.horizon
-    X = np.zeros((N + 1, 10)); X[:, 3] = 15.0; X[:, 0] = 15.0 * TS * np.arange(N + 1); X[:, 6] = 60 + X[:, 0]
+    X = np.zeros((N + 1, 10))
+    X[:, 3] = 15.0
+    X[:, 0] = 15.0 * TS * np.arange(N + 1)
+    X[:, 6] = 60 + X[:, 0]
     X[:, 4], X[:, 5], X[:, 7] = 0.1, 0.05, 0.02
-    U = np.zeros((N, 4)); U[:, 3] = 15.0
+    U = np.zeros((N, 4))
+    U[:, 3] = 15.0
     w = form.pack(X, U)
     weights = {n: float(getattr(prm.weights, n)) for n in MPCCWeights.__dataclass_fields__}
-    p = form.parameters(X[0], 15.0, weights, costs.obstacle_slots((), 2, 4.8, 1.85, 0.3),
-                        costs.edge_slots((), X[:, 0], 2, 2.4), theta_bar=X[:, 6])
+    p = form.parameters(
+        X[0],
+        15.0,
+        weights,
+        costs.obstacle_slots((), 2, 4.8, 1.85, 0.3),
+        costs.edge_slots((), X[:, 0], 2, 2.4),
+        theta_bar=X[:, 6],
+    )
     value = float(np.asarray(form.cost_terms(w, p)).ravel()[COST_TERMS.index("variance")])
     # numpy reference: finite-difference Jacobians of the stage map, Sigma_{k+1} = A S A' + B Sd B'
     S, expect = np.zeros((2, 2)), 0.0
@@ -182,9 +217,12 @@ def test_variance_hook_propagates_sigma():
         h = 1e-6
         A = np.zeros((2, 2))
         for j, i in enumerate(idx):
-            e = np.zeros(10); e[i] = h
-            A[:, j] = (np.asarray(form.stage_map(X[k] + e, U[k], np.zeros(0))).ravel()[idx]
-                       - np.asarray(form.stage_map(X[k] - e, U[k], np.zeros(0))).ravel()[idx]) / (2 * h)
+            e = np.zeros(10)
+            e[i] = h
+            A[:, j] = (
+                np.asarray(form.stage_map(X[k] + e, U[k], np.zeros(0))).ravel()[idx]
+                - np.asarray(form.stage_map(X[k] - e, U[k], np.zeros(0))).ravel()[idx]
+            ) / (2 * h)
         Bd = np.asarray(form.variance_jac(X[k], U[k], np.zeros(0), np.zeros(0))[1])
         S = A @ S @ A.T + Bd @ np.diag(sig2) @ Bd.T
         expect += 1.0 * S[0, 0] ** 2 + 2.0 * S[1, 1] ** 2
@@ -192,12 +230,15 @@ def test_variance_hook_propagates_sigma():
     # B_d is the sensitivity of the stage map to [dF_yF, dF_yR]: check it by finite differences of a
     # formulation whose mismatch is a per-stage parameter
     ps = ca.SX.sym("p", 3)
-    param_hook = MismatchHook(ca.Function("d", [xs, us, ps], [ps]), n_params=3, parameters=lambda X, U: np.zeros((len(U), 3)))
+    param_hook = MismatchHook(
+        ca.Function("d", [xs, us, ps], [ps]), n_params=3, parameters=lambda X, U: np.zeros((len(U), 3))
+    )
     form_d = MPCCFormulation(SingleTrack(VEH), path, MPCCParams(horizon=6, n_prob=4), mismatch=param_hook)
     Bd0 = np.asarray(form.variance_jac(X[0], U[0], np.zeros(0), np.zeros(0))[1])
     fd = np.zeros((2, 2))
     for j in range(2):
-        e = np.zeros(3); e[j] = 1.0
+        e = np.zeros(3)
+        e[j] = 1.0
         hi = np.asarray(form_d.stage_map(X[0], U[0], e)).ravel()[idx]
         lo = np.asarray(form_d.stage_map(X[0], U[0], -e)).ravel()[idx]
         fd[:, j] = (hi - lo) / 2.0
@@ -238,9 +279,14 @@ def test_prioritisation_and_scene_parameters():
 def test_obstacle_is_avoided_with_prioritisation(ipopt_ctrl):
     v = 12.0
     ob = Obstacle.from_bounds("O1", 40.0, 50.0, -1.1, 1.1)
-    sc = scenario([(0.0, 0.0), (300.0, 0.0)], v, StartState(0.0, 0.0, 0.0, v),
-                  edges=[Edge("right", -1.5, "right"), Edge("left", 5.0, "left")], obstacles=[ob],
-                  prioritisation=True)
+    sc = scenario(
+        [(0.0, 0.0), (300.0, 0.0)],
+        v,
+        StartState(0.0, 0.0, 0.0, v),
+        edges=[Edge("right", -1.5, "right"), Edge("left", 5.0, "left")],
+        obstacles=[ob],
+        prioritisation=True,
+    )
     results, states = run_loop(ipopt_ctrl, sc, [0.0, 0.0, 0.0, v, 0.0, 0.0], 65)
     beside = (states[:, 0] > 40.0 - 2.4) & (states[:, 0] < 50.0 + 2.4)
     assert beside.any()
@@ -283,7 +329,10 @@ def test_reset_on_another_path_reuses_the_solver():
     ctrl = MPCCController(SingleTrack(VEH), MPCCParams(horizon=10, n_prob=5))
     v = 15.0
     x = np.array([0.0, 0.0, 0.0, v, 0.0, 0.0])
-    ctrl.reset(scenario([(0.0, 0.0), (300.0, 0.0)], v, StartState(0.0, 0.0, 0.0, v)), measurement(0.0, x, np.zeros(3)))
+    ctrl.reset(
+        scenario([(0.0, 0.0), (300.0, 0.0)], v, StartState(0.0, 0.0, 0.0, v)),
+        measurement(0.0, x, np.zeros(3)),
+    )
     solver = ctrl.solver
     sc2 = scenario([(0.0, 1.0), (300.0, 1.0)], v, StartState(0.0, 0.0, 0.0, v))
     ctrl.reset(sc2, measurement(0.0, x, np.zeros(3)))
@@ -300,10 +349,14 @@ def _friction_use(friction_circle):
     xs, us = ca.SX.sym("x", 6), ca.SX.sym("u", 3)
     hook = MismatchHook(ca.Function("d", [xs, us], [ca.DM(d)]))
     model = SingleTrack(VEH)
-    ctrl = MPCCController(model, MPCCParams(horizon=10, n_prob=5, friction_circle=friction_circle), mismatch=hook)
+    ctrl = MPCCController(
+        model, MPCCParams(horizon=10, n_prob=5, friction_circle=friction_circle), mismatch=hook
+    )
     v = 16.0
     a = np.linspace(0.0, 1.2, 40)
-    sc = scenario(np.column_stack([18.0 * np.sin(a), 18.0 * (1.0 - np.cos(a))]), v, StartState(0.0, 0.0, 0.0, v))
+    sc = scenario(
+        np.column_stack([18.0 * np.sin(a), 18.0 * (1.0 - np.cos(a))]), v, StartState(0.0, 0.0, 0.0, v)
+    )
     x = np.array([0.0, 0.0, 0.0, v, 0.0, 0.0])
     ctrl.reset(sc, measurement(0.0, x, np.zeros(3)))
     use = 0.0

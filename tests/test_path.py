@@ -108,7 +108,9 @@ def test_casadi_forms_match_numpy_and_are_differentiable():
 
 
 def test_local_model_matches_spline_within_window():
-    p = ReferencePath([0, 12, 25.5, 31, 36.5, 49, 61], [0, 0, 3.5675, 3.5675, 3.5675, 0.3575, 0.3575], method="pchip")
+    p = ReferencePath(
+        [0, 12, 25.5, 31, 36.5, 49, 61], [0, 0, 3.5675, 3.5675, 3.5675, 0.3575, 0.3575], method="pchip"
+    )
     bar = p.theta_start + 14.0
     par = p.local_parameters(bar)[0]
     assert par.shape == (len(LOCAL_FIELDS),)
@@ -134,12 +136,12 @@ def test_contouring_lag_symbolic_equals_numeric():
 @pytest.mark.parametrize(
     "kwargs, match",
     [
-        (dict(x=[0.0], y=[0.0]), "at least 2"),
-        (dict(x=[0.0, 1.0], y=[0.0]), "must match"),
-        (dict(x=[0.0, 0.0, 1.0], y=[0.0, 0.0, 1.0]), "coincide"),
-        (dict(x=[0.0, np.nan], y=[0.0, 1.0]), "NaN"),
-        (dict(x=[0.0, 1.0], y=[0.0, 1.0], resolution=0.0), "resolution"),
-        (dict(x=[0.0, 1.0], y=[0.0, 1.0], method="linear"), "method"),
+        ({"x": [0.0], "y": [0.0]}, "at least 2"),
+        ({"x": [0.0, 1.0], "y": [0.0]}, "must match"),
+        ({"x": [0.0, 0.0, 1.0], "y": [0.0, 0.0, 1.0]}, "coincide"),
+        ({"x": [0.0, np.nan], "y": [0.0, 1.0]}, "NaN"),
+        ({"x": [0.0, 1.0], "y": [0.0, 1.0], "resolution": 0.0}, "resolution"),
+        ({"x": [0.0, 1.0], "y": [0.0, 1.0], "method": "linear"}, "method"),
     ],
 )
 def test_bad_waypoints_raise_named_errors(kwargs, match):

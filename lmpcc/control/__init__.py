@@ -9,7 +9,7 @@ Public API:
 - :class:`MPCCController`, :class:`ControlResult`, :class:`Command`, :class:`ControllerFailure`.
 """
 
-from lmpcc.control.controller import Command, ControlResult, ControllerFailure, MPCCController
+from lmpcc.control.controller import Command, ControllerFailure, ControlResult, MPCCController
 from lmpcc.control.mpcc import (
     COST_TERMS,
     INPUT_NAMES,
@@ -24,23 +24,23 @@ from lmpcc.control.path import Projection, ReferencePath, contouring_lag
 from lmpcc.control.solvers import NLPSolver, SolveOutput
 
 __all__ = [
+    "COST_TERMS",
+    "INPUT_NAMES",
+    "STATE_NAMES",
     "Command",
     "ControlResult",
     "ControllerFailure",
     "MPCCController",
-    "COST_TERMS",
-    "INPUT_NAMES",
-    "STATE_NAMES",
-    "MismatchHook",
     "MPCCFormulation",
-    "PredictionModel",
-    "VarianceHook",
     "MPCCParams",
     "MPCCWeights",
-    "SolverParams",
+    "MismatchHook",
+    "NLPSolver",
+    "PredictionModel",
     "Projection",
     "ReferencePath",
-    "contouring_lag",
-    "NLPSolver",
     "SolveOutput",
+    "SolverParams",
+    "VarianceHook",
+    "contouring_lag",
 ]

@@ -27,6 +27,7 @@ import numpy as np
 
 from lmpcc.control import costs
 from lmpcc.control.mpcc import (
+    COST_TERMS,
     IDELTA,
     IFXF,
     IFXR,
@@ -39,7 +40,6 @@ from lmpcc.control.mpcc import (
     NX,
     STATE_NAMES,
     WEIGHT_NAMES,
-    COST_TERMS,
     MismatchHook,
     MPCCFormulation,
     VarianceHook,
@@ -175,7 +175,9 @@ class MPCCController:
                 f"MPCCController: actuator_source = {actuator_source!r} is invalid: allowed 'command', 'measured'"
             )
         if path_method not in ("pchip", "cubic"):
-            raise ValueError(f"MPCCController: path_method = {path_method!r} is invalid: allowed 'pchip', 'cubic'")
+            raise ValueError(
+                f"MPCCController: path_method = {path_method!r} is invalid: allowed 'pchip', 'cubic'"
+            )
         self.model = model
         self.mismatch = mismatch
         self.uncertainty = uncertainty
@@ -206,7 +208,9 @@ class MPCCController:
         ref = np.asarray(scenario.reference, dtype=float)
         key = (tuple(map(tuple, ref)), self.path_resolution, self.path_method)
         if key != self._path_key or self.formulation is None:
-            path = ReferencePath(ref[:, 0], ref[:, 1], resolution=self.path_resolution, method=self.path_method)
+            path = ReferencePath(
+                ref[:, 0], ref[:, 1], resolution=self.path_resolution, method=self.path_method
+            )
             if self.formulation is not None and self.params.path_model == "local":
                 # the NLP does not contain the path: keep the built solver
                 self.formulation.set_path(path)
@@ -248,14 +252,29 @@ class MPCCController:
         self._theta = proj.theta
         self._e_con = proj.e_con
         psi = _meas(m, "psi")
-        ref_psi = float(self._X[1, IPSI]) if getattr(self, "_X", None) is not None else float(path.heading(proj.theta))
+        ref_psi = (
+            float(self._X[1, IPSI])
+            if getattr(self, "_X", None) is not None
+            else float(path.heading(proj.theta))
+        )
         psi = psi + 2.0 * math.pi * round((ref_psi - psi) / (2.0 * math.pi))
         if self.actuator_source == "measured":
             act = np.array([_meas(m, "delta", 0.0), _meas(m, "fx_front", 0.0), _meas(m, "fx_rear", 0.0)])
         else:
             act = self._last_command
         return np.array(
-            [X, Y, psi, _meas(m, "vx"), _meas(m, "vy", 0.0), _meas(m, "r", 0.0), proj.theta, act[0], act[1], act[2]]
+            [
+                X,
+                Y,
+                psi,
+                _meas(m, "vx"),
+                _meas(m, "vy", 0.0),
+                _meas(m, "r", 0.0),
+                proj.theta,
+                act[0],
+                act[1],
+                act[2],
+            ]
         )
 
     def _initial_guess(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -270,7 +289,11 @@ class MPCCController:
         Xg[:, IX], Xg[:, IY], Xg[:, IPSI] = xr, yr, phi
         Xg[:, IVX] = v
         Xg[:, ITHETA] = th
-        Xg[:, IDELTA] = np.clip(self.vehicle.L * self.path.curvature(th), -self.vehicle.limits.steer_max, self.vehicle.limits.steer_max)
+        Xg[:, IDELTA] = np.clip(
+            self.vehicle.L * self.path.curvature(th),
+            -self.vehicle.limits.steer_max,
+            self.vehicle.limits.steer_max,
+        )
         Xg[:, IFXF] = x0[IFXF]
         Xg[:, IFXR] = x0[IFXR]
         Xg[0] = x0
@@ -369,7 +392,10 @@ class MPCCController:
             self._X, self._U, self._S = X, U, S
             # a QP solver that lost its way can return finite primal iterates with absurd multipliers;
             # warm starting from those would poison the next solves, so such duals are dropped
-            lam_ok = all(np.all(np.isfinite(v)) and np.max(np.abs(v), initial=0.0) < 1e8 for v in (out.lam_x, out.lam_g))
+            lam_ok = all(
+                np.all(np.isfinite(v)) and np.max(np.abs(v), initial=0.0) < 1e8
+                for v in (out.lam_x, out.lam_g)
+            )
             self._lam = (out.lam_x, out.lam_g) if lam_ok else None
             self._failures = 0
             w_used = out.w
@@ -431,7 +457,13 @@ class MPCCController:
         if command is not None and getattr(measurement, "delta", None) is None:
             u3 = np.array([float(command.delta), float(command.fx_front), float(command.fx_rear)])
         else:
-            u3 = np.array([_meas(measurement, "delta", 0.0), _meas(measurement, "fx_front", 0.0), _meas(measurement, "fx_rear", 0.0)])
+            u3 = np.array(
+                [
+                    _meas(measurement, "delta", 0.0),
+                    _meas(measurement, "fx_front", 0.0),
+                    _meas(measurement, "fx_rear", 0.0),
+                ]
+            )
         d = None
         if self.mismatch is not None and self.mismatch.n_params == 0:
             out = self.mismatch.function(x6, u3)

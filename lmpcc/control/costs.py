@@ -27,22 +27,23 @@ scenario into the numeric NLP parameters (fixed-size slots with an ``active`` fl
 from __future__ import annotations
 
 import math
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import casadi as ca
 import numpy as np
 
 __all__ = [
-    "OBSTACLE_FIELDS",
     "EDGE_FIELDS",
-    "obstacle_h",
-    "obstacle_error",
+    "OBSTACLE_FIELDS",
     "edge_clearances",
     "edge_error",
-    "obstacle_slots",
     "edge_slots",
-    "time_to_collision",
+    "obstacle_error",
+    "obstacle_h",
+    "obstacle_slots",
     "prioritisation_lambda",
+    "time_to_collision",
 ]
 
 OBSTACLE_FIELDS = ("x", "y", "cos", "sin", "a", "b", "active")
@@ -70,7 +71,9 @@ def obstacle_error(h: Any, decay: float) -> Any:
     return exp(-decay * (sqrt(h + 1e-6) - 1.0))
 
 
-def edge_clearances(x: Any, y: Any, psi: Any, p: Any, half_width: float, half_length: float) -> tuple[Any, Any]:
+def edge_clearances(
+    x: Any, y: Any, psi: Any, p: Any, half_width: float, half_length: float
+) -> tuple[Any, Any]:
     """Clearances [m] of the front and rear body corners on the edge's side, for edge parameters ``p``.
 
     The corners are c = (x, y) + (+-l/2) e_x(psi) + side (w/2) e_y(psi) with e_x = (cos psi, sin psi),

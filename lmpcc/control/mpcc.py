@@ -34,17 +34,24 @@ with a_j the active flags. Constraints: x_0 = measured x (equality on a paramete
 v_x >= vx_min, 0 <= v_theta <= factor v_ref (set per call in the variable bounds), the friction limits
 |F_x,i| <= friction_fraction mu F_z,i (as stage constraints, F_z with load transfer), the soft obstacle
 constraints a_j (h_j - 1) + s >= 0 and soft edge constraints a_k d_k,f/r + s >= 0 (front and rear corner,
-one slack) at x_0..x_{N-1} (an inactive
-slot, a = 0, gets a constant offset instead so that its row never duplicates the bound s >= 0), and
-optionally the soft friction circle F_x,i^2 + (F_y,i + dF_y,i)^2 <= (mu F_z,i)^2 (+ s, in kN^2).
+one slack) at x_0..x_{N-1} (an inactive slot, a = 0, gets a constant offset instead so that its row never
+duplicates the bound s >= 0), and optionally the soft friction circle
+F_x,i^2 + (F_y,i + dF_y,i)^2 <= (mu F_z,i)^2 (+ s, in kN^2). The friction rows of x_0 are kept but not
+enforced (x_0 is measured).
 
-All weights, v_ref, the obstacles and the per-stage edges are NLP parameters, so the solver is built once.
+With a variance hook, Sigma over s = [v_y, r] follows Sigma_{k+1} = A_k Sigma_k A_k^T + B_d,k Sigma_d,k B_d,k^T
+from Sigma_0 = 0 over the first N_prob stages (vehicle-mpcc.md §8), with A_k and B_d,k the CasADi
+Jacobians of the RK4 stage map, so Sigma is symbolic in the decision variables.
+
+All weights, v_ref, the obstacles, the per-stage edges and (default) the local path model are NLP
+parameters, so the solver is built once and, with the local path model, reused for any scenario.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable, Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import casadi as ca
 import numpy as np
@@ -56,16 +63,16 @@ from lmpcc.vehicle.integrators import rk4_step
 from lmpcc.vehicle.params import VehicleParams
 
 __all__ = [
-    "STATE_NAMES",
-    "INPUT_NAMES",
-    "WEIGHT_NAMES",
     "COST_TERMS",
-    "NX",
+    "INPUT_NAMES",
     "NU",
-    "PredictionModel",
-    "MismatchHook",
-    "VarianceHook",
+    "NX",
+    "STATE_NAMES",
+    "WEIGHT_NAMES",
     "MPCCFormulation",
+    "MismatchHook",
+    "PredictionModel",
+    "VarianceHook",
 ]
 
 STATE_NAMES = ("X", "Y", "psi", "vx", "vy", "r", "theta", "delta", "fx_front", "fx_rear")
@@ -90,7 +97,17 @@ WEIGHT_NAMES = (
     "friction_slack",
 )
 COST_TERMS = (
-    "contouring", "lag", "velocity", "steer_rate", "fx_rate", "obstacle", "edge", "slack", "variance", "v_theta", "fx"
+    "contouring",
+    "lag",
+    "velocity",
+    "steer_rate",
+    "fx_rate",
+    "obstacle",
+    "edge",
+    "slack",
+    "variance",
+    "v_theta",
+    "fx",
 )
 
 # An inactive obstacle/edge slot keeps its row in g (fixed structure) as a * g + (1 - a) * _OFF + s >= 0:
@@ -163,7 +180,9 @@ def _check_hook(owner: str, fn: Any, n_params: int, parameters: Any, n_out: int)
         raise ValueError(f"{owner}.n_params = {n_params!r} is invalid: expected an integer >= 0")
     n_in = 3 if n_params > 0 else 2
     if fn.n_in() != n_in:
-        raise ValueError(f"{owner}.function has {fn.n_in()} inputs, expected {n_in} (x6, u3{', p' if n_params else ''})")
+        raise ValueError(
+            f"{owner}.function has {fn.n_in()} inputs, expected {n_in} (x6, u3{', p' if n_params else ''})"
+        )
     sizes = [fn.size1_in(0), fn.size1_in(1)] + ([fn.size1_in(2)] if n_params else [])
     want = [6, 3] + ([n_params] if n_params else [])
     if sizes != want:
@@ -203,15 +222,21 @@ class MPCCFormulation:
             raise ValueError(f"MPCCFormulation: params = {params!r} is invalid: expected MPCCParams")
         if not isinstance(path, ReferencePath):
             raise ValueError(f"MPCCFormulation: path = {path!r} is invalid: expected ReferencePath")
-        if not callable(getattr(model, "rhs", None)) or not isinstance(getattr(model, "params", None), VehicleParams):
+        if not callable(getattr(model, "rhs", None)) or not isinstance(
+            getattr(model, "params", None), VehicleParams
+        ):
             raise ValueError(
                 f"MPCCFormulation: model = {model!r} is invalid: expected a prediction model with rhs(x, u, d, ax) "
                 "and VehicleParams in .params"
             )
         if mismatch is not None and not isinstance(mismatch, MismatchHook):
-            raise ValueError(f"MPCCFormulation: mismatch = {mismatch!r} is invalid: expected MismatchHook or None")
+            raise ValueError(
+                f"MPCCFormulation: mismatch = {mismatch!r} is invalid: expected MismatchHook or None"
+            )
         if uncertainty is not None and not isinstance(uncertainty, VarianceHook):
-            raise ValueError(f"MPCCFormulation: uncertainty = {uncertainty!r} is invalid: expected VarianceHook or None")
+            raise ValueError(
+                f"MPCCFormulation: uncertainty = {uncertainty!r} is invalid: expected VarianceHook or None"
+            )
         self.model = model
         self.path = path
         self.params = params
@@ -325,9 +350,13 @@ class MPCCFormulation:
         # per stage instead of one per RK4 sub-stage)
         ax_ = self._ax(xs_[0:6], u3_, d_)
         x_next = rk4_step(lambda xx, uu: self.augmented_rhs(xx, uu, d_, ax_), xs_, us_, ts, 1)
-        self.stage_map = ca.Function("mpcc_stage", [xs_, us_, pm_], [x_next], ["x", "u", "p_mismatch"], ["x_next"])
+        self.stage_map = ca.Function(
+            "mpcc_stage", [xs_, us_, pm_], [x_next], ["x", "u", "p_mismatch"], ["x_next"]
+        )
         zero_d = d_ if d_ is not None else ca.DM.zeros(3)
-        self.mismatch_function = ca.Function("mpcc_mismatch", [xs_, pm_], [zero_d], ["x", "p_mismatch"], ["d"])
+        self.mismatch_function = ca.Function(
+            "mpcc_mismatch", [xs_, pm_], [zero_d], ["x", "p_mismatch"], ["d"]
+        )
 
         # Variance propagation pieces (Sigma over s = [v_y, r], d = [dF_yF, dF_yR]).
         if self.uncertainty is not None:
@@ -346,7 +375,11 @@ class MPCCFormulation:
             if isinstance(var_out, (list, tuple)):
                 var_out = var_out[0]
             self.variance_jac = ca.Function(
-                "mpcc_sigma_terms", [xs_, us_, pm_, pv_], [A_, B_, ca.vec(var_out)], ["x", "u", "p_mismatch", "p_var"], ["A", "B", "var"]
+                "mpcc_sigma_terms",
+                [xs_, us_, pm_, pv_],
+                [A_, B_, ca.vec(var_out)],
+                ["x", "u", "p_mismatch", "p_var"],
+                ["A", "B", "var"],
             )
 
         half_w = 0.5 * veh.width
@@ -451,7 +484,9 @@ class MPCCFormulation:
             terms["fx"] += W["q_fx"] * (xk[IFXF] ** 2 + xk[IFXR] ** 2)
             if self.ns:
                 s_soft = sk[: self.n_obs + self.n_edge]
-                terms["slack"] += W["slack_quadratic"] * ca.sumsqr(s_soft) + W["slack_linear"] * ca.sum1(s_soft)
+                terms["slack"] += W["slack_quadratic"] * ca.sumsqr(s_soft) + W["slack_linear"] * ca.sum1(
+                    s_soft
+                )
                 if self.n_fc:
                     terms["slack"] += W["friction_slack"] * ca.sumsqr(sk[self.n_obs + self.n_edge :])
 
@@ -505,7 +540,9 @@ class MPCCFormulation:
             "ng": [NX + self.ng_path] + [self.ng_path] * (N - 1) + [0],
         }
         """OCP block structure for HPIPM: slacks count as controls."""
-        term_vec = ca.vertcat(*[ca.SX(terms[t]) if not isinstance(terms[t], ca.SX) else terms[t] for t in COST_TERMS])
+        term_vec = ca.vertcat(
+            *[ca.SX(terms[t]) if not isinstance(terms[t], ca.SX) else terms[t] for t in COST_TERMS]
+        )
         self.cost_terms = ca.Function("mpcc_cost_terms", [w, P], [term_vec], ["w", "p"], ["terms"])
         self.constraint_function = ca.Function("mpcc_g", [w, P], [g], ["w", "p"], ["g"])
         # v_theta bounds depend on v_ref: index of every v_theta in w
@@ -517,7 +554,9 @@ class MPCCFormulation:
         if not isinstance(path, ReferencePath):
             raise ValueError(f"MPCCFormulation.set_path: path = {path!r} is invalid: expected ReferencePath")
         if self.params.path_model != "local":
-            raise ValueError("MPCCFormulation.set_path needs MPCCParams.path_model = 'local' (the global model is built in)")
+            raise ValueError(
+                "MPCCFormulation.set_path needs MPCCParams.path_model = 'local' (the global model is built in)"
+            )
         self.path = path
 
     def _normal_loads(self, ax: Any) -> tuple[Any, Any]:
@@ -581,7 +620,9 @@ class MPCCFormulation:
         L = self.layout
         x0 = np.asarray(x0, dtype=float).reshape(-1)
         if x0.shape != (NX,) or not np.all(np.isfinite(x0)):
-            raise ValueError(f"MPCCFormulation.parameters: x0 = {x0!r} is invalid: expected 10 finite values {STATE_NAMES}")
+            raise ValueError(
+                f"MPCCFormulation.parameters: x0 = {x0!r} is invalid: expected 10 finite values {STATE_NAMES}"
+            )
         p[L["x0"]] = x0
         p[L["v_ref"]] = v_ref
         missing = [n for n in WEIGHT_NAMES if n not in weights]
@@ -590,7 +631,9 @@ class MPCCFormulation:
         p[L["weights"]] = [weights[n] for n in WEIGHT_NAMES]
         obstacles = np.asarray(obstacles, dtype=float)
         if obstacles.shape != (self.n_obs, len(costs.OBSTACLE_FIELDS)):
-            raise ValueError(f"MPCCFormulation.parameters: obstacles have shape {obstacles.shape}, expected ({self.n_obs}, 7)")
+            raise ValueError(
+                f"MPCCFormulation.parameters: obstacles have shape {obstacles.shape}, expected ({self.n_obs}, 7)"
+            )
         p[L["obstacles"]] = obstacles.reshape(-1)  # slot-major, as ca.reshape(., 7, n) reads it
         edges = np.asarray(edges, dtype=float)
         if edges.shape != (self.N + 1, self.n_edge, len(costs.EDGE_FIELDS)):
@@ -609,7 +652,9 @@ class MPCCFormulation:
             if n:
                 arr = np.asarray(val, dtype=float)
                 if arr.shape != (self.N, n):
-                    raise ValueError(f"MPCCFormulation.parameters: {name} has shape {arr.shape}, expected ({self.N}, {n})")
+                    raise ValueError(
+                        f"MPCCFormulation.parameters: {name} has shape {arr.shape}, expected ({self.N}, {n})"
+                    )
                 p[L[name]] = arr.reshape(-1)
         return p
 

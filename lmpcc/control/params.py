@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 from lmpcc.config import check_range
 
-__all__ = ["MPCCWeights", "SolverParams", "MPCCParams", "SOLVERS", "LOAD_TRANSFER", "PATH_MODELS"]
+__all__ = ["LOAD_TRANSFER", "PATH_MODELS", "SOLVERS", "MPCCParams", "MPCCWeights", "SolverParams"]
 
 SOLVERS = ("ipopt", "sqp", "fatrop")
 """Names of the solver back-ends (:mod:`lmpcc.control.solvers`)."""
@@ -170,9 +170,13 @@ class SolverParams:
         if self.qpsol not in QPSOLVERS:
             raise ValueError(f"{o}.qpsol = {self.qpsol!r} is invalid: allowed {', '.join(QPSOLVERS)}")
         if self.hpipm_mode not in HPIPM_MODES:
-            raise ValueError(f"{o}.hpipm_mode = {self.hpipm_mode!r} is invalid: allowed {', '.join(HPIPM_MODES)}")
+            raise ValueError(
+                f"{o}.hpipm_mode = {self.hpipm_mode!r} is invalid: allowed {', '.join(HPIPM_MODES)}"
+            )
         if self.sqp_hessian not in ("objective", "exact"):
-            raise ValueError(f"{o}.sqp_hessian = {self.sqp_hessian!r} is invalid: allowed 'objective', 'exact'")
+            raise ValueError(
+                f"{o}.sqp_hessian = {self.sqp_hessian!r} is invalid: allowed 'objective', 'exact'"
+            )
         _check_int(o, "max_iter", self.max_iter, 0, 100000)
         check_range(o, "tol", self.tol, 0.0, 1.0)
         check_range(o, "acceptable_tol", self.acceptable_tol, 0.0, 1.0)
@@ -187,13 +191,14 @@ class SolverParams:
         check_range(o, "sqp_tol_du", self.sqp_tol_du, 0.0)
         _check_int(o, "sqp_min_iter", self.sqp_min_iter, 0, 1000)
         if not (self.max_solve_time > 0):
-            raise ValueError(f"{o}.max_solve_time = {self.max_solve_time!r} is invalid: allowed range (0, inf] s")
+            raise ValueError(
+                f"{o}.max_solve_time = {self.max_solve_time!r} is invalid: allowed range (0, inf] s"
+            )
         _check_int(o, "max_consecutive_failures", self.max_consecutive_failures, 1, 100000)
         _check_int(o, "print_level", self.print_level, 0, 12)
 
-
     @classmethod
-    def rti(cls, qpsol: str = "hpipm", **kwargs) -> "SolverParams":
+    def rti(cls, qpsol: str = "hpipm", **kwargs) -> SolverParams:
         """The fast path: an adaptive real-time iteration. One SQP step (HPIPM, exact Hessian) from the
         shifted previous solution; a second and third only while the constraint violation exceeds 0.02
         (scaled units); an iterate with a violation up to 0.1 is accepted at the limit.
@@ -293,7 +298,9 @@ class MPCCParams:
                 f"{o}.load_transfer = {self.load_transfer!r} is invalid: allowed {', '.join(LOAD_TRANSFER)}"
             )
         if self.path_model not in PATH_MODELS:
-            raise ValueError(f"{o}.path_model = {self.path_model!r} is invalid: allowed {', '.join(PATH_MODELS)}")
+            raise ValueError(
+                f"{o}.path_model = {self.path_model!r} is invalid: allowed {', '.join(PATH_MODELS)}"
+            )
         check_range(o, "path_window", self.path_window, 0.0, 100.0, unit="m")
         check_range(o, "obstacle_margin", self.obstacle_margin, 0.0, 10.0, low_open=False, unit="m")
         check_range(o, "edge_margin", self.edge_margin, 0.0, 5.0, low_open=False, unit="m")
@@ -305,7 +312,9 @@ class MPCCParams:
         check_range(o, "ttc_scale", self.ttc_scale, 0.0, 60.0, unit="s")
         check_range(o, "con_reduction", self.con_reduction, 0.0, 1.0, low_open=False, high_open=False)
         if self.prioritisation is not None and not isinstance(self.prioritisation, bool):
-            raise ValueError(f"{o}.prioritisation = {self.prioritisation!r} is invalid: expected true, false or none")
+            raise ValueError(
+                f"{o}.prioritisation = {self.prioritisation!r} is invalid: expected true, false or none"
+            )
         if not isinstance(self.weights, MPCCWeights):
             raise ValueError(f"{o}.weights = {self.weights!r} is invalid: expected MPCCWeights")
         if not isinstance(self.solver, SolverParams):

@@ -33,7 +33,7 @@ import casadi as ca
 import numpy as np
 from scipy.interpolate import CubicSpline, PchipInterpolator
 
-__all__ = ["ReferencePath", "Projection", "contouring_lag", "LOCAL_FIELDS", "local_errors"]
+__all__ = ["LOCAL_FIELDS", "Projection", "ReferencePath", "contouring_lag", "local_errors"]
 
 LOCAL_FIELDS = ("theta", "x", "dx", "ddx", "dddx", "y", "dy", "ddy", "dddy", "phi", "kappa", "dkappa")
 """Per-stage parameters of the local path model: expansion point theta_bar [m], X_ref and its first three
@@ -55,6 +55,7 @@ def local_errors(x: Any, y: Any, theta: Any, p: Any) -> tuple[Any, Any]:
     yr = p[5] + p[6] * d + p[7] * d2 / 2.0 + p[8] * d3 / 6.0
     phi = p[9] + p[10] * d + p[11] * d2 / 2.0
     return contouring_lag(x, y, xr, yr, phi)
+
 
 # 5-point Gauss-Legendre nodes/weights on [0, 1] for the arc length of each spline segment.
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(5)
@@ -138,7 +139,9 @@ class ReferencePath:
         if method not in ("cubic", "pchip"):
             raise ValueError(f"ReferencePath.method = {method!r} is invalid: allowed 'cubic', 'pchip'")
         if not (np.isfinite(resolution) and 0.01 <= resolution <= 10.0):
-            raise ValueError(f"ReferencePath.resolution = {resolution!r} is invalid: allowed range [0.01, 10] m")
+            raise ValueError(
+                f"ReferencePath.resolution = {resolution!r} is invalid: allowed range [0.01, 10] m"
+            )
         if not (np.isfinite(extension) and 0.0 <= extension <= 1e4):
             raise ValueError(f"ReferencePath.extension = {extension!r} is invalid: allowed range [0, 1e4] m")
         xa, ya = _validate_waypoints(x, y)
@@ -300,7 +303,9 @@ class ReferencePath:
             raise ValueError(f"ReferencePath.project: position ({x!r}, {y!r}) is invalid: must be finite")
         if theta_guess is not None:
             if not np.isfinite(theta_guess):
-                raise ValueError(f"ReferencePath.project: theta_guess = {theta_guess!r} is invalid: must be finite")
+                raise ValueError(
+                    f"ReferencePath.project: theta_guess = {theta_guess!r} is invalid: must be finite"
+                )
             th, it, ok = self._newton(x, y, float(theta_guess), max_iter, trust_region, tol)
             if ok:
                 return self._result(x, y, th, it, "newton")

@@ -21,7 +21,7 @@ import numpy as np
 
 from lmpcc.control.params import SolverParams
 
-__all__ = ["SolveOutput", "NLPSolver"]
+__all__ = ["NLPSolver", "SolveOutput"]
 
 
 @dataclass(frozen=True)
@@ -117,7 +117,9 @@ class NLPSolver:
             if p.qpsol == "qrqp":
                 qp_opts.update({"print_iter": False, "print_header": False, "print_info": False})
             elif p.qpsol == "osqp":
-                qp_opts.update({"osqp": {"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 4000}})
+                qp_opts.update(
+                    {"osqp": {"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6, "max_iter": 4000}}
+                )
             elif p.qpsol == "hpipm":
                 if structure is None:
                     raise ValueError("SolverParams.qpsol = 'hpipm' needs the OCP structure (N, nx, nu, ng)")
@@ -130,7 +132,11 @@ class NLPSolver:
                 lam_g = ca.SX.sym("lam_g", self._nlp["g"].shape[0])
                 hess = lam_f * ca.hessian(self._nlp["f"], w)[0]
                 extra["hess_lag"] = ca.Function(
-                    "nlp_hess_l", [w, par, lam_f, lam_g], [hess], ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"]
+                    "nlp_hess_l",
+                    [w, par, lam_f, lam_g],
+                    [hess],
+                    ["x", "p", "lam_f", "lam_g"],
+                    ["hess_gamma_x_x"],
                 )
             return {
                 **common,
@@ -161,7 +167,12 @@ class NLPSolver:
     def infeasibility(self, w: np.ndarray, p: np.ndarray, lbw: np.ndarray, ubw: np.ndarray) -> float:
         """max(0, lbg - g, g - ubg, lbw - w, w - ubw) at ``w`` (scaled units)."""
         g = np.asarray(self._g(w, p)).reshape(-1)
-        viol = [np.maximum(self.lbg - g, 0.0), np.maximum(g - self.ubg, 0.0), np.maximum(lbw - w, 0.0), np.maximum(w - ubw, 0.0)]
+        viol = [
+            np.maximum(self.lbg - g, 0.0),
+            np.maximum(g - self.ubg, 0.0),
+            np.maximum(lbw - w, 0.0),
+            np.maximum(w - ubw, 0.0),
+        ]
         return float(max(np.max(v) if v.size else 0.0 for v in viol))
 
     def solve(
