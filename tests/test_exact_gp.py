@@ -252,3 +252,42 @@ def test_stationary_gram_matches_gpytorch_value_and_gradient(nu, ard, scaled):
     for a, b in zip(got, ref):
         torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-10)
     assert not StationaryGram.supports(gpytorch.kernels.ScaleKernel(gpytorch.kernels.PeriodicKernel()), x)
+
+
+def test_exact_predict_equals_gpytorch_prediction_and_cache():
+    x, y = data(seed=14)
+    ex = ExactGP(x, 3 * y, likelihood=GaussianLikelihood(noise=0.02), covar_module=kernel(2),
+                 mean_module=constant_mean(0.4), transform="standardize")
+    ex.eval()
+    xq = torch.rand(25, 2, generator=torch.Generator().manual_seed(15)) * 5 - 2.5
+    p, q = ex.predict(xq), ex.gpytorch_predict(xq)
+    for field in ("mean", "variance", "observed_variance"):
+        torch.testing.assert_close(getattr(p, field), getattr(q, field), rtol=1e-8, atol=1e-9, msg=field)
+    with torch.no_grad():
+        ex.covar_module.outputscale = 2.5  # a change in eval mode invalidates the cached a, C
+    p2, q2 = ex.predict(xq), ex.gpytorch_predict(xq)
+    torch.testing.assert_close(p2.variance, q2.variance, rtol=1e-8, atol=1e-9)
+    assert not torch.allclose(p.variance, p2.variance)
+
+
+def test_high_signal_to_noise_posterior_still_equals_predict():
+    """Large ||a||_1 (s_f^2 = 200, sigma^2 = 1e-4) amplifies any kernel-formula difference: none is left."""
+    g = torch.Generator().manual_seed(16)
+    x = torch.rand(40, 3, generator=g) * 2 - 1
+    y = 2000 * torch.sin(3 * x[:, 0]) + 20 * torch.randn(40, generator=g)
+    k = kernel(3, ls=(6.4, 1200.0, 1500.0), os=205.0)
+    for model in (
+        LaplaceGP(x, y, likelihood=StudentTLikelihood(deg_free=500.0, noise=1e-4), covar_module=k, transform="standardize"),
+        ExactGP(x, y, likelihood=GaussianLikelihood(noise=2e-4), covar_module=kernel(3, ls=(6.4, 1200.0, 1500.0), os=205.0),
+                transform="standardize"),
+    ):
+        model.eval()
+        xq = torch.rand(30, 3, generator=g) * 2 - 1
+        p = model.predict(xq)
+        post = model.posterior()
+        assert np.abs(post.a).sum() > 100
+        np.testing.assert_allclose(post.mean(xq.numpy()), p.mean.numpy(), rtol=1e-10, atol=1e-10 * float(y.abs().max()))
+        # the latent variance s_f^2 - k^T C k cancels ~8 digits here (cond(K_y) ~ 4e7; gpytorch's own
+        # prediction differs from either by as much): compare it against the prior variance it comes from
+        prior_var = 205.0 * float(model.transform.output_scale) ** 2
+        np.testing.assert_allclose(post.variance(xq.numpy()), p.variance.numpy(), rtol=0, atol=2e-8 * prior_var)

@@ -4,8 +4,8 @@
 
 computed by ``gpytorch.mlls.ExactMarginalLogLikelihood`` (which returns it divided by n; here times n, the
 total) under ``max_cholesky_size`` large enough that gpytorch always uses a Cholesky factorisation (no
-iterative solver). Predictions use gpytorch's exact predictive distribution; the export form is
-a = K_y^-1 (y - m), C = K_y^-1, observation variance sigma_n^2.
+iterative solver). Predictions use the export form a = K_y^-1 (y - m), C = K_y^-1 (observation variance
+sigma_n^2), which equals gpytorch's exact predictive distribution (:meth:`ExactGP.gpytorch_predict`).
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import gpytorch
 import torch
 
 from lmpcc.models.base import Prediction, ProbabilisticModel
-from lmpcc.models.kernels import default_kernel, kernel_spec
+from lmpcc.models.kernels import cross_kernel, default_kernel, kernel_spec
 from lmpcc.models.laplace_gp import _dense, mean_constant, parameter_key
 from lmpcc.models.likelihoods import GaussianLikelihood
 from lmpcc.models.posterior import Posterior
@@ -117,14 +117,55 @@ class ExactGP(ProbabilisticModel):
         self._key = None
         return self
 
+    def _terms(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(a, C) = (K_y^-1 (y - m), K_y^-1) by Cholesky; cached in eval mode."""
+        key = parameter_key(self)
+        if self._key is not None and self._key[0] == key:
+            return self._key[1]
+        with torch.no_grad():
+            xs = self.gp.train_inputs[0]
+            ys = self.gp.train_targets
+            K = _dense(self.covar_module(xs))
+            m = self.mean_module(xs).reshape(-1).expand(xs.shape[0])
+            noise = self.likelihood.noise.reshape(())
+            Ky = K + noise * torch.eye(xs.shape[0], dtype=K.dtype)
+            L = torch.linalg.cholesky(Ky)
+            a = torch.cholesky_solve((ys - m)[:, None], L)[:, 0]
+            C = torch.cholesky_inverse(L)
+        if not self.training:
+            self._key = (key, (a, C))
+        return a, C
+
     def predict(self, x: torch.Tensor) -> Prediction:
-        """Exact predictive moments at physical inputs ``x`` (q, d) in physical units."""
+        """Exact predictive moments at physical inputs ``x`` (q, d) in physical units.
+
+        Evaluated in the a/C form of :meth:`posterior` with the Posterior's kernel formula
+        (:func:`~lmpcc.models.kernels.cross_kernel`), so ``predict`` and ``posterior()`` agree to round-off;
+        it equals gpytorch's exact predictive distribution (see :meth:`gpytorch_predict`).
+        """
+        xq = check_inputs(x, self.input_dim)
+        a, C = self._terms()
+        with torch.no_grad():
+            zq = self.transform.transform_inputs(xq)
+            xs = self.gp.train_inputs[0]
+            Ks = cross_kernel(self.covar_module, xs, zq)
+            kss = _dense(self.covar_module(zq, diag=True)).reshape(-1)
+            mean = self.mean_module(zq).reshape(-1).expand(zq.shape[0]) + Ks.T @ a
+            var = (kss - ((C @ Ks) * Ks).sum(0)).clamp_min(0.0)
+            noise = self.likelihood.noise.reshape(()).detach()
+        t = self.transform
+        return Prediction(
+            mean=t.untransform_mean(mean),
+            variance=t.untransform_variance(var),
+            observed_variance=t.untransform_variance(var + noise),
+        )
+
+    def gpytorch_predict(self, x: torch.Tensor) -> Prediction:
+        """The same moments through gpytorch's exact prediction strategy (Cholesky, no fast_pred_var)."""
         xq = check_inputs(x, self.input_dim)
         zq = self.transform.transform_inputs(xq)
-        key = parameter_key(self)
         was = self.gp.training
-        if was or self._key != key:
-            self.gp.train()  # drops gpytorch's prediction cache
+        self.gp.train()  # drops gpytorch's prediction cache
         self.gp.eval()
         try:
             with torch.no_grad(), gpytorch.settings.max_cholesky_size(_EXACT), gpytorch.settings.fast_pred_var(False):
@@ -132,9 +173,7 @@ class ExactGP(ProbabilisticModel):
                 mean = post.mean
                 var = post.variance.clamp_min(0.0)
         finally:
-            if was:
-                self.gp.train()
-        self._key = None if was else key
+            self.gp.train(was)
         noise = self.likelihood.noise.reshape(()).detach()
         t = self.transform
         return Prediction(
@@ -154,23 +193,16 @@ class ExactGP(ProbabilisticModel):
 
     def posterior(self) -> Posterior:
         """a = K_y^-1 (y - m), C = K_y^-1 (numpy), with the transforms and sigma_n^2."""
-        with torch.no_grad():
-            xs = self.gp.train_inputs[0]
-            ys = self.gp.train_targets
-            K = _dense(self.covar_module(xs))
-            m = self.mean_module(xs).reshape(-1).expand(xs.shape[0])
-            noise = self.likelihood.noise.reshape(())
-            Ky = K + noise * torch.eye(xs.shape[0], dtype=K.dtype)
-            L = torch.linalg.cholesky(Ky)
-            a = torch.cholesky_solve((ys - m)[:, None], L)[:, 0]
-            C = torch.cholesky_inverse(L)
+        a, C = self._terms()
+        xs = self.gp.train_inputs[0]
+        noise = float(self.likelihood.noise.detach().reshape(()))
         return Posterior(
-            inputs=xs.cpu().numpy(),
+            inputs=xs.detach().cpu().numpy(),
             a=a.cpu().numpy(),
             C=C.cpu().numpy(),
             kernel=kernel_spec(self.covar_module, self.input_dim),
             mean_constant=mean_constant(self.mean_module),
-            observation_variance=float(noise),
+            observation_variance=noise,
             **self.transform.numpy_terms(self.input_dim),
-            meta={"model": "ExactGP", "likelihood": type(self.likelihood).__name__, "noise": float(noise)},
+            meta={"model": "ExactGP", "likelihood": type(self.likelihood).__name__, "noise": noise},
         )

@@ -10,7 +10,8 @@
   moments and halves the learning rate.
 
 A :class:`~lmpcc.models.laplace.LaplaceModeError` (``LaplaceOptions(on_failure="raise")``) or any other
-``RuntimeError``/``LinAlgError`` raised by the objective counts as a rejected (non-finite) point too.
+``RuntimeError``/``LinAlgError`` raised by the objective counts as a rejected (non-finite) point too, and
+so does an evaluation after which ``model.diagnostics.converged`` is False (an unconverged Laplace mode).
 Both keep the parameters of the best finite objective seen, stop early when the best value has not
 improved by ``tol * max(1, |best|)`` for ``patience`` iterations (or the gradient's largest entry is
 below ``gtol``), and may restart from random re-initialisations of the hyperparameters, keeping the best
@@ -107,7 +108,9 @@ class _Objective:
             self.rejected += 1
             return math.inf, None
         value = float(loss.detach())
-        if not math.isfinite(value):
+        diag = getattr(self.model, "diagnostics", None)
+        if not math.isfinite(value) or getattr(diag, "converged", True) is False:
+            # an unconverged Laplace mode gives neither the evidence nor its gradient: reject the point
             self.rejected += 1
             return math.inf, None
         if loss.requires_grad:
@@ -357,7 +360,7 @@ def fit(
     restarts: int = 0,
     progress: bool = True,
     seed: int | None = None,
-    gtol: float = 1e-6,
+    gtol: float = 1e-5,
 ) -> FitRecord:
     """Train the hyperparameters of ``model`` by maximising ``model.log_marginal_likelihood()``.
 
@@ -368,7 +371,8 @@ def fit(
         max_iter: iterations per run (default 200 for L-BFGS, 1000 for Adam).
         lr: L-BFGS: scale of the first (steepest-descent) step, default 1; Adam: learning rate, default 0.05.
         tol: relative improvement below which an iteration counts as stalled.
-        patience: stalled iterations before stopping (default 3 for L-BFGS, 50 for Adam).
+        patience: stalled iterations before stopping (default 1 for L-BFGS, 50 for Adam). With the defaults
+            L-BFGS stops like scipy's L-BFGS-B (``factr`` 1e7 ~ relative 2.2e-9, ``pgtol`` 1e-5, as GPy uses).
         restarts: additional runs from random re-initialisations (see :func:`randomize_hyperparameters`).
         progress: show a tqdm progress bar.
         seed: seed of the re-initialisation generator.
@@ -390,7 +394,7 @@ def fit(
     if lr is None:
         lr = 1.0 if opt == "lbfgs" else 0.05
     if patience is None:
-        patience = 3 if opt == "lbfgs" else 50
+        patience = 1 if opt == "lbfgs" else 50
     if int(max_iter) < 1:
         raise ValueError(f"fit: max_iter = {max_iter!r} is invalid: allowed integers >= 1")
     if not (math.isfinite(lr) and lr > 0):

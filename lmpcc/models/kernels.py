@@ -12,6 +12,7 @@ lengthscale; a bare base kernel has s_f^2 = 1) into the export description used 
 from __future__ import annotations
 
 import math
+from types import SimpleNamespace
 
 import gpytorch
 import numpy as np
@@ -19,7 +20,7 @@ import torch
 
 from lmpcc.models.posterior import KernelSpec
 
-__all__ = ["default_kernel", "kernel_spec", "StationaryGram"]
+__all__ = ["default_kernel", "kernel_spec", "StationaryGram", "cross_kernel"]
 
 _MATERN_KIND = {0.5: "matern12", 1.5: "matern32", 2.5: "matern52"}
 
@@ -174,3 +175,33 @@ def _profile_and_slope(kind: str, d2: torch.Tensor) -> tuple[torch.Tensor, torch
     s5 = math.sqrt(5.0) * d
     e = torch.exp(-s5)
     return (1.0 + s5 + 5.0 / 3.0 * d2) * e, -(5.0 / 6.0) * (1.0 + s5) * e
+
+
+_TORCH_OPS = SimpleNamespace(exp=torch.exp, sqrt=torch.sqrt)
+
+
+def cross_kernel(covar_module: gpytorch.kernels.Kernel, U: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+    """K(U, z) (M, q) for prediction, evaluated with the same formula as the frozen Posterior.
+
+    :func:`lmpcc.models.posterior.kernel_matrix` uses explicit differences and a 1e-12 floor under the
+    square root of the Matérn distance (for CasADi derivatives at d = 0); gpytorch forms |u|^2 + |z|^2 -
+    2 u.z. The two differ by ~1e-12 s_f^2 per entry, which a large ||a||_1 (high signal-to-noise fits)
+    amplifies past 1e-10. Predicting with the Posterior's formula keeps ``predict`` and ``posterior()``
+    equal to round-off. Kernels :func:`kernel_spec` does not describe fall back to gpytorch. No gradient.
+    """
+    from lmpcc.models.posterior import _profile
+
+    try:
+        spec = kernel_spec(covar_module, U.shape[1])
+    except ValueError:
+        with torch.no_grad():
+            k = covar_module(U, z)
+            return k.to_dense() if hasattr(k, "to_dense") else k
+    ls = torch.as_tensor(spec.lengthscale, dtype=torch.float64)
+    Us, zs = U.detach() / ls, z.detach() / ls
+    out = torch.empty(U.shape[0], z.shape[0], dtype=torch.float64)
+    step = max(1, int(4_000_000 // max(1, U.shape[0] * U.shape[1])))
+    for i in range(0, z.shape[0], step):
+        diff = Us[:, None, :] - zs[None, i : i + step, :]
+        out[:, i : i + step] = spec.outputscale * _profile(spec.kind, (diff * diff).sum(-1), _TORCH_OPS)
+    return out

@@ -41,7 +41,7 @@ import gpytorch
 import torch
 
 from lmpcc.models.base import Prediction, ProbabilisticModel
-from lmpcc.models.kernels import StationaryGram, default_kernel, kernel_spec
+from lmpcc.models.kernels import StationaryGram, cross_kernel, default_kernel, kernel_spec
 from lmpcc.models.laplace import LaplaceDiagnostics, LaplaceOptions, LaplaceResult, laplace_evidence
 from lmpcc.models.likelihoods import StudentTLikelihood, log_predictive_density, observation_variance
 from lmpcc.models.posterior import Posterior
@@ -219,7 +219,7 @@ class LaplaceGP(ProbabilisticModel):
         alpha, Z, xs = self._terms()
         with torch.no_grad():
             zq = self.transform.transform_inputs(xq)
-            Ks = _dense(self.covar_module(xs, zq))  # (n, q)
+            Ks = cross_kernel(self.covar_module, xs, zq)  # (n, q), the Posterior's formula
             kss = _dense(self.covar_module(zq, diag=True)).reshape(-1)
             mq = self.mean_module(zq).reshape(-1).expand(zq.shape[0])
             mean = mq + Ks.T @ alpha

@@ -88,8 +88,12 @@ class StudentTLikelihood(gpytorch.likelihoods.StudentTLikelihood):
             must be >= 1). Ignored when ``deg_free_constraint`` is given.
         deg_free_margin: the constraint is ``nu > min_deg_free + deg_free_margin`` so that a raw parameter
             driven to -inf cannot reach the bound in floating point (nu = 2 exactly has no variance).
+        min_noise: lower bound of sigma^2 (default 1e-6, in the model's output units: with standardised
+            targets a scale of 1e-3 of the target's spread). Like gpytorch's Gaussian noise floor 1e-4, it
+            keeps the optimiser out of the sigma^2 -> 0 region where W ~ 1/sigma^2 makes the factorisations
+            meaningless; lower it for unstandardised targets with a small spread.
         deg_free_constraint, noise_constraint: gpytorch constraints overriding the defaults
-            ``GreaterThan(min_deg_free)`` and ``Positive()``.
+            ``GreaterThan(min_deg_free + deg_free_margin)`` and ``GreaterThan(min_noise)``.
 
     Attributes ``deg_free`` (nu) and ``noise`` (sigma^2) are gpytorch properties with setters.
     """
@@ -101,6 +105,7 @@ class StudentTLikelihood(gpytorch.likelihoods.StudentTLikelihood):
         *,
         min_deg_free: float = 2.0,
         deg_free_margin: float = 1e-3,
+        min_noise: float = 1e-6,
         deg_free_constraint: Interval | None = None,
         noise_constraint: Interval | None = None,
         deg_free_prior=None,
@@ -116,6 +121,10 @@ class StudentTLikelihood(gpytorch.likelihoods.StudentTLikelihood):
                     f"StudentTLikelihood.deg_free_margin = {deg_free_margin!r} is invalid: allowed [0, inf)"
                 )
             deg_free_constraint = GreaterThan(float(min_deg_free) + float(deg_free_margin))
+        if noise_constraint is None:
+            if not (math.isfinite(min_noise) and min_noise >= 0.0):
+                raise ValueError(f"StudentTLikelihood.min_noise = {min_noise!r} is invalid: allowed [0, inf)")
+            noise_constraint = GreaterThan(float(min_noise))
         super().__init__(
             deg_free_prior=deg_free_prior,
             deg_free_constraint=deg_free_constraint,
@@ -141,8 +150,11 @@ class StudentTLikelihood(gpytorch.likelihoods.StudentTLikelihood):
                 )
             self.deg_free = torch.tensor([float(deg_free)], dtype=torch.float64)
         if noise is not None:
-            if not (math.isfinite(float(noise)) and float(noise) > 0):
-                raise ValueError(f"StudentTLikelihood.noise = {noise!r} is invalid: allowed (0, inf) (sigma^2)")
+            lo = float(self.raw_noise_constraint.lower_bound.max())
+            if not (math.isfinite(float(noise)) and float(noise) > max(lo, 0.0)):
+                raise ValueError(
+                    f"StudentTLikelihood.noise = {noise!r} is invalid: allowed ({max(lo, 0.0):g}, inf) (sigma^2)"
+                )
             self.noise = torch.tensor([float(noise)], dtype=torch.float64)
         return self
 
