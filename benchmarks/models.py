@@ -24,7 +24,7 @@ torch or GPy are imported: on two shared cores, multi-threaded BLAS made GPy 4-6
                            rmse_ratio (stp/gpy)
     stp_large[]            per n of --large-n: n, max_iter, time_s, rmse, iterations, evaluations, converged,
                            time_per_evaluation_s
-    latency                model n, predict_1_s, predict_1000_s, posterior_1_s, posterior_1000_s (medians),
+    latency                (largest --n model, else the first --large-n one) model_n, predict_1_s, predict_1000_s, posterior_1_s, posterior_1000_s (medians),
                            max_abs_mean_diff, max_abs_var_diff (predict vs Posterior at the 1000 points)
     sparse_student_t       n, num_inducing, epochs, batch_size, time_s (construction + training),
                            train_time_s, rmse, nu, converged, message
@@ -210,7 +210,7 @@ def main(argv=None) -> dict:
         x, y = make_data(f, n, seed=args.seed + n)
         model, stp = fit_stp(x, y, xt, ft, max_iter)
         stp["max_iter"] = max_iter
-        last_model = model
+        last_model = last_model or model  # latency on the STP vs GPy model when there is one
         summary["stp_large"].append({"n": n, **stp})
         print(f"n={n}: STP {stp['time_s']:.1f} s ({stp['time_per_evaluation_s']:.2f} s/eval), RMSE {stp['rmse']:.4f}",
               flush=True)
