@@ -210,7 +210,7 @@ def main(argv=None) -> dict:
         x, y = make_data(f, n, seed=args.seed + n)
         model, stp = fit_stp(x, y, xt, ft, max_iter)
         stp["max_iter"] = max_iter
-        last_model = last_model or model  # latency on the STP vs GPy model when there is one
+        last_model = model if last_model is None else last_model  # latency on the STP-vs-GPy model if any
         summary["stp_large"].append({"n": n, **stp})
         print(f"n={n}: STP {stp['time_s']:.1f} s ({stp['time_per_evaluation_s']:.2f} s/eval), RMSE {stp['rmse']:.4f}",
               flush=True)
