@@ -73,8 +73,8 @@ def test_laplace_with_gaussian_likelihood_equals_exact_gp(transform):
     grads_l = {n: p.grad for n, p in lap.named_parameters()}
     grads_e = {n.replace("gp.", "", 1): p.grad for n, p in ex.named_parameters()}
     assert grads_l.keys() == grads_e.keys()
-    for n in grads_l:
-        torch.testing.assert_close(grads_l[n], grads_e[n], rtol=1e-7, atol=1e-9, msg=n)
+    for n, grad in grads_l.items():
+        torch.testing.assert_close(grad, grads_e[n], rtol=1e-7, atol=1e-9, msg=n)
     lap.eval()
     ex.eval()
     xq = torch.rand(30, 2, generator=torch.Generator().manual_seed(2)) * 5 - 2.5

@@ -138,7 +138,6 @@ def test_lbfgs_follows_a_lengthscale_running_off_to_infinity():
     throttle every parameter; the fit must still converge and match scipy's L-BFGS-B on the same objective."""
     import importlib
 
-    import numpy as np
     import scipy.optimize
 
     fit_mod = importlib.import_module("lmpcc.models.fit")

@@ -2,7 +2,6 @@
 
 import dataclasses
 import math
-import warnings
 
 import gpytorch
 import numpy as np
@@ -26,7 +25,7 @@ def outlier_data(n=60, d=1, frac=0.1, noise=0.1, outlier_sd=2.0, seed=0):
     x = torch.rand(n, d, generator=g) * 6 - 3
     f = torch.sin(x).sum(1) + 0.3 * x[:, 0]
     y = f + noise * torch.randn(n, generator=g)
-    k = max(1, int(round(frac * n)))
+    k = max(1, round(frac * n))
     idx = torch.randperm(n, generator=g)[:k]
     y[idx] += outlier_sd * torch.randn(k, generator=g).sign() * (1.0 + torch.rand(k, generator=g))
     return x, y
@@ -88,7 +87,7 @@ def test_mode_optimality_and_starts_agree():
     lik = model.likelihood
     results = {}
     for start in ("gaussian", "zero"):
-        a, curv, diag = find_mode(K, m, ys, lik, LaplaceOptions(start=start, warm_start=False))
+        a, _curv, diag = find_mode(K, m, ys, lik, LaplaceOptions(start=start, warm_start=False))
         assert diag.converged and diag.positive_definite and diag.residual < 1e-8
         assert diag.n_negative_w > 0
         results[start] = (a, diag)
@@ -139,7 +138,7 @@ def test_cold_start_reaches_mode_on_300_point_outlier_set():
     m = torch.zeros(n)
     modes = {}
     for start in ("zero", "gaussian", "smooth"):
-        a, curv, diag = find_mode(K, m, y, lik, LaplaceOptions(start=start, warm_start=False))
+        a, _curv, diag = find_mode(K, m, y, lik, LaplaceOptions(start=start, warm_start=False))
         assert diag.converged and diag.positive_definite, diag
         assert diag.residual < 1e-8 and diag.n_negative_w > 0
         # the returned point is a stationary point and a strict maximum: check both independently
@@ -153,10 +152,10 @@ def test_cold_start_reaches_mode_on_300_point_outlier_set():
     assert multi.converged and multi.psi == pytest.approx(min(modes.values()), abs=1e-9)
     # GPML v4.2 defaults: clipped W (irls_Wmin = 0), 20 Newton steps from alpha = 0, no EM phase
     gpml = LaplaceOptions(start="zero", warm_start=False, em_max_iter=0, newton_max_iter=20, w_floor=0.0)
-    with pytest.warns(LaplaceConvergenceWarning):
-        from lmpcc.models.laplace import _report
+    from lmpcc.models.laplace import _report
 
-        _, _, diag_g = find_mode(K, m, y, lik, gpml)
+    _, _, diag_g = find_mode(K, m, y, lik, gpml)
+    with pytest.warns(LaplaceConvergenceWarning):
         _report(diag_g, gpml)
     assert not diag_g.converged and diag_g.residual > 1e-3
     assert diag_g.psi > modes["zero"] + 1.0  # stalled above the mode our search finds from the same start

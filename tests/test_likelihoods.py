@@ -166,9 +166,7 @@ def test_log_predictive_density_quadrature():
     var = torch.tensor([0.2, 0.05, 0.3])
     got = lik.log_predictive_density(y, mu, var).detach().numpy()
     for i in range(3):
-        def integrand(f):
-            return scipy.stats.t.pdf(float(y[i]), df=3.0, loc=f, scale=math.sqrt(0.1)) * scipy.stats.norm.pdf(
-                f, float(mu[i]), math.sqrt(float(var[i]))
-            )
+        def integrand(f, yi=float(y[i]), mi=float(mu[i]), vi=float(var[i])):
+            return scipy.stats.t.pdf(yi, df=3.0, loc=f, scale=math.sqrt(0.1)) * scipy.stats.norm.pdf(f, mi, math.sqrt(vi))
         ref, _ = scipy.integrate.quad(integrand, -10, 10, points=[float(mu[i])], limit=200)
         assert got[i] == pytest.approx(math.log(ref), rel=2e-3)

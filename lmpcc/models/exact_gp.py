@@ -112,7 +112,7 @@ class ExactGP(ProbabilisticModel):
             self.gp.train(was)
         return val + self.transform.log_jacobian(self.num_data)
 
-    def train(self, mode: bool = True) -> "ExactGP":
+    def train(self, mode: bool = True) -> ExactGP:
         super().train(mode)
         self._key = None
         return self

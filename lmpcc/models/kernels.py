@@ -20,7 +20,7 @@ import torch
 
 from lmpcc.models.posterior import KernelSpec
 
-__all__ = ["default_kernel", "kernel_spec", "StationaryGram", "cross_kernel"]
+__all__ = ["StationaryGram", "cross_kernel", "default_kernel", "kernel_spec"]
 
 _MATERN_KIND = {0.5: "matern12", 1.5: "matern32", 2.5: "matern52"}
 

@@ -59,12 +59,12 @@ from lmpcc.config import check_range
 from lmpcc.models import likelihoods as L
 
 __all__ = [
-    "LaplaceOptions",
-    "LaplaceDiagnostics",
-    "LaplaceResult",
-    "LaplaceModeError",
-    "LaplaceConvergenceWarning",
     "Curvature",
+    "LaplaceConvergenceWarning",
+    "LaplaceDiagnostics",
+    "LaplaceModeError",
+    "LaplaceOptions",
+    "LaplaceResult",
     "SignedCurvature",
     "find_mode",
     "laplace_evidence",
@@ -74,7 +74,7 @@ __all__ = [
 class LaplaceModeError(RuntimeError):
     """The Laplace mode search did not converge, or stopped at a point that is not a maximum."""
 
-    def __init__(self, message: str, diagnostics: "LaplaceDiagnostics | None" = None) -> None:
+    def __init__(self, message: str, diagnostics: LaplaceDiagnostics | None = None) -> None:
         super().__init__(message)
         self.diagnostics = diagnostics
 
@@ -353,7 +353,7 @@ _EPS = float(torch.finfo(torch.float64).eps)
 
 
 class _State:
-    __slots__ = ("alpha", "f", "lp", "dlp", "d2lp", "psi", "resid", "scale", "floor", "psi_noise")
+    __slots__ = ("alpha", "d2lp", "dlp", "f", "floor", "lp", "psi", "psi_noise", "resid", "scale")
 
     def __init__(self, alpha, f, terms, K):
         self.alpha = alpha

@@ -188,7 +188,7 @@ class LaplaceGP(ProbabilisticModel):
         return -res.nlz + self.transform.log_jacobian(self.num_data)
 
     # ---- prediction ----------------------------------------------------------------------------
-    def train(self, mode: bool = True) -> "LaplaceGP":
+    def train(self, mode: bool = True) -> LaplaceGP:
         super().train(mode)
         self._cache = None
         return self

@@ -27,7 +27,7 @@ only for nu > 2. The project default constrains nu > 2; ``min_deg_free=1`` allow
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import gpytorch
 import numpy as np
@@ -36,13 +36,13 @@ from gpytorch.constraints import GreaterThan, Interval
 
 __all__ = [
     "GaussianLikelihood",
+    "NoVarianceError",
     "StudentTLikelihood",
-    "laplace_terms",
     "em_weights",
     "gaussian_equivalent_variance",
-    "observation_variance",
+    "laplace_terms",
     "log_predictive_density",
-    "NoVarianceError",
+    "observation_variance",
 ]
 
 _LOG_PI = math.log(math.pi)
@@ -140,7 +140,7 @@ class StudentTLikelihood(gpytorch.likelihoods.StudentTLikelihood):
     def min_deg_free(self) -> float:
         return float(self.raw_deg_free_constraint.lower_bound.max())
 
-    def set_hyperparameters(self, deg_free: float | None = None, noise: float | None = None) -> "StudentTLikelihood":
+    def set_hyperparameters(self, deg_free: float | None = None, noise: float | None = None) -> StudentTLikelihood:
         """Set nu and/or sigma^2, validated against the constraints."""
         if deg_free is not None:
             lo = self.min_deg_free
@@ -164,7 +164,7 @@ class StudentTLikelihood(gpytorch.likelihoods.StudentTLikelihood):
         s2 = float(self.noise.detach().reshape(()))
         return np.array([math.log(nu - 1.0), 0.5 * math.log(s2)])
 
-    def set_gpml(self, hyp: Sequence[float]) -> "StudentTLikelihood":
+    def set_gpml(self, hyp: Sequence[float]) -> StudentTLikelihood:
         """Set nu = 1 + exp(hyp[0]), sigma^2 = exp(2 hyp[1]) (GPML ``likT``)."""
         h = np.asarray(hyp, dtype=float).reshape(-1)
         if h.shape != (2,) or not np.all(np.isfinite(h)):
@@ -172,7 +172,7 @@ class StudentTLikelihood(gpytorch.likelihoods.StudentTLikelihood):
         return self.set_hyperparameters(deg_free=1.0 + math.exp(h[0]), noise=math.exp(2.0 * h[1]))
 
     @classmethod
-    def from_gpml(cls, hyp: Sequence[float], **kwargs) -> "StudentTLikelihood":
+    def from_gpml(cls, hyp: Sequence[float], **kwargs) -> StudentTLikelihood:
         """New likelihood from GPML ``[log(nu - 1), log sigma]`` (``min_deg_free`` etc. via kwargs)."""
         lik = cls(**kwargs)
         return lik.set_gpml(hyp)

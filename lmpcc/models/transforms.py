@@ -20,7 +20,7 @@ import math
 
 import torch
 
-__all__ = ["Standardize", "as_transform", "check_training_data", "check_inputs"]
+__all__ = ["Standardize", "as_transform", "check_inputs", "check_training_data"]
 
 
 class Standardize(torch.nn.Module):
@@ -62,7 +62,7 @@ class Standardize(torch.nn.Module):
             self.fit(train_x, train_y)
 
     # ---- fitting -----------------------------------------------------------------------
-    def fit(self, train_x: torch.Tensor, train_y: torch.Tensor) -> "Standardize":
+    def fit(self, train_x: torch.Tensor, train_y: torch.Tensor) -> Standardize:
         """Set the statistics from (n, d) inputs and (n,) targets (sample std with n - 1, or 1 for n = 1)."""
         x = torch.as_tensor(train_x, dtype=torch.float64)
         y = torch.as_tensor(train_y, dtype=torch.float64)
@@ -165,7 +165,7 @@ class Standardize(torch.nn.Module):
         return f"inputs={self.inputs}, outputs={self.outputs}, fitted={self.is_fitted}"
 
 
-def as_transform(transform: "Standardize | str | None", train_x: torch.Tensor, train_y: torch.Tensor) -> Standardize:
+def as_transform(transform: Standardize | str | None, train_x: torch.Tensor, train_y: torch.Tensor) -> Standardize:
     """Resolve a model's ``transform`` argument to a fitted :class:`Standardize`.
 
     ``None`` (or ``"none"``) gives the identity; ``"standardize"`` standardises inputs and targets; an
