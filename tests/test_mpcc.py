@@ -225,7 +225,7 @@ def test_variance_hook_propagates_sigma():
             ) / (2 * h)
         Bd = np.asarray(form.variance_jac(X[k], U[k], np.zeros(0), np.zeros(0))[1])
         S = A @ S @ A.T + Bd @ np.diag(sig2) @ Bd.T
-        expect += 1.0 * S[0, 0] ** 2 + 2.0 * S[1, 1] ** 2
+        expect += 1.0 * S[0, 0] + 2.0 * S[1, 1]
     assert value == pytest.approx(expect, rel=1e-5)
     # B_d is the sensitivity of the stage map to [dF_yF, dF_yR]: check it by finite differences of a
     # formulation whose mismatch is a per-stage parameter

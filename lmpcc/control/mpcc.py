@@ -27,7 +27,7 @@ Cost (paper eq. 2), i = 1..N on the states and i = 0..N-1 on the inputs:
       + sum_k [ q_steer_rate delta_dot_k^2 + q_fx_rate (F_xF_dot_k^2 + F_xR_dot_k^2) + q_v_theta (v_theta,k - v_x,k)^2
                + q_fx (F_xF,k^2 + F_xR,k^2)
                + sum (slack_quadratic s_k^2 + slack_linear s_k) ]
-      + sum_{j=1..N_prob} (q_sigma_vy Sigma_j[0,0]^2 + q_sigma_r Sigma_j[1,1]^2)      (only with a variance hook)
+      + sum_{j=1..N_prob} (q_sigma_vy Sigma_j[0,0] + q_sigma_r Sigma_j[1,1])      (only with a variance hook)
 
 with a_j the active flags. Constraints: x_0 = measured x (equality on a parameter), the dynamics, the bounds
 |delta| <= delta_max, |delta_dot| <= rate_max, F_x,F in [-, 0], F_x,R <= drive_max, |F_x_dot| <= rate_max,
@@ -520,7 +520,8 @@ class MPCCFormulation:
                 pv_k = P[lay["variance"]][k * self.n_vd : (k + 1) * self.n_vd]
                 A, B, var = self.variance_jac(xphys[k], uphys[k], pm_k, pv_k)
                 sigma = A @ sigma @ A.T + B @ ca.diag(var) @ B.T
-                terms["variance"] += W["q_sigma_vy"] * sigma[0, 0] ** 2 + W["q_sigma_r"] * sigma[1, 1] ** 2
+                # paper eq. (2) penalises the variances sigma^2_vy = Sigma[0,0] and sigma^2_r = Sigma[1,1] themselves
+                terms["variance"] += W["q_sigma_vy"] * sigma[0, 0] + W["q_sigma_r"] * sigma[1, 1]
 
         w = ca.vertcat(*w_parts)
         g = ca.vertcat(*g_parts)

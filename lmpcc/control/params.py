@@ -48,8 +48,8 @@ class MPCCWeights:
         q_fx_rate: longitudinal force rate F_x_dot^2, per axle [s^2/N^2].
         q_obs: obstacle term e_Obs^2 (before prioritisation) [-].
         q_edge: road-edge term e_Edg^2 [-].
-        q_sigma_vy: propagated lateral-velocity variance, sigma_vy^2 squared [s^4/m^4].
-        q_sigma_r: propagated yaw-rate variance, sigma_r^2 squared [s^4/rad^4].
+        q_sigma_vy: propagated lateral-velocity variance sigma_vy^2 = Sigma[0,0] [s^2/m^2].
+        q_sigma_r: propagated yaw-rate variance sigma_r^2 = Sigma[1,1] [s^2/rad^2].
         q_v_theta: progress-rate regulariser (v_theta - v_x)^2 [s^2/m^2]; small, it only keeps v_theta
             determined where the lag error is flat (not in the paper, 0 disables it).
         q_fx: axle-force regulariser F_xF^2 + F_xR^2 [1/N^2]; tiny, not in the paper: without it the split
