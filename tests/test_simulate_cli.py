@@ -36,6 +36,12 @@ def test_simulate_refuses_bad_input(tmp_path, capsys):
     assert "speed_kmh = 5.0 is invalid" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["simulate", "--speed", "50", "--controller", "nonsense", "--out", str(tmp_path)])
+    assert main(["simulate", "--speed", "50", "--plant", "commonroad", "--mu", "0.8", "--out", str(tmp_path)]) == 2
+    assert "--mu is invalid with --plant commonroad" in capsys.readouterr().err
+    from lmpcc.experiments.simulate import SimulationSpec
+
+    with pytest.raises(ValueError, match="SimulationSpec.solver = 'fast' is invalid"):
+        SimulationSpec(solver="fast")
 
 
 def test_speed_grid_and_limit_logic():

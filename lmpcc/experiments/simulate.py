@@ -14,7 +14,8 @@ Output folder:
 ``summary.json`` keys (SI units unless the key says ``_kmh``):
 
 - ``scenario``, ``controller``, ``plant``: names; ``speed_kmh`` (entry speed as given), ``speed`` [m/s];
-  ``seed``; ``ts`` [s] controller sampling time; ``t_max`` [s].
+  ``seed``; ``mu`` (plant friction override or null); ``solver``; ``ts`` [s] controller sampling
+  time; ``t_max`` [s].
 - ``status`` (``completed`` | ``loss_of_control`` | ``failed`` | ``timeout``), ``reason``, ``passed``
   (completed and the footprint stayed on the track and off the obstacles), ``t_end`` [s].
 - ``track``: the footprint check (``passed``, ``x_first`` [m] CG x at the first violation,
@@ -43,6 +44,9 @@ __all__ = ["SimulationSpec", "CONTROLLERS", "PLANTS", "SCENARIOS", "make_plant",
 CONTROLLERS = ("mpcc", "pursuit", "oracle")
 PLANTS = ("highfidelity", "commonroad")
 SCENARIOS = ("dlc", "dlc-ca")
+SOLVER_CHOICES = ("ipopt", "rti", "sqp", "fatrop")
+"""MPCC solver settings: a back-end of :mod:`lmpcc.control.solvers` with its defaults, or ``rti``
+(:meth:`lmpcc.control.params.SolverParams.rti`, the adaptive real-time-iteration fast path)."""
 
 
 @dataclass(frozen=True)
@@ -58,6 +62,7 @@ class SimulationSpec:
         t_max: simulated-time limit [s]; ``None``: 1.5 x the course length at the entry speed + 5 s.
         ts: controller sampling time [s].
         mu: tyre-road friction of the plant; ``None`` keeps the plant's default.
+        solver: MPCC solver (:data:`SOLVER_CHOICES`; ignored by the pursuit controller).
     """
 
     scenario: str = "dlc"
@@ -68,10 +73,12 @@ class SimulationSpec:
     t_max: float | None = None
     ts: float = 0.05
     mu: float | None = None
+    solver: str = "ipopt"
 
     def __post_init__(self) -> None:
         o = type(self).__name__
-        for name, allowed in (("scenario", SCENARIOS), ("controller", CONTROLLERS), ("plant", PLANTS)):
+        for name, allowed in (("scenario", SCENARIOS), ("controller", CONTROLLERS), ("plant", PLANTS),
+                              ("solver", SOLVER_CHOICES)):
             if getattr(self, name) not in allowed:
                 raise ValueError(
                     f"{o}.{name} = {getattr(self, name)!r} is invalid: allowed {', '.join(map(repr, allowed))}"
@@ -113,7 +120,15 @@ def make_plant(name: str, *, mu: float | None = None, seed: int = 0) -> Any:
     raise ValueError(f"plant = {name!r} is invalid: allowed {', '.join(map(repr, PLANTS))}")
 
 
-def make_controller(name: str, plant: Any, *, ts: float = 0.05) -> Any:
+def _mpcc_params(ts: float, solver: str) -> Any:
+    from lmpcc.control.params import MPCCParams, SolverParams
+
+    if solver not in SOLVER_CHOICES:
+        raise ValueError(f"solver = {solver!r} is invalid: allowed {', '.join(map(repr, SOLVER_CHOICES))}")
+    return MPCCParams(ts=ts, solver=SolverParams.rti() if solver == "rti" else SolverParams(name=solver))
+
+
+def make_controller(name: str, plant: Any, *, ts: float = 0.05, solver: str = "ipopt") -> Any:
     """The controller ``name`` set up for ``plant`` (its nominal parameters; the oracle its physics)."""
     if name == "pursuit":
         from lmpcc.control.pursuit import PursuitController
@@ -121,14 +136,13 @@ def make_controller(name: str, plant: Any, *, ts: float = 0.05) -> Any:
         return PursuitController(plant.params, ts=ts)
     if name == "mpcc":
         from lmpcc.control.controller import MPCCController
-        from lmpcc.control.params import MPCCParams
         from lmpcc.vehicle.single_track import SingleTrack
 
-        return MPCCController(SingleTrack(plant.params, tyre="smooth"), MPCCParams(ts=ts), name="mpcc")
+        return MPCCController(SingleTrack(plant.params, tyre="smooth"), _mpcc_params(ts, solver), name="mpcc")
     if name == "oracle":
         from lmpcc.control.oracle import oracle_controller
 
-        return oracle_controller(plant, ts=ts)
+        return oracle_controller(plant, ts=ts, params=_mpcc_params(ts, solver))
     raise ValueError(f"controller = {name!r} is invalid: allowed {', '.join(map(repr, CONTROLLERS))}")
 
 
@@ -152,10 +166,10 @@ def simulate(spec: SimulationSpec, out: str | Path | None = None, *, progress: b
 
     plant = make_plant(spec.plant, mu=spec.mu, seed=spec.seed)
     scenario = get_scenario(spec.scenario, spec.speed, plant.params)
-    controller = make_controller(spec.controller, plant, ts=spec.ts)
+    controller = make_controller(spec.controller, plant, ts=spec.ts, solver=spec.solver)
     meta = {"scenario": spec.scenario, "controller": spec.controller, "plant": spec.plant,
             "speed_kmh": spec.speed_kmh, "speed": spec.speed, "seed": spec.seed, "mu": spec.mu,
-            "versions": _versions()}
+            "solver": spec.solver, "versions": _versions()}
     result = closed_loop(controller, plant, scenario, ts=spec.ts, t_max=spec.t_max, seed=spec.seed,
                          progress=progress, metadata=meta)
     metrics = scenario_metrics(result, scenario, length=plant.params.length, width=plant.params.width)
@@ -167,6 +181,7 @@ def simulate(spec: SimulationSpec, out: str | Path | None = None, *, progress: b
         "speed": spec.speed,
         "seed": spec.seed,
         "mu": spec.mu,
+        "solver": spec.solver,
         "ts": spec.ts,
         "t_max": spec.t_max,
         "status": result.status,
@@ -266,13 +281,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--t-max", type=float, default=None, help="simulated-time limit [s] (default: from the course)")
     p.add_argument("--ts", type=float, default=0.05, help="controller sampling time [s] (default: 0.05)")
     p.add_argument("--mu", type=float, default=None, help="plant tyre-road friction (default: the plant's)")
+    p.add_argument("--solver", choices=SOLVER_CHOICES, default="ipopt",
+                   help="MPCC solver: ipopt (reference), rti (adaptive real-time iteration), sqp, fatrop")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     spec = SimulationSpec(scenario=args.scenario, speed_kmh=args.speed, controller=args.controller,
-                          plant=args.plant, seed=args.seed, t_max=args.t_max, ts=args.ts, mu=args.mu)
+                          plant=args.plant, seed=args.seed, t_max=args.t_max, ts=args.ts, mu=args.mu,
+                          solver=args.solver)
     summary = simulate(spec, args.out, progress=not args.no_progress)
     m = summary["metrics"]
     tr = summary["track"]

@@ -17,7 +17,7 @@ Limit speed. Passing need not be monotone in speed, so two numbers are reported 
 - ``highest_pass_kmh``: the highest speed that passed anywhere in the sweep.
 
 ``summary.json`` keys: ``scenarios``, ``controllers``, ``plant``, ``speeds_kmh`` (the grid),
-``bisect``, ``resolution_kmh``, ``seed``, ``jobs``, ``wall_time`` [s], and ``results``: a list with,
+``bisect``, ``resolution_kmh``, ``seed``, ``mu``, ``solver``, ``jobs``, ``wall_time`` [s], and ``results``: a list with,
 per (scenario, controller): ``scenario``, ``controller``, ``limit_kmh``, ``first_fail_kmh``,
 ``highest_pass_kmh`` (null when nothing passed / failed), and ``runs``: per speed ``speed_kmh``,
 ``passed``, ``status`` (a run status of :mod:`lmpcc.control.closed_loop`, or ``error`` when the run
@@ -36,7 +36,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
-from lmpcc.experiments.simulate import CONTROLLERS, PLANTS, SCENARIOS, SimulationSpec
+from lmpcc.experiments.simulate import CONTROLLERS, PLANTS, SCENARIOS, SOLVER_CHOICES, SimulationSpec
 
 __all__ = ["parse_speeds", "limit_speed", "run_sweep", "register", "run"]
 
@@ -151,6 +151,7 @@ def run_sweep(
     seed: int = 0,
     t_max: float | None = None,
     mu: float | None = None,
+    solver: str = "ipopt",
     out: str | Path | None = None,
     progress: bool = True,
     worker: Callable[[tuple[SimulationSpec, str | None]], dict[str, Any]] = _worker,
@@ -167,8 +168,8 @@ def run_sweep(
     runs: dict[tuple[str, str], dict[float, dict[str, Any]]] = {(s, c): {} for s in scenarios for c in controllers}
 
     def execute(keys_speeds: list[tuple[str, str, float]]) -> None:
-        specs = [SimulationSpec(scenario=s, speed_kmh=v, controller=c, plant=plant, seed=seed, t_max=t_max, mu=mu)
-                 for s, c, v in keys_speeds]
+        specs = [SimulationSpec(scenario=s, speed_kmh=v, controller=c, plant=plant, seed=seed, t_max=t_max, mu=mu,
+                                solver=solver) for s, c, v in keys_speeds]
         items = [(sp, str(_folder(out_path, sp)) if out_path else None) for sp in specs]
         bar = None
         if progress:
@@ -216,6 +217,7 @@ def run_sweep(
         "resolution_kmh": resolution,
         "seed": seed,
         "mu": mu,
+        "solver": solver,
         "jobs": jobs,
         "wall_time": time.perf_counter() - wall0,
         "results": results,
@@ -272,6 +274,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="sensor-noise seed (default: 0)")
     p.add_argument("--t-max", type=float, default=None, help="simulated-time limit per run [s]")
     p.add_argument("--mu", type=float, default=None, help="plant tyre-road friction (default: the plant's)")
+    p.add_argument("--solver", choices=SOLVER_CHOICES, default="ipopt",
+                   help="MPCC solver: ipopt (reference), rti (adaptive real-time iteration), sqp, fatrop")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(func=run)
@@ -280,7 +284,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     summary = run_sweep(args.scenario, args.controller, args.speeds, plant=args.plant, bisect=args.bisect,
                         resolution=args.resolution, jobs=args.jobs, seed=args.seed, t_max=args.t_max, mu=args.mu,
-                        out=args.out, progress=not args.no_progress)
+                        solver=args.solver, out=args.out, progress=not args.no_progress)
     print(format_table(summary))
     print(f"wrote {args.out / 'summary.json'}")
     return 0
