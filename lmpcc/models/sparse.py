@@ -49,12 +49,11 @@ from lmpcc.models import likelihoods as lik_mod
 from lmpcc.models.base import Prediction, ProbabilisticModel
 from lmpcc.models.fit import FitRecord
 from lmpcc.models.inducing import INDUCING_METHODS, select_inducing
-from lmpcc.models.kernels import kernel_spec
+from lmpcc.models.kernels import cross_kernel, kernel_spec
 from lmpcc.models.laplace_gp import mean_constant, parameter_key
 from lmpcc.models.likelihoods import GaussianLikelihood
 from lmpcc.models.posterior import Posterior
 from lmpcc.models.student_t_process import (
-    cross_kernel,
     dense,
     kernel_diag,
     mean_values,

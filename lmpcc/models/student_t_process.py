@@ -30,7 +30,6 @@ adds the transform's log-Jacobian so it is the density of the targets as given.
 from __future__ import annotations
 
 import math
-from types import SimpleNamespace
 from typing import Any
 
 import gpytorch
@@ -38,7 +37,7 @@ import torch
 from gpytorch.constraints import GreaterThan
 
 from lmpcc.models.base import Prediction, ProbabilisticModel
-from lmpcc.models.kernels import default_kernel, kernel_spec
+from lmpcc.models.kernels import cross_kernel, default_kernel, kernel_spec
 from lmpcc.models.laplace_gp import mean_constant, parameter_key
 from lmpcc.models.posterior import Posterior
 from lmpcc.models.transforms import Standardize, as_transform, check_inputs, check_training_data
@@ -56,35 +55,6 @@ def dense(k: Any) -> torch.Tensor:
 
 def kernel_diag(kernel: gpytorch.kernels.Kernel, x: torch.Tensor) -> torch.Tensor:
     return dense(kernel(x, x, diag=True)).reshape(-1)
-
-
-def cross_kernel(kernel: gpytorch.kernels.Kernel, U: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-    """K(U, z) (M, q) for prediction, evaluated exactly as :func:`lmpcc.models.posterior.kernel_matrix` does.
-
-    gpytorch forms distances as |u|^2 + |z|^2 - 2 u.z, which loses about 1e-12 relative accuracy; the
-    frozen Posterior uses explicit differences (and the 1e-12 distance floor). Evaluating prediction the
-    same way makes ``predict`` and ``posterior()`` agree to round-off. Kernels that
-    :func:`~lmpcc.models.kernels.kernel_spec` does not describe fall back to gpytorch. No gradient.
-    """
-    from lmpcc.models.posterior import _profile
-
-    try:
-        spec = kernel_spec(kernel, U.shape[1])
-    except ValueError:
-        with torch.no_grad():
-            return dense(kernel(U, z))
-    ls = torch.as_tensor(spec.lengthscale, dtype=torch.float64)
-    Us, zs = U.detach() / ls, z.detach() / ls
-    ops = _TORCH_OPS
-    out = torch.empty(U.shape[0], z.shape[0], dtype=torch.float64)
-    step = max(1, int(4_000_000 // max(1, U.shape[0] * U.shape[1])))
-    for i in range(0, z.shape[0], step):
-        diff = Us[:, None, :] - zs[None, i : i + step, :]
-        out[:, i : i + step] = spec.outputscale * _profile(spec.kind, (diff * diff).sum(-1), ops)
-    return out
-
-
-_TORCH_OPS = SimpleNamespace(exp=torch.exp, sqrt=torch.sqrt)
 
 
 def mean_values(mean: gpytorch.means.Mean, x: torch.Tensor) -> torch.Tensor:
