@@ -1,0 +1,121 @@
+"""The notebooks: valid nbformat-4 JSON whose code cells compile (fast), and that run top to bottom (slow).
+
+The slow test executes each notebook's code cells in order in a fresh interpreter with ``MPLBACKEND=Agg``
+and a scratch working directory (``notebooks/_run.py``), i.e. what a user gets from "Run All".
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import re
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+NB_DIR = ROOT / "notebooks"
+EXPECTED = ("01_vehicle_models.ipynb", "02_mismatch_models.ipynb", "03_closed_loop_mpcc.ipynb")
+NOTEBOOKS = [NB_DIR / name for name in EXPECTED]
+ids = [p.stem for p in NOTEBOOKS]
+
+# nbformat 4 cell schema: required and allowed keys per cell type (no additional properties).
+REQUIRED = {
+    "code": {"cell_type", "metadata", "source", "execution_count", "outputs"},
+    "markdown": {"cell_type", "metadata", "source"},
+    "raw": {"cell_type", "metadata", "source"},
+}
+OPTIONAL = {"code": {"id"}, "markdown": {"id", "attachments"}, "raw": {"id", "attachments"}}
+CELL_ID = re.compile(r"^[a-zA-Z0-9-_]{1,64}$")
+
+
+def _load(path: Path) -> dict:
+    return json.loads(path.read_text(encoding="utf-8"))
+
+
+def _source(cell: dict) -> str:
+    src = cell["source"]
+    return src if isinstance(src, str) else "".join(src)
+
+
+def test_the_numbered_notebooks_are_the_three_documented_ones():
+    assert sorted(p.name for p in NB_DIR.glob("[0-9][0-9]_*.ipynb")) == list(EXPECTED)
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=ids)
+def test_notebook_is_valid_nbformat4_without_outputs(path):
+    nb = _load(path)
+    assert set(nb) == {"cells", "metadata", "nbformat", "nbformat_minor"}
+    assert nb["nbformat"] == 4
+    minor = nb["nbformat_minor"]
+    assert isinstance(minor, int) and minor >= 0
+    assert isinstance(nb["metadata"], dict)
+    assert nb["metadata"]["kernelspec"]["language"] == "python"
+    cells = nb["cells"]
+    assert isinstance(cells, list) and 10 <= len(cells) <= 20, f"{len(cells)} cells (keep notebooks short)"
+    seen_ids = set()
+    for k, cell in enumerate(cells):
+        where = f"{path.name} cell {k}"
+        kind = cell.get("cell_type")
+        assert kind in REQUIRED, f"{where}: cell_type {kind!r}"
+        keys = set(cell)
+        assert REQUIRED[kind] <= keys, f"{where}: missing {REQUIRED[kind] - keys}"
+        assert keys <= REQUIRED[kind] | OPTIONAL[kind], f"{where}: unknown keys {keys - REQUIRED[kind] - OPTIONAL[kind]}"
+        assert isinstance(cell["metadata"], dict), where
+        src = cell["source"]
+        assert isinstance(src, str) or (isinstance(src, list) and all(isinstance(s, str) for s in src)), where
+        assert _source(cell).strip(), f"{where}: empty cell"
+        if minor >= 5:  # cell ids are required from nbformat 4.5 on, unique within the notebook
+            assert CELL_ID.match(cell.get("id", "")), f"{where}: id {cell.get('id')!r}"
+            assert cell["id"] not in seen_ids, f"{where}: duplicate id {cell['id']!r}"
+            seen_ids.add(cell["id"])
+        if kind == "code":
+            assert cell["outputs"] == [] and cell["execution_count"] is None, f"{where}: stored outputs"
+    assert cells[0]["cell_type"] == "markdown" and _source(cells[0]).startswith("# "), "title cell first"
+    kinds = [c["cell_type"] for c in cells]
+    assert kinds.count("markdown") >= 5 and kinds.count("code") >= 5
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=ids)
+def test_code_cells_compile_as_plain_python(path):
+    for k, cell in enumerate(_load(path)["cells"]):
+        if cell["cell_type"] == "code":
+            src = _source(cell)
+            compile(src, f"{path.name}[cell {k}]", "exec")  # SyntaxError names the cell
+            magic = [ln for ln in src.splitlines() if ln.lstrip().startswith(("%", "!"))]
+            assert not magic, f"{path.name} cell {k}: IPython-only lines {magic}"
+
+
+def test_readme_documents_every_notebook_and_how_to_run():
+    text = (NB_DIR / "README.md").read_text(encoding="utf-8")
+    for name in EXPECTED:
+        assert name in text
+    assert "pip install jupyter" in text and "jupyter lab" in text
+
+
+def _runner():
+    spec = importlib.util.spec_from_file_location("lmpcc_notebook_runner", NB_DIR / "_run.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses resolve their module through sys.modules
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_runner_concatenates_the_code_cells_in_order():
+    runner = _runner()
+    path = NOTEBOOKS[0]
+    cells = [_source(c) for c in _load(path)["cells"] if c["cell_type"] == "code"]
+    script = runner.as_script(path)
+    positions = [script.index(src) for src in cells]
+    assert positions == sorted(positions)
+    compile(script, path.name, "exec")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=ids)
+def test_notebook_runs_top_to_bottom(path, tmp_path):
+    res = _runner().execute(path, tmp_path, timeout=900)
+    assert res.returncode == 0, f"{path.name} failed after {res.elapsed:.0f} s:\n{res.stderr[-6000:]}"
+    # the target is ~90 s on the project machine; twice that means something got much slower
+    assert res.elapsed < 240, f"{path.name} took {res.elapsed:.0f} s"
