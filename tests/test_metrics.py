@@ -85,6 +85,11 @@ def test_mismatch_pairs_the_one_step_prediction_with_the_next_measurement():
     assert mm["r"] == pytest.approx(0.01)
     m = compute_metrics(log, status="completed")
     assert m.rms_mismatch_r == pytest.approx(0.01)
+    assert m.medabs_mismatch_fy_front == pytest.approx(200.0) and m.medabs_mismatch_r == pytest.approx(0.01)
+    # One gross outlier moves the RMS, not the median absolute mismatch.
+    log.loc[7, "meas_fy_rear"] += 1e4
+    m2 = compute_metrics(log, status="completed")
+    assert m2.rms_mismatch_fy_rear > 1000.0 and m2.medabs_mismatch_fy_rear == pytest.approx(50.0)
 
 
 def test_polygon_distance_and_footprint():

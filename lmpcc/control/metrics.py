@@ -19,6 +19,9 @@ Definitions (SI units; the log columns are documented in :mod:`lmpcc.data.log`):
 - ``rms_mismatch_fy_front`` / ``rms_mismatch_fy_rear`` [N]: RMS of measured minus the controller
   model's axle lateral force; ``rms_mismatch_r`` [rad/s]: RMS of r_meas(t_{k+1}) minus the model's
   one-step prediction from t_k. NaN when the controller logs no model prediction.
+  ``medabs_mismatch_fy_front`` / ``_fy_rear`` [N] / ``_r`` [rad/s]: the median absolute value of the
+  same differences. The measurements carry 5 % outliers per channel (v_y too, which enters the
+  model's slip angles), so the RMS is dominated by them; the median shows the model error itself.
 """
 
 from __future__ import annotations
@@ -32,7 +35,9 @@ import pandas as pd
 
 from lmpcc.scenarios.track_check import footprint_corners
 
-__all__ = ["RunMetrics", "compute_metrics", "polygon_distance", "mismatch_rms", "scenario_metrics", "dlc_span"]
+__all__ = [
+    "RunMetrics", "compute_metrics", "polygon_distance", "mismatch_rms", "mismatch_series", "scenario_metrics", "dlc_span",
+]
 
 
 @dataclass(frozen=True)
@@ -61,6 +66,9 @@ class RunMetrics:
     rms_mismatch_fy_front: float
     rms_mismatch_fy_rear: float
     rms_mismatch_r: float
+    medabs_mismatch_fy_front: float = math.nan
+    medabs_mismatch_fy_rear: float = math.nan
+    medabs_mismatch_r: float = math.nan
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict (JSON-ready apart from NaN, which :func:`lmpcc.io.write_json` turns into null)."""
@@ -106,16 +114,22 @@ def _rms(values: np.ndarray) -> float:
     return float(np.sqrt(np.mean(v * v))) if v.size else math.nan
 
 
-def mismatch_rms(log: pd.DataFrame) -> dict[str, float]:
-    """RMS of measured minus the controller model's prediction per channel (F_y,F, F_y,R, r).
+def mismatch_series(log: pd.DataFrame) -> dict[str, np.ndarray]:
+    """Measured minus the controller model's prediction per channel (F_y,F, F_y,R [N]; r [rad/s]).
 
     The r channel pairs the model's one-step prediction made at row k with the measurement at row
-    k + 1; rows where either is missing (NaN) are left out.
+    k + 1 (one value fewer); entries where either is missing are NaN.
     """
-    fy_f = log["meas_fy_front"].to_numpy(float) - log["model_fy_front"].to_numpy(float)
-    fy_r = log["meas_fy_rear"].to_numpy(float) - log["model_fy_rear"].to_numpy(float)
-    r = log["meas_r"].to_numpy(float)[1:] - log["model_r_next"].to_numpy(float)[:-1]
-    return {"fy_front": _rms(fy_f), "fy_rear": _rms(fy_r), "r": _rms(r)}
+    return {
+        "fy_front": log["meas_fy_front"].to_numpy(float) - log["model_fy_front"].to_numpy(float),
+        "fy_rear": log["meas_fy_rear"].to_numpy(float) - log["model_fy_rear"].to_numpy(float),
+        "r": log["meas_r"].to_numpy(float)[1:] - log["model_r_next"].to_numpy(float)[:-1],
+    }
+
+
+def mismatch_rms(log: pd.DataFrame) -> dict[str, float]:
+    """RMS per channel of :func:`mismatch_series` (NaN entries left out)."""
+    return {k: _rms(v) for k, v in mismatch_series(log).items()}
 
 
 def _nan_stat(values: np.ndarray, fn) -> float:
@@ -194,7 +208,9 @@ def compute_metrics(
         if inside.any():
             mean_speed = float(np.mean(vx[inside]))
 
-    mm = mismatch_rms(log) if len(log) else {"fy_front": math.nan, "fy_rear": math.nan, "r": math.nan}
+    nan3 = {"fy_front": math.nan, "fy_rear": math.nan, "r": math.nan}
+    mm = mismatch_rms(log) if len(log) else nan3
+    med = {k: _nan_stat(np.abs(v), np.median) for k, v in mismatch_series(log).items()} if len(log) else nan3
     return RunMetrics(
         passed=passed,
         status=status,
@@ -218,6 +234,9 @@ def compute_metrics(
         rms_mismatch_fy_front=mm["fy_front"],
         rms_mismatch_fy_rear=mm["fy_rear"],
         rms_mismatch_r=mm["r"],
+        medabs_mismatch_fy_front=med["fy_front"],
+        medabs_mismatch_fy_rear=med["fy_rear"],
+        medabs_mismatch_r=med["r"],
     )
 
 
