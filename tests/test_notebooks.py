@@ -61,7 +61,8 @@ def test_notebook_is_valid_nbformat4_without_outputs(path):
         assert kind in REQUIRED, f"{where}: cell_type {kind!r}"
         keys = set(cell)
         assert REQUIRED[kind] <= keys, f"{where}: missing {REQUIRED[kind] - keys}"
-        assert keys <= REQUIRED[kind] | OPTIONAL[kind], f"{where}: unknown keys {keys - REQUIRED[kind] - OPTIONAL[kind]}"
+        extra = keys - REQUIRED[kind] - OPTIONAL[kind]
+        assert not extra, f"{where}: unknown keys {extra}"
         assert isinstance(cell["metadata"], dict), where
         src = cell["source"]
         assert isinstance(src, str) or (isinstance(src, list) and all(isinstance(s, str) for s in src)), where
