@@ -37,8 +37,14 @@ class OpenLoop:
         self.k += 1
         if self.k <= self.start:
             return self.inner.solve(measurement, t)
-        return ControlResult(command=self.command, status="open", solve_time=0.0, iterations=0,
-                             predicted=np.zeros((0, 0)), fallback=False)
+        return ControlResult(
+            command=self.command,
+            status="open",
+            solve_time=0.0,
+            iterations=0,
+            predicted=np.zeros((0, 0)),
+            fallback=False,
+        )
 
 
 def test_pursuit_passes_a_slow_dlc_and_the_log_is_complete(plant):
@@ -116,6 +122,7 @@ def test_bad_arguments_are_named(plant):
 
 # --- oracle prediction model ------------------------------------------------------------------------
 
+
 def _cornering_and_braking_state(plant):
     from lmpcc.sim import PlantInitialState
 
@@ -143,15 +150,21 @@ def test_oracle_predicts_the_plant_better_than_the_single_track(plant):
         # v_y_dot and r_dot (the lateral dynamics the mismatch models learn) are several times closer.
         assert err[1] < 0.3 * err_st[1] and err[2] < 0.3 * err_st[2], (err, err_st)
         fyf, fyr = model.lateral_forces(x6, u3, float(truth.ax))
-        assert fyf == pytest.approx(truth.fy_front, rel=0.01) and fyr == pytest.approx(truth.fy_rear, rel=0.01)
+        assert fyf == pytest.approx(truth.fy_front, rel=0.01) and fyr == pytest.approx(
+            truth.fy_rear, rel=0.01
+        )
     # The same function serves CasADi symbols (what the MPCC builds its NLP from).
     xs, us = ca.SX.sym("x", 6), ca.SX.sym("u", 3)
     f = ca.Function("f", [xs, us], [oracle.rhs(xs, us, None, None)])
     np.testing.assert_allclose(np.asarray(f(x6, u3)).ravel(), oracle.rhs(x6, u3), rtol=1e-12)
     # The mismatch d enters exactly as in the single-track model (paper eq. 1).
     d = np.array([300.0, -200.0, 0.01])
-    np.testing.assert_allclose(oracle.rhs(x6, u3, d) - oracle.rhs(x6, u3),
-                               nominal.rhs(x6, u3, d) - nominal.rhs(x6, u3), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(
+        oracle.rhs(x6, u3, d) - oracle.rhs(x6, u3),
+        nominal.rhs(x6, u3, d) - nominal.rhs(x6, u3),
+        rtol=1e-9,
+        atol=1e-12,
+    )
     fzf, fzr = oracle.normal_loads(-2.0)
     assert fzf + fzr == pytest.approx(plant.params.mass * 9.81)
     assert fzf == pytest.approx(nominal.normal_loads(-2.0)[0])

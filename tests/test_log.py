@@ -31,8 +31,14 @@ def _frame(n: int = 5, nx: int = 3, horizon: int = 4) -> pd.DataFrame:
 
 def test_schema_round_trips_exactly(tmp_path):
     frame = _frame()
-    meta = {"scenario": "dlc", "controller": "pursuit", "plant": "highfidelity", "speed_kmh": 55.0,
-            "versions": {"lmpcc": "0.1.0"}, "predicted_states": ["X", "Y", "psi"]}
+    meta = {
+        "scenario": "dlc",
+        "controller": "pursuit",
+        "plant": "highfidelity",
+        "speed_kmh": 55.0,
+        "versions": {"lmpcc": "0.1.0"},
+        "predicted_states": ["X", "Y", "psi"],
+    }
     path = L.write_log(tmp_path / "log.parquet", frame, meta)
     back = L.read_log(path)
     assert list(back.frame.columns) == L.column_names()
@@ -63,7 +69,9 @@ def test_empty_log_round_trips(tmp_path):
 def test_missing_and_extra_columns_are_named(tmp_path):
     frame = _frame().drop(columns=["cmd_delta"])
     frame["surprise"] = 1.0
-    with pytest.raises(L.LogSchemaError, match="missing column\\(s\\) cmd_delta.*unexpected column\\(s\\) surprise"):
+    with pytest.raises(
+        L.LogSchemaError, match="missing column\\(s\\) cmd_delta.*unexpected column\\(s\\) surprise"
+    ):
         L.write_log(tmp_path / "bad.parquet", frame, {})
     # A file written by someone else with a column too few is refused on reading.
     table = pa.Table.from_pandas(_frame().drop(columns=["solve_time"]), preserve_index=False)
@@ -93,4 +101,8 @@ def test_summary_json_round_trip(tmp_path):
     summary = {"passed": False, "peak_sideslip": np.float64(0.1), "x_first": float("nan"), "speeds": [1, 2]}
     L.write_summary(tmp_path / "summary.json", summary)
     assert L.read_summary(tmp_path / "summary.json") == {
-        "passed": False, "peak_sideslip": 0.1, "x_first": None, "speeds": [1, 2]}
+        "passed": False,
+        "peak_sideslip": 0.1,
+        "x_first": None,
+        "speeds": [1, 2],
+    }

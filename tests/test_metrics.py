@@ -47,8 +47,16 @@ def test_kinematic_metrics_of_a_straight_offset_run():
     solve = np.arange(1, n + 1) * 1e-3
     fallback = np.zeros(n, dtype=bool)
     fallback[[3, 4, 90]] = True
-    log = _log(n, true_X=X, true_Y=np.full(n, 0.3), true_vx=vx, true_vy=vy, true_ay=ay,
-               solve_time=solve, fallback=fallback)
+    log = _log(
+        n,
+        true_X=X,
+        true_Y=np.full(n, 0.3),
+        true_vx=vx,
+        true_vy=vy,
+        true_ay=ay,
+        solve_time=solve,
+        fallback=fallback,
+    )
     path = ReferencePath([-50.0, 200.0], [0.0, 0.0])
     m = compute_metrics(log, status="completed", reference=path, dlc_span=(40.0, 70.0))
     assert m.rms_contouring_error == pytest.approx(0.3, abs=1e-9)
@@ -77,8 +85,15 @@ def test_mismatch_pairs_the_one_step_prediction_with_the_next_measurement():
     model_r = np.full(n, np.nan)
     model_r[:-1] = r[1:] - 0.01  # predicted r_{k+1} from row k, 0.01 rad/s too low
     model_r[10] = np.nan  # a step without a prediction is left out
-    log = _log(n, meas_r=r, meas_fy_front=fy, model_fy_front=fy - err, meas_fy_rear=fy,
-               model_fy_rear=fy + 50.0, model_r_next=model_r)
+    log = _log(
+        n,
+        meas_r=r,
+        meas_fy_front=fy,
+        model_fy_front=fy - err,
+        meas_fy_rear=fy,
+        model_fy_rear=fy + 50.0,
+        model_r_next=model_r,
+    )
     mm = mismatch_rms(log)
     assert mm["fy_front"] == pytest.approx(200.0)
     assert mm["fy_rear"] == pytest.approx(50.0)
@@ -113,16 +128,29 @@ def test_dlc_ca_clearance_and_failure_location_from_the_track_check():
     n = 20
     log = _log(n, true_X=np.linspace(X[0], X[-1], n))
     track = check_footprint(sc, X, np.zeros_like(X), np.zeros_like(X), 4.8, 1.85)
-    m = compute_metrics(log, status="completed", track=track, trajectory=traj,
-                        obstacles=[o.corners() for o in sc.obstacles], length=4.8, width=1.85)
+    m = compute_metrics(
+        log,
+        status="completed",
+        track=track,
+        trajectory=traj,
+        obstacles=[o.corners() for o in sc.obstacles],
+        length=4.8,
+        width=1.85,
+    )
     assert not m.passed and m.min_obstacle_clearance == 0.0
     assert m.boundary is not None and "O1" in m.boundary
     assert o1.x_min - 2.4 < m.x_first <= o1.x_min - 2.4 + np.diff(X)[0]
     # Stopping 3 m short of O1: clearance is the gap between the bumper and the obstacle face.
     stop = X <= o1.x_min - 2.4 - 3.0
-    m2 = compute_metrics(log, status="completed", track=check_footprint(sc, X[stop], 0 * X[stop], 0 * X[stop], 4.8, 1.85),
-                         trajectory=traj[stop], obstacles=[o.corners() for o in sc.obstacles],
-                         length=4.8, width=1.85)
+    m2 = compute_metrics(
+        log,
+        status="completed",
+        track=check_footprint(sc, X[stop], 0 * X[stop], 0 * X[stop], 4.8, 1.85),
+        trajectory=traj[stop],
+        obstacles=[o.corners() for o in sc.obstacles],
+        length=4.8,
+        width=1.85,
+    )
     assert m2.min_obstacle_clearance == pytest.approx(o1.x_min - (X[stop].max() + 2.4), abs=1e-9)
     assert m2.passed
 
@@ -135,8 +163,9 @@ def test_contouring_error_along_the_dlc_reference_and_status_gates_passing():
     psi = path.heading(theta)
     n = theta.size
     # 0.2 m left of the path everywhere: e_Con = +0.2 m (left is positive).
-    log = _log(n, true_X=X - 0.2 * np.sin(psi), true_Y=Y + 0.2 * np.cos(psi), true_psi=psi,
-               true_vx=np.full(n, 15.0))
+    log = _log(
+        n, true_X=X - 0.2 * np.sin(psi), true_Y=Y + 0.2 * np.cos(psi), true_psi=psi, true_vx=np.full(n, 15.0)
+    )
     # The first 5 m of the run-up are on the track, so the track check passes on them.
     first = X < sc.start.X + 5.0
     track = check_footprint(sc, X[first], Y[first], psi[first], 4.8, 1.85)

@@ -13,8 +13,26 @@ from lmpcc.experiments.sweep import limit_speed, parse_speeds
 
 def test_simulate_short_pursuit_run_writes_log_summary_and_figure(tmp_path, capsys):
     out = tmp_path / "run"
-    code = main(["simulate", "--scenario", "dlc-ca", "--speed", "50", "--controller", "pursuit",
-                 "--plant", "highfidelity", "--out", str(out), "--t-max", "1", "--seed", "3", "--no-progress"])
+    code = main(
+        [
+            "simulate",
+            "--scenario",
+            "dlc-ca",
+            "--speed",
+            "50",
+            "--controller",
+            "pursuit",
+            "--plant",
+            "highfidelity",
+            "--out",
+            str(out),
+            "--t-max",
+            "1",
+            "--seed",
+            "3",
+            "--no-progress",
+        ]
+    )
     assert code == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "timeout" and summary["passed"] is False
@@ -36,7 +54,10 @@ def test_simulate_refuses_bad_input(tmp_path, capsys):
     assert "speed_kmh = 5.0 is invalid" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["simulate", "--speed", "50", "--controller", "nonsense", "--out", str(tmp_path)])
-    assert main(["simulate", "--speed", "50", "--plant", "commonroad", "--mu", "0.8", "--out", str(tmp_path)]) == 2
+    assert (
+        main(["simulate", "--speed", "50", "--plant", "commonroad", "--mu", "0.8", "--out", str(tmp_path)])
+        == 2
+    )
     assert "--mu is invalid with --plant commonroad" in capsys.readouterr().err
     from lmpcc.experiments.simulate import SimulationSpec
 
@@ -58,8 +79,25 @@ def test_speed_grid_and_limit_logic():
 
 def test_sweep_bisects_the_pursuit_limit(tmp_path, capsys):
     out = tmp_path / "sweep"
-    code = main(["sweep", "--scenario", "dlc", "--controller", "pursuit", "--speeds", "35,55", "--bisect",
-                 "--resolution", "10", "--jobs", "2", "--out", str(out), "--no-progress"])
+    code = main(
+        [
+            "sweep",
+            "--scenario",
+            "dlc",
+            "--controller",
+            "pursuit",
+            "--speeds",
+            "35,55",
+            "--bisect",
+            "--resolution",
+            "10",
+            "--jobs",
+            "2",
+            "--out",
+            str(out),
+            "--no-progress",
+        ]
+    )
     assert code == 0
     summary = json.loads((out / "summary.json").read_text())
     (res,) = summary["results"]

@@ -26,8 +26,9 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass, field
-from typing import Any, Iterable, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 import pandas as pd
@@ -35,7 +36,7 @@ import pandas as pd
 from lmpcc.config import check_range
 from lmpcc.data import log as runlog
 
-__all__ = ["Controller", "RunResult", "FaultInjector", "run", "STATUSES"]
+__all__ = ["STATUSES", "Controller", "FaultInjector", "RunResult", "run"]
 
 STATUSES = ("completed", "loss_of_control", "failed", "timeout")
 """Possible values of :attr:`RunResult.status`."""
@@ -86,7 +87,7 @@ class RunResult:
             "reason": self.reason,
             "passed": self.passed,
             "t_end": self.t_end,
-            "n_steps": int(len(self.log)),
+            "n_steps": len(self.log),
             "n_fallbacks": int(self.log["fallback"].astype(bool).sum()) if len(self.log) else 0,
             "track": self.track.to_dict() if hasattr(self.track, "to_dict") else None,
             "wall_time": self.wall_time,
@@ -134,8 +135,9 @@ class FaultInjector:
             if self._last is not None:
                 import dataclasses
 
-                return dataclasses.replace(self._last, status="injected_failure", fallback=True,
-                                           solve_time=0.0, iterations=0)
+                return dataclasses.replace(
+                    self._last, status="injected_failure", fallback=True, solve_time=0.0, iterations=0
+                )
         result = self.controller.solve(measurement, t)
         self._last = result
         return result
@@ -235,7 +237,9 @@ def run(
 
     def sample_truth() -> Any:
         truth = plant.true_state()
-        traj.append((float(plant.time),) + tuple(_field(truth, n) for n in ("X", "Y", "psi", "vx", "vy", "r")))
+        traj.append(
+            (float(plant.time),) + tuple(_field(truth, n) for n in ("X", "Y", "psi", "vx", "vy", "r"))
+        )
         return truth
 
     truth = sample_truth()
@@ -260,7 +264,10 @@ def run(
                 break
             command = getattr(result, "command", None)
             if command is None:
-                status, reason = "failed", f"controller returned no command (status {getattr(result, 'status', '?')!r})"
+                status, reason = (
+                    "failed",
+                    f"controller returned no command (status {getattr(result, 'status', '?')!r})",
+                )
                 rows.append(_fill_failed(row, reason))
                 break
             predicted = np.asarray(getattr(result, "predicted", np.zeros((0, 0))), dtype=float)
@@ -283,16 +290,21 @@ def run(
             )
             rows.append(row)
             # Any command type with delta / fx_front / fx_rear reaches the plant as an ActuatorCommand.
-            actuator = command if isinstance(command, ActuatorCommand) else ActuatorCommand(
-                row["cmd_delta"], row["cmd_fx_front"], row["cmd_fx_rear"])
+            actuator = (
+                command
+                if isinstance(command, ActuatorCommand)
+                else ActuatorCommand(row["cmd_delta"], row["cmd_fx_front"], row["cmd_fx_rear"])
+            )
             try:
                 for _ in range(n_sub):
                     meas = plant.step(actuator, check_dt)
                     truth = sample_truth()
             except PlantFailure as exc:
                 status = "loss_of_control"
-                reason = f"plant failure at t = {float(getattr(exc, 't', plant.time)):.3f} s: " \
-                         f"{getattr(exc, 'reason', str(exc))}"
+                reason = (
+                    f"plant failure at t = {float(getattr(exc, 't', plant.time)):.3f} s: "
+                    f"{getattr(exc, 'reason', str(exc))}"
+                )
                 break
             if bar is not None:
                 bar.update(1)
@@ -305,8 +317,14 @@ def run(
 
     trajectory = pd.DataFrame(traj, columns=["t", "X", "Y", "psi", "vx", "vy", "r"])
     finite = trajectory.dropna(subset=["X", "Y", "psi"])
-    track = check_footprint(scenario, finite["X"].to_numpy(), finite["Y"].to_numpy(), finite["psi"].to_numpy(),
-                            float(vehicle.length), float(vehicle.width))
+    track = check_footprint(
+        scenario,
+        finite["X"].to_numpy(),
+        finite["Y"].to_numpy(),
+        finite["psi"].to_numpy(),
+        float(vehicle.length),
+        float(vehicle.width),
+    )
     frame = pd.DataFrame(rows, columns=runlog.column_names()) if rows else runlog.empty_log()
     meta = {
         "scenario": getattr(scenario, "name", type(scenario).__name__),
@@ -319,13 +337,32 @@ def run(
         "reason": reason,
     }
     meta.update(metadata or {})
-    return RunResult(log=frame, trajectory=trajectory, status=status, reason=reason, t_end=float(plant.time),
-                     track=track, metadata=meta, wall_time=time.perf_counter() - wall0)
+    return RunResult(
+        log=frame,
+        trajectory=trajectory,
+        status=status,
+        reason=reason,
+        t_end=float(plant.time),
+        track=track,
+        metadata=meta,
+        wall_time=time.perf_counter() - wall0,
+    )
 
 
 def _fill_failed(row: dict[str, Any], reason: str) -> dict[str, Any]:
     # The step at which the controller gave up is logged too, with no command.
-    row.update(cmd_delta=math.nan, cmd_fx_front=math.nan, cmd_fx_rear=math.nan, predicted=np.zeros(0),
-               predicted_nx=0, model_fy_front=math.nan, model_fy_rear=math.nan, model_r_next=math.nan,
-               status=f"failed: {reason}", solve_time=math.nan, iterations=0, fallback=False)
+    row.update(
+        cmd_delta=math.nan,
+        cmd_fx_front=math.nan,
+        cmd_fx_rear=math.nan,
+        predicted=np.zeros(0),
+        predicted_nx=0,
+        model_fy_front=math.nan,
+        model_fy_rear=math.nan,
+        model_r_next=math.nan,
+        status=f"failed: {reason}",
+        solve_time=math.nan,
+        iterations=0,
+        fallback=False,
+    )
     return row

@@ -27,8 +27,9 @@ Definitions (SI units; the log columns are documented in :mod:`lmpcc.data.log`):
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -36,7 +37,13 @@ import pandas as pd
 from lmpcc.scenarios.track_check import footprint_corners
 
 __all__ = [
-    "RunMetrics", "compute_metrics", "polygon_distance", "mismatch_rms", "mismatch_series", "scenario_metrics", "dlc_span",
+    "RunMetrics",
+    "compute_metrics",
+    "dlc_span",
+    "mismatch_rms",
+    "mismatch_series",
+    "polygon_distance",
+    "scenario_metrics",
 ]
 
 
@@ -166,7 +173,9 @@ def compute_metrics(
         length, width: vehicle footprint [m].
     """
     if trajectory is None or len(trajectory) == 0:
-        trajectory = pd.DataFrame({k: log[f"true_{k}"].to_numpy(float) for k in ("X", "Y", "psi", "vx", "vy")})
+        trajectory = pd.DataFrame(
+            {k: log[f"true_{k}"].to_numpy(float) for k in ("X", "Y", "psi", "vx", "vy")}
+        )
         trajectory["t"] = log["t"].to_numpy(float)
     traj = trajectory.dropna(subset=["X", "Y", "psi"])
     X, Y, psi = (traj[k].to_numpy(float) for k in ("X", "Y", "psi"))
@@ -228,7 +237,7 @@ def compute_metrics(
         solve_time_median=_nan_stat(st, np.median),
         solve_time_p95=_nan_stat(st, lambda v: np.percentile(v, 95)),
         solve_time_max=_nan_stat(st, np.max),
-        n_steps=int(len(log)),
+        n_steps=len(log),
         n_fallbacks=int(log["fallback"].astype(bool).sum()) if len(log) else 0,
         mean_speed_dlc=mean_speed,
         rms_mismatch_fy_front=mm["fy_front"],
@@ -248,8 +257,9 @@ def dlc_span(scenario: Any) -> tuple[float, float] | None:
     return float(min(g.x_start for g in lanes)), float(max(g.x_end for g in lanes))
 
 
-def scenario_metrics(result: Any, scenario: Any, *, length: float, width: float,
-                     reference: Any = None) -> RunMetrics:
+def scenario_metrics(
+    result: Any, scenario: Any, *, length: float, width: float, reference: Any = None
+) -> RunMetrics:
     """:func:`compute_metrics` of a :class:`lmpcc.control.closed_loop.RunResult` on ``scenario``.
 
     The contouring error is taken against ``reference`` (default: the shape-preserving arc-length

@@ -46,7 +46,7 @@ from lmpcc.vehicle import magic_formula as mf
 from lmpcc.vehicle.backend import CASADI
 from lmpcc.vehicle.params import VehicleParams
 
-__all__ = ["OracleOptions", "OracleModel", "oracle_controller"]
+__all__ = ["OracleModel", "OracleOptions", "oracle_controller"]
 
 
 @dataclass(frozen=True)
@@ -89,7 +89,9 @@ class OracleModel:
 
     def __init__(self, plant_config: DoubleTrackParams, options: OracleOptions | None = None) -> None:
         if not isinstance(plant_config, DoubleTrackParams):
-            raise ValueError(f"OracleModel: plant_config = {plant_config!r} is invalid: expected DoubleTrackParams")
+            raise ValueError(
+                f"OracleModel: plant_config = {plant_config!r} is invalid: expected DoubleTrackParams"
+            )
         self.config = plant_config
         self.options = options or OracleOptions()
         self.plant_model = dtm.DoubleTrack(plant_config)
@@ -98,16 +100,22 @@ class OracleModel:
 
     def __repr__(self) -> str:
         o = self.options
-        return (f"OracleModel(mu={self.plant_model.mu:g}, newton_steps={o.newton_steps}, "
-                f"load_passes={o.load_passes})")
+        return (
+            f"OracleModel(mu={self.plant_model.mu:g}, newton_steps={o.newton_steps}, "
+            f"load_passes={o.load_passes})"
+        )
 
     # ------------------------------------------------------------------------------------------------
     def _wheel_kinematics(self, x6: Any, u3: Any) -> list[tuple[Any, Any]]:
-        """(u_i, alpha_i) per wheel: wheel-centre speed along the wheel and slip angle (the plant's kinematics)."""
+        """(u_i, alpha_i) per wheel: wheel-centre speed along the wheel, slip angle (plant kinematics)."""
         v = self.params
         vx, vy, r, delta = x6[dtm.VX], x6[dtm.VY], x6[dtm.R], u3[0]
-        pos = ((v.l_f, 0.5 * v.track_front), (v.l_f, -0.5 * v.track_front),
-               (-v.l_r, 0.5 * v.track_rear), (-v.l_r, -0.5 * v.track_rear))
+        pos = (
+            (v.l_f, 0.5 * v.track_front),
+            (v.l_f, -0.5 * v.track_front),
+            (-v.l_r, 0.5 * v.track_rear),
+            (-v.l_r, -0.5 * v.track_rear),
+        )
         out = []
         for i, (xi, yi) in enumerate(pos):
             vxi, vyi = vx - r * yi, vy + r * xi
@@ -129,7 +137,9 @@ class OracleModel:
         kin = self._wheel_kinematics(x6, u3)
         speeds = [k[0] for k in kin]
         floor = model.slip_speed_floor
-        max_step = ca.vertcat(*[o.max_slip_step * ca.fmax(ca.fabs(s), floor) / v.wheel_radius for s in speeds])
+        max_step = ca.vertcat(
+            *[o.max_slip_step * ca.fmax(ca.fabs(s), floor) / v.wheel_radius for s in speeds]
+        )
         # Static-load guess of a_x: actuator forces minus resistance.
         ax_guess = (u3[1] * ca.cos(u3[0]) + u3[2] - model.resistance(vx, CASADI)) / v.mass
         ax_lt = use_ax * ax_in + (1 - use_ax) * ax_guess
@@ -155,12 +165,17 @@ class OracleModel:
         ax_s, ay_s = ca.SX.sym("ax_s"), ca.SX.sym("ay_s")
         out_s = model.evaluate(full_state(w_sym, ax_s, ay_s), u3, CASADI)
         # Torque balance residual per wheel: F_x,i(omega_i) - T_i(omega_i) / R_w (the plant's torque law).
-        res = ca.vertcat(*[
-            out_s.fx[i] - 0.5 * (ca.fmax(axle[i], 0.0) + ca.fmin(axle[i], 0.0) * ca.tanh(w_sym[i] / p.brake_omega_eps))
-            for i in range(4)
-        ])
+        res = ca.vertcat(
+            *[
+                out_s.fx[i]
+                - 0.5
+                * (ca.fmax(axle[i], 0.0) + ca.fmin(axle[i], 0.0) * ca.tanh(w_sym[i] / p.brake_omega_eps))
+                for i in range(4)
+            ]
+        )
         slope = ca.diag(ca.jacobian(res, w_sym))
         newton = ca.Function("oracle_newton", [w_sym, ax_s, ay_s, x6, u3], [res, slope])
+
         def refine(w: Any, ax_: Any, ay_: Any) -> Any:
             for _ in range(o.newton_steps):
                 rr, ss = newton(w, ax_, ay_, x6, u3)
@@ -193,12 +208,15 @@ class OracleModel:
             u = np.asarray(u, dtype=float).reshape(-1)
             if x.shape != (6,) or u.shape != (3,) or not (np.all(np.isfinite(x)) and np.all(np.isfinite(u))):
                 raise ValueError(
-                    f"OracleModel: x = {x!r}, u = {u!r} are invalid: expected 6 and 3 finite values")
+                    f"OracleModel: x = {x!r}, u = {u!r} are invalid: expected 6 and 3 finite values"
+                )
         use = 0.0 if ax is None else 1.0
         outs = self._fn(x, u, 0.0 if ax is None else ax, use)
         if symbolic:
             return tuple(outs)
-        return tuple(np.asarray(o, dtype=float).reshape(-1) if i == 0 else float(o) for i, o in enumerate(outs))
+        return tuple(
+            np.asarray(o, dtype=float).reshape(-1) if i == 0 else float(o) for i, o in enumerate(outs)
+        )
 
     def rhs(self, x: Any, u: Any, d: Any = None, ax: Any = None) -> Any:
         """[X_dot, Y_dot, psi_dot, v_x_dot, v_y_dot, r_dot] with the plant's physics plus mismatch d."""
@@ -210,21 +228,27 @@ class OracleModel:
         cos, sin = (ca.cos, ca.sin) if sym else (math.cos, math.sin)
         delta, vx, vy = u[0], x[dtm.VX], x[dtm.VY]
         dff, dfr, dr = d[0], d[1], d[2]
-        extra = [0.0, 0.0, 0.0,
-                 -dff * sin(delta) / v.mass + dr * vy,
-                 (dff * cos(delta) + dfr) / v.mass - dr * vx,
-                 (dff * cos(delta) * v.l_f - dfr * v.l_r) / v.yaw_inertia]
+        extra = [
+            0.0,
+            0.0,
+            0.0,
+            -dff * sin(delta) / v.mass + dr * vy,
+            (dff * cos(delta) + dfr) / v.mass - dr * vx,
+            (dff * cos(delta) * v.l_f - dfr * v.l_r) / v.yaw_inertia,
+        ]
         return xdot + (ca.vertcat(*extra) if sym else np.asarray(extra, dtype=float))
 
     def lateral_forces(self, x: Any, u: Any, ax: Any = None) -> tuple[Any, Any]:
-        """Axle sums (F_y,F, F_y,R) [N] of the wheel-frame lateral forces (what the plant's bearings measure)."""
+        """Axle sums (F_y,F, F_y,R) [N] of the wheel-frame lateral forces (what the bearings measure)."""
         out = self._call(x, u, ax)
         return out[1], out[2]
 
     def normal_loads(self, ax: Any = None) -> tuple[Any, Any]:
         """(F_z,F, F_z,R) [N] at longitudinal acceleration ax (lateral transfer cancels per axle)."""
         a = 0.0 if ax is None else ax
-        fl, fr, rl, rr = self.plant_model.normal_loads(a, 0.0, CASADI if isinstance(a, (ca.SX, ca.MX)) else None)
+        fl, fr, rl, rr = self.plant_model.normal_loads(
+            a, 0.0, CASADI if isinstance(a, (ca.SX, ca.MX)) else None
+        )
         return fl + fr, rl + rr
 
     def longitudinal_acceleration(self, x: Any, u: Any, d: Any = None, ax: Any = None) -> Any:
@@ -237,7 +261,9 @@ class OracleModel:
         return a
 
 
-def oracle_controller(plant: Any, *, ts: float = 0.05, params: Any = None, options: OracleOptions | None = None):
+def oracle_controller(
+    plant: Any, *, ts: float = 0.05, params: Any = None, options: OracleOptions | None = None
+):
     """An :class:`lmpcc.control.controller.MPCCController` predicting with :class:`OracleModel` of ``plant``.
 
     ``plant`` must expose its :class:`DoubleTrackParams` as ``plant.config`` (the double-track plant);

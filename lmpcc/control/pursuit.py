@@ -34,7 +34,7 @@ from lmpcc.config import check_range
 from lmpcc.control.path import ReferencePath
 from lmpcc.vehicle.params import GRAVITY, VehicleParams
 
-__all__ = ["PursuitParams", "PursuitController"]
+__all__ = ["PursuitController", "PursuitParams"]
 
 
 @dataclass(frozen=True)
@@ -72,7 +72,9 @@ class PursuitParams:
         if self.v_ref is not None:
             check_range(o, "v_ref", self.v_ref, 0.0, 100.0, unit="m/s")
         if self.path_source not in ("reference", "lanes", "auto"):
-            raise ValueError(f"{o}.path_source = {self.path_source!r} is invalid: allowed 'reference', 'lanes', 'auto'")
+            raise ValueError(
+                f"{o}.path_source = {self.path_source!r} is invalid: allowed 'reference', 'lanes', 'auto'"
+            )
         if self.path_method not in ("cubic", "pchip"):
             raise ValueError(f"{o}.path_method = {self.path_method!r} is invalid: allowed 'cubic', 'pchip'")
 
@@ -89,8 +91,9 @@ class PursuitController:
     name = "pursuit"
     state_names: tuple[str, ...] = ()
 
-    def __init__(self, vehicle: VehicleParams | None = None, params: PursuitParams | None = None,
-                 ts: float = 0.05) -> None:
+    def __init__(
+        self, vehicle: VehicleParams | None = None, params: PursuitParams | None = None, ts: float = 0.05
+    ) -> None:
         check_range("PursuitController", "ts", ts, 0.0, 1.0, unit="s")
         self.vehicle = vehicle or VehicleParams()
         self.params = params or PursuitParams()
@@ -119,8 +122,10 @@ class PursuitController:
         if source == "reference":
             return np.asarray(scenario.reference, dtype=float).reshape(-1, 2)
         if not lanes:
-            raise ValueError(f"PursuitParams.path_source = 'lanes' is invalid for scenario "
-                             f"{getattr(scenario, 'name', '?')!r}: it has no lane sections")
+            raise ValueError(
+                f"PursuitParams.path_source = 'lanes' is invalid for scenario "
+                f"{getattr(scenario, 'name', '?')!r}: it has no lane sections"
+            )
         pts = [(float(scenario.start.X), lanes[0].y_centre)]
         for g in lanes:
             pts += [(g.x_start, g.y_centre), (g.x_centre, g.y_centre), (g.x_end, g.y_centre)]
@@ -137,8 +142,12 @@ class PursuitController:
             raise RuntimeError("PursuitController.solve called before reset(scenario, measurement)")
         start = time.perf_counter()
         veh, p, lim = self.vehicle, self.params, self.vehicle.limits
-        X, Y, psi, vx = (float(measurement.X), float(measurement.Y), float(measurement.psi),
-                         float(measurement.vx))
+        X, Y, psi, vx = (
+            float(measurement.X),
+            float(measurement.Y),
+            float(measurement.psi),
+            float(measurement.vx),
+        )
         self._theta = self.path.project(X, Y, self._theta).theta
 
         # Steering: pure pursuit about the rear axle.

@@ -31,9 +31,10 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -43,20 +44,20 @@ import pyarrow.parquet as pq
 from lmpcc.io import atomic_path, write_json
 
 __all__ = [
+    "LOG_COLUMNS",
     "SCHEMA_VERSION",
     "Column",
-    "LOG_COLUMNS",
     "LogSchemaError",
     "RunLog",
     "arrow_schema",
+    "column_names",
     "empty_log",
+    "predicted_horizon",
+    "read_log",
+    "read_summary",
     "validate_log",
     "write_log",
-    "read_log",
     "write_summary",
-    "read_summary",
-    "predicted_horizon",
-    "column_names",
 ]
 
 SCHEMA_VERSION = 1
@@ -280,7 +281,8 @@ def read_log(path: str | Path) -> RunLog:
     version = metadata.get("schema_version")
     if version != SCHEMA_VERSION:
         raise LogSchemaError(
-            f"log file {str(path)!r} has schema version {version!r}; this lmpcc reads version {SCHEMA_VERSION}"
+            f"log file {str(path)!r} has schema version {version!r}; "
+            f"this lmpcc reads version {SCHEMA_VERSION}"
         )
     frame = table.select(column_names()).to_pandas()
     frame["predicted"] = [np.asarray(v, dtype=np.float64) for v in frame["predicted"]]

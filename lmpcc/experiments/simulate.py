@@ -38,8 +38,18 @@ from typing import Any
 
 from lmpcc.config import check_range
 
-__all__ = ["SimulationSpec", "CONTROLLERS", "PLANTS", "SCENARIOS", "make_plant", "make_controller",
-           "simulate", "plot_run", "register", "run"]
+__all__ = [
+    "CONTROLLERS",
+    "PLANTS",
+    "SCENARIOS",
+    "SimulationSpec",
+    "make_controller",
+    "make_plant",
+    "plot_run",
+    "register",
+    "run",
+    "simulate",
+]
 
 CONTROLLERS = ("mpcc", "pursuit", "oracle")
 PLANTS = ("highfidelity", "commonroad")
@@ -77,11 +87,16 @@ class SimulationSpec:
 
     def __post_init__(self) -> None:
         o = type(self).__name__
-        for name, allowed in (("scenario", SCENARIOS), ("controller", CONTROLLERS), ("plant", PLANTS),
-                              ("solver", SOLVER_CHOICES)):
+        for name, allowed in (
+            ("scenario", SCENARIOS),
+            ("controller", CONTROLLERS),
+            ("plant", PLANTS),
+            ("solver", SOLVER_CHOICES),
+        ):
             if getattr(self, name) not in allowed:
                 raise ValueError(
-                    f"{o}.{name} = {getattr(self, name)!r} is invalid: allowed {', '.join(map(repr, allowed))}"
+                    f"{o}.{name} = {getattr(self, name)!r} is invalid: "
+                    f"allowed {', '.join(map(repr, allowed))}"
                 )
         check_range(o, "speed_kmh", self.speed_kmh, 10.0, 250.0, high_open=False, unit="km/h")
         if self.t_max is not None:
@@ -152,12 +167,17 @@ def _versions() -> dict[str, str]:
 
     from lmpcc import __version__
 
-    return {"lmpcc": __version__, "python": platform.python_version(), "numpy": numpy.__version__,
-            "casadi": casadi.__version__}
+    return {
+        "lmpcc": __version__,
+        "python": platform.python_version(),
+        "numpy": numpy.__version__,
+        "casadi": casadi.__version__,
+    }
 
 
-def simulate(spec: SimulationSpec, out: str | Path | None = None, *, progress: bool = True,
-             figure: bool = True) -> dict[str, Any]:
+def simulate(
+    spec: SimulationSpec, out: str | Path | None = None, *, progress: bool = True, figure: bool = True
+) -> dict[str, Any]:
     """Run ``spec``; with ``out`` write log.parquet, summary.json and run.png there. Returns the summary."""
     from lmpcc.control.closed_loop import run as closed_loop
     from lmpcc.control.metrics import scenario_metrics
@@ -167,11 +187,27 @@ def simulate(spec: SimulationSpec, out: str | Path | None = None, *, progress: b
     plant = make_plant(spec.plant, mu=spec.mu, seed=spec.seed)
     scenario = get_scenario(spec.scenario, spec.speed, plant.params)
     controller = make_controller(spec.controller, plant, ts=spec.ts, solver=spec.solver)
-    meta = {"scenario": spec.scenario, "controller": spec.controller, "plant": spec.plant,
-            "speed_kmh": spec.speed_kmh, "speed": spec.speed, "seed": spec.seed, "mu": spec.mu,
-            "solver": spec.solver, "versions": _versions()}
-    result = closed_loop(controller, plant, scenario, ts=spec.ts, t_max=spec.t_max, seed=spec.seed,
-                         progress=progress, metadata=meta)
+    meta = {
+        "scenario": spec.scenario,
+        "controller": spec.controller,
+        "plant": spec.plant,
+        "speed_kmh": spec.speed_kmh,
+        "speed": spec.speed,
+        "seed": spec.seed,
+        "mu": spec.mu,
+        "solver": spec.solver,
+        "versions": _versions(),
+    }
+    result = closed_loop(
+        controller,
+        plant,
+        scenario,
+        ts=spec.ts,
+        t_max=spec.t_max,
+        seed=spec.seed,
+        progress=progress,
+        metadata=meta,
+    )
     metrics = scenario_metrics(result, scenario, length=plant.params.length, width=plant.params.width)
     summary: dict[str, Any] = {
         "scenario": spec.scenario,
@@ -200,18 +236,25 @@ def simulate(spec: SimulationSpec, out: str | Path | None = None, *, progress: b
         write_log(out / "log.parquet", result.log, result.metadata)
         summary["files"]["log"] = "log.parquet"
         if figure:
-            plot_run(result, scenario, out / "run.png", title=f"{spec.controller} on {spec.plant}, "
-                     f"{spec.scenario} at {spec.speed_kmh:g} km/h: {result.status}"
-                     f"{'' if result.passed else ' (not passed)'}", length=plant.params.length,
-                     width=plant.params.width)
+            plot_run(
+                result,
+                scenario,
+                out / "run.png",
+                title=f"{spec.controller} on {spec.plant}, "
+                f"{spec.scenario} at {spec.speed_kmh:g} km/h: {result.status}"
+                f"{'' if result.passed else ' (not passed)'}",
+                length=plant.params.length,
+                width=plant.params.width,
+            )
             summary["files"]["figure"] = "run.png"
         summary["files"]["summary"] = "summary.json"
         write_summary(out / "summary.json", summary)
     return summary
 
 
-def plot_run(result: Any, scenario: Any, path: str | Path, *, title: str = "", length: float = 4.8,
-             width: float = 1.85) -> Path:
+def plot_run(
+    result: Any, scenario: Any, path: str | Path, *, title: str = "", length: float = 4.8, width: float = 1.85
+) -> Path:
     """Figure of a run: course and trajectory (top, the footprint at the first violation in red),
     speeds, angles (steering command and actual, sideslip), forces; written atomically."""
     import numpy as np
@@ -225,16 +268,26 @@ def plot_run(result: Any, scenario: Any, path: str | Path, *, title: str = "", l
     # The manoeuvre with some run-up and run-out: where the track can be left.
     x_lo = (min(g.x_start for g in lanes) - 30.0) if lanes else float(scenario.x_start)
     x_hi = (max(g.x_end for g in lanes) + 30.0) if lanes else float(scenario.x_end)
-    draw_scenario(ax, scenario, x_range=(max(x_lo, float(scenario.x_start)), min(x_hi, float(scenario.x_end))))
+    draw_scenario(
+        ax, scenario, x_range=(max(x_lo, float(scenario.x_start)), min(x_hi, float(scenario.x_end)))
+    )
     ax.plot(traj["X"], traj["Y"], color="tab:blue", lw=1.5, label="CG (plant)")
     if len(traj):
         draw_footprints(ax, traj["X"], traj["Y"], traj["psi"], length, width, every=25)
     track = result.track
     if track is not None and not track.passed and 0 <= track.index < len(traj):
         row = traj.iloc[int(track.index)]
-        draw_footprints(ax, [row["X"]], [row["Y"]], [row["psi"]], length, width, every=1, color="tab:red", alpha=1.0)
-        ax.annotate(f"{track.kind}: {track.boundary} ({track.side})", (row["X"], row["Y"]), fontsize=8,
-                    xytext=(5, 12), textcoords="offset points", color="tab:red")
+        draw_footprints(
+            ax, [row["X"]], [row["Y"]], [row["psi"]], length, width, every=1, color="tab:red", alpha=1.0
+        )
+        ax.annotate(
+            f"{track.kind}: {track.boundary} ({track.side})",
+            (row["X"], row["Y"]),
+            fontsize=8,
+            xytext=(5, 12),
+            textcoords="offset points",
+            color="tab:red",
+        )
     ax.legend(loc="upper left", fontsize=7, ncol=3)
     ax.set_title(title, fontsize=10)
 
@@ -278,28 +331,47 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--plant", choices=PLANTS, default="highfidelity", help="plant (default: highfidelity)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--seed", type=int, default=0, help="sensor-noise seed (default: 0)")
-    p.add_argument("--t-max", type=float, default=None, help="simulated-time limit [s] (default: from the course)")
+    p.add_argument(
+        "--t-max", type=float, default=None, help="simulated-time limit [s] (default: from the course)"
+    )
     p.add_argument("--ts", type=float, default=0.05, help="controller sampling time [s] (default: 0.05)")
     p.add_argument("--mu", type=float, default=None, help="plant tyre-road friction (default: the plant's)")
-    p.add_argument("--solver", choices=SOLVER_CHOICES, default="ipopt",
-                   help="MPCC solver: ipopt (reference), rti (adaptive real-time iteration), sqp, fatrop")
+    p.add_argument(
+        "--solver",
+        choices=SOLVER_CHOICES,
+        default="ipopt",
+        help="MPCC solver: ipopt (reference), rti (adaptive real-time iteration), sqp, fatrop",
+    )
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    spec = SimulationSpec(scenario=args.scenario, speed_kmh=args.speed, controller=args.controller,
-                          plant=args.plant, seed=args.seed, t_max=args.t_max, ts=args.ts, mu=args.mu,
-                          solver=args.solver)
+    spec = SimulationSpec(
+        scenario=args.scenario,
+        speed_kmh=args.speed,
+        controller=args.controller,
+        plant=args.plant,
+        seed=args.seed,
+        t_max=args.t_max,
+        ts=args.ts,
+        mu=args.mu,
+        solver=args.solver,
+    )
     summary = simulate(spec, args.out, progress=not args.no_progress)
     m = summary["metrics"]
     tr = summary["track"]
-    where = "" if tr["passed"] else f"; left at x = {tr['x_first']} m ({tr['kind']} {tr['boundary']!r}, {tr['side']})"
+    where = (
+        ""
+        if tr["passed"]
+        else f"; left at x = {tr['x_first']} m ({tr['kind']} {tr['boundary']!r}, {tr['side']})"
+    )
     print(
         f"{spec.controller} / {spec.plant} / {spec.scenario} @ {spec.speed_kmh:g} km/h: "
         f"{'PASSED' if summary['passed'] else 'FAILED'} [{summary['status']}: {summary['reason']}{where}]\n"
         f"  peak |beta| {math.degrees(m['peak_sideslip'] or 0.0):.2f} deg, peak |a_y| "
-        f"{m['peak_lateral_acceleration'] or 0.0:.2f} m/s^2, RMS e_con {m['rms_contouring_error'] or 0.0:.3f} m, "
+        f"{m['peak_lateral_acceleration'] or 0.0:.2f} m/s^2, "
+        f"RMS e_con {m['rms_contouring_error'] or 0.0:.3f} m, "
         f"solve median/p95/max {1e3 * (m['solve_time_median'] or 0.0):.1f}/"
         f"{1e3 * (m['solve_time_p95'] or 0.0):.1f}/{1e3 * (m['solve_time_max'] or 0.0):.1f} ms, "
         f"fallbacks {m['n_fallbacks']}\n  wrote {args.out}"

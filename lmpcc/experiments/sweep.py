@@ -17,11 +17,13 @@ Limit speed. Passing need not be monotone in speed, so two numbers are reported 
 - ``highest_pass_kmh``: the highest speed that passed anywhere in the sweep.
 
 ``summary.json`` keys: ``scenarios``, ``controllers``, ``plant``, ``speeds_kmh`` (the grid),
-``bisect``, ``resolution_kmh``, ``seed``, ``mu``, ``solver``, ``jobs``, ``wall_time`` [s], and ``results``: a list with,
+``bisect``, ``resolution_kmh``, ``seed``, ``mu``, ``solver``, ``jobs``, ``wall_time`` [s], and
+``results``: a list with,
 per (scenario, controller): ``scenario``, ``controller``, ``limit_kmh``, ``first_fail_kmh``,
 ``highest_pass_kmh`` (null when nothing passed / failed), and ``runs``: per speed ``speed_kmh``,
 ``passed``, ``status`` (a run status of :mod:`lmpcc.control.closed_loop`, or ``error`` when the run
-raised; ``reason`` then holds the exception), ``reason``, ``x_first`` [m], ``boundary``, ``side``, ``peak_sideslip`` [rad],
+raised; ``reason`` then holds the exception), ``reason``, ``x_first`` [m], ``boundary``, ``side``,
+``peak_sideslip`` [rad],
 ``mean_speed_dlc`` [m/s], ``solve_time_median`` [s], ``n_fallbacks``, ``folder``.
 """
 
@@ -32,13 +34,14 @@ import math
 import multiprocessing as mp
 import os
 import time
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any
 
 from lmpcc.experiments.simulate import CONTROLLERS, PLANTS, SCENARIOS, SOLVER_CHOICES, SimulationSpec
 
-__all__ = ["parse_speeds", "limit_speed", "run_sweep", "register", "run"]
+__all__ = ["limit_speed", "parse_speeds", "register", "run", "run_sweep"]
 
 
 def parse_speeds(text: str) -> list[float]:
@@ -58,7 +61,8 @@ def parse_speeds(text: str) -> list[float]:
             speeds = sorted({float(p) for p in text.split(",") if p.strip()})
     except ValueError:
         raise ValueError(
-            f"--speeds = {text!r} is invalid: expected LOW:HIGH:STEP (HIGH >= LOW, STEP > 0) or a comma list, in km/h"
+            f"--speeds = {text!r} is invalid: expected LOW:HIGH:STEP (HIGH >= LOW, STEP > 0) "
+            "or a comma list, in km/h"
         ) from None
     if not speeds:
         raise ValueError(f"--speeds = {text!r} is invalid: no speed given")
@@ -98,10 +102,20 @@ def _worker(args: tuple[SimulationSpec, str | None]) -> dict[str, Any]:
     try:
         summary = simulate(spec, folder, progress=False)
     except Exception as exc:  # noqa: BLE001 -- one broken run must not kill the sweep; it is reported
-        return {"speed_kmh": spec.speed_kmh, "passed": False, "status": "error",
-                "reason": f"{type(exc).__name__}: {exc}", "x_first": None, "boundary": None, "side": None,
-                "peak_sideslip": None, "mean_speed_dlc": None, "solve_time_median": None, "n_fallbacks": None,
-                "folder": folder}
+        return {
+            "speed_kmh": spec.speed_kmh,
+            "passed": False,
+            "status": "error",
+            "reason": f"{type(exc).__name__}: {exc}",
+            "x_first": None,
+            "boundary": None,
+            "side": None,
+            "peak_sideslip": None,
+            "mean_speed_dlc": None,
+            "solve_time_median": None,
+            "n_fallbacks": None,
+            "folder": folder,
+        }
     m, tr = summary["metrics"], summary["track"]
     return {
         "speed_kmh": spec.speed_kmh,
@@ -162,14 +176,27 @@ def run_sweep(
     jobs = jobs or os.cpu_count() or 1
     if jobs < 1:
         raise ValueError(f"--jobs = {jobs!r} is invalid: must be >= 1")
-    grid = sorted(set(float(s) for s in speeds))
+    grid = sorted({float(s) for s in speeds})
     out_path = Path(out) if out is not None else None
     wall0 = time.perf_counter()
-    runs: dict[tuple[str, str], dict[float, dict[str, Any]]] = {(s, c): {} for s in scenarios for c in controllers}
+    runs: dict[tuple[str, str], dict[float, dict[str, Any]]] = {
+        (s, c): {} for s in scenarios for c in controllers
+    }
 
     def execute(keys_speeds: list[tuple[str, str, float]]) -> None:
-        specs = [SimulationSpec(scenario=s, speed_kmh=v, controller=c, plant=plant, seed=seed, t_max=t_max, mu=mu,
-                                solver=solver) for s, c, v in keys_speeds]
+        specs = [
+            SimulationSpec(
+                scenario=s,
+                speed_kmh=v,
+                controller=c,
+                plant=plant,
+                seed=seed,
+                t_max=t_max,
+                mu=mu,
+                solver=solver,
+            )
+            for s, c, v in keys_speeds
+        ]
         items = [(sp, str(_folder(out_path, sp)) if out_path else None) for sp in specs]
         bar = None
         if progress:
@@ -206,8 +233,16 @@ def run_sweep(
     results = []
     for (s, c), by_speed in runs.items():
         limit, first_fail, highest = limit_speed({v: r["passed"] for v, r in by_speed.items()})
-        results.append({"scenario": s, "controller": c, "limit_kmh": limit, "first_fail_kmh": first_fail,
-                        "highest_pass_kmh": highest, "runs": [by_speed[v] for v in sorted(by_speed)]})
+        results.append(
+            {
+                "scenario": s,
+                "controller": c,
+                "limit_kmh": limit,
+                "first_fail_kmh": first_fail,
+                "highest_pass_kmh": highest,
+                "runs": [by_speed[v] for v in sorted(by_speed)],
+            }
+        )
     summary = {
         "scenarios": list(scenarios),
         "controllers": list(controllers),
@@ -236,8 +271,11 @@ def _fmt(v: float | None) -> str:
 
 def format_table(summary: dict[str, Any]) -> str:
     """Plain-text table: one line per (scenario, controller) with the limit speeds and the runs."""
-    lines = [f"{'scenario':<8} {'controller':<10} {'limit':>7} {'1st fail':>8} {'max pass':>8}  runs (km/h: result)",
-             "-" * 100]
+    lines = [
+        f"{'scenario':<8} {'controller':<10} {'limit':>7} {'1st fail':>8} {'max pass':>8}"
+        "  runs (km/h: result)",
+        "-" * 100,
+    ]
     for r in summary["results"]:
         cells = []
         for run_ in r["runs"]:
@@ -248,8 +286,10 @@ def format_table(summary: dict[str, Any]) -> str:
             else:
                 mark = run_["status"]
             cells.append(f"{run_['speed_kmh']:g}:{mark}")
-        lines.append(f"{r['scenario']:<8} {r['controller']:<10} {_fmt(r['limit_kmh']):>7} "
-                     f"{_fmt(r['first_fail_kmh']):>8} {_fmt(r['highest_pass_kmh']):>8}  {' '.join(cells)}")
+        lines.append(
+            f"{r['scenario']:<8} {r['controller']:<10} {_fmt(r['limit_kmh']):>7} "
+            f"{_fmt(r['first_fail_kmh']):>8} {_fmt(r['highest_pass_kmh']):>8}  {' '.join(cells)}"
+        )
     lines.append("limit = highest speed with every lower tested speed passing; speeds in km/h")
     return "\n".join(lines)
 
@@ -266,25 +306,47 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--scenario", nargs="+", choices=SCENARIOS, default=["dlc"], help="course(s)")
     p.add_argument("--controller", nargs="+", choices=CONTROLLERS, default=["mpcc"], help="controller(s)")
     p.add_argument("--plant", choices=PLANTS, default="highfidelity", help="plant (default: highfidelity)")
-    p.add_argument("--speeds", type=parse_speeds, default=parse_speeds("50:80:5"),
-                   help="entry speeds [km/h]: LOW:HIGH:STEP (inclusive) or a comma list (default: 50:80:5)")
-    p.add_argument("--bisect", action="store_true", help="refine the limit between the last pass and first failure")
+    p.add_argument(
+        "--speeds",
+        type=parse_speeds,
+        default=parse_speeds("50:80:5"),
+        help="entry speeds [km/h]: LOW:HIGH:STEP (inclusive) or a comma list (default: 50:80:5)",
+    )
+    p.add_argument(
+        "--bisect", action="store_true", help="refine the limit between the last pass and first failure"
+    )
     p.add_argument("--resolution", type=float, default=1.0, help="bisection resolution [km/h] (default: 1)")
     p.add_argument("--jobs", type=int, default=None, help="worker processes (default: all cores)")
     p.add_argument("--seed", type=int, default=0, help="sensor-noise seed (default: 0)")
     p.add_argument("--t-max", type=float, default=None, help="simulated-time limit per run [s]")
     p.add_argument("--mu", type=float, default=None, help="plant tyre-road friction (default: the plant's)")
-    p.add_argument("--solver", choices=SOLVER_CHOICES, default="ipopt",
-                   help="MPCC solver: ipopt (reference), rti (adaptive real-time iteration), sqp, fatrop")
+    p.add_argument(
+        "--solver",
+        choices=SOLVER_CHOICES,
+        default="ipopt",
+        help="MPCC solver: ipopt (reference), rti (adaptive real-time iteration), sqp, fatrop",
+    )
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    summary = run_sweep(args.scenario, args.controller, args.speeds, plant=args.plant, bisect=args.bisect,
-                        resolution=args.resolution, jobs=args.jobs, seed=args.seed, t_max=args.t_max, mu=args.mu,
-                        solver=args.solver, out=args.out, progress=not args.no_progress)
+    summary = run_sweep(
+        args.scenario,
+        args.controller,
+        args.speeds,
+        plant=args.plant,
+        bisect=args.bisect,
+        resolution=args.resolution,
+        jobs=args.jobs,
+        seed=args.seed,
+        t_max=args.t_max,
+        mu=args.mu,
+        solver=args.solver,
+        out=args.out,
+        progress=not args.no_progress,
+    )
     print(format_table(summary))
     print(f"wrote {args.out / 'summary.json'}")
     return 0
