@@ -206,7 +206,7 @@ def test_variance_hook_propagates_sigma():
         15.0,
         weights,
         costs.obstacle_slots((), 2, 4.8, 1.85, 0.3),
-        costs.edge_slots((), X[:, 0], 2, 2.4),
+        costs.edge_slots((), X[:, 0], prm.max_edges, 2.4),
         theta_bar=X[:, 6],
     )
     value = float(np.asarray(form.cost_terms(w, p)).ravel()[COST_TERMS.index("variance")])
@@ -258,7 +258,7 @@ def test_prioritisation_and_scene_parameters():
     assert slots[0, 4] == pytest.approx(5.5 + 2.4 + 0.3) and slots[0, 6] == 1.0 and slots[1, 6] == 0.0
     edges = [Edge("l", 4.99, "left"), Edge("r", -1.14, "right", 0.0, 50.0)]
     e = costs.edge_slots(edges, np.array([10.0, 60.0]), 2, 2.4)
-    assert e[0, 0, 4] == 1.0 and e[0, 1, 4] == 1.0 and e[1, 1, 4] == 0.0
+    assert e[0, 0, 4] == 1.0 and e[0, 1, 4] == 1.0 and e[1, 1, 4] == 0.0 and e[1, 1, 5] == 0.0
     # clearance of the left corners of a car at y = 0 heading along the road to the left edge: 4.99 - w/2
     d_f, d_r = costs.edge_clearances(0.0, 0.0, 0.0, e[0, 0], 0.925, 2.4)
     assert (d_f, d_r) == pytest.approx((4.99 - 0.925, 4.99 - 0.925), abs=1e-12)
@@ -392,3 +392,32 @@ def test_model_lateral_forces_include_the_learned_mean():
     ax = model.longitudinal_acceleration(x, u, d_const)
     expect = np.array(model.lateral_forces(x, u, ax)) + d_const[:2]
     np.testing.assert_allclose(ctrl.model_lateral_forces(m, None), expect, rtol=1e-12)
+
+
+def test_edges_constrain_only_the_corners_beside_them():
+    # ISO 3888-2 lanes 1 and 3 (w = 1.85): nose in lane 3 while the tail is in the gap, and the reverse
+    edges = [
+        Edge("l1 left", 1.1425, "left", 100.0, 112.0),
+        Edge("l1 right", -1.1425, "right", 100.0, 112.0),
+        Edge("l3 left", 4.9925, "left", 125.5, 136.5),
+        Edge("l3 right", 2.1425, "right", 125.5, 136.5),
+    ]
+    e = costs.edge_slots(edges, np.array([123.5, 113.0, 130.0]), 4, 2.4, lead=0.5)
+    e[:, :, 4:6] *= 1.0 - e[:, :, 6:7]  # lines only; cone slots are checked below
+    nose = e[0][e[0, :, 4] + e[0, :, 5] > 0]
+    assert len(nose) == 2 and np.all(nose[:, 4] == 1.0) and np.all(nose[:, 5] == 0.0)
+    assert sorted(nose[:, 2] * nose[:, 1]) == pytest.approx([2.1425, 4.9925])
+    tail = e[1][e[1, :, 4] + e[1, :, 5] > 0]
+    assert len(tail) == 2 and np.all(tail[:, 4] == 0.0) and np.all(tail[:, 5] == 1.0)
+    inside = e[2][e[2, :, 4] + e[2, :, 5] > 0]
+    assert len(inside) == 2 and np.all(inside[:, 4:6] == 1.0)
+
+    # the entry cones of lane 3 sit beside a car whose CG is at 124.5 m: the right-side cone is cleared by
+    # the body side, whatever the corners do
+    c = costs.edge_slots(edges, np.array([124.5]), 6, 2.4, lead=0.5)[0]
+    cones = c[c[:, 6] == 1.0]
+    assert sorted(cones[:, 8]) == pytest.approx([2.1425, 4.9925]) and np.all(cones[:, 7] == 125.5)
+    right = cones[cones[:, 8] < 3][0]
+    d1, d2 = costs.edge_clearances(124.5, 3.0, 0.2, right, 0.925, 2.4)
+    eta = -(125.5 - 124.5) * math.sin(0.2) + (2.1425 - 3.0) * math.cos(0.2)
+    assert d1 == d2 == pytest.approx(-eta - 0.925, abs=1e-12)

@@ -48,9 +48,10 @@ __all__ = [
 
 OBSTACLE_FIELDS = ("x", "y", "cos", "sin", "a", "b", "active")
 """Per-obstacle NLP parameters: centre [m], heading cosine/sine, inflated semi-axes [m], on/off flag."""
-EDGE_FIELDS = ("nx", "ny", "c", "side", "active")
+EDGE_FIELDS = ("nx", "ny", "c", "side", "active_front", "active_rear", "cone", "cx", "cy")
 """Per-stage, per-edge NLP parameters: inward unit normal, offset [m] (d = n.p - c), the body side whose
-corners face the edge (+1 left, -1 right), on/off flag."""
+corners face the edge (+1 left, -1 right), on/off flags for the front and for the rear corners, and for a
+cone slot (``cone`` = 1) the position of the end cone of a cone line (``cx``, ``cy``)."""
 
 _FAR = 1e5  # an inactive obstacle slot sits here, far from any course
 
@@ -80,6 +81,11 @@ def edge_clearances(
     e_y = (-sin psi, cos psi) and ``side`` = +1 (left corners, for a left edge) or -1; each clearance is
     d = n . c - c_0. Two smooth rows instead of the footprint's extent (l/2)|n.e_x| + (w/2)|n.e_y|, whose
     kink at psi = psi_edge (weighted by large slack multipliers) made IPOPT stall near gates.
+
+    For a cone slot (p[6] = 1) both rows are the clearance of the end cone (p[7], p[8]) from the body
+    side that passes it, d = side * eta - w/2 with eta = -(cx - x) sin psi + (cy - y) cos psi the cone's
+    lateral coordinate in the body frame: the exact condition for the side not to cut the first or last
+    cone of a lane while the corners on either side of that cone are constrained by different sections.
     """
     sym = any(isinstance(v, (ca.SX, ca.MX, ca.DM)) for v in (x, y, psi, p))
     sin, cos = (ca.sin, ca.cos) if sym else (np.sin, np.cos)
@@ -87,7 +93,13 @@ def edge_clearances(
     n_ex = p[0] * c + p[1] * s
     n_ey = -p[0] * s + p[1] * c
     centre = p[0] * x + p[1] * y - p[2] + p[3] * half_width * n_ey
-    return centre + half_length * n_ex, centre - half_length * n_ex
+    eta = -(p[7] - x) * s + (p[8] - y) * c
+    d_cone = p[3] * eta - half_width
+    k = p[6]
+    return (
+        k * d_cone + (1.0 - k) * (centre + half_length * n_ex),
+        k * d_cone + (1.0 - k) * (centre - half_length * n_ex),
+    )
 
 
 def edge_error(d: Any, decay: float) -> Any:
@@ -135,13 +147,18 @@ def obstacle_slots(
     return out
 
 
-def edge_slots(edges: Sequence[Any], xs: np.ndarray, n_slots: int, reach: float) -> np.ndarray:
-    """(len(xs), n_slots, 5) edge parameters at the predicted CG positions ``xs`` along the road.
+def edge_slots(
+    edges: Sequence[Any], xs: np.ndarray, n_slots: int, half_length: float, lead: float = 0.5
+) -> np.ndarray:
+    """(len(xs), n_slots, 6) edge parameters at the predicted CG positions ``xs`` along the road.
 
-    Edges are the scenario's straight edges y = const (``y``, ``side``, ``x_start``, ``x_end``). At each
-    stage the nearest active left and right edges fill the slots (left first, then right, alternating
-    when more slots exist); an edge is active while the CG is within ``reach`` metres of its extent
-    (half the car length, so the body corners are covered). Unused slots are switched off.
+    Edges are the scenario's straight edges y = const (``y``, ``side``, ``x_start``, ``x_end``). Each body
+    corner pair is constrained only by the edges beside it: the front corners (at x + l/2) by the edges
+    whose extent, widened by ``lead`` metres, contains x + l/2, the rear corners likewise at x - l/2. A
+    whole-body activation would keep the front corners inside lane 1 until the tail has left it and the
+    rear corners inside lane 3 as soon as the nose arrives, which removes most of the ISO 3888-2 gap
+    and makes the lane change infeasible at any speed. At each stage the nearest left and right edges
+    active for either pair fill the slots (left first, then right, alternating); unused slots are off.
     """
     xs = np.asarray(xs, dtype=float).reshape(-1)
     out = np.zeros((xs.size, n_slots, len(EDGE_FIELDS)))
@@ -149,8 +166,21 @@ def edge_slots(edges: Sequence[Any], xs: np.ndarray, n_slots: int, reach: float)
     out[:, :, 2] = -_FAR
     if n_slots == 0 or not edges:
         return out
+
+    def beside(e: Any, xc: float) -> bool:
+        return e.x_start - lead <= xc <= e.x_end + lead
+
+    def cones_alongside(x: float) -> list[tuple[float, float, float]]:
+        found = []
+        for e in edges:
+            for cx in (e.x_start, e.x_end):
+                if math.isfinite(cx) and x - half_length - lead <= cx <= x + half_length + lead:
+                    found.append((cx, e.y, 1.0 if e.side == "left" else -1.0))
+        return sorted(found, key=lambda c: abs(c[0] - x))
+
     for k, x in enumerate(xs):
-        on = [e for e in edges if e.x_start - reach <= x <= e.x_end + reach]
+        xf, xr = x + half_length, x - half_length
+        on = [e for e in edges if beside(e, xf) or beside(e, xr)]
         left = sorted((e for e in on if e.side == "left"), key=lambda e: e.y)
         right = sorted((e for e in on if e.side == "right"), key=lambda e: -e.y)
         order = []
@@ -160,8 +190,11 @@ def edge_slots(edges: Sequence[Any], xs: np.ndarray, n_slots: int, reach: float)
             if i < len(right):
                 order.append(right[i])
         for j, e in enumerate(order[:n_slots]):
+            af, ar = float(beside(e, xf)), float(beside(e, xr))
             # left edge: road where y <= e.y, d = e.y - y_corner (left corners); right edge: d = y_corner - e.y
-            out[k, j] = (0.0, -1.0, -e.y, 1.0, 1.0) if e.side == "left" else (0.0, 1.0, e.y, -1.0, 1.0)
+            out[k, j, :6] = (0.0, -1.0, -e.y, 1.0, af, ar) if e.side == "left" else (0.0, 1.0, e.y, -1.0, af, ar)
+        for j, (cx, cy, side) in enumerate(cones_alongside(x)[: max(0, n_slots - len(order))], start=len(order)):
+            out[k, j] = (0.0, 1.0, -_FAR, side, 1.0, 1.0, 1.0, cx, cy)
     return out
 
 

@@ -457,10 +457,10 @@ class MPCCFormulation:
                 ubg.append(np.full(1, np.inf))
             for e in range(self.n_edge):
                 pe = edg[(k * self.n_edge + e) * nef : (k * self.n_edge + e + 1) * nef]
-                a = pe[4]
+                a_f, a_r = pe[4], pe[5]
                 d_f, d_r = costs.edge_clearances(xk[IX], xk[IY], xk[IPSI], pe, half_w_e, half_l_e)
                 s_e = sk[self.n_obs + e]
-                g_parts.append(ca.vertcat(a * d_f, a * d_r) + (1.0 - a) * _OFF + s_e)
+                g_parts.append(ca.vertcat(a_f * d_f + (1.0 - a_f) * _OFF, a_r * d_r + (1.0 - a_r) * _OFF) + s_e)
                 lbg.append(np.zeros(2))
                 ubg.append(np.full(2, np.inf))
             if self.n_fc:
@@ -509,8 +509,8 @@ class MPCCFormulation:
             for e_ in range(self.n_edge):
                 pe = edg[(i * self.n_edge + e_) * nef : (i * self.n_edge + e_ + 1) * nef]
                 d_f, d_r = costs.edge_clearances(xi[IX], xi[IY], xi[IPSI], pe, half_w_e, half_l_e)
-                e2 = costs.edge_error(d_f, prm.edge_decay) ** 2 + costs.edge_error(d_r, prm.edge_decay) ** 2
-                terms["edge"] += W["q_edge"] * pe[4] * 0.5 * e2
+                e2 = pe[4] * costs.edge_error(d_f, prm.edge_decay) ** 2 + pe[5] * costs.edge_error(d_r, prm.edge_decay) ** 2
+                terms["edge"] += W["q_edge"] * 0.5 * e2
 
         # propagated variance (paper: over the first N_prob stages)
         if self.uncertainty is not None and prm.n_prob > 0:
@@ -613,7 +613,7 @@ class MPCCFormulation:
             v_ref: reference speed [m/s].
             weights: every name of :data:`WEIGHT_NAMES` (effective, after prioritisation).
             obstacles: (max_obstacles, 7) from :func:`costs.obstacle_slots`.
-            edges: (N+1, max_edges, 5) from :func:`costs.edge_slots`.
+            edges: (N+1, max_edges, 6) from :func:`costs.edge_slots`.
             mismatch, variance: (N, n_params) per-stage hook parameters (when the hooks have any).
             theta_bar: (N+1,) expansion points of the local path model [m] (required with it).
         """
@@ -639,7 +639,7 @@ class MPCCFormulation:
         edges = np.asarray(edges, dtype=float)
         if edges.shape != (self.N + 1, self.n_edge, len(costs.EDGE_FIELDS)):
             raise ValueError(
-                f"MPCCFormulation.parameters: edges have shape {edges.shape}, expected ({self.N + 1}, {self.n_edge}, 5)"
+                f"MPCCFormulation.parameters: edges have shape {edges.shape}, expected ({self.N + 1}, {self.n_edge}, {len(costs.EDGE_FIELDS)})"
             )
         p[L["edges"]] = edges.reshape(-1)
         if self.params.path_model == "local":

@@ -277,7 +277,7 @@ class MPCCParams:
     obstacle_decay: float = 3.0
     edge_decay: float = 2.0
     max_obstacles: int = 2
-    max_edges: int = 2
+    max_edges: int = 6
     ttc_threshold: float = 2.0
     ttc_scale: float = 0.2
     con_reduction: float = 0.95
