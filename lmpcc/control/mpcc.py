@@ -50,14 +50,14 @@ parameters, so the solver is built once and, with the local path model, reused f
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any, Protocol, runtime_checkable
 
 import casadi as ca
 import numpy as np
 
 from lmpcc.control import costs
-from lmpcc.control.params import MPCCParams
+from lmpcc.control.params import MPCCParams, MPCCWeights
 from lmpcc.control.path import LOCAL_FIELDS, ReferencePath, local_errors
 from lmpcc.vehicle.integrators import rk4_step
 from lmpcc.vehicle.params import VehicleParams
@@ -80,22 +80,8 @@ INPUT_NAMES = ("delta_dot", "fx_front_dot", "fx_rear_dot", "v_theta")
 IX, IY, IPSI, IVX, IVY, IR, ITHETA, IDELTA, IFXF, IFXR = range(10)
 IDDELTA, IDFXF, IDFXR, IVTHETA = range(4)
 NX, NU = 10, 4
-WEIGHT_NAMES = (
-    "q_con",
-    "q_lag",
-    "q_vel",
-    "q_steer_rate",
-    "q_fx_rate",
-    "q_obs",
-    "q_edge",
-    "q_sigma_vy",
-    "q_sigma_r",
-    "q_v_theta",
-    "q_fx",
-    "slack_quadratic",
-    "slack_linear",
-    "friction_slack",
-)
+WEIGHT_NAMES = tuple(f.name for f in fields(MPCCWeights))
+"""Weight names in the order of the NLP's weight parameters (the fields of :class:`MPCCWeights`)."""
 COST_TERMS = (
     "contouring",
     "lag",

@@ -19,7 +19,7 @@ q_con,eff = q_con and q_obs,eff = q_obs.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 from lmpcc.config import check_range
 
@@ -77,22 +77,7 @@ class MPCCWeights:
 
     def __post_init__(self) -> None:
         o = type(self).__name__
-        for name in (
-            "q_con",
-            "q_lag",
-            "q_vel",
-            "q_steer_rate",
-            "q_fx_rate",
-            "q_obs",
-            "q_edge",
-            "q_sigma_vy",
-            "q_sigma_r",
-            "q_v_theta",
-            "q_fx",
-            "slack_quadratic",
-            "slack_linear",
-            "friction_slack",
-        ):
+        for name in (f.name for f in fields(self)):
             check_range(o, name, getattr(self, name), 0.0, 1e12, low_open=False)
 
 
