@@ -182,6 +182,15 @@ class LaplaceDiagnostics:
     message: str = ""
 
 
+def _chol_solve(Lf: torch.Tensor, V: torch.Tensor) -> torch.Tensor:
+    """(L L^T)^-1 V for a lower Cholesky factor L (V of shape (n, r)).
+
+    Two triangular solves: the same arithmetic as ``torch.cholesky_solve``, which on one thread was ~9x
+    slower for a single right-hand side at n = 500 (0.45 ms against 0.05 ms).
+    """
+    return torch.linalg.solve_triangular(Lf.mT, torch.linalg.solve_triangular(Lf, V, upper=False), upper=True)
+
+
 class Curvature:
     """Factorisation of I + W K for a curvature vector W of any sign (see the module docstring)."""
 
@@ -223,7 +232,7 @@ class Curvature:
         """Z+ V = S+ B^-1 S+ V for a vector or matrix V."""
         vec = V.ndim == 1
         X = V[:, None] if vec else V
-        X = self.sp[:, None] * torch.cholesky_solve(self.sp[:, None] * X, self.LB)
+        X = self.sp[:, None] * _chol_solve(self.LB, self.sp[:, None] * X)
         return X[:, 0] if vec else X
 
     @property
@@ -243,7 +252,7 @@ class Curvature:
             raise torch.linalg.LinAlgError("K^-1 + W is not positive definite")
         # Woodbury over N: add P^-1 E s C^-1 s (Sigma+ v)_N with (Sigma+ v)_N = K[N, :] p
         t = self.K[self.neg] @ p
-        c = self.sn * torch.cholesky_solve((self.sn * t)[:, None], self.LC)[:, 0]
+        c = self.sn * _chol_solve(self.LC, (self.sn * t)[:, None])[:, 0]
         e = torch.zeros_like(v)
         e[self.neg] = c
         return p + e - self._zplus_mv(self.K @ e)
@@ -256,9 +265,18 @@ class Curvature:
             raise torch.linalg.LinAlgError("K^-1 + W is not positive definite: no Laplace posterior")
         Binv = torch.cholesky_inverse(self.LB)
         Zp = self.sp[:, None] * Binv * self.sp[None, :]
-        # diag(Sigma+) = diag(K - K Z+ K) = diag(K) - colsum(V o V),  V = L_B^-1 S+ K
-        V = torch.linalg.solve_triangular(self.LB, self.sp[:, None] * self.K, upper=False)
-        dS = torch.diagonal(self.K) - (V * V).sum(0)
+        # diag(Sigma+), Sigma+ = K - K Z+ K. From S+ (K Z+ K) S+ = (B - I) B^-1 (B - I) = B - 2I + B^-1,
+        # Sigma+_ii = (1 - B^-1_ii) / W+_i wherever W+_i > 0: O(n) from B^-1. Where B^-1_ii > 1/2 the
+        # difference would cancel (and W+_i = 0 has no such form): there diag(K) - colsum(V o V) with
+        # V = L_B^-1 S+ K[:, J], O(n^2) per such column.
+        Wp = self.sp * self.sp
+        bd = torch.diagonal(Binv)
+        good = (Wp > 0) & (bd <= 0.5)
+        dS = torch.where(good, (1.0 - bd) / torch.where(good, Wp, torch.ones_like(Wp)), torch.zeros_like(Wp))
+        J = torch.nonzero(~good).reshape(-1)
+        if J.numel():
+            V = torch.linalg.solve_triangular(self.LB, self.sp[:, None] * self.K[:, J], upper=False)
+            dS[J] = torch.diagonal(self.K)[J] - (V * V).sum(0)
         Z = Zp
         if self.k:
             N = self.neg
@@ -544,7 +562,7 @@ def _cold_start(name: str, K, m, y, likelihood) -> torch.Tensor:
     Lg, info = torch.linalg.cholesky_ex(K + s2 * torch.eye(n, dtype=K.dtype))
     if int(info) != 0:
         raise torch.linalg.LinAlgError("K + s^2 I is not positive definite: check the kernel")
-    return torch.cholesky_solve((y - m)[:, None], Lg)[:, 0]
+    return _chol_solve(Lg, (y - m)[:, None])[:, 0]
 
 
 def _report(diag: LaplaceDiagnostics, options: LaplaceOptions) -> None:
