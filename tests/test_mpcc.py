@@ -421,3 +421,24 @@ def test_edges_constrain_only_the_corners_beside_them():
     d1, d2 = costs.edge_clearances(124.5, 3.0, 0.2, right, 0.925, 2.4)
     eta = -(125.5 - 124.5) * math.sin(0.2) + (2.1425 - 3.0) * math.cos(0.2)
     assert d1 == d2 == pytest.approx(-eta - 0.925, abs=1e-12)
+
+
+def test_obstacles_become_known_within_the_detection_range(ipopt_ctrl):
+    v = 12.0
+    ob = Obstacle.from_bounds("O1", 40.0, 50.0, -1.1, 1.1)
+    edges = [Edge("right", -1.5, "right"), Edge("left", 5.0, "left")]
+    common = dict(edges=edges, obstacles=[ob], prioritisation=True)
+    far = Scenario(
+        name="late", gates=(), reference=((0.0, 0.0), (300.0, 0.0)), v_ref=v,
+        start=StartState(0.0, 0.0, 0.0, v), x_end=300.0, detection_range=15.0,
+        **{k: tuple(val) if k != "prioritisation" else val for k, val in common.items()},
+    )
+    ipopt_ctrl.reset(far, measurement(0.0, [0.0, 0.0, 0.0, v, 0.0, 0.0], np.zeros(3)))
+    assert ipopt_ctrl.known_obstacles == ()
+    ipopt_ctrl.solve(measurement(0.0, [23.0, 0.0, 0.0, v, 0.0, 0.0], np.zeros(3)), 0.0)  # front 25.4: 14.6 m to go
+    assert ipopt_ctrl.known_obstacles == (ob,)
+    with pytest.raises(ValueError, match=r"detection_range = -1\.0"):
+        Scenario(
+            name="bad", gates=(), edges=(), obstacles=(), reference=((0.0, 0.0), (10.0, 0.0)), v_ref=v,
+            start=StartState(0.0, 0.0, 0.0, v), x_end=10.0, prioritisation=False, detection_range=-1.0,
+        )

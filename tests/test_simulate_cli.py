@@ -109,3 +109,11 @@ def test_sweep_bisects_the_pursuit_limit(tmp_path, capsys):
     assert (out / "dlc" / "pursuit" / "45kmh" / "summary.json").exists()
     assert "pursuit" in (out / "table.txt").read_text()
     assert "limit" in capsys.readouterr().out
+
+
+def test_detection_range_only_for_the_obstacle_course():
+    from lmpcc.experiments.simulate import SimulationSpec
+
+    assert SimulationSpec(scenario="dlc-ca", detection_range=25.0).detection_range == 25.0
+    with pytest.raises(ValueError, match=r"detection_range = 25\.0 is invalid for scenario 'dlc'"):
+        SimulationSpec(scenario="dlc", detection_range=25.0)

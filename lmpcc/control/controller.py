@@ -225,9 +225,9 @@ class MPCCController:
         prio = self.params.prioritisation
         self.prioritise = bool(getattr(scenario, "prioritisation", False)) if prio is None else prio
         veh = self.vehicle
-        self._obstacle_slots = costs.obstacle_slots(
-            self.obstacles, self.params.max_obstacles, veh.length, veh.width, self.params.obstacle_margin
-        )
+        self.detection_range = getattr(scenario, "detection_range", None)
+        self._known = None  # forces the slots to be rebuilt for this scenario
+        self._update_obstacles(float(_meas(measurement, "X", 0.0)))
         self._last_command = np.array(
             [
                 _meas(measurement, "delta", 0.0),
@@ -341,6 +341,27 @@ class MPCCController:
         return np.asarray(hook.parameters(X[:-1], U), dtype=float)
 
     # ------------------------------------------------------------------------------------------------
+    @property
+    def known_obstacles(self) -> tuple:
+        """The scenario's obstacles the controller currently knows of (see ``Scenario.detection_range``)."""
+        return tuple(self._known or ())
+
+    def _update_obstacles(self, x: float) -> None:
+        """Obstacles known at vehicle position ``x``: all of them, or those within the scenario's detection
+        range of the vehicle's front (once seen, an obstacle stays known)."""
+        if self.detection_range is None:
+            known = self.obstacles
+        else:
+            front = x + 0.5 * self.vehicle.length
+            seen = self._known or ()
+            known = tuple(ob for ob in self.obstacles if ob in seen or ob.x_min - front <= self.detection_range)
+        if known != self._known:
+            self._known = known
+            veh = self.vehicle
+            self._obstacle_slots = costs.obstacle_slots(
+                known, self.params.max_obstacles, veh.length, veh.width, self.params.obstacle_margin
+            )
+
     def solve(self, measurement: Any, t: float | None = None) -> ControlResult:
         """One control step; see the module docstring."""
         if self.formulation is None or self.solver is None:
@@ -353,7 +374,8 @@ class MPCCController:
         Xw = Xs.copy()
         Xw[0] = x0
         veh = self.vehicle
-        ttc = costs.time_to_collision(x0[IX], x0[IY], x0[IVX], self.obstacles, veh.length, veh.width)
+        self._update_obstacles(float(x0[IX]))
+        ttc = costs.time_to_collision(x0[IX], x0[IY], x0[IVX], self._known, veh.length, veh.width)
         lam = costs.prioritisation_lambda(ttc, prm.ttc_threshold, prm.ttc_scale) if self.prioritise else 0.0
         # Expansion points of the local path model: the shifted plan's theta, re-anchored at the projection.
         theta_bar = np.clip(Xs[:, ITHETA] - Xs[0, ITHETA] + x0[ITHETA], 0.0, self.path.length)

@@ -73,6 +73,8 @@ class SimulationSpec:
         ts: controller sampling time [s].
         mu: tyre-road friction of the plant; ``None`` keeps the plant's default.
         solver: MPCC solver (:data:`SOLVER_CHOICES`; ignored by the pursuit controller).
+        detection_range: ``dlc-ca`` only: obstacles become known to the controller within this distance of
+            the vehicle's front [m]; ``None``: known from the start.
     """
 
     scenario: str = "dlc"
@@ -84,9 +86,17 @@ class SimulationSpec:
     ts: float = 0.05
     mu: float | None = None
     solver: str = "ipopt"
+    detection_range: float | None = None
 
     def __post_init__(self) -> None:
         o = type(self).__name__
+        if self.detection_range is not None:
+            check_range(o, "detection_range", self.detection_range, 0.0, 1e4, unit="m")
+            if self.scenario != "dlc-ca":
+                raise ValueError(
+                    f"{o}.detection_range = {self.detection_range!r} is invalid for scenario {self.scenario!r}: "
+                    "only 'dlc-ca' has obstacles"
+                )
         for name, allowed in (
             ("scenario", SCENARIOS),
             ("controller", CONTROLLERS),
@@ -185,7 +195,8 @@ def simulate(
     from lmpcc.scenarios import get_scenario
 
     plant = make_plant(spec.plant, mu=spec.mu, seed=spec.seed)
-    scenario = get_scenario(spec.scenario, spec.speed, plant.params)
+    extra = {} if spec.detection_range is None else {"detection_range": spec.detection_range}
+    scenario = get_scenario(spec.scenario, spec.speed, plant.params, **extra)
     controller = make_controller(spec.controller, plant, ts=spec.ts, solver=spec.solver)
     meta = {
         "scenario": spec.scenario,
@@ -196,6 +207,7 @@ def simulate(
         "seed": spec.seed,
         "mu": spec.mu,
         "solver": spec.solver,
+        "detection_range": spec.detection_range,
         "versions": _versions(),
     }
     result = closed_loop(
@@ -342,6 +354,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default="ipopt",
         help="MPCC solver: ipopt (reference), rti (adaptive real-time iteration), sqp, fatrop",
     )
+    p.add_argument(
+        "--detection-range",
+        type=float,
+        default=None,
+        help="dlc-ca: obstacles become known within this distance of the car's front [m] (default: from the start)",
+    )
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(func=run)
 
@@ -357,6 +375,7 @@ def run(args: argparse.Namespace) -> int:
         ts=args.ts,
         mu=args.mu,
         solver=args.solver,
+        detection_range=args.detection_range,
     )
     summary = simulate(spec, args.out, progress=not args.no_progress)
     m = summary["metrics"]

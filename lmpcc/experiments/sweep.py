@@ -166,6 +166,7 @@ def run_sweep(
     t_max: float | None = None,
     mu: float | None = None,
     solver: str = "ipopt",
+    detection_range: float | None = None,
     out: str | Path | None = None,
     progress: bool = True,
     worker: Callable[[tuple[SimulationSpec, str | None]], dict[str, Any]] = _worker,
@@ -194,6 +195,7 @@ def run_sweep(
                 t_max=t_max,
                 mu=mu,
                 solver=solver,
+                detection_range=detection_range if s == "dlc-ca" else None,
             )
             for s, c, v in keys_speeds
         ]
@@ -253,6 +255,7 @@ def run_sweep(
         "seed": seed,
         "mu": mu,
         "solver": solver,
+        "detection_range": detection_range,
         "jobs": jobs,
         "wall_time": time.perf_counter() - wall0,
         "results": results,
@@ -326,6 +329,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default="ipopt",
         help="MPCC solver: ipopt (reference), rti (adaptive real-time iteration), sqp, fatrop",
     )
+    p.add_argument(
+        "--detection-range",
+        type=float,
+        default=None,
+        help="dlc-ca: obstacles become known within this distance of the car's front [m] (default: from the start)",
+    )
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(func=run)
@@ -344,6 +353,7 @@ def run(args: argparse.Namespace) -> int:
         t_max=args.t_max,
         mu=args.mu,
         solver=args.solver,
+        detection_range=args.detection_range,
         out=args.out,
         progress=not args.no_progress,
     )

@@ -168,8 +168,13 @@ def dlc_ca(
     x_entry: float = 100.0,
     run_up: float = 100.0,
     exit_length: float = 60.0,
+    detection_range: float | None = None,
 ) -> Scenario:
     """Double lane change with collision-avoidance prioritisation (width [m], entry speed [m/s]).
+
+    ``detection_range`` [m]: the obstacles become known to the controller only when they are that close to
+    the vehicle's front (``None``: known from the start). Known from the start, the wide corridor lets the
+    controller begin the swerve a whole horizon early, which keeps the manoeuvre far from the handling limit.
 
     Same layout as :func:`dlc`; O1 blocks lane 1 over the offset-lane section (x = 125.5-136.5 m at the
     default entry) and O2 blocks the offset lane over the exit-lane section (x = 149-161 m). The road
@@ -196,6 +201,7 @@ def dlc_ca(
         x_end=x_end,
         prioritisation=True,
         cones=(),
+        detection_range=detection_range,
         description=(
             f"ISO 3888-2 layout with blocked lanes as obstacles (collision-avoidance prioritisation), "
             f"w = {width:g} m, entry {speed * 3.6:.1f} km/h"

@@ -238,6 +238,9 @@ class Scenario:
         prioritisation: True when the controller should trade tracking for obstacle clearance.
         cones: cone centres ``((x, y), ...)`` [m] for plots (empty without cone lines).
         description: one line for reports.
+        detection_range: distance [m] from the vehicle's front within which an obstacle becomes known to the
+            controller (an evasive manoeuvre against an obstacle that appears late); ``None``: every obstacle
+            is known from the start.
     """
 
     name: str
@@ -252,9 +255,12 @@ class Scenario:
     lanes: tuple[Gate, ...] = ()
     cones: tuple[tuple[float, float], ...] = ()
     description: str = ""
+    detection_range: float | None = None
 
     def __post_init__(self) -> None:
         o = f"Scenario({self.name!r})"
+        if self.detection_range is not None:
+            check_range(o, "detection_range", self.detection_range, 0.0, 1e4, unit="m")
         check_range(o, "v_ref", self.v_ref, 0.0, 100.0, unit="m/s")
         _check_finite(o, "x_end", self.x_end)
         if not self.x_end > self.start.X:
