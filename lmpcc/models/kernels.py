@@ -111,7 +111,7 @@ class StationaryGram:
             self.ls = ls
             z = x / ls
             sq = (z * z).sum(1)
-            d2 = (sq[:, None] + sq[None, :] - 2.0 * (z @ z.T)).clamp_min(0.0)
+            d2 = torch.mm(z, z.T).mul_(-2.0).add_(sq[:, None]).add_(sq).clamp_min_(0.0)
             d2.diagonal().zero_()
             self.z = z
             self.d2 = d2
@@ -142,7 +142,7 @@ class StationaryGram:
         parts = []
         with torch.no_grad():
             s = self.os if self.os is not None else torch.ones((), dtype=M.dtype)
-            G = s * (M * self.dp)
+            G = torch.mul(M, self.dp).mul_(s)
             r = G.sum(1) + G.sum(0)
             z2 = self.z * self.z
             quad = ((G @ self.z) * self.z).sum(0)  # z_j^T G z_j per column j
@@ -150,7 +150,7 @@ class StationaryGram:
             if self.ls.numel() == 1:  # one shared lengthscale: sum over the input columns
                 per_column = per_column.sum().reshape(1)
             gl = -(2.0 / self.ls) * per_column
-            g_os = (M * self.p).sum()
+            g_os = torch.dot(M.reshape(-1), self.p.reshape(-1))
         ls_t = self.base.lengthscale.reshape(-1)
         parts.append((ls_t * gl).sum())
         if self.scale_module is not None:
@@ -172,9 +172,11 @@ def _profile_and_slope(kind: str, d2: torch.Tensor) -> tuple[torch.Tensor, torch
         s3 = math.sqrt(3.0) * d
         e = torch.exp(-s3)
         return (1.0 + s3) * e, -1.5 * e
-    s5 = math.sqrt(5.0) * d
-    e = torch.exp(-s5)
-    return (1.0 + s5 + 5.0 / 3.0 * d2) * e, -(5.0 / 6.0) * (1.0 + s5) * e
+    s5 = d.mul_(math.sqrt(5.0))  # in place: d itself is not needed again
+    e = torch.neg(s5).exp_()
+    a = s5.add_(1.0)  # 1 + sqrt5 d, in place
+    p = torch.add(a, d2, alpha=5.0 / 3.0).mul_(e)
+    return p, a.mul_(e).mul_(-5.0 / 6.0)
 
 
 _TORCH_OPS = SimpleNamespace(exp=torch.exp, sqrt=torch.sqrt)

@@ -199,7 +199,7 @@ class Curvature:
         self.W = W
         Wp = W.clamp_min(0.0)
         self.sp = Wp.sqrt()
-        B = K * torch.outer(self.sp, self.sp)
+        B = torch.mul(K, self.sp[:, None]).mul_(self.sp)
         B.diagonal().add_(1.0)
         self.LB, info = torch.linalg.cholesky_ex(B)
         if int(info) != 0:
@@ -264,13 +264,13 @@ class Curvature:
         if not self.positive_definite:
             raise torch.linalg.LinAlgError("K^-1 + W is not positive definite: no Laplace posterior")
         Binv = torch.cholesky_inverse(self.LB)
-        Zp = self.sp[:, None] * Binv * self.sp[None, :]
+        bd = torch.diagonal(Binv).clone()
+        Zp = Binv.mul_(self.sp[:, None]).mul_(self.sp)  # in place: B^-1 itself is not needed again
         # diag(Sigma+), Sigma+ = K - K Z+ K. From S+ (K Z+ K) S+ = (B - I) B^-1 (B - I) = B - 2I + B^-1,
         # Sigma+_ii = (1 - B^-1_ii) / W+_i wherever W+_i > 0: O(n) from B^-1. Where B^-1_ii > 1/2 the
         # difference would cancel (and W+_i = 0 has no such form): there diag(K) - colsum(V o V) with
         # V = L_B^-1 S+ K[:, J], O(n^2) per such column.
         Wp = self.sp * self.sp
-        bd = torch.diagonal(Binv)
         good = (Wp > 0) & (bd <= 0.5)
         dS = torch.where(good, (1.0 - bd) / torch.where(good, Wp, torch.ones_like(Wp)), torch.zeros_like(Wp))
         J = torch.nonzero(~good).reshape(-1)
@@ -287,11 +287,11 @@ class Curvature:
             G = self.sn[:, None] * Cinv * self.sn[None, :]  # s C^-1 s  (k, k)
             # Z = Z+ - E D R + W Sigma+[:, N] G R
             corr = (self.W[:, None] * self.SigN) @ (G @ R)
-            Z = Zp + corr
+            Z = Zp.add_(corr)
             Z[N] -= (self.sn**2)[:, None] * R
             # diag(Sigma_hat) = diag(Sigma+) + rowsum((Sigma+[:, N] G) o Sigma+[:, N])
             dS = dS + ((self.SigN @ G) * self.SigN).sum(1)
-        Z = 0.5 * (Z + Z.T)
+        Z = torch.add(Z, Z.T).mul_(0.5)
         self._Z, self._dS = Z, dS
         return Z, dS
 
@@ -314,7 +314,7 @@ class SignedCurvature:
         self.K = K
         self.s = W.abs().sqrt()
         d = torch.where(W < 0, -torch.ones_like(W), torch.ones_like(W))
-        B = K * torch.outer(self.s, self.s)
+        B = torch.mul(K, self.s[:, None]).mul_(self.s)
         B.diagonal().add_(d)
         self.LD, self.piv, info = torch.linalg.ldl_factor_ex(B)
         self.k = int((W < 0).sum())
@@ -620,7 +620,8 @@ def laplace_evidence(
             g_hat = g - Z @ (Kd @ g)
             u = Kd @ g_hat
             dlp = terms[1]
-            M = 0.5 * Z - 0.5 * torch.outer(alpha, alpha) - torch.outer(g_hat, dlp)
+            # M = Z/2 - alpha alpha^T / 2 - g_hat dlp^T, as two in-place rank-one updates
+            M = torch.mul(Z, 0.5).addr_(alpha, alpha, alpha=-0.5).addr_(g_hat, dlp, alpha=-1.0)
             mean_w = alpha + g_hat
         parts = []
         if kernel_contraction is not None:
