@@ -474,6 +474,35 @@ def _search(alpha0, start, K, m, y, lik, opt: LaplaceOptions) -> tuple[_State, d
     return st, info
 
 
+class _FrozenStudentT:
+    """An lmpcc :class:`StudentTLikelihood` with nu and sigma^2 read once, for one mode search.
+
+    The search evaluates the per-point terms ~13 times per evidence evaluation; reading the constrained
+    parameters through gpytorch each time cost more than the terms themselves at n = 500. Same formula
+    and inputs as ``likelihood.laplace_terms``, so the same numbers.
+    """
+
+    def __init__(self, likelihood) -> None:
+        self._lik = likelihood
+        self._nu, self._s2 = (t.detach() for t in likelihood._nu_s2())
+
+    @staticmethod
+    def applies(likelihood) -> bool:
+        return isinstance(likelihood, L.StudentTLikelihood) and (
+            type(likelihood).laplace_terms is L.StudentTLikelihood.laplace_terms
+            and type(likelihood)._nu_s2 is L.StudentTLikelihood._nu_s2
+        )
+
+    def laplace_terms(self, y: torch.Tensor, f: torch.Tensor):
+        return L._student_t_terms(self._nu, self._s2, y, f)
+
+    def em_weights(self, y: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
+        return self._lik.em_weights(y, f)
+
+    def gaussian_equivalent_variance(self) -> torch.Tensor:
+        return self._lik.gaussian_equivalent_variance()
+
+
 def find_mode(
     K: torch.Tensor,
     m: torch.Tensor,
@@ -488,6 +517,8 @@ def find_mode(
         m = m.detach()
         y = y.detach()
         n = y.shape[0]
+        if _FrozenStudentT.applies(likelihood):
+            likelihood = _FrozenStudentT(likelihood)
         colds = [(name, _cold_start(name, K, m, y, likelihood)) for name in options.start]
         cold_states = [_make_state(a, K, m, y, likelihood) for _, a in colds]
         best_cold = min(st.psi for st in cold_states)
