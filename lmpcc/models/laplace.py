@@ -590,7 +590,9 @@ def _cold_start(name: str, K, m, y, likelihood) -> torch.Tensor:
         s2 = float(L.gaussian_equivalent_variance(likelihood))
     else:  # "smooth": the Gaussian solution with the target variance as noise (a heavily smoothed start)
         s2 = max(float(y.var()) if n > 1 else 1.0, float(L.gaussian_equivalent_variance(likelihood)))
-    Lg, info = torch.linalg.cholesky_ex(K + s2 * torch.eye(n, dtype=K.dtype))
+    A = K.clone()
+    A.diagonal().add_(s2)
+    Lg, info = torch.linalg.cholesky_ex(A)
     if int(info) != 0:
         raise torch.linalg.LinAlgError("K + s^2 I is not positive definite: check the kernel")
     return _chol_solve(Lg, (y - m)[:, None])[:, 0]
@@ -635,8 +637,10 @@ def laplace_evidence(
     _report(diag, options)
     with torch.no_grad():
         f = K.detach() @ alpha + m.detach()
-        terms = L.laplace_terms(likelihood, y, f)
-        W = -terms[2]
+    # once, with the likelihood's graph (for the analytic gradient); detached copies for the rest
+    terms_t = L.laplace_terms(likelihood, y, f)
+    terms = tuple(t.detach() for t in terms_t)
+    W = -terms[2]
     if not curv.positive_definite:
         zero = 0.0 * (K.sum() + m.sum())  # keeps the graph connected; fit() treats inf as a rejected point
         nlz = zero + math.inf
@@ -661,7 +665,7 @@ def laplace_evidence(
             parts.append((K * M).sum())
         if m.requires_grad:
             parts.append(-(m * mean_w).sum())
-        lp_t, dlp_t, d2lp_t, _ = L.laplace_terms(likelihood, y, f)
+        lp_t, dlp_t, d2lp_t, _ = terms_t
         if lp_t.requires_grad:
             parts.append(-(lp_t.sum() + (dW * d2lp_t).sum() + (u * dlp_t).sum()))
         if parts:
