@@ -150,3 +150,11 @@ def test_draw_scenario_saves_a_figure(tmp_path):
     path = save_figure(fig, tmp_path / "course.png")
     assert path.stat().st_size > 5_000
     assert not list(tmp_path.glob(".*.tmp*"))
+
+
+def test_dlc_ca_obstacles_appear_late_by_default():
+    from lmpcc.scenarios import dlc_ca
+    from lmpcc.scenarios.iso3888 import DEFAULT_DETECTION_RANGE
+
+    assert dlc_ca(1.85, 18.0).detection_range == DEFAULT_DETECTION_RANGE == 20.0
+    assert dlc_ca(1.85, 18.0, detection_range=None).detection_range is None

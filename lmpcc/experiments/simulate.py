@@ -74,7 +74,7 @@ class SimulationSpec:
         mu: tyre-road friction of the plant; ``None`` keeps the plant's default.
         solver: MPCC solver (:data:`SOLVER_CHOICES`; ignored by the pursuit controller).
         detection_range: ``dlc-ca`` only: obstacles become known to the controller within this distance of
-            the vehicle's front [m]; ``None``: known from the start.
+            the vehicle's front [m]; ``None``: the scenario's default (20 m).
     """
 
     scenario: str = "dlc"
@@ -358,7 +358,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--detection-range",
         type=float,
         default=None,
-        help="dlc-ca: obstacles become known within this distance of the car's front [m] (default: from the start)",
+        help="dlc-ca: obstacles become known within this distance of the car's front [m] "
+        "(default: the scenario's 20 m; a large value makes them known from the start)",
     )
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(func=run)

@@ -333,7 +333,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--detection-range",
         type=float,
         default=None,
-        help="dlc-ca: obstacles become known within this distance of the car's front [m] (default: from the start)",
+        help="dlc-ca: obstacles become known within this distance of the car's front [m] "
+        "(default: the scenario's 20 m; a large value makes them known from the start)",
     )
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")

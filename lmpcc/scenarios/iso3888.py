@@ -161,6 +161,10 @@ def dlc(
     )
 
 
+DEFAULT_DETECTION_RANGE = 20.0
+"""Distance [m] from the vehicle's front at which the dlc-ca obstacles become known to the controller."""
+
+
 def dlc_ca(
     width: float,
     speed: float,
@@ -168,13 +172,15 @@ def dlc_ca(
     x_entry: float = 100.0,
     run_up: float = 100.0,
     exit_length: float = 60.0,
-    detection_range: float | None = None,
+    detection_range: float | None = DEFAULT_DETECTION_RANGE,
 ) -> Scenario:
     """Double lane change with collision-avoidance prioritisation (width [m], entry speed [m/s]).
 
     ``detection_range`` [m]: the obstacles become known to the controller only when they are that close to
     the vehicle's front (``None``: known from the start). Known from the start, the wide corridor lets the
-    controller begin the swerve a whole horizon early, which keeps the manoeuvre far from the handling limit.
+    controller begin the swerve a whole horizon early and the baseline MPCC passed up to about 100 km/h,
+    even at mu = 0.8: not at the limit of handling. With the default 20 m (an obstacle that appears about
+    1.1 s ahead at 65 km/h) the baseline passes 60 km/h and fails at 65 km/h, as in the paper.
 
     Same layout as :func:`dlc`; O1 blocks lane 1 over the offset-lane section (x = 125.5-136.5 m at the
     default entry) and O2 blocks the offset lane over the exit-lane section (x = 149-161 m). The road
