@@ -52,7 +52,7 @@ import torch
 torch.set_num_threads(1)
 
 from lmpcc.io import write_json
-from lmpcc.models import SVGP, LaplaceGP, SparseStudentT, StudentTLikelihood, fit, train_minibatch
+from lmpcc.models import default_kernel, SVGP, LaplaceGP, SparseStudentT, StudentTLikelihood, fit, train_minibatch
 
 D = 5
 LENGTHSCALES = np.array([1.0, 1.5, 2.0, 3.0, 5.0])
@@ -93,6 +93,9 @@ def rmse(a, b) -> float:
 
 
 def fit_stp(x, y, xt, ft, max_iter: int):
+    # gpytorch imports sympy lazily on the first kernel construction (~0.5 s, once per process); keep that
+    # import outside the timer, as GPy's own import is for the baseline
+    default_kernel(x.shape[1])
     t0 = time.perf_counter()
     model = LaplaceGP(torch.from_numpy(x), torch.from_numpy(y),
                       likelihood=StudentTLikelihood(deg_free=4.0, noise=0.1), transform="standardize")
