@@ -180,7 +180,9 @@ def dlc_ca(
     the vehicle's front (``None``: known from the start). Known from the start, the wide corridor lets the
     controller begin the swerve a whole horizon early and the baseline MPCC passed up to about 100 km/h,
     even at mu = 0.8: not at the limit of handling. With the default 20 m (an obstacle that appears about
-    1.1 s ahead at 65 km/h) the baseline passes 60 km/h and fails at 65 km/h, as in the paper.
+    1.1 s ahead at 65 km/h) the baseline passes 60 km/h and fails at 65 km/h, as in the paper, but passes
+    again at 70-80 km/h (measured on the high-fidelity plant with IPOPT), so this set-up is not yet a
+    monotonic handling limit.
 
     Same layout as :func:`dlc`; O1 blocks lane 1 over the offset-lane section (x = 125.5-136.5 m at the
     default entry) and O2 blocks the offset lane over the exit-lane section (x = 149-161 m). The road
