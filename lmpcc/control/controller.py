@@ -224,7 +224,6 @@ class MPCCController:
         self.edges = tuple(getattr(scenario, "edges", ()) or ())
         prio = self.params.prioritisation
         self.prioritise = bool(getattr(scenario, "prioritisation", False)) if prio is None else prio
-        veh = self.vehicle
         self.detection_range = getattr(scenario, "detection_range", None)
         self._known = None  # forces the slots to be rebuilt for this scenario
         self._update_obstacles(float(_meas(measurement, "X", 0.0)))
