@@ -328,6 +328,24 @@ def plot_run(
     return save_figure(fig, path, dpi=110)
 
 
+def add_plant_and_solver_arguments(p: argparse.ArgumentParser) -> None:
+    """``--mu``, ``--solver`` and ``--detection-range``, shared by ``simulate`` and ``sweep``."""
+    p.add_argument("--mu", type=float, default=None, help="plant tyre-road friction (default: the plant's)")
+    p.add_argument(
+        "--solver",
+        choices=SOLVER_CHOICES,
+        default="ipopt",
+        help="MPCC solver: ipopt (reference), rti (adaptive real-time iteration), sqp, fatrop",
+    )
+    p.add_argument(
+        "--detection-range",
+        type=float,
+        default=None,
+        help="dlc-ca: obstacles become known within this distance of the car's front [m] "
+        "(default: the scenario's 20 m; a large value makes them known from the start)",
+    )
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "simulate",
@@ -347,20 +365,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--t-max", type=float, default=None, help="simulated-time limit [s] (default: from the course)"
     )
     p.add_argument("--ts", type=float, default=0.05, help="controller sampling time [s] (default: 0.05)")
-    p.add_argument("--mu", type=float, default=None, help="plant tyre-road friction (default: the plant's)")
-    p.add_argument(
-        "--solver",
-        choices=SOLVER_CHOICES,
-        default="ipopt",
-        help="MPCC solver: ipopt (reference), rti (adaptive real-time iteration), sqp, fatrop",
-    )
-    p.add_argument(
-        "--detection-range",
-        type=float,
-        default=None,
-        help="dlc-ca: obstacles become known within this distance of the car's front [m] "
-        "(default: the scenario's 20 m; a large value makes them known from the start)",
-    )
+    add_plant_and_solver_arguments(p)
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(func=run)
 

@@ -39,7 +39,13 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
-from lmpcc.experiments.simulate import CONTROLLERS, PLANTS, SCENARIOS, SOLVER_CHOICES, SimulationSpec
+from lmpcc.experiments.simulate import (
+    CONTROLLERS,
+    PLANTS,
+    SCENARIOS,
+    SimulationSpec,
+    add_plant_and_solver_arguments,
+)
 
 __all__ = ["limit_speed", "parse_speeds", "register", "run", "run_sweep"]
 
@@ -322,20 +328,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--jobs", type=int, default=None, help="worker processes (default: all cores)")
     p.add_argument("--seed", type=int, default=0, help="sensor-noise seed (default: 0)")
     p.add_argument("--t-max", type=float, default=None, help="simulated-time limit per run [s]")
-    p.add_argument("--mu", type=float, default=None, help="plant tyre-road friction (default: the plant's)")
-    p.add_argument(
-        "--solver",
-        choices=SOLVER_CHOICES,
-        default="ipopt",
-        help="MPCC solver: ipopt (reference), rti (adaptive real-time iteration), sqp, fatrop",
-    )
-    p.add_argument(
-        "--detection-range",
-        type=float,
-        default=None,
-        help="dlc-ca: obstacles become known within this distance of the car's front [m] "
-        "(default: the scenario's 20 m; a large value makes them known from the start)",
-    )
+    add_plant_and_solver_arguments(p)
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(func=run)
