@@ -154,11 +154,7 @@ class ExactGP(ProbabilisticModel):
             var = (kss - ((C @ Ks) * Ks).sum(0)).clamp_min(0.0)
             noise = self.likelihood.noise.reshape(()).detach()
         t = self.transform
-        return Prediction(
-            mean=t.untransform_mean(mean),
-            variance=t.untransform_variance(var),
-            observed_variance=t.untransform_variance(var + noise),
-        )
+        return t.untransform_prediction(mean, var, var + noise)
 
     def gpytorch_predict(self, x: torch.Tensor) -> Prediction:
         """The same moments through gpytorch's exact prediction strategy (Cholesky, no fast_pred_var)."""
@@ -176,11 +172,7 @@ class ExactGP(ProbabilisticModel):
             self.gp.train(was)
         noise = self.likelihood.noise.reshape(()).detach()
         t = self.transform
-        return Prediction(
-            mean=t.untransform_mean(mean),
-            variance=t.untransform_variance(var),
-            observed_variance=t.untransform_variance(var + noise),
-        )
+        return t.untransform_prediction(mean, var, var + noise)
 
     def log_predictive_density(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """Per-point log N(y_i* | mean, observed variance) at physical (x, y)."""

@@ -230,11 +230,7 @@ class LaplaceGP(ProbabilisticModel):
             var = var.clamp_min(0.0)
             obs = observation_variance(self.likelihood, allow_inf=True)
             t = self.transform
-            return Prediction(
-                mean=t.untransform_mean(mean),
-                variance=t.untransform_variance(var),
-                observed_variance=t.untransform_variance(var + obs),
-            )
+            return t.untransform_prediction(mean, var, var + obs)
 
     def log_predictive_density(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """Per-point log p(y_i* | data) at physical (x, y): 20-point Gauss-Hermite over the latent Gaussian

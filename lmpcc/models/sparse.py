@@ -154,11 +154,7 @@ class _InducingBase(ProbabilisticModel):
             kss = kernel_diag(self.covar_module, zq)
             var = (kss - ((C @ Ku) * Ku).sum(0)).clamp_min(0.0)
             t = self.transform
-            return Prediction(
-                mean=t.untransform_mean(mean),
-                variance=t.untransform_variance(var),
-                observed_variance=t.untransform_variance(var + obs),
-            )
+            return t.untransform_prediction(mean, var, var + obs)
 
     def _posterior_from(self, a, C, obs: float, meta: dict) -> Posterior:
         return Posterior(

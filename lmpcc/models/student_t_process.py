@@ -247,11 +247,7 @@ class StudentTProcess(ProbabilisticModel):
             kss = kernel_diag(self.covar_module, zs).detach()
             var = (t["scale"] * (kss - torch.einsum("iq,ij,jq->q", Ku, t["C"], Ku))).clamp_min(0.0)
             obs = var + t["scale"] * t["noise"]
-            return Prediction(
-                mean=self.transform.untransform_mean(mean),
-                variance=self.transform.untransform_variance(var),
-                observed_variance=self.transform.untransform_variance(obs),
-            )
+            return self.transform.untransform_prediction(mean, var, obs)
 
     def variance_scale(self) -> float:
         """The factor (nu + beta - 2)/(nu + n - 2) of the predictive covariance at the current state."""

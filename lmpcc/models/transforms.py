@@ -20,6 +20,8 @@ import math
 
 import torch
 
+from lmpcc.models.base import Prediction
+
 __all__ = ["Standardize", "as_transform", "check_inputs", "check_training_data"]
 
 
@@ -140,6 +142,16 @@ class Standardize(torch.nn.Module):
 
     def untransform_variance(self, var_std: torch.Tensor) -> torch.Tensor:
         return var_std * self.output_scale**2
+
+    def untransform_prediction(
+        self, mean: torch.Tensor, variance: torch.Tensor, observed_variance: torch.Tensor
+    ) -> Prediction:
+        """A :class:`~lmpcc.models.base.Prediction` in physical units from standardised moments."""
+        return Prediction(
+            mean=self.untransform_mean(mean),
+            variance=self.untransform_variance(variance),
+            observed_variance=self.untransform_variance(observed_variance),
+        )
 
     def log_jacobian(self, n: int) -> float:
         """``-n log(output_scale)``: add to a standardised log density to get the physical one."""
