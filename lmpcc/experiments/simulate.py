@@ -14,8 +14,8 @@ Output folder:
 ``summary.json`` keys (SI units unless the key says ``_kmh``):
 
 - ``scenario``, ``controller``, ``plant``: names; ``speed_kmh`` (entry speed as given), ``speed`` [m/s];
-  ``seed``; ``mu`` (plant friction override or null); ``solver``; ``ts`` [s] controller sampling
-  time; ``t_max`` [s].
+  ``seed``; ``mu`` (plant friction override or null); ``solver``; ``detection_range`` [m] (dlc-ca
+  override or null); ``ts`` [s] controller sampling time; ``t_max`` [s].
 - ``status`` (``completed`` | ``loss_of_control`` | ``failed`` | ``timeout``), ``reason``, ``passed``
   (completed and the footprint stayed on the track and off the obstacles), ``t_end`` [s].
 - ``track``: the footprint check (``passed``, ``x_first`` [m] CG x at the first violation,
@@ -198,7 +198,7 @@ def simulate(
     extra = {} if spec.detection_range is None else {"detection_range": spec.detection_range}
     scenario = get_scenario(spec.scenario, spec.speed, plant.params, **extra)
     controller = make_controller(spec.controller, plant, ts=spec.ts, solver=spec.solver)
-    meta = {
+    run_fields = {
         "scenario": spec.scenario,
         "controller": spec.controller,
         "plant": spec.plant,
@@ -208,8 +208,8 @@ def simulate(
         "mu": spec.mu,
         "solver": spec.solver,
         "detection_range": spec.detection_range,
-        "versions": _versions(),
     }
+    meta = {**run_fields, "versions": _versions()}
     result = closed_loop(
         controller,
         plant,
@@ -222,14 +222,7 @@ def simulate(
     )
     metrics = scenario_metrics(result, scenario, length=plant.params.length, width=plant.params.width)
     summary: dict[str, Any] = {
-        "scenario": spec.scenario,
-        "controller": spec.controller,
-        "plant": spec.plant,
-        "speed_kmh": spec.speed_kmh,
-        "speed": spec.speed,
-        "seed": spec.seed,
-        "mu": spec.mu,
-        "solver": spec.solver,
+        **run_fields,
         "ts": spec.ts,
         "t_max": spec.t_max,
         "status": result.status,
