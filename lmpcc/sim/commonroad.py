@@ -54,6 +54,7 @@ import numpy as np
 from lmpcc.config import check_range
 from lmpcc.sim import actuators as act
 from lmpcc.sim.plant import (
+    SensedPlant,
     ActuatorCommand,
     Measurement,
     PlantFailure,
@@ -184,7 +185,7 @@ class CommonRoadParams:
                 )
 
 
-class CommonRoadPlant:
+class CommonRoadPlant(SensedPlant):
     """The commonroad ``mb`` model as a :class:`~lmpcc.sim.plant.Plant` (module docstring).
 
     Attributes:
@@ -293,16 +294,6 @@ class CommonRoadPlant:
         self._t += h_total
         self._truth = None
         return self.measure()
-
-    def measure(self) -> Measurement:
-        """Sensor values at the current time (a fresh noise draw)."""
-        return self.sensors.noisy(self._t, self.true_state().signals())
-
-    def true_state(self) -> PlantTruth:
-        """Noise-free signals and tyre quantities (recomputed from the model's tyre functions)."""
-        if self._truth is None:
-            self._truth = self._evaluate_truth()
-        return self._truth
 
     # ------------------------------------------------------------------------------------------------
     def _fail(self, t: float, x: np.ndarray, reason: str) -> None:

@@ -21,6 +21,7 @@ import numpy as np
 from lmpcc.sim import double_track as dtm
 from lmpcc.sim.params import DoubleTrackParams
 from lmpcc.sim.plant import (
+    SensedPlant,
     ActuatorCommand,
     Measurement,
     PlantFailure,
@@ -49,7 +50,7 @@ def _named_state(x: np.ndarray) -> dict[str, float]:
     return d
 
 
-class DoubleTrackPlant:
+class DoubleTrackPlant(SensedPlant):
     """Double-track plant with Magic Formula tyres, wheel spin, actuator lags and noisy sensors.
 
     Args:
@@ -136,16 +137,6 @@ class DoubleTrackPlant:
         self._t = self._t + h_total
         self._truth = None
         return self.measure()
-
-    def measure(self) -> Measurement:
-        """Sensor values at the current time (a fresh noise draw)."""
-        return self.sensors.noisy(self._t, self.true_state().signals())
-
-    def true_state(self) -> PlantTruth:
-        """Noise-free state, forces and slips at the current time."""
-        if self._truth is None:
-            self._truth = self._evaluate_truth()
-        return self._truth
 
     # ------------------------------------------------------------------------------------------------
     def _evaluate_truth(self) -> PlantTruth:

@@ -31,6 +31,7 @@ __all__ = [
     "PlantFailure",
     "PlantInitialState",
     "PlantTruth",
+    "SensedPlant",
     "check_command",
     "check_dt",
     "find_failure",
@@ -257,6 +258,25 @@ def find_failure(
             f"(max {max_speed:g})"
         )
     return k, f"spin: |beta| = {abs(beta[k]):.3f} rad > {spin_beta:g} rad"
+
+
+class SensedPlant:
+    """Sensor read-out shared by the simulated plants.
+
+    A subclass keeps its time in ``_t``, its :class:`~lmpcc.sim.sensors.Sensors` in ``sensors``, sets
+    ``_truth = None`` after every state change and implements ``_evaluate_truth() -> PlantTruth``; the
+    truth is then computed at most once per state, however often it is read.
+    """
+
+    def measure(self) -> Measurement:
+        """Sensor values at the current time (a fresh noise draw)."""
+        return self.sensors.noisy(self._t, self.true_state().signals())
+
+    def true_state(self) -> PlantTruth:
+        """Noise-free state, forces and slips at the current time."""
+        if self._truth is None:
+            self._truth = self._evaluate_truth()
+        return self._truth
 
 
 @runtime_checkable
