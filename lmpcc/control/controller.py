@@ -5,12 +5,15 @@ Per call (``solve(measurement, t)``):
 1. build the augmented initial state x_0 = [X, Y, psi, v_x, v_y, r, theta, delta, F_xF, F_xR]: the pose and
    velocities from the measurement, theta by projecting (X, Y) onto the path (Newton from the previous
    plan's theta_1, global search as fallback), and the actuator states from the previous command (the
-   model has no actuator lag; ``actuator_source="measured"`` takes the measured ones instead);
+   model has no actuator lag; ``actuator_source="measured"`` takes the measured ones instead). An actuator
+   with a lag to compensate (``MPCCParams.steer_lag`` / ``fx_lag`` > 0) always starts from its measured
+   value: the plan then describes the actual actuator, and step 5 inverts the lag;
 2. prioritisation lambda from the TTC with the nearest obstacle ahead in the vehicle's lateral band,
    effective weights q_con (1 - 0.95 lambda) and q_obs lambda (when prioritisation is on);
 3. edges per stage at the x positions of the shifted previous plan, obstacle slots, hook parameters;
 4. solve the pre-built NLP from the shifted previous primal-dual solution;
-5. on success send (delta, F_xF, F_xR) of the predicted x_1. On a failed, non-finite, raising or late
+5. on success send (delta, F_xF, F_xR) of the predicted x_1 -- through the inverse of the first-order lag
+   for a compensated actuator (:func:`lag_compensated_command`). On a failed, non-finite, raising or late
    solve send the same entries of the shifted previous plan instead (``fallback=True``, the status says
    why); after ``max_consecutive_failures`` such calls in a row raise :class:`ControllerFailure` (the
    closed loop records it as a failed run with the reason).
@@ -48,7 +51,7 @@ from lmpcc.control.params import MPCCParams
 from lmpcc.control.path import ReferencePath
 from lmpcc.control.solvers import NLPSolver, SolveOutput
 
-__all__ = ["Command", "ControlResult", "ControllerFailure", "MPCCController"]
+__all__ = ["Command", "ControlResult", "ControllerFailure", "MPCCController", "lag_compensated_command"]
 
 
 @dataclass(frozen=True)
@@ -134,6 +137,16 @@ def _meas(m: Any, name: str, default: float | None = None) -> float:
     if not math.isfinite(v):
         raise ValueError(f"MPCCController: measurement.{name} = {v!r} is invalid: must be finite")
     return v
+
+
+def lag_compensated_command(target: float, current: float, tau: float, ts: float) -> float:
+    """Command c, held for ``ts``, that drives a first-order lag a' = (c - a) / tau from ``current`` to
+    ``target``: a(ts) = c + (a(0) - c) e^{-ts/tau}, so c = (target - e^{-ts/tau} current) / (1 - e^{-ts/tau});
+    ``tau`` = 0 (no lag) gives c = target. Units of the actuator; tau, ts in s."""
+    if tau <= 0.0:
+        return float(target)
+    decay = math.exp(-ts / tau)
+    return float((target - decay * current) / (1.0 - decay))
 
 
 class MPCCController:
@@ -257,10 +270,26 @@ class MPCCController:
             else float(path.heading(proj.theta))
         )
         psi = psi + 2.0 * math.pi * round((ref_psi - psi) / (2.0 * math.pi))
+        last = self._last_command
         if self.actuator_source == "measured":
             act = np.array([_meas(m, "delta", 0.0), _meas(m, "fx_front", 0.0), _meas(m, "fx_rear", 0.0)])
         else:
-            act = self._last_command
+            act = last.copy()
+        if self.params.steer_lag > 0.0:
+            act[0] = _meas(m, "delta", float(last[0]))
+        if self.params.fx_lag > 0.0:
+            act[1] = _meas(m, "fx_front", float(last[1]))
+            act[2] = _meas(m, "fx_rear", float(last[2]))
+        # a measured actuator just past a bound of the plan (e.g. a few newtons of front drive from the
+        # wheel dynamics) would make the NLP infeasible at x_0
+        lim = self.vehicle.limits
+        act = np.array(
+            [
+                float(np.clip(act[0], -lim.steer_max, lim.steer_max)),
+                min(float(act[1]), 0.0),
+                min(float(act[2]), lim.fx_rear_drive_max),
+            ]
+        )
         return np.array(
             [
                 X,
@@ -358,7 +387,13 @@ class MPCCController:
             self._known = known
             veh = self.vehicle
             self._obstacle_slots = costs.obstacle_slots(
-                known, self.params.max_obstacles, veh.length, veh.width, self.params.obstacle_margin
+                known,
+                self.params.max_obstacles,
+                veh.length,
+                veh.width,
+                self.params.obstacle_margin,
+                self.params.obstacle_discs,
+                self.params.obstacle_order,
             )
 
     def solve(self, measurement: Any, t: float | None = None) -> ControlResult:
@@ -427,11 +462,13 @@ class MPCCController:
         self._last_status = status
         x1 = self._X[1]
         lim = veh.limits
+        ts = prm.ts
         cmd = np.array(
             [
-                float(np.clip(x1[IDELTA], -lim.steer_max, lim.steer_max)),
-                float(min(x1[IFXF], 0.0)),
-                float(min(x1[IFXR], lim.fx_rear_drive_max)),
+                float(np.clip(lag_compensated_command(x1[IDELTA], x0[IDELTA], prm.steer_lag, ts),
+                              -lim.steer_max, lim.steer_max)),
+                float(min(lag_compensated_command(x1[IFXF], x0[IFXF], prm.fx_lag, ts), 0.0)),
+                float(min(lag_compensated_command(x1[IFXR], x0[IFXR], prm.fx_lag, ts), lim.fx_rear_drive_max)),
             ]
         )
         self._last_command = cmd

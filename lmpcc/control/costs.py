@@ -1,12 +1,20 @@
 """Obstacle, road-edge and prioritisation terms of the MPCC cost (vehicle-mpcc.md §7).
 
-Obstacle j is an ellipse in its own frame (centre (x_j, y_j), heading psi_j) with semi-axes
-a_j = L_o/2 + l_veh/2 + margin and b_j = W_o/2 + w/2 + margin. For a CG position p,
+Obstacle j is a superellipse of even order n in its own frame (centre (x_j, y_j), heading psi_j). For a
+point p of the body,
 
-    [dx', dy'] = R(psi_j)^T (p - c_j),     h_j = (dx'/a_j)^2 + (dy'/b_j)^2,
-    e_Obs,j = exp(-c_obs (sqrt(h_j) - 1))               (= 1 on the inflated boundary)
+    [dx', dy'] = R(psi_j)^T (p - c_j),     h_j = (dx'/a_j)^n + (dy'/b_j)^n,
+    e_Obs,j = exp(-c_obs (h_j^(1/n) - 1))               (= 1 on the inflated boundary)
 
-and the soft constraint h_j >= 1 - s_obs. Road edge k is a line with unit normal n_k pointing into the
+and the soft constraint h_j >= 1 - s_obs. The paper's form (``MPCCParams.obstacle_discs`` = 0) is the
+ellipse n = 2 around the CG with a_j = L_o/2 + l/2 + margin and b_j = W_o/2 + w/2 + margin. That ellipse
+lies inside the inflated rectangle near its corners, and the CG point ignores the body's yaw, so a car
+returning to its lane at psi = -0.25 rad touched the end of the obstacle while the cost saw clearance.
+The default covers the body with n_d discs on its axis, centres at s_i = (l/2)(2i - 1 - n_d)/n_d and
+radius r = sqrt((l/(2 n_d))^2 + (w/2)^2), each kept out of the order-n superellipse with
+a_j = L_o/2 + r + delta + margin, b_j = W_o/2 + r + delta + margin, where delta is the smallest inflation
+for which the rounded rectangle "obstacle plus disc" lies inside (for O1 of the DLC-CA, 11 x 2.3 m:
+delta = 1.14 / 0.35 / 0.145 / 0.07 m at n = 2 / 4 / 6 / 8; default n = 6). Road edge k is a line with unit normal n_k pointing into the
 road and offset c_k; the signed clearances of the front and rear body corners on the edge's side
 (length l, width w, heading psi) are
 
@@ -39,6 +47,8 @@ __all__ = [
     "edge_clearances",
     "edge_error",
     "edge_slots",
+    "body_discs",
+    "covering_inflation",
     "obstacle_error",
     "obstacle_h",
     "obstacle_slots",
@@ -56,20 +66,50 @@ cone slot (``cone`` = 1) the position of the end cone of a cone line (``cx``, ``
 _FAR = 1e5  # an inactive obstacle slot sits here, far from any course
 
 
-def obstacle_h(x: Any, y: Any, p: Any) -> Any:
-    """Ellipse level h = (dx'/a)^2 + (dy'/b)^2 of position (x, y) for obstacle parameters ``p`` (7 entries)."""
+def obstacle_h(x: Any, y: Any, p: Any, order: int = 2) -> Any:
+    """Superellipse level h = (dx'/a)^n + (dy'/b)^n (n = ``order``, even) of position (x, y) for obstacle
+    parameters ``p`` (7 entries); n = 2 is the ellipse."""
     dx = x - p[0]
     dy = y - p[1]
     lx = p[2] * dx + p[3] * dy
     ly = -p[3] * dx + p[2] * dy
-    return (lx / p[4]) ** 2 + (ly / p[5]) ** 2
+    return (lx / p[4]) ** order + (ly / p[5]) ** order
 
 
-def obstacle_error(h: Any, decay: float) -> Any:
-    """e_Obs = exp(-decay (sqrt(h) - 1)); sqrt is smoothed by 1e-6 so it stays differentiable at h = 0."""
-    sqrt = ca.sqrt if isinstance(h, (ca.SX, ca.MX, ca.DM)) else np.sqrt
-    exp = ca.exp if isinstance(h, (ca.SX, ca.MX, ca.DM)) else np.exp
-    return exp(-decay * (sqrt(h + 1e-6) - 1.0))
+def obstacle_error(h: Any, decay: float, order: int = 2) -> Any:
+    """e_Obs = exp(-decay (h^(1/n) - 1)); the root is smoothed by 1e-6 so it stays differentiable at h = 0."""
+    sym = isinstance(h, (ca.SX, ca.MX, ca.DM))
+    exp = ca.exp if sym else np.exp
+    return exp(-decay * ((h + 1e-6) ** (1.0 / order) - 1.0))
+
+
+def covering_inflation(half_length: float, half_width: float, radius: float, order: int) -> float:
+    """Smallest delta [m] for which the rectangle (half sizes [m]) grown by a disc of ``radius`` [m] lies
+    inside the order-``order`` superellipse with semi-axes half_length + radius + delta and
+    half_width + radius + delta (bisection to 1 mm over the rounded corner)."""
+    if radius <= 0.0:
+        return 0.0
+    th = np.linspace(0.0, 0.5 * math.pi, 181)
+    px, py = half_length + radius * np.cos(th), half_width + radius * np.sin(th)
+    lo, hi = 0.0, 2.0 * (half_length + half_width + radius)
+    while hi - lo > 1e-3:
+        mid = 0.5 * (lo + hi)
+        a, b = half_length + radius + mid, half_width + radius + mid
+        if np.max((px / a) ** order + (py / b) ** order) <= 1.0:
+            hi = mid
+        else:
+            lo = mid
+    return hi
+
+
+def body_discs(length: float, width: float, n_discs: int) -> tuple[tuple[float, ...], float]:
+    """Offsets s_i [m] along the body axis of the n_d discs covering a length x width footprint, and their
+    common radius r [m] (module docstring); n_d = 0 gives the CG point ((0,), 0)."""
+    if n_discs == 0:
+        return (0.0,), 0.0
+    half = 0.5 * length / n_discs
+    offsets = tuple(0.5 * length * (2 * i - 1 - n_discs) / n_discs for i in range(1, n_discs + 1))
+    return offsets, math.hypot(half, 0.5 * width)
 
 
 def edge_clearances(
@@ -118,11 +158,18 @@ def edge_error(d: Any, decay: float) -> Any:
 
 
 def obstacle_slots(
-    obstacles: Sequence[Any], n_slots: int, vehicle_length: float, vehicle_width: float, margin: float
+    obstacles: Sequence[Any],
+    n_slots: int,
+    vehicle_length: float,
+    vehicle_width: float,
+    margin: float,
+    n_discs: int = 0,
+    order: int = 2,
 ) -> np.ndarray:
     """(n_slots, 7) obstacle parameters from scenario obstacles (``x_centre, y_centre, length, width, heading``).
 
-    Raises ``ValueError`` if there are more obstacles than slots.
+    The semi-axes are inflated by half the body (``n_discs`` = 0, the CG-point ellipse) or by the radius of
+    the body discs, plus ``margin``. Raises ``ValueError`` if there are more obstacles than slots.
     """
     if len(obstacles) > n_slots:
         raise ValueError(
@@ -134,16 +181,15 @@ def obstacle_slots(
     out[:, 2] = 1.0
     out[:, 4] = 1.0
     out[:, 5] = 1.0
+    _, radius = body_discs(vehicle_length, vehicle_width, n_discs)
     for i, ob in enumerate(obstacles):
-        out[i] = (
-            ob.x_centre,
-            ob.y_centre,
-            math.cos(ob.heading),
-            math.sin(ob.heading),
-            0.5 * ob.length + 0.5 * vehicle_length + margin,
-            0.5 * ob.width + 0.5 * vehicle_width + margin,
-            1.0,
-        )
+        if n_discs == 0:
+            a = 0.5 * ob.length + 0.5 * vehicle_length
+            b = 0.5 * ob.width + 0.5 * vehicle_width
+        else:
+            grow = radius + covering_inflation(0.5 * ob.length, 0.5 * ob.width, radius, order)
+            a, b = 0.5 * ob.length + grow, 0.5 * ob.width + grow
+        out[i] = (ob.x_centre, ob.y_centre, math.cos(ob.heading), math.sin(ob.heading), a + margin, b + margin, 1.0)
     return out
 
 

@@ -33,7 +33,8 @@ with a_j the active flags. Constraints: x_0 = measured x (equality on a paramete
 |delta| <= delta_max, |delta_dot| <= rate_max, F_x,F in [-, 0], F_x,R <= drive_max, |F_x_dot| <= rate_max,
 v_x >= vx_min, 0 <= v_theta <= factor v_ref (set per call in the variable bounds), the friction limits
 |F_x,i| <= friction_fraction mu F_z,i (as stage constraints, F_z with load transfer), the soft obstacle
-constraints a_j (h_j - 1) + s >= 0 and soft edge constraints a_k d_k,f/r + s >= 0 (front and rear corner,
+constraints a_j (h_j(p_i) - 1) + s >= 0 for each body disc centre p_i (one slack per obstacle; the cost
+term is the mean of e_Obs^2 over the discs; :mod:`lmpcc.control.costs`) and soft edge constraints a_k d_k,f/r + s >= 0 (front and rear corner,
 one slack) at x_0..x_{N-1} (an inactive slot, a = 0, gets a constant offset instead so that its row never
 duplicates the bound s >= 0), and optionally the soft friction circle
 F_x,i^2 + (F_y,i + dF_y,i)^2 <= (mu F_z,i)^2 (+ s, in kN^2). The friction rows of x_0 are kept but not
@@ -312,6 +313,12 @@ class MPCCFormulation:
         body = self.model.rhs(x6, u3, d, ax)
         return ca.vertcat(body, u[IVTHETA], u[IDDELTA], u[IDFXF], u[IDFXR])
 
+    def _disc_points(self, x: Any) -> list[tuple[Any, Any]]:
+        """Centres (X + s_i cos psi, Y + s_i sin psi) of the body discs kept out of the obstacles."""
+        offsets, _ = costs.body_discs(self.vehicle.length, self.vehicle.width, self.params.obstacle_discs)
+        c, s = ca.cos(x[IPSI]), ca.sin(x[IPSI])
+        return [(x[IX] + o * c, x[IY] + o * s) if o else (x[IX], x[IY]) for o in offsets]
+
     def _build(self) -> None:
         N, ts, prm = self.N, self.ts, self.params
         veh = self.vehicle
@@ -375,6 +382,7 @@ class MPCCFormulation:
         half_l_e = half_l + prm.edge_margin
         mu = veh.tyre.mu
         ff = prm.friction_fraction
+        n_ord = prm.obstacle_order
         lim = veh.limits
 
         w_parts, lbw, ubw = [], [], []
@@ -437,10 +445,10 @@ class MPCCFormulation:
             # soft obstacle constraints at x_k
             for j in range(self.n_obs):
                 pj = obs[:, j]
-                h = costs.obstacle_h(xk[IX], xk[IY], pj)
-                g_parts.append(pj[6] * (h - 1.0) + (1.0 - pj[6]) * _OFF + sk[j])
-                lbg.append(np.zeros(1))
-                ubg.append(np.full(1, np.inf))
+                hs = [costs.obstacle_h(px, py, pj, n_ord) for px, py in self._disc_points(xk)]
+                g_parts.append(ca.vertcat(*[pj[6] * (h - 1.0) + (1.0 - pj[6]) * _OFF + sk[j] for h in hs]))
+                lbg.append(np.zeros(len(hs)))
+                ubg.append(np.full(len(hs), np.inf))
             for e in range(self.n_edge):
                 pe = edg[(k * self.n_edge + e) * nef : (k * self.n_edge + e + 1) * nef]
                 a_f, a_r = pe[4], pe[5]
@@ -490,8 +498,12 @@ class MPCCFormulation:
             terms["velocity"] += W["q_vel"] * (xi[IVX] - v_ref) ** 2
             for j in range(self.n_obs):
                 pj = obs[:, j]
-                e = costs.obstacle_error(costs.obstacle_h(xi[IX], xi[IY], pj), prm.obstacle_decay)
-                terms["obstacle"] += W["q_obs"] * pj[6] * e**2
+                pts = self._disc_points(xi)
+                e2 = sum(
+                    costs.obstacle_error(costs.obstacle_h(px, py, pj, n_ord), prm.obstacle_decay, n_ord) ** 2
+                    for px, py in pts
+                )
+                terms["obstacle"] += W["q_obs"] * pj[6] * e2 / len(pts)
             for e_ in range(self.n_edge):
                 pe = edg[(i * self.n_edge + e_) * nef : (i * self.n_edge + e_ + 1) * nef]
                 d_f, d_r = costs.edge_clearances(xi[IX], xi[IY], xi[IPSI], pe, half_w_e, half_l_e)

@@ -231,7 +231,11 @@ class MPCCParams:
             plan's theta (NLP parameters; cheap derivatives), with theta kept within +-``path_window`` of
             the expansion point; ``"global"`` -- CasADi B-spline interpolants of the whole path.
         path_window: half-width of the theta box around each expansion point with the local model [m].
-        obstacle_margin: clearance added to both ellipse semi-axes [m].
+        obstacle_margin: clearance added to both semi-axes of the obstacle shape [m].
+        obstacle_discs: number n_d of discs on the body axis that must each stay out of an obstacle
+            (:mod:`lmpcc.control.costs`); 0 is the paper's CG point with the ellipse inflated by half the
+            body, which misses the corners and the yaw of the body [-].
+        obstacle_order: even exponent n of the superellipse obstacle shape, 2 = ellipse [-].
         edge_margin: clearance the soft edge constraint keeps between the body footprint and an edge [m]
             (the constraint is soft and a real-time iteration is not converged, so a few centimetres of
             margin keep the footprint check clean).
@@ -243,6 +247,12 @@ class MPCCParams:
         ttc_scale: width of the sigmoid in lambda [s].
         con_reduction: q_con,eff = q_con (1 - con_reduction lambda) [-].
         prioritisation: ``None`` follows the scenario's flag; True/False overrides it.
+        steer_lag: time constant tau of a first-order steering actuator, d delta/dt = (delta_c - delta) / tau,
+            that the controller compensates (0: no lag, the command is the plan's delta at T_s) [s]. With
+            tau > 0 the plan's actuator state is the *actual* steering angle, x_0 takes the measured one, and
+            the command held over the first stage is the one that brings the lag from delta_0 to the plan's
+            delta_1 in T_s: delta_c = (delta_1 - e^{-T_s/tau} delta_0) / (1 - e^{-T_s/tau}).
+        fx_lag: the same for the longitudinal-force actuators of both axles [s].
         weights: cost weights.
         solver: solver back-end and limits.
     """
@@ -258,6 +268,8 @@ class MPCCParams:
     path_model: str = "local"
     path_window: float = 4.0
     obstacle_margin: float = 0.3
+    obstacle_discs: int = 3
+    obstacle_order: int = 6
     edge_margin: float = 0.05
     obstacle_decay: float = 3.0
     edge_decay: float = 2.0
@@ -267,6 +279,8 @@ class MPCCParams:
     ttc_scale: float = 0.2
     con_reduction: float = 0.95
     prioritisation: bool | None = None
+    steer_lag: float = 0.0
+    fx_lag: float = 0.0
     weights: MPCCWeights = field(default_factory=MPCCWeights)
     solver: SolverParams = field(default_factory=SolverParams)
 
@@ -288,6 +302,10 @@ class MPCCParams:
             )
         check_range(o, "path_window", self.path_window, 0.0, 100.0, unit="m")
         check_range(o, "obstacle_margin", self.obstacle_margin, 0.0, 10.0, low_open=False, unit="m")
+        _check_int(o, "obstacle_discs", self.obstacle_discs, 0, 10)
+        _check_int(o, "obstacle_order", self.obstacle_order, 2, 12)
+        if self.obstacle_order % 2:
+            raise ValueError(f"{o}.obstacle_order = {self.obstacle_order!r} is invalid: expected an even integer")
         check_range(o, "edge_margin", self.edge_margin, 0.0, 5.0, low_open=False, unit="m")
         check_range(o, "obstacle_decay", self.obstacle_decay, 0.0, 100.0)
         check_range(o, "edge_decay", self.edge_decay, 0.0, 100.0, unit="1/m")
@@ -296,6 +314,8 @@ class MPCCParams:
         check_range(o, "ttc_threshold", self.ttc_threshold, 0.0, 60.0, unit="s")
         check_range(o, "ttc_scale", self.ttc_scale, 0.0, 60.0, unit="s")
         check_range(o, "con_reduction", self.con_reduction, 0.0, 1.0, low_open=False, high_open=False)
+        check_range(o, "steer_lag", self.steer_lag, 0.0, 5.0, low_open=False, unit="s")
+        check_range(o, "fx_lag", self.fx_lag, 0.0, 5.0, low_open=False, unit="s")
         if self.prioritisation is not None and not isinstance(self.prioritisation, bool):
             raise ValueError(
                 f"{o}.prioritisation = {self.prioritisation!r} is invalid: expected true, false or none"

@@ -145,12 +145,31 @@ def make_plant(name: str, *, mu: float | None = None, seed: int = 0) -> Any:
     raise ValueError(f"plant = {name!r} is invalid: allowed {', '.join(map(repr, PLANTS))}")
 
 
-def _mpcc_params(ts: float, solver: str) -> Any:
+def actuator_lags(plant: Any) -> tuple[float, float]:
+    """(steering, longitudinal-force) lag time constants [s] of ``plant``'s actuators, (0, 0) if it has none.
+
+    The controllers are given them as they are given the nominal vehicle parameters: an actuator's
+    bandwidth is a data-sheet value, and a lag the MPC does not compensate (50 ms on the steering) set
+    the limit of every MPCC on the DLC (baseline and oracle alike failed at 65 km/h at the same spot;
+    with the lags compensated the baseline passes 70 km/h)."""
+    act = getattr(getattr(plant, "config", None), "actuators", None)
+    if act is None:
+        return 0.0, 0.0
+    return float(act.steer_tau), float(act.fx_tau)
+
+
+def _mpcc_params(ts: float, solver: str, plant: Any = None) -> Any:
     from lmpcc.control.params import MPCCParams, SolverParams
 
     if solver not in SOLVER_CHOICES:
         raise ValueError(f"solver = {solver!r} is invalid: allowed {', '.join(map(repr, SOLVER_CHOICES))}")
-    return MPCCParams(ts=ts, solver=SolverParams.rti() if solver == "rti" else SolverParams(name=solver))
+    steer_lag, fx_lag = actuator_lags(plant)
+    return MPCCParams(
+        ts=ts,
+        solver=SolverParams.rti() if solver == "rti" else SolverParams(name=solver),
+        steer_lag=steer_lag,
+        fx_lag=fx_lag,
+    )
 
 
 def make_controller(name: str, plant: Any, *, ts: float = 0.05, solver: str = "ipopt") -> Any:
@@ -163,11 +182,11 @@ def make_controller(name: str, plant: Any, *, ts: float = 0.05, solver: str = "i
         from lmpcc.control.controller import MPCCController
         from lmpcc.vehicle.single_track import SingleTrack
 
-        return MPCCController(SingleTrack(plant.params, tyre="smooth"), _mpcc_params(ts, solver), name="mpcc")
+        return MPCCController(SingleTrack(plant.params, tyre="smooth"), _mpcc_params(ts, solver, plant), name="mpcc")
     if name == "oracle":
         from lmpcc.control.oracle import oracle_controller
 
-        return oracle_controller(plant, ts=ts, params=_mpcc_params(ts, solver))
+        return oracle_controller(plant, ts=ts, params=_mpcc_params(ts, solver, plant))
     raise ValueError(f"controller = {name!r} is invalid: allowed {', '.join(map(repr, CONTROLLERS))}")
 
 
