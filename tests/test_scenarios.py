@@ -156,5 +156,5 @@ def test_dlc_ca_obstacles_appear_late_by_default():
     from lmpcc.scenarios import dlc_ca
     from lmpcc.scenarios.iso3888 import DEFAULT_DETECTION_RANGE
 
-    assert dlc_ca(1.85, 18.0).detection_range == DEFAULT_DETECTION_RANGE == 20.0
+    assert dlc_ca(1.85, 18.0).detection_range == DEFAULT_DETECTION_RANGE == 15.0
     assert dlc_ca(1.85, 18.0, detection_range=None).detection_range is None

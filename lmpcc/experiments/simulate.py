@@ -74,7 +74,7 @@ class SimulationSpec:
         mu: tyre-road friction of the plant; ``None`` keeps the plant's default.
         solver: MPCC solver (:data:`SOLVER_CHOICES`; ignored by the pursuit controller).
         detection_range: ``dlc-ca`` only: obstacles become known to the controller within this distance of
-            the vehicle's front [m]; ``None``: the scenario's default (20 m).
+            the vehicle's front [m]; ``None``: the scenario's default (15 m).
     """
 
     scenario: str = "dlc"
@@ -354,7 +354,7 @@ def add_plant_and_solver_arguments(p: argparse.ArgumentParser) -> None:
         type=float,
         default=None,
         help="dlc-ca: obstacles become known within this distance of the car's front [m] "
-        "(default: the scenario's 20 m; a large value makes them known from the start)",
+        "(default: the scenario's 15 m; a large value makes them known from the start)",
     )
 
 

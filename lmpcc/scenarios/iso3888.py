@@ -161,7 +161,7 @@ def dlc(
     )
 
 
-DEFAULT_DETECTION_RANGE = 20.0
+DEFAULT_DETECTION_RANGE = 15.0
 """Distance [m] from the vehicle's front at which the dlc-ca obstacles become known to the controller."""
 
 
@@ -179,10 +179,10 @@ def dlc_ca(
     ``detection_range`` [m]: the obstacles become known to the controller only when they are that close to
     the vehicle's front (``None``: known from the start). Known from the start, the wide corridor lets the
     controller begin the swerve a whole horizon early and the baseline MPCC passed up to about 100 km/h,
-    even at mu = 0.8: not at the limit of handling. With the default 20 m (an obstacle that appears about
-    1.1 s ahead at 65 km/h) the baseline passes 60 km/h and fails at 65 km/h, as in the paper, but passes
-    again at 70-80 km/h (measured on the high-fidelity plant with IPOPT), so this set-up is not yet a
-    monotonic handling limit.
+    even at mu = 0.8: not at the limit of handling. The default 15 m (an obstacle that appears 0.8 s ahead
+    at 65 km/h) makes the course an evasive manoeuvre. Measured on the high-fidelity plant (IPOPT, lags
+    compensated, seed 0): the baseline MPCC passes 55-65 km/h and fails at 70, 75 and 80 km/h; the oracle
+    passes 70 km/h and fails at 75 km/h. With 20 m the baseline passed up to 75 km/h.
 
     Same layout as :func:`dlc`; O1 blocks lane 1 over the offset-lane section (x = 125.5-136.5 m at the
     default entry) and O2 blocks the offset lane over the exit-lane section (x = 149-161 m). The road
