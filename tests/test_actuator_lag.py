@@ -10,7 +10,8 @@ import pytest
 from lmpcc.control.closed_loop import run
 from lmpcc.control.controller import MPCCController, lag_compensated_command
 from lmpcc.control.params import MPCCParams
-from lmpcc.experiments.simulate import actuator_lags, make_controller, make_plant
+from lmpcc.experiments.simulate import make_controller, make_plant
+from lmpcc.sim import actuator_lags
 from lmpcc.scenarios import get_scenario
 from lmpcc.vehicle.single_track import SingleTrack
 

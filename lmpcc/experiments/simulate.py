@@ -145,30 +145,27 @@ def make_plant(name: str, *, mu: float | None = None, seed: int = 0) -> Any:
     raise ValueError(f"plant = {name!r} is invalid: allowed {', '.join(map(repr, PLANTS))}")
 
 
-def actuator_lags(plant: Any) -> tuple[float, float]:
-    """(steering, longitudinal-force) lag time constants [s] of ``plant``'s actuators, (0, 0) if it has none.
-
-    The controllers are given them as they are given the nominal vehicle parameters: an actuator's
-    bandwidth is a data-sheet value, and a lag the MPC does not compensate (50 ms on the steering) set
-    the limit of every MPCC on the DLC (baseline and oracle alike failed at 65 km/h at the same spot;
-    with the lags compensated the baseline passes 70 km/h)."""
-    act = getattr(getattr(plant, "config", None), "actuators", None)
-    if act is None:
-        return 0.0, 0.0
-    return float(act.steer_tau), float(act.fx_tau)
+RTI_EDGE_MARGIN = 0.15
+"""Edge margin [m] of the real-time-iteration MPCC. One SQP step is not a converged plan, and the body
+side overshoots the planned clearance of the lane-2 end cone by a few centimetres; measured on the DLC
+(high-fidelity plant, lags compensated): 0.05 m (the IPOPT default) fails 60 km/h, 0.15 m passes 60 km/h
+and misses 65 km/h by 5 mm, 0.25 m misses 65 km/h by 11 cm (IPOPT itself passes 70 km/h)."""
 
 
 def _mpcc_params(ts: float, solver: str, plant: Any = None) -> Any:
     from lmpcc.control.params import MPCCParams, SolverParams
+    from lmpcc.sim.factory import actuator_lags
 
     if solver not in SOLVER_CHOICES:
         raise ValueError(f"solver = {solver!r} is invalid: allowed {', '.join(map(repr, SOLVER_CHOICES))}")
     steer_lag, fx_lag = actuator_lags(plant)
+    extra = {"edge_margin": RTI_EDGE_MARGIN} if solver == "rti" else {}
     return MPCCParams(
         ts=ts,
         solver=SolverParams.rti() if solver == "rti" else SolverParams(name=solver),
         steer_lag=steer_lag,
         fx_lag=fx_lag,
+        **extra,
     )
 
 

@@ -9,7 +9,7 @@ from lmpcc.sim.actuators import ActuatorParams
 from lmpcc.sim.commonroad import CommonRoadParams, CommonRoadPlant, commonroad_vehicle_params
 from lmpcc.sim.double_track import DoubleTrack
 from lmpcc.sim.double_track_plant import DoubleTrackPlant, DoubleTrackTruth
-from lmpcc.sim.factory import PLANTS, make_plant
+from lmpcc.sim.factory import PLANTS, actuator_lags, make_plant
 from lmpcc.sim.params import DoubleTrackParams
 from lmpcc.sim.plant import (
     SIGNALS,
@@ -41,6 +41,7 @@ __all__ = [
     "PlantTruth",
     "SensorParams",
     "Sensors",
+    "actuator_lags",
     "commonroad_vehicle_params",
     "make_plant",
 ]
