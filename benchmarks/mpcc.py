@@ -59,7 +59,8 @@ TARGET_MAX_MS = 50.0
 
 def solver_set(args: argparse.Namespace) -> dict[str, SolverParams]:
     """The driving fast path first, then IPOPT, then (optionally) the other candidates."""
-    fast = SolverParams.rti(qpsol=args.qpsol, max_iter=args.fast_iter)
+    extra = {} if args.fast_tol_du is None else {"sqp_tol_du": args.fast_tol_du}
+    fast = SolverParams.rti(qpsol=args.qpsol, max_iter=args.fast_iter, **extra)
     out = {"fast": fast, "ipopt": SolverParams(name="ipopt")}
     if args.candidates:
         out.update(
@@ -106,6 +107,18 @@ def main(argv: list[str] | None = None) -> dict:
         default=3,
         help="largest number of SQP iterations of the fast path (default 3; it stops at feasibility)",
     )
+    ap.add_argument(
+        "--fast-tol-du",
+        type=float,
+        default=None,
+        help="dual-infeasibility tolerance of the fast path (default: SolverParams.rti()'s)",
+    )
+    ap.add_argument(
+        "--edge-margin",
+        type=float,
+        default=MPCCParams().edge_margin,
+        help="MPCCParams.edge_margin of every solver [m] (default: the MPCCParams default)",
+    )
     ap.add_argument("--candidates", action="store_true", help="also shadow-run the other fast-path options")
     ap.add_argument("--max-steps", type=int, default=0, help="stop after this many steps (0: run to x_end)")
     ap.add_argument("--out", default="results/bench_mpcc", help="output directory for summary.json")
@@ -123,7 +136,7 @@ def main(argv: list[str] | None = None) -> dict:
         t0 = time.perf_counter()
         ctrls[name] = MPCCController(
             SingleTrack(veh, tyre="smooth"),
-            MPCCParams(solver=sp, load_transfer=lt),
+            MPCCParams(solver=sp, load_transfer=lt, edge_margin=args.edge_margin, max_obstacles=len(sc.obstacles)),
             name=name,
             actuator_source="measured",
         )

@@ -186,11 +186,15 @@ class SolverParams:
     def rti(cls, qpsol: str = "hpipm", **kwargs) -> SolverParams:
         """The fast path: an adaptive real-time iteration. One SQP step (HPIPM, exact Hessian) from the
         shifted previous solution; a second and third only while the constraint violation exceeds 0.02
-        (scaled units); an iterate with a violation up to 0.1 is accepted at the limit.
+        or the dual infeasibility exceeds 30 (scaled units); an iterate with a violation up to 0.1 is
+        accepted at the limit.
 
-        Measured on the 60 km/h DLC (nominal plant): 1.01 iterations per call on average, no fallback,
-        track passed. A fixed single iteration let the dynamics violation build up to 0.2 near the
-        lane-3 gate (24 of 280 calls rejected and the run failed the gate).
+        Measured on the 60 km/h DLC (``benchmarks/mpcc.py``, nominal plant, one core): 1.7 iterations
+        per call, median 8.9 ms, maximum 32 ms, no fallback, track passed. Feasibility alone
+        (``sqp_tol_du`` = 1e12) took 1.0 iterations but the plan was not converged where the horizon
+        reaches the offset lane, and the car cut its end cone (nominal plant at 60 km/h, high-fidelity
+        plant at 60 km/h). A fixed single iteration let the dynamics violation build up to 0.2 near
+        that gate (24 of 280 calls rejected).
         """
         opts = {
             "name": "sqp",
@@ -198,7 +202,7 @@ class SolverParams:
             "max_iter": 3,
             "sqp_min_iter": 1,
             "sqp_tol_pr": 0.02,
-            "sqp_tol_du": 1e12,
+            "sqp_tol_du": 30.0,
             "sqp_max_infeasibility": 0.1,
         }
         opts.update(kwargs)

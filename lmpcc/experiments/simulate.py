@@ -145,21 +145,16 @@ def make_plant(name: str, *, mu: float | None = None, seed: int = 0) -> Any:
     raise ValueError(f"plant = {name!r} is invalid: allowed {', '.join(map(repr, PLANTS))}")
 
 
-RTI_EDGE_MARGIN = 0.15
-"""Edge margin [m] of the real-time-iteration MPCC. One SQP step is not a converged plan, and the body
-side overshoots the planned clearance of the lane-2 end cone by a few centimetres; measured on the DLC
-(high-fidelity plant, lags compensated): 0.05 m (the IPOPT default) fails 60 km/h, 0.15 m passes 60 km/h
-and misses 65 km/h by 5 mm, 0.25 m misses 65 km/h by 11 cm (IPOPT itself passes 70 km/h)."""
-
-
-def _mpcc_params(ts: float, solver: str, plant: Any = None) -> Any:
+def _mpcc_params(ts: float, solver: str, plant: Any = None, max_obstacles: int | None = None) -> Any:
     from lmpcc.control.params import MPCCParams, SolverParams
     from lmpcc.sim.factory import actuator_lags
 
     if solver not in SOLVER_CHOICES:
         raise ValueError(f"solver = {solver!r} is invalid: allowed {', '.join(map(repr, SOLVER_CHOICES))}")
     steer_lag, fx_lag = actuator_lags(plant)
-    extra = {"edge_margin": RTI_EDGE_MARGIN} if solver == "rti" else {}
+    extra: dict[str, Any] = {}
+    if max_obstacles is not None:
+        extra["max_obstacles"] = int(max_obstacles)
     return MPCCParams(
         ts=ts,
         solver=SolverParams.rti() if solver == "rti" else SolverParams(name=solver),
@@ -169,8 +164,13 @@ def _mpcc_params(ts: float, solver: str, plant: Any = None) -> Any:
     )
 
 
-def make_controller(name: str, plant: Any, *, ts: float = 0.05, solver: str = "ipopt") -> Any:
-    """The controller ``name`` set up for ``plant`` (its nominal parameters; the oracle its physics)."""
+def make_controller(
+    name: str, plant: Any, *, ts: float = 0.05, solver: str = "ipopt", max_obstacles: int | None = None
+) -> Any:
+    """The controller ``name`` set up for ``plant`` (its nominal parameters and actuator lags; the oracle
+    its physics). ``max_obstacles`` sizes the MPCC's obstacle slots (default ``MPCCParams``'s 2);
+    :func:`simulate` sizes them to the scenario, since every unused slot still costs its constraint rows
+    in each solve (on the DLC, none instead of two: fast-path median 11.8 -> 8.9 ms)."""
     if name == "pursuit":
         from lmpcc.control.pursuit import PursuitController
 
@@ -179,11 +179,11 @@ def make_controller(name: str, plant: Any, *, ts: float = 0.05, solver: str = "i
         from lmpcc.control.controller import MPCCController
         from lmpcc.vehicle.single_track import SingleTrack
 
-        return MPCCController(SingleTrack(plant.params, tyre="smooth"), _mpcc_params(ts, solver, plant), name="mpcc")
+        return MPCCController(SingleTrack(plant.params, tyre="smooth"), _mpcc_params(ts, solver, plant, max_obstacles), name="mpcc")
     if name == "oracle":
         from lmpcc.control.oracle import oracle_controller
 
-        return oracle_controller(plant, ts=ts, params=_mpcc_params(ts, solver, plant))
+        return oracle_controller(plant, ts=ts, params=_mpcc_params(ts, solver, plant, max_obstacles))
     raise ValueError(f"controller = {name!r} is invalid: allowed {', '.join(map(repr, CONTROLLERS))}")
 
 
@@ -213,7 +213,9 @@ def simulate(
     plant = make_plant(spec.plant, mu=spec.mu, seed=spec.seed)
     extra = {} if spec.detection_range is None else {"detection_range": spec.detection_range}
     scenario = get_scenario(spec.scenario, spec.speed, plant.params, **extra)
-    controller = make_controller(spec.controller, plant, ts=spec.ts, solver=spec.solver)
+    controller = make_controller(
+        spec.controller, plant, ts=spec.ts, solver=spec.solver, max_obstacles=len(scenario.obstacles)
+    )
     run_fields = {
         "scenario": spec.scenario,
         "controller": spec.controller,
