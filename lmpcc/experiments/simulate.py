@@ -15,7 +15,10 @@ Output folder:
 
 - ``scenario``, ``controller``, ``plant``: names; ``speed_kmh`` (entry speed as given), ``speed`` [m/s];
   ``seed``; ``mu`` (plant friction override or null); ``solver``; ``detection_range`` [m] (dlc-ca
-  override or null); ``ts`` [s] controller sampling time; ``t_max`` [s].
+  override or null); ``obstacle_detection_range`` [m] (the one used; null: obstacles known from the
+  start, or no obstacles); ``controller_params`` (the controller's parameters, e.g. every
+  :class:`lmpcc.control.params.MPCCParams` field incl. ``steer_lag``/``fx_lag`` [s] and the solver);
+  ``ts`` [s] controller sampling time; ``t_max`` [s].
 - ``status`` (``completed`` | ``loss_of_control`` | ``failed`` | ``timeout``), ``reason``, ``passed``
   (completed and the footprint stayed on the track and off the obstacles), ``t_end`` [s].
 - ``track``: the footprint check (``passed``, ``x_first`` [m] CG x at the first violation,
@@ -201,6 +204,16 @@ def _versions() -> dict[str, str]:
     }
 
 
+def _controller_params(controller: Any) -> dict[str, Any] | None:
+    """The controller's parameter dataclass as a dict (weights, horizon, lags, solver), or None."""
+    from dataclasses import is_dataclass
+
+    from lmpcc.config import to_dict
+
+    params = getattr(controller, "params", None)
+    return to_dict(params) if params is not None and is_dataclass(params) else None
+
+
 def simulate(
     spec: SimulationSpec, out: str | Path | None = None, *, progress: bool = True, figure: bool = True
 ) -> dict[str, Any]:
@@ -226,6 +239,8 @@ def simulate(
         "mu": spec.mu,
         "solver": spec.solver,
         "detection_range": spec.detection_range,
+        "obstacle_detection_range": getattr(scenario, "detection_range", None),
+        "controller_params": _controller_params(controller),
     }
     meta = {**run_fields, "versions": _versions()}
     result = closed_loop(
