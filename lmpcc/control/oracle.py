@@ -20,8 +20,10 @@ rigid-body equations. What it simplifies, because the MPCC's state has no room f
   a_y starts from r v_x (steady cornering) and a_x from the argument (the MPCC passes the stage's
   value) or the actuator forces, and ``load_passes`` fixed-point passes update them from the tyre
   forces;
-- **no actuator lag**: delta and F_x are the MPCC's actuator states, applied at once (the plant lags
-  them by 50 / 100 ms).
+- **no actuator lag in the model**: delta and F_x are the MPCC's actuator states; the plant's 50 / 100 ms
+  lags are inverted by the controller instead (``MPCCParams.steer_lag`` / ``fx_lag``, which
+  :func:`lmpcc.experiments.simulate.make_controller` sets from the plant for the baseline and the
+  oracle alike, so the gap between them is the vehicle model alone).
 
 The mismatch argument d = [dF_yF, dF_yR, dr] enters as in paper eq. (1) (front force along the
 steered wheel, rear force, yaw-rate coupling), so the oracle satisfies the same
