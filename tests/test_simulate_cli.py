@@ -117,3 +117,30 @@ def test_detection_range_only_for_the_obstacle_course():
     assert SimulationSpec(scenario="dlc-ca", detection_range=25.0).detection_range == 25.0
     with pytest.raises(ValueError, match=r"detection_range = 25\.0 is invalid for scenario 'dlc'"):
         SimulationSpec(scenario="dlc", detection_range=25.0)
+
+
+def test_sweep_over_seeds_reports_the_limit_per_seed_and_its_spread(tmp_path):
+    from lmpcc.experiments.sweep import format_table, parse_seeds, run_sweep
+
+    assert parse_seeds("2,0,2") == [0, 2] and parse_seeds("0:3") == [0, 1, 2, 3]
+    with pytest.raises(ValueError, match="--seeds"):
+        parse_seeds("a,b")
+    limits = {0: 62.0, 1: 58.0, 2: 66.0}  # a stand-in run: passes up to a seed-dependent speed
+
+    def fake(args):
+        spec, folder = args
+        ok = spec.speed_kmh <= limits[spec.seed]
+        return {"speed_kmh": spec.speed_kmh, "passed": ok, "status": "completed", "x_first": None if ok else 130.0,
+                "folder": folder}
+
+    summary = run_sweep(["dlc"], ["mpcc"], [55, 60, 65, 70], bisect=True, resolution=1.0, jobs=1, seed=[0, 1, 2],
+                        out=tmp_path, progress=False, worker=fake)
+    by_seed = {r["seed"]: r["limit_kmh"] for r in summary["results"]}
+    assert by_seed == limits
+    (agg,) = summary["limits"]
+    assert (agg["limit_kmh_min"], agg["limit_kmh_median"], agg["limit_kmh_max"]) == (58.0, 62.0, 66.0)
+    assert summary["seeds"] == [0, 1, 2] and summary["seed"] is None
+    assert "58 / 62 / 66" in format_table(summary)
+    assert json.loads((tmp_path / "summary.json").read_text())["limits"][0]["limit_kmh_by_seed"] == {
+        "0": 62.0, "1": 58.0, "2": 66.0}
+    assert any(r["folder"].endswith("seed1/58kmh") for r in summary["results"][1]["runs"])

@@ -6,7 +6,12 @@ Example::
 
 Every (scenario, controller, speed) is one :func:`lmpcc.experiments.simulate.simulate` run, executed
 in parallel worker processes (``--jobs``, default all cores). Each run writes its own folder
-``<out>/<scenario>/<controller>/<speed>kmh/`` (log.parquet, summary.json, run.png).
+``<out>/<scenario>/<controller>/<speed>kmh/`` (log.parquet, summary.json, run.png); with several
+``--seeds`` ``<out>/<scenario>/<controller>/seed<k>/<speed>kmh/``.
+
+Near the limit, pass or fail can turn on millimetres and so on the sensor noise (measured on the
+DLC: the baseline MPCC's limit was 70, 69 and below 69 km/h at seeds 0, 1, 2); ``--seeds`` runs every
+speed (and bisection) at each seed and reports the limit per seed and its spread.
 
 Limit speed. Passing need not be monotone in speed, so two numbers are reported per
 (scenario, controller):
@@ -17,9 +22,11 @@ Limit speed. Passing need not be monotone in speed, so two numbers are reported 
 - ``highest_pass_kmh``: the highest speed that passed anywhere in the sweep.
 
 ``summary.json`` keys: ``scenarios``, ``controllers``, ``plant``, ``speeds_kmh`` (the grid),
-``bisect``, ``resolution_kmh``, ``seed``, ``mu``, ``solver``, ``jobs``, ``wall_time`` [s], and
+``bisect``, ``resolution_kmh``, ``seed`` (null with several), ``seeds``, ``mu``, ``solver``, ``jobs``,
+``wall_time`` [s]; ``limits``: per (scenario, controller) ``limit_kmh_by_seed`` ({seed: limit}),
+``limit_kmh_min`` (null if some seed has no limit), ``limit_kmh_median``, ``limit_kmh_max``; and
 ``results``: a list with,
-per (scenario, controller): ``scenario``, ``controller``, ``limit_kmh``, ``first_fail_kmh``,
+per (scenario, controller, seed): ``scenario``, ``controller``, ``seed``, ``limit_kmh``, ``first_fail_kmh``,
 ``highest_pass_kmh`` (null when nothing passed / failed), and ``runs``: per speed ``speed_kmh``,
 ``passed``, ``status`` (a run status of :mod:`lmpcc.control.closed_loop`, or ``error`` when the run
 raised; ``reason`` then holds the exception), ``reason``, ``x_first`` [m], ``boundary``, ``side``,
@@ -39,6 +46,8 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from lmpcc.experiments.simulate import (
     CONTROLLERS,
     PLANTS,
@@ -47,7 +56,7 @@ from lmpcc.experiments.simulate import (
     add_plant_and_solver_arguments,
 )
 
-__all__ = ["limit_speed", "parse_speeds", "register", "run", "run_sweep"]
+__all__ = ["format_table", "limit_speed", "parse_seeds", "parse_speeds", "register", "run", "run_sweep"]
 
 
 def parse_speeds(text: str) -> list[float]:
@@ -92,10 +101,28 @@ def limit_speed(passed: dict[float, bool]) -> tuple[float | None, float | None, 
     return limit, first_fail, (max(passing) if passing else None)
 
 
-def _folder(out: Path | None, spec: SimulationSpec) -> Path | None:
+def parse_seeds(text: str) -> list[int]:
+    """``"0,1,2"`` or ``"0:4"`` (inclusive) -> sorted distinct sensor-noise seeds (integers >= 0)."""
+    try:
+        if ":" in text:
+            lo, hi = (int(p) for p in text.split(":"))
+            seeds = list(range(lo, hi + 1))
+        else:
+            seeds = sorted({int(p) for p in text.split(",") if p.strip()})
+    except ValueError:
+        raise ValueError(f"--seeds = {text!r} is invalid: expected a comma list or LOW:HIGH of integers") from None
+    if not seeds or min(seeds) < 0:
+        raise ValueError(f"--seeds = {text!r} is invalid: expected at least one integer >= 0")
+    return seeds
+
+
+def _folder(out: Path | None, spec: SimulationSpec, by_seed: bool = False) -> Path | None:
     if out is None:
         return None
-    return out / spec.scenario / spec.controller / f"{spec.speed_kmh:g}kmh"
+    base = out / spec.scenario / spec.controller
+    if by_seed:
+        base = base / f"seed{spec.seed}"
+    return base / f"{spec.speed_kmh:g}kmh"
 
 
 def _worker(args: tuple[SimulationSpec, str | None]) -> dict[str, Any]:
@@ -168,7 +195,7 @@ def run_sweep(
     bisect: bool = False,
     resolution: float = 1.0,
     jobs: int | None = None,
-    seed: int = 0,
+    seed: int | Sequence[int] = 0,
     t_max: float | None = None,
     mu: float | None = None,
     solver: str = "ipopt",
@@ -184,28 +211,32 @@ def run_sweep(
     if jobs < 1:
         raise ValueError(f"--jobs = {jobs!r} is invalid: must be >= 1")
     grid = sorted({float(s) for s in speeds})
+    seeds = [int(seed)] if isinstance(seed, (int, np.integer)) else sorted({int(k) for k in seed})
+    if not seeds or min(seeds) < 0:
+        raise ValueError(f"seed = {seed!r} is invalid: expected integers >= 0")
+    by_seed = len(seeds) > 1
     out_path = Path(out) if out is not None else None
     wall0 = time.perf_counter()
-    runs: dict[tuple[str, str], dict[float, dict[str, Any]]] = {
-        (s, c): {} for s in scenarios for c in controllers
+    runs: dict[tuple[str, str, int], dict[float, dict[str, Any]]] = {
+        (s, c, k): {} for s in scenarios for c in controllers for k in seeds
     }
 
-    def execute(keys_speeds: list[tuple[str, str, float]]) -> None:
+    def execute(keys_speeds: list[tuple[str, str, int, float]]) -> None:
         specs = [
             SimulationSpec(
                 scenario=s,
                 speed_kmh=v,
                 controller=c,
                 plant=plant,
-                seed=seed,
+                seed=k,
                 t_max=t_max,
                 mu=mu,
                 solver=solver,
                 detection_range=detection_range if s == "dlc-ca" else None,
             )
-            for s, c, v in keys_speeds
+            for s, c, k, v in keys_speeds
         ]
-        items = [(sp, str(_folder(out_path, sp)) if out_path else None) for sp in specs]
+        items = [(sp, str(_folder(out_path, sp, by_seed)) if out_path else None) for sp in specs]
         bar = None
         if progress:
             from tqdm import tqdm
@@ -216,10 +247,10 @@ def run_sweep(
         finally:
             if bar is not None:
                 bar.close()
-        for (s, c, v), res in zip(keys_speeds, results):
-            runs[(s, c)][v] = res
+        for (s, c, k, v), res in zip(keys_speeds, results):
+            runs[(s, c, k)][v] = res
 
-    execute([(s, c, v) for s in scenarios for c in controllers for v in grid])
+    execute([(s, c, k, v) for s in scenarios for c in controllers for k in seeds for v in grid])
 
     if bisect:
         # Bisection rounds run all (scenario, controller) pairs together, one speed each.
@@ -233,18 +264,19 @@ def run_sweep(
                 mid = min(max(mid, limit + resolution), first_fail - resolution)
                 if mid in by_speed:
                     continue
-                pending.append((key[0], key[1], round(mid, 6)))
+                pending.append((key[0], key[1], key[2], round(mid, 6)))
             if not pending:
                 break
             execute(pending)
 
     results = []
-    for (s, c), by_speed in runs.items():
+    for (s, c, k), by_speed in runs.items():
         limit, first_fail, highest = limit_speed({v: r["passed"] for v, r in by_speed.items()})
         results.append(
             {
                 "scenario": s,
                 "controller": c,
+                "seed": k,
                 "limit_kmh": limit,
                 "first_fail_kmh": first_fail,
                 "highest_pass_kmh": highest,
@@ -258,13 +290,15 @@ def run_sweep(
         "speeds_kmh": grid,
         "bisect": bisect,
         "resolution_kmh": resolution,
-        "seed": seed,
+        "seed": seeds[0] if not by_seed else None,
+        "seeds": seeds,
         "mu": mu,
         "solver": solver,
         "detection_range": detection_range,
         "jobs": jobs,
         "wall_time": time.perf_counter() - wall0,
         "results": results,
+        "limits": _limits_over_seeds(results, scenarios, controllers),
     }
     if out_path is not None:
         from lmpcc.io import atomic_write_text, write_json
@@ -274,14 +308,39 @@ def run_sweep(
     return summary
 
 
+def _limits_over_seeds(
+    results: list[dict[str, Any]], scenarios: Sequence[str], controllers: Sequence[str]
+) -> list[dict[str, Any]]:
+    """Per (scenario, controller): the limit at each seed and its min / median / max over the seeds (a
+    seed whose lowest speed already failed counts as no limit: null, and the statistics use the rest)."""
+    out = []
+    for s in scenarios:
+        for c in controllers:
+            by_seed = {r["seed"]: r["limit_kmh"] for r in results if r["scenario"] == s and r["controller"] == c}
+            vals = [v for v in by_seed.values() if v is not None]
+            out.append(
+                {
+                    "scenario": s,
+                    "controller": c,
+                    "limit_kmh_by_seed": {str(k): v for k, v in sorted(by_seed.items())},
+                    "limit_kmh_min": min(vals) if len(vals) == len(by_seed) else None,
+                    "limit_kmh_median": float(np.median(vals)) if vals else None,
+                    "limit_kmh_max": max(vals) if vals else None,
+                }
+            )
+    return out
+
+
 def _fmt(v: float | None) -> str:
     return "-" if v is None else f"{v:g}"
 
 
 def format_table(summary: dict[str, Any]) -> str:
-    """Plain-text table: one line per (scenario, controller) with the limit speeds and the runs."""
+    """Plain-text table: one line per (scenario, controller[, seed]) with the limit speeds and the runs;
+    with several seeds, the limit's min / median / max over them below."""
+    multi = len(summary.get("seeds", [0])) > 1
     lines = [
-        f"{'scenario':<8} {'controller':<10} {'limit':>7} {'1st fail':>8} {'max pass':>8}"
+        f"{'scenario':<8} {'controller':<10} {'seed':>4} {'limit':>7} {'1st fail':>8} {'max pass':>8}"
         "  runs (km/h: result)",
         "-" * 100,
     ]
@@ -296,9 +355,17 @@ def format_table(summary: dict[str, Any]) -> str:
                 mark = run_["status"]
             cells.append(f"{run_['speed_kmh']:g}:{mark}")
         lines.append(
-            f"{r['scenario']:<8} {r['controller']:<10} {_fmt(r['limit_kmh']):>7} "
+            f"{r['scenario']:<8} {r['controller']:<10} {r['seed']:>4} {_fmt(r['limit_kmh']):>7} "
             f"{_fmt(r['first_fail_kmh']):>8} {_fmt(r['highest_pass_kmh']):>8}  {' '.join(cells)}"
         )
+    if multi:
+        lines.append("")
+        lines.append(f"{'scenario':<8} {'controller':<10} limit over seeds: min / median / max [km/h]")
+        for agg in summary["limits"]:
+            lines.append(
+                f"{agg['scenario']:<8} {agg['controller']:<10} {_fmt(agg['limit_kmh_min'])} / "
+                f"{_fmt(agg['limit_kmh_median'])} / {_fmt(agg['limit_kmh_max'])}"
+            )
     lines.append("limit = highest speed with every lower tested speed passing; speeds in km/h")
     return "\n".join(lines)
 
@@ -326,7 +393,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--resolution", type=float, default=1.0, help="bisection resolution [km/h] (default: 1)")
     p.add_argument("--jobs", type=int, default=None, help="worker processes (default: all cores)")
-    p.add_argument("--seed", type=int, default=0, help="sensor-noise seed (default: 0)")
+    seed = p.add_mutually_exclusive_group()
+    seed.add_argument("--seed", type=int, default=0, help="sensor-noise seed (default: 0)")
+    seed.add_argument(
+        "--seeds",
+        type=parse_seeds,
+        default=None,
+        help="several sensor-noise seeds, e.g. 0,1,2 or 0:4: every speed runs at each, the limit is "
+        "reported per seed and as min / median / max (run folders get a seed<k> level)",
+    )
     p.add_argument("--t-max", type=float, default=None, help="simulated-time limit per run [s]")
     add_plant_and_solver_arguments(p)
     p.add_argument("--out", type=Path, required=True, help="output folder")
@@ -343,7 +418,7 @@ def run(args: argparse.Namespace) -> int:
         bisect=args.bisect,
         resolution=args.resolution,
         jobs=args.jobs,
-        seed=args.seed,
+        seed=args.seeds if args.seeds is not None else args.seed,
         t_max=args.t_max,
         mu=args.mu,
         solver=args.solver,
