@@ -256,7 +256,10 @@ class MPCCParams:
             tau > 0 the plan's actuator state is the *actual* steering angle, x_0 takes the measured one, and
             the command held over the first stage is the one that brings the lag from delta_0 to the plan's
             delta_1 in T_s: delta_c = (delta_1 - e^{-T_s/tau} delta_0) / (1 - e^{-T_s/tau}).
-        fx_lag: the same for the longitudinal-force actuators of both axles [s].
+        fx_lag: the same for the longitudinal-force actuators of both axles [s]. The inverse amplifies
+            noise on the measured actuator value by e^{-T_s/tau} / (1 - e^{-T_s/tau}) (0.58 for the
+            steering at tau = T_s = 0.05 s, 1.54 for the forces at tau = 0.1 s); the plants' actuator
+            channels are exact by default, as a steering-angle sensor and the brake/drive controllers are.
         weights: cost weights.
         solver: solver back-end and limits.
     """
