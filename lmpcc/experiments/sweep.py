@@ -10,7 +10,7 @@ in parallel worker processes (``--jobs``, default all cores). Each run writes it
 ``--seeds`` ``<out>/<scenario>/<controller>/seed<k>/<speed>kmh/``.
 
 Near the limit, pass or fail can turn on millimetres and so on the sensor noise (measured on the
-DLC: the baseline MPCC's limit was 70, 69 and below 69 km/h at seeds 0, 1, 2); ``--seeds`` runs every
+DLC: the baseline MPCC's limit was 70, 67 and 68 km/h at seeds 0, 1, 2); ``--seeds`` runs every
 speed (and bisection) at each seed and reports the limit per seed and its spread.
 
 Limit speed. Passing need not be monotone in speed, so two numbers are reported per
