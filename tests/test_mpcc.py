@@ -167,7 +167,8 @@ def test_mismatch_hook_enters_the_prediction():
     u = np.array([0.1, 100.0, -50.0, 15.0])
     got = np.asarray(form.stage_map(x, u, np.zeros(0))).ravel()
     # reference: RK4 of the augmented model with the same constant mismatch
-    ax = model.longitudinal_acceleration(x[:6], x[7:10], d_const)  # held over the stage
+    # nominal a_x (the targets' loads) held over the stage; dr added to r at the end of the stage
+    ax = model.longitudinal_acceleration(x[:6], x[7:10])
 
     def f(xa):
         body = np.asarray(model.rhs(xa[:6], xa[7:10], d_const, ax))
@@ -177,11 +178,14 @@ def test_mismatch_hook_enters_the_prediction():
     k2 = f(x + TS / 2 * k1)
     k3 = f(x + TS / 2 * k2)
     k4 = f(x + TS * k3)
-    np.testing.assert_allclose(got, x + TS / 6 * (k1 + 2 * k2 + 2 * k3 + k4), rtol=1e-10, atol=1e-10)
+    expect = x + TS / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    expect[5] += d_const[2]
+    np.testing.assert_allclose(got, expect, rtol=1e-10, atol=1e-10)
     nominal = np.asarray(
         MPCCFormulation(model, path, MPCCParams(horizon=5, n_prob=5)).stage_map(x, u, np.zeros(0))
     ).ravel()
-    assert abs(got[4] - nominal[4]) > 1e-3  # the lateral velocity sees the force offset
+    assert abs(got[4] - nominal[4]) > 5e-4  # the lateral velocity sees the force offset
+    assert abs(got[5] - nominal[5]) > 1e-2  # the yaw rate sees the forces and dr
 
 
 def test_variance_hook_propagates_sigma():

@@ -215,12 +215,31 @@ def test_mismatch_inputs_enter_exactly_as_eq_1():
     expect[[VY, R]] = [dF / P.mass, -dF * P.l_r / P.yaw_inertia]
     np.testing.assert_allclose(diff, expect, rtol=1e-9, atol=1e-12)
 
-    # dr only in the coupling terms (r + dr) v: not in psi_dot, r_dot or the tyre forces.
-    diff = m.rhs(x, u, [0.0, 0.0, dr], ax=ax) - base
+    # "coupling" (eq. 1 as written): dr only in the coupling terms (r + dr) v, not in psi_dot, r_dot or
+    # the tyre forces.
+    mc = SingleTrack(P, dr_placement="coupling")
+    diff = mc.rhs(x, u, [0.0, 0.0, dr], ax=ax) - base
     expect = np.zeros(6)
     expect[[VX, VY]] = [dr * x[VY], -dr * x[VX]]
     np.testing.assert_allclose(diff, expect, rtol=1e-9, atol=1e-12)
     assert diff[PSI] == 0.0 and diff[R] == 0.0 and diff[X] == 0.0 and diff[Y] == 0.0
+    np.testing.assert_array_equal(mc.stage_correction([0.0, 0.0, dr]), np.zeros(6))
+
+    # "stage" (default): dr leaves the derivative alone and is added to r once per step.
+    np.testing.assert_array_equal(m.rhs(x, u, [0.0, 0.0, dr], ax=ax), base)
+    for substeps in (1, 3):
+        x1 = m.step(x, u, [dF, 0.0, dr], 0.05, substeps=substeps, ax=ax)
+        x0 = m.step(x, u, [dF, 0.0, 0.0], 0.05, substeps=substeps, ax=ax)
+        expect = np.zeros(6)
+        expect[R] = dr
+        np.testing.assert_allclose(x1 - x0, expect, rtol=0, atol=1e-12)
+    F = m.discrete_function(0.05)
+    np.testing.assert_allclose(
+        np.asarray(F(x, u, [dF, 0.0, dr])).ravel(), m.step(x, u, [dF, 0.0, dr], 0.05), rtol=1e-12, atol=1e-12
+    )
+    sym = ca.SX.sym("d", 3)
+    corr = ca.Function("c", [sym], [m.stage_correction(sym)])
+    np.testing.assert_allclose(np.asarray(corr([1.0, 2.0, dr])).ravel(), [0, 0, 0, 0, 0, dr], atol=0)
 
 
 def test_rhs_reproduces_eq_1_term_by_term():

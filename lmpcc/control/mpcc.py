@@ -296,14 +296,24 @@ class MPCCFormulation:
             out = out[0]
         return ca.reshape(out, 3, 1)
 
-    def _ax(self, x6: Any, u3: Any, d: Any) -> Any:
-        """a_x for the load transfer: the model's longitudinal specific force with static loads inside."""
+    def _ax(self, x6: Any, u3: Any, d: Any = None) -> Any:
+        """a_x for the load transfer: the *nominal* model's longitudinal specific force with static loads
+        inside. The learned mean is left out on purpose: the mismatch targets compute their normal loads
+        with the same function (:func:`lmpcc.data.targets.model_normal_loads`), so a learned dF_y is added to
+        a force evaluated at the loads it was learned at."""
         if self.params.load_transfer == "static":
             return None
         fn = getattr(self.model, "longitudinal_acceleration", None)
         if not callable(fn):
             return None
-        return fn(x6, u3, d, None)
+        return fn(x6, u3, None, None)
+
+    def _stage_correction(self, d: Any) -> Any:
+        """The model's per-step additive correction (dr of the ``"stage"`` placement), 10x1."""
+        fn = getattr(self.model, "stage_correction", None)
+        if d is None or not callable(fn):
+            return ca.DM.zeros(NX, 1)
+        return ca.vertcat(fn(d), ca.DM.zeros(NX - 6, 1))
 
     def augmented_rhs(self, x: Any, u: Any, d: Any, ax: Any = None) -> Any:
         """Derivative of the 10-state augmented model for physical x (10), u (4), mismatch d (3 or None)
@@ -343,6 +353,7 @@ class MPCCFormulation:
         # per stage instead of one per RK4 sub-stage)
         ax_ = self._ax(xs_[0:6], u3_, d_)
         x_next = rk4_step(lambda xx, uu: self.augmented_rhs(xx, uu, d_, ax_), xs_, us_, ts, 1)
+        x_next = x_next + self._stage_correction(d_)
         self.stage_map = ca.Function(
             "mpcc_stage", [xs_, us_, pm_], [x_next], ["x", "u", "p_mismatch"], ["x_next"]
         )
@@ -357,6 +368,7 @@ class MPCCFormulation:
             d_full = ca.vertcat(dd_, 0.0) if d_ is None else d_ + ca.vertcat(dd_, 0.0)
             ax_d = self._ax(xs_[0:6], u3_, d_full)
             xn_d = rk4_step(lambda xx, uu: self.augmented_rhs(xx, uu, d_full, ax_d), xs_, us_, ts, 1)
+            xn_d = xn_d + self._stage_correction(d_full)
             sidx = [IVY, IR]
             A_ = ca.jacobian(xn_d[sidx], xs_[sidx])
             B_ = ca.jacobian(xn_d[sidx], dd_)

@@ -8,12 +8,23 @@ F_y,R' = F_y,R + dF_y,R (``shared/reference/vehicle-mpcc.md`` §1-3):
     X_dot   = v_x cos psi - v_y sin psi
     Y_dot   = v_x sin psi + v_y cos psi
     psi_dot = r
-    v_x_dot = (F_x,F cos delta - F_y,F' sin delta + F_x,R - F_drag) / m + (r + dr) v_y
-    v_y_dot = (F_x,F sin delta + F_y,F' cos delta + F_y,R') / m - (r + dr) v_x
+    v_x_dot = (F_x,F cos delta - F_y,F' sin delta + F_x,R - F_drag) / m + (r + dr_c) v_y
+    v_y_dot = (F_x,F sin delta + F_y,F' cos delta + F_y,R') / m - (r + dr_c) v_x
     r_dot   = (F_y,F' cos delta l_f - F_y,R' l_r + F_x,F sin delta l_f) / I_zz
 
-As written in eq. (1), dr enters only the coupling terms (r + dr) v; psi_dot, r_dot and the slip angles use
-r. The remaining relations:
+Where the yaw-rate mismatch dr acts (``dr_placement``, ``shared/reference/vehicle-mpcc.md`` §9):
+
+- ``"stage"`` (default, option (b)): dr is the one-step yaw-rate error of a controller step of length T_s,
+  added to r at the end of the step, the Kabzan / Hewing form x_k+1 = Phi(x_k, u_k, dF) + e_r dr_k, with
+  Phi the RK4 map of the equations above with dr_c = 0. This departs from eq. (1) on purpose: the
+  one-step yaw-rate error is made by the r_dot equation (yaw moment of the longitudinal forces, load
+  transfer, tyre moments), where eq. (1)'s dr does not enter, so only this placement lets a learned
+  dr remove the error it was trained on. dr is then in rad/s *per step*; :meth:`SingleTrack.step`
+  applies it once per call, whatever ``substeps``.
+- ``"coupling"`` (option (a), the paper's eq. (1) as written): dr_c = dr in the coupling terms
+  (r + dr) v; psi_dot, r_dot and the slip angles use r.
+
+With dr = 0 both placements are the same model. The remaining relations:
 
     alpha_F = delta - atan2(v_y + l_f r, v_x),   alpha_R = -atan2(v_y - l_r r, v_x)
     F_z,F = m g l_r / L - m a_x h / L,           F_z,R = m g l_f / L + m a_x h / L
@@ -46,6 +57,7 @@ __all__ = [
     "DFYF",
     "DFYR",
     "DR",
+    "DR_PLACEMENTS",
     "FXF",
     "FXR",
     "INPUT_NAMES",
@@ -79,6 +91,8 @@ STATE_NAMES = ("X", "Y", "psi", "vx", "vy", "r")
 INPUT_NAMES = ("delta", "fx_front", "fx_rear")
 MISMATCH_NAMES = ("dfy_front", "dfy_rear", "dr")
 TYRE_FORMS = ("smooth", "exact")
+DR_PLACEMENTS = ("stage", "coupling")
+"""Where the yaw-rate mismatch enters (module docstring)."""
 
 _LAYOUT = {
     "x": (N_STATE, "[X, Y, psi, vx, vy, r]"),
@@ -105,11 +119,19 @@ class SingleTrack:
         params: vehicle parameters (the plant's nominal values); default :class:`VehicleParams()`.
         tyre: ``"smooth"`` (the optimiser's surrogate, default) or ``"exact"`` (piecewise Fiala).
         load_transfer: use the a_x argument for longitudinal load transfer; False always uses static loads.
+        dr_placement: ``"stage"`` (dr added to r at the end of a step, default) or ``"coupling"`` (dr in
+            eq. (1)'s coupling terms); module docstring.
 
     Numeric calls validate their arguments (shape, NaN/inf) and raise ``ValueError`` naming the argument.
     """
 
-    def __init__(self, params: VehicleParams | None = None, tyre: str = "smooth", load_transfer: bool = True):
+    def __init__(
+        self,
+        params: VehicleParams | None = None,
+        tyre: str = "smooth",
+        load_transfer: bool = True,
+        dr_placement: str = "stage",
+    ):
         params = VehicleParams() if params is None else params
         if not isinstance(params, VehicleParams):
             raise ValueError(f"SingleTrack: params = {params!r} is invalid: expected VehicleParams")
@@ -119,13 +141,19 @@ class SingleTrack:
             raise ValueError(
                 f"SingleTrack: load_transfer = {load_transfer!r} is invalid: expected True or False"
             )
+        if dr_placement not in DR_PLACEMENTS:
+            raise ValueError(
+                f"SingleTrack: dr_placement = {dr_placement!r} is invalid: allowed {', '.join(DR_PLACEMENTS)}"
+            )
         self.params = params
         self.tyre = tyre
         self.load_transfer = load_transfer
+        self.dr_placement = dr_placement
 
     def __repr__(self) -> str:
         return (
-            f"SingleTrack(tyre={self.tyre!r}, load_transfer={self.load_transfer}, mass={self.params.mass:g})"
+            f"SingleTrack(tyre={self.tyre!r}, load_transfer={self.load_transfer}, "
+            f"dr_placement={self.dr_placement!r}, mass={self.params.mass:g})"
         )
 
     # ------------------------------------------------------------------------------------------------
@@ -241,7 +269,7 @@ class SingleTrack:
         c = ops.component
         psi, vx, vy, r = c(x, PSI), c(x, VX), c(x, VY), c(x, R)
         force_x, force_y, moment = self._body_forces(x, u, d, ax, ops)
-        r_coupling = r if d is None else r + c(d, DR)
+        r_coupling = r if d is None or self.dr_placement == "stage" else r + c(d, DR)
         sp, cp = ops.sin(psi), ops.cos(psi)
         return ops.stack(
             [
@@ -323,11 +351,40 @@ class SingleTrack:
         return self._body_forces(v["x"], v["u"], v["d"], ax, ops)[1] / self.params.mass
 
     def step(self, x: Any, u: Any, d: Any, dt: Any, substeps: int = 1, ax: Any = None) -> Any:
-        """State after ``dt`` [s] of RK4 (``substeps`` sub-steps) with u, d (``None``: zero) and a_x held."""
+        """State after ``dt`` [s] of RK4 (``substeps`` sub-steps) with u, d (``None``: zero) and a_x held,
+        plus :meth:`stage_correction` (the per-step dr of the ``"stage"`` placement)."""
         check_step(dt, substeps, "SingleTrack.step")
         ops, v, ax = self._prepare("SingleTrack.step", ax, x=x, u=u, d=d)
         dd = v["d"]
-        return rk4_step(lambda xx, uu: self._rhs(xx, uu, dd, ax, ops), v["x"], v["u"], dt, substeps)
+        x_next = rk4_step(lambda xx, uu: self._rhs(xx, uu, dd, ax, ops), v["x"], v["u"], dt, substeps)
+        return self._add_correction(x_next, dd, ops)
+
+    def stage_correction(self, d: Any) -> Any:
+        """What a prediction step adds after integrating :meth:`rhs`: ``e_r dr`` for the ``"stage"``
+        placement (zero for ``"coupling"`` or ``d = None``); a 6-vector (numpy) or 6x1 CasADi column.
+
+        A discretisation that integrates ``rhs`` itself (the MPC's stage map) adds this to its result, so
+        that every user of the model places dr the same way."""
+        if is_casadi(d):
+            col = _as_casadi_column("SingleTrack.stage_correction", "d", d)
+            if self.dr_placement == "coupling":
+                return ca.DM.zeros(N_STATE, 1)
+            return ca.vertcat(ca.DM.zeros(R, 1), col[DR])
+        if d is None or self.dr_placement == "coupling":
+            return np.zeros(N_STATE)
+        dd = _as_float_array("SingleTrack.stage_correction", "d", d)
+        out = np.zeros(dd.shape[:-1] + (N_STATE,))
+        out[..., R] = dd[..., DR]
+        return out
+
+    def _add_correction(self, x_next: Any, d: Any, ops: Ops) -> Any:
+        if d is None or self.dr_placement == "coupling":
+            return x_next
+        if ops is CASADI:
+            return x_next + ca.vertcat(ca.DM.zeros(R, 1), ops.component(d, DR))
+        out = np.array(x_next, dtype=float, copy=True)
+        out[..., R] = out[..., R] + np.asarray(d)[..., DR]
+        return out
 
     def _symbols(self, kind: str, with_ax: bool) -> list[Any]:
         if kind not in ("SX", "MX"):
@@ -356,6 +413,7 @@ class SingleTrack:
         d = args[2]
         ops = ops_for(args[0])
         x_next = rk4_step(lambda xx, uu: self._rhs(xx, uu, d, ax, ops), args[0], args[1], float(dt), substeps)
+        x_next = self._add_correction(x_next, d, ops)
         names = ["x", "u", "d"] + (["ax"] if with_ax else [])
         return ca.Function("single_track_rk4", args, [x_next], names, ["x_next"])
 
