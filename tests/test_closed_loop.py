@@ -157,7 +157,7 @@ def test_oracle_predicts_the_plant_better_than_the_single_track(plant):
     xs, us = ca.SX.sym("x", 6), ca.SX.sym("u", 3)
     f = ca.Function("f", [xs, us], [oracle.rhs(xs, us, None, None)])
     np.testing.assert_allclose(np.asarray(f(x6, u3)).ravel(), oracle.rhs(x6, u3), rtol=1e-12)
-    # The mismatch d enters exactly as in the single-track model (paper eq. 1).
+    # The mismatch d enters exactly as in the single-track model (forces in the derivative, dr per stage).
     d = np.array([300.0, -200.0, 0.01])
     np.testing.assert_allclose(
         oracle.rhs(x6, u3, d) - oracle.rhs(x6, u3),
@@ -165,6 +165,7 @@ def test_oracle_predicts_the_plant_better_than_the_single_track(plant):
         rtol=1e-9,
         atol=1e-12,
     )
+    np.testing.assert_array_equal(oracle.stage_correction(d), nominal.stage_correction(d))
     fzf, fzr = oracle.normal_loads(-2.0)
     assert fzf + fzr == pytest.approx(plant.params.mass * 9.81)
     assert fzf == pytest.approx(nominal.normal_loads(-2.0)[0])

@@ -393,7 +393,7 @@ def test_model_lateral_forces_include_the_learned_mean():
     u = np.array([0.05, -100.0, 500.0])
     m = measurement(0.0, x, u)
     ctrl.reset(scenario([(0.0, 0.0), (100.0, 0.0)], 15.0, StartState(0.0, 0.0, 0.0, 15.0)), m)
-    ax = model.longitudinal_acceleration(x, u, d_const)
+    ax = model.longitudinal_acceleration(x, u)  # nominal a_x: the loads the targets use
     expect = np.array(model.lateral_forces(x, u, ax)) + d_const[:2]
     np.testing.assert_allclose(ctrl.model_lateral_forces(m, None), expect, rtol=1e-12)
 

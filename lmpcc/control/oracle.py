@@ -25,8 +25,9 @@ rigid-body equations. What it simplifies, because the MPCC's state has no room f
   :func:`lmpcc.experiments.simulate.make_controller` sets from the plant for the baseline and the
   oracle alike, so the gap between them is the vehicle model alone).
 
-The mismatch argument d = [dF_yF, dF_yR, dr] enters as in paper eq. (1) (front force along the
-steered wheel, rear force, yaw-rate coupling), so the oracle satisfies the same
+The mismatch argument d = [dF_yF, dF_yR, dr] enters as in the single-track model (front force along the
+steered wheel, rear force; dr added to r at the end of each stage through :meth:`OracleModel.stage_correction`,
+the ``"stage"`` placement of :mod:`lmpcc.vehicle.single_track`), so the oracle satisfies the same
 :class:`lmpcc.control.mpcc.PredictionModel` protocol as :class:`lmpcc.vehicle.SingleTrack`:
 ``rhs(x6, u3, d, ax)``, ``normal_loads(ax)``, ``lateral_forces(x6, u3, ax)``,
 ``longitudinal_acceleration(x6, u3, d, ax)`` and ``params``.
@@ -47,6 +48,7 @@ from lmpcc.sim.params import DoubleTrackParams
 from lmpcc.vehicle import magic_formula as mf
 from lmpcc.vehicle.backend import CASADI
 from lmpcc.vehicle.params import VehicleParams
+from lmpcc.vehicle.single_track import yaw_rate_stage_correction
 
 __all__ = ["OracleModel", "OracleOptions", "oracle_controller"]
 
@@ -229,16 +231,20 @@ class OracleModel:
         sym = isinstance(xdot, (ca.SX, ca.MX))
         cos, sin = (ca.cos, ca.sin) if sym else (math.cos, math.sin)
         delta, vx, vy = u[0], x[dtm.VX], x[dtm.VY]
-        dff, dfr, dr = d[0], d[1], d[2]
+        dff, dfr = d[0], d[1]
         extra = [
             0.0,
             0.0,
             0.0,
-            -dff * sin(delta) / v.mass + dr * vy,
-            (dff * cos(delta) + dfr) / v.mass - dr * vx,
+            -dff * sin(delta) / v.mass,
+            (dff * cos(delta) + dfr) / v.mass,
             (dff * cos(delta) * v.l_f - dfr * v.l_r) / v.yaw_inertia,
         ]
         return xdot + (ca.vertcat(*extra) if sym else np.asarray(extra, dtype=float))
+
+    def stage_correction(self, d: Any) -> Any:
+        """``e_r dr`` added after each prediction step (as :meth:`SingleTrack.stage_correction`)."""
+        return yaw_rate_stage_correction(d)
 
     def lateral_forces(self, x: Any, u: Any, ax: Any = None) -> tuple[Any, Any]:
         """Axle sums (F_y,F, F_y,R) [N] of the wheel-frame lateral forces (what the bearings measure)."""

@@ -78,6 +78,7 @@ __all__ = [
     "Y",
     "steady_state",
     "steady_state_for_lateral_acceleration",
+    "yaw_rate_stage_correction",
 ]
 
 X, Y, PSI, VX, VY, R = range(6)
@@ -365,17 +366,9 @@ class SingleTrack:
 
         A discretisation that integrates ``rhs`` itself (the MPC's stage map) adds this to its result, so
         that every user of the model places dr the same way."""
-        if is_casadi(d):
-            col = _as_casadi_column("SingleTrack.stage_correction", "d", d)
-            if self.dr_placement == "coupling":
-                return ca.DM.zeros(N_STATE, 1)
-            return ca.vertcat(ca.DM.zeros(R, 1), col[DR])
-        if d is None or self.dr_placement == "coupling":
-            return np.zeros(N_STATE)
-        dd = _as_float_array("SingleTrack.stage_correction", "d", d)
-        out = np.zeros(dd.shape[:-1] + (N_STATE,))
-        out[..., R] = dd[..., DR]
-        return out
+        if self.dr_placement == "coupling":
+            return ca.DM.zeros(N_STATE, 1) if is_casadi(d) else np.zeros(N_STATE)
+        return yaw_rate_stage_correction(d)
 
     def _add_correction(self, x_next: Any, d: Any, ops: Ops) -> Any:
         if d is None or self.dr_placement == "coupling":
@@ -416,6 +409,20 @@ class SingleTrack:
         x_next = self._add_correction(x_next, d, ops)
         names = ["x", "u", "d"] + (["ax"] if with_ax else [])
         return ca.Function("single_track_rk4", args, [x_next], names, ["x_next"])
+
+
+def yaw_rate_stage_correction(d: Any) -> Any:
+    """``e_r dr``: the per-step correction of the ``"stage"`` placement of dr (module docstring), as a
+    6-vector (numpy, batch in the leading axes) or a 6x1 CasADi column; zero for ``d = None``."""
+    if is_casadi(d):
+        col = _as_casadi_column("yaw_rate_stage_correction", "d", d)
+        return ca.vertcat(ca.DM.zeros(R, 1), col[DR])
+    if d is None:
+        return np.zeros(N_STATE)
+    dd = _as_float_array("yaw_rate_stage_correction", "d", d)
+    out = np.zeros(dd.shape[:-1] + (N_STATE,))
+    out[..., R] = dd[..., DR]
+    return out
 
 
 # ----------------------------------------------------------------------------------------------------
