@@ -157,26 +157,38 @@ def _suffix(path: Path) -> str:
 
 def load(cls: type[T], path: str | Path, *, section: str | None = None) -> T:
     """Load dataclass ``cls`` from a TOML, YAML or JSON file (optionally from one top-level ``section``)."""
-    path = Path(path)
-    s = _suffix(path)
-    text = path.read_text()
-    if s == ".toml":
-        try:
-            import tomllib
-        except ModuleNotFoundError:  # Python 3.10
-            import tomli as tomllib  # type: ignore[no-redef]
-        data = tomllib.loads(text)
-    elif s in (".yaml", ".yml"):
-        import yaml
-
-        data = yaml.safe_load(text) or {}
-    else:
-        data = json.loads(text)
+    data = load_mapping(path)
     if section is not None:
         if section not in data:
             raise ValueError(f"config file {str(path)!r} has no section {section!r}")
         data = data[section]
     return from_dict(cls, data)
+
+
+def load_mapping(path: str | Path) -> Any:
+    """The parsed content of a TOML, YAML or JSON file; a missing file or a syntax error is a ValueError
+    naming the file."""
+    path = Path(path)
+    s = _suffix(path)
+    if not path.is_file():
+        raise ValueError(f"config file {str(path)!r} does not exist or is not a file")
+    text = path.read_text()
+    try:
+        if s == ".toml":
+            try:
+                import tomllib
+            except ModuleNotFoundError:  # Python 3.10
+                import tomli as tomllib  # type: ignore[no-redef]
+            return tomllib.loads(text)
+        if s in (".yaml", ".yml"):
+            import yaml
+
+            return yaml.safe_load(text) or {}
+        return json.loads(text)
+    except ValueError as exc:  # tomllib / json decode errors are ValueErrors
+        raise ValueError(f"config file {str(path)!r} could not be parsed: {exc}") from None
+    except Exception as exc:  # yaml.YAMLError (tags, syntax)
+        raise ValueError(f"config file {str(path)!r} could not be parsed: {exc}") from None
 
 
 def dumps(obj: Any, fmt: str) -> str:

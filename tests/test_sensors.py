@@ -17,17 +17,56 @@ from lmpcc.sim import (
 TRUTH = {n: float(i) * 10.0 for i, n in enumerate(SIGNALS)}
 
 
-def draw(sensors, n):
-    return np.array([[getattr(sensors.noisy(0.0, TRUTH), s) for s in SIGNALS] for _ in range(n)])
+def draw(sensors, n, dt=0.05):
+    return np.array([[getattr(sensors.noisy(k * dt, TRUTH), s) for s in SIGNALS] for k in range(n)])
 
 
 def test_defaults_follow_the_reference():
+    """vehicle-mpcc.md §5: bearings with outliers, gyro with 1 % outliers, a GNSS-aided INS whose velocity
+    error is small, correlated and free of isolated outliers."""
     p = SensorParams()
     assert p.fy_front.sigma == 150.0 and p.fy_rear.sigma == 150.0
-    assert p.r.sigma == 0.005 and p.vx.sigma == 0.05 and p.vy.sigma == 0.05
-    for n in ("fy_front", "fy_rear", "r", "vx", "vy"):
+    for n in ("fy_front", "fy_rear"):
         c = p.channel(n)
         assert c.outlier_prob == 0.05 and (c.outlier_min, c.outlier_max) == (5.0, 15.0)
+    assert p.r.sigma == 0.005 and p.r.outlier_prob == 0.01
+    assert p.vx.sigma == 0.05 and p.vx.outlier_prob == 0.0
+    assert p.vy.sigma == 0.014 and p.vy.outlier_prob == 0.0 and p.vy.correlation_time > 0.0
+    assert p.ax.sigma == p.ay.sigma == 0.05
+    assert p.X.sigma == p.Y.sigma == 0.02 and p.psi.sigma == pytest.approx(np.radians(0.1))
+
+
+def test_correlated_channel_is_gauss_markov():
+    tau, dt, n = 0.5, 0.05, 20000
+    cfg = SensorParams(vy=ChannelNoise(sigma=0.014, correlation_time=tau), seed=2)
+    e = draw(Sensors(cfg), n, dt)[:, SIGNALS.index("vy")] - TRUTH["vy"]
+    assert e.std() == pytest.approx(0.014, rel=0.1)  # stationary std (n / (2 tau / dt) ~ 1000 samples)
+    lag1 = np.corrcoef(e[:-1], e[1:])[0, 1]
+    assert lag1 == pytest.approx(np.exp(-dt / tau), abs=0.02)
+    lag10 = np.corrcoef(e[:-10], e[10:])[0, 1]
+    assert lag10 == pytest.approx(np.exp(-10 * dt / tau), abs=0.05)
+    # no isolated outliers
+    assert np.abs(e).max() < 5 * 0.014
+
+
+def test_sensor_file_changes_only_what_it_names(tmp_path):
+    from lmpcc.sim import load_sensor_params
+
+    f = tmp_path / "sensors.toml"
+    f.write_text("seed = 4\n[fy_front]\noutlier_prob = 0.2\n[vy]\ncorrelation_time = 2.0\n")
+    p = load_sensor_params(f)
+    assert p.seed == 4 and p.fy_front.outlier_prob == 0.2 and p.fy_front.sigma == 150.0
+    assert p.vy.correlation_time == 2.0 and p.vy.sigma == 0.014 and p.fy_rear == SensorParams().fy_rear
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("gyro:\n  sigma: 1.0\n")
+    with pytest.raises(ValueError, match="unknown channel.*gyro"):
+        load_sensor_params(bad)
+    bad.write_text("r:\n  sigmaa: 1.0\n")
+    with pytest.raises(ValueError, match="sigmaa"):
+        load_sensor_params(bad)
+    bad.write_text("r:\n  sigma: -1.0\n")
+    with pytest.raises(ValueError, match="sigma"):
+        load_sensor_params(bad)
 
 
 def test_gaussian_noise_and_bias_statistics():
@@ -46,7 +85,7 @@ def test_gaussian_noise_and_bias_statistics():
         assert abs(e.mean() - c.bias) < 4 * c.sigma / np.sqrt(n)
         assert e.std() == pytest.approx(c.sigma, rel=0.04)
     # exact channels stay exact
-    assert np.all(samples[:, SIGNALS.index("X")] == TRUTH["X"])
+    assert np.all(samples[:, SIGNALS.index("delta")] == TRUTH["delta"])
 
 
 def test_outlier_rate_and_magnitude():

@@ -20,7 +20,7 @@ from lmpcc.sim.plant import (
     PlantInitialState,
     PlantTruth,
 )
-from lmpcc.sim.sensors import ChannelNoise, SensorParams, Sensors
+from lmpcc.sim.sensors import ChannelNoise, SensorParams, Sensors, load_sensor_params
 
 __all__ = [
     "PLANTS",
@@ -41,6 +41,7 @@ __all__ = [
     "PlantTruth",
     "SensorParams",
     "Sensors",
+    "load_sensor_params",
     "actuator_lags",
     "commonroad_vehicle_params",
     "make_plant",

@@ -1,33 +1,54 @@
-"""Sensor model: Gaussian noise, bias and sparse outliers per channel, seeded and reproducible.
+"""Sensor model: what a test vehicle carries, with Gaussian (white or correlated) noise, bias and sparse
+outliers per channel, seeded and reproducible.
 
 Each measured signal s (the :data:`lmpcc.sim.plant.SIGNALS`) is reported as::
 
-    s_meas = s_true + bias + sigma n + o,     n ~ N(0, 1)
-    o = +-U(outlier_min, outlier_max) sigma with probability outlier_prob (random sign), else 0
+    s_meas = s_true + bias + e + o
+    e      = sigma n_k                                    (white, correlation_time = 0)
+    e_k    = phi e_k-1 + sigma sqrt(1 - phi^2) n_k,  phi = exp(-(t_k - t_k-1) / tau)   (first-order
+             Gauss-Markov with correlation time tau = correlation_time and stationary std sigma)
+    o      = +-U(outlier_min, outlier_max) sigma with probability outlier_prob (random sign), else 0
 
-independently per channel and per sample. With sigma = 0 and bias = 0 the channel is exact (outliers scale
+independently per channel, n_k ~ N(0, 1). With sigma = 0 and bias = 0 the channel is exact (outliers scale
 with sigma, so they vanish too); :meth:`SensorParams.noise_free` gives all channels exact.
 
-Defaults (``shared/reference/vehicle-mpcc.md`` §5): F_y,F and F_y,R sigma 150 N (force-sensing bearings),
-r 0.005 rad/s, v_x and v_y 0.05 m/s (v_y emulates an estimator: plant v_y plus noise), each with 5 %
-outliers of +-(5-15) sigma. §5 gives no values for the other channels; the defaults here are a 0.05 m/s^2
-accelerometer without outliers and exact pose, steering angle and longitudinal forces.
+Defaults (``shared/reference/vehicle-mpcc.md`` §5, the sensors of a test vehicle):
+
+| channel | sensor | default |
+|---|---|---|
+| ``fy_front``, ``fy_rear`` | force-sensing wheel bearings | sigma 150 N, 5 % outliers of +-(5-15) sigma |
+| ``r`` | gyro | sigma 0.005 rad/s, 1 % outliers |
+| ``ax``, ``ay`` | accelerometers | sigma 0.05 m/s^2 |
+| ``vx`` | wheel-speed v_x | sigma 0.05 m/s |
+| ``vy`` | GNSS-aided INS body lateral velocity | sigma 0.014 m/s (0.05 km/h RMS), correlated (tau 0.5 s), no outliers |
+| ``X``, ``Y``, ``psi`` | GNSS-aided INS pose | sigma 0.02 m, 0.1 deg, correlated (tau 1 s) |
+| ``delta``, ``fx_front``, ``fx_rear`` | steering-angle sensor, bearings | exact |
+
+v_y is not a raw sensor: the INS is itself a GNSS/IMU estimator, and the controller and the data pipeline
+see v_y (and v_x, r) through :mod:`lmpcc.estimation`, not this channel directly.
 
 The random stream is a ``numpy.random.Generator`` (PCG64) seeded from :attr:`SensorParams.seed` (or the
-seed given to :meth:`Sensors.reset`), so a run is reproducible draw for draw.
+seed given to :meth:`Sensors.reset`), so a run is reproducible draw for draw. A sensor file
+(TOML / YAML / JSON, ``lmpcc simulate --sensors FILE``) holds a table per channel with any of the
+:class:`ChannelNoise` fields, e.g. ``[fy_front]`` ``outlier_prob = 0.1``; channels not given keep their
+defaults (:func:`load_sensor_params`).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from lmpcc import config
 from lmpcc.config import check_range
 from lmpcc.sim.plant import SIGNALS, Measurement
 
-__all__ = ["ChannelNoise", "SensorParams", "Sensors"]
+__all__ = ["ChannelNoise", "SensorParams", "Sensors", "load_sensor_params"]
 
 
 @dataclass(frozen=True)
@@ -39,6 +60,7 @@ class ChannelNoise:
         bias: constant offset.
         outlier_prob: probability that a sample carries an outlier, in [0, 1).
         outlier_min, outlier_max: outlier magnitude range in units of sigma (uniform, random sign).
+        correlation_time: tau [s] of a first-order Gauss-Markov error (0: white noise).
     """
 
     sigma: float = 0.0
@@ -46,6 +68,7 @@ class ChannelNoise:
     outlier_prob: float = 0.0
     outlier_min: float = 5.0
     outlier_max: float = 15.0
+    correlation_time: float = 0.0
 
     def __post_init__(self) -> None:
         o = type(self).__name__
@@ -54,26 +77,27 @@ class ChannelNoise:
         check_range(o, "outlier_prob", self.outlier_prob, 0.0, 1.0, low_open=False)
         check_range(o, "outlier_min", self.outlier_min, 0.0, 1e3, low_open=False)
         check_range(o, "outlier_max", self.outlier_max, 0.0, 1e3, low_open=False)
+        check_range(o, "correlation_time", self.correlation_time, 0.0, 1e4, low_open=False, unit="s")
         if self.outlier_max < self.outlier_min:
             raise ValueError(
                 f"{o}.outlier_max = {self.outlier_max!r} is invalid: must be >= outlier_min = {self.outlier_min!r}"
             )
 
 
-def _ch(sigma: float, outlier_prob: float = 0.0) -> ChannelNoise:
-    return ChannelNoise(sigma=sigma, outlier_prob=outlier_prob)
+def _ch(sigma: float, outlier_prob: float = 0.0, tau: float = 0.0) -> ChannelNoise:
+    return ChannelNoise(sigma=sigma, outlier_prob=outlier_prob, correlation_time=tau)
 
 
 @dataclass(frozen=True)
 class SensorParams:
     """Noise of every measured signal, and the seed of the noise stream (module docstring)."""
 
-    X: ChannelNoise = field(default_factory=ChannelNoise)
-    Y: ChannelNoise = field(default_factory=ChannelNoise)
-    psi: ChannelNoise = field(default_factory=ChannelNoise)
-    vx: ChannelNoise = field(default_factory=lambda: _ch(0.05, 0.05))
-    vy: ChannelNoise = field(default_factory=lambda: _ch(0.05, 0.05))
-    r: ChannelNoise = field(default_factory=lambda: _ch(0.005, 0.05))
+    X: ChannelNoise = field(default_factory=lambda: _ch(0.02, tau=1.0))
+    Y: ChannelNoise = field(default_factory=lambda: _ch(0.02, tau=1.0))
+    psi: ChannelNoise = field(default_factory=lambda: _ch(0.1 * 3.141592653589793 / 180.0, tau=1.0))
+    vx: ChannelNoise = field(default_factory=lambda: _ch(0.05))
+    vy: ChannelNoise = field(default_factory=lambda: _ch(0.014, tau=0.5))
+    r: ChannelNoise = field(default_factory=lambda: _ch(0.005, 0.01))
     ax: ChannelNoise = field(default_factory=lambda: _ch(0.05))
     ay: ChannelNoise = field(default_factory=lambda: _ch(0.05))
     delta: ChannelNoise = field(default_factory=ChannelNoise)
@@ -100,6 +124,49 @@ class SensorParams:
     def channel(self, name: str) -> ChannelNoise:
         return getattr(self, name)
 
+    def to_dict(self) -> dict[str, Any]:
+        """``{channel: {field: value}, "seed": seed}`` (what the logs and summaries record)."""
+        return config.to_dict(self)
+
+    def with_seed(self, seed: int) -> SensorParams:
+        return replace(self, seed=int(seed))
+
+
+def load_sensor_params(path: str | Path, seed: int | None = None) -> SensorParams:
+    """Sensor settings from a TOML / YAML / JSON file: a table per channel with :class:`ChannelNoise`
+    fields (unknown channels or fields are refused, naming them); missing channels keep the defaults."""
+    data = config.load_mapping(path)
+    if isinstance(data, Mapping) and set(data) == {"sensors"}:
+        data = data["sensors"]
+    if not isinstance(data, Mapping):
+        raise ValueError(f"sensor file {str(path)!r} is invalid: expected a table of channels")
+    known = {f.name for f in fields(SensorParams)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ValueError(
+            f"sensor file {str(path)!r}: unknown channel(s) {', '.join(unknown)}; allowed {', '.join(sorted(known))}"
+        )
+    base = SensorParams()
+    kwargs: dict[str, Any] = {}
+    for name, value in data.items():
+        if name == "seed":
+            kwargs["seed"] = value
+            continue
+        if not isinstance(value, Mapping):
+            raise ValueError(f"sensor file {str(path)!r}: {name} = {value!r} is invalid: expected a table")
+        allowed = {f.name for f in fields(ChannelNoise)}
+        bad = sorted(set(value) - allowed)
+        if bad:
+            raise ValueError(
+                f"sensor file {str(path)!r}: {name} has unknown field(s) {', '.join(bad)}; "
+                f"allowed {', '.join(sorted(allowed))}"
+            )
+        merged = {**config.to_dict(base.channel(name)), **dict(value)}
+        kwargs[name] = config.from_dict(ChannelNoise, merged, _where=f"sensors.{name}")
+    if seed is not None:
+        kwargs["seed"] = int(seed)
+    return replace(base, **kwargs)
+
 
 class Sensors:
     """Applies :class:`SensorParams` noise to true signal values with a seeded generator."""
@@ -114,6 +181,7 @@ class Sensors:
         self._p_out = np.array([c.outlier_prob for c in chans])
         self._o_lo = np.array([c.outlier_min for c in chans])
         self._o_hi = np.array([c.outlier_max for c in chans])
+        self._tau = np.array([c.correlation_time for c in chans])
         self.reset()
 
     def reset(self, seed: int | None = None) -> None:
@@ -122,6 +190,8 @@ class Sensors:
         if isinstance(s, bool) or not isinstance(s, (int, np.integer)) or s < 0:
             raise ValueError(f"Sensors.reset: seed = {seed!r} is invalid: expected an integer >= 0")
         self._rng = np.random.default_rng(int(s))
+        self._err: np.ndarray | None = None  # Gauss-Markov errors (in units of sigma) at _t_last
+        self._t_last = math.nan
 
     def noisy(self, t: float, truth: Mapping[str, float]) -> Measurement:
         """One measurement: every channel drawn once (fixed draw order, so runs are reproducible)."""
@@ -130,6 +200,14 @@ class Sensors:
         hit = self._rng.random(n) < self._p_out
         mag = self._rng.uniform(self._o_lo, self._o_hi)
         sign = np.where(self._rng.random(n) < 0.5, -1.0, 1.0)
+        if self._err is None:
+            err = gauss
+        else:
+            gap = max(float(t) - self._t_last, 0.0)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                phi = np.where(self._tau > 0.0, np.exp(-gap / np.where(self._tau > 0, self._tau, 1.0)), 0.0)
+            err = phi * self._err + np.sqrt(1.0 - phi * phi) * gauss
+        self._err, self._t_last = err, float(t)
         true = np.array([float(truth[k]) for k in SIGNALS])
-        values = true + self._bias + self._sigma * (gauss + np.where(hit, sign * mag, 0.0))
+        values = true + self._bias + self._sigma * (err + np.where(hit, sign * mag, 0.0))
         return Measurement(t=float(t), **dict(zip(SIGNALS, (float(v) for v in values))))
