@@ -17,6 +17,11 @@ Ending. The run ends
   returned no command;
 - ``timeout``: ``t_max`` elapsed before ``x_end``.
 
+State estimate. The controller never sees the raw sensors' v_x, v_y, r: ``estimator``
+(:class:`lmpcc.estimation.StateEstimator`, default the causal kinematic Kalman filter) replaces them at
+every step, and the log keeps both (``meas_*`` and ``est_*``); :meth:`RunResult.summary` reports the
+estimate's error against the plant's truth.
+
 A run *passes* when it completed and the footprint never left the track nor touched an obstacle.
 Every controller step is one row of the log (:mod:`lmpcc.data.log`), including the step at which the
 run ended.
@@ -36,7 +41,7 @@ import pandas as pd
 from lmpcc.config import check_range
 from lmpcc.data import log as runlog
 
-__all__ = ["STATUSES", "Controller", "FaultInjector", "RunResult", "run"]
+__all__ = ["STATUSES", "Controller", "FaultInjector", "RunResult", "estimator_errors", "run"]
 
 STATUSES = ("completed", "loss_of_control", "failed", "timeout")
 """Possible values of :attr:`RunResult.status`."""
@@ -81,8 +86,10 @@ class RunResult:
 
     def summary(self) -> dict[str, Any]:
         """How the run ended: ``status``, ``reason``, ``passed``, ``t_end`` [s], ``n_steps``,
-        ``n_fallbacks``, ``track`` (the footprint check as a dict) and ``wall_time`` [s]."""
+        ``n_fallbacks``, ``track`` (the footprint check as a dict), ``wall_time`` [s] and ``estimator``
+        (:func:`estimator_errors`)."""
         return {
+            "estimator": estimator_errors(self.log, self.metadata.get("estimator")),
             "status": self.status,
             "reason": self.reason,
             "passed": self.passed,
@@ -157,8 +164,22 @@ def _truth_row(truth: Any) -> dict[str, float]:
     return row
 
 
-def _measurement_row(meas: Any) -> dict[str, float]:
-    return {f"meas_{n}": _field(meas, n) for n in runlog.MEASURED_SIGNALS}
+def _measurement_row(meas: Any, est: Any) -> dict[str, float]:
+    row = {f"meas_{n}": _field(meas, n) for n in runlog.MEASURED_SIGNALS}
+    row.update({f"est_{n}": _field(est, n) for n in runlog.ESTIMATED_STATES})
+    return row
+
+
+def estimator_errors(log: pd.DataFrame, setting: Any = None) -> dict[str, Any]:
+    """The state estimate's error against the plant: ``mode`` (the estimator's), and per state
+    (``vx``, ``vy``, ``r``) ``<state>_rms`` and ``<state>_max`` of est - true over the run [SI]."""
+    out: dict[str, Any] = {"mode": (setting or {}).get("mode") if isinstance(setting, dict) else setting}
+    for n in ("vx", "vy", "r"):
+        e = (log[f"est_{n}"] - log[f"true_{n}"]).to_numpy(dtype=float) if len(log) else np.zeros(0)
+        e = e[np.isfinite(e)]
+        out[f"{n}_rms"] = float(np.sqrt(np.mean(e * e))) if e.size else None
+        out[f"{n}_max"] = float(np.max(np.abs(e))) if e.size else None
+    return out
 
 
 def _model_outputs(controller: Any, meas: Any, result: Any) -> tuple[float, float, float]:
@@ -194,6 +215,7 @@ def run(
     progress: bool = True,
     metadata: dict[str, Any] | None = None,
     vehicle: Any = None,
+    estimator: Any = None,
 ) -> RunResult:
     """Simulate ``controller`` on ``plant`` through ``scenario`` and log every controller step.
 
@@ -210,7 +232,9 @@ def run(
         progress: show a tqdm bar (simulated time).
         metadata: extra run metadata (scenario, controller, plant, speed ...) stored with the log.
         vehicle: parameters giving the footprint length and width; default ``plant.params``.
+        estimator: a :class:`lmpcc.estimation.StateEstimator` (or its mode name); default ``"kf"``.
     """
+    from lmpcc.estimation import StateEstimator
     from lmpcc.scenarios import check_footprint
     from lmpcc.sim.plant import ActuatorCommand, PlantFailure, PlantInitialState
 
@@ -225,12 +249,18 @@ def run(
     if vehicle is None:
         raise ValueError("run: vehicle is required when the plant has no .params (footprint size)")
 
+    if estimator is None or isinstance(estimator, str):
+        estimator = StateEstimator("kf" if estimator is None else estimator)
+    if not callable(getattr(estimator, "estimate", None)):
+        raise ValueError(f"run: estimator = {estimator!r} is invalid: expected a StateEstimator or a mode name")
+    estimator.reset()
     wall0 = time.perf_counter()
     if initial_state is None:
         st = scenario.start
         initial_state = PlantInitialState(X=st.X, Y=st.Y, psi=st.psi, vx=st.vx, vy=st.vy, r=st.r)
     meas = plant.reset(initial_state, seed=seed)
-    controller.reset(scenario, meas)
+    est = estimator.estimate(meas, plant.true_state())
+    controller.reset(scenario, est)
 
     rows: list[dict[str, Any]] = []
     traj: list[tuple[float, ...]] = []
@@ -255,9 +285,9 @@ def run(
             t = float(plant.time)
             row: dict[str, Any] = {"t": t, "step": k}
             row.update(_truth_row(truth))
-            row.update(_measurement_row(meas))
+            row.update(_measurement_row(meas, est))
             try:
-                result = controller.solve(meas, t)
+                result = controller.solve(est, t)
             except Exception as exc:  # noqa: BLE001 -- any controller error ends the run, recorded
                 status, reason = "failed", f"controller raised {type(exc).__name__}: {exc}"
                 rows.append(_fill_failed(row, reason))
@@ -273,7 +303,7 @@ def run(
             predicted = np.asarray(getattr(result, "predicted", np.zeros((0, 0))), dtype=float)
             if predicted.ndim != 2:
                 predicted = predicted.reshape(0, 0)
-            fy_f, fy_r, r_next = _model_outputs(controller, meas, result)
+            fy_f, fy_r, r_next = _model_outputs(controller, est, result)
             row.update(
                 cmd_delta=_field(command, "delta"),
                 cmd_fx_front=_field(command, "fx_front"),
@@ -306,6 +336,7 @@ def run(
                     f"{getattr(exc, 'reason', str(exc))}"
                 )
                 break
+            est = estimator.estimate(meas, truth)
             if bar is not None:
                 bar.update(1)
             if _field(truth, "X") >= float(scenario.x_end):
@@ -333,6 +364,8 @@ def run(
         "ts": ts,
         "check_dt": check_dt,
         "predicted_states": list(getattr(controller, "state_names", ()) or ()),
+        "estimator": estimator.to_dict() if hasattr(estimator, "to_dict") else str(estimator),
+        "sensors": _sensor_settings(plant),
         "status": status,
         "reason": reason,
     }
@@ -347,6 +380,12 @@ def run(
         metadata=meta,
         wall_time=time.perf_counter() - wall0,
     )
+
+
+def _sensor_settings(plant: Any) -> Any:
+    sensors = getattr(plant, "sensors", None)
+    params = getattr(sensors, "params", None)
+    return params.to_dict() if hasattr(params, "to_dict") else None
 
 
 def _fill_failed(row: dict[str, Any], reason: str) -> dict[str, Any]:

@@ -11,7 +11,9 @@ Column groups (units SI; angles in rad, forces in N):
 - ``t`` [s], ``step`` [-]: sample time and index.
 - ``true_*``: the plant's true state at t_k (position, heading, velocities in the body frame,
   accelerations, the road-wheel angle after the actuator, axle forces, sideslip beta = atan2(v_y, v_x)).
-- ``meas_*``: the :class:`lmpcc.sim.Measurement` the controller received (noisy, with outliers).
+- ``meas_*``: the sensor signals (:class:`lmpcc.sim.Measurement`; noisy, with outliers).
+- ``est_*``: the state estimate the controller received (:mod:`lmpcc.estimation`: v_x, v_y, r from the
+  estimator, the INS pose); schema version 2 added these.
 - ``cmd_*``: the :class:`ActuatorCommand` sent to the plant (held over the step).
 - ``predicted`` (list<float64>): the controller's predicted horizon, row-major flattened
   (N+1, n_x); ``predicted_nx`` gives n_x (0 and an empty list when the controller predicts nothing).
@@ -60,7 +62,7 @@ __all__ = [
     "write_summary",
 ]
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 """Version of :data:`LOG_COLUMNS`; bump it whenever a column is added, removed or changes meaning."""
 
 METADATA_KEY = b"lmpcc"
@@ -103,6 +105,9 @@ MEASURED_SIGNALS: tuple[str, ...] = tuple(_STATE_DOC)
 TRUE_SIGNALS: tuple[str, ...] = tuple(_STATE_DOC) + ("beta",)
 """True plant signals, logged as ``true_<name>``."""
 
+ESTIMATED_STATES: tuple[str, ...] = ("X", "Y", "psi", "vx", "vy", "r")
+"""States of the estimate the controller received (:mod:`lmpcc.estimation`), logged as ``est_<name>``."""
+
 COMMAND_SIGNALS: tuple[str, ...] = ("delta", "fx_front", "fx_rear")
 """Fields of an ActuatorCommand, logged as ``cmd_<name>``."""
 
@@ -114,6 +119,10 @@ LOG_COLUMNS: tuple[Column, ...] = (
     + tuple(_c(f"true_{n}", "float64", u, f"plant true {d}") for n, (u, d) in _STATE_DOC.items())
     + (_c("true_beta", "float64", "rad", "plant true sideslip angle atan2(v_y, v_x)"),)
     + tuple(_c(f"meas_{n}", "float64", u, f"measured {d}") for n, (u, d) in _STATE_DOC.items())
+    + tuple(
+        _c(f"est_{n}", "float64", _STATE_DOC[n][0], f"estimated {_STATE_DOC[n][1]} (what the controller got)")
+        for n in ESTIMATED_STATES
+    )
     + (
         _c("cmd_delta", "float64", "rad", "commanded road-wheel angle"),
         _c("cmd_fx_front", "float64", "N", "commanded front-axle longitudinal force"),

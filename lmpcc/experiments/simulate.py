@@ -27,6 +27,9 @@ Output folder:
   acceleration [m/s^2], RMS/max contouring error [m], minimum obstacle clearance [m], solve-time
   median/p95/max [s], fallbacks, mean speed in the manoeuvre section [m/s], model-mismatch RMS per
   channel [N, N, rad/s]).
+- ``estimator`` (mode), ``sensors`` (every channel's noise settings and the seed,
+  :class:`lmpcc.sim.SensorParams`); ``state_estimate``: the estimate's error against the plant's truth
+  over the run, ``vx_rms``, ``vx_max``, ``vy_rms``, ``vy_max`` [m/s], ``r_rms``, ``r_max`` [rad/s].
 - ``wall_time`` [s]; ``versions`` (lmpcc, python, numpy, casadi); ``files`` (paths written).
 """
 
@@ -78,6 +81,10 @@ class SimulationSpec:
         solver: MPCC solver (:data:`SOLVER_CHOICES`; ignored by the pursuit controller).
         detection_range: ``dlc-ca`` only: obstacles become known to the controller within this distance of
             the vehicle's front [m]; ``None``: the scenario's default (15 m).
+        sensors: the plant's sensor settings (:class:`lmpcc.sim.SensorParams`; its seed is replaced by
+            ``seed``); ``None``: the test-vehicle defaults.
+        estimator: the state the controller gets (:data:`lmpcc.estimation.ESTIMATORS`): ``kf`` (causal
+            kinematic Kalman filter, default), ``ideal`` (the plant's true v_x, v_y, r) or ``raw``.
     """
 
     scenario: str = "dlc"
@@ -90,9 +97,20 @@ class SimulationSpec:
     mu: float | None = None
     solver: str = "ipopt"
     detection_range: float | None = None
+    sensors: Any = None
+    estimator: str = "kf"
 
     def __post_init__(self) -> None:
+        from lmpcc.estimation import ESTIMATORS
+        from lmpcc.sim.sensors import SensorParams
+
         o = type(self).__name__
+        if self.sensors is not None and not isinstance(self.sensors, SensorParams):
+            raise ValueError(f"{o}.sensors = {self.sensors!r} is invalid: expected SensorParams or None")
+        if self.estimator not in ESTIMATORS:
+            raise ValueError(
+                f"{o}.estimator = {self.estimator!r} is invalid: allowed {', '.join(map(repr, ESTIMATORS))}"
+            )
         if self.detection_range is not None:
             check_range(o, "detection_range", self.detection_range, 0.0, 1e4, unit="m")
             if self.scenario != "dlc-ca":
@@ -124,8 +142,9 @@ class SimulationSpec:
         return self.speed_kmh / 3.6
 
 
-def make_plant(name: str, *, mu: float | None = None, seed: int = 0) -> Any:
-    """The plant ``name`` (``highfidelity`` | ``commonroad``) with default sensors seeded by ``seed``.
+def make_plant(name: str, *, mu: float | None = None, seed: int = 0, sensors: Any = None) -> Any:
+    """The plant ``name`` (``highfidelity`` | ``commonroad``) with ``sensors`` (default: the test-vehicle
+    defaults) seeded by ``seed``.
 
     ``mu`` (double-track plant only) sets the road friction *and* the nominal ``tyre.mu`` of the
     vehicle parameters the controllers are given: the MPC knows the road, the mismatch stays structural.
@@ -140,11 +159,11 @@ def make_plant(name: str, *, mu: float | None = None, seed: int = 0) -> Any:
 
             base = VehicleParams()
             vehicle = replace(base, tyre=replace(base.tyre, mu=float(mu)))
-        return build("double_track", seed=seed, vehicle=vehicle)
+        return build("double_track", seed=seed, vehicle=vehicle, sensors=sensors)
     if name == "commonroad":
         if mu is not None:
             raise ValueError("--mu is invalid with --plant commonroad: its tyre data fix the friction")
-        return build("commonroad_mb", seed=seed)
+        return build("commonroad_mb", seed=seed, sensors=sensors)
     raise ValueError(f"plant = {name!r} is invalid: allowed {', '.join(map(repr, PLANTS))}")
 
 
@@ -223,7 +242,9 @@ def simulate(
     from lmpcc.data.log import write_log, write_summary
     from lmpcc.scenarios import get_scenario
 
-    plant = make_plant(spec.plant, mu=spec.mu, seed=spec.seed)
+    from lmpcc.estimation import StateEstimator
+
+    plant = make_plant(spec.plant, mu=spec.mu, seed=spec.seed, sensors=spec.sensors)
     extra = {} if spec.detection_range is None else {"detection_range": spec.detection_range}
     scenario = get_scenario(spec.scenario, spec.speed, plant.params, **extra)
     controller = make_controller(
@@ -241,6 +262,8 @@ def simulate(
         "detection_range": spec.detection_range,
         "obstacle_detection_range": getattr(scenario, "detection_range", None),
         "controller_params": _controller_params(controller),
+        "estimator": spec.estimator,
+        "sensors": plant.sensors.params.to_dict(),
     }
     meta = {**run_fields, "versions": _versions()}
     result = closed_loop(
@@ -252,6 +275,7 @@ def simulate(
         seed=spec.seed,
         progress=progress,
         metadata=meta,
+        estimator=StateEstimator(spec.estimator),
     )
     metrics = scenario_metrics(result, scenario, length=plant.params.length, width=plant.params.width)
     summary: dict[str, Any] = {
@@ -264,6 +288,7 @@ def simulate(
         "t_end": result.t_end,
         "track": result.track.to_dict(),
         "metrics": metrics.to_dict(),
+        "state_estimate": result.summary()["estimator"],
         "wall_time": result.wall_time,
         "versions": meta["versions"],
         "files": {},
@@ -354,8 +379,50 @@ def plot_run(
     return save_figure(fig, path, dpi=110)
 
 
+def add_sensor_arguments(p: argparse.ArgumentParser) -> None:
+    """``--sensors FILE``, ``--sensor CHANNEL.FIELD=VALUE`` and ``--estimator``, shared by the commands that
+    run the closed loop."""
+    from lmpcc.estimation import ESTIMATORS
+
+    p.add_argument(
+        "--sensors",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="sensor settings (TOML/YAML/JSON: a table per channel, e.g. [fy_front] outlier_prob = 0.1; "
+        "channels not given keep the test-vehicle defaults of lmpcc.sim.sensors)",
+    )
+    p.add_argument(
+        "--sensor",
+        action="append",
+        default=[],
+        metavar="CHANNEL.FIELD=VALUE",
+        help="override one sensor setting, e.g. --sensor vy.sigma=0.02 --sensor r.outlier_prob=0 "
+        "(fields: sigma, bias, outlier_prob, outlier_min, outlier_max, correlation_time [s]); repeatable",
+    )
+    p.add_argument(
+        "--estimator",
+        choices=ESTIMATORS,
+        default="kf",
+        help="state the controller gets: kf (kinematic Kalman filter on the sensors, default), "
+        "ideal (the plant's true v_x, v_y, r: the paper's idealisation), raw (sensor channels as they are)",
+    )
+
+
+def sensors_from_args(args: argparse.Namespace) -> Any:
+    """The :class:`SensorParams` that ``--sensors`` / ``--sensor`` describe (None when neither is given)."""
+    from lmpcc.sim.sensors import SensorParams, load_sensor_params, with_overrides
+
+    if getattr(args, "sensors", None) is None and not getattr(args, "sensor", None):
+        return None
+    base = load_sensor_params(args.sensors) if args.sensors is not None else SensorParams()
+    return with_overrides(base, args.sensor)
+
+
 def add_plant_and_solver_arguments(p: argparse.ArgumentParser) -> None:
-    """``--mu``, ``--solver`` and ``--detection-range``, shared by ``simulate`` and ``sweep``."""
+    """``--mu``, ``--solver``, ``--detection-range`` and the sensor options, shared by ``simulate`` and
+    ``sweep``."""
+    add_sensor_arguments(p)
     p.add_argument("--mu", type=float, default=None, help="plant tyre-road friction (default: the plant's)")
     p.add_argument(
         "--solver",
@@ -408,6 +475,8 @@ def run(args: argparse.Namespace) -> int:
         mu=args.mu,
         solver=args.solver,
         detection_range=args.detection_range,
+        sensors=sensors_from_args(args),
+        estimator=args.estimator,
     )
     summary = simulate(spec, args.out, progress=not args.no_progress)
     m = summary["metrics"]
@@ -425,6 +494,9 @@ def run(args: argparse.Namespace) -> int:
         f"RMS e_con {m['rms_contouring_error'] or 0.0:.3f} m, "
         f"solve median/p95/max {1e3 * (m['solve_time_median'] or 0.0):.1f}/"
         f"{1e3 * (m['solve_time_p95'] or 0.0):.1f}/{1e3 * (m['solve_time_max'] or 0.0):.1f} ms, "
-        f"fallbacks {m['n_fallbacks']}\n  wrote {args.out}"
+        f"fallbacks {m['n_fallbacks']}\n"
+        f"  state estimate ({spec.estimator}): v_y RMS {1e3 * (summary['state_estimate']['vy_rms'] or 0.0):.1f} "
+        f"mm/s (max {1e3 * (summary['state_estimate']['vy_max'] or 0.0):.1f}), r RMS "
+        f"{1e3 * (summary['state_estimate']['r_rms'] or 0.0):.1f} mrad/s\n  wrote {args.out}"
     )
     return 0

@@ -22,7 +22,8 @@ Limit speed. Passing need not be monotone in speed, so two numbers are reported 
 - ``highest_pass_kmh``: the highest speed that passed anywhere in the sweep.
 
 ``summary.json`` keys: ``scenarios``, ``controllers``, ``plant``, ``speeds_kmh`` (the grid),
-``bisect``, ``resolution_kmh``, ``seed`` (null with several), ``seeds``, ``mu``, ``solver``, ``jobs``,
+``bisect``, ``resolution_kmh``, ``seed`` (null with several), ``seeds``, ``mu``, ``solver``, ``estimator``,
+``sensors`` (the sensor settings, :class:`lmpcc.sim.SensorParams`), ``jobs``,
 ``wall_time`` [s]; ``limits``: per (scenario, controller) ``limit_kmh_by_seed`` ({seed: limit}),
 ``limit_kmh_min`` (null if some seed has no limit), ``limit_kmh_median``, ``limit_kmh_max``; and
 ``results``: a list with,
@@ -54,7 +55,9 @@ from lmpcc.experiments.simulate import (
     SCENARIOS,
     SimulationSpec,
     add_plant_and_solver_arguments,
+    sensors_from_args,
 )
+from lmpcc.sim.sensors import SensorParams
 
 __all__ = ["format_table", "limit_speed", "parse_seeds", "parse_speeds", "register", "run", "run_sweep"]
 
@@ -200,6 +203,8 @@ def run_sweep(
     mu: float | None = None,
     solver: str = "ipopt",
     detection_range: float | None = None,
+    sensors: Any = None,
+    estimator: str = "kf",
     out: str | Path | None = None,
     progress: bool = True,
     worker: Callable[[tuple[SimulationSpec, str | None]], dict[str, Any]] = _worker,
@@ -233,6 +238,8 @@ def run_sweep(
                 mu=mu,
                 solver=solver,
                 detection_range=detection_range if s == "dlc-ca" else None,
+                sensors=sensors,
+                estimator=estimator,
             )
             for s, c, k, v in keys_speeds
         ]
@@ -294,6 +301,8 @@ def run_sweep(
         "seeds": seeds,
         "mu": mu,
         "solver": solver,
+        "estimator": estimator,
+        "sensors": (sensors if sensors is not None else SensorParams()).to_dict(),
         "detection_range": detection_range,
         "jobs": jobs,
         "wall_time": time.perf_counter() - wall0,
@@ -423,6 +432,8 @@ def run(args: argparse.Namespace) -> int:
         mu=args.mu,
         solver=args.solver,
         detection_range=args.detection_range,
+        sensors=sensors_from_args(args),
+        estimator=args.estimator,
         out=args.out,
         progress=not args.no_progress,
     )

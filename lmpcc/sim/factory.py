@@ -24,6 +24,7 @@ def make_plant(
     noise: bool = True,
     vehicle: VehicleParams | None = None,
     mu: float | None = None,
+    sensors: SensorParams | None = None,
     **overrides: Any,
 ) -> Any:
     """A plant with default sensors (or noise-free ones), seeded.
@@ -32,12 +33,19 @@ def make_plant(
         name: ``"double_track"`` (the project's plant) or ``"commonroad_mb"`` (BMW 320i multi-body).
         seed: sensor noise seed.
         noise: False gives exact sensors.
+        sensors: the sensor settings (default :class:`SensorParams`' test-vehicle defaults); ``seed``
+            replaces their seed.
         vehicle: nominal vehicle of the double-track plant (default the sedan); not for commonroad.
         mu: road friction of the double-track plant (default the vehicle's); not for commonroad, whose
             tyre data fix the friction.
         overrides: further fields of :class:`DoubleTrackParams` / :class:`CommonRoadParams`.
     """
-    sensors = SensorParams(seed=seed) if noise else SensorParams.noise_free(seed=seed)
+    if sensors is not None and not isinstance(sensors, SensorParams):
+        raise ValueError(f"make_plant: sensors = {sensors!r} is invalid: expected SensorParams or None")
+    if not noise:
+        sensors = SensorParams.noise_free(seed=seed)
+    else:
+        sensors = SensorParams(seed=seed) if sensors is None else config.replace(sensors, seed=seed)
     if name == "double_track":
         cfg = DoubleTrackParams(sensors=sensors, mu=mu, **({"vehicle": vehicle} if vehicle is not None else {}))
         return DoubleTrackPlant(config.replace(cfg, **overrides) if overrides else cfg)

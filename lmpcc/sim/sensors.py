@@ -48,7 +48,7 @@ from lmpcc import config
 from lmpcc.config import check_range
 from lmpcc.sim.plant import SIGNALS, Measurement
 
-__all__ = ["ChannelNoise", "SensorParams", "Sensors", "load_sensor_params"]
+__all__ = ["ChannelNoise", "SensorParams", "Sensors", "load_sensor_params", "with_overrides"]
 
 
 @dataclass(frozen=True)
@@ -130,6 +130,37 @@ class SensorParams:
 
     def with_seed(self, seed: int) -> SensorParams:
         return replace(self, seed=int(seed))
+
+
+def with_overrides(params: SensorParams, overrides: list[str] | tuple[str, ...]) -> SensorParams:
+    """``params`` with ``CHANNEL.FIELD=VALUE`` overrides (the CLI's ``--sensor``), e.g. ``vy.sigma=0.02``;
+    ``seed=N`` sets the seed. A malformed item, unknown channel or field, or bad value is a ValueError
+    naming it."""
+    channels = [f.name for f in fields(SensorParams) if f.name != "seed"]
+    chan_fields = [f.name for f in fields(ChannelNoise)]
+    out = params
+    for item in overrides:
+        key, sep, value = str(item).partition("=")
+        if not sep:
+            raise ValueError(f"--sensor {item!r} is invalid: expected CHANNEL.FIELD=VALUE, e.g. vy.sigma=0.02")
+        key = key.strip()
+        if key == "seed":
+            try:
+                out = replace(out, seed=int(value))
+            except ValueError:
+                raise ValueError(f"--sensor {item!r} is invalid: seed must be an integer >= 0") from None
+            continue
+        channel, dot, name = key.partition(".")
+        if not dot or channel not in channels:
+            raise ValueError(f"--sensor {item!r} is invalid: unknown channel {channel!r}; allowed {', '.join(channels)}")
+        if name not in chan_fields:
+            raise ValueError(f"--sensor {item!r} is invalid: unknown field {name!r}; allowed {', '.join(chan_fields)}")
+        try:
+            number = float(value)
+        except ValueError:
+            raise ValueError(f"--sensor {item!r} is invalid: {value!r} is not a number") from None
+        out = replace(out, **{channel: replace(out.channel(channel), **{name: number})})
+    return out
 
 
 def load_sensor_params(path: str | Path, seed: int | None = None) -> SensorParams:
