@@ -33,7 +33,7 @@ from lmpcc import config
 from lmpcc.data.features import FeatureSpec, features_from_log
 from lmpcc.data.log import MEASURED_SIGNALS, RunLog, read_log
 from lmpcc.data.subsample import farthest_point_indices
-from lmpcc.data.targets import TARGET_NAMES, TargetOptions, compute_targets
+from lmpcc.data.targets import TARGET_NAMES, TRUE_TARGET_NAMES, TargetOptions, compute_targets, estimated_frame
 from lmpcc.io import atomic_path
 from lmpcc.vehicle.params import VehicleParams
 
@@ -49,7 +49,7 @@ __all__ = [
     "true_signal_frame",
 ]
 
-DATASET_VERSION = 1
+DATASET_VERSION = 2
 SIGNAL_SOURCES = ("measured", "true")
 DICTIONARY_METHODS = ("fps", "random")
 _META_KEY = b"lmpcc_dataset"
@@ -117,6 +117,8 @@ def true_signal_frame(frame: Any) -> Any:
     out = frame.copy()
     for n in MEASURED_SIGNALS:
         out[f"meas_{n}"] = frame[f"true_{n}"]
+    for n in ("vx", "vy", "r"):  # the truth is its own state estimate (see targets.estimated_frame)
+        out[f"raw_{n}"] = frame[f"true_{n}"]
     return out
 
 
@@ -141,6 +143,8 @@ class MismatchDataset:
         runs: one :class:`RunInfo` per run index.
         dropped: rows dropped while building, by reason (``nonfinite_features``, ``no_target``).
         meta: how the set was built (vehicle parameters, target options), JSON-serialisable.
+        true_targets: (n, 3) the true mismatch at the state estimate (simulated logs,
+            :func:`lmpcc.data.targets.true_mismatch`); NaN where the log has no truth.
     """
 
     features: np.ndarray
@@ -151,10 +155,18 @@ class MismatchDataset:
     runs: tuple[RunInfo, ...] = ()
     dropped: dict[str, int] = field(default_factory=dict)
     meta: dict[str, Any] = field(default_factory=dict)
+    true_targets: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.features = np.asarray(self.features, dtype=float)
         self.targets = np.asarray(self.targets, dtype=float)
+        if self.true_targets is None:
+            self.true_targets = np.full(self.targets.shape, np.nan)
+        self.true_targets = np.asarray(self.true_targets, dtype=float)
+        if self.true_targets.shape != self.targets.shape:
+            raise ValueError(
+                f"MismatchDataset.true_targets has shape {self.true_targets.shape}, expected {self.targets.shape}"
+            )
         self.run = np.asarray(self.run, dtype=np.int64)
         self.t = np.asarray(self.t, dtype=float)
         n = self.features.shape[0] if self.features.ndim == 2 else -1
@@ -210,7 +222,7 @@ class MismatchDataset:
             raise ValueError("MismatchDataset.from_logs: logs is empty: give at least one run log")
         if sources is not None and len(sources) != len(logs):
             raise ValueError(f"MismatchDataset.from_logs: {len(sources)} sources for {len(logs)} logs")
-        zs, ys, rs, ts, runs = [], [], [], [], []
+        zs, ys, yts, rs, ts, runs = [], [], [], [], [], []
         dropped = {"nonfinite_features": 0, "no_target": 0}
         for i, item in enumerate(logs):
             if isinstance(item, (str, Path)):
@@ -225,9 +237,14 @@ class MismatchDataset:
                 )
             if sources is not None:
                 source = str(sources[i])
-            frame = log.frame if signals == "measured" else true_signal_frame(log.frame)
-            z = features_from_log(frame, params, spec, options.state_median)
-            tg = compute_targets(frame, params, options)[list(TARGET_NAMES)].to_numpy(dtype=float)
+            frame = estimated_frame(log.frame, options) if signals == "measured" else true_signal_frame(log.frame)
+            z = features_from_log(frame, params, spec)
+            all_targets = compute_targets(frame, params, options)
+            tg = all_targets[list(TARGET_NAMES)].to_numpy(dtype=float)
+            if all(c in all_targets.columns for c in TRUE_TARGET_NAMES):
+                tt = all_targets[list(TRUE_TARGET_NAMES)].to_numpy(dtype=float)
+            else:
+                tt = np.full(tg.shape, np.nan)
             ok_z = np.all(np.isfinite(z), axis=1)
             ok_y = np.any(np.isfinite(tg), axis=1)
             dropped["nonfinite_features"] += int((~ok_z).sum())
@@ -235,6 +252,7 @@ class MismatchDataset:
             keep = ok_z & ok_y
             zs.append(z[keep])
             ys.append(tg[keep])
+            yts.append(tt[keep])
             rs.append(np.full(int(keep.sum()), i, dtype=np.int64))
             ts.append(frame["t"].to_numpy(dtype=float)[keep])
             md = log.metadata or {}
@@ -254,7 +272,7 @@ class MismatchDataset:
                 "signals": signals}
         return cls(
             np.concatenate(zs), np.concatenate(ys), np.concatenate(rs), np.concatenate(ts), spec, tuple(runs),
-            dropped, meta,
+            dropped, meta, np.concatenate(yts),
         )
 
     # ------------------------------------------------------------------------------------------------
@@ -275,6 +293,10 @@ class MismatchDataset:
         """(n,) targets of channel ``name`` (NaN where undefined)."""
         return self.targets[:, self._channel_index(name)]
 
+    def true_target(self, name: str) -> np.ndarray:
+        """(n,) true mismatch at the estimate of channel ``name`` (NaN where the log had no truth)."""
+        return self.true_targets[:, self._channel_index(name)]
+
     def valid(self, name: str) -> np.ndarray:
         """(n,) mask of the rows with a finite target in channel ``name``."""
         return np.isfinite(self.target(name))
@@ -291,7 +313,7 @@ class MismatchDataset:
             raise ValueError(f"MismatchDataset.subset: mask has shape {rows.shape}, expected ({len(self)},)")
         return MismatchDataset(
             self.features[rows], self.targets[rows], self.run[rows], self.t[rows], self.spec, self.runs,
-            dict(self.dropped), dict(self.meta),
+            dict(self.dropped), dict(self.meta), self.true_targets[rows],
         )
 
     # ------------------------------------------------------------------------------------------------
@@ -400,6 +422,7 @@ class MismatchDataset:
         """Write to ``path`` (Parquet; columns ``z_<feature>``, the targets, ``run``, ``t``) atomically."""
         cols: dict[str, Any] = {f"z_{n}": self.features[:, i] for i, n in enumerate(self.spec.names)}
         cols.update({n: self.targets[:, i] for i, n in enumerate(TARGET_NAMES)})
+        cols.update({n: self.true_targets[:, i] for i, n in enumerate(TRUE_TARGET_NAMES)})
         cols["run"] = self.run
         cols["t"] = self.t
         table = pa.table(cols)
@@ -432,7 +455,7 @@ class MismatchDataset:
                 f"data set file {str(path)!r} has version {meta.get('version')!r}; this lmpcc reads {DATASET_VERSION}"
             )
         spec = FeatureSpec.from_dict(meta["spec"])
-        need = [f"z_{n}" for n in spec.names] + list(TARGET_NAMES) + ["run", "t"]
+        need = [f"z_{n}" for n in spec.names] + list(TARGET_NAMES) + list(TRUE_TARGET_NAMES) + ["run", "t"]
         missing = [c for c in need if c not in table.column_names]
         if missing:
             raise ValueError(f"data set file {str(path)!r}: missing column(s) {', '.join(missing)}")
@@ -449,4 +472,5 @@ class MismatchDataset:
             runs=tuple(RunInfo.from_dict(r) for r in meta["runs"]),
             dropped={k: int(v) for k, v in meta["dropped"].items()},
             meta=meta["meta"],
+            true_targets=np.column_stack([col(n) for n in TRUE_TARGET_NAMES]) if table.num_rows else np.zeros((0, 3)),
         )

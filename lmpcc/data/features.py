@@ -168,15 +168,17 @@ def features_from_log(
     frame: pd.DataFrame,
     params: VehicleParams | None = None,
     spec: FeatureSpec | None = None,
-    state_median: int = 1,
+    options: Any = None,
 ) -> np.ndarray:
-    """Features (n, d) of every log row from the measured state and actuator values; NaN rows where a
-    needed measurement is not finite. ``state_median``: as :attr:`lmpcc.data.targets.TargetOptions.state_median`
-    (pass the targets' value so features and targets see the same state estimate)."""
-    from lmpcc.data.targets import measured_inputs, measured_state, smooth_state
+    """Features (n, d) of every log row from the state estimate and the measured actuator values; NaN rows
+    where a needed value is not finite. The estimate is the one of ``options``
+    (:class:`lmpcc.data.targets.TargetOptions`, default smoothed; pass the targets' options so features
+    and targets see the same state), unless ``frame`` already comes from
+    :func:`lmpcc.data.targets.estimated_frame`."""
+    from lmpcc.data.targets import estimated_frame, measured_inputs, measured_state
 
     spec = FeatureSpec() if spec is None else spec
-    frame = smooth_state(frame, int(state_median))
+    frame = estimated_frame(frame, options)
     x, u = measured_state(frame), measured_inputs(frame)
     z = np.full((len(x), spec.dim), np.nan)
     ok = np.all(np.isfinite(x), axis=1) & np.all(np.isfinite(u), axis=1)

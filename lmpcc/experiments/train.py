@@ -57,7 +57,7 @@ from lmpcc.data.dataset import (
     MismatchDataset,
 )
 from lmpcc.data.features import DEFAULT_FEATURES, FEATURES, FeatureSpec, features
-from lmpcc.data.targets import INPUT_PROFILES, TARGET_NAMES, TargetOptions
+from lmpcc.data.targets import INPUT_PROFILES, STATE_SOURCES, TARGET_NAMES, TargetOptions
 from lmpcc.io import write_json
 from lmpcc.vehicle.params import VehicleParams
 
@@ -505,9 +505,9 @@ def register(subparsers: Any) -> None:
                    help=f"feature vector z (default {' '.join(DEFAULT_FEATURES)})")
     p.add_argument("--input-profile", choices=INPUT_PROFILES, default="linear",
                    help="actuator values over the one-step yaw-rate prediction of the dr target (default linear)")
-    p.add_argument("--state-median", type=int, default=1, metavar="N",
-                   help="centred running median over N samples (odd) of the measured v_x, v_y, r before targets "
-                        "and features (offline de-noising of the state estimate; default 1 = off)")
+    p.add_argument("--state", choices=STATE_SOURCES, default="smoothed",
+                   help="state estimate of targets and features: smoothed (robust RTS smoother over the log's "
+                        "sensors, default), logged (the causal estimate the controller had), measured (raw sensors)")
     p.add_argument("--vehicle", metavar="FILE", help="vehicle parameters (TOML/YAML/JSON; default: the sedan)")
     p.add_argument("--deg-free", type=float, default=4.0, help="initial Student-t degrees of freedom (default 4)")
     p.add_argument("--min-deg-free", type=float, default=2.0,
@@ -532,7 +532,7 @@ def run(args: argparse.Namespace) -> int:
                      deg_free=args.deg_free, min_deg_free=args.min_deg_free, dictionary=args.dictionary)
     params = vehicle_params(args.vehicle)
     fspec = FeatureSpec(tuple(args.features))
-    options = TargetOptions(input_profile=args.input_profile, state_median=args.state_median)
+    options = TargetOptions(input_profile=args.input_profile, state=args.state)
     out = Path(args.out) if args.out else Path("out") / "train" / args.model
     ds, paths = load_dataset(args, params, fspec, options, "train")
     print(f"lmpcc train: {spec.model} ({spec.kernel}) on {len(ds)} rows of {len(set(ds.run.tolist()))} run(s) "
