@@ -10,7 +10,7 @@ from lmpcc.data.dataset import PAPER_TEST_RUNS, PAPER_TRAIN_RUNS, MismatchDatase
 from lmpcc.data.features import FeatureSpec, features_from_log
 from lmpcc.data.log import write_log
 from lmpcc.data.subsample import farthest_point_indices, standardise
-from lmpcc.data.targets import compute_targets
+from lmpcc.data.targets import TargetOptions, compute_targets
 
 PAPER_RUNS = [("dlc", 55.0), ("dlc", 80.0), ("dlc-ca", 55.0), ("dlc", 60.0), ("dlc-ca", 60.0)]
 
@@ -26,7 +26,7 @@ def paper_logs():
 
 def test_build_from_logs_with_provenance_and_nan_drops(paper_logs, tmp_path):
     broken = paper_logs[0].frame.copy()
-    broken.loc[[3, 7], "meas_vy"] = np.nan  # features undefined -> dropped
+    broken.loc[[3, 7], "meas_delta"] = np.nan  # features undefined -> dropped
     broken.loc[12, "meas_fy_front"] = np.nan  # one channel undefined -> kept, NaN in that channel
     log0 = type(paper_logs[0])(frame=broken, metadata=paper_logs[0].metadata)
     path = write_log(tmp_path / "run1.parquet", paper_logs[1].frame, paper_logs[1].metadata)
@@ -42,10 +42,11 @@ def test_build_from_logs_with_provenance_and_nan_drops(paper_logs, tmp_path):
     keep = np.isfinite(z).all(axis=1)
     np.testing.assert_array_equal(ds.features[ds.run == 0], z[keep])
     np.testing.assert_array_equal(ds.target("dfy_rear")[ds.run == 0], tg["dfy_rear"].to_numpy()[keep])
-    # Per-channel access drops that channel's NaN only (row 12 front force, each run's last dr).
+    # Per-channel access drops that channel's NaN only: row 12's front force; dr in each run's last row,
+    # before the rows without inputs (2, 6) and where the force target it is defined after is NaN (12).
     zf, yf = ds.channel("dfy_front")
     _, yr = ds.channel("dr")
-    assert len(yf) == len(ds) - 1 and len(yr) == len(ds) - 2
+    assert len(yf) == len(ds) - 1 and len(yr) == len(ds) - 5
     assert np.isfinite(zf).all() and np.isfinite(yf).all()
     with pytest.raises(ValueError, match="channel"):
         ds.channel("dvx")
@@ -157,7 +158,7 @@ def test_true_signals_give_the_noise_free_data_set():
     noisy = synthetic_log(n_steps=30, mismatch=known_mismatch, noise=True, seed=5)
     clean = synthetic_log(n_steps=30, mismatch=known_mismatch, noise=False, seed=5)
     a = MismatchDataset.from_logs([noisy], PARAMS, signals="true")
-    b = MismatchDataset.from_logs([clean], PARAMS)
+    b = MismatchDataset.from_logs([clean], PARAMS, options=TargetOptions(state="measured"))
     np.testing.assert_allclose(a.features, b.features)
     np.testing.assert_allclose(a.targets, b.targets, equal_nan=True)
     assert a.meta["signals"] == "true"

@@ -17,11 +17,12 @@ import pytest
 
 from lmpcc.data.features import FeatureSpec, feature_function, features, features_from_log
 from lmpcc.data.log import RunLog, column_names, validate_log
-from lmpcc.data.targets import TARGET_NAMES, TargetOptions, compute_targets, smooth_state
+from lmpcc.data.targets import TARGET_NAMES, TargetOptions, compute_targets, estimated_frame
 from lmpcc.vehicle.params import VehicleParams
 from lmpcc.vehicle.single_track import SingleTrack
 
 PARAMS = VehicleParams()
+MEAS = TargetOptions(state="measured")  # the logged state as it is (the synthetic logs are exact)
 
 
 def known_mismatch(x: np.ndarray, u: np.ndarray, ax: np.ndarray | float | None = None) -> np.ndarray:
@@ -52,7 +53,8 @@ def synthetic_log(
 
     The actuators reach their commands with ``profile`` ``"linear"`` (ramp from u_k to u_k+1 over the step,
     integrated with ``substeps`` midpoint-held RK4 sub-steps) or ``"hold"`` (u_k held, one RK4 step).
-    a_x is the model's body-frame specific force at the step start (load transfer with the previous a_x).
+    a_x (loads and the logged accelerometer) is the nominal model's specific force at the step start with
+    static loads inside, as the MPC computes it.
     Noise: sigma 150 N on F_y, 0.005 rad/s on r, 0.05 m/s on v_x, v_y, with ``outlier_prob`` outliers of
     +-(5-15) sigma per channel, on the channels in ``noisy``.
     """
@@ -73,9 +75,7 @@ def synthetic_log(
     x[0] = [0.0, 0.0, 0.0, speed, 0.0, 0.0]
     ax = np.zeros(n_steps + 1)
     for k in range(n_steps + 1):
-        a = 0.0 if k == 0 else ax[k - 1]
-        for _ in range(3):  # a_x enters the loads: a few fixed-point passes
-            a = float(model.longitudinal_acceleration(x[k], u[k], dfun(x[k], u[k], a), a))
+        a = float(model.longitudinal_acceleration(x[k], u[k]))
         ax[k] = a
         if k == n_steps:
             break
@@ -112,6 +112,8 @@ def synthetic_log(
     frame["true_beta"] = np.arctan2(x[:, 4], x[:, 3])
     for k, v in meas.items():
         frame[f"meas_{k}"] = v
+    for k in ("X", "Y", "psi", "vx", "vy", "r"):
+        frame[f"est_{k}"] = meas[k]
     frame["cmd_delta"], frame["cmd_fx_front"], frame["cmd_fx_rear"] = delta, fx_f, fx_r
     frame["predicted"] = [np.zeros(0)] * n
     frame["predicted_nx"] = 0
@@ -128,7 +130,7 @@ def synthetic_log(
 # ----------------------------------------------------------------------------------------------------
 def test_targets_vanish_on_the_nominal_models_own_log_hold_profile():
     log = synthetic_log(profile="hold")
-    tg = compute_targets(log.frame, PARAMS, TargetOptions(input_profile="hold"))
+    tg = compute_targets(log.frame, PARAMS, TargetOptions(input_profile="hold", state="measured"))
     assert list(tg.columns[:3]) == list(TARGET_NAMES)
     assert np.max(np.abs(tg["dfy_front"])) < 1e-6
     assert np.max(np.abs(tg["dfy_rear"])) < 1e-6
@@ -142,44 +144,58 @@ def test_targets_vanish_on_the_nominal_models_own_log_hold_profile():
 
 def test_targets_vanish_with_linear_inputs_up_to_the_rk4_error():
     log = synthetic_log(profile="linear")
-    tg = compute_targets(log.frame, PARAMS)  # default: linear profile
+    tg = compute_targets(log.frame, PARAMS, MEAS)  # default: linear profile
     assert np.max(np.abs(tg["dfy_front"])) < 1e-6
     assert np.nanmax(np.abs(tg["dr"])) < 1e-4
     # Holding u_k instead is visibly wrong on a steering ramp: the profile matters.
-    held = compute_targets(log.frame, PARAMS, TargetOptions(input_profile="hold"))
+    held = compute_targets(log.frame, PARAMS, TargetOptions(input_profile="hold", state="measured"))
     assert np.nanmax(np.abs(held["dr"])) > 20 * np.nanmax(np.abs(tg["dr"]))
 
 
-def test_targets_recover_a_known_additive_force_error():
+def test_targets_recover_a_known_additive_force_error_and_dr_is_what_is_left():
     log = synthetic_log(mismatch=known_mismatch)
     f = log.frame
-    tg = compute_targets(f, PARAMS)
+    tg = compute_targets(f, PARAMS, MEAS)
     x = f[[f"meas_{n}" for n in ("X", "Y", "psi", "vx", "vy", "r")]].to_numpy()
     u = f[["meas_delta", "meas_fx_front", "meas_fx_rear"]].to_numpy()
     d = known_mismatch(x, u, f["meas_ax"].to_numpy())
     np.testing.assert_allclose(tg["dfy_front"], d[:, 0], atol=1e-6)
     np.testing.assert_allclose(tg["dfy_rear"], d[:, 1], atol=1e-6)
     assert np.max(np.abs(d[:, 0])) > 300.0 and np.max(np.abs(d[:, 1])) > 300.0
-    # The yaw-rate target is the effect of the force error over one step: to first order
-    # T_s (dF_F cos(delta) l_f - dF_R l_r) / I_zz, averaged over the step.
-    yaw = (d[:, 0] * np.cos(u[:, 0]) * PARAMS.l_f - d[:, 1] * PARAMS.l_r) / PARAMS.yaw_inertia
-    expected = 0.05 * 0.5 * (yaw[:-1] + yaw[1:])
+    # The log's only mismatch is in the forces: once the force targets are applied over the step (as the
+    # MPC applies the learned means), no yaw-rate error is left for dr (up to the held-d / RK4 error).
     got = tg["dr"].to_numpy()[:-1]
-    assert np.max(np.abs(expected)) > 5e-3
-    # Within the step the changed v_y and r feed back into the slip angles, which damps the effect.
-    assert np.corrcoef(got, expected)[0, 1] > 0.98
-    slope = float(got @ expected / (expected @ expected))
-    assert 0.6 < slope < 1.05
-    # Exactly: r_meas,k+1 minus the nominal one-step prediction, here recomputed by fine sub-stepping of
-    # SingleTrack.step with the actuator ramp (an independent path to the same quantity).
     model = SingleTrack(PARAMS)
-    ax = f["meas_ax"].to_numpy()
-    for k in (10, 60, 110):
+    ax = np.array([float(model.longitudinal_acceleration(x[k], u[k])) for k in range(len(x))])
+    nominal_err = []
+    for k in range(len(x) - 1):
         xs = x[k]
-        for j in range(200):
-            um = u[k] + (j + 0.5) / 200 * (u[k + 1] - u[k])
-            xs = model.step(xs, um, None, 0.05 / 200, 1, ax=ax[k])
-        assert got[k] == pytest.approx(x[k + 1, 5] - xs[5], abs=2e-5)
+        for j in range(50):
+            um = u[k] + (j + 0.5) / 50 * (u[k + 1] - u[k])
+            xs = model.step(xs, um, None, 0.05 / 50, 1, ax=ax[k])
+        nominal_err.append(x[k + 1, 5] - xs[5])
+    nominal_err = np.array(nominal_err)
+    assert np.max(np.abs(nominal_err)) > 5e-3  # the nominal model's own one-step yaw error is large
+    # (what is left comes from holding d over the step while the log's force error moves with the state)
+    assert np.sqrt(np.mean(got**2)) < 0.2 * np.sqrt(np.mean(nominal_err**2))
+
+
+def test_dr_adds_where_the_model_adds_it():
+    """(b) of vehicle-mpcc.md §9: with the targets as d, SingleTrack.step reproduces r_k+1 exactly."""
+    log = synthetic_log(mismatch=known_mismatch, profile="hold")
+    f = log.frame
+    opts = TargetOptions(input_profile="hold", state="measured")
+    tg = compute_targets(f, PARAMS, opts)
+    x = f[[f"meas_{n}" for n in ("X", "Y", "psi", "vx", "vy", "r")]].to_numpy()
+    u = f[["meas_delta", "meas_fx_front", "meas_fx_rear"]].to_numpy()
+    model = SingleTrack(PARAMS)
+    d = tg[list(TARGET_NAMES)].to_numpy()
+    for k in (5, 40, 90):
+        ax = float(model.longitudinal_acceleration(x[k], u[k]))
+        without = model.step(x[k], u[k], np.r_[d[k, :2], 0.0], 0.05, ax=ax)
+        with_dr = model.step(x[k], u[k], d[k], 0.05, ax=ax)
+        assert with_dr[5] == pytest.approx(x[k + 1, 5], abs=1e-12)
+        assert abs(without[5] - x[k + 1, 5]) == pytest.approx(abs(d[k, 2]), abs=1e-12)
 
 
 def test_targets_nan_for_invalid_rows_and_gaps():
@@ -188,9 +204,10 @@ def test_targets_nan_for_invalid_rows_and_gaps():
     f.loc[9, "meas_vx"] = 0.5  # below min_speed
     f.loc[14, "meas_fy_rear"] = np.nan
     f = f.drop(index=17)  # a gap: row 16's next row is step 18
-    tg = compute_targets(f, PARAMS)
+    tg = compute_targets(f, PARAMS, MEAS)
     assert tg.index.equals(f.index)
-    assert tg.loc[5].isna().all() and tg.loc[9].isna().all()
+    target_cols = ["dfy_front", "dfy_rear", "dr", "fy_front_model", "fy_rear_model", "r_next_model"]
+    assert tg.loc[5, target_cols].isna().all() and tg.loc[9, target_cols].isna().all()
     assert np.isfinite(tg.loc[14, "dfy_front"]) and np.isnan(tg.loc[14, "dfy_rear"])
     # row 4 -> 5: r_5 is finite, so dr_4 is defined; row 16 -> 18 is a gap.
     assert np.isfinite(tg.loc[4, "dr"]) and np.isnan(tg.loc[16, "dr"]) and np.isfinite(tg.loc[15, "dr"])
@@ -245,24 +262,25 @@ def test_feature_spec_validation():
         features(np.zeros(5), np.zeros(3))
 
 
-def test_state_median_reduces_the_errors_in_variables_of_a_noisy_vy():
-    log = synthetic_log(mismatch=known_mismatch, noise=True, noisy=("vy",), seed=4)
+def test_smoothed_state_reduces_the_errors_in_variables_of_a_noisy_vy():
+    log = synthetic_log(mismatch=known_mismatch, noise=True, noisy=("vy", "r"), seed=4)
     f = log.frame
     true_x = f[[f"true_{n}" for n in ("X", "Y", "psi", "vx", "vy", "r")]].to_numpy()
     true_u = f[["true_delta", "true_fx_front", "true_fx_rear"]].to_numpy()
     d = known_mismatch(true_x, true_u, f["true_ax"].to_numpy())
     err = {}
-    for w in (1, 5):
-        tg = compute_targets(f, PARAMS, TargetOptions(state_median=w))
-        err[w] = float(np.sqrt(np.mean((tg["dfy_front"] - d[:, 0]) ** 2)))
-        z = features_from_log(f, PARAMS, state_median=w)
+    for state in ("measured", "smoothed"):
+        tg = compute_targets(f, PARAMS, TargetOptions(state=state))
+        err[state] = float(np.sqrt(np.nanmean((tg["dfy_front"] - d[:, 0]) ** 2)))
+        z = features_from_log(f, PARAMS, options=TargetOptions(state=state))
         assert np.isfinite(z).all()
-    assert err[5] < 0.6 * err[1]
-    # The running median is NaN-aware and leaves the force channels alone.
-    g = f.copy()
-    g.loc[7, "meas_vy"] = np.nan
-    sm = smooth_state(g, 5)
-    assert np.isfinite(sm["meas_vy"]).all()
-    pd.testing.assert_series_equal(sm["meas_fy_front"], g["meas_fy_front"])
-    with pytest.raises(ValueError, match="state_median"):
-        TargetOptions(state_median=4)
+        # the true mismatch at the estimate is reported beside the targets
+        assert np.isfinite(tg["dfy_front_true"]).all()
+    assert err["smoothed"] < 0.5 * err["measured"], err
+    # The estimate replaces v_x, v_y, r only; the sensors' own values are kept beside it.
+    est = estimated_frame(f)
+    pd.testing.assert_series_equal(est["meas_fy_front"], f["meas_fy_front"])
+    np.testing.assert_array_equal(est["raw_vy"], f["meas_vy"])
+    assert not np.allclose(est["meas_vy"], f["meas_vy"])
+    with pytest.raises(ValueError, match="state"):
+        TargetOptions(state="kalman")

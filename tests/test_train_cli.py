@@ -58,13 +58,14 @@ def test_train_cli_writes_a_model_that_loads_and_predicts(trained, logs):
     # model.pt is an ordinary lmpcc model file: the three channel models as one IndependentMultiOutput.
     multi = load_model(trained / "model.pt", expected=IndependentMultiOutput)
     assert multi.names == ["dfy_front", "dfy_rear", "dr"] and isinstance(multi["dr"], LaplaceGP)
-    # On an unseen run the learned mean removes a good part of the (noisy) force targets.
+    # On an unseen run the learned mean removes a good part of the true force mismatch at the estimate.
     test = MismatchDataset.from_logs([logs[3]], PARAMS)
     z = test.features
     x = _log_state(logs[3])
     pred = model.predict(z)
     for name in ("dfy_front", "dfy_rear"):
-        y = test.target(name)
+        y = test.true_target(name)
+        assert np.isfinite(y).all()
         assert np.sqrt(np.mean((pred[name]["mean"] - y) ** 2)) < 0.75 * np.sqrt(np.mean(y**2)), name
         assert np.all(pred[name]["observed_variance"] > pred[name]["variance"])
     # The frozen posterior files and the CasADi function give the torch model's prediction.
@@ -97,10 +98,11 @@ def test_log_state_helper_matches_dataset_rows(logs):
 
 
 def _log_state(path):
-    """(x, u, a_x) of the measured signals of a log file (rows with finite targets are all rows here)."""
+    """(x, u, a_x) of the state estimate of a log file (rows with finite targets are all rows here)."""
     from lmpcc.data.log import read_log
+    from lmpcc.data.targets import estimated_frame
 
-    f = read_log(path).frame
+    f = estimated_frame(read_log(path).frame)
     x = f[[f"meas_{n}" for n in ("X", "Y", "psi", "vx", "vy", "r")]].to_numpy()
     u = f[["meas_delta", "meas_fx_front", "meas_fx_rear"]].to_numpy()
     return x, u, f["meas_ax"].to_numpy()
@@ -111,7 +113,7 @@ def test_evaluate_models_prints_and_writes_the_table(trained, logs, tmp_path, ca
     code = main(["evaluate-models", "--model", str(trained), "--logs", str(logs[3]), "--out", str(out)])
     assert code == 0
     text = capsys.readouterr().out
-    for word in ("dfy_front", "dfy_rear", "dr", "RMSE", "MPLD", "2σ cover"):
+    for word in ("dfy_front", "dfy_rear", "dr", "true: nominal", "meas: nominal", "learned", "MPLD", "2σ cover"):
         assert word in text
     summary = json.loads((out / "summary.json").read_text())
     assert summary["channel_order"] == ["dfy_front", "dfy_rear", "dr"]
@@ -120,10 +122,15 @@ def test_evaluate_models_prints_and_writes_the_table(trained, logs, tmp_path, ca
     again = evaluate(MismatchModel.load(trained), MismatchDataset.from_logs([logs[3]], PARAMS))
     for name in m:
         assert m[name]["rmse"] == pytest.approx(again[name]["rmse"], rel=1e-9)
-        assert m[name]["rmse"] < m[name]["rms_nominal"]
+        assert m[name]["rmse_true"] == pytest.approx(again[name]["rmse_true"], rel=1e-9)
+        if name != "dr":  # the synthetic logs' mismatch is in the forces only: their dr is noise
+            assert m[name]["rmse"] < m[name]["rms_nominal"]
+            assert m[name]["rmse_true"] < m[name]["rms_nominal_true"]
         assert 0.5 <= m[name]["coverage_2sigma"] <= 1.0
         assert np.isfinite(m[name]["mpld"]) and np.isfinite(m[name]["mpld_likelihood"])
-    assert m["dfy_front"]["rmse_reduction_pct"] > 20.0
+    assert m["dfy_front"]["rmse_reduction_pct"] > 10.0 and m["dfy_front"]["reduction_true_pct"] > 20.0
+    assert m["dfy_front"]["fit"]["failed"] is False
+    assert summary["figures"] and all((out / f).is_file() for f in summary["figures"])
     assert m["dfy_front"]["n"] == 81 and m["dr"]["n"] == 80
 
 

@@ -238,7 +238,7 @@ class MismatchDataset:
             if sources is not None:
                 source = str(sources[i])
             frame = estimated_frame(log.frame, options) if signals == "measured" else true_signal_frame(log.frame)
-            z = features_from_log(frame, params, spec)
+            z = features_from_log(frame, params, spec, options)
             all_targets = compute_targets(frame, params, options)
             tg = all_targets[list(TARGET_NAMES)].to_numpy(dtype=float)
             if all(c in all_targets.columns for c in TRUE_TARGET_NAMES):

@@ -1,32 +1,38 @@
-"""``lmpcc evaluate-models``: test a trained mismatch model (``lmpcc train``) on run logs.
+"""``lmpcc evaluate-models``: test a trained mismatch model (``lmpcc train``) on run logs, against the truth.
 
-The test logs go through the same targets and features as the training logs (the vehicle parameters,
-feature spec and target options stored in the model directory). Per channel, over the m test rows with a
-finite target y_i and the model's predictive mean mu_i and observed variance s_i^2 (Var[y*], the latent
-variance plus the observation variance; Student-t: sigma^2 nu / (nu - 2)):
+The test logs go through the same features as the training logs (the vehicle parameters and feature spec
+stored in the model directory). The targets are computed with the *evaluation* options (``--state``,
+default the smoothed estimate; input profile and loads as the model's), the same whatever the model's own
+options, so the reduction columns of different models compare. Per channel, over the m test rows with a
+finite target y_i, the model's predictive mean mu_i and observed variance s_i^2 (Var[y*], the latent
+variance plus the observation variance; Student-t: sigma^2 nu / (nu - 2)), and, for simulated logs, the
+**true mismatch** y*_i at the state estimate (:func:`lmpcc.data.targets.true_mismatch`: the plant's true
+force / yaw rate minus the nominal model at the estimate, the error the controller's model makes):
 
-- ``rmse``: sqrt(mean (y_i - mu_i)^2), in the channel's unit (N or rad/s);
-- ``rms_nominal``: sqrt(mean y_i^2), the error of the nominal model (no learned correction);
-- ``rmse_reduction_pct``: 100 (1 - rmse / rms_nominal);
+- ``rms_nominal_true``, ``rmse_true``, ``reduction_true_pct``: sqrt(mean y*^2) (the nominal model's error),
+  sqrt(mean (y* - mu)^2) (the corrected model's error) and 100 (1 - rmse_true / rms_nominal_true) -- the
+  headline; null without truth;
+- ``rms_nominal``, ``rmse``, ``rmse_reduction_pct``: the same against the measured targets y (noisy:
+  bearing noise and outliers, estimator error);
 - ``mpld``: mean log predictive density (1/m) sum log N(y_i; mu_i, s_i^2) [nats], the Gaussian-equivalent
-  density the MPC's variance propagation uses;
-- ``mpld_likelihood``: the same with the model's own predictive, int p(y_i | f) N(f; mu_i, v_i) df, for
-  models with a Student-t likelihood (STP, svgp-t; Gauss-Hermite quadrature); null otherwise;
-- ``coverage_2sigma``: fraction of |y_i - mu_i| <= 2 s_i (0.954 for a calibrated Gaussian);
-- ``mean_std``: mean predicted standard deviation s_i;
-- ``n``: m.
+  density the MPC's variance propagation uses; ``mpld_likelihood``: the same with the model's own
+  predictive (Student-t likelihoods; Gauss-Hermite); null otherwise;
+- ``coverage_2sigma``: fraction of |y_i - mu_i| <= 2 s_i; ``coverage_2sigma_true``: the same for y*;
+- ``mean_std``: mean predicted standard deviation s_i; ``n``: m;
+- ``fit``: the channel's fit record from training (``converged``, ``message``, ``failed``, ``note``).
 
-With ``--signals true`` the test targets and features come from a simulated plant's ``true_*`` columns, so
-the metrics measure how well the learned mean matches the real, noise-free mismatch; the default
-``measured`` scores against the noisy targets a controller would see.
+Figures (``--out``): ``mismatch_<run>.png`` per test run: per channel the measured target, the true
+mismatch and the predicted mean with its 2 sigma band over time.
 
 ``summary.json`` (in ``--out``, default ``<model>/evaluation``) holds ``command``, ``model_dir``, ``model``,
-``logs``, ``split``, ``signals``, ``dataset`` (:meth:`MismatchDataset.summary`) and ``channels.<name>`` with the keys above.
+``kernel``, ``logs``, ``split``, ``signals``, ``state``, ``dataset`` (:meth:`MismatchDataset.summary`),
+``channels.<name>`` with the keys above, ``channel_order``, ``figures`` and ``wall_time`` [s].
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import time
 from pathlib import Path
@@ -35,7 +41,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from lmpcc.data.dataset import MismatchDataset
-from lmpcc.data.targets import TARGET_NAMES
+from lmpcc.data.targets import STATE_SOURCES, TARGET_NAMES
 from lmpcc.experiments.train import MismatchModel, add_common_arguments, load_dataset
 from lmpcc.io import write_json
 
@@ -63,48 +69,128 @@ def _likelihood_lpd(model: torch.nn.Module, y: np.ndarray, mean: np.ndarray, var
     return float(lpd.mean()) - math.log(float(t.output_scale))
 
 
+def _rms(v: np.ndarray) -> float | None:
+    v = v[np.isfinite(v)]
+    return float(np.sqrt(np.mean(v * v))) if v.size else None
+
+
+def _reduction(rmse: float | None, rms0: float | None) -> float | None:
+    if rmse is None or rms0 is None or rms0 <= 0:
+        return None
+    return 100.0 * (1.0 - rmse / rms0)
+
+
 def evaluate(model: MismatchModel, dataset: MismatchDataset) -> dict[str, dict[str, Any]]:
     """Per-channel test metrics (module docstring) of ``model`` on ``dataset``."""
     out: dict[str, dict[str, Any]] = {}
     for name in model.channels:
-        z, y = dataset.channel(name)
+        ok = dataset.valid(name)
+        z, y = dataset.features[ok], dataset.target(name)[ok]
+        yt = dataset.true_target(name)[ok]
         if y.size == 0:
             raise ValueError(f"evaluate-models: channel {name!r} has no finite target in the test logs")
         pred = model.predict(z)[name]
         mu, s2 = pred["mean"], pred["observed_variance"]
         err = y - mu
-        rmse = float(np.sqrt(np.mean(err**2)))
-        rms0 = float(np.sqrt(np.mean(y**2)))
         finite = np.isfinite(s2) & (s2 > 0)
         lpd = -0.5 * (np.log(2 * np.pi * s2[finite]) + err[finite] ** 2 / s2[finite])
         sd = np.sqrt(np.where(np.isfinite(s2), s2, np.inf))
+        has_truth = np.isfinite(yt)
+        rms0_true = _rms(yt) if has_truth.any() else None
+        rmse_true = _rms(yt - mu) if has_truth.any() else None
+        rms0, rmse = _rms(y), _rms(err)
         out[name] = {
             "unit": _UNITS[name],
             "n": int(y.size),
-            "rmse": rmse,
+            "n_true": int(has_truth.sum()),
+            "rms_nominal_true": rms0_true,
+            "rmse_true": rmse_true,
+            "reduction_true_pct": _reduction(rmse_true, rms0_true),
             "rms_nominal": rms0,
-            "rmse_reduction_pct": 100.0 * (1.0 - rmse / rms0) if rms0 > 0 else math.nan,
+            "rmse": rmse,
+            "rmse_reduction_pct": _reduction(rmse, rms0),
             "mpld": float(lpd.mean()) if finite.all() else math.nan,
             "mpld_likelihood": _likelihood_lpd(model.models[name], y, mu, pred["variance"]),
             "coverage_2sigma": float(np.mean(np.abs(err) <= 2.0 * sd)),
+            "coverage_2sigma_true": float(np.mean(np.abs(yt - mu)[has_truth] <= 2.0 * sd[has_truth]))
+            if has_truth.any()
+            else None,
             "mean_std": float(np.mean(sd)) if finite.all() else math.inf,
+            "fit": fit_status(model.records.get(name, {})),
         }
     return out
 
 
+def fit_status(record: dict[str, Any]) -> dict[str, Any]:
+    """``converged``, ``message``, ``failed`` (the fit or the mode search did not converge) and ``note``
+    (e.g. ``"≈ GP"`` for a Student-t process whose nu ran away) of a channel's training record."""
+    converged = record.get("converged")
+    message = str(record.get("message", ""))
+    failed = bool(record.get("failed", converged is False))
+    note = record.get("note") or ""
+    return {"converged": converged, "message": message, "failed": failed, "note": note}
+
+
+def _fmt(v: float | None, spec: str) -> str:
+    return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, spec)
+
+
 def format_table(metrics: dict[str, dict[str, Any]]) -> str:
-    """The metrics as a fixed-width text table, one row per channel."""
-    head = f"{'channel':10s} {'unit':>5s} {'n':>6s} {'RMSE':>11s} {'RMS nominal':>11s} {'reduction':>9s} " \
-           f"{'MPLD':>9s} {'MPLD lik':>9s} {'2σ cover':>8s}"
+    """The metrics as a fixed-width text table, one row per channel: against the true mismatch (headline)
+    and against the measured targets."""
+    head = (
+        f"{'channel':10s} {'unit':>5s} {'n':>6s} | {'true: nominal':>13s} {'learned':>9s} {'reduction':>9s} | "
+        f"{'meas: nominal':>13s} {'learned':>9s} {'reduction':>9s} | {'MPLD':>8s} {'2σ cover':>8s} {'fit':>12s}"
+    )
     lines = [head, "-" * len(head)]
     for name, m in metrics.items():
-        lik = m["mpld_likelihood"]
+        fit = m.get("fit") or {}
+        flag = "FAILED" if fit.get("failed") else ("ok" if fit.get("converged") else "not conv.")
+        if fit.get("note"):
+            flag += f" {fit['note']}"
         lines.append(
-            f"{name:10s} {m['unit']:>5s} {m['n']:6d} {m['rmse']:11.4g} {m['rms_nominal']:11.4g} "
-            f"{m['rmse_reduction_pct']:8.1f}% {m['mpld']:9.3f} {'-' if lik is None else f'{lik:9.3f}':>9s} "
-            f"{m['coverage_2sigma']:8.3f}"
+            f"{name:10s} {m['unit']:>5s} {m['n']:6d} | {_fmt(m['rms_nominal_true'], '13.4g')} "
+            f"{_fmt(m['rmse_true'], '9.4g')} {_fmt(m['reduction_true_pct'], '8.1f')}% | "
+            f"{_fmt(m['rms_nominal'], '13.4g')} {_fmt(m['rmse'], '9.4g')} {_fmt(m['rmse_reduction_pct'], '8.1f')}% | "
+            f"{_fmt(m['mpld'], '8.3f')} {_fmt(m['coverage_2sigma'], '8.3f')} {flag:>12s}"
         )
     return "\n".join(lines)
+
+
+def plot_runs(model: MismatchModel, dataset: MismatchDataset, out: Path) -> list[str]:
+    """One figure per run of ``dataset``: per channel, measured target, true mismatch and the predicted mean
+    with its 2 sigma band over time. Returns the file names written in ``out``."""
+    from lmpcc.plotting import new_figure, save_figure
+
+    names: list[str] = []
+    for info in dataset.runs:
+        rows = dataset.run == info.run
+        if not rows.any():
+            continue
+        sub = dataset.subset(rows)
+        pred = model.predict(sub.features)
+        fig, axes = new_figure(len(model.channels), 1, width=9.0, height=2.6, sharex=True)
+        axes = np.atleast_1d(axes)
+        for ax, name in zip(axes, model.channels):
+            scale = 1e-3 if _UNITS[name] == "N" else 1.0
+            unit = "kN" if _UNITS[name] == "N" else "rad/s"
+            t = sub.t
+            mu = pred[name]["mean"] * scale
+            sd = np.sqrt(pred[name]["observed_variance"]) * scale
+            ax.fill_between(t, mu - 2 * sd, mu + 2 * sd, color="tab:blue", alpha=0.2, label="mean ± 2σ")
+            ax.plot(t, sub.target(name) * scale, ".", color="0.55", ms=3, label="measured target")
+            if np.isfinite(sub.true_target(name)).any():
+                ax.plot(t, sub.true_target(name) * scale, "-", color="k", lw=1.2, label="true mismatch")
+            ax.plot(t, mu, "-", color="tab:blue", lw=1.5, label=f"{model.spec.model} mean")
+            ax.set_ylabel(f"{name} [{unit}]")
+            ax.grid(True, alpha=0.3)
+        axes[0].legend(loc="upper left", ncol=4, fontsize=8)
+        axes[0].set_title(f"{info.scenario} {info.speed_kmh:g} km/h ({info.controller}, {info.plant})")
+        axes[-1].set_xlabel("t [s]")
+        stem = f"mismatch_{info.scenario}_{info.speed_kmh:g}kmh_run{info.run}.png"
+        save_figure(fig, out / stem)
+        names.append(stem)
+    return names
 
 
 def register(subparsers: Any) -> None:
@@ -116,6 +202,10 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--model", required=True, metavar="DIR", help="model directory written by 'lmpcc train'")
     add_common_arguments(p)
+    p.add_argument("--state", choices=STATE_SOURCES, default="smoothed",
+                   help="state estimate of the evaluation targets and features (the same for every model): "
+                        "smoothed (default), logged (the causal estimate the controller had), measured")
+    p.add_argument("--no-figures", action="store_true", help="skip the per-run mismatch figures")
     p.add_argument("--out", metavar="DIR", help="output directory (default <model>/evaluation)")
     p.set_defaults(func=run)
 
@@ -123,12 +213,14 @@ def register(subparsers: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     wall0 = time.perf_counter()
     model = MismatchModel.load(args.model)
-    ds, paths = load_dataset(args, model.params, model.feature_spec, model.target_options, "test")
+    options = dataclasses.replace(model.target_options, state=args.state)
+    ds, paths = load_dataset(args, model.params, model.feature_spec, options, "test")
     metrics = evaluate(model, ds)
     print(f"lmpcc evaluate-models: {model.spec.model} ({model.spec.kernel}) from {args.model} on {len(ds)} rows "
           f"of {len(set(ds.run.tolist()))} run(s) ({args.signals} signals)")
     print(format_table(metrics))
     out = Path(args.out) if args.out else Path(args.model) / "evaluation"
+    figures = [] if args.no_figures else plot_runs(model, ds, out)
     write_json(out / "summary.json", {
         "command": "evaluate-models",
         "model_dir": str(args.model),
@@ -137,7 +229,9 @@ def run(args: argparse.Namespace) -> int:
         "logs": [str(p) for p in paths],
         "split": args.split,
         "signals": args.signals,
+        "state": args.state,
         "dataset": ds.summary(),
+        "figures": figures,
         "channels": metrics,
         "channel_order": [c for c in TARGET_NAMES if c in metrics],
         "wall_time": time.perf_counter() - wall0,

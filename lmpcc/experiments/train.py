@@ -29,7 +29,11 @@ Model directory (``--out``):
   (:meth:`MismatchDataset.summary`) and ``channels.<name>`` with ``n`` (training points of the model),
   ``n_available`` (rows with a finite target), ``hyperparameters`` (kernel lengthscales and output scale,
   likelihood noise / degrees of freedom, in standardised units), ``log_marginal_likelihood`` (total, nats),
-  ``fit_time`` [s], ``iterations``, ``converged``, ``message``; ``wall_time`` [s].
+  ``fit_time`` [s], ``iterations``, ``converged`` (the optimiser met its stopping rule, not just
+  ``--max-iter``), ``failed`` (the fit raised, or the objective is not finite or the Laplace mode search
+  fails at the final hyperparameters), ``message``, ``note`` (``"≈ GP"`` when a Student-t nu ran to
+  >= 1e3); ``failed_channels``; ``wall_time`` [s]. A failed channel makes ``train`` exit 1 unless
+  ``--allow-failed``; a channel whose fit raised is left out of the model.
 
 :class:`MismatchModel` loads a directory, predicts all channels at features z and builds the CasADi
 function ``(x, u) -> (mean, var)`` of the three mismatches that the MPC's hooks take.
@@ -39,6 +43,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from collections.abc import Sequence
@@ -425,23 +430,70 @@ def train(dataset: MismatchDataset, spec: TrainSpec, params: VehicleParams, opti
             idx, inducing = np.sort(dicts[name]), None
         torch.manual_seed(spec.seed)
         model = build_model(spec, dataset.features[idx], dataset.target(name)[idx], inducing)
-        rec = fit(model, optimizer=spec.optimizer, max_iter=spec.max_iter, restarts=spec.restarts,
-                  progress=progress, seed=spec.seed)
+        try:
+            rec = fit(model, optimizer=spec.optimizer, max_iter=spec.max_iter, restarts=spec.restarts,
+                      progress=progress, seed=spec.seed)
+        except (RuntimeError, ValueError, torch.linalg.LinAlgError) as exc:
+            records[name] = {"n": int(idx.size), "n_available": int(valid.size), "converged": False,
+                             "failed": True, "message": f"fit raised {type(exc).__name__}: {exc}", "note": ""}
+            log(f"  {name:10s} FAILED: {records[name]['message']}")
+            continue
         model.eval()
+        failed, why = final_state_check(model)
+        hyp = hyperparameters(model)
+        nu = hyp.get("deg_free")
+        note = "≈ GP" if nu is not None and float(nu) >= NU_GAUSSIAN else ""
         models[name], rows[name] = model, idx
         records[name] = {
             "n": int(idx.size),
             "n_available": int(valid.size),
-            "hyperparameters": hyperparameters(model),
+            "hyperparameters": hyp,
             "log_marginal_likelihood": float(rec.best_value),
             "fit_time": float(rec.time),
             "iterations": int(rec.iterations),
             "converged": bool(rec.converged),
-            "message": str(rec.message),
+            "failed": failed,
+            "message": str(rec.message) + (f"; {why}" if why else ""),
+            "note": note,
         }
+        state = "FAILED" if failed else ("converged" if rec.converged else "NOT converged")
         log(f"  {name:10s} n = {idx.size:5d}  log ML = {rec.best_value:12.3f}  "
-            f"fit {rec.time:6.2f} s  ({rec.iterations} iterations, {rec.message})")
+            f"fit {rec.time:6.2f} s  ({rec.iterations} iterations, {state}: {records[name]['message']})"
+            f"{'  ' + note if note else ''}")
+    if not models:
+        raise ValueError("train: every channel's fit failed: " + "; ".join(r["message"] for r in records.values()))
     return MismatchModel(models, spec, params, dataset.spec, options, dataset, rows, records)
+
+
+NU_GAUSSIAN = 1e3
+"""A Student-t nu at or above this is reported as "≈ GP" (the likelihood is Gaussian in effect)."""
+
+
+def final_state_check(model: torch.nn.Module) -> tuple[bool, str]:
+    """(failed, reason) of a fitted model at its final hyperparameters: the objective must be finite and,
+    for Laplace models, the mode search must converge (its warning is turned into a failure here)."""
+    import warnings
+
+    import torch
+
+    from lmpcc.models.laplace import LaplaceConvergenceWarning
+
+    was_training = model.training
+    model.train()
+    try:
+        with warnings.catch_warnings(record=True) as caught, torch.no_grad():
+            warnings.simplefilter("always", LaplaceConvergenceWarning)
+            value = float(model.log_marginal_likelihood())
+    except (RuntimeError, ValueError, torch.linalg.LinAlgError) as exc:
+        return True, f"objective at the final hyperparameters raised {type(exc).__name__}: {exc}"
+    finally:
+        model.train(was_training)
+    mode = [w for w in caught if issubclass(w.category, LaplaceConvergenceWarning)]
+    if mode:
+        return True, f"Laplace mode search failed at the final hyperparameters: {mode[0].message}"
+    if not math.isfinite(value):
+        return True, f"log marginal likelihood at the final hyperparameters is {value}"
+    return False, ""
 
 
 def collect_logs(paths: Sequence[str | Path]) -> list[Path]:
@@ -518,6 +570,8 @@ def register(subparsers: Any) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", metavar="DIR", help="model directory (default out/train/<model>)")
     p.add_argument("--no-progress", action="store_true", help="hide the optimiser's progress bar")
+    p.add_argument("--allow-failed", action="store_true",
+                   help="exit 0 even when a channel's fit or Laplace mode search failed (it is marked in summary.json)")
     p.set_defaults(func=run)
 
 
@@ -540,6 +594,7 @@ def run(args: argparse.Namespace) -> int:
           f"dropped {ds.dropped}")
     model = train(ds, spec, params, options, progress=not args.no_progress and sys.stderr.isatty())
     model.save(out)
+    failed = [name for name, rec in model.records.items() if rec.get("failed")]
     summary = {
         "command": "train",
         "model": spec.model,
@@ -556,6 +611,11 @@ def run(args: argparse.Namespace) -> int:
         "files": {"model": "model.pt", "model_json": "model.json", "train_set": "train.parquet",
                   **{f"{c}_posterior": f"{c}.posterior.json" for c in model.channels}},
     }
+    summary["failed_channels"] = failed
     write_json(out / "summary.json", summary)
     print(f"lmpcc train: wrote {out} (summary.json, model.json) in {summary['wall_time']:.1f} s")
+    if failed and not args.allow_failed:
+        print(f"lmpcc train: channel(s) {', '.join(failed)} failed (see summary.json); exit 1 "
+              "(--allow-failed keeps the model and exits 0)", file=sys.stderr)
+        return 1
     return 0
