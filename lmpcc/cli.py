@@ -17,6 +17,8 @@ from lmpcc import __version__
 COMMANDS: tuple[str, ...] = (
     "compare_models",
     "simulate",
+    "collect",
+    "import_log",
     "sweep",
     "train",
     "evaluate_models",

@@ -1,0 +1,71 @@
+"""``lmpcc import-log``: a vehicle's own log (CSV / Parquet + a column map) as a run log for train / evaluate.
+
+Example::
+
+    lmpcc import-log drive.csv --columns map.toml --scenario dlc-ca --speed 60 --out data/own/ca60
+
+The minimal column set, the units accepted and the checks are in :mod:`lmpcc.data.importer`. Output in
+``--out``: ``log.parquet`` (the :mod:`lmpcc.data.log` schema; plant-truth and controller columns NaN,
+``est_*`` from the causal estimator) and ``summary.json`` with ``command``, ``source``, ``columns``,
+``units``, ``n_rows``, ``duration`` [s], ``ts`` [s], ``resampled_from_dt`` [s] (null when the log was
+already at ``ts``), ``scenario``, ``speed_kmh``.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from lmpcc.data.importer import import_log, load_column_map
+from lmpcc.data.log import write_log, write_summary
+
+__all__ = ["register", "run"]
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "import-log",
+        help="import a vehicle's own log (CSV/Parquet + column map) as a run log for train / evaluate-models",
+        description=__doc__.split("\n\n")[0] + " Minimal columns and units: lmpcc.data.importer.",
+    )
+    p.add_argument("file", type=Path, help="the vehicle log (.csv or .parquet)")
+    p.add_argument("--columns", type=Path, required=True, metavar="MAP",
+                   help="column map (TOML/YAML/JSON): [columns] signal = file column, [units] signal = unit")
+    p.add_argument("--scenario", default="", help="manoeuvre name recorded in the metadata (e.g. dlc-ca, for --split paper)")
+    p.add_argument("--speed", type=float, default=None, help="entry speed [km/h] recorded in the metadata")
+    p.add_argument("--ts", type=float, default=0.05, help="controller sampling time to resample to [s] (default 0.05)")
+    p.add_argument("--max-nan-run", type=int, default=2,
+                   help="longest run of NaN samples allowed in a required signal (default 2)")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.out.exists() and not args.out.is_dir():
+        raise ValueError(f"--out {str(args.out)!r} is invalid: it is a file, expected a folder")
+    if args.max_nan_run < 0:
+        raise ValueError(f"--max-nan-run = {args.max_nan_run!r} is invalid: must be >= 0")
+    columns, units = load_column_map(args.columns)
+    meta = {"scenario": args.scenario, "speed_kmh": args.speed}
+    log = import_log(args.file, columns, units, ts=args.ts, max_nan_run=args.max_nan_run, metadata=meta)
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_log(args.out / "log.parquet", log.frame, log.metadata)
+    t = log.frame["t"].to_numpy()
+    summary = {
+        "command": "import-log",
+        "source": str(args.file),
+        "columns": columns,
+        "units": units,
+        "n_rows": len(log.frame),
+        "duration": float(t[-1] - t[0]) if len(t) else 0.0,
+        "ts": args.ts,
+        "resampled_from_dt": log.metadata.get("resampled_from_dt"),
+        "scenario": args.scenario,
+        "speed_kmh": args.speed,
+    }
+    write_summary(args.out / "summary.json", summary)
+    src_dt = summary["resampled_from_dt"]
+    note = "" if src_dt is None else f", resampled from {src_dt:.4g} s"
+    print(f"lmpcc import-log: {len(log.frame)} rows ({summary['duration']:.2f} s at {args.ts:g} s{note}) "
+          f"-> {args.out / 'log.parquet'}")
+    return 0
