@@ -53,6 +53,8 @@ class EstimatorParams:
         sigma_vy: INS lateral-velocity noise [m/s].
         sigma_r: gyro noise [rad/s].
         gate: innovation gate in standard deviations (a measurement beyond it is ignored).
+        outlier_gate: the smoother's isolated-outlier test, in standard deviations
+            (:func:`isolated_outliers`; tighter than ``gate`` because the sample is left out of its reference).
         sigma_r_dot0: initial std of r_dot [rad/s^2].
     """
 
@@ -63,6 +65,7 @@ class EstimatorParams:
     sigma_vy: float = 0.014
     sigma_r: float = 0.005
     gate: float = 4.0
+    outlier_gate: float = 3.5
     sigma_r_dot0: float = 0.5
 
     def __post_init__(self) -> None:
@@ -70,6 +73,7 @@ class EstimatorParams:
         for name in ("sigma_ax", "sigma_ay", "yaw_jerk_density", "sigma_vx", "sigma_vy", "sigma_r", "sigma_r_dot0"):
             check_range(o, name, getattr(self, name), 0.0, 1e6)
         check_range(o, "gate", self.gate, 1.0, 1e6, low_open=False)
+        check_range(o, "outlier_gate", self.outlier_gate, 1.0, 1e6, low_open=False)
 
 
 def _step(s: np.ndarray, h: float, a0: tuple[float, float], a1: tuple[float, float]) -> np.ndarray:
@@ -206,7 +210,10 @@ def smooth(
     if n == 0:
         return _pack(np.zeros((0, _NS)), np.zeros((0, _NS, _NS)), 0)
     sigmas = (prm.sigma_vx, prm.sigma_vy, prm.sigma_r)
-    z = [np.where(isolated_outliers(t, zi, sigma, prm.gate), np.nan, zi) for zi, sigma in zip((vx, vy, r), sigmas)]
+    z = [
+        np.where(isolated_outliers(t, zi, sigma, prm.outlier_gate), np.nan, zi)
+        for zi, sigma in zip((vx, vy, r), sigmas)
+    ]
     rejected = 0
     for _ in range(max(1, int(passes))):
         s_f, P_f, s_p, P_p, F_all, rejected = _forward(t, z[0], z[1], z[2], ax, ay, prm)
