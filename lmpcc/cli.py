@@ -22,6 +22,7 @@ COMMANDS: tuple[str, ...] = (
     "sweep",
     "train",
     "evaluate_models",
+    "outlier_study",
 )
 """Experiment modules that contribute a subcommand, in the order ``--help`` lists them."""
 

@@ -1,0 +1,202 @@
+"""``lmpcc outlier-study``: how the learned means of the GP and the STP degrade as the bearings' outliers grow.
+
+Example::
+
+    lmpcc outlier-study --logs data/paper --split paper --rates 0,5,10,20 --out results/outliers
+
+For each outlier rate p, the bearing channels of every log (``meas_fy_front``, ``meas_fy_rear``) are drawn
+again from the plant's truth, reproducibly (seed ``--seed``, the rate and the run)::
+
+    F_y,meas = F_y,true + sigma n + o,    o = +-U(outlier_min, outlier_max) sigma with probability p
+
+with sigma and the outlier magnitudes of the logs' sensor settings (default 150 N, 5-15 sigma), so p = 0
+gives Gaussian bearings and every rate sees the same trajectories; only simulated logs (with ``true_*``
+columns) can be used. Then each model of ``--models`` (default ``gp stp``) is trained on the training runs
+and scored against the **true** mismatch at the state estimate on the test runs
+(:func:`lmpcc.experiments.evaluate_models.evaluate`). Everything else (features, state estimate, the
+dr definition) is the pipeline's default.
+
+Output in ``--out``: ``outliers.png`` (true-mismatch RMS against the outlier rate per channel, one line
+per model, the nominal model's RMS dashed), a table on stdout, and ``summary.json``: ``command``,
+``logs``, ``split``, ``rates`` [fraction], ``models``, ``seed``, ``n_dict``, ``max_iter``, ``results``:
+per rate and model ``rate``, ``model``, ``channels.<name>`` (the metrics of ``evaluate-models``: ``rmse_true``,
+``rms_nominal_true``, ``reduction_true_pct``, ``rmse``, ``mpld``, ``coverage_2sigma``, ``fit``, ...);
+``rise``: per model and channel the true-mismatch RMS at the highest rate minus the one at the lowest;
+``wall_time`` [s].
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lmpcc.data.dataset import PAPER_TEST_RUNS, PAPER_TRAIN_RUNS, MismatchDataset
+from lmpcc.data.log import RunLog, read_log
+from lmpcc.data.targets import TARGET_NAMES, TargetOptions
+from lmpcc.experiments.evaluate_models import evaluate
+from lmpcc.experiments.train import MODEL_KINDS, TrainSpec, collect_logs, train
+from lmpcc.io import write_json
+from lmpcc.vehicle.params import VehicleParams
+
+__all__ = ["inject_bearing_outliers", "outlier_study", "register", "run"]
+
+_BEARINGS = ("fy_front", "fy_rear")
+
+
+def inject_bearing_outliers(log: RunLog, rate: float, seed: int, run: int = 0) -> RunLog:
+    """A copy of ``log`` with its bearing channels drawn again from the truth at outlier ``rate`` (module
+    docstring); sigma and magnitudes from the log's sensor metadata (default 150 N, 5-15 sigma)."""
+    if not 0.0 <= rate < 1.0:
+        raise ValueError(f"outlier rate = {rate!r} is invalid: allowed [0, 1)")
+    frame = log.frame.copy()
+    sensors = (log.metadata or {}).get("sensors") or {}
+    rng = np.random.default_rng([int(seed), int(round(rate * 1e6)), int(run)])
+    for ch in _BEARINGS:
+        truth = frame.get(f"true_{ch}")
+        if truth is None or not np.isfinite(truth.to_numpy(dtype=float)).any():
+            raise ValueError(
+                f"outlier-study: the log has no plant truth for {ch} (true_{ch}); only simulated logs can be used"
+            )
+        cfg = sensors.get(ch) or {}
+        sigma = float(cfg.get("sigma", 150.0))
+        lo, hi = float(cfg.get("outlier_min", 5.0)), float(cfg.get("outlier_max", 15.0))
+        n = len(frame)
+        e = sigma * rng.standard_normal(n)
+        hit = rng.random(n) < rate
+        e[hit] += rng.choice([-1.0, 1.0], int(hit.sum())) * rng.uniform(lo, hi, int(hit.sum())) * sigma
+        frame[f"meas_{ch}"] = truth.to_numpy(dtype=float) + e
+    meta = dict(log.metadata or {})
+    meta["bearing_outlier_rate"] = rate
+    return RunLog(frame=frame, metadata=meta)
+
+
+def outlier_study(
+    logs: Sequence[RunLog],
+    sources: Sequence[str],
+    *,
+    rates: Sequence[float] = (0.0, 0.05, 0.10, 0.20),
+    models: Sequence[str] = ("gp", "stp"),
+    seed: int = 0,
+    n_dict: int = 300,
+    max_iter: int = 100,
+    params: VehicleParams | None = None,
+    log: Any = print,
+) -> dict[str, Any]:
+    """The study over ``rates`` x ``models`` (module docstring); returns the summary without file paths."""
+    params = VehicleParams() if params is None else params
+    options = TargetOptions()
+    results = []
+    for rate in rates:
+        noisy = [inject_bearing_outliers(lg, rate, seed, i) for i, lg in enumerate(logs)]
+        ds = MismatchDataset.from_logs(noisy, params, options=options, sources=list(sources))
+        train_set, test_set = ds.select_runs(PAPER_TRAIN_RUNS), ds.select_runs(PAPER_TEST_RUNS)
+        for kind in models:
+            spec = TrainSpec(model=kind, n_dict=n_dict, max_iter=max_iter, seed=seed)
+            model = train(train_set, spec, params, options, log=lambda *_: None)
+            metrics = evaluate(model, test_set)
+            results.append({"rate": rate, "model": kind, "channels": metrics})
+            log(f"  rate {100 * rate:4.0f} %  {kind:4s}  " + "  ".join(
+                f"{c} {metrics[c]['rmse_true']:.4g} ({metrics[c]['reduction_true_pct']:+.0f} %)" for c in metrics
+            ))
+    rise: dict[str, dict[str, float]] = {}
+    lo, hi = min(rates), max(rates)
+    for kind in models:
+        first = next(r for r in results if r["model"] == kind and r["rate"] == lo)
+        last = next(r for r in results if r["model"] == kind and r["rate"] == hi)
+        rise[kind] = {c: last["channels"][c]["rmse_true"] - first["channels"][c]["rmse_true"] for c in first["channels"]}
+    return {"rates": list(rates), "models": list(models), "seed": seed, "n_dict": n_dict, "max_iter": max_iter,
+            "split": "paper", "results": results, "rise": rise}
+
+
+def plot(summary: dict[str, Any], path: Path) -> Path:
+    """RMS of the true mismatch against the outlier rate, per channel; a line per model, nominal dashed."""
+    from lmpcc.plotting import new_figure, save_figure
+
+    colours = {"gp": "tab:orange", "stp": "tab:blue", "tp": "tab:green", "sgpr": "tab:red", "svgp-t": "tab:purple"}
+    chans = [c for c in TARGET_NAMES if c in summary["results"][0]["channels"]]
+    fig, axes = new_figure(1, len(chans), width=4.2, height=3.4)
+    axes = np.atleast_1d(axes)
+    rates = np.array(summary["rates"]) * 100
+    for ax, c in zip(axes, chans):
+        scale, unit = (1.0, "N") if c != "dr" else (1e3, "mrad/s")
+        nominal = None
+        for kind in summary["models"]:
+            rows = [r for r in summary["results"] if r["model"] == kind]
+            y = [r["channels"][c]["rmse_true"] * scale for r in rows]
+            nominal = [r["channels"][c]["rms_nominal_true"] * scale for r in rows]
+            ax.plot(rates, y, "o-", color=colours.get(kind, None), label=kind.upper())
+        if nominal is not None:
+            ax.plot(rates, nominal, "--", color="0.4", label="nominal model")
+        ax.set_xlabel("bearing outlier rate [%]")
+        ax.set_ylabel(f"RMS of true mismatch [{unit}]")
+        ax.set_title(c)
+        ax.set_ylim(bottom=0)
+        ax.grid(True, alpha=0.3)
+    axes[0].legend(fontsize=8)
+    return save_figure(fig, path)
+
+
+def format_table(summary: dict[str, Any]) -> str:
+    chans = [c for c in TARGET_NAMES if c in summary["results"][0]["channels"]]
+    head = f"{'rate':>6s} {'model':>6s} | " + " | ".join(f"{c + ' true RMS (red.)':>26s}" for c in chans)
+    lines = [head, "-" * len(head)]
+    for r in summary["results"]:
+        cells = []
+        for c in chans:
+            m = r["channels"][c]
+            cells.append(f"{m['rmse_true']:14.4g} ({m['reduction_true_pct']:+6.1f} %)")
+        lines.append(f"{100 * r['rate']:5.0f}% {r['model']:>6s} | " + " | ".join(f"{x:>26s}" for x in cells))
+    return "\n".join(lines)
+
+
+def _parse_rates(text: str) -> list[float]:
+    try:
+        rates = sorted({float(p) / 100.0 for p in text.split(",") if p.strip()})
+    except ValueError:
+        raise ValueError(f"--rates = {text!r} is invalid: expected comma-separated percentages, e.g. 0,5,10,20") from None
+    if not rates or min(rates) < 0 or max(rates) >= 1:
+        raise ValueError(f"--rates = {text!r} is invalid: percentages in [0, 100)")
+    return rates
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "outlier-study",
+        help="true-mismatch RMS of GP and STP as the bearing outlier rate grows (0, 5, 10, 20 %%)",
+        description=__doc__.split("\n\n")[0] + " Keys of summary.json in lmpcc.experiments.outlier_study.",
+    )
+    p.add_argument("--logs", nargs="+", required=True, metavar="PATH", help="simulated run logs or folders")
+    p.add_argument("--split", choices=("paper",), default="paper", help="train/test runs (the paper's)")
+    p.add_argument("--rates", default="0,5,10,20", help="bearing outlier rates [%%] (default 0,5,10,20)")
+    p.add_argument("--models", nargs="+", choices=MODEL_KINDS, default=["gp", "stp"], help="models (default gp stp)")
+    p.add_argument("--n-dict", type=int, default=300, help="dictionary size per channel (default 300)")
+    p.add_argument("--max-iter", type=int, default=100, help="optimiser iterations (default 100)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the injected noise (default 0)")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.out.exists() and not args.out.is_dir():
+        raise ValueError(f"--out {str(args.out)!r} is invalid: it is a file, expected a folder")
+    rates = _parse_rates(args.rates)
+    paths = collect_logs(args.logs)
+    logs = [read_log(p) for p in paths]
+    wall0 = time.perf_counter()
+    print(f"lmpcc outlier-study: {len(logs)} logs, rates {[round(100 * r) for r in rates]} %, models {args.models}")
+    summary = outlier_study(logs, [str(p) for p in paths], rates=rates, models=args.models, seed=args.seed, n_dict=args.n_dict, max_iter=args.max_iter)
+    args.out.mkdir(parents=True, exist_ok=True)
+    plot(summary, args.out / "outliers.png")
+    summary = {"command": "outlier-study", "logs": [str(p) for p in paths], **summary,
+               "figure": "outliers.png", "wall_time": time.perf_counter() - wall0}
+    write_json(args.out / "summary.json", summary)
+    print(format_table(summary))
+    for kind, rise in summary["rise"].items():
+        print(f"  rise {kind}: " + ", ".join(f"{c} {v:+.4g}" for c, v in rise.items()))
+    print(f"lmpcc outlier-study: wrote {args.out}")
+    return 0

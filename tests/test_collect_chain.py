@@ -1,0 +1,64 @@
+"""collect -> train -> evaluate-models on simulated logs, from the command line, as a user runs it; and the
+outlier study's injection."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from lmpcc.cli import main
+from lmpcc.data.log import read_log
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    # The pure-pursuit controller keeps this chain quick; `lmpcc collect` defaults to the baseline MPCC.
+    out = tmp_path_factory.mktemp("collect") / "data"
+    code = main(["collect", "--runs", "dlc-ca:45", "dlc:50", "--controller", "pursuit", "--jobs", "2",
+                 "--no-progress", "--sensor", "fy_front.outlier_prob=0.08", "--out", str(out)])
+    assert code == 0
+    return out
+
+
+def test_collect_writes_a_data_folder(data):
+    s = json.loads((data / "summary.json").read_text())
+    assert [(r["scenario"], r["speed_kmh"]) for r in s["runs"]] == [("dlc-ca", 45.0), ("dlc", 50.0)]
+    assert s["controller"] == "pursuit" and s["estimator"] == "kf"
+    assert s["sensors"]["fy_front"]["outlier_prob"] == 0.08
+    for r in s["runs"]:
+        assert r["status"] != "error", r
+        log = read_log(data / r["folder"] / "log.parquet")
+        assert log.metadata["sensors"]["fy_front"]["outlier_prob"] == 0.08
+        assert r["state_estimate"]["vy_rms"] < 0.03
+
+
+def test_train_and_evaluate_on_collected_logs(data, tmp_path):
+    model = tmp_path / "gp"
+    assert main(["train", "--logs", str(data / "dlc-ca_45kmh"), "--model", "gp",
+                 "--n-dict", "60", "--max-iter", "15", "--out", str(model)]) == 0
+    ev = tmp_path / "eval"
+    assert main(["evaluate-models", "--model", str(model), "--logs", str(data / "dlc_50kmh"), "--out", str(ev)]) == 0
+    s = json.loads((ev / "summary.json").read_text())
+    for name in ("dfy_front", "dfy_rear", "dr"):
+        m = s["channels"][name]
+        assert m["n_true"] == m["n"] > 50  # simulated logs carry the truth
+        assert np.isfinite(m["rmse_true"]) and np.isfinite(m["rms_nominal_true"])
+    assert s["figures"] and (ev / s["figures"][0]).is_file()
+
+
+def test_injected_bearing_outliers_are_reproducible_and_at_the_rate(data):
+    from lmpcc.experiments.outlier_study import inject_bearing_outliers
+
+    log = read_log(data / "dlc_50kmh" / "log.parquet")
+    a = inject_bearing_outliers(log, 0.2, seed=1)
+    b = inject_bearing_outliers(log, 0.2, seed=1)
+    np.testing.assert_array_equal(a.frame["meas_fy_front"], b.frame["meas_fy_front"])
+    e = (a.frame["meas_fy_front"] - a.frame["true_fy_front"]).to_numpy() / 150.0
+    assert abs(np.mean(np.abs(e) > 4.0) - 0.2) < 0.08
+    clean = inject_bearing_outliers(log, 0.0, seed=1)
+    e0 = (clean.frame["meas_fy_rear"] - clean.frame["true_fy_rear"]).to_numpy()
+    assert np.max(np.abs(e0)) < 5 * 150.0
+    with pytest.raises(ValueError, match="rate"):
+        inject_bearing_outliers(log, 1.5, seed=1)
