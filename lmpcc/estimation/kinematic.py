@@ -106,19 +106,29 @@ def _predict(s: np.ndarray, P: np.ndarray, h: float, a0, a1, prm: EstimatorParam
     return s_next, F @ P @ F.T + Q, F
 
 
-def _update(s: np.ndarray, P: np.ndarray, z: np.ndarray, prm: EstimatorParams) -> tuple[np.ndarray, np.ndarray, int]:
+MAX_REJECTED = 3
+"""After this many consecutive gated samples of a channel the next one is taken whatever its innovation:
+a filter that has drifted (or a real step the model did not foresee) must not lock itself out."""
+
+
+def _update(
+    s: np.ndarray, P: np.ndarray, z: np.ndarray, prm: EstimatorParams, streak: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, int]:
     """Sequential scalar updates with v_x, v_y, r measurements z (NaN: missing); returns the number of
-    measurements rejected by the gate."""
+    measurements rejected by the gate. ``streak`` (3,) counts each channel's consecutive rejections and is
+    updated in place."""
     rejected = 0
-    for i, sigma in ((_VX, prm.sigma_vx), (_VY, prm.sigma_vy), (_R, prm.sigma_r)):
+    for j, (i, sigma) in enumerate(((_VX, prm.sigma_vx), (_VY, prm.sigma_vy), (_R, prm.sigma_r))):
         zi = z[i]
         if not math.isfinite(zi):
             continue
         S = P[i, i] + sigma * sigma
         nu = zi - s[i]
-        if nu * nu > prm.gate * prm.gate * S:
+        if nu * nu > prm.gate * prm.gate * S and streak[j] < MAX_REJECTED:
             rejected += 1
+            streak[j] += 1
             continue
+        streak[j] = 0
         K = P[:, i] / S
         s = s + K * nu
         P = P - np.outer(K, P[i, :])
@@ -157,8 +167,9 @@ def _forward(t, vx, vy, r, ax, ay, prm):
     rejected = 0
     z = np.column_stack([vx, vy, r])
     s, P = _initial(z[0], prm)
+    streak = np.zeros(3, dtype=int)
     s_p[0], P_p[0] = s, P
-    s, P, rej = _update(s, P, z[0], prm)
+    s, P, rej = _update(s, P, z[0], prm, streak)
     rejected += rej
     s_f[0], P_f[0] = s, P
     for k in range(1, n):
@@ -167,7 +178,7 @@ def _forward(t, vx, vy, r, ax, ay, prm):
         a1 = (_finite_or(ax[k], a0[0]), _finite_or(ay[k], a0[1]))
         s, P, F = _predict(s, P, h, a0, a1, prm)
         s_p[k], P_p[k], F_all[k] = s, P, F
-        s, P, rej = _update(s, P, z[k], prm)
+        s, P, rej = _update(s, P, z[k], prm, streak)
         rejected += rej
         s_f[k], P_f[k] = s, P
     return s_f, P_f, s_p, P_p, F_all, rejected
@@ -298,6 +309,7 @@ class KinematicFilter:
         self._P: np.ndarray | None = None
         self._t = math.nan
         self._a = (math.nan, math.nan)
+        self._streak = np.zeros(3, dtype=int)
         self.rejected = 0
 
     @property
@@ -318,7 +330,7 @@ class KinematicFilter:
             a0 = (_finite_or(self._a[0], ax), _finite_or(self._a[1], ay))
             a1 = (_finite_or(ax, a0[0]), _finite_or(ay, a0[1]))
             s, P, _ = _predict(self._s, self._P, h, a0, a1, self.params)
-        s, P, rej = _update(s, P, z, self.params)
+        s, P, rej = _update(s, P, z, self.params, self._streak)
         self.rejected += rej
         self._s, self._P, self._t, self._a = s, P, float(t), (float(ax), float(ay))
         return float(s[_VX]), float(s[_VY]), float(s[_R])
