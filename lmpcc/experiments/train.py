@@ -32,7 +32,8 @@ Model directory (``--out``):
   ``fit_time`` [s], ``iterations``, ``converged`` (the optimiser met its stopping rule, not just
   ``--max-iter``), ``failed`` (the fit raised, or the objective is not finite or the Laplace mode search
   fails at the final hyperparameters), ``message``, ``note`` (``"≈ GP"`` when a Student-t nu ran to
-  >= 1e3); ``failed_channels``; ``wall_time`` [s]. A failed channel makes ``train`` exit 1 unless
+  >= 1e3), ``trial_mode_failures`` (Laplace mode searches that failed at trial hyperparameters during the
+  fit; the optimiser rejects those points); ``failed_channels``; ``wall_time`` [s]. A failed channel makes ``train`` exit 1 unless
   ``--allow-failed``; a channel whose fit raised is left out of the model.
 
 :class:`MismatchModel` loads a directory, predicts all channels at features z and builds the CasADi
@@ -412,9 +413,12 @@ def train(dataset: MismatchDataset, spec: TrainSpec, params: VehicleParams, opti
     """Fit one model per channel of ``spec.channels`` on ``dataset`` (module docstring).
 
     ``log`` receives one line per fitted channel; ``progress`` shows the optimiser's progress bar."""
+    import warnings
+
     import torch
 
     from lmpcc.models import fit
+    from lmpcc.models.laplace import LaplaceConvergenceWarning
 
     if len(dataset) == 0:
         raise ValueError("train: the data set is empty (no log row has finite features and targets)")
@@ -431,8 +435,12 @@ def train(dataset: MismatchDataset, spec: TrainSpec, params: VehicleParams, opti
         torch.manual_seed(spec.seed)
         model = build_model(spec, dataset.features[idx], dataset.target(name)[idx], inducing)
         try:
-            rec = fit(model, optimizer=spec.optimizer, max_iter=spec.max_iter, restarts=spec.restarts,
-                      progress=progress, seed=spec.seed)
+            # Mode-search failures at trial hyperparameters are part of the search (the objective rejects
+            # them); they are counted, not printed. Only a failure at the final values fails the channel.
+            with warnings.catch_warnings(record=True) as trial_warnings:
+                warnings.simplefilter("always", LaplaceConvergenceWarning)
+                rec = fit(model, optimizer=spec.optimizer, max_iter=spec.max_iter, restarts=spec.restarts,
+                          progress=progress, seed=spec.seed)
         except (RuntimeError, ValueError, torch.linalg.LinAlgError) as exc:
             records[name] = {"n": int(idx.size), "n_available": int(valid.size), "converged": False,
                              "failed": True, "message": f"fit raised {type(exc).__name__}: {exc}", "note": ""}
@@ -455,6 +463,7 @@ def train(dataset: MismatchDataset, spec: TrainSpec, params: VehicleParams, opti
             "failed": failed,
             "message": str(rec.message) + (f"; {why}" if why else ""),
             "note": note,
+            "trial_mode_failures": sum(issubclass(w.category, LaplaceConvergenceWarning) for w in trial_warnings),
         }
         state = "FAILED" if failed else ("converged" if rec.converged else "NOT converged")
         log(f"  {name:10s} n = {idx.size:5d}  log ML = {rec.best_value:12.3f}  "
