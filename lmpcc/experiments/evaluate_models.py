@@ -19,7 +19,12 @@ force / yaw rate minus the nominal model at the estimate, the error the controll
   predictive (Student-t likelihoods; Gauss-Hermite); null otherwise;
 - ``coverage_2sigma``: fraction of |y_i - mu_i| <= 2 s_i; ``coverage_2sigma_true``: the same for y*;
 - ``mean_std``: mean predicted standard deviation s_i; ``n``: m;
-- ``fit``: the channel's fit record from training (``converged``, ``message``, ``failed``, ``note``).
+- ``fit``: the channel's fit record from training (``converged``, ``message``, ``failed``, ``note``);
+- ``at_true_state``: ``rms_nominal``, ``rmse``, ``reduction_pct`` with features *and* mismatch taken at the
+  plant's true state (``--signals true``'s data set): the error of the learned *function*, free of the
+  state estimate's error (simulated logs only; null otherwise). The gap between this and the headline is
+  what the estimate's own error costs (it shifts the features and the nominal force alike, and no model
+  of z can remove it).
 
 Figures (``--out``): ``mismatch_<run>.png`` per test run: per channel the measured target, the true
 mismatch and the predicted mean with its 2 sigma band over time.
@@ -80,8 +85,11 @@ def _reduction(rmse: float | None, rms0: float | None) -> float | None:
     return 100.0 * (1.0 - rmse / rms0)
 
 
-def evaluate(model: MismatchModel, dataset: MismatchDataset) -> dict[str, dict[str, Any]]:
-    """Per-channel test metrics (module docstring) of ``model`` on ``dataset``."""
+def evaluate(
+    model: MismatchModel, dataset: MismatchDataset, true_state: MismatchDataset | None = None
+) -> dict[str, dict[str, Any]]:
+    """Per-channel test metrics (module docstring) of ``model`` on ``dataset``; ``true_state``: the same runs
+    built from the plant's true signals, for ``at_true_state``."""
     out: dict[str, dict[str, Any]] = {}
     for name in model.channels:
         ok = dataset.valid(name)
@@ -117,8 +125,20 @@ def evaluate(model: MismatchModel, dataset: MismatchDataset) -> dict[str, dict[s
             else None,
             "mean_std": float(np.mean(sd)) if finite.all() else math.inf,
             "fit": fit_status(model.records.get(name, {})),
+            "at_true_state": _at_true_state(model, true_state, name),
         }
     return out
+
+
+def _at_true_state(model: MismatchModel, ds: MismatchDataset | None, name: str) -> dict[str, Any] | None:
+    if ds is None or len(ds) == 0:
+        return None
+    z, y = ds.channel(name)
+    if y.size == 0:
+        return None
+    mu = model.predict(z)[name]["mean"]
+    rms0, rmse = _rms(y), _rms(y - mu)
+    return {"rms_nominal": rms0, "rmse": rmse, "reduction_pct": _reduction(rmse, rms0), "n": int(y.size)}
 
 
 def fit_status(record: dict[str, Any]) -> dict[str, Any]:
@@ -176,12 +196,21 @@ def plot_runs(model: MismatchModel, dataset: MismatchDataset, out: Path) -> list
             unit = "kN" if _UNITS[name] == "N" else "rad/s"
             t = sub.t
             mu = pred[name]["mean"] * scale
-            sd = np.sqrt(pred[name]["observed_variance"]) * scale
-            ax.fill_between(t, mu - 2 * sd, mu + 2 * sd, color="tab:blue", alpha=0.2, label="mean ± 2σ")
-            ax.plot(t, sub.target(name) * scale, ".", color="0.55", ms=3, label="measured target")
-            if np.isfinite(sub.true_target(name)).any():
-                ax.plot(t, sub.true_target(name) * scale, "-", color="k", lw=1.2, label="true mismatch")
+            # the latent band: with a Student-t nu near 2 the observation variance (what the coverage
+            # columns use) spans kilonewtons and would hide everything else
+            sd = np.sqrt(pred[name]["variance"]) * scale
+            ax.fill_between(t, mu - 2 * sd, mu + 2 * sd, color="tab:blue", alpha=0.2, label="mean ± 2σ (latent)")
+            y = sub.target(name) * scale
+            ax.plot(t, y, ".", color="0.55", ms=3, label="measured target")
+            truth = sub.true_target(name) * scale
+            if np.isfinite(truth).any():
+                ax.plot(t, truth, "-", color="k", lw=1.2, label="true mismatch")
             ax.plot(t, mu, "-", color="tab:blue", lw=1.5, label=f"{model.spec.model} mean")
+            vals = np.concatenate([v[np.isfinite(v)] for v in (y, truth, mu)])
+            if vals.size:
+                lo, hi = np.percentile(vals, [0.5, 99.5])
+                pad = 0.15 * max(hi - lo, 1e-9)
+                ax.set_ylim(lo - pad, hi + pad)  # a few bearing outliers fall outside, on purpose
             ax.set_ylabel(f"{name} [{unit}]")
             ax.grid(True, alpha=0.3)
         axes[0].legend(loc="upper left", ncol=4, fontsize=8)
@@ -215,10 +244,19 @@ def run(args: argparse.Namespace) -> int:
     model = MismatchModel.load(args.model)
     options = dataclasses.replace(model.target_options, state=args.state)
     ds, paths = load_dataset(args, model.params, model.feature_spec, options, "test")
-    metrics = evaluate(model, ds)
+    truth = None
+    if args.signals == "measured" and np.isfinite(ds.true_targets).any():
+        truth_args = argparse.Namespace(**{**vars(args), "signals": "true"})
+        truth, _ = load_dataset(truth_args, model.params, model.feature_spec, options, "test")
+    metrics = evaluate(model, ds, truth)
     print(f"lmpcc evaluate-models: {model.spec.model} ({model.spec.kernel}) from {args.model} on {len(ds)} rows "
           f"of {len(set(ds.run.tolist()))} run(s) ({args.signals} signals)")
     print(format_table(metrics))
+    at_truth = {c: m["at_true_state"] for c, m in metrics.items() if m.get("at_true_state")}
+    if at_truth:
+        print("at the plant's true state (the learned function, without the estimate's error): " + ", ".join(
+            f"{c} {_fmt(v['rms_nominal'], '.4g')} -> {_fmt(v['rmse'], '.4g')} ({_fmt(v['reduction_pct'], '.1f')} %)"
+            for c, v in at_truth.items()))
     out = Path(args.out) if args.out else Path(args.model) / "evaluation"
     figures = [] if args.no_figures else plot_runs(model, ds, out)
     write_json(out / "summary.json", {
