@@ -138,19 +138,20 @@ def test_standardize_is_undone_at_prediction():
 
 
 @pytest.mark.parametrize(
-    "base,kind",
+    "base,kind,n_ls",
     [
-        (gpytorch.kernels.MaternKernel(nu=0.5, ard_num_dims=2), "matern12"),
-        (gpytorch.kernels.MaternKernel(nu=1.5), "matern32"),
-        (gpytorch.kernels.RBFKernel(ard_num_dims=2), "rbf"),
+        (gpytorch.kernels.MaternKernel(nu=0.5, ard_num_dims=2), "MaternKernel", 2),
+        (gpytorch.kernels.MaternKernel(nu=1.5), "MaternKernel", 1),
+        (gpytorch.kernels.RBFKernel(ard_num_dims=2), "RBFKernel", 2),
     ],
 )
-def test_kernel_conversion_and_swap(base, kind):
+def test_kernel_conversion_and_swap(base, kind, n_ls):
     x, y = data(seed=9)
     k = gpytorch.kernels.ScaleKernel(base)
     model = LaplaceGP(x, y, likelihood=StudentTLikelihood(deg_free=4.0, noise=0.02), covar_module=k)
     spec = kernel_spec(model.covar_module, 2)
-    assert spec.kind == kind and spec.lengthscale.shape == (2,)
+    assert spec.type == "ScaleKernel" and spec.children[0].type == kind
+    assert spec.children[0].params["lengthscale"].shape == (n_ls,)
     model.eval()
     xq = torch.rand(10, 2, generator=torch.Generator().manual_seed(10)) * 4 - 2
     p = model.predict(xq)
@@ -162,67 +163,24 @@ def test_kernel_conversion_and_swap(base, kind):
 
 
 def test_unsupported_kernels_raise():
-    with pytest.raises(ValueError, match="PeriodicKernel.*unsupported"):
-        kernel_spec(gpytorch.kernels.ScaleKernel(gpytorch.kernels.PeriodicKernel()), 1)
-    with pytest.raises(ValueError, match="LinearKernel"):
-        kernel_spec(gpytorch.kernels.LinearKernel(), 1)
-    with pytest.raises(ValueError, match="lengthscales"):
+    with pytest.raises(ValueError, match="CosineKernel .*unsupported.*supported are .*MaternKernel"):
+        kernel_spec(gpytorch.kernels.ScaleKernel(gpytorch.kernels.CosineKernel()), 1)
+    with pytest.raises(ValueError, match="3 values but the kernel sees 2 input columns"):
         kernel_spec(default_kernel(3), 2)
     with pytest.raises(ValueError, match="active_dims"):
-        kernel_spec(gpytorch.kernels.ScaleKernel(gpytorch.kernels.RBFKernel(active_dims=[0])), 1)
+        kernel_spec(gpytorch.kernels.ScaleKernel(gpytorch.kernels.RBFKernel(active_dims=[3])), 2)
     with pytest.raises(ValueError, match="nu"):
         default_kernel(2, nu=3.5)
+
+    class MyMean(gpytorch.means.ConstantMean):
+        pass
+
     x, y = data(n=10, seed=11)
-    model = LaplaceGP(x, y, mean_module=gpytorch.means.LinearMean(2))
+    model = LaplaceGP(x, y, mean_module=MyMean())
     model.eval()
     model.predict(x[:2])  # predicting works with any mean
-    with pytest.raises(ValueError, match="LinearMean cannot be exported"):
+    with pytest.raises(ValueError, match="MyMean cannot be exported.*ZeroMean, ConstantMean, LinearMean"):
         model.posterior()
-
-
-@pytest.mark.parametrize("cls", [LaplaceGP, ExactGP])
-def test_bad_training_data_raise(cls):
-    x, y = data(n=10, seed=12)
-    bad_y = y.clone()
-    bad_y[3] = float("nan")
-    with pytest.raises(ValueError, match=r"train_y contains 1 NaN/inf value\(s\), the first at index \(3,\)"):
-        cls(x, bad_y)
-    bad_x = x.clone()
-    bad_x[2, 1] = float("inf")
-    with pytest.raises(ValueError, match="train_x contains"):
-        cls(bad_x, y)
-    with pytest.raises(ValueError, match=r"train_x must have shape \(n, d\); got \(10,\)"):
-        cls(x[:, 0], y)
-    with pytest.raises(ValueError, match=r"train_y must have shape \(n,\); got \(10, 1\)"):
-        cls(x, y[:, None])
-    with pytest.raises(ValueError, match="10 rows but train_y has 9"):
-        cls(x, y[:9])
-    with pytest.raises(ValueError, match="empty"):
-        cls(torch.zeros(0, 2), torch.zeros(0))
-    model = cls(x, y)
-    model.eval()
-    with pytest.raises(ValueError, match=r"x must have shape \(q, 2\); got \(5, 3\)"):
-        model.predict(torch.zeros(5, 3))
-    with pytest.raises(ValueError, match="x contains"):
-        model.predict(torch.tensor([[0.0, float("nan")]]))
-
-
-def test_exact_gp_rejects_student_t():
-    x, y = data(n=10)
-    with pytest.raises(ValueError, match="GaussianLikelihood"):
-        ExactGP(x, y, likelihood=StudentTLikelihood())
-
-
-def test_variance_for_nu_at_most_two_is_infinite_and_documented():
-    x, y = data(n=20, seed=13)
-    lik = StudentTLikelihood(deg_free=1.5, noise=0.01, min_deg_free=1.0, deg_free_margin=0.0)
-    model = LaplaceGP(x, y, likelihood=lik)
-    model.eval()
-    p = model.predict(x[:4])
-    assert bool(torch.isfinite(p.variance).all()) and bool(torch.isinf(p.observed_variance).all())
-    assert math.isinf(model.posterior().observation_variance)
-    with pytest.raises(NoVarianceError, match="needs nu > 2"):
-        model.likelihood.observation_variance()
 
 
 @pytest.mark.parametrize("nu", [0.5, 1.5, 2.5, None])

@@ -6,14 +6,13 @@ import pytest
 import torch
 
 from lmpcc.export import TorchCallback, closed_form, linearised, stack_closed_form
-from lmpcc.models.posterior import KernelSpec, Posterior
+from lmpcc.models.posterior import Posterior, stationary_spec
 
 
 def _posterior(kind="matern52", d=3, M=25, seed=0, indefinite=False):
     rng = np.random.default_rng(seed)
     U = rng.normal(size=(M, d))
-    spec = KernelSpec(kind, rng.uniform(0.5, 2.0, d), 1.7)
-    K = spec.outputscale * np.ones((M, M))
+    spec = stationary_spec(kind, rng.uniform(0.5, 2.0, d), 1.7)
     from lmpcc.models.posterior import kernel_matrix
 
     K = kernel_matrix(spec, U, U)

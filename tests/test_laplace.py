@@ -264,7 +264,7 @@ def test_posterior_numpy_equals_predict_with_standardize():
     np.testing.assert_allclose(
         post.variance(xq.numpy(), observed=True) / s**2, pred.observed_variance.numpy() / s**2, rtol=0, atol=1e-10
     )
-    assert post.kernel.kind == "matern52" and post.mean_constant == pytest.approx(0.3)
+    assert str(post.kernel) == "Scale(Matern(nu=2.5))" and post.mean_constant == pytest.approx(0.3)
 
 
 def test_prediction_cache_follows_train_eval_and_parameter_changes():

@@ -151,9 +151,9 @@ def test_corrupt_truncated_and_mismatched_files_raise_typed_errors(tmp_path):
 
 def test_unsupported_models_are_refused_before_writing(tmp_path):
     x, y = _data()
-    lin = gpytorch.kernels.LinearKernel()
+    lin = gpytorch.kernels.CosineKernel()
     model = ExactGP(x, y, covar_module=lin)
-    with pytest.raises(ValueError, match="LinearKernel"):
+    with pytest.raises(ValueError, match="CosineKernel"):
         save(model, tmp_path / "lin.pt")
     assert not (tmp_path / "lin.pt").exists()
     with pytest.raises(ValueError, match="not supported"):

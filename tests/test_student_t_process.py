@@ -156,7 +156,7 @@ def test_posterior_matches_predict_and_fit_improves():
     post = model.posterior()
     # variances: 1e-10 relative to the prior variance (k - k^T C k cancels; C = K_y^-1 is ill-conditioned
     # after training, so summation order alone moves the result by ~1e-11 of k(z, z))
-    prior_var = post.variance_scale * post.kernel.outputscale * post.output_scale**2
+    prior_var = post.variance_scale * float(post.kernel.params["outputscale"][0]) * post.output_scale**2
     np.testing.assert_allclose(post.mean(xq.numpy()), pred.mean.numpy(), rtol=0, atol=1e-10)
     np.testing.assert_allclose(post.variance(xq.numpy()), pred.variance.numpy(), rtol=0, atol=1e-10 * prior_var)
     np.testing.assert_allclose(post.variance(xq.numpy(), observed=True), pred.observed_variance.numpy(),

@@ -14,7 +14,11 @@ Models (``--model``):
 - ``sgpr``: collapsed sparse GP (VFE) on all training rows, the dictionary as inducing inputs.
 - ``svgp-t``: sparse variational GP with a Student-t likelihood on all rows, the dictionary as inducing inputs.
 
-Kernel (``--kernel``): ARD ``matern52`` (paper, default), ``matern32`` or ``rbf``, each with an output scale.
+Kernel (``--kernel``): an expression over the feature names (:mod:`lmpcc.models.kernel_expr`), e.g.
+``matern52`` (the paper's ARD Matern 5/2 with an output scale over all features, default), ``rbf``,
+``"matern52[alpha_front,alpha_rear] + linear[vx]"`` or ``"rbf[vx] * periodic[r] + constant"``: kernels
+matern12/32/52, rbf, rq, periodic, linear, poly1..poly9, constant; ``+`` and ``*``, brackets select features
+(default all), each summand gets one output scale. Every such kernel exports to CasADi.
 
 Model directory (``--out``):
 
@@ -91,7 +95,7 @@ class TrainSpec:
 
     Attributes:
         model: one of :data:`MODEL_KINDS`.
-        kernel: one of :data:`KERNELS`.
+        kernel: a kernel expression (:mod:`lmpcc.models.kernel_expr`; e.g. one of :data:`KERNELS`).
         n_dict: dictionary size per channel (inducing inputs for the sparse models), 1..5000.
         channels: which mismatch channels get a model (default all three).
         max_iter: optimiser iterations per run; restarts: extra random restarts.
@@ -121,8 +125,12 @@ class TrainSpec:
         o = type(self).__name__
         if self.model not in MODEL_KINDS:
             raise ValueError(f"{o}: model = {self.model!r} is invalid: allowed {', '.join(MODEL_KINDS)}")
-        if self.kernel not in KERNELS:
-            raise ValueError(f"{o}: kernel = {self.kernel!r} is invalid: allowed {', '.join(KERNELS)}")
+        from lmpcc.models.kernel_expr import parse as parse_kernel
+
+        try:
+            parse_kernel(self.kernel, FEATURES)
+        except ValueError as err:
+            raise ValueError(f"{o}: kernel = {self.kernel!r} is invalid: {err}") from None
         for name, lo, hi in (("n_dict", 1, 5000), ("max_iter", 1, 100000), ("restarts", 0, 100)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
@@ -145,23 +153,23 @@ class TrainSpec:
 
 # ----------------------------------------------------------------------------------------------------
 # models
-def _kernel(name: str, d: int) -> gpytorch.kernels.Kernel:
-    import gpytorch
+def _kernel(expr: str, d: int, feature_names: Sequence[str] | None = None) -> gpytorch.kernels.Kernel:
+    """The gpytorch kernel of a ``--kernel`` expression over the feature columns (default names f0, f1, ...)."""
+    from lmpcc.models.kernel_expr import build as build_kernel
 
-    from lmpcc.models.kernels import default_kernel
-
-    if name == "matern52":
-        return default_kernel(d, 2.5)
-    if name == "matern32":
-        return default_kernel(d, 1.5)
-    return gpytorch.kernels.ScaleKernel(gpytorch.kernels.RBFKernel(ard_num_dims=d)).double()
+    names = tuple(feature_names) if feature_names is not None else tuple(f"f{i}" for i in range(d))
+    if len(names) != d:
+        raise ValueError(f"build_model: {len(names)} feature names for {d} input columns")
+    return build_kernel(expr, names)
 
 
-def build_model(spec: TrainSpec, z: np.ndarray, y: np.ndarray, inducing: np.ndarray | None = None) -> torch.nn.Module:
+def build_model(spec: TrainSpec, z: np.ndarray, y: np.ndarray, inducing: np.ndarray | None = None,
+                feature_names: Sequence[str] | None = None) -> torch.nn.Module:
     """The untrained model of ``spec.model`` on inputs ``z`` (n, d) and targets ``y`` (n,), standardised.
 
     The noise starts at ``spec.noise_fraction`` of the target's standard deviation (variance
-    noise_fraction^2 in standardised units); ``inducing`` (M, d) are the sparse models' inducing inputs.
+    noise_fraction^2 in standardised units); ``inducing`` (M, d) are the sparse models' inducing inputs;
+    ``feature_names`` name the columns of z for the kernel expression ``spec.kernel``.
     """
     import torch
 
@@ -171,7 +179,7 @@ def build_model(spec: TrainSpec, z: np.ndarray, y: np.ndarray, inducing: np.ndar
     t = torch.as_tensor(y, dtype=torch.float64)
     d = x.shape[1]
     s2 = spec.noise_fraction**2
-    kernel = _kernel(spec.kernel, d)
+    kernel = _kernel(spec.kernel, d, feature_names)
     if spec.model == "stp":
         lik = StudentTLikelihood(deg_free=spec.deg_free, noise=s2, min_deg_free=spec.min_deg_free)
         return LaplaceGP(x, t, likelihood=lik, covar_module=kernel, transform="standardize")
@@ -210,8 +218,11 @@ def hyperparameters(model: torch.nn.Module) -> dict[str, Any]:
     if cov is not None:
         ks = kernel_spec(cov, int(model.train_x.shape[1]))
         out["kernel"] = ks.kind
-        out["lengthscale"] = [float(v) for v in ks.lengthscale]
-        out["outputscale"] = float(ks.outputscale)
+        if ks.kind in ("rbf", "matern12", "matern32", "matern52"):
+            out["lengthscale"] = [float(v) for v in ks.children[0].params["lengthscale"]]
+            out["outputscale"] = float(ks.params["outputscale"][0])
+        else:
+            out["kernel_tree"] = ks.to_state()
     lik = getattr(model, "likelihood", None)
     if lik is not None:
         out["likelihood"] = type(lik).__name__
@@ -424,7 +435,8 @@ def train(dataset: MismatchDataset, spec: TrainSpec, params: VehicleParams, opti
         else:
             idx, inducing = np.sort(dicts[name]), None
         torch.manual_seed(spec.seed)
-        model = build_model(spec, dataset.features[idx], dataset.target(name)[idx], inducing)
+        model = build_model(spec, dataset.features[idx], dataset.target(name)[idx], inducing,
+                            feature_names=dataset.spec.names)
         rec = fit(model, optimizer=spec.optimizer, max_iter=spec.max_iter, restarts=spec.restarts,
                   progress=progress, seed=spec.seed)
         model.eval()
@@ -495,7 +507,12 @@ def register(subparsers: Any) -> None:
     p.add_argument("--model", choices=MODEL_KINDS, default="stp",
                    help="stp: GP + Student-t likelihood + Laplace (paper); gp: exact GP; tp: Student-t process; "
                         "sgpr: sparse GP (VFE); svgp-t: sparse variational Student-t (default stp)")
-    p.add_argument("--kernel", choices=KERNELS, default="matern52", help="ARD kernel (default matern52, the paper's)")
+    p.add_argument("--kernel", default="matern52", metavar="EXPR",
+                   help="kernel expression over the feature names (default matern52, the paper's ARD Matern 5/2 "
+                        "with an output scale): kernels matern12, matern32, matern52, rbf, rq, periodic, linear, "
+                        "poly1..poly9, constant; '+' and '*' and parentheses; [a,b] selects features (default all); "
+                        "each summand gets one output scale, e.g. "
+                        "\"matern52[alpha_front,alpha_rear] + linear[vx]\"")
     p.add_argument("--n-dict", type=int, default=300, help="dictionary / inducing points per channel (default 300)")
     p.add_argument("--dictionary", choices=DICTIONARY_METHODS, default="fps",
                    help="dictionary selection: fps (farthest-point in standardised z, default) or random")
@@ -532,6 +549,12 @@ def run(args: argparse.Namespace) -> int:
                      deg_free=args.deg_free, min_deg_free=args.min_deg_free, dictionary=args.dictionary)
     params = vehicle_params(args.vehicle)
     fspec = FeatureSpec(tuple(args.features))
+    from lmpcc.models.kernel_expr import parse as parse_kernel
+
+    try:  # the kernel's feature names against the chosen features, before any data are read
+        parse_kernel(spec.kernel, fspec.names)
+    except ValueError as err:
+        raise ValueError(f"--kernel: {err}") from None
     options = TargetOptions(input_profile=args.input_profile, state_median=args.state_median)
     out = Path(args.out) if args.out else Path("out") / "train" / args.model
     ds, paths = load_dataset(args, params, fspec, options, "train")

@@ -13,6 +13,10 @@ the prediction terms) except the callback, which wraps any predictor:
   models without a closed form. It cannot be code-generated and costs 50-90x the closed form in an
   IPOPT solve; it is the fallback, not the real-time path.
 
+Any kernel tree the frozen posterior holds (sums, products and scales of the registry's kernels with
+``active_dims``, :mod:`lmpcc.models.kernel_forms`) and its Zero/Constant/Linear mean are exported by the same
+formulas that the numpy posterior and the models' ``predict`` evaluate.
+
 Feature vectors are physical (un-standardised) columns; the posterior's transforms are applied inside.
 Multi-output sets (the three mismatch channels) are stacked by :func:`stack_closed_form`.
 """
@@ -24,7 +28,7 @@ from typing import Callable, Mapping, Sequence
 import casadi as ca
 import numpy as np
 
-from lmpcc.models.posterior import Posterior, kernel_matrix
+from lmpcc.models.posterior import Posterior, kernel_diag, kernel_matrix
 
 __all__ = [
     "closed_form",
@@ -44,9 +48,9 @@ def smooth_floor(var: ca.SX | ca.MX, eps: float = 1e-9):
 def _symbolic_terms(post: Posterior, z, observed: bool, floor_eps: float):
     zs = (z - post.input_shift.reshape(-1, 1)) / post.input_scale.reshape(-1, 1)
     ku = kernel_matrix(post.kernel, post.inputs, zs, ops=ca)
-    mean = post.output_shift + post.output_scale * (post.mean_constant + ca.dot(ku, ca.DM(post.a)))
+    mean = post.output_shift + post.output_scale * (post.prior_mean(zs, ops=ca) + ca.dot(ku, ca.DM(post.a)))
     quad = ca.dot(ku, ca.mtimes(ca.DM(post.C), ku))
-    var = post.variance_scale * (post.kernel.outputscale - quad)
+    var = post.variance_scale * (kernel_diag(post.kernel, zs, ops=ca) - quad)
     var = smooth_floor(var, floor_eps)
     if observed:
         var = var + post.observation_variance

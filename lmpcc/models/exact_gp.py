@@ -14,8 +14,8 @@ import gpytorch
 import torch
 
 from lmpcc.models.base import Prediction, ProbabilisticModel
-from lmpcc.models.kernels import cross_kernel, default_kernel, kernel_spec
-from lmpcc.models.laplace_gp import _dense, mean_constant, parameter_key
+from lmpcc.models.kernels import cross_kernel, default_kernel, kernel_spec, prior_diag, prior_mean_values
+from lmpcc.models.laplace_gp import _dense, mean_terms, parameter_key
 from lmpcc.models.likelihoods import GaussianLikelihood
 from lmpcc.models.posterior import Posterior
 from lmpcc.models.transforms import Standardize, as_transform, check_inputs, check_training_data
@@ -149,8 +149,8 @@ class ExactGP(ProbabilisticModel):
             zq = self.transform.transform_inputs(xq)
             xs = self.gp.train_inputs[0]
             Ks = cross_kernel(self.covar_module, xs, zq)
-            kss = _dense(self.covar_module(zq, diag=True)).reshape(-1)
-            mean = self.mean_module(zq).reshape(-1).expand(zq.shape[0]) + Ks.T @ a
+            kss = prior_diag(self.covar_module, zq)
+            mean = prior_mean_values(self.mean_module, zq) + Ks.T @ a
             var = (kss - ((C @ Ks) * Ks).sum(0)).clamp_min(0.0)
             noise = self.likelihood.noise.reshape(()).detach()
         t = self.transform
@@ -193,7 +193,7 @@ class ExactGP(ProbabilisticModel):
             a=a.cpu().numpy(),
             C=C.cpu().numpy(),
             kernel=kernel_spec(self.covar_module, self.input_dim),
-            mean_constant=mean_constant(self.mean_module),
+            **mean_terms(self.mean_module, self.input_dim),
             observation_variance=noise,
             **self.transform.numpy_terms(self.input_dim),
             meta={"model": "ExactGP", "likelihood": type(self.likelihood).__name__, "noise": noise},

@@ -1,26 +1,42 @@
-"""Kernels: the project default and the conversion of gpytorch kernels to a numpy :class:`KernelSpec`.
+"""Kernels: the project default, freezing gpytorch kernel trees for export, and the fast Gram matrix.
 
 The default is the paper's ARD Matern 5/2 kernel ``ScaleKernel(MaternKernel(nu=2.5, ard_num_dims=d))``:
 
     k(z, z') = s_f^2 (1 + sqrt5 d + 5 d^2 / 3) exp(-sqrt5 d),     d = || (z - z') / l ||.
 
-:func:`kernel_spec` turns ``ScaleKernel(MaternKernel(nu in {0.5, 1.5, 2.5}) | RBFKernel)`` (ARD or a shared
-lengthscale; a bare base kernel has s_f^2 = 1) into the export description used by
-:class:`~lmpcc.models.posterior.Posterior`; any other structure raises a ``ValueError`` naming it.
+:func:`kernel_spec` freezes any tree of the gpytorch kernels in the registry of
+:mod:`lmpcc.models.kernel_forms` (ScaleKernel, AdditiveKernel / ProductKernel, active_dims, over Matern,
+RBF, RQ, Linear, Periodic, Polynomial and Constant kernels) into the :class:`KernelSpec` that the frozen
+:class:`~lmpcc.models.posterior.Posterior` and the CasADi export evaluate; :func:`mean_spec` does the same
+for ZeroMean / ConstantMean / LinearMean. Any other class raises a ``ValueError`` naming it and the
+supported ones. :func:`cross_kernel`, :func:`prior_diag` and :func:`prior_mean_values` evaluate the frozen
+forms for the models' ``predict``, so prediction and export agree to round-off; kernels outside the
+registry fall back to gpytorch there (they predict, but cannot be exported).
+
+:class:`StationaryGram` is the training-side fast path for a single scaled stationary kernel; every other
+kernel (composites included) is evaluated by gpytorch during training, with the same values.
 """
 
 from __future__ import annotations
 
 import math
-from types import SimpleNamespace
 
 import gpytorch
 import numpy as np
 import torch
 
-from lmpcc.models.posterior import KernelSpec
+from lmpcc.models.kernel_forms import KernelSpec, freeze_kernel, freeze_mean
+from lmpcc.models.posterior import kernel_diag, kernel_matrix, prior_mean
 
-__all__ = ["StationaryGram", "cross_kernel", "default_kernel", "kernel_spec"]
+__all__ = [
+    "StationaryGram",
+    "cross_kernel",
+    "default_kernel",
+    "kernel_spec",
+    "mean_spec",
+    "prior_diag",
+    "prior_mean_values",
+]
 
 _MATERN_KIND = {0.5: "matern12", 1.5: "matern32", 2.5: "matern52"}
 
@@ -35,48 +51,29 @@ def default_kernel(input_dim: int, nu: float = 2.5) -> gpytorch.kernels.ScaleKer
     return k.double()
 
 
-def _check_plain(k: gpytorch.kernels.Kernel, what: str) -> None:
-    if getattr(k, "active_dims", None) is not None:
-        raise ValueError(f"kernel_spec: {what} uses active_dims, which the export does not support")
-    if len(getattr(k, "batch_shape", torch.Size())) != 0:
-        raise ValueError(f"kernel_spec: {what} has batch_shape {tuple(k.batch_shape)}; only unbatched kernels")
+def _is_kernel_class(module, name: str) -> bool:
+    return type(module) is getattr(gpytorch.kernels, name, None)
+
+
+def _is_mean_class(module, name: str) -> bool:
+    return type(module) is getattr(gpytorch.means, name, None)
 
 
 def kernel_spec(covar_module: gpytorch.kernels.Kernel, input_dim: int) -> KernelSpec:
-    """KernelSpec of a supported gpytorch kernel for inputs of dimension ``input_dim``.
+    """The frozen :class:`KernelSpec` tree of a gpytorch kernel for inputs of ``input_dim`` columns.
 
     Raises:
-        ValueError: for an unsupported kernel class or structure (the message names it).
+        ValueError: for a class outside the registry (the message names it and the supported ones), a
+            batched kernel, Matern nu other than 1/2, 3/2, 5/2, or parameters that do not fit the inputs.
     """
-    outputscale = 1.0
-    k = covar_module
-    if isinstance(k, gpytorch.kernels.ScaleKernel):
-        _check_plain(k, "ScaleKernel")
-        outputscale = float(k.outputscale.detach().reshape(()))
-        k = k.base_kernel
-    if isinstance(k, gpytorch.kernels.MaternKernel):
-        nu = float(k.nu)
-        if nu not in _MATERN_KIND:
-            raise ValueError(f"kernel_spec: MaternKernel nu = {nu} is unsupported: allowed 0.5, 1.5, 2.5")
-        kind = _MATERN_KIND[nu]
-    elif type(k) is gpytorch.kernels.RBFKernel:
-        kind = "rbf"
-    else:
-        raise ValueError(
-            f"kernel_spec: {type(covar_module).__name__}"
-            + (f"({type(k).__name__})" if k is not covar_module else "")
-            + " is unsupported: use ScaleKernel(MaternKernel(nu=0.5|1.5|2.5)) or ScaleKernel(RBFKernel),"
-            " optionally with ard_num_dims"
-        )
-    _check_plain(k, type(k).__name__)
-    ls = k.lengthscale.detach().reshape(-1).cpu().numpy().astype(float)
-    if ls.size == 1:
-        ls = np.full(int(input_dim), float(ls[0]))
-    if ls.size != int(input_dim):
-        raise ValueError(
-            f"kernel_spec: the kernel has {ls.size} lengthscales but the inputs have {input_dim} dimensions"
-        )
-    return KernelSpec(kind=kind, lengthscale=ls, outputscale=outputscale)
+    if not isinstance(covar_module, gpytorch.kernels.Kernel):
+        raise ValueError(f"kernel_spec: {type(covar_module).__name__} is not a gpytorch kernel")
+    return freeze_kernel(covar_module, int(input_dim), _is_kernel_class)
+
+
+def mean_spec(mean_module: gpytorch.means.Mean, input_dim: int) -> tuple[float, np.ndarray | None]:
+    """(constant, linear weights or None) of a ZeroMean / ConstantMean / LinearMean; ``ValueError`` otherwise."""
+    return freeze_mean(mean_module, int(input_dim), _is_mean_class)
 
 
 class StationaryGram:
@@ -179,31 +176,46 @@ def _profile_and_slope(kind: str, d2: torch.Tensor) -> tuple[torch.Tensor, torch
     return p, a.mul_(e).mul_(-5.0 / 6.0)
 
 
-_TORCH_OPS = SimpleNamespace(exp=torch.exp, sqrt=torch.sqrt)
+def _frozen(covar_module, d: int) -> KernelSpec | None:
+    try:
+        return kernel_spec(covar_module, d)
+    except ValueError:
+        return None
 
 
 def cross_kernel(covar_module: gpytorch.kernels.Kernel, U: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-    """K(U, z) (M, q) for prediction, evaluated with the same formula as the frozen Posterior.
+    """K(U, z) (M, q) for prediction, evaluated by the frozen form the Posterior and the export use.
 
-    :func:`lmpcc.models.posterior.kernel_matrix` uses explicit differences and a 1e-12 floor under the
-    square root of the Matérn distance (for CasADi derivatives at d = 0); gpytorch forms |u|^2 + |z|^2 -
-    2 u.z. The two differ by ~1e-12 s_f^2 per entry, which a large ||a||_1 (high signal-to-noise fits)
-    amplifies past 1e-10. Predicting with the Posterior's formula keeps ``predict`` and ``posterior()``
-    equal to round-off. Kernels :func:`kernel_spec` does not describe fall back to gpytorch. No gradient.
+    gpytorch forms distances as |u|^2 + |z|^2 - 2 u.z and the frozen forms from explicit differences (with a
+    1e-12 floor under the Matern square root, for CasADi derivatives); the two differ by ~1e-12 s_f^2 per
+    entry, which a large ||a||_1 amplifies past 1e-10. Predicting with the frozen form keeps ``predict`` and
+    ``posterior()`` equal to round-off. Kernels outside the registry fall back to gpytorch. No gradient.
     """
-    from lmpcc.models.posterior import _profile
-
-    try:
-        spec = kernel_spec(covar_module, U.shape[1])
-    except ValueError:
+    spec = _frozen(covar_module, U.shape[1])
+    if spec is None:
         with torch.no_grad():
             k = covar_module(U, z)
             return k.to_dense() if hasattr(k, "to_dense") else k
-    ls = torch.as_tensor(spec.lengthscale, dtype=torch.float64)
-    Us, zs = U.detach() / ls, z.detach() / ls
-    out = torch.empty(U.shape[0], z.shape[0], dtype=torch.float64)
-    step = max(1, int(4_000_000 // max(1, U.shape[0] * U.shape[1])))
-    for i in range(0, z.shape[0], step):
-        diff = Us[:, None, :] - zs[None, i : i + step, :]
-        out[:, i : i + step] = spec.outputscale * _profile(spec.kind, (diff * diff).sum(-1), _TORCH_OPS)
-    return out
+    K = kernel_matrix(spec, U.detach().cpu().numpy(), z.detach().cpu().numpy())
+    return torch.from_numpy(np.ascontiguousarray(K, dtype=np.float64))
+
+
+def prior_diag(covar_module: gpytorch.kernels.Kernel, z: torch.Tensor) -> torch.Tensor:
+    """k(z, z) (q,) by the frozen form (gpytorch for kernels outside the registry). No gradient."""
+    spec = _frozen(covar_module, z.shape[1])
+    if spec is None:
+        with torch.no_grad():
+            k = covar_module(z, z, diag=True)
+            return (k.to_dense() if hasattr(k, "to_dense") else k).reshape(-1)
+    return torch.from_numpy(np.ascontiguousarray(kernel_diag(spec, z.detach().cpu().numpy()), dtype=np.float64))
+
+
+def prior_mean_values(mean_module: gpytorch.means.Mean, z: torch.Tensor) -> torch.Tensor:
+    """m(z) (q,) by the frozen affine form (gpytorch for means outside the registry). No gradient."""
+    try:
+        c, w = mean_spec(mean_module, z.shape[1])
+    except ValueError:
+        with torch.no_grad():
+            m = mean_module(z).reshape(-1)
+            return m if m.numel() == z.shape[0] else m.expand(z.shape[0])
+    return torch.from_numpy(np.ascontiguousarray(prior_mean(c, w, z.detach().cpu().numpy()), dtype=np.float64))

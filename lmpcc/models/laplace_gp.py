@@ -41,13 +41,21 @@ import gpytorch
 import torch
 
 from lmpcc.models.base import Prediction, ProbabilisticModel
-from lmpcc.models.kernels import StationaryGram, cross_kernel, default_kernel, kernel_spec
+from lmpcc.models.kernels import (
+    StationaryGram,
+    cross_kernel,
+    default_kernel,
+    kernel_spec,
+    mean_spec,
+    prior_diag,
+    prior_mean_values,
+)
 from lmpcc.models.laplace import LaplaceDiagnostics, LaplaceOptions, LaplaceResult, laplace_evidence
 from lmpcc.models.likelihoods import StudentTLikelihood, log_predictive_density, observation_variance
 from lmpcc.models.posterior import Posterior
 from lmpcc.models.transforms import Standardize, as_transform, check_inputs, check_training_data
 
-__all__ = ["LaplaceGP", "mean_constant", "parameter_key"]
+__all__ = ["LaplaceGP", "mean_terms", "parameter_key"]
 
 log = logging.getLogger(__name__)
 
@@ -78,15 +86,11 @@ def parameter_key(module: torch.nn.Module) -> _Key:
     return _Key(module)
 
 
-def mean_constant(mean_module: gpytorch.means.Mean) -> float:
-    """The constant of a ZeroMean (0) or ConstantMean, for export; other means raise ``ValueError``."""
-    if isinstance(mean_module, gpytorch.means.ZeroMean):
-        return 0.0
-    if isinstance(mean_module, gpytorch.means.ConstantMean):
-        return float(mean_module.constant.detach().reshape(()))
-    raise ValueError(
-        f"mean_module {type(mean_module).__name__} cannot be exported: the posterior supports ZeroMean and ConstantMean"
-    )
+def mean_terms(mean_module: gpytorch.means.Mean, input_dim: int) -> dict:
+    """``mean_constant`` and ``mean_weights`` of the Posterior for a ZeroMean, ConstantMean or LinearMean
+    (the mean registry of :mod:`lmpcc.models.kernel_forms`); other means raise ``ValueError`` naming them."""
+    c, w = mean_spec(mean_module, input_dim)
+    return {"mean_constant": c, "mean_weights": w}
 
 
 def _dense(t) -> torch.Tensor:
@@ -220,8 +224,8 @@ class LaplaceGP(ProbabilisticModel):
         with torch.no_grad():
             zq = self.transform.transform_inputs(xq)
             Ks = cross_kernel(self.covar_module, xs, zq)  # (n, q), the Posterior's formula
-            kss = _dense(self.covar_module(zq, diag=True)).reshape(-1)
-            mq = self.mean_module(zq).reshape(-1).expand(zq.shape[0])
+            kss = prior_diag(self.covar_module, zq)
+            mq = prior_mean_values(self.mean_module, zq)
             mean = mq + Ks.T @ alpha
             var = kss - ((Z @ Ks) * Ks).sum(0)
             n_neg = int((var < 0).sum())
@@ -268,7 +272,7 @@ class LaplaceGP(ProbabilisticModel):
             a=alpha.cpu().numpy(),
             C=Z.cpu().numpy(),
             kernel=kernel_spec(self.covar_module, self.input_dim),
-            mean_constant=mean_constant(self.mean_module),
+            **mean_terms(self.mean_module, self.input_dim),
             observation_variance=obs if math.isfinite(obs) else math.inf,
             **self.transform.numpy_terms(self.input_dim),
             meta=meta,

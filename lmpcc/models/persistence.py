@@ -22,7 +22,9 @@ the file is written atomically (:func:`lmpcc.io.atomic_path`). Errors are typed:
 Supported: :class:`~lmpcc.models.LaplaceGP`, :class:`~lmpcc.models.ExactGP`,
 :class:`~lmpcc.models.StudentTProcess`, :class:`~lmpcc.models.SparseGP`, :class:`~lmpcc.models.SVGP`,
 :class:`~lmpcc.models.SparseStudentT` and :class:`~lmpcc.models.IndependentMultiOutput` of them, with
-``ScaleKernel`` / ``MaternKernel`` / ``RBFKernel`` kernels, ``ZeroMean`` / ``ConstantMean`` and the lmpcc
+any kernel tree of the export registry (:mod:`lmpcc.models.kernel_forms`: Scale/Additive/Product over
+Matern, RBF, RQ, Linear, Periodic, Polynomial, Constant, with active_dims), ``ZeroMean`` / ``ConstantMean`` /
+``LinearMean`` and the lmpcc
 Gaussian / Student-t likelihoods. Constraint bounds are restored; custom constraint transform
 functions are not (the gpytorch defaults are used).
 """
@@ -62,35 +64,71 @@ class ModelMismatchError(ModelFileError):
 
 
 # ---- descriptions of the gpytorch building blocks ----------------------------------------------
+def _dims(k) -> list[int] | None:
+    ad = getattr(k, "active_dims", None)
+    return None if ad is None else [int(i) for i in ad.reshape(-1).tolist()]
+
+
 def _describe_kernel(k: gpytorch.kernels.Kernel) -> dict:
-    if getattr(k, "active_dims", None) is not None or len(getattr(k, "batch_shape", torch.Size())):
-        raise ValueError(f"save: kernel {type(k).__name__} with active_dims or a batch shape cannot be saved")
-    if type(k) is gpytorch.kernels.ScaleKernel:
-        return {"type": "ScaleKernel", "base": _describe_kernel(k.base_kernel)}
-    if type(k) is gpytorch.kernels.MaternKernel:
-        return {"type": "MaternKernel", "nu": float(k.nu), "ard_num_dims": k.ard_num_dims}
-    if type(k) is gpytorch.kernels.RBFKernel:
-        return {"type": "RBFKernel", "ard_num_dims": k.ard_num_dims}
-    raise ValueError(
-        f"save: kernel {type(k).__name__} is not supported: use ScaleKernel, MaternKernel or RBFKernel"
-    )
+    """Constructor description of a kernel tree of the export registry (:mod:`lmpcc.models.kernel_forms`)."""
+    from lmpcc.models.kernel_forms import KERNEL_FORMS, supported_kernels
+
+    name = type(k).__name__
+    form = KERNEL_FORMS.get(name)
+    if form is None or type(k) is not getattr(gpytorch.kernels, name, None):
+        raise ValueError(f"save: kernel {name} is not supported: allowed {', '.join(supported_kernels())}")
+    if len(getattr(k, "batch_shape", torch.Size())):
+        raise ValueError(f"save: kernel {name} with a batch shape cannot be saved")
+    desc: dict[str, Any] = {"type": name, "active_dims": _dims(k)}
+    if form.arity == "leaf" and form.per_dim:
+        desc["ard_num_dims"] = k.ard_num_dims
+    for setting in form.settings:
+        desc[setting] = float(getattr(k, setting)) if setting == "nu" else int(getattr(k, setting))
+    if form.arity == "one":
+        desc["children"] = [_describe_kernel(k.base_kernel)]
+    elif form.arity == "many":
+        desc["children"] = [_describe_kernel(c) for c in k.kernels]
+    return desc
 
 
 def _build_kernel(desc: dict) -> gpytorch.kernels.Kernel:
+    from lmpcc.models.kernel_forms import KERNEL_FORMS
+
     t = desc.get("type")
-    if t == "ScaleKernel":
-        return gpytorch.kernels.ScaleKernel(_build_kernel(desc["base"]))
-    if t == "MaternKernel":
-        return gpytorch.kernels.MaternKernel(nu=float(desc["nu"]), ard_num_dims=desc["ard_num_dims"])
-    if t == "RBFKernel":
-        return gpytorch.kernels.RBFKernel(ard_num_dims=desc["ard_num_dims"])
-    raise CorruptModelFileError(f"model file: unknown kernel type {t!r}")
+    form = KERNEL_FORMS.get(t) if isinstance(t, str) else None
+    if form is None:
+        raise CorruptModelFileError(f"model file: unknown kernel type {t!r}")
+    cls = getattr(gpytorch.kernels, t)
+    dims = desc.get("active_dims")
+    kw: dict[str, Any] = {}
+    if form.arity == "leaf":
+        if dims is not None:
+            kw["active_dims"] = tuple(int(i) for i in dims)
+        if form.per_dim:
+            kw["ard_num_dims"] = desc.get("ard_num_dims")
+        for setting in form.settings:
+            kw[setting] = desc[setting] if setting == "nu" else int(desc[setting])
+        return cls(**kw)
+    kids = desc.get("children") or ([desc["base"]] if "base" in desc else [])  # "base": lmpcc <= 0.1 files
+    children = [_build_kernel(c) for c in kids]
+    if form.arity == "one":
+        if len(children) != 1:
+            raise CorruptModelFileError("model file: ScaleKernel needs one base kernel")
+        if dims is not None and children[0].active_dims is None:
+            kw["active_dims"] = tuple(int(i) for i in dims)
+        return cls(children[0], **kw)
+    k = cls(*children)
+    if dims is not None:
+        k.active_dims = torch.tensor(dims, dtype=torch.long)
+    return k
 
 
 def _describe_mean(m: gpytorch.means.Mean) -> dict:
     if type(m) in (gpytorch.means.ZeroMean, gpytorch.means.ConstantMean):
         return {"type": type(m).__name__}
-    raise ValueError(f"save: mean {type(m).__name__} is not supported: use ZeroMean or ConstantMean")
+    if type(m) is gpytorch.means.LinearMean:
+        return {"type": "LinearMean", "input_size": int(m.weights.shape[-2]), "bias": m.bias is not None}
+    raise ValueError(f"save: mean {type(m).__name__} is not supported: use ZeroMean, ConstantMean or LinearMean")
 
 
 def _build_mean(desc: dict) -> gpytorch.means.Mean:
@@ -99,6 +137,8 @@ def _build_mean(desc: dict) -> gpytorch.means.Mean:
         return gpytorch.means.ZeroMean()
     if t == "ConstantMean":
         return gpytorch.means.ConstantMean()
+    if t == "LinearMean":
+        return gpytorch.means.LinearMean(int(desc["input_size"]), bias=bool(desc["bias"]))
     raise CorruptModelFileError(f"model file: unknown mean type {t!r}")
 
 

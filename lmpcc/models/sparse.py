@@ -49,8 +49,8 @@ from lmpcc.models import likelihoods as lik_mod
 from lmpcc.models.base import Prediction, ProbabilisticModel
 from lmpcc.models.fit import FitRecord
 from lmpcc.models.inducing import INDUCING_METHODS, select_inducing
-from lmpcc.models.kernels import cross_kernel, kernel_spec
-from lmpcc.models.laplace_gp import mean_constant, parameter_key
+from lmpcc.models.kernels import cross_kernel, kernel_spec, prior_diag, prior_mean_values
+from lmpcc.models.laplace_gp import mean_terms, parameter_key
 from lmpcc.models.likelihoods import GaussianLikelihood
 from lmpcc.models.posterior import Posterior
 from lmpcc.models.student_t_process import (
@@ -150,8 +150,8 @@ class _InducingBase(ProbabilisticModel):
             zq = self.transform.transform_inputs(xq)
             Z = self.inducing_points.detach()
             Ku = cross_kernel(self.covar_module, Z, zq)
-            mean = mean_values(self.mean_module, zq) + Ku.T @ a
-            kss = kernel_diag(self.covar_module, zq)
+            mean = prior_mean_values(self.mean_module, zq) + Ku.T @ a
+            kss = prior_diag(self.covar_module, zq)
             var = (kss - ((C @ Ku) * Ku).sum(0)).clamp_min(0.0)
             t = self.transform
             return t.untransform_prediction(mean, var, var + obs)
@@ -162,7 +162,7 @@ class _InducingBase(ProbabilisticModel):
             a=a.numpy().copy(),
             C=C.numpy().copy(),
             kernel=kernel_spec(self.covar_module, self.input_dim),
-            mean_constant=mean_constant(self.mean_module),
+            **mean_terms(self.mean_module, self.input_dim),
             observation_variance=obs,
             **self.transform.numpy_terms(self.input_dim),
             meta={"model": type(self).__name__, "likelihood": type(self.likelihood).__name__,

@@ -37,8 +37,8 @@ import torch
 from gpytorch.constraints import GreaterThan
 
 from lmpcc.models.base import Prediction, ProbabilisticModel
-from lmpcc.models.kernels import cross_kernel, default_kernel, kernel_spec
-from lmpcc.models.laplace_gp import mean_constant, parameter_key
+from lmpcc.models.kernels import cross_kernel, default_kernel, kernel_spec, prior_diag, prior_mean_values
+from lmpcc.models.laplace_gp import mean_terms, parameter_key
 from lmpcc.models.posterior import Posterior
 from lmpcc.models.transforms import Standardize, as_transform, check_inputs, check_training_data
 
@@ -243,8 +243,8 @@ class StudentTProcess(ProbabilisticModel):
         with torch.no_grad():
             zs = self.transform.transform_inputs(z)
             Ku = cross_kernel(self.covar_module, t["xs"], zs)
-            mean = mean_values(self.mean_module, zs) + Ku.T @ t["a"]
-            kss = kernel_diag(self.covar_module, zs).detach()
+            mean = prior_mean_values(self.mean_module, zs) + Ku.T @ t["a"]
+            kss = prior_diag(self.covar_module, zs)
             var = (t["scale"] * (kss - torch.einsum("iq,ij,jq->q", Ku, t["C"], Ku))).clamp_min(0.0)
             obs = var + t["scale"] * t["noise"]
             return self.transform.untransform_prediction(mean, var, obs)
@@ -261,7 +261,7 @@ class StudentTProcess(ProbabilisticModel):
             a=t["a"].numpy().copy(),
             C=t["C"].numpy().copy(),
             kernel=kernel_spec(self.covar_module, self.input_dim),
-            mean_constant=mean_constant(self.mean_module),
+            **mean_terms(self.mean_module, self.input_dim),
             observation_variance=float(t["scale"] * t["noise"]),
             variance_scale=float(t["scale"]),
             **self.transform.numpy_terms(self.input_dim),
