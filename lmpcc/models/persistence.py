@@ -104,8 +104,8 @@ def _build_kernel(desc: dict) -> gpytorch.kernels.Kernel:
     if form.arity == "leaf":
         if dims is not None:
             kw["active_dims"] = tuple(int(i) for i in dims)
-        if form.per_dim:
-            kw["ard_num_dims"] = desc.get("ard_num_dims")
+        if form.per_dim and desc.get("ard_num_dims") is not None:  # (PeriodicKernel refuses None)
+            kw["ard_num_dims"] = int(desc["ard_num_dims"])
         for setting in form.settings:
             kw[setting] = desc[setting] if setting == "nu" else int(desc[setting])
         return cls(**kw)
