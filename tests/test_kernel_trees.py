@@ -269,3 +269,19 @@ def test_composite_training_falls_back_to_gpytorch_with_the_same_evidence_and_gr
     for wrap in ("sum", "dims"):
         assert out[wrap][0] == pytest.approx(out["plain"][0], rel=1e-12)
         torch.testing.assert_close(out[wrap][1], out["plain"][1], rtol=1e-9, atol=1e-10)
+
+
+def test_composite_models_save_and_load(tmp_path):
+    from lmpcc.models import load, save
+
+    rng = np.random.default_rng(11)
+    for i in range(12):
+        kernel = random_tree(rng).double()
+        x, y, xq = _data(rng)
+        model = _model(i, rng, kernel, _mean(rng).double(), x, y).eval()
+        save(model, tmp_path / f"m{i}.pt")
+        back = load(tmp_path / f"m{i}.pt")
+        assert str(back.posterior().kernel) == str(model.posterior().kernel)
+        p, q = model.predict(xq), back.predict(xq)
+        torch.testing.assert_close(q.mean, p.mean, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(q.variance, p.variance, rtol=1e-10, atol=1e-12)
