@@ -2,8 +2,8 @@
 
 Not part of the test run (needs GPy, takes minutes). Run from the repository root::
 
-    PYTHONPATH=. /work/venv/bin/python benchmarks/models.py --out runs/bench_models
-    PYTHONPATH=. /work/venv/bin/python benchmarks/models.py --n 500 1000 --skip-gpy-above 1000   # GPy n=1000: ~15 min
+    PYTHONPATH=. .venv/bin/python benchmarks/models.py --out runs/bench_models
+    PYTHONPATH=. .venv/bin/python benchmarks/models.py --n 500 1000 --skip-gpy-above 1000   # GPy n=1000: ~15 min
 
 Data: a fixed smooth function of 5 inputs drawn from a Matern 5/2 ARD Gaussian process (random Fourier
 features, 4000 frequencies from the kernel's spectral density, a multivariate t with 5 degrees of freedom;
@@ -20,8 +20,13 @@ torch or GPy are imported: on two shared cores, multi-threaded BLAS made GPy 4-6
 ``summary.json`` (in ``--out``) keys:
     config                 the command-line settings
     stp_vs_gpy[]           per n: n, stp_time_s, stp_rmse, stp_iterations, stp_evaluations, stp_converged,
-                           stp_nu, gpy_time_s, gpy_rmse (null when skipped), speedup (gpy/stp time),
-                           rmse_ratio (stp/gpy)
+                           stp_nu, gpy_time_s, gpy_rmse (null when skipped), speedup (gpy/stp time, same
+                           iteration budget), rmse_ratio (stp/gpy), and the time to GPy's accuracy:
+                           stp_iterations_to_gpy_rmse (smallest L-BFGS budget k of --accuracy-budgets whose
+                           fit reaches a test RMSE <= GPy's), stp_time_to_gpy_rmse_s (that fit's time, from
+                           model construction to the end of fit(max_iter=k); each budget is a fresh fit),
+                           speedup_to_gpy_rmse (GPy total time / that time),
+                           accuracy_path[] ({max_iter, time_s, rmse} of every budget tried)
     stp_large[]            per n of --large-n: n, max_iter, time_s, rmse, iterations, evaluations, converged,
                            time_per_evaluation_s
     latency                (largest --n model, else the first --large-n one) model_n, predict_1_s, predict_1000_s, posterior_1_s, posterior_1000_s (medians),
@@ -29,7 +34,7 @@ torch or GPy are imported: on two shared cores, multi-threaded BLAS made GPy 4-6
     sparse_student_t       n, num_inducing, epochs, batch_size, time_s (construction + training),
                            train_time_s, rmse, nu, converged, message
     gaussian_svgp          the same for a Gaussian-likelihood SVGP on the same data (reference for robustness)
-    targets                {"speedup_min": 20, "sparse_time_max_s": 120}
+    targets                {"speedup_min": 20, "speedup_to_gpy_rmse_min": 100, "sparse_time_max_s": 120}
 """
 
 from __future__ import annotations
@@ -109,6 +114,21 @@ def fit_stp(x, y, xt, ft, max_iter: int):
                    "time_per_evaluation_s": elapsed / max(rec.evaluations, 1)}
 
 
+def time_to_rmse(x, y, xt, ft, target: float, budgets) -> dict:
+    """Smallest L-BFGS budget k whose fresh fit reaches test RMSE <= target, and its fit time.
+
+    Each budget is a complete, independent fit (construction + ``fit(max_iter=k)``), timed like
+    :func:`fit_stp`; L-BFGS is deterministic, so budget k follows the first k iterations of the full run.
+    """
+    path = []
+    for k in budgets:
+        _, r = fit_stp(x, y, xt, ft, int(k))
+        path.append({"max_iter": int(k), "time_s": r["time_s"], "rmse": r["rmse"], "iterations": r["iterations"]})
+        if r["rmse"] <= target:
+            return {"iterations_to_gpy_rmse": int(k), "time_to_gpy_rmse_s": r["time_s"], "accuracy_path": path}
+    return {"iterations_to_gpy_rmse": None, "time_to_gpy_rmse_s": None, "accuracy_path": path}
+
+
 def fit_gpy(x, y, xt, ft, max_iters: int = 100):
     import GPy
 
@@ -179,6 +199,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--sparse-epochs", type=int, default=20)
     ap.add_argument("--sparse-batch", type=int, default=1000)
     ap.add_argument("--sparse-max-time", type=float, default=100.0, help="training time budget [s]")
+    ap.add_argument("--accuracy-budgets", type=int, nargs="*", default=[1, 2, 3, 4, 5, 6, 8, 10, 13, 16, 20, 25, 30,
+                                                                             40, 50, 70, 100],
+                    help="L-BFGS budgets tried (fresh fits, in order) for the time to GPy's test RMSE")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
 
@@ -186,7 +209,7 @@ def main(argv=None) -> dict:
     xt, _ = make_data(f, 2000, seed=10_000 + args.seed)
     ft = f(xt)
     summary: dict = {"config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
-                     "targets": {"speedup_min": 20, "sparse_time_max_s": 120},
+                     "targets": {"speedup_min": 20, "speedup_to_gpy_rmse_min": 100, "sparse_time_max_s": 120},
                      "stp_vs_gpy": [], "stp_large": []}
     args.out.mkdir(parents=True, exist_ok=True)
     last_model = None
@@ -204,6 +227,18 @@ def main(argv=None) -> dict:
                        speedup=g["time_s"] / stp["time_s"], rmse_ratio=stp["rmse"] / g["rmse"])
             print(f"n={n}: GPy {g['time_s']:.1f} s, RMSE {g['rmse']:.4f}; speed-up {row['speedup']:.1f}x, "
                   f"RMSE ratio {row['rmse_ratio']:.3f}", flush=True)
+            acc = time_to_rmse(x, y, xt, ft, g["rmse"], args.accuracy_budgets)
+            row.update({f"stp_{k}": v for k, v in acc.items() if k != "accuracy_path"},
+                       accuracy_path=acc["accuracy_path"])
+            t_acc = acc["time_to_gpy_rmse_s"]
+            row["speedup_to_gpy_rmse"] = None if t_acc is None else g["time_s"] / t_acc
+            at_budget = [p["rmse"] for p in acc["accuracy_path"]]
+            if t_acc is None:
+                print(f"n={n}: STP did not reach GPy's RMSE within budgets {args.accuracy_budgets} "
+                      f"(best {min(at_budget):.4f})", flush=True)
+            else:
+                print(f"n={n}: STP reaches GPy's RMSE after {acc['iterations_to_gpy_rmse']} iterations in "
+                      f"{t_acc:.3f} s: {row['speedup_to_gpy_rmse']:.0f}x GPy's total", flush=True)
         summary["stp_vs_gpy"].append(row)
         write_json(args.out / "summary.json", summary)
     iters = args.large_max_iter * len(args.large_n) if len(args.large_max_iter) == 1 else args.large_max_iter
