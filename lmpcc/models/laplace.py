@@ -65,7 +65,9 @@ __all__ = [
     "LaplaceModeError",
     "LaplaceOptions",
     "LaplaceResult",
+    "ModeMemory",
     "SignedCurvature",
+    "continue_mode",
     "find_mode",
     "laplace_evidence",
 ]
@@ -107,7 +109,11 @@ class LaplaceOptions:
             max(W, w_floor) (GPML's ``irls_Wmin``; slower, linear convergence). The evidence, gradient and
             variance always use the unclipped W.
         max_backtracks: step halvings of the line search.
-        warm_start: reuse the previous mode when it has a lower Psi than the cold start.
+        warm_start: reuse the previous mode when it has a lower Psi than the cold start; a warm start whose
+            residual is already below ``em_tol`` (the hyperparameters moved little) is used without computing
+            the cold starts. A warm start that fails is retried from the cold starts.
+        warm_em: run the EM phase from a warm start too (default: a warm start goes to the Newton phase
+            directly, whose EM fallback handles an indefinite K^-1 + W).
         start: the cold start(s): ``"gaussian"`` (alpha_0 = (K + s_g^2 I)^-1 (y - m), the default),
             ``"zero"`` (alpha_0 = 0, f = m: GPML's start) or ``"smooth"`` (the Gaussian solution with the
             target variance as noise). Several (a tuple) run one search each and keep the lowest Psi: the
@@ -127,6 +133,7 @@ class LaplaceOptions:
     w_floor: float | None = None
     max_backtracks: int = 30
     warm_start: bool = True
+    warm_em: bool = False
     start: tuple[str, ...] | str = ("gaussian",)
     gradient: str = "analytic"
     on_failure: str = "warn"
@@ -214,10 +221,13 @@ class Curvature:
         if self.k:
             self.sn = (-W[self.neg]).sqrt()
             KN = K[:, self.neg]  # (n, k)
-            # Sigma+[:, N] = (I + K W+)^-1 K[:, N] = K[:, N] - K Z+ K[:, N]
-            self.ZpKN = self._zplus_mv(KN)  # Z+ K[:, N]
-            self.SigN = KN - K @ self.ZpKN
-            SNN = 0.5 * (self.SigN[self.neg] + self.SigN[self.neg].T)
+            # Sigma+[N, N] = K[N, N] - K[N, :] Z+ K[:, N] = K[N, N] - V^T V with V = L_B^-1 S+ K[:, N]: one
+            # triangular solve decides positive definiteness; the n x k block Sigma+[:, N] is formed only by
+            # dense_terms (from B^-1, by matrix products), for the final curvature
+            V = torch.linalg.solve_triangular(self.LB, self.sp[:, None] * KN, upper=False)
+            SNN = KN[self.neg] - V.T @ V
+            SNN = 0.5 * (SNN + SNN.T)
+            self._sig_nn = torch.diagonal(SNN).clone()
             C = torch.eye(self.k, dtype=K.dtype) - self.sn[:, None] * SNN * self.sn[None, :]
             self.LC, info = torch.linalg.cholesky_ex(C)
             if int(info) != 0:
@@ -273,6 +283,9 @@ class Curvature:
         Wp = self.sp * self.sp
         good = (Wp > 0) & (bd <= 0.5)
         dS = torch.where(good, (1.0 - bd) / torch.where(good, Wp, torch.ones_like(Wp)), torch.zeros_like(Wp))
+        if self.k:  # Sigma+_ii for W_i < 0 (W+_i = 0) is known from the positive-definiteness check
+            dS[self.neg] = self._sig_nn
+            good[self.neg] = True
         J = torch.nonzero(~good).reshape(-1)
         if J.numel():
             V = torch.linalg.solve_triangular(self.LB, self.sp[:, None] * self.K[:, J], upper=False)
@@ -280,17 +293,20 @@ class Curvature:
         Z = Zp
         if self.k:
             N = self.neg
+            KN = self.K[:, N]
+            ZpKN = Zp @ KN  # Z+ K[:, N]
+            SigN = KN - self.K @ ZpKN  # Sigma+[:, N] = (I + K W+)^-1 K[:, N]
             # rows N of Q^-1 = (I + K W+)^-1 = I - K Z+ ; (K Z+)[N, :] = (Z+ K[:, N])^T
-            R = -self.ZpKN.T.clone()
+            R = -ZpKN.T.clone()
             R[torch.arange(self.k), N] += 1.0
             Cinv = torch.cholesky_inverse(self.LC)
             G = self.sn[:, None] * Cinv * self.sn[None, :]  # s C^-1 s  (k, k)
             # Z = Z+ - E D R + W Sigma+[:, N] G R
-            corr = (self.W[:, None] * self.SigN) @ (G @ R)
+            corr = (self.W[:, None] * SigN) @ (G @ R)
             Z = Zp.add_(corr)
             Z[N] -= (self.sn**2)[:, None] * R
             # diag(Sigma_hat) = diag(Sigma+) + rowsum((Sigma+[:, N] G) o Sigma+[:, N])
-            dS = dS + ((self.SigN @ G) * self.SigN).sum(1)
+            dS = dS + ((SigN @ G) * SigN).sum(1)
         Z = torch.add(Z, Z.T).mul_(0.5)
         self._Z, self._dS = Z, dS
         return Z, dS
@@ -433,11 +449,12 @@ def _line_search(
     return None
 
 
-def _search(alpha0, start, K, m, y, lik, opt: LaplaceOptions) -> tuple[_State, dict]:
-    st = _make_state(alpha0, K, m, y, lik)
+def _search(alpha0, start, K, m, y, lik, opt: LaplaceOptions, state: _State | None = None,
+            em: bool = True) -> tuple[_State, dict]:
+    st = state if state is not None else _make_state(alpha0, K, m, y, lik)
     info = {"start": start, "em": 0, "newton": 0, "fallbacks": 0, "message": ""}
-    # ---- EM phase: positive weights, monotone in Psi ----
-    while info["em"] < opt.em_max_iter and st.resid > opt.em_tol * st.scale:
+    # ---- EM phase: positive weights, monotone in Psi (cold starts; a warm start goes to Newton) ----
+    while em and info["em"] < opt.em_max_iter and st.resid > opt.em_tol * st.scale:
         w = L.em_weights(lik, y, st.f)
         delta = Curvature(K, w).solve(st.dlp - st.alpha)
         new = _line_search(st, delta, K, m, y, lik, opt.max_backtracks, strict=True, expand=opt.em_expand)
@@ -503,6 +520,40 @@ class _FrozenStudentT:
         return self._lik.gaussian_equivalent_variance()
 
 
+@dataclass(frozen=True)
+class ModeMemory:
+    """The converged mode of one evidence evaluation, kept to start the next one (:func:`continue_mode`).
+
+    Attributes: K, m the prior there; alpha, f = K alpha + m the mode; W = -d2lp(f); Z = (K + W^-1)^-1.
+    """
+
+    K: torch.Tensor
+    m: torch.Tensor
+    alpha: torch.Tensor
+    f: torch.Tensor
+    W: torch.Tensor
+    Z: torch.Tensor
+
+
+def continue_mode(mem: ModeMemory, K: torch.Tensor, m: torch.Tensor, y: torch.Tensor, likelihood) -> torch.Tensor:
+    """First-order prediction of the mode at new hyperparameters from the mode ``mem`` at the old ones.
+
+    The mode solves f = K dlp(f; theta_l) + m. Differentiating at the old mode, with the changes
+    dK = K' - K, dm = m' - m and d_theta dlp = dlp'(f) - alpha (new likelihood, old f),
+
+        (I + K W) df = dK alpha + dm + K d_theta dlp,         (I + K W)^-1 = I - K Z,
+        alpha' = alpha + d_theta dlp - W df,
+
+    so the prediction costs four matrix-vector products (no factorisation) and is wrong by O(|d theta|^2)
+    instead of the O(|d theta|) of the plain warm start alpha' = alpha: the Newton phase starts closer.
+    """
+    dlp_new = L.laplace_terms(likelihood, y, mem.f)[1]
+    d_lik = dlp_new - mem.alpha
+    r = (K @ mem.alpha - (mem.f - mem.m)) + (m - mem.m) + mem.K @ d_lik
+    df = r - mem.K @ (mem.Z @ r)
+    return mem.alpha + d_lik - mem.W * df
+
+
 def find_mode(
     K: torch.Tensor,
     m: torch.Tensor,
@@ -510,8 +561,13 @@ def find_mode(
     likelihood,
     options: LaplaceOptions = LaplaceOptions(),
     alpha_init: torch.Tensor | None = None,
+    memory: ModeMemory | None = None,
 ) -> tuple[torch.Tensor, Curvature, LaplaceDiagnostics]:
-    """Mode of the Laplace approximation (no gradient tracking). Returns (alpha, curvature at f_hat, diagnostics)."""
+    """Mode of the Laplace approximation (no gradient tracking). Returns (alpha, curvature at f_hat, diagnostics).
+
+    ``alpha_init`` is the previous mode's alpha (warm start); ``memory`` the previous mode itself, from which
+    :func:`continue_mode` predicts a better warm start (the lower Psi of the two is used).
+    """
     with torch.no_grad():
         K = K.detach()
         m = m.detach()
@@ -519,22 +575,40 @@ def find_mode(
         n = y.shape[0]
         if _FrozenStudentT.applies(likelihood):
             likelihood = _FrozenStudentT(likelihood)
-        colds = [(name, _cold_start(name, K, m, y, likelihood)) for name in options.start]
-        cold_states = [_make_state(a, K, m, y, likelihood) for _, a in colds]
-        best_cold = min(st.psi for st in cold_states)
-        candidates = list(colds)
-        if (
-            options.warm_start
-            and alpha_init is not None
-            and alpha_init.shape == (n,)
-            and bool(torch.isfinite(alpha_init).all())
-            and _make_state(alpha_init.detach().to(K.dtype), K, m, y, likelihood).psi < best_cold
-        ):
-            # the warm start replaces the cold starts only when it is better than all of them at the start
-            candidates = [("warm", alpha_init.detach().to(K.dtype))]
+        warm = None
+        if options.warm_start:
+            inits = []
+            if alpha_init is not None and alpha_init.shape == (n,):
+                inits.append(alpha_init.detach().to(K.dtype))
+            if memory is not None and memory.alpha.shape == (n,) and memory.K.shape == K.shape:
+                inits.append(continue_mode(memory, K, m, y, likelihood))
+            for a0 in inits:
+                if not bool(torch.isfinite(a0).all()):
+                    continue
+                st0 = _make_state(a0, K, m, y, likelihood)
+                if math.isfinite(st0.psi) and (warm is None or st0.psi < warm.psi):
+                    warm = st0
+        cold_cache: list = []
 
-        def run(a, s):
-            st, inf = _search(a, s, K, m, y, likelihood, options)
+        def colds():
+            if not cold_cache:  # the cold starts, computed at most once and only when needed
+                cold_cache.extend((name, _cold_start(name, K, m, y, likelihood)) for name in options.start)
+            return cold_cache
+
+        if warm is not None and warm.resid <= options.em_tol * warm.scale:
+            # the warm start is already in the Newton region of a mode (the EM phase would not run from
+            # it): the hyperparameters moved little, and comparing it with the cold starts (a Cholesky and
+            # a solve each) would only confirm it
+            candidates = [("warm", warm)]
+        else:
+            cold_states = [_make_state(a, K, m, y, likelihood) for _, a in colds()]
+            candidates = [(name, st) for (name, _), st in zip(colds(), cold_states)]
+            if warm is not None and warm.psi < min(st.psi for st in cold_states):
+                # the warm start replaces the cold starts only when it is better than all of them at the start
+                candidates = [("warm", warm)]
+
+        def run(st0, s):
+            st, inf = _search(st0.alpha, s, K, m, y, likelihood, options, state=st0, em=options.warm_em or s != "warm")
             curv = Curvature(K, -st.d2lp)
             ok = st.resid <= st.target(options.newton_tol) and curv.positive_definite
             return st, inf, curv, ok
@@ -552,8 +626,8 @@ def find_mode(
             if better(out, best):
                 best = out
         if not best[3] and candidates[0][0] == "warm":
-            for name, a in colds:  # a warm start that fails is retried cold
-                out = run(a, name)
+            for name, a in colds():  # a warm start that fails is retried cold
+                out = run(_make_state(a, K, m, y, likelihood), name)
                 if better(out, best):
                     best = out
         st, inf, curv, ok = best
@@ -615,6 +689,7 @@ def laplace_evidence(
     options: LaplaceOptions = LaplaceOptions(),
     alpha_init: torch.Tensor | None = None,
     kernel_contraction=None,
+    memory: ModeMemory | None = None,
 ) -> LaplaceResult:
     """Approximate negative log marginal likelihood, differentiable in K, m and the likelihood's parameters.
 
@@ -628,12 +703,14 @@ def laplace_evidence(
         kernel_contraction: optional callable M -> scalar whose gradient in the kernel hyperparameters equals
             that of sum(K(theta) o M) (:class:`lmpcc.models.kernels.StationaryGram`); K is then taken as
             detached and the kernel part of the analytic gradient comes from it.
+        memory: the previous evaluation's :class:`ModeMemory` (``result.extra["memory"]``), for a warm start
+            predicted to first order (:func:`continue_mode`).
 
     Returns:
         :class:`LaplaceResult`; ``nlz`` is ``+inf`` (without gradient information) when the search ended at
         a point that is not a maximum.
     """
-    alpha, curv, diag = find_mode(K, m, y, likelihood, options, alpha_init)
+    alpha, curv, diag = find_mode(K, m, y, likelihood, options, alpha_init, memory)
     _report(diag, options)
     with torch.no_grad():
         f = K.detach() @ alpha + m.detach()
@@ -676,7 +753,10 @@ def laplace_evidence(
     else:
         nlz = _newton_step_nlz(K, m, y, likelihood, f)
         nlz = nlz - nlz.detach() + nlz_value
-    return LaplaceResult(nlz, alpha, f, W, Z, diag, extra={"dS": dS})
+    extra = {"dS": dS}
+    if diag.converged:
+        extra["memory"] = ModeMemory(K.detach(), m.detach(), alpha, f, W, Z)
+    return LaplaceResult(nlz, alpha, f, W, Z, diag, extra=extra)
 
 
 def _newton_step_nlz(K, m, y, likelihood, f_hat) -> torch.Tensor:

@@ -140,6 +140,8 @@ class LaplaceGP(ProbabilisticModel):
         self.double()
         self.diagnostics: LaplaceDiagnostics | None = None
         self._alpha_last: torch.Tensor | None = None
+        self._memory = None  # the last converged mode (laplace.ModeMemory), for a predicted warm start
+        self._last: tuple | None = None  # (parameter key, alpha, Z, x_std) of the latest evaluation
         self._cache: tuple | None = None
 
     # ---- data in model coordinates -----------------------------------------------------------
@@ -175,8 +177,13 @@ class LaplaceGP(ProbabilisticModel):
         else:
             K, m = self._prior(xs)
         res = laplace_evidence(
-            K, m, ys, self.likelihood, self.options, alpha_init=self._alpha_last, kernel_contraction=contraction
+            K, m, ys, self.likelihood, self.options, alpha_init=self._alpha_last, kernel_contraction=contraction,
+            memory=self._memory,
         )
+        self._memory = res.extra.get("memory")
+        if res.Z is not None:
+            # prediction at unchanged hyperparameters (e.g. right after fit) reuses this evaluation
+            self._last = (parameter_key(self), res.alpha.detach(), res.Z.detach(), xs.detach())
         self.diagnostics = res.diagnostics
         if res.diagnostics.positive_definite and bool(torch.isfinite(res.alpha).all()):
             self._alpha_last = res.alpha.detach()
@@ -202,6 +209,11 @@ class LaplaceGP(ProbabilisticModel):
         key = parameter_key(self)
         if self._cache is not None and self._cache[0] == key:
             return self._cache[1]
+        if self._last is not None and self._last[0] == key:
+            terms = self._last[1:]
+            if not self.training:
+                self._cache = (key, terms)
+            return terms
         with torch.no_grad():
             res = self.laplace()
             if res.Z is None:
