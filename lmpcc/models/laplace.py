@@ -105,6 +105,11 @@ class LaplaceOptions:
         newton_tol: converged when ||alpha - dlp||_inf <= newton_tol, or below the round-off level of
             evaluating the residual, 100 eps ((max K_ii ||alpha||_1 + max|m|) max|W| + max(1, ||dlp||_inf))
             (which binds only for tiny sigma^2 and large alpha, where float64 cannot resolve 1e-8).
+        fallback_limit: the Newton phase gives up after this many consecutive EM fallbacks (K^-1 + W
+            indefinite at every iterate, or no descent along Newton): at such hyperparameters there is usually
+            no Laplace maximum to reach and the evaluation fails anyway. On outlier-heavy 400-point fits the
+            converged searches needed at most 13 in a row, the failed ones ran 35-50 (of 50) -- the limit
+            halves the cost of a failed evaluation. ``newton_max_iter`` disables it.
         w_floor: ``None`` (default) uses the exact, unclipped W for the Newton direction; a number uses
             max(W, w_floor) (GPML's ``irls_Wmin``; slower, linear convergence). The evidence, gradient and
             variance always use the unclipped W.
@@ -130,6 +135,7 @@ class LaplaceOptions:
     em_expand: int = 2
     newton_max_iter: int = 50
     newton_tol: float = 1e-8
+    fallback_limit: int = 25
     w_floor: float | None = None
     max_backtracks: int = 30
     warm_start: bool = True
@@ -146,6 +152,7 @@ class LaplaceOptions:
         check_range(o, "em_expand", self.em_expand, 0, low_open=False)
         check_range(o, "newton_max_iter", self.newton_max_iter, 1, low_open=False)
         check_range(o, "newton_tol", self.newton_tol, 0)
+        check_range(o, "fallback_limit", self.fallback_limit, 1, low_open=False)
         check_range(o, "max_backtracks", self.max_backtracks, 1, low_open=False)
         if self.w_floor is not None:
             check_range(o, "w_floor", self.w_floor, 0, low_open=False)
@@ -466,6 +473,7 @@ def _search(alpha0, start, K, m, y, lik, opt: LaplaceOptions, state: _State | No
         if gain < opt.em_psi_tol:
             break
     # ---- Newton phase: exact W ----
+    streak = 0
     while info["newton"] < opt.newton_max_iter:
         if st.resid <= st.target(opt.newton_tol):
             break
@@ -482,11 +490,18 @@ def _search(alpha0, start, K, m, y, lik, opt: LaplaceOptions, state: _State | No
             new = None
         if new is None:
             info["fallbacks"] += 1
+            streak += 1
+            if streak > opt.fallback_limit:
+                info["message"] = (f"{opt.fallback_limit} consecutive Newton iterations fell back to EM "
+                                   "(K^-1 + W indefinite): no Laplace maximum in reach")
+                break
             w = L.em_weights(lik, y, st.f)
             new = _line_search(st, Curvature(K, w).solve(st.dlp - st.alpha), K, m, y, lik, opt.max_backtracks)
             if new is None:
                 info["message"] = "line search failed in both the Newton and the EM direction"
                 break
+        else:
+            streak = 0
         st = new
     return st, info
 
