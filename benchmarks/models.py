@@ -20,12 +20,14 @@ torch or GPy are imported: on two shared cores, multi-threaded BLAS made GPy 4-6
 ``summary.json`` (in ``--out``) keys:
     config                 the command-line settings
     stp_vs_gpy[]           per n: n, stp_time_s, stp_rmse, stp_iterations, stp_evaluations, stp_converged,
-                           stp_nu, gpy_time_s, gpy_rmse (null when skipped), speedup (gpy/stp time, same
-                           iteration budget), rmse_ratio (stp/gpy), and the time to GPy's accuracy:
+                           stp_nu, stp_cpu_s, gpy_time_s, gpy_cpu_s, gpy_rmse (null when skipped), speedup
+                           (gpy/stp wall time, same iteration budget), speedup_cpu (the same in process CPU
+                           time: on shared cores the steadier number), rmse_ratio (stp/gpy), and the time to
+                           GPy's accuracy:
                            stp_iterations_to_gpy_rmse (smallest L-BFGS budget k of --accuracy-budgets whose
                            fit reaches a test RMSE <= GPy's), stp_time_to_gpy_rmse_s (that fit's time, from
                            model construction to the end of fit(max_iter=k); each budget is a fresh fit),
-                           speedup_to_gpy_rmse (GPy total time / that time),
+                           speedup_to_gpy_rmse (GPy total time / that time), speedup_to_gpy_rmse_cpu,
                            accuracy_path[] ({max_iter, time_s, rmse} of every budget tried)
     stp_large[]            per n of --large-n: n, max_iter, time_s, rmse, iterations, evaluations, converged,
                            time_per_evaluation_s
@@ -102,13 +104,15 @@ def fit_stp(x, y, xt, ft, max_iter: int):
     # import outside the timer, as GPy's own import is for the baseline
     default_kernel(x.shape[1])
     t0 = time.perf_counter()
+    c0 = time.process_time()
     model = LaplaceGP(torch.from_numpy(x), torch.from_numpy(y),
                       likelihood=StudentTLikelihood(deg_free=4.0, noise=0.1), transform="standardize")
     rec = fit(model, optimizer="lbfgs", max_iter=max_iter, progress=False)
     elapsed = time.perf_counter() - t0
+    cpu = time.process_time() - c0
     model.eval()
     pred = model.predict(torch.from_numpy(xt)).mean.numpy()
-    return model, {"time_s": elapsed, "rmse": rmse(pred, ft), "iterations": rec.iterations,
+    return model, {"time_s": elapsed, "cpu_s": cpu, "rmse": rmse(pred, ft), "iterations": rec.iterations,
                    "evaluations": rec.evaluations, "converged": rec.converged,
                    "nu": float(model.likelihood.deg_free.detach().reshape(())), "lml": rec.best_value,
                    "time_per_evaluation_s": elapsed / max(rec.evaluations, 1)}
@@ -123,10 +127,13 @@ def time_to_rmse(x, y, xt, ft, target: float, budgets) -> dict:
     path = []
     for k in budgets:
         _, r = fit_stp(x, y, xt, ft, int(k))
-        path.append({"max_iter": int(k), "time_s": r["time_s"], "rmse": r["rmse"], "iterations": r["iterations"]})
+        path.append({"max_iter": int(k), "time_s": r["time_s"], "cpu_s": r["cpu_s"], "rmse": r["rmse"],
+                     "iterations": r["iterations"]})
         if r["rmse"] <= target:
-            return {"iterations_to_gpy_rmse": int(k), "time_to_gpy_rmse_s": r["time_s"], "accuracy_path": path}
-    return {"iterations_to_gpy_rmse": None, "time_to_gpy_rmse_s": None, "accuracy_path": path}
+            return {"iterations_to_gpy_rmse": int(k), "time_to_gpy_rmse_s": r["time_s"],
+                    "cpu_to_gpy_rmse_s": r["cpu_s"], "accuracy_path": path}
+    return {"iterations_to_gpy_rmse": None, "time_to_gpy_rmse_s": None, "cpu_to_gpy_rmse_s": None,
+            "accuracy_path": path}
 
 
 def fit_gpy(x, y, xt, ft, max_iters: int = 100):
@@ -134,15 +141,18 @@ def fit_gpy(x, y, xt, ft, max_iters: int = 100):
 
     ym, ys = y.mean(), y.std(ddof=1)
     t0 = time.perf_counter()
+    c0 = time.process_time()
     kern = GPy.kern.Matern52(D, ARD=True)
     lik = GPy.likelihoods.StudentT(deg_free=4.0, sigma2=0.1)
     m = GPy.core.GP(x, ((y - ym) / ys)[:, None], kernel=kern, likelihood=lik,
                     inference_method=GPy.inference.latent_function_inference.Laplace())
     m.optimize(max_iters=max_iters)
     elapsed = time.perf_counter() - t0
+    cpu = time.process_time() - c0
     print(f"GPy fit: {elapsed:.1f} s", flush=True)
     mu = m.predict_noiseless(xt)[0][:, 0] if hasattr(m, "predict_noiseless") else m._raw_predict(xt)[0][:, 0]
-    return {"time_s": elapsed, "rmse": rmse(ym + ys * mu, ft), "nu": float(np.asarray(lik.deg_free).reshape(-1)[0])}
+    return {"time_s": elapsed, "cpu_s": cpu, "rmse": rmse(ym + ys * mu, ft),
+            "nu": float(np.asarray(lik.deg_free).reshape(-1)[0])}
 
 
 def median_time(fn, reps: int) -> float:
@@ -219,26 +229,31 @@ def main(argv=None) -> dict:
         last_model = model
         row = {"n": n, **{f"stp_{k}": v for k, v in stp.items()}, "gpy_time_s": None, "gpy_rmse": None,
                "speedup": None, "rmse_ratio": None}
-        print(f"n={n}: STP {stp['time_s']:.1f} s, RMSE {stp['rmse']:.4f} ({stp['iterations']} it, nu {stp['nu']:.2f})",
-              flush=True)
+        print(f"n={n}: STP {stp['time_s']:.2f} s (CPU {stp['cpu_s']:.2f} s), RMSE {stp['rmse']:.4f} "
+              f"({stp['iterations']} it, {stp['evaluations']} evaluations, nu {stp['nu']:.2f})", flush=True)
         if n <= args.skip_gpy_above:
             g = fit_gpy(x, y, xt, ft, args.max_iter)
-            row.update(gpy_time_s=g["time_s"], gpy_rmse=g["rmse"], gpy_nu=g["nu"],
-                       speedup=g["time_s"] / stp["time_s"], rmse_ratio=stp["rmse"] / g["rmse"])
-            print(f"n={n}: GPy {g['time_s']:.1f} s, RMSE {g['rmse']:.4f}; speed-up {row['speedup']:.1f}x, "
-                  f"RMSE ratio {row['rmse_ratio']:.3f}", flush=True)
+            row.update(gpy_time_s=g["time_s"], gpy_cpu_s=g["cpu_s"], gpy_rmse=g["rmse"], gpy_nu=g["nu"],
+                       speedup=g["time_s"] / stp["time_s"], speedup_cpu=g["cpu_s"] / stp["cpu_s"],
+                       rmse_ratio=stp["rmse"] / g["rmse"])
+            print(f"n={n}: GPy {g['time_s']:.1f} s (CPU {g['cpu_s']:.1f} s), RMSE {g['rmse']:.4f}; speed-up "
+                  f"{row['speedup']:.1f}x (CPU time {row['speedup_cpu']:.1f}x), RMSE ratio {row['rmse_ratio']:.3f}",
+                  flush=True)
             acc = time_to_rmse(x, y, xt, ft, g["rmse"], args.accuracy_budgets)
             row.update({f"stp_{k}": v for k, v in acc.items() if k != "accuracy_path"},
                        accuracy_path=acc["accuracy_path"])
             t_acc = acc["time_to_gpy_rmse_s"]
             row["speedup_to_gpy_rmse"] = None if t_acc is None else g["time_s"] / t_acc
+            c_acc = acc["cpu_to_gpy_rmse_s"]
+            row["speedup_to_gpy_rmse_cpu"] = None if c_acc is None else g["cpu_s"] / c_acc
             at_budget = [p["rmse"] for p in acc["accuracy_path"]]
             if t_acc is None:
                 print(f"n={n}: STP did not reach GPy's RMSE within budgets {args.accuracy_budgets} "
                       f"(best {min(at_budget):.4f})", flush=True)
             else:
                 print(f"n={n}: STP reaches GPy's RMSE after {acc['iterations_to_gpy_rmse']} iterations in "
-                      f"{t_acc:.3f} s: {row['speedup_to_gpy_rmse']:.0f}x GPy's total", flush=True)
+                      f"{t_acc:.3f} s (CPU {c_acc:.3f} s): {row['speedup_to_gpy_rmse']:.0f}x GPy's total "
+                      f"(CPU time {row['speedup_to_gpy_rmse_cpu']:.0f}x)", flush=True)
         summary["stp_vs_gpy"].append(row)
         write_json(args.out / "summary.json", summary)
     iters = args.large_max_iter * len(args.large_n) if len(args.large_max_iter) == 1 else args.large_max_iter
