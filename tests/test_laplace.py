@@ -438,3 +438,20 @@ def test_laplace_agrees_with_elliptical_slice_sampling_on_neals_data():
     ratio = pred.variance.numpy() / mc_var
     assert np.median(rel_mean) < 0.3, np.median(rel_mean)
     assert 0.8 < np.median(ratio) < 1.25, np.median(ratio)
+
+
+def test_curvature_variance_diagonal_where_w_is_small():
+    """diag((K^-1 + W)^-1) from B^-1 where 1/2 < B^-1_ii <= 0.99 (small W+ K_ii), against dense algebra."""
+    g = torch.Generator().manual_seed(3)
+    n = 120
+    x = torch.rand(n, 2, generator=g, dtype=torch.float64)
+    K = 1.5 * torch.exp(-torch.cdist(x, x) ** 2 / 0.3)
+    W = 0.05 * torch.rand(n, generator=g, dtype=torch.float64)  # weak curvature: B^-1_ii mostly in (1/2, 1)
+    W[:7] = -0.002
+    W[7:10] = 0.0
+    curv = Curvature(K, W)
+    bd = torch.diagonal(torch.cholesky_inverse(curv.LB))
+    assert int(((bd > 0.5) & (bd <= 0.99)).sum()) > n // 4
+    Z, dS = curv.dense_terms()
+    A = torch.eye(n, dtype=torch.float64) + K * W[None, :]
+    torch.testing.assert_close(dS, torch.diagonal(torch.linalg.solve(A, K)), rtol=1e-11, atol=1e-13)

@@ -205,6 +205,10 @@ def _chol_solve(Lf: torch.Tensor, V: torch.Tensor) -> torch.Tensor:
     return torch.linalg.solve_triangular(Lf.mT, torch.linalg.solve_triangular(Lf, V, upper=False), upper=True)
 
 
+_BD_MAX = 0.99
+"""Largest B^-1_ii for which diag(Sigma+) is read as (1 - B^-1_ii) / W+_i (see Curvature.dense_terms)."""
+
+
 class Curvature:
     """Factorisation of I + W K for a curvature vector W of any sign (see the module docstring)."""
 
@@ -284,11 +288,12 @@ class Curvature:
         bd = torch.diagonal(Binv).clone()
         Zp = Binv.mul_(self.sp[:, None]).mul_(self.sp)  # in place: B^-1 itself is not needed again
         # diag(Sigma+), Sigma+ = K - K Z+ K. From S+ (K Z+ K) S+ = (B - I) B^-1 (B - I) = B - 2I + B^-1,
-        # Sigma+_ii = (1 - B^-1_ii) / W+_i wherever W+_i > 0: O(n) from B^-1. Where B^-1_ii > 1/2 the
-        # difference would cancel (and W+_i = 0 has no such form): there diag(K) - colsum(V o V) with
-        # V = L_B^-1 S+ K[:, J], O(n^2) per such column.
+        # Sigma+_ii = (1 - B^-1_ii) / W+_i wherever W+_i > 0: O(n) from B^-1. Where B^-1_ii > 0.99 the
+        # difference would cancel (more than 7 bits lost; W+_i = 0 has no such form): there
+        # diag(K) - colsum(V o V) with V = L_B^-1 S+ K[:, J], O(n^2) per such column. (A bound of 1/2 sent
+        # 35-95 % of the columns of outlier-heavy fits, whose W+ K_ii is small, to that n^2 |J| solve.)
         Wp = self.sp * self.sp
-        good = (Wp > 0) & (bd <= 0.5)
+        good = (Wp > 0) & (bd <= _BD_MAX)
         dS = torch.where(good, (1.0 - bd) / torch.where(good, Wp, torch.ones_like(Wp)), torch.zeros_like(Wp))
         if self.k:  # Sigma+_ii for W_i < 0 (W+_i = 0) is known from the positive-definiteness check
             dS[self.neg] = self._sig_nn
