@@ -285,3 +285,15 @@ def test_composite_models_save_and_load(tmp_path):
         p, q = model.predict(xq), back.predict(xq)
         torch.testing.assert_close(q.mean, p.mean, rtol=1e-12, atol=1e-12)
         torch.testing.assert_close(q.variance, p.variance, rtol=1e-10, atol=1e-12)
+
+
+def test_posterior_files_of_the_single_kernel_format_still_load():
+    rng = np.random.default_rng(5)
+    U = rng.normal(size=(6, 2))
+    state = {"inputs": U, "a": rng.normal(size=6), "C": np.eye(6) * 0.1,
+             "kernel": {"kind": "matern52", "lengthscale": [0.7, 1.3], "outputscale": 1.7}}
+    post = Posterior.from_state(state)
+    assert post.kernel.kind == "matern52" and str(post.kernel) == "Scale(Matern(nu=2.5))"
+    r = np.sqrt((((U[:, None, :] - U[None, :1, :]) / [0.7, 1.3]) ** 2).sum(-1) + 1e-12)
+    ref = 1.7 * (1 + np.sqrt(5) * r + 5 / 3 * r**2) * np.exp(-np.sqrt(5) * r)
+    np.testing.assert_allclose(kernel_matrix(post.kernel, U, U[:1]), ref, rtol=1e-12)

@@ -180,7 +180,7 @@ class LaplaceGP(ProbabilisticModel):
             K, m, ys, self.likelihood, self.options, alpha_init=self._alpha_last, kernel_contraction=contraction,
             memory=self._memory,
         )
-        self._memory = res.extra.get("memory")
+        self._memory = res.extra.get("memory", self._memory)
         if res.Z is not None:
             # prediction at unchanged hyperparameters (e.g. right after fit) reuses this evaluation
             self._last = (parameter_key(self), res.alpha.detach(), res.Z.detach(), xs.detach())
@@ -202,6 +202,8 @@ class LaplaceGP(ProbabilisticModel):
     def train(self, mode: bool = True) -> LaplaceGP:
         super().train(mode)
         self._cache = None
+        if not mode:
+            self._memory = None  # only a fit's next evaluation uses it; it holds two n x n matrices
         return self
 
     def _terms(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
