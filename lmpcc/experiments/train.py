@@ -544,17 +544,17 @@ def vehicle_params(path: str | None) -> VehicleParams:
 
 def run(args: argparse.Namespace) -> int:
     wall0 = time.perf_counter()
+    from lmpcc.models.kernel_expr import parse as parse_kernel
+
+    try:  # the kernel's feature names against the chosen features, before any data are read
+        parse_kernel(args.kernel, FeatureSpec(tuple(args.features)).names)
+    except ValueError as err:
+        raise ValueError(f"--kernel: {err}") from None
     spec = TrainSpec(model=args.model, kernel=args.kernel, n_dict=args.n_dict, channels=tuple(args.channels),
                      max_iter=args.max_iter, restarts=args.restarts, optimizer=args.optimizer, seed=args.seed,
                      deg_free=args.deg_free, min_deg_free=args.min_deg_free, dictionary=args.dictionary)
     params = vehicle_params(args.vehicle)
     fspec = FeatureSpec(tuple(args.features))
-    from lmpcc.models.kernel_expr import parse as parse_kernel
-
-    try:  # the kernel's feature names against the chosen features, before any data are read
-        parse_kernel(spec.kernel, fspec.names)
-    except ValueError as err:
-        raise ValueError(f"--kernel: {err}") from None
     options = TargetOptions(input_profile=args.input_profile, state_median=args.state_median)
     out = Path(args.out) if args.out else Path("out") / "train" / args.model
     ds, paths = load_dataset(args, params, fspec, options, "train")
