@@ -15,7 +15,9 @@ Ending. The run ends
 - ``failed``: the controller raised (a terminal failure; a failed solve that the controller handles by
   a fallback command is *not* terminal: it is logged with ``fallback = True`` and the run goes on), or
   returned no command;
-- ``timeout``: ``t_max`` elapsed before ``x_end``.
+- ``timeout``: ``t_max`` elapsed before ``x_end``;
+- ``interrupted``: SIGINT or SIGTERM arrived (checked once per controller step, :mod:`lmpcc.interrupt`;
+  the solve in flight finishes first); the log so far is kept.
 
 A run *passes* when it completed and the footprint never left the track nor touched an obstacle.
 Every controller step is one row of the log (:mod:`lmpcc.data.log`), including the step at which the
@@ -33,12 +35,13 @@ from typing import Any, Protocol
 import numpy as np
 import pandas as pd
 
+from lmpcc import interrupt
 from lmpcc.config import check_range
 from lmpcc.data import log as runlog
 
 __all__ = ["STATUSES", "Controller", "FaultInjector", "RunResult", "run"]
 
-STATUSES = ("completed", "loss_of_control", "failed", "timeout")
+STATUSES = ("completed", "loss_of_control", "failed", "timeout", "interrupted")
 """Possible values of :attr:`RunResult.status`."""
 
 
@@ -250,8 +253,14 @@ def run(
         from tqdm import tqdm
 
         bar = tqdm(total=n_steps, desc=str(getattr(scenario, "name", "run")), unit="step", leave=False)
+    stops = interrupt.stop_on_signals()
+    stops.__enter__()
     try:
         for k in range(n_steps):
+            if interrupt.requested() is not None:
+                status = "interrupted"
+                reason = f"{interrupt.signal_name(interrupt.requested())} received; stopped at t = {plant.time:.3f} s"
+                break
             t = float(plant.time)
             row: dict[str, Any] = {"t": t, "step": k}
             row.update(_truth_row(truth))
@@ -312,6 +321,7 @@ def run(
                 status, reason = "completed", f"x_end = {float(scenario.x_end):g} m reached"
                 break
     finally:
+        stops.__exit__(None, None, None)
         if bar is not None:
             bar.close()
 

@@ -19,7 +19,8 @@ Output folder:
   start, or no obstacles); ``controller_params`` (the controller's parameters, e.g. every
   :class:`lmpcc.control.params.MPCCParams` field incl. ``steer_lag``/``fx_lag`` [s] and the solver);
   ``ts`` [s] controller sampling time; ``t_max`` [s].
-- ``status`` (``completed`` | ``loss_of_control`` | ``failed`` | ``timeout``), ``reason``, ``passed``
+- ``status`` (``completed`` | ``loss_of_control`` | ``failed`` | ``timeout`` | ``interrupted``: SIGINT or
+  SIGTERM, the log so far is written and the command exits 130 / 143), ``reason``, ``passed``
   (completed and the footprint stayed on the track and off the obstacles), ``t_end`` [s].
 - ``track``: the footprint check (``passed``, ``x_first`` [m] CG x at the first violation,
   ``boundary``, ``kind`` gate/edge/obstacle, ``side``, ``index``, ``excess`` [m], ``n_violating``).
@@ -409,7 +410,10 @@ def run(args: argparse.Namespace) -> int:
         solver=args.solver,
         detection_range=args.detection_range,
     )
-    summary = simulate(spec, args.out, progress=not args.no_progress)
+    from lmpcc import interrupt
+
+    with interrupt.stop_on_signals():
+        summary = simulate(spec, args.out, progress=not args.no_progress)
     m = summary["metrics"]
     tr = summary["track"]
     where = (
@@ -427,4 +431,6 @@ def run(args: argparse.Namespace) -> int:
         f"{1e3 * (m['solve_time_p95'] or 0.0):.1f}/{1e3 * (m['solve_time_max'] or 0.0):.1f} ms, "
         f"fallbacks {m['n_fallbacks']}\n  wrote {args.out}"
     )
+    if summary["status"] == "interrupted":
+        return interrupt.exit_code() or 130
     return 0
