@@ -1,7 +1,10 @@
 """Atomic file output: a crash mid-write never leaves a truncated log, model or summary behind.
 
 Every writer in lmpcc goes through these helpers: the content is written to a temporary file in the
-target folder, flushed to disk, and renamed over the target (``os.replace`` is atomic on POSIX).
+target folder, flushed to disk, and renamed over the target (``os.replace`` is atomic on POSIX). A folder
+that must appear whole (a model directory, a cached run) is built beside its target and renamed into place
+by :func:`atomic_dir`. Files and folders get the permissions of the user's umask (``mkstemp`` alone would
+leave them 0600 / 0700).
 """
 
 from __future__ import annotations
@@ -10,11 +13,24 @@ import contextlib
 import json
 import math
 import os
+import shutil
 import tempfile
+import threading
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
-__all__ = ["atomic_path", "atomic_write_text", "atomic_write_bytes", "write_json"]
+__all__ = ["atomic_dir", "atomic_path", "atomic_write_text", "atomic_write_bytes", "umask", "write_json"]
+
+
+_umask_lock = threading.Lock()
+
+
+def umask() -> int:
+    """The process's current umask (read without changing it for longer than the call)."""
+    with _umask_lock:
+        mask = os.umask(0o022)
+        os.umask(mask)
+    return mask
 
 
 @contextlib.contextmanager
@@ -35,10 +51,39 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         yield tmp
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
+        os.chmod(tmp, 0o666 & ~umask())
         os.replace(tmp, path)
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+@contextlib.contextmanager
+def atomic_dir(path: str | Path) -> Iterator[Path]:
+    """Yield a fresh temporary folder beside ``path``; on success it replaces ``path`` as a whole.
+
+    Whatever ``path`` held before is gone afterwards (no stale files of an earlier version); on error the
+    temporary folder is removed and ``path`` is left as it was. The swap is two renames (old folder
+    aside, new one in), so a crash between them leaves the old content in ``.<name>.old.*`` beside it.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    try:
+        yield tmp
+        os.chmod(tmp, 0o777 & ~umask())
+        old = None
+        if path.exists() or path.is_symlink():
+            if not path.is_dir() or path.is_symlink():
+                raise FileExistsError(f"{str(path)!r} exists and is not a folder")
+            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.old.", dir=path.parent))
+            os.replace(path, old / path.name)
+        os.replace(tmp, path)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:

@@ -106,7 +106,9 @@ def test_sweep_bisects_the_pursuit_limit(tmp_path, capsys):
     assert speeds == [35, 45, 55]
     assert res["runs"][0]["passed"] and not res["runs"][2]["passed"]
     assert res["limit_kmh"] in (35, 45) and res["first_fail_kmh"] in (45, 55)
-    assert (out / "dlc" / "pursuit" / "45kmh" / "summary.json").exists()
+    (folder,) = (out / "dlc" / "pursuit" / "seed0").glob("45kmh-*")
+    assert (folder / "summary.json").exists() and (folder / "log.parquet").exists()
+    assert res["runs"][1]["folder"] == str(folder.relative_to(out))
     assert "pursuit" in (out / "table.txt").read_text()
     assert "limit" in capsys.readouterr().out
 
@@ -120,6 +122,7 @@ def test_detection_range_only_for_the_obstacle_course():
 
 
 def test_sweep_over_seeds_reports_the_limit_per_seed_and_its_spread(tmp_path):
+    from lmpcc.experiments.cache import TaskOutput
     from lmpcc.experiments.sweep import format_table, parse_seeds, run_sweep
 
     assert parse_seeds("2,0,2") == [0, 2] and parse_seeds("0:3") == [0, 1, 2, 3]
@@ -127,14 +130,13 @@ def test_sweep_over_seeds_reports_the_limit_per_seed_and_its_spread(tmp_path):
         parse_seeds("a,b")
     limits = {0: 62.0, 1: 58.0, 2: 66.0}  # a stand-in run: passes up to a seed-dependent speed
 
-    def fake(args):
-        spec, folder = args
+    def fake(spec):
         ok = spec.speed_kmh <= limits[spec.seed]
-        return {"speed_kmh": spec.speed_kmh, "passed": ok, "status": "completed", "x_first": None if ok else 130.0,
-                "folder": folder}
+        return TaskOutput({"speed_kmh": spec.speed_kmh, "passed": ok, "status": "completed",
+                           "x_first": None if ok else 130.0})
 
     summary = run_sweep(["dlc"], ["mpcc"], [55, 60, 65, 70], bisect=True, resolution=1.0, jobs=1, seed=[0, 1, 2],
-                        out=tmp_path, progress=False, worker=fake)
+                        out=tmp_path, progress=False, task=fake)
     by_seed = {r["seed"]: r["limit_kmh"] for r in summary["results"]}
     assert by_seed == limits
     (agg,) = summary["limits"]
@@ -143,4 +145,4 @@ def test_sweep_over_seeds_reports_the_limit_per_seed_and_its_spread(tmp_path):
     assert "58 / 62 / 66" in format_table(summary)
     assert json.loads((tmp_path / "summary.json").read_text())["limits"][0]["limit_kmh_by_seed"] == {
         "0": 62.0, "1": 58.0, "2": 66.0}
-    assert any(r["folder"].endswith("seed1/58kmh") for r in summary["results"][1]["runs"])
+    assert any(r["folder"].startswith("dlc/mpcc/seed1/58kmh-") for r in summary["results"][1]["runs"])

@@ -53,11 +53,22 @@ __all__ = [
     "register",
     "run",
     "simulate",
+    "simulate_task",
 ]
 
 CONTROLLERS = ("mpcc", "pursuit", "oracle")
 PLANTS = ("highfidelity", "commonroad")
 SCENARIOS = ("dlc", "dlc-ca")
+SPEED_RANGE_KMH = (10.0, 250.0)
+"""Entry speeds [km/h] that ``simulate`` and ``sweep`` accept: the half-open interval (10, 250]."""
+
+
+def check_speed(owner: str, value: float) -> None:
+    """Raise ``ValueError`` unless ``value`` [km/h] is in :data:`SPEED_RANGE_KMH` (one rule for every command)."""
+    lo, hi = SPEED_RANGE_KMH
+    check_range(owner, "speed_kmh", value, lo, hi, high_open=False, unit="km/h")
+
+
 SOLVER_CHOICES = ("ipopt", "rti", "sqp", "fatrop")
 """MPCC solver settings: a back-end of :mod:`lmpcc.control.solvers` with its defaults, or ``rti``
 (:meth:`lmpcc.control.params.SolverParams.rti`, the adaptive real-time-iteration fast path)."""
@@ -112,7 +123,7 @@ class SimulationSpec:
                     f"{o}.{name} = {getattr(self, name)!r} is invalid: "
                     f"allowed {', '.join(map(repr, allowed))}"
                 )
-        check_range(o, "speed_kmh", self.speed_kmh, 10.0, 250.0, high_open=False, unit="km/h")
+        check_speed(o, self.speed_kmh)
         if self.t_max is not None:
             check_range(o, "t_max", self.t_max, 0.0, 1e4, unit="s")
         check_range(o, "ts", self.ts, 0.0, 1.0, unit="s")
@@ -224,6 +235,10 @@ def simulate(
     from lmpcc.data.log import write_log, write_summary
     from lmpcc.scenarios import get_scenario
 
+    if out is not None:
+        from lmpcc.experiments.checks import check_output_dir
+
+        check_output_dir(out)
     plant = make_plant(spec.plant, mu=spec.mu, seed=spec.seed)
     extra = {} if spec.detection_range is None else {"detection_range": spec.detection_range}
     scenario = get_scenario(spec.scenario, spec.speed, plant.params, **extra)
@@ -289,6 +304,20 @@ def simulate(
         summary["files"]["summary"] = "summary.json"
         write_summary(out / "summary.json", summary)
     return summary
+
+
+def simulate_task(spec: SimulationSpec) -> Any:
+    """:func:`simulate` as a runner task (:mod:`lmpcc.experiments.runner`): the run is written to a
+    temporary folder on whichever machine runs it, and its files come back as bytes with the summary
+    (:class:`lmpcc.experiments.cache.TaskOutput`)."""
+    import tempfile
+
+    from lmpcc.experiments.cache import TaskOutput
+
+    with tempfile.TemporaryDirectory(prefix="lmpcc-run-") as tmp:
+        summary = simulate(spec, tmp, progress=False)
+        files = {p.name: p.read_bytes() for p in sorted(Path(tmp).iterdir()) if p.is_file()}
+    return TaskOutput(result=summary, files=files)
 
 
 def plot_run(

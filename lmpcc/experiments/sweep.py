@@ -38,23 +38,29 @@ from __future__ import annotations
 
 import argparse
 import math
-import multiprocessing as mp
 import os
 import time
 from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from lmpcc.config import check_range
 from lmpcc.experiments.simulate import (
     CONTROLLERS,
     PLANTS,
     SCENARIOS,
+    SPEED_RANGE_KMH,
     SimulationSpec,
     add_plant_and_solver_arguments,
 )
+
+MAX_RUNS_WITHOUT_YES = 1000
+"""Grids of more runs than this need ``--yes`` (``yes=True``)."""
+
+MAX_SPEEDS = 1_000_000
+"""``--speeds`` lists longer than this are refused outright."""
 
 __all__ = ["format_table", "limit_speed", "parse_seeds", "parse_speeds", "register", "run", "run_sweep"]
 
@@ -70,10 +76,16 @@ def parse_speeds(text: str) -> list[float]:
             lo, hi, step = parts
             if not (step > 0 and hi >= lo):
                 raise ValueError
-            n = int(math.floor((hi - lo) / step + 1e-9))
-            speeds = [round(lo + i * step, 6) for i in range(n + 1)]
+            n = math.floor((hi - lo) / step + 1e-9)
+            if n >= MAX_SPEEDS:
+                raise OverflowError
+            speeds = [round(lo + i * step, 6) for i in range(int(n) + 1)]
         else:
             speeds = sorted({float(p) for p in text.split(",") if p.strip()})
+    except OverflowError:
+        raise ValueError(
+            f"--speeds = {text!r} is invalid: more than {MAX_SPEEDS} speeds; use a larger STEP"
+        ) from None
     except ValueError:
         raise ValueError(
             f"--speeds = {text!r} is invalid: expected LOW:HIGH:STEP (HIGH >= LOW, STEP > 0) "
@@ -81,9 +93,10 @@ def parse_speeds(text: str) -> list[float]:
         ) from None
     if not speeds:
         raise ValueError(f"--speeds = {text!r} is invalid: no speed given")
+    lo, hi = SPEED_RANGE_KMH
     for s in speeds:
-        if not 10.0 <= s <= 250.0:
-            raise ValueError(f"--speeds: {s:g} km/h is invalid: allowed range [10, 250] km/h")
+        if not (math.isfinite(s) and lo < s <= hi):
+            raise ValueError(f"--speeds: {s:g} km/h is invalid: allowed range ({lo:g}, {hi:g}] km/h")
     return speeds
 
 
@@ -116,39 +129,26 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
-def _folder(out: Path | None, spec: SimulationSpec, by_seed: bool = False) -> Path | None:
-    if out is None:
-        return None
-    base = out / spec.scenario / spec.controller
-    if by_seed:
-        base = base / f"seed{spec.seed}"
-    return base / f"{spec.speed_kmh:g}kmh"
+def _layout(spec: SimulationSpec) -> str:
+    """Readable part of a run's folder: ``<scenario>/<controller>/seed<k>/<speed>kmh`` (the spec hash is
+    appended by the cache)."""
+    return f"{spec.scenario}/{spec.controller}/seed{spec.seed}/{spec.speed_kmh:g}kmh"
 
 
-def _worker(args: tuple[SimulationSpec, str | None]) -> dict[str, Any]:
-    # Runs in a fresh process: one BLAS thread each, no progress bar; errors become failed runs.
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from lmpcc.experiments.simulate import simulate
+_ROW_KEYS = ("x_first", "boundary", "side", "peak_sideslip", "mean_speed_dlc", "solve_time_median", "n_fallbacks")
 
-    spec, folder = args
-    try:
-        summary = simulate(spec, folder, progress=False)
-    except Exception as exc:  # noqa: BLE001 -- one broken run must not kill the sweep; it is reported
-        return {
-            "speed_kmh": spec.speed_kmh,
-            "passed": False,
-            "status": "error",
-            "reason": f"{type(exc).__name__}: {exc}",
-            "x_first": None,
-            "boundary": None,
-            "side": None,
-            "peak_sideslip": None,
-            "mean_speed_dlc": None,
-            "solve_time_median": None,
-            "n_fallbacks": None,
-            "folder": folder,
-        }
+
+def _row(spec: SimulationSpec, record: Any, out: Path | None) -> dict[str, Any]:
+    """The sweep's line for one run: from its simulate summary, or an ``error`` line when it raised."""
+    folder = None
+    if record.folder is not None:
+        folder = str(record.folder.relative_to(out)) if out is not None else str(record.folder)
+    summary = record.result
+    if summary is None:
+        return {"speed_kmh": spec.speed_kmh, "passed": False, "status": "error", "reason": record.error,
+                **{k: None for k in _ROW_KEYS}, "state": record.state, "folder": folder}
+    if "metrics" not in summary:  # a stand-in task's own row
+        return {**summary, "state": record.state, "folder": folder}
     m, tr = summary["metrics"], summary["track"]
     return {
         "speed_kmh": spec.speed_kmh,
@@ -162,28 +162,9 @@ def _worker(args: tuple[SimulationSpec, str | None]) -> dict[str, Any]:
         "mean_speed_dlc": m["mean_speed_dlc"],
         "solve_time_median": m["solve_time_median"],
         "n_fallbacks": m["n_fallbacks"],
+        "state": record.state,
         "folder": folder,
     }
-
-
-def _map(fn: Callable, items: list, jobs: int, bar: Any = None) -> list:
-    """``[fn(i) for i in items]`` over ``jobs`` worker processes (one pool), in item order."""
-    results: list = [None] * len(items)
-    if jobs <= 1 or len(items) <= 1:
-        for k, item in enumerate(items):
-            results[k] = fn(item)
-            if bar is not None:
-                bar.update(1)
-        return results
-    # spawn: CasADi and torch state must not be shared through fork.
-    ctx = mp.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=min(jobs, len(items)), mp_context=ctx) as pool:
-        futures = {pool.submit(fn, item): k for k, item in enumerate(items)}
-        for fut in as_completed(futures):
-            results[futures[fut]] = fut.result()
-            if bar is not None:
-                bar.update(1)
-    return results
 
 
 def run_sweep(
@@ -202,59 +183,82 @@ def run_sweep(
     detection_range: float | None = None,
     out: str | Path | None = None,
     progress: bool = True,
-    worker: Callable[[tuple[SimulationSpec, str | None]], dict[str, Any]] = _worker,
+    scheduler: str | None = None,
+    force: bool = False,
+    yes: bool = False,
+    log: Callable[[str], None] | None = None,
+    task: Callable[[SimulationSpec], Any] | None = None,
 ) -> dict[str, Any]:
-    """Run the grid (and the bisections) and return the sweep summary (module docstring keys)."""
-    if resolution <= 0:
-        raise ValueError(f"--resolution = {resolution!r} is invalid: must be > 0 km/h")
-    jobs = jobs or os.cpu_count() or 1
-    if jobs < 1:
-        raise ValueError(f"--jobs = {jobs!r} is invalid: must be >= 1")
+    """Run the grid (and the bisections) and return the sweep summary (module docstring keys).
+
+    Runs go through :class:`lmpcc.experiments.runner.Runner` with the cache in ``out``: a run already
+    complete there with the same spec is reused (``force`` redoes it). ``scheduler`` sends the runs to a
+    Dask cluster; otherwise ``jobs`` local processes (default: all cores; 1: in this process). ``task``
+    replaces :func:`~lmpcc.experiments.simulate.simulate_task` (tests). Every spec is built, and so
+    checked, before the first run.
+    """
+    from lmpcc.experiments.cache import RunCache
+    from lmpcc.experiments.runner import Runner
+    from lmpcc.experiments.simulate import simulate_task
+
+    check_range("sweep", "resolution", resolution, 0.0, 250.0, unit="km/h")
+    if jobs is None:
+        jobs = os.cpu_count() or 1
+    if isinstance(jobs, bool) or not isinstance(jobs, (int, np.integer)) or jobs < 1:
+        raise ValueError(f"--jobs = {jobs!r} is invalid: expected an integer >= 1 (default: all cores)")
     grid = sorted({float(s) for s in speeds})
+    if not grid:
+        raise ValueError("--speeds: no speed given")
     seeds = [int(seed)] if isinstance(seed, (int, np.integer)) else sorted({int(k) for k in seed})
     if not seeds or min(seeds) < 0:
         raise ValueError(f"seed = {seed!r} is invalid: expected integers >= 0")
+    if not scenarios or not controllers:
+        raise ValueError("sweep: give at least one --scenario and one --controller")
     by_seed = len(seeds) > 1
+    n_grid = len(scenarios) * len(controllers) * len(seeds) * len(grid)
+    if n_grid > MAX_RUNS_WITHOUT_YES and not yes:
+        raise ValueError(
+            f"sweep: the grid has {n_grid} runs ({len(scenarios)} scenario(s) x {len(controllers)} controller(s) x "
+            f"{len(seeds)} seed(s) x {len(grid)} speed(s)), more than {MAX_RUNS_WITHOUT_YES}: "
+            "pass --yes to run it"
+        )
     out_path = Path(out) if out is not None else None
+    if out_path is not None:
+        from lmpcc.experiments.checks import check_output_dir
+
+        check_output_dir(out_path)
+
+    def make_spec(s: str, c: str, k: int, v: float) -> SimulationSpec:
+        return SimulationSpec(scenario=s, speed_kmh=v, controller=c, plant=plant, seed=k, t_max=t_max, mu=mu,
+                              solver=solver, detection_range=detection_range)
+
+    grid_keys = [(s, c, k, v) for s in scenarios for c in controllers for k in seeds for v in grid]
+    grid_specs = [make_spec(*key) for key in grid_keys]  # refuses a bad option before any run
     wall0 = time.perf_counter()
     runs: dict[tuple[str, str, int], dict[float, dict[str, Any]]] = {
         (s, c, k): {} for s in scenarios for c in controllers for k in seeds
     }
+    incomplete: list[dict[str, Any]] = []
+    counts = {"cached": 0, "done": 0, "error": 0}
+    cache = RunCache(out_path, layout=_layout) if out_path is not None else None
+    runner = Runner(cache, jobs=int(jobs), scheduler=scheduler, force=force, progress=progress, desc="sweep",
+                    log=log)
 
-    def execute(keys_speeds: list[tuple[str, str, int, float]]) -> None:
-        specs = [
-            SimulationSpec(
-                scenario=s,
-                speed_kmh=v,
-                controller=c,
-                plant=plant,
-                seed=k,
-                t_max=t_max,
-                mu=mu,
-                solver=solver,
-                detection_range=detection_range if s == "dlc-ca" else None,
-            )
-            for s, c, k, v in keys_speeds
-        ]
-        items = [(sp, str(_folder(out_path, sp, by_seed)) if out_path else None) for sp in specs]
-        bar = None
-        if progress:
-            from tqdm import tqdm
+    def execute(keys_speeds: list[tuple[str, str, int, float]], specs: list[SimulationSpec] | None = None) -> None:
+        specs = specs or [make_spec(*key) for key in keys_speeds]
+        records = runner.run(specs, task or simulate_task)
+        for (s, c, k, v), spec, rec in zip(keys_speeds, specs, records):
+            if rec.state in counts:
+                counts[rec.state] += 1
+                runs[(s, c, k)][v] = _row(spec, rec, out_path)
+            else:
+                incomplete.append({"scenario": s, "controller": c, "seed": k, "speed_kmh": v, "state": rec.state})
 
-            bar = tqdm(total=len(items), desc="sweep", unit="run")
-        try:
-            results = _map(worker, items, jobs, bar)
-        finally:
-            if bar is not None:
-                bar.close()
-        for (s, c, k, v), res in zip(keys_speeds, results):
-            runs[(s, c, k)][v] = res
-
-    execute([(s, c, k, v) for s in scenarios for c in controllers for k in seeds for v in grid])
-
-    if bisect:
-        # Bisection rounds run all (scenario, controller) pairs together, one speed each.
-        while True:
+    with runner:
+        execute(grid_keys, grid_specs)
+        while bisect and runner.interrupted is None:
+            # Bisection rounds run all (scenario, controller, seed) together, one speed each; the runs
+            # already in the cache come back from it, so an interrupted bisection resumes where it was.
             pending = []
             for key, by_speed in runs.items():
                 limit, first_fail, _ = limit_speed({v: r["passed"] for v, r in by_speed.items()})
@@ -269,6 +273,9 @@ def run_sweep(
                 break
             execute(pending)
 
+    from lmpcc import interrupt
+
+    stopped = runner.interrupted
     results = []
     for (s, c, k), by_speed in runs.items():
         limit, first_fail, highest = limit_speed({v: r["passed"] for v, r in by_speed.items()})
@@ -295,7 +302,14 @@ def run_sweep(
         "mu": mu,
         "solver": solver,
         "detection_range": detection_range,
-        "jobs": jobs,
+        "jobs": int(jobs),
+        "scheduler": scheduler,
+        "complete": stopped is None,
+        "interrupted": interrupt.signal_name(stopped) or None,
+        "runs_cached": counts["cached"],
+        "runs_done": counts["done"],
+        "runs_error": counts["error"],
+        "runs_incomplete": incomplete,
         "wall_time": time.perf_counter() - wall0,
         "results": results,
         "limits": _limits_over_seeds(results, scenarios, controllers),
@@ -367,7 +381,28 @@ def format_table(summary: dict[str, Any]) -> str:
                 f"{_fmt(agg['limit_kmh_median'])} / {_fmt(agg['limit_kmh_max'])}"
             )
     lines.append("limit = highest speed with every lower tested speed passing; speeds in km/h")
+    if summary.get("complete") is False:
+        missing = summary.get("runs_incomplete", [])
+        lines.append(
+            f"INCOMPLETE: stopped by {summary.get('interrupted')}; {summary.get('runs_cached', 0)} run(s) from the "
+            f"cache, {summary.get('runs_done', 0)} run(s) completed now, {len(missing)} not completed: "
+            + ", ".join(f"{m['scenario']}/{m['controller']}/seed{m['seed']}/{m['speed_kmh']:g}" for m in missing)
+            + "; rerun the same command to resume"
+        )
     return "\n".join(lines)
+
+
+def _arg_type(parse: Callable[[str], Any]) -> Callable[[str], Any]:
+    """``parse`` for argparse: its own message reaches the user (not "invalid parse_speeds value")."""
+
+    def wrapped(text: str) -> Any:
+        try:
+            return parse(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    wrapped.__name__ = parse.__name__
+    return wrapped
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -375,8 +410,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "sweep",
         help="highest entry speed each controller passes, over a speed range (parallel runs)",
         description=(
-            "Run a speed range for each scenario and controller in parallel processes and report the highest "
-            "passing speed (table.txt and summary.json in --out; keys in lmpcc.experiments.sweep)."
+            "Run a speed range for each scenario and controller in parallel processes (or on a Dask cluster, "
+            "--scheduler) and report the highest passing speed (table.txt and summary.json in --out; keys in "
+            "lmpcc.experiments.sweep). Runs already complete in --out with the same spec are reused."
         ),
     )
     p.add_argument("--scenario", nargs="+", choices=SCENARIOS, default=["dlc"], help="course(s)")
@@ -384,7 +420,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--plant", choices=PLANTS, default="highfidelity", help="plant (default: highfidelity)")
     p.add_argument(
         "--speeds",
-        type=parse_speeds,
+        type=_arg_type(parse_speeds),
         default=parse_speeds("50:80:5"),
         help="entry speeds [km/h]: LOW:HIGH:STEP (inclusive) or a comma list (default: 50:80:5)",
     )
@@ -392,15 +428,24 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--bisect", action="store_true", help="refine the limit between the last pass and first failure"
     )
     p.add_argument("--resolution", type=float, default=1.0, help="bisection resolution [km/h] (default: 1)")
-    p.add_argument("--jobs", type=int, default=None, help="worker processes (default: all cores)")
+    p.add_argument("--jobs", type=int, default=None, help="local worker processes, >= 1 (default: all cores)")
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        default=None,
+        help="run on an existing Dask cluster, e.g. tcp://HOST:8786 ('dask scheduler', 'dask worker ADDRESS'); "
+        "results come back here and are written to --out (default: local processes)",
+    )
+    p.add_argument("--force", action="store_true", help="redo runs already complete in --out")
+    p.add_argument("--yes", action="store_true", help=f"run grids of more than {MAX_RUNS_WITHOUT_YES} runs")
     seed = p.add_mutually_exclusive_group()
     seed.add_argument("--seed", type=int, default=0, help="sensor-noise seed (default: 0)")
     seed.add_argument(
         "--seeds",
-        type=parse_seeds,
+        type=_arg_type(parse_seeds),
         default=None,
         help="several sensor-noise seeds, e.g. 0,1,2 or 0:4: every speed runs at each, the limit is "
-        "reported per seed and as min / median / max (run folders get a seed<k> level)",
+        "reported per seed and as min / median / max",
     )
     p.add_argument("--t-max", type=float, default=None, help="simulated-time limit per run [s]")
     add_plant_and_solver_arguments(p)
@@ -410,22 +455,33 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    summary = run_sweep(
-        args.scenario,
-        args.controller,
-        args.speeds,
-        plant=args.plant,
-        bisect=args.bisect,
-        resolution=args.resolution,
-        jobs=args.jobs,
-        seed=args.seeds if args.seeds is not None else args.seed,
-        t_max=args.t_max,
-        mu=args.mu,
-        solver=args.solver,
-        detection_range=args.detection_range,
-        out=args.out,
-        progress=not args.no_progress,
-    )
-    print(format_table(summary))
-    print(f"wrote {args.out / 'summary.json'}")
+    import sys
+
+    from lmpcc import interrupt
+
+    with interrupt.stop_on_signals():
+        summary = run_sweep(
+            args.scenario,
+            args.controller,
+            args.speeds,
+            plant=args.plant,
+            bisect=args.bisect,
+            resolution=args.resolution,
+            jobs=args.jobs,
+            seed=args.seeds if args.seeds is not None else args.seed,
+            t_max=args.t_max,
+            mu=args.mu,
+            solver=args.solver,
+            detection_range=args.detection_range,
+            out=args.out,
+            progress=not args.no_progress,
+            scheduler=args.scheduler,
+            force=args.force,
+            yes=args.yes,
+            log=lambda text: print(f"lmpcc sweep: {text}", file=sys.stderr, flush=True),
+        )
+        print(format_table(summary))
+        print(f"wrote {args.out / 'summary.json'}")
+    if not summary["complete"]:
+        return interrupt.exit_code() or 130
     return 0

@@ -1,0 +1,320 @@
+"""Run many specs, cached by spec hash, in this process, local worker processes or a Dask cluster.
+
+::
+
+    from lmpcc.experiments.cache import RunCache
+    from lmpcc.experiments.runner import Runner
+    from lmpcc.experiments.simulate import SimulationSpec, simulate_task
+
+    with Runner(RunCache("runs/study"), jobs=2) as runner:          # or scheduler="tcp://host:8786"
+        records = runner.run([SimulationSpec(speed_kmh=v) for v in (50, 60)], simulate_task)
+    for r in records:
+        print(r.state, r.folder, r.result["passed"] if r.result else r.error)
+
+A *task* is a top-level (importable, picklable) function ``task(spec) -> TaskOutput``. For each spec the
+runner first asks the cache (:class:`lmpcc.experiments.cache.RunCache`): a complete run with the same
+spec key is not redone (``force=True`` redoes it). The others run
+
+- in this process, one after the other, when ``jobs == 1`` and no scheduler is given;
+- on an embedded Dask ``LocalCluster`` of ``jobs`` single-threaded worker processes (started on first
+  need, closed with the runner; no set-up);
+- on an existing Dask cluster with ``scheduler="tcp://HOST:PORT"`` (``dask scheduler`` / ``dask worker``).
+
+Results and files come back to the client over the futures and are written there, so workers need no
+shared disk. A worker lost mid-run is retried on another (Dask's ``allowed-failures``, 3 by default).
+
+Interrupts: inside the runner SIGINT / SIGTERM are recorded (:mod:`lmpcc.interrupt`); the runner then
+cancels what is pending or running, closes its local workers (no child process is left; the embedded
+cluster's workers also exit when this process is killed) and returns. Every record says what happened
+(``state``): ``cached``, ``done``, ``error`` (the task raised; ``error`` holds the message),
+``interrupted`` (stopped mid-run: not cached) or ``not_run``. :attr:`Runner.interrupted` holds the signal.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import time
+import uuid
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from lmpcc import interrupt
+from lmpcc.experiments.cache import RunCache, TaskOutput, spec_key
+
+__all__ = ["STATES", "RunRecord", "Runner", "SchedulerError"]
+
+STATES = ("cached", "done", "error", "interrupted", "not_run")
+"""Values of :attr:`RunRecord.state`."""
+
+
+class SchedulerError(ValueError):
+    """The Dask scheduler cannot be reached or used (the message names the address)."""
+
+
+@dataclass
+class RunRecord:
+    """One spec's outcome: ``state`` (:data:`STATES`), its cache ``key`` and ``folder`` (None without a
+    cache), the task's ``result`` (None unless cached or done) and the ``error`` message."""
+
+    spec: Any
+    key: str
+    folder: Path | None
+    state: str = "not_run"
+    result: dict[str, Any] | None = None
+    error: str | None = None
+
+    @property
+    def complete(self) -> bool:
+        """A result is there (cached or done)."""
+        return self.state in ("cached", "done")
+
+
+def _execute(task: Callable[[Any], TaskOutput], spec: Any) -> TaskOutput:
+    out = task(spec)
+    if not isinstance(out, TaskOutput):
+        raise TypeError(f"task {getattr(task, '__name__', task)!r} returned {type(out).__name__}, expected TaskOutput")
+    return out
+
+
+class Runner:
+    """Cached execution of specs (module docstring).
+
+    Args:
+        cache: where complete runs are stored and looked up; ``None``: nothing is cached or written.
+        jobs: local worker processes (>= 1; 1: in this process). Ignored with ``scheduler``.
+        scheduler: address of an existing Dask scheduler (``tcp://HOST:PORT``).
+        force: redo runs that are in the cache.
+        progress: a tqdm bar over the runs of each :meth:`run` call.
+        desc: the bar's label.
+        log: receives one-line notes (cached runs skipped, cluster started); ``None``: silent.
+        connect_timeout: seconds to wait for the scheduler.
+    """
+
+    def __init__(
+        self,
+        cache: RunCache | None = None,
+        *,
+        jobs: int = 1,
+        scheduler: str | None = None,
+        force: bool = False,
+        progress: bool = False,
+        desc: str = "runs",
+        log: Callable[[str], None] | None = None,
+        connect_timeout: float = 20.0,
+    ) -> None:
+        if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+            raise ValueError(f"--jobs = {jobs!r} is invalid: expected an integer >= 1")
+        self.cache = cache
+        self.jobs = jobs
+        self.scheduler = scheduler
+        self.force = force
+        self.progress = progress
+        self.desc = desc
+        self.log = log
+        self.connect_timeout = connect_timeout
+        self.interrupted: int | None = None
+        self._client: Any = None
+        self._cluster: Any = None
+        self._stops = interrupt.stop_on_signals()
+        self._entered = False
+
+    # ---- life cycle ------------------------------------------------------------------------------
+    def __enter__(self) -> Runner:
+        self._stops.__enter__()
+        self._entered = True
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        try:
+            self.close()
+        finally:
+            if self._entered:
+                self._entered = False
+                self._stops.__exit__(*exc)
+
+    def close(self) -> None:
+        """Close the Dask client and the embedded cluster (its worker processes end)."""
+        client, cluster = self._client, self._cluster
+        self._client = self._cluster = None
+        if client is not None:
+            try:
+                client.close(timeout=5)
+            except Exception:  # noqa: BLE001 -- closing a broken connection must not mask the result
+                pass
+        if cluster is not None:
+            try:
+                cluster.close(timeout=10)
+            except Exception:  # noqa: BLE001
+                pass
+
+    @property
+    def backend(self) -> str:
+        """``"inline"``, ``"local"`` (embedded LocalCluster) or the scheduler address."""
+        return self.scheduler or ("inline" if self.jobs == 1 else "local")
+
+    def _note(self, text: str) -> None:
+        if self.log is not None:
+            self.log(text)
+
+    def _dask_client(self) -> Any:
+        if self._client is not None:
+            return self._client
+        try:
+            from distributed import Client, LocalCluster
+        except ImportError as exc:  # pragma: no cover -- a dependency of lmpcc
+            raise SchedulerError(f"Dask is not installed ({exc}); pip install 'dask[distributed]'") from None
+        if self.scheduler is not None:
+            try:
+                self._client = Client(self.scheduler, timeout=f"{self.connect_timeout}s")
+            except (OSError, TimeoutError, ValueError) as exc:
+                raise SchedulerError(
+                    f"--scheduler = {self.scheduler!r}: cannot connect ({type(exc).__name__}: {exc}); start one "
+                    "with 'dask scheduler' and workers with 'dask worker ADDRESS'"
+                ) from None
+            n = len(self._client.scheduler_info().get("workers", {}))
+            self._note(f"connected to {self.scheduler} ({n} worker(s))")
+            return self._client
+        # Single-threaded numerics in each worker; workers ignore a terminal's Ctrl-C (this process
+        # handles it and closes them).
+        for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+            os.environ.setdefault(var, "1")
+        previous = signal.getsignal(signal.SIGINT) if _main_thread() else None
+        if previous is not None:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+        try:
+            self._cluster = LocalCluster(
+                n_workers=self.jobs,
+                threads_per_worker=1,
+                processes=True,
+                dashboard_address=None,
+                silence_logs=logging.ERROR,
+            )
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGINT, previous)
+        self._client = Client(self._cluster)
+        self._note(f"started {self.jobs} local worker process(es)")
+        return self._client
+
+    # ---- running ---------------------------------------------------------------------------------
+    def run(self, specs: Sequence[Any], task: Callable[[Any], TaskOutput]) -> list[RunRecord]:
+        """Records for ``specs`` (same order; identical specs share one run), running what is not cached."""
+        with interrupt.stop_on_signals():
+            return self._run(list(specs), task)
+
+    def _run(self, specs: list[Any], task: Callable[[Any], TaskOutput]) -> list[RunRecord]:
+        records: list[RunRecord] = []
+        by_key: dict[str, RunRecord] = {}
+        todo: list[RunRecord] = []
+        for spec in specs:
+            key = spec_key(spec)
+            if key in by_key:
+                records.append(by_key[key])
+                continue
+            rec = RunRecord(spec, key, self.cache.folder(spec, key) if self.cache is not None else None)
+            if self.cache is not None and not self.force:
+                cached = self.cache.get(spec, key)
+                if cached is not None:
+                    rec.state, rec.result = "cached", cached
+            if rec.state != "cached":
+                todo.append(rec)
+            by_key[key] = rec
+            records.append(rec)
+        n_cached = len(by_key) - len(todo)
+        if n_cached:
+            self._note(f"{n_cached} of {len(by_key)} run(s) already complete in {self.cache.root} (same spec): "
+                       "skipped (--force redoes them)")
+        if not todo or self.interrupted is not None:
+            return records
+        bar = None
+        if self.progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=len(todo), desc=self.desc, unit="run")
+        try:
+            if self.scheduler is None and self.jobs == 1:
+                self._run_inline(todo, task, bar)
+            else:
+                self._run_dask(todo, task, bar)
+        finally:
+            if bar is not None:
+                bar.close()
+        return records
+
+    def _finish(self, rec: RunRecord, out: TaskOutput) -> None:
+        if self.cache is not None:
+            self.cache.put(rec.spec, out, rec.key)
+        rec.state, rec.result = "done", out.result
+
+    def _run_inline(self, todo: list[RunRecord], task: Callable[[Any], TaskOutput], bar: Any) -> None:
+        for rec in todo:
+            if interrupt.requested() is not None:
+                break
+            try:
+                out = _execute(task, rec.spec)
+            except Exception as exc:  # noqa: BLE001 -- one broken run is reported, the others go on
+                rec.state, rec.error = "error", f"{type(exc).__name__}: {exc}"
+            else:
+                if interrupt.requested() is not None:
+                    rec.state = "interrupted"  # stopped mid-run: its partial result is not a cached run
+                    break
+                self._finish(rec, out)
+            if bar is not None:
+                bar.update(1)
+        self.interrupted = interrupt.requested()
+
+    def _run_dask(self, todo: list[RunRecord], task: Callable[[Any], TaskOutput], bar: Any) -> None:
+        client = self._dask_client()
+        futures = {
+            client.submit(_execute, task, rec.spec, key=f"lmpcc-run-{rec.key[:16]}-{uuid.uuid4().hex[:8]}",
+                          pure=False): rec
+            for rec in todo
+        }
+        pending = dict(futures)
+        try:
+            while pending:
+                if interrupt.requested() is not None:
+                    break
+                done = [f for f in pending if f.done()]
+                if not done:
+                    time.sleep(0.05)
+                    continue
+                for fut in done:
+                    rec = pending.pop(fut)
+                    if fut.status == "finished":
+                        try:
+                            self._finish(rec, fut.result())
+                        except Exception as exc:  # noqa: BLE001 -- e.g. a result that cannot be stored
+                            rec.state, rec.error = "error", f"{type(exc).__name__}: {exc}"
+                    else:
+                        try:
+                            exc = fut.exception()
+                            rec.error = f"{type(exc).__name__}: {exc}"
+                        except Exception as err:  # noqa: BLE001 -- cancelled futures raise here
+                            rec.error = f"{type(err).__name__}: {err}"
+                        rec.state = "error"
+                    if bar is not None:
+                        bar.update(1)
+        finally:
+            if pending:
+                for rec in pending.values():
+                    rec.state = "interrupted" if interrupt.requested() is not None else "not_run"
+                try:
+                    client.cancel(list(pending), force=True)
+                except Exception:  # noqa: BLE001
+                    pass
+            self.interrupted = interrupt.requested()
+            if self.interrupted is not None:
+                # Stop the embedded workers now (their runs are abandoned); a remote cluster keeps its
+                # workers, the cancelled futures are released there.
+                self.close()
+
+
+def _main_thread() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
