@@ -4,10 +4,15 @@ Example::
 
     lmpcc sweep --scenario dlc dlc-ca --controller mpcc oracle --speeds 50:80:5 --bisect --out runs/sweep
 
-Every (scenario, controller, speed) is one :func:`lmpcc.experiments.simulate.simulate` run, executed
-in parallel worker processes (``--jobs``, default all cores). Each run writes its own folder
-``<out>/<scenario>/<controller>/<speed>kmh/`` (log.parquet, summary.json, run.png); with several
-``--seeds`` ``<out>/<scenario>/<controller>/seed<k>/<speed>kmh/``.
+Every (scenario, controller, seed, speed) is one :func:`lmpcc.experiments.simulate.simulate` run,
+executed by :class:`lmpcc.experiments.runner.Runner`: in local worker processes (``--jobs``, default all
+cores; an embedded Dask ``LocalCluster``) or on an existing Dask cluster (``--scheduler tcp://HOST:PORT``);
+the results come back to this process and are written here. Each run has its own folder
+``<out>/<scenario>/<controller>/seed<k>/<speed>kmh-<hash>/`` (log.parquet, summary.json, run.png,
+spec.json, result.json), keyed by a hash of its full :class:`SimulationSpec`
+(:mod:`lmpcc.experiments.cache`): a rerun reuses every run that completed with the same spec (``--force``
+redoes them), so an interrupted sweep, bisection included, resumes where it stopped. SIGINT / SIGTERM
+stop the workers, write the partial summary (``complete`` false) and exit 130 / 143.
 
 Near the limit, pass or fail can turn on millimetres and so on the sensor noise (measured on the
 DLC: the baseline MPCC's limit was 70, 67 and 68 km/h at seeds 0, 1, 2); ``--seeds`` runs every
@@ -23,6 +28,9 @@ Limit speed. Passing need not be monotone in speed, so two numbers are reported 
 
 ``summary.json`` keys: ``scenarios``, ``controllers``, ``plant``, ``speeds_kmh`` (the grid),
 ``bisect``, ``resolution_kmh``, ``seed`` (null with several), ``seeds``, ``mu``, ``solver``, ``jobs``,
+``scheduler`` (address or null), ``complete`` (false when stopped by a signal), ``interrupted`` (``SIGINT``
+/ ``SIGTERM`` or null), ``runs_cached`` / ``runs_done`` / ``runs_error`` (runs reused from the cache, run
+now, raised), ``runs_incomplete`` (scenario, controller, seed, speed_kmh, state of each run not completed),
 ``wall_time`` [s]; ``limits``: per (scenario, controller) ``limit_kmh_by_seed`` ({seed: limit}),
 ``limit_kmh_min`` (null if some seed has no limit), ``limit_kmh_median``, ``limit_kmh_max``; and
 ``results``: a list with,
@@ -31,7 +39,8 @@ per (scenario, controller, seed): ``scenario``, ``controller``, ``seed``, ``limi
 ``passed``, ``status`` (a run status of :mod:`lmpcc.control.closed_loop`, or ``error`` when the run
 raised; ``reason`` then holds the exception), ``reason``, ``x_first`` [m], ``boundary``, ``side``,
 ``peak_sideslip`` [rad],
-``mean_speed_dlc`` [m/s], ``solve_time_median`` [s], ``n_fallbacks``, ``folder``.
+``mean_speed_dlc`` [m/s], ``solve_time_median`` [s], ``n_fallbacks``, ``state`` (``cached`` | ``done`` |
+``error``), ``folder`` (relative to ``--out``).
 """
 
 from __future__ import annotations
