@@ -42,13 +42,16 @@ def check_range(
 ) -> None:
     """Raise ``ValueError`` naming ``owner.name``, the value and the allowed interval unless it holds.
 
-    ``low_open``/``high_open`` select open or closed ends of the interval. NaN always fails.
+    ``low_open``/``high_open`` select open or closed ends of the interval. NaN always fails, and so does
+    an infinite value unless the interval is closed at that infinite end (``(0, inf)`` refuses ``inf``).
     """
     try:
         v = float(value)
     except (TypeError, ValueError):
         raise ValueError(f"{owner}.{name} = {value!r} is invalid: expected a real number") from None
     ok = not math.isnan(v)
+    if ok and math.isinf(v):
+        ok = (v > 0 and high == math.inf and not high_open) or (v < 0 and low == -math.inf and not low_open)
     if ok and low > -math.inf:
         ok = v > low if low_open else v >= low
     if ok and high < math.inf:
