@@ -162,19 +162,30 @@ def load(cls: type[T], path: str | Path, *, section: str | None = None) -> T:
     """Load dataclass ``cls`` from a TOML, YAML or JSON file (optionally from one top-level ``section``)."""
     path = Path(path)
     s = _suffix(path)
-    text = path.read_text()
-    if s == ".toml":
-        try:
-            import tomllib
-        except ModuleNotFoundError:  # Python 3.10
-            import tomli as tomllib  # type: ignore[no-redef]
-        data = tomllib.loads(text)
-    elif s in (".yaml", ".yml"):
-        import yaml
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"config file {str(path)!r} is not UTF-8 text ({exc.reason})") from None
+    try:
+        if s == ".toml":
+            try:
+                import tomllib
+            except ModuleNotFoundError:  # Python 3.10
+                import tomli as tomllib  # type: ignore[no-redef]
+            data = tomllib.loads(text)
+        elif s in (".yaml", ".yml"):
+            import yaml
 
-        data = yaml.safe_load(text) or {}
-    else:
-        data = json.loads(text)
+            try:
+                data = yaml.safe_load(text) or {}
+            except yaml.YAMLError as exc:  # tags, syntax: one line naming the file, not a traceback
+                raise ValueError(str(exc).replace("\n", " ")) from None
+        else:
+            data = json.loads(text)
+    except ValueError as exc:  # TOMLDecodeError and JSONDecodeError are ValueErrors
+        raise ValueError(f"config file {str(path)!r} cannot be parsed: {exc}") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"config file {str(path)!r}: expected a table of fields, got {type(data).__name__}")
     if section is not None:
         if section not in data:
             raise ValueError(f"config file {str(path)!r} has no section {section!r}")

@@ -58,7 +58,7 @@ def test_simulate_refuses_bad_input(tmp_path, capsys):
         main(["simulate", "--speed", "50", "--plant", "commonroad", "--mu", "0.8", "--out", str(tmp_path)])
         == 2
     )
-    assert "--mu is invalid with --plant commonroad" in capsys.readouterr().err
+    assert "mu = 0.8 is invalid for plant 'commonroad'" in capsys.readouterr().err
     from lmpcc.experiments.simulate import SimulationSpec
 
     with pytest.raises(ValueError, match="SimulationSpec.solver = 'fast' is invalid"):

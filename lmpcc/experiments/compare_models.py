@@ -777,6 +777,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     check_range("compare-models", "speed", args.speed, 10.0, 200.0, high_open=False, unit="km/h")
     plants = PLANTS if args.plant == "all" else (args.plant,)
+    from lmpcc.experiments.checks import check_output_dir
+
+    check_output_dir(args.out)
     summary = compare_models(
         args.speed / 3.6, plants, args.out, progress=not args.no_progress, mu=args.mu, tyre=args.tyre,
         ay_step_g=args.ay_step, hold_time=args.hold_time,

@@ -121,14 +121,18 @@ def register(subparsers: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from lmpcc.experiments.checks import check_input_dir, check_output_dir
+
     wall0 = time.perf_counter()
+    check_input_dir(args.model, "--model")
     model = MismatchModel.load(args.model)
+    out = Path(args.out) if args.out else Path(args.model) / "evaluation"
+    check_output_dir(out)
     ds, paths = load_dataset(args, model.params, model.feature_spec, model.target_options, "test")
     metrics = evaluate(model, ds)
     print(f"lmpcc evaluate-models: {model.spec.model} ({model.spec.kernel}) from {args.model} on {len(ds)} rows "
           f"of {len(set(ds.run.tolist()))} run(s) ({args.signals} signals)")
     print(format_table(metrics))
-    out = Path(args.out) if args.out else Path(args.model) / "evaluation"
     write_json(out / "summary.json", {
         "command": "evaluate-models",
         "model_dir": str(args.model),

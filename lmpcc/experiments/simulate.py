@@ -129,6 +129,10 @@ class SimulationSpec:
         check_range(o, "ts", self.ts, 0.0, 1.0, unit="s")
         if self.mu is not None:
             check_range(o, "mu", self.mu, 0.0, 2.0, high_open=False)
+            if self.plant == "commonroad":
+                raise ValueError(
+                    f"{o}.mu = {self.mu!r} is invalid for plant 'commonroad': its tyre data fix the friction"
+                )
 
     @property
     def speed(self) -> float:

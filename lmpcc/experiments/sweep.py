@@ -237,9 +237,14 @@ def run_sweep(
 
         check_output_dir(out_path)
 
+    # --detection-range applies to the obstacle course; with only courses it does not apply to, the spec
+    # refuses it as `simulate` does.
+    has_obstacles = "dlc-ca" in scenarios
+
     def make_spec(s: str, c: str, k: int, v: float) -> SimulationSpec:
+        dr = detection_range if (s == "dlc-ca" or not has_obstacles) else None
         return SimulationSpec(scenario=s, speed_kmh=v, controller=c, plant=plant, seed=k, t_max=t_max, mu=mu,
-                              solver=solver, detection_range=detection_range)
+                              solver=solver, detection_range=dr)
 
     grid_keys = [(s, c, k, v) for s in scenarios for c in controllers for k in seeds for v in grid]
     grid_specs = [make_spec(*key) for key in grid_keys]  # refuses a bad option before any run

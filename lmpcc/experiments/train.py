@@ -342,9 +342,17 @@ class MismatchModel:
 
     # ---- files --------------------------------------------------------------------------------
     def save(self, out: str | Path) -> Path:
-        """Write the model directory (module docstring); every file atomically."""
+        """Write the model directory (module docstring) as a whole: it is built beside ``out`` and replaces
+        it (:func:`lmpcc.io.atomic_dir`), so no file of an earlier model (another channel's posterior, an
+        old evaluation) is left in it."""
+        from lmpcc.io import atomic_dir
+
         out = Path(out)
-        out.mkdir(parents=True, exist_ok=True)
+        with atomic_dir(out) as tmp:
+            self._write(tmp)
+        return out
+
+    def _write(self, out: Path) -> None:
         self.train_set.save(out / "train.parquet")
         from lmpcc.models import IndependentMultiOutput
         from lmpcc.models.persistence import save as save_model
@@ -366,7 +374,6 @@ class MismatchModel:
             "channels": chans,
             "records": self.records,
         })
-        return out
 
     @classmethod
     def load(cls, path: str | Path) -> MismatchModel:
@@ -522,7 +529,24 @@ def register(subparsers: Any) -> None:
 
 
 def vehicle_params(path: str | None) -> VehicleParams:
-    return VehicleParams() if path is None else VehicleParams.load(path)
+    if path is None:
+        return VehicleParams()
+    from lmpcc.experiments.checks import check_input_file
+
+    return VehicleParams.load(check_input_file(path, "--vehicle"))
+
+
+def check_model_out(out: Path) -> Path:
+    """``--out`` of ``train``: a new or empty folder, or a model folder (replaced as a whole by the new
+    model); never a file or a folder holding other things (they would be deleted)."""
+    from lmpcc.experiments.checks import check_output_dir
+
+    if out.is_dir() and any(out.iterdir()) and not (out / "model.json").is_file():
+        raise ValueError(
+            f"--out = {str(out)!r} is invalid: the folder holds files and is not a model folder (no model.json); "
+            "the model folder is replaced as a whole, so give a new or empty folder"
+        )
+    return check_output_dir(out)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -534,6 +558,7 @@ def run(args: argparse.Namespace) -> int:
     fspec = FeatureSpec(tuple(args.features))
     options = TargetOptions(input_profile=args.input_profile, state_median=args.state_median)
     out = Path(args.out) if args.out else Path("out") / "train" / args.model
+    check_model_out(out)
     ds, paths = load_dataset(args, params, fspec, options, "train")
     print(f"lmpcc train: {spec.model} ({spec.kernel}) on {len(ds)} rows of {len(set(ds.run.tolist()))} run(s) "
           f"from {len(paths)} log file(s); "
