@@ -16,13 +16,14 @@ def _frame(n: int = 5, nx: int = 3, horizon: int = 4) -> pd.DataFrame:
     data: dict[str, object] = {}
     for col in L.LOG_COLUMNS:
         if col.dtype == "float64":
-            data[col.name] = rng.normal(size=n)
+            data[col.name] = 0.1 * rng.normal(size=n)
         elif col.dtype == "int64":
             data[col.name] = np.arange(n, dtype=np.int64) * 3
         elif col.dtype == "bool":
             data[col.name] = np.arange(n) % 2 == 0
         elif col.dtype == "string":
             data[col.name] = [f"status-{i}" for i in range(n)]
+    data["t"] = np.arange(n) * 0.05  # a valid log has strictly increasing time
     data["predicted_nx"] = np.full(n, nx, dtype=np.int64)
     data["predicted"] = [rng.normal(size=(horizon + 1) * nx) for _ in range(n)]
     data["model_fy_front"] = np.full(n, np.nan)

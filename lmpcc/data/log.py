@@ -25,6 +25,20 @@ Column groups (units SI; angles in rad, forces in N):
 
 The Parquet file carries the run metadata as JSON under the key ``lmpcc`` (scenario, controller,
 plant, speed, versions, ``schema_version``); :func:`read_log` returns it beside the frame.
+
+Values are validated on read (:func:`validate_values`, also public for importers of foreign logs); each
+failure is a :class:`LogValidationError` (a ``ValueError``) of a named kind:
+
+- :class:`LogSchemaError`: missing, extra or mistyped columns;
+- :class:`LogTimeError` (:func:`validate_time`): ``t`` not finite, repeated or decreasing; ``step`` not
+  increasing;
+- :class:`LogUnitError` (:func:`validate_units`): values beyond what the SI unit allows
+  (:data:`PLAUSIBLE`: a speed above 120 "m/s" is km/h, a wheel angle above pi/2 "rad" is degrees), measured
+  and true values of a signal in a unit ratio (3.6, 180/pi), a jump by such a factor inside a column, or a
+  sampling interval that disagrees with the metadata's ``ts``;
+- :class:`LogNonFiniteError` (:func:`validate_finite`): a stretch of two or more consecutive NaN / inf
+  rows in a ``true_*``, ``meas_*`` or ``cmd_*`` column (a single gap, and the command of the step at
+  which a controller gave up, are allowed).
 """
 
 from __future__ import annotations
@@ -47,7 +61,12 @@ __all__ = [
     "LOG_COLUMNS",
     "SCHEMA_VERSION",
     "Column",
+    "LogNonFiniteError",
     "LogSchemaError",
+    "LogTimeError",
+    "LogUnitError",
+    "LogValidationError",
+    "PLAUSIBLE",
     "RunLog",
     "arrow_schema",
     "column_names",
@@ -55,7 +74,11 @@ __all__ = [
     "predicted_horizon",
     "read_log",
     "read_summary",
+    "validate_finite",
     "validate_log",
+    "validate_time",
+    "validate_units",
+    "validate_values",
     "write_log",
     "write_summary",
 ]
@@ -140,8 +163,41 @@ _ARROW_TYPES = {
 }
 
 
-class LogSchemaError(ValueError):
+class LogValidationError(ValueError):
+    """A log cannot be used; the subclass says why, the message names the column, rows and values."""
+
+
+class LogSchemaError(LogValidationError):
     """A log frame or file does not match :data:`LOG_COLUMNS` (the message names the columns)."""
+
+
+class LogTimeError(LogValidationError):
+    """The time column is not finite and strictly increasing (or ``step`` is not increasing)."""
+
+
+class LogUnitError(LogValidationError):
+    """Values are not in the column's SI unit (km/h for m/s, degrees for rad, ms for s) or mix units."""
+
+
+class LogNonFiniteError(LogValidationError):
+    """A stretch of non-finite values in a signal column."""
+
+
+PLAUSIBLE: dict[str, float] = {
+    "vx": 120.0,
+    "vy": 120.0,
+    "r": 10.0,
+    "delta": math.pi / 2,
+    "beta": math.pi,
+    "ax": 100.0,
+    "ay": 100.0,
+}
+"""Largest magnitude of each signal (``true_``, ``meas_``, ``cmd_`` columns) in its SI unit [m/s, rad/s,
+rad, m/s^2]: beyond it the value is taken for another unit (km/h, deg/s, degrees)."""
+
+_UNIT_FACTORS = {"vx": (3.6, "km/h"), "vy": (3.6, "km/h"), "r": (180 / math.pi, "deg/s"),
+                 "delta": (180 / math.pi, "degrees")}
+_SI = {"vx": "m/s", "vy": "m/s", "r": "rad/s", "delta": "rad", "beta": "rad", "ax": "m/s^2", "ay": "m/s^2"}
 
 
 @dataclass
@@ -247,6 +303,132 @@ def validate_log(frame: pd.DataFrame) -> pa.Table:
     return pa.Table.from_arrays(arrays, schema=arrow_schema())
 
 
+def _numeric(frame: pd.DataFrame, name: str) -> np.ndarray | None:
+    if name not in frame.columns:
+        return None
+    try:
+        return frame[name].to_numpy(dtype=np.float64)
+    except (TypeError, ValueError):
+        raise LogSchemaError(f"log column {name!r}: values are not numbers") from None
+
+
+def validate_time(frame: pd.DataFrame, where: str = "log") -> None:
+    """``t`` finite and strictly increasing, ``step`` (if present) strictly increasing; else
+    :class:`LogTimeError` naming the first offending rows and their values."""
+    t = _numeric(frame, "t")
+    if t is None:
+        raise LogSchemaError(f"{where}: missing column t")
+    bad = np.flatnonzero(~np.isfinite(t))
+    if bad.size:
+        raise LogTimeError(f"{where}: time t is not finite at row {int(bad[0])} (t = {t[bad[0]]!r}); "
+                           f"{bad.size} row(s) in all")
+    dt = np.diff(t)
+    rep = np.flatnonzero(dt == 0)
+    if rep.size:
+        k = int(rep[0])
+        raise LogTimeError(f"{where}: time t is duplicated at rows {k} and {k + 1} (t = {t[k]:g} s); "
+                           f"{rep.size} repeat(s) in all: expected strictly increasing time")
+    back = np.flatnonzero(dt < 0)
+    if back.size:
+        k = int(back[0])
+        raise LogTimeError(f"{where}: time t decreases at row {k + 1} (t = {t[k + 1]:g} s after {t[k]:g} s); "
+                           f"{back.size} decrease(s) in all: expected strictly increasing time (shuffled rows?)")
+    step = _numeric(frame, "step")
+    if step is not None and step.size > 1:
+        ds = np.diff(step)
+        bad = np.flatnonzero(~(ds > 0))
+        if bad.size:
+            k = int(bad[0])
+            raise LogTimeError(f"{where}: step does not increase at row {k + 1} ({step[k + 1]:g} after {step[k]:g})")
+
+
+def validate_units(frame: pd.DataFrame, where: str = "log", ts: float | None = None) -> None:
+    """Each signal within :data:`PLAUSIBLE` of its SI unit, measured and true values of one signal in the
+    same unit, no jump by a unit factor inside a column, and (with ``ts``) the sampling interval of the
+    metadata; else :class:`LogUnitError` naming the column, the row and the unit suspected."""
+    for sig, limit in PLAUSIBLE.items():
+        for prefix in ("true_", "meas_", "cmd_"):
+            x = _numeric(frame, prefix + sig)
+            if x is None:
+                continue
+            with np.errstate(invalid="ignore"):
+                over = np.flatnonzero(np.abs(x) > limit)
+            if over.size:
+                k = int(over[0])
+                other = _UNIT_FACTORS.get(sig, (None, "another unit"))[1]
+                raise LogUnitError(
+                    f"{where}: column {prefix + sig!r} = {x[k]:g} at row {k} is invalid: |value| <= {limit:g} "
+                    f"{_SI[sig]} expected ({over.size} row(s) beyond); {other} instead of {_SI[sig]}?"
+                )
+    for sig, (factor, other) in _UNIT_FACTORS.items():
+        true, meas = _numeric(frame, "true_" + sig), _numeric(frame, "meas_" + sig)
+        if true is None or meas is None:
+            continue
+        scale = {"vx": 2.0, "vy": 2.0, "r": 0.05, "delta": 0.01}[sig]
+        ok = np.isfinite(true) & np.isfinite(meas) & (np.abs(true) > scale)
+        if ok.sum() >= 5:
+            ratio = float(np.median(np.abs(meas[ok] / true[ok])))
+            for f in (factor, 1 / factor):
+                if abs(ratio / f - 1) < 0.1:
+                    raise LogUnitError(
+                        f"{where}: columns 'meas_{sig}' and 'true_{sig}' differ by a factor {ratio:.3g} (median over "
+                        f"{int(ok.sum())} rows): mixed units ({other} and {_SI[sig]}); expected both in {_SI[sig]}"
+                    )
+        for prefix, x in (("true_", true), ("meas_", meas)):
+            a, b = x[:-1], x[1:]
+            with np.errstate(invalid="ignore", divide="ignore"):
+                r = np.abs(b / a)
+                jump = (np.abs(a) > scale) & (np.abs(b - a) > 2 * scale) & (
+                    (np.abs(r / factor - 1) < 0.05) | (np.abs(r * factor - 1) < 0.05))
+            hits = np.flatnonzero(jump)
+            if hits.size:
+                k = int(hits[0])
+                raise LogUnitError(
+                    f"{where}: column {prefix + sig!r} jumps from {a[k]:g} to {b[k]:g} between rows {k} and {k + 1}: "
+                    f"a factor {r[k]:.3g}, mixed units ({other} and {_SI[sig]}); expected {_SI[sig]} throughout"
+                )
+    if ts is not None and len(frame) > 2:
+        t = _numeric(frame, "t")
+        if t is not None and np.all(np.isfinite(t)):
+            dt = float(np.median(np.diff(t)))
+            if not (0.5 * ts <= dt <= 2.0 * ts):
+                raise LogUnitError(
+                    f"{where}: time t advances by {dt:g} per row (median) but the metadata's ts = {ts:g} s: "
+                    "expected t in seconds"
+                )
+
+
+def validate_finite(frame: pd.DataFrame, where: str = "log", min_stretch: int = 2) -> None:
+    """No stretch of ``min_stretch`` or more consecutive non-finite rows in a ``true_*``, ``meas_*`` or
+    ``cmd_*`` column; else :class:`LogNonFiniteError` naming the column, the rows and the times."""
+    t = _numeric(frame, "t")
+    for name in frame.columns:
+        if not str(name).startswith(("true_", "meas_", "cmd_")):
+            continue
+        x = _numeric(frame, str(name))
+        bad = ~np.isfinite(x)
+        if bad.sum() < min_stretch:
+            continue
+        # lengths of the runs of consecutive non-finite rows
+        edges = np.diff(np.concatenate(([0], bad.astype(np.int8), [0])))
+        starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+        longest = int(np.argmax(ends - starts))
+        if ends[longest] - starts[longest] >= min_stretch:
+            a, b = int(starts[longest]), int(ends[longest]) - 1
+            when = f" (t = {t[a]:g} to {t[b]:g} s)" if t is not None else ""
+            raise LogNonFiniteError(
+                f"{where}: column {name!r} is not finite in rows {a} to {b}{when}, {b - a + 1} consecutive rows "
+                f"({int(bad.sum())} in all): expected finite values, at most a single-row gap"
+            )
+
+
+def validate_values(frame: pd.DataFrame, where: str = "log", ts: float | None = None) -> None:
+    """:func:`validate_time`, :func:`validate_units` and :func:`validate_finite` in turn."""
+    validate_time(frame, where)
+    validate_units(frame, where, ts)
+    validate_finite(frame, where)
+
+
 def write_log(path: str | Path, frame: pd.DataFrame, metadata: Mapping[str, Any]) -> Path:
     """Validate ``frame`` and write it to ``path`` (Parquet) atomically with ``metadata``.
 
@@ -261,8 +443,9 @@ def write_log(path: str | Path, frame: pd.DataFrame, metadata: Mapping[str, Any]
     return path
 
 
-def read_log(path: str | Path) -> RunLog:
-    """Read a log written by :func:`write_log`; refuses files whose columns or dtypes differ."""
+def read_log(path: str | Path, *, validate: bool = True) -> RunLog:
+    """Read a log written by :func:`write_log`; refuses files whose columns or dtypes differ and (with
+    ``validate``) whose values fail :func:`validate_values`."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"log file {str(path)!r} does not exist")
@@ -286,6 +469,9 @@ def read_log(path: str | Path) -> RunLog:
         )
     frame = table.select(column_names()).to_pandas()
     frame["predicted"] = [np.asarray(v, dtype=np.float64) for v in frame["predicted"]]
+    if validate:
+        ts = metadata.get("ts")
+        validate_values(frame, f"log file {str(path)!r}", float(ts) if isinstance(ts, (int, float)) else None)
     return RunLog(frame=frame, metadata=metadata)
 
 

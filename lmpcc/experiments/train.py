@@ -71,6 +71,7 @@ __all__ = [
     "MismatchModel",
     "TrainSpec",
     "build_model",
+    "check_model_json",
     "collect_logs",
     "hyperparameters",
     "register",
@@ -377,35 +378,156 @@ class MismatchModel:
 
     @classmethod
     def load(cls, path: str | Path) -> MismatchModel:
-        """Read a model directory written by :meth:`save` (:func:`lmpcc.models.persistence.load`)."""
+        """Read a model directory written by :meth:`save` (:func:`lmpcc.models.persistence.load`).
+
+        ``model.json`` is checked against its schema first (:func:`check_model_json`) and the model's
+        parameters must be finite: a bad file raises :class:`lmpcc.models.persistence.ModelFileError`
+        naming the key."""
+        from lmpcc.models.persistence import ModelFileError
+
         path = Path(path)
         meta_file = path / "model.json"
         if not meta_file.exists():
             raise FileNotFoundError(f"model directory {str(path)!r} has no model.json (not written by lmpcc train)")
-        meta = json.loads(meta_file.read_text())
-        if meta.get("format") != FORMAT or meta.get("version") != FORMAT_VERSION:
-            raise ValueError(
-                f"{str(meta_file)!r}: format {meta.get('format')!r} version {meta.get('version')!r} is invalid: "
-                f"this lmpcc reads {FORMAT} version {FORMAT_VERSION}"
-            )
-        sp = dict(meta["spec"])
-        sp["channels"] = tuple(sp["channels"])
-        spec = TrainSpec(**sp)
-        params = config.from_dict(VehicleParams, meta["params"])
-        fspec = FeatureSpec.from_dict(meta["features"])
-        topt = TargetOptions(**meta["target_options"])
+        try:
+            meta = json.loads(meta_file.read_text())
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ModelFileError(f"{str(meta_file)!r} is not valid JSON: {exc}") from None
+        spec, params, fspec, topt = check_model_json(meta, str(meta_file))
         from lmpcc.models import IndependentMultiOutput
         from lmpcc.models.persistence import load as load_model
 
         train_set = MismatchDataset.load(path / "train.parquet")
-        multi = load_model(path / meta.get("model_file", "model.pt"), expected=IndependentMultiOutput)
+        multi = load_model(path / meta["model_file"], expected=IndependentMultiOutput)
         if list(multi.names) != list(meta["channels"]):
-            raise ValueError(
-                f"{str(path)!r}: model.pt holds outputs {multi.names}, model.json lists {list(meta['channels'])}"
+            raise ModelFileError(
+                f"{str(path)!r}: model.pt holds outputs {multi.names}, model.json key 'channels' lists "
+                f"{list(meta['channels'])}"
             )
         models = {name: m.eval() for name, m in multi.items()}
+        for name, m in models.items():
+            for key, value in m.named_parameters():
+                if not bool(value.isfinite().all()):
+                    raise ModelFileError(f"{str(path)!r}: channel {name!r} parameter {key!r} is not finite")
         rows = {name: np.asarray(info["rows"], dtype=np.int64) for name, info in meta["channels"].items()}
-        return cls(models, spec, params, fspec, topt, train_set, rows, meta.get("records", {}))
+        n = len(train_set)
+        for name, r in rows.items():
+            if r.size and (r.min() < 0 or r.max() >= n):
+                raise ModelFileError(
+                    f"{str(meta_file)!r}: key 'channels.{name}.rows' indexes rows outside train.parquet (0..{n - 1})"
+                )
+        return cls(models, spec, params, fspec, topt, train_set, rows, meta["records"])
+
+
+MODEL_JSON_KEYS: dict[str, type | tuple[type, ...]] = {
+    "format": str,
+    "version": int,
+    "model_file": str,
+    "spec": dict,
+    "params": dict,
+    "features": dict,
+    "target_options": dict,
+    "channels": dict,
+    "records": dict,
+}
+"""The keys of ``model.json`` and their JSON types (every key required, no other allowed)."""
+
+
+def _finite_numbers(obj: Any, where: str) -> None:
+    from lmpcc.models.persistence import ModelFileError
+
+    if isinstance(obj, bool) or obj is None or isinstance(obj, str):
+        return
+    if isinstance(obj, (int, float)):
+        if not np.isfinite(obj):
+            raise ModelFileError(f"{where} = {obj!r} is invalid: expected a finite number")
+        return
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            _finite_numbers(v, f"{where}.{k}")
+    elif isinstance(obj, list):
+        for i, v in enumerate(obj):
+            _finite_numbers(v, f"{where}[{i}]")
+
+
+def check_model_json(meta: Any, where: str = "model.json") -> tuple[TrainSpec, VehicleParams, FeatureSpec, TargetOptions]:
+    """Check ``model.json`` content against :data:`MODEL_JSON_KEYS` and the dataclasses it describes;
+    return (spec, vehicle params, feature spec, target options). Raises
+    :class:`lmpcc.models.persistence.ModelFileError` naming the key: unknown or missing keys, wrong
+    types, non-finite numbers (hyperparameters included), an unsupported format or version."""
+    from dataclasses import fields
+
+    from lmpcc.models.persistence import ModelFileError
+
+    def fail(key: str, what: str) -> ModelFileError:
+        return ModelFileError(f"{where}: key {key!r} {what}")
+
+    if not isinstance(meta, dict):
+        raise ModelFileError(f"{where}: expected a JSON object, got {type(meta).__name__}")
+    unknown = sorted(set(meta) - set(MODEL_JSON_KEYS))
+    if unknown:
+        raise fail(unknown[0], f"is unknown (allowed: {', '.join(MODEL_JSON_KEYS)})")
+    missing = [k for k in MODEL_JSON_KEYS if k not in meta]
+    if missing:
+        raise fail(missing[0], "is missing")
+    for key, tp in MODEL_JSON_KEYS.items():
+        if isinstance(meta[key], bool) or not isinstance(meta[key], tp):
+            raise fail(key, f"= {meta[key]!r} has the wrong type: expected {tp.__name__}")
+    if meta["format"] != FORMAT or meta["version"] != FORMAT_VERSION:
+        raise fail("format", f"= {meta['format']!r} version {meta['version']!r} is invalid: this lmpcc reads "
+                   f"{FORMAT} version {FORMAT_VERSION}")
+    if Path(meta["model_file"]).name != meta["model_file"] or meta["model_file"] in ("", ".", ".."):
+        raise fail("model_file", f"= {meta['model_file']!r} is invalid: a file name in the model folder")
+    _finite_numbers({k: meta[k] for k in ("spec", "params", "features", "target_options", "records")}, "model.json")
+
+    def build(key: str, cls: type, data: dict) -> Any:
+        names = {f.name for f in fields(cls)}
+        extra = sorted(set(data) - names)
+        if extra:
+            raise fail(f"{key}.{extra[0]}", f"is unknown (allowed: {', '.join(sorted(names))})")
+        absent = sorted(names - set(data))
+        if absent:
+            raise fail(f"{key}.{absent[0]}", "is missing")
+        try:
+            if cls is TrainSpec:
+                data = {**data, "channels": tuple(data.get("channels", TARGET_NAMES))}
+                return TrainSpec(**data)
+            if cls is VehicleParams:
+                return config.from_dict(VehicleParams, data)
+            if cls is FeatureSpec:
+                return FeatureSpec.from_dict(data)
+            return cls(**data)
+        except (TypeError, ValueError, KeyError) as exc:
+            raise fail(key, f"is invalid: {exc}") from None
+
+    spec = build("spec", TrainSpec, meta["spec"])
+    params = build("params", VehicleParams, meta["params"])
+    fspec = build("features", FeatureSpec, meta["features"])
+    topt = build("target_options", TargetOptions, meta["target_options"])
+    for name, info in meta["channels"].items():
+        key = f"channels.{name}"
+        if name not in TARGET_NAMES:
+            raise fail(key, f"is unknown (allowed: {', '.join(TARGET_NAMES)})")
+        if not isinstance(info, dict) or set(info) != {"rows", "posterior"}:
+            raise fail(key, "is invalid: expected {'rows': [...], 'posterior': FILE}")
+        rows = info["rows"]
+        if not isinstance(rows, list) or not all(isinstance(r, int) and not isinstance(r, bool) for r in rows):
+            raise fail(f"{key}.rows", "has the wrong type: expected a list of integers")
+        if not isinstance(info["posterior"], str):
+            raise fail(f"{key}.posterior", "has the wrong type: expected a file name")
+    if list(meta["channels"]) != list(spec.channels):
+        raise fail("channels", f"lists {list(meta['channels'])} but 'spec.channels' is {list(spec.channels)}")
+    for name, rec in meta["records"].items():
+        if not isinstance(rec, dict):
+            raise fail(f"records.{name}", "has the wrong type: expected an object")
+        hp = rec.get("hyperparameters", {})
+        if not isinstance(hp, dict):
+            raise fail(f"records.{name}.hyperparameters", "has the wrong type: expected an object")
+        for k, v in hp.items():
+            vals = v if isinstance(v, list) else [v]
+            if any(x is None for x in vals):  # write_json stores NaN / inf as null
+                raise fail(f"records.{name}.hyperparameters.{k}", "is not finite (null)")
+    return spec, params, fspec, topt
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -308,6 +308,12 @@ def _rebuild(entry: Any, where: str):
             f"model file: {where} state shapes disagree with the model: "
             + ", ".join(f"{k} {tuple(state[k].shape)} vs {tuple(own[k].shape)}" for k in bad)
         )
+    # constraint bounds may be infinite; parameters, training data and caches may not
+    nonfinite = [k for k, v in state.items()
+                 if "_constraint." not in k and isinstance(v, torch.Tensor) and v.is_floating_point()
+                 and not bool(torch.isfinite(v).all())]
+    if nonfinite:
+        raise CorruptModelFileError(f"model file: {where} state: non-finite values in {', '.join(sorted(nonfinite))}")
     try:
         model.load_state_dict(state, strict=True)
     except RuntimeError as err:
