@@ -352,7 +352,7 @@ def validate_units(frame: pd.DataFrame, where: str = "log", ts: float | None = N
             if x is None:
                 continue
             with np.errstate(invalid="ignore"):
-                over = np.flatnonzero(np.abs(x) > limit)
+                over = np.flatnonzero(np.isfinite(x) & (np.abs(x) > limit))
             if over.size:
                 k = int(over[0])
                 other = _UNIT_FACTORS.get(sig, (None, "another unit"))[1]
@@ -387,8 +387,31 @@ def validate_units(frame: pd.DataFrame, where: str = "log", ts: float | None = N
                     f"{where}: column {prefix + sig!r} jumps from {a[k]:g} to {b[k]:g} between rows {k} and {k + 1}: "
                     f"a factor {r[k]:.3g}, mixed units ({other} and {_SI[sig]}); expected {_SI[sig]} throughout"
                 )
+    t = _numeric(frame, "t")
+    for prefix in ("true_", "meas_"):
+        cols = [_numeric(frame, prefix + n) for n in ("X", "Y", "vx", "vy")]
+        if t is None or any(c is None for c in cols) or len(frame) < 5:
+            continue
+        X, Y, vx, vy = cols
+        # over windows of about one second: position noise averages out, the chord stays close to the arc
+        dt = float(np.median(np.diff(t)))
+        k = int(min(max(1, round(1.0 / dt)) if dt > 0 else 1, len(frame) - 1))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            v_pos = np.hypot(X[k:] - X[:-k], Y[k:] - Y[:-k]) / (t[k:] - t[:-k])
+            speed = np.hypot(vx, vy)
+            csum = np.concatenate(([0.0], np.cumsum(np.where(np.isfinite(speed), speed, 0.0))))
+            v_body = (csum[k + 1:] - csum[1:-k]) / k
+        ok = np.isfinite(v_pos) & np.isfinite(v_body)
+        if ok.sum() < 5 or np.median(v_pos[ok]) < 1.0:
+            continue
+        ratio = float(np.median(v_body[ok]) / np.median(v_pos[ok]))
+        if not 0.7 <= ratio <= 1.4:
+            hint = " (km/h instead of m/s?)" if abs(ratio / 3.6 - 1) < 0.15 else ""
+            raise LogUnitError(
+                f"{where}: columns {prefix}vx/{prefix}vy give {ratio:.3g} x the speed of the positions "
+                f"{prefix}X/{prefix}Y over time t{hint}: expected m/s, m and s throughout"
+            )
     if ts is not None and len(frame) > 2:
-        t = _numeric(frame, "t")
         if t is not None and np.all(np.isfinite(t)):
             dt = float(np.median(np.diff(t)))
             if not (0.5 * ts <= dt <= 2.0 * ts):
@@ -423,10 +446,10 @@ def validate_finite(frame: pd.DataFrame, where: str = "log", min_stretch: int = 
 
 
 def validate_values(frame: pd.DataFrame, where: str = "log", ts: float | None = None) -> None:
-    """:func:`validate_time`, :func:`validate_units` and :func:`validate_finite` in turn."""
+    """:func:`validate_time`, :func:`validate_finite` and :func:`validate_units` in turn."""
     validate_time(frame, where)
-    validate_units(frame, where, ts)
     validate_finite(frame, where)
+    validate_units(frame, where, ts)
 
 
 def write_log(path: str | Path, frame: pd.DataFrame, metadata: Mapping[str, Any]) -> Path:

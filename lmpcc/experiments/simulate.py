@@ -41,6 +41,7 @@ from pathlib import Path
 from typing import Any
 
 from lmpcc.config import check_range
+from lmpcc.scenarios.iso3888 import MAX_SPEED as _SCENARIO_MAX_SPEED
 
 __all__ = [
     "CONTROLLERS",
@@ -59,8 +60,9 @@ __all__ = [
 CONTROLLERS = ("mpcc", "pursuit", "oracle")
 PLANTS = ("highfidelity", "commonroad")
 SCENARIOS = ("dlc", "dlc-ca")
-SPEED_RANGE_KMH = (10.0, 250.0)
-"""Entry speeds [km/h] that ``simulate`` and ``sweep`` accept: the half-open interval (10, 250]."""
+SPEED_RANGE_KMH = (10.0, round(_SCENARIO_MAX_SPEED * 3.6, 6))
+"""Entry speeds [km/h] that ``simulate`` and ``sweep`` accept: the half-open interval (10, 180], the
+courses' own limit (:data:`lmpcc.scenarios.iso3888.MAX_SPEED`, 50 m/s)."""
 
 
 def check_speed(owner: str, value: float) -> None:

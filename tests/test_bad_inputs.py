@@ -1,0 +1,420 @@
+"""Bad inputs of issue 11, each refused before any work with a named error (exit code 2 at the command line).
+
+Groups: output folders, sweep options, run logs, model folders, files on disk (umask, atomic model folder),
+config files. ``BAD_INPUTS`` counts the cases per group (the issue's closing note reports them).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import stat
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_targets import known_mismatch, synthetic_log
+
+from lmpcc.cli import main
+from lmpcc.data import log as L
+from lmpcc.data.log import write_log
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("logs")
+    paths = []
+    for i, v in enumerate((55.0, 80.0)):
+        log = synthetic_log(n_steps=60, speed=v / 3.6, mismatch=known_mismatch, noise=True, seed=i, speed_kmh=v)
+        paths.append(write_log(root / f"dlc_{v:g}.parquet", log.frame, log.metadata))
+    return paths
+
+
+@pytest.fixture(scope="module")
+def model_dir(logs, tmp_path_factory):
+    out = tmp_path_factory.mktemp("model") / "gp"
+    assert main(["train", "--logs", str(logs[0]), "--model", "gp", "--n-dict", "20", "--max-iter", "3",
+                 "--channels", "dfy_front", "dr", "--no-progress", "--out", str(out)]) == 0
+    return out
+
+
+def _err(capsys) -> str:
+    return capsys.readouterr().err
+
+
+# ---- group 1: output folders, checked before the first simulation or fit -----------------------------------
+def _commands(tmp_path: Path, logs, model_dir, out: Path) -> dict[str, list[str]]:
+    return {
+        "simulate": ["simulate", "--speed", "40", "--controller", "pursuit", "--out", str(out)],
+        "sweep": ["sweep", "--controller", "pursuit", "--speeds", "40", "--jobs", "1", "--out", str(out)],
+        "train": ["train", "--logs", str(logs[0]), "--model", "gp", "--n-dict", "10", "--max-iter", "2",
+                  "--out", str(out)],
+        "evaluate-models": ["evaluate-models", "--model", str(model_dir), "--logs", str(logs[1]), "--out", str(out)],
+        "compare-models": ["compare-models", "--speed", "40", "--plant", "highfidelity", "--out", str(out)],
+    }
+
+
+@pytest.mark.parametrize("where", ["file", "under_file"])
+@pytest.mark.parametrize("command", ["simulate", "sweep", "train", "evaluate-models", "compare-models"])
+def test_out_naming_a_file_is_refused_before_any_work(tmp_path, logs, model_dir, capsys, command, where):
+    blocker = tmp_path / "blocker"
+    blocker.write_text("not a folder")
+    out = blocker if where == "file" else blocker / "sub" / "dir"
+    argv = _commands(tmp_path, logs, model_dir, out)[command]
+    t0 = time.perf_counter()
+    assert main(argv) == 2
+    err = _err(capsys)
+    assert "--out" in err and str(blocker) in err and ("is a file" in err or "under the file" in err)
+    assert time.perf_counter() - t0 < 5.0  # refused up front, not after a run or fit
+    assert blocker.read_text() == "not a folder"
+
+
+def test_train_refuses_a_folder_that_is_not_a_model_folder(tmp_path, logs, capsys):
+    (tmp_path / "notes.txt").write_text("mine")
+    assert main(["train", "--logs", str(logs[0]), "--model", "gp", "--out", str(tmp_path)]) == 2
+    assert "not a model folder" in _err(capsys) and (tmp_path / "notes.txt").exists()
+
+
+# ---- group 2: sweep and simulate options --------------------------------------------------------------------
+SWEEP_BAD = [
+    (["--jobs", "0"], "--jobs = 0 is invalid"),
+    (["--jobs", "-2"], "--jobs = -2 is invalid"),
+    (["--speeds", "11:180:0.001"], "169001 runs"),  # > 1000 runs without --yes
+    (["--speeds", "10,40"], "10 km/h is invalid: allowed range (10, 180]"),  # the spec's own range
+    (["--speeds", "40,200"], "200 km/h is invalid: allowed range (10, 180]"),  # the courses' limit
+    (["--speeds", "80:50:5"], "--speeds = '80:50:5' is invalid: expected LOW:HIGH:STEP"),  # message kept
+    (["--speeds", "40:50:1e-9"], "more than 1000000 speeds"),
+    (["--speeds", "40,inf"], "inf km/h is invalid"),
+    (["--detection-range", "25"], "detection_range = 25.0 is invalid for scenario 'dlc'"),  # as simulate
+    (["--plant", "commonroad", "--mu", "0.8"], "mu = 0.8 is invalid for plant 'commonroad'"),
+    (["--resolution", "0"], "resolution = 0.0 is invalid"),
+    (["--resolution", "nan"], "resolution = nan is invalid"),
+    (["--seeds", "a,b"], "--seeds = 'a,b' is invalid"),
+]
+
+
+@pytest.mark.parametrize("extra, message", SWEEP_BAD, ids=[" ".join(e) for e, _ in SWEEP_BAD])
+def test_sweep_refuses_bad_options_before_any_run(tmp_path, capsys, extra, message):
+    argv = ["sweep", "--controller", "pursuit", "--speeds", "40", "--out", str(tmp_path / "s"), "--no-progress"]
+    t0 = time.perf_counter()
+    try:
+        code = main(argv + extra)
+    except SystemExit as exc:  # argparse: the option's own message, exit 2
+        code = exc.code
+    assert code == 2
+    assert message in _err(capsys)
+    assert time.perf_counter() - t0 < 5.0
+    assert not list((tmp_path / "s").glob("**/result.json"))
+
+
+def test_big_grids_run_with_yes(monkeypatch):
+    from lmpcc.experiments import sweep
+
+    monkeypatch.setattr(sweep, "MAX_RUNS_WITHOUT_YES", 2)
+    with pytest.raises(ValueError, match="pass --yes"):
+        sweep.run_sweep(["dlc"], ["pursuit"], [40, 50, 60], jobs=1, progress=False)
+    from lmpcc.experiments.cache import TaskOutput
+
+    out = sweep.run_sweep(["dlc"], ["pursuit"], [40, 50, 60], jobs=1, progress=False, yes=True,
+                          task=lambda s: TaskOutput({"speed_kmh": s.speed_kmh, "passed": True, "status": "completed"}))
+    assert out["runs_done"] == 3
+
+
+SIMULATE_BAD = [
+    (["--speed", "10"], "speed_kmh = 10.0 is invalid: allowed range (10, 180] km/h"),
+    (["--speed", "200"], "speed_kmh = 200.0 is invalid: allowed range (10, 180] km/h"),
+    (["--scenario", "dlc", "--detection-range", "25"], "detection_range = 25.0 is invalid for scenario 'dlc'"),
+    (["--plant", "commonroad", "--mu", "0.8"], "mu = 0.8 is invalid for plant 'commonroad'"),
+]
+
+
+@pytest.mark.parametrize("extra, message", SIMULATE_BAD, ids=[" ".join(e) for e, _ in SIMULATE_BAD])
+def test_simulate_refuses_options_like_sweep(tmp_path, capsys, extra, message):
+    argv = ["simulate", "--controller", "pursuit", "--out", str(tmp_path)]
+    if "--speed" not in extra:
+        argv += ["--speed", "40"]
+    assert main(argv + extra) == 2
+    assert message in _err(capsys)
+
+
+# ---- group 3: run logs --------------------------------------------------------------------------------------
+def _valid() -> L.RunLog:
+    return synthetic_log(n_steps=40, speed=15.0, noise=True, seed=3)
+
+
+def _shuffled(f):
+    return f.sample(frac=1.0, random_state=0).reset_index(drop=True)
+
+
+def _duplicated(f):
+    f.loc[10, "t"] = f.loc[9, "t"]
+    return f
+
+
+def _nan_time(f):
+    f.loc[5, "t"] = math.nan
+    return f
+
+
+def _kmh(f):
+    f["meas_vx"] *= 3.6
+    f["true_vx"] *= 3.6
+    return f
+
+
+def _kmh_meas_only(f):
+    f["meas_vx"] *= 3.6  # under the plausible bound, but in another unit than true_vx
+    return f
+
+
+def _degrees(f):
+    f["true_delta"] = np.degrees(f["true_delta"]) + 5.0
+    return f
+
+
+def _switch_mid_run(f):
+    f.loc[20:, ["true_vx", "meas_vx"]] *= 3.6  # the whole log switches unit at row 20
+    return f
+
+
+def _nan_stretch(f):
+    f.loc[10:14, "meas_r"] = math.nan
+    return f
+
+
+def _inf_stretch(f):
+    f.loc[3:4, "true_vy"] = math.inf
+    return f
+
+
+def _ms(f):
+    f["t"] = f["t"] * 1000.0
+    return f
+
+
+LOG_BAD = [
+    (_shuffled, L.LogTimeError, "decreases"),
+    (_duplicated, L.LogTimeError, "duplicated at rows 9 and 10"),
+    (_nan_time, L.LogTimeError, "not finite at row 5"),
+    (_kmh, L.LogUnitError, "km/h instead of m/s?"),
+    (_kmh_meas_only, L.LogUnitError, "mixed units (km/h and m/s)"),
+    (_degrees, L.LogUnitError, "degrees instead of rad"),
+    (_switch_mid_run, L.LogUnitError, "jumps from"),
+    (_nan_stretch, L.LogNonFiniteError, "'meas_r' is not finite in rows 10 to 14"),
+    (_inf_stretch, L.LogNonFiniteError, "'true_vy' is not finite in rows 3 to 4"),
+    (_ms, L.LogUnitError, "expected t in seconds"),
+]
+
+
+@pytest.mark.parametrize("corrupt, error, message", LOG_BAD, ids=[c.__name__ for c, _, _ in LOG_BAD])
+def test_bad_log_values_are_named_errors_on_read(tmp_path, corrupt, error, message):
+    log = _valid()
+    L.validate_values(log.frame, ts=0.05)  # the valid log passes
+    frame = corrupt(log.frame.copy())
+    path = write_log(tmp_path / "bad.parquet", frame, log.metadata)
+    with pytest.raises(error, match=message.replace("(", r"\(").replace(")", r"\)")) as err:
+        L.read_log(path)
+    assert isinstance(err.value, L.LogValidationError) and isinstance(err.value, ValueError)
+    assert L.read_log(path, validate=False).frame.shape == frame.shape
+
+
+def test_a_single_gap_and_a_failed_last_command_are_allowed():
+    f = _valid().frame.copy()
+    f.loc[7, "meas_r"] = math.nan
+    f.loc[len(f) - 1, ["cmd_delta", "cmd_fx_front", "cmd_fx_rear"]] = math.nan
+    L.validate_values(f, ts=0.05)
+
+
+def test_train_and_evaluate_refuse_a_shuffled_log(tmp_path, logs, model_dir, capsys):
+    """Used to train on it and report dr RMS 9.11 rad/s with exit 0."""
+    log = L.read_log(logs[0])
+    bad = write_log(tmp_path / "shuffled.parquet", _shuffled(log.frame), log.metadata)
+    assert main(["train", "--logs", str(bad), "--model", "gp", "--out", str(tmp_path / "m")]) == 2
+    assert "LogTimeError" not in (err := _err(capsys)) and "time t decreases" in err
+    assert not (tmp_path / "m" / "model.json").exists()
+    assert main(["evaluate-models", "--model", str(model_dir), "--logs", str(bad), "--out", str(tmp_path / "e")]) == 2
+    assert "time t decreases" in _err(capsys)
+
+
+# ---- group 4: model folders ---------------------------------------------------------------------------------
+def _edit_json(d: Path, edit) -> None:
+    meta = json.loads((d / "model.json").read_text())
+    edit(meta)
+    (d / "model.json").write_text(json.dumps(meta))
+
+
+def _extra(m):
+    m["comment"] = "hi"
+
+
+def _no_params(m):
+    del m["params"]
+
+
+def _params_type(m):
+    m["params"] = [1, 2]
+
+
+def _spec_unknown(m):
+    m["spec"]["learning_rate"] = 0.1
+
+
+def _spec_missing(m):
+    del m["spec"]["kernel"]
+
+
+def _spec_bad_value(m):
+    m["spec"]["n_dict"] = -3
+
+
+def _mass_inf(m):
+    m["params"]["mass"] = 1e999  # json.dumps writes Infinity
+
+
+def _nan_hyper(m):
+    m["records"]["dr"]["hyperparameters"]["noise"] = float("nan")
+
+
+def _null_hyper(m):
+    m["records"]["dr"]["hyperparameters"]["lengthscale"][0] = None
+
+
+def _model_file_path(m):
+    m["model_file"] = "../../etc/passwd"
+
+
+def _channel_unknown(m):
+    m["channels"]["dz"] = m["channels"]["dr"]
+
+
+def _rows_type(m):
+    m["channels"]["dr"]["rows"] = "all"
+
+
+def _version(m):
+    m["version"] = 99
+
+
+MODEL_BAD = [
+    (_extra, "key 'comment' is unknown"),
+    (_no_params, "key 'params' is missing"),
+    (_params_type, "key 'params' = [1, 2] has the wrong type"),
+    (_spec_unknown, "key 'spec.learning_rate' is unknown"),
+    (_spec_missing, "key 'spec.kernel' is missing"),
+    (_spec_bad_value, "key 'spec' is invalid: TrainSpec: n_dict = -3"),
+    (_mass_inf, "model.json.params.mass = inf is invalid: expected a finite number"),
+    (_nan_hyper, "model.json.records.dr.hyperparameters.noise = nan is invalid"),
+    (_null_hyper, "key 'records.dr.hyperparameters.lengthscale' is not finite"),
+    (_model_file_path, "key 'model_file' = '../../etc/passwd' is invalid"),
+    (_channel_unknown, "key 'channels.dz' is unknown"),
+    (_rows_type, "key 'channels.dr.rows' has the wrong type"),
+    (_version, "key 'format' = 'lmpcc-mismatch-model' version 99 is invalid"),
+]
+
+
+@pytest.mark.parametrize("edit, message", MODEL_BAD, ids=[e.__name__ for e, _ in MODEL_BAD])
+def test_model_json_is_checked_against_its_schema(tmp_path, model_dir, logs, capsys, edit, message):
+    from lmpcc.experiments.train import MismatchModel
+    from lmpcc.models.persistence import ModelFileError
+
+    d = tmp_path / "model"
+    shutil.copytree(model_dir, d)
+    _edit_json(d, edit)
+    with pytest.raises(ModelFileError) as err:
+        MismatchModel.load(d)
+    assert message in str(err.value)
+    assert main(["evaluate-models", "--model", str(d), "--logs", str(logs[1]), "--out", str(tmp_path / "e")]) == 2
+    assert message in _err(capsys)
+
+
+def test_non_finite_hyperparameters_in_the_model_file_are_refused(tmp_path, model_dir):
+    import torch
+
+    from lmpcc.experiments.train import MismatchModel
+    from lmpcc.models.persistence import ModelFileError
+    from lmpcc.models.persistence import load as load_model
+    from lmpcc.models.persistence import save as save_model
+
+    d = tmp_path / "model"
+    shutil.copytree(model_dir, d)
+    multi = load_model(d / "model.pt")
+    with torch.no_grad():
+        multi["dr"].covar_module.raw_outputscale.fill_(float("nan"))
+    save_model(multi, d / "model.pt")  # a valid digest over a NaN hyperparameter
+    with pytest.raises(ModelFileError, match="raw_outputscale"):
+        MismatchModel.load(d)
+
+
+def test_invalid_model_json_text_is_a_model_file_error(tmp_path, model_dir):
+    from lmpcc.experiments.train import MismatchModel
+    from lmpcc.models.persistence import ModelFileError
+
+    d = tmp_path / "model"
+    shutil.copytree(model_dir, d)
+    (d / "model.json").write_text("{not json")
+    with pytest.raises(ModelFileError, match="not valid JSON"):
+        MismatchModel.load(d)
+
+
+# ---- group 5: files on disk ---------------------------------------------------------------------------------
+def test_retraining_replaces_the_model_folder_as_a_whole(tmp_path, logs):
+    out = tmp_path / "m"
+    assert main(["train", "--logs", str(logs[0]), "--model", "gp", "--n-dict", "10", "--max-iter", "2",
+                 "--channels", "dfy_front", "dr", "--no-progress", "--out", str(out)]) == 0
+    (out / "evaluation").mkdir()
+    (out / "evaluation" / "summary.json").write_text("{}")
+    assert (out / "dfy_front.posterior.json").exists()
+    assert main(["train", "--logs", str(logs[0]), "--model", "gp", "--n-dict", "10", "--max-iter", "2",
+                 "--channels", "dr", "--no-progress", "--out", str(out)]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["dr.posterior.json", "model.json", "model.pt", "summary.json",
+                                                     "train.parquet"]
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".m.")]  # no temporary folder left
+
+
+@pytest.mark.parametrize("mask", [0o022, 0o027])
+def test_output_files_follow_the_umask(tmp_path, mask):
+    from lmpcc.experiments.simulate import SimulationSpec, simulate
+
+    old = os.umask(mask)
+    try:
+        simulate(SimulationSpec(controller="pursuit", speed_kmh=40, t_max=0.5), tmp_path / "run", progress=False,
+                 figure=False)
+    finally:
+        os.umask(old)
+    for name in ("log.parquet", "summary.json"):
+        assert stat.S_IMODE(os.stat(tmp_path / "run" / name).st_mode) == 0o666 & ~mask, name
+
+
+# ---- group 6: config files ----------------------------------------------------------------------------------
+CONFIG_BAD = [
+    ("v.yaml", "mass: !!python/object:os.system ls\n", "cannot be parsed"),
+    ("v.yaml", "mass: [1, 2\n", "cannot be parsed"),
+    ("v.toml", "mass = \n", "cannot be parsed"),
+    ("v.json", "[1, 2]", "expected a table of fields"),
+    ("v.json", '{"mass": Infinity}', "VehicleParams.mass = inf is invalid"),
+    ("missing.yaml", None, "no such file"),
+]
+
+
+@pytest.mark.parametrize("name, text, message", CONFIG_BAD, ids=[f"{n}:{m}" for n, _, m in CONFIG_BAD])
+def test_bad_vehicle_files_are_one_line_errors(tmp_path, logs, capsys, name, text, message):
+    path = tmp_path / name
+    if text is not None:
+        path.write_text(text)
+    assert main(["train", "--logs", str(logs[0]), "--vehicle", str(path), "--out", str(tmp_path / "m")]) == 2
+    err = _err(capsys)
+    assert message in err and "Traceback" not in err
+
+
+BAD_INPUTS = {
+    "output folders": 2 * 5 + 1,
+    "sweep / simulate options": len(SWEEP_BAD) + 1 + len(SIMULATE_BAD),
+    "run logs": len(LOG_BAD) + 2,
+    "model folders": len(MODEL_BAD) + 2,
+    "files on disk": 1 + 2,
+    "config files": len(CONFIG_BAD),
+}
+"""Bad inputs tried per group (+ the 183 non-finite physical parameters of test_finite_params.py)."""
