@@ -149,3 +149,24 @@ def test_interrupted_bisection_resumes_from_the_runs_it_has(tmp_path):
     assert full["runs_cached"] == 2
     # every speed ran once, apart from the one that was stopped mid-run (70 km/h)
     assert SWEEP_CALLS.count(70) == 2 and len(SWEEP_CALLS) == len(set(SWEEP_CALLS)) + 1
+
+
+@dataclasses.dataclass(frozen=True)
+class WithModel:
+    model: str
+
+    def cache_inputs(self):
+        from lmpcc.experiments.cache import content_digest
+
+        return {"model": content_digest(self.model)}
+
+
+def test_cache_inputs_put_file_content_into_the_key(tmp_path):
+    d = tmp_path / "model"
+    d.mkdir()
+    (d / "model.json").write_text("{}")
+    spec = WithModel(str(d))
+    k1 = spec_key(spec)
+    assert spec_key(WithModel(str(d))) == k1
+    (d / "model.json").write_text('{"retrained": true}')
+    assert spec_key(spec) != k1  # same path, new content: a new run
