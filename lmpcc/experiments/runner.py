@@ -119,22 +119,21 @@ class Runner:
         self.interrupted: int | None = None
         self._client: Any = None
         self._cluster: Any = None
-        self._stops = interrupt.stop_on_signals()
-        self._entered = False
+        self._stops: Any = None
 
     # ---- life cycle ------------------------------------------------------------------------------
     def __enter__(self) -> Runner:
+        self._stops = interrupt.stop_on_signals()
         self._stops.__enter__()
-        self._entered = True
         return self
 
     def __exit__(self, *exc: Any) -> None:
         try:
             self.close()
         finally:
-            if self._entered:
-                self._entered = False
-                self._stops.__exit__(*exc)
+            stops, self._stops = self._stops, None
+            if stops is not None:
+                stops.__exit__(*exc)
 
     def close(self) -> None:
         """Close the Dask client and the embedded cluster (its worker processes end)."""
