@@ -42,13 +42,16 @@ def check_range(
 ) -> None:
     """Raise ``ValueError`` naming ``owner.name``, the value and the allowed interval unless it holds.
 
-    ``low_open``/``high_open`` select open or closed ends of the interval. NaN always fails.
+    ``low_open``/``high_open`` select open or closed ends of the interval. NaN always fails, and so does
+    an infinite value unless the interval is closed at that infinite end (``(0, inf)`` refuses ``inf``).
     """
     try:
         v = float(value)
     except (TypeError, ValueError):
         raise ValueError(f"{owner}.{name} = {value!r} is invalid: expected a real number") from None
     ok = not math.isnan(v)
+    if ok and math.isinf(v):
+        ok = (v > 0 and high == math.inf and not high_open) or (v < 0 and low == -math.inf and not low_open)
     if ok and low > -math.inf:
         ok = v > low if low_open else v >= low
     if ok and high < math.inf:
@@ -158,6 +161,8 @@ def _suffix(path: Path) -> str:
 def load(cls: type[T], path: str | Path, *, section: str | None = None) -> T:
     """Load dataclass ``cls`` from a TOML, YAML or JSON file (optionally from one top-level ``section``)."""
     data = load_mapping(path)
+    if not isinstance(data, dict):
+        raise ValueError(f"config file {str(path)!r}: expected a table of fields, got {type(data).__name__}")
     if section is not None:
         if section not in data:
             raise ValueError(f"config file {str(path)!r} has no section {section!r}")
@@ -166,13 +171,16 @@ def load(cls: type[T], path: str | Path, *, section: str | None = None) -> T:
 
 
 def load_mapping(path: str | Path) -> Any:
-    """The parsed content of a TOML, YAML or JSON file; a missing file or a syntax error is a ValueError
-    naming the file."""
+    """The parsed content of a TOML, YAML or JSON file; a missing file, text that is not UTF-8 or a syntax
+    error (YAML tags included) is a ValueError naming the file, never a traceback."""
     path = Path(path)
     s = _suffix(path)
     if not path.is_file():
         raise ValueError(f"config file {str(path)!r} does not exist or is not a file")
-    text = path.read_text()
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"config file {str(path)!r} is not UTF-8 text ({exc.reason})") from None
     try:
         if s == ".toml":
             try:
@@ -183,12 +191,13 @@ def load_mapping(path: str | Path) -> Any:
         if s in (".yaml", ".yml"):
             import yaml
 
-            return yaml.safe_load(text) or {}
+            try:
+                return yaml.safe_load(text) or {}
+            except yaml.YAMLError as exc:  # tags, syntax: one line naming the file
+                raise ValueError(str(exc).replace("\n", " ")) from None
         return json.loads(text)
-    except ValueError as exc:  # tomllib / json decode errors are ValueErrors
-        raise ValueError(f"config file {str(path)!r} could not be parsed: {exc}") from None
-    except Exception as exc:  # yaml.YAMLError (tags, syntax)
-        raise ValueError(f"config file {str(path)!r} could not be parsed: {exc}") from None
+    except ValueError as exc:  # TOMLDecodeError and JSONDecodeError are ValueErrors
+        raise ValueError(f"config file {str(path)!r} cannot be parsed: {exc}") from None
 
 
 def dumps(obj: Any, fmt: str) -> str:

@@ -36,10 +36,11 @@ def test_collect_writes_a_data_folder(data):
 
 def test_train_and_evaluate_on_collected_logs(data, tmp_path):
     model = tmp_path / "gp"
-    assert main(["train", "--logs", str(data / "dlc-ca_45kmh"), "--model", "gp",
+    folder = {r["scenario"]: data / r["folder"] for r in json.loads((data / "summary.json").read_text())["runs"]}
+    assert main(["train", "--logs", str(folder["dlc-ca"]), "--model", "gp",
                  "--n-dict", "60", "--max-iter", "15", "--out", str(model)]) == 0
     ev = tmp_path / "eval"
-    assert main(["evaluate-models", "--model", str(model), "--logs", str(data / "dlc_50kmh"), "--out", str(ev)]) == 0
+    assert main(["evaluate-models", "--model", str(model), "--logs", str(folder["dlc"]), "--out", str(ev)]) == 0
     s = json.loads((ev / "summary.json").read_text())
     for name in ("dfy_front", "dfy_rear", "dr"):
         m = s["channels"][name]
@@ -48,10 +49,19 @@ def test_train_and_evaluate_on_collected_logs(data, tmp_path):
     assert s["figures"] and (ev / s["figures"][0]).is_file()
 
 
+def test_collect_rerun_reuses_the_runs(data, capsys):
+    before = json.loads((data / "summary.json").read_text())
+    assert main(["collect", "--runs", "dlc-ca:45", "dlc:50", "--controller", "pursuit", "--jobs", "2",
+                 "--no-progress", "--sensor", "fy_front.outlier_prob=0.08", "--out", str(data)]) == 0
+    after = json.loads((data / "summary.json").read_text())
+    assert all(r["cached"] for r in after["runs"]) and after["wall_time"] < 0.2 * before["wall_time"]
+
+
 def test_injected_bearing_outliers_are_reproducible_and_at_the_rate(data):
     from lmpcc.experiments.outlier_study import inject_bearing_outliers
 
-    log = read_log(data / "dlc_50kmh" / "log.parquet")
+    dlc = next(r for r in json.loads((data / "summary.json").read_text())["runs"] if r["scenario"] == "dlc")
+    log = read_log(data / dlc["folder"] / "log.parquet")
     a = inject_bearing_outliers(log, 0.2, seed=1)
     b = inject_bearing_outliers(log, 0.2, seed=1)
     np.testing.assert_array_equal(a.frame["meas_fy_front"], b.frame["meas_fy_front"])

@@ -6,16 +6,19 @@ Example::
     lmpcc collect --runs dlc:55 dlc:65 dlc-ca:58 --plant commonroad --seeds 0,1 --out data/more
 
 Every (manoeuvre, seed) is one :func:`lmpcc.experiments.simulate.simulate` run with the baseline MPCC (or
-``--controller``), executed in parallel worker processes (``--jobs``). A run that fails (leaves the track,
-loses control) is kept: its log up to the end is training data like any other and its summary says how it
-ended; a run that raised is listed with status ``error``. The folder is what ``lmpcc train --logs DIR
---split paper`` and ``lmpcc evaluate-models --logs DIR --split paper`` take as it is:
+``--controller``), through the study runner (:mod:`lmpcc.experiments.runner`): in parallel worker
+processes (``--jobs``) or on an existing Dask cluster (``--scheduler``), each run's folder keyed by a hash
+of its full spec, so a rerun reuses the runs it has (``--force`` redoes them) and an interrupted collection
+resumes. A run that fails (leaves the track, loses control) is kept: its log up to the end is training
+data like any other and its summary says how it ended; a run that raised is listed with status ``error``.
+The folder is what ``lmpcc train --logs DIR --split paper`` and ``lmpcc evaluate-models --logs DIR --split
+paper`` take as it is:
 
-- ``<scenario>_<speed>kmh[_seed<k>]/log.parquet``, ``summary.json``, ``run.png`` per run;
+- ``<scenario>_<speed>kmh[_seed<k>]-<key>/log.parquet``, ``summary.json``, ``run.png`` per run;
 - ``summary.json``: ``command``, ``plant``, ``controller``, ``solver``, ``estimator``, ``sensors`` (the
   sensor settings), ``seeds``, ``runs`` (per run ``scenario``, ``speed_kmh``, ``seed``, ``folder``,
   ``status``, ``passed``, ``reason``, ``state_estimate`` (estimator error against the plant) and
-  ``n_steps``), ``wall_time`` [s].
+  ``n_steps``, ``cached``), ``complete`` (false when stopped by a signal), ``wall_time`` [s].
 
 Default manoeuvres (:data:`PAPER_RUNS`): the paper's training set (DLC 55 and 80 km/h, DLC-CA 55 km/h) and
 test set (DLC 60 km/h, DLC-CA 60 km/h).
@@ -62,28 +65,26 @@ def parse_runs(items: Sequence[str]) -> tuple[RunKey, ...]:
     return tuple(out)
 
 
-def _folder_name(key: RunKey, seed: int, by_seed: bool) -> str:
-    return f"{key.scenario}_{key.speed_kmh:g}kmh" + (f"_seed{seed}" if by_seed else "")
+def _layout(spec: SimulationSpec) -> str:
+    return f"{spec.scenario}_{spec.speed_kmh:g}kmh_seed{spec.seed}"
 
 
-def _worker(item: tuple[SimulationSpec, str]) -> dict[str, Any]:
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from lmpcc.experiments.simulate import simulate
-
-    spec, folder = item
-    row: dict[str, Any] = {"scenario": spec.scenario, "speed_kmh": spec.speed_kmh, "seed": spec.seed, "folder": folder}
-    try:
-        s = simulate(spec, folder, progress=False)
-    except Exception as exc:  # noqa: BLE001 -- one broken run must not lose the others; it is reported
-        row.update(status="error", passed=False, reason=f"{type(exc).__name__}: {exc}", state_estimate=None, n_steps=0)
+def _row(rec: Any, out: Path) -> dict[str, Any]:
+    spec = rec.spec
+    row: dict[str, Any] = {"scenario": spec.scenario, "speed_kmh": spec.speed_kmh, "seed": spec.seed,
+                           "folder": os.path.relpath(rec.folder, out) if rec.folder is not None else None,
+                           "cached": rec.state == "cached"}
+    s = rec.result
+    if not rec.complete or s is None:
+        row.update(status="error" if rec.state == "error" else rec.state, passed=False,
+                   reason=rec.error or rec.state, state_estimate=None, n_steps=0)
         return row
     row.update(
         status=s["status"],
         passed=bool(s["passed"]),
         reason=s["reason"],
         state_estimate=s.get("state_estimate"),
-        n_steps=int(s["metrics"].get("n_steps") or 0) if isinstance(s.get("metrics"), dict) else 0,
+        n_steps=int((s.get("metrics") or {}).get("n_steps") or 0),
     )
     return row
 
@@ -95,12 +96,18 @@ def collect(
     base: SimulationSpec | None = None,
     seeds: Sequence[int] = (0,),
     jobs: int | None = None,
+    scheduler: str | None = None,
+    force: bool = False,
     progress: bool = True,
+    log: Any = None,
 ) -> dict[str, Any]:
     """Run every manoeuvre of ``runs`` at every seed with the settings of ``base`` (controller, plant,
     solver, sensors, estimator; its scenario, speed and seed are replaced) and write the data folder
     ``out`` (module docstring). Returns the summary."""
-    from lmpcc.experiments.sweep import _map
+    from lmpcc.experiments.cache import RunCache
+    from lmpcc.experiments.checks import check_output_dir
+    from lmpcc.experiments.runner import Runner
+    from lmpcc.experiments.simulate import simulate_task
 
     base = SimulationSpec() if base is None else base
     seeds = sorted({int(s) for s in seeds})
@@ -109,28 +116,14 @@ def collect(
     if jobs is not None and jobs < 1:
         raise ValueError(f"--jobs = {jobs!r} is invalid: must be >= 1")
     out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {str(out)!r} is invalid: it is a file, expected a folder")
-    out.mkdir(parents=True, exist_ok=True)
-    by_seed = len(seeds) > 1
-    items = [
-        (replace(base, scenario=k.scenario, speed_kmh=k.speed_kmh, seed=s), str(out / _folder_name(k, s, by_seed)))
-        for k in runs
-        for s in seeds
-    ]
+    check_output_dir(out)
+    specs = [replace(base, scenario=k.scenario, speed_kmh=k.speed_kmh, seed=s) for k in runs for s in seeds]
     wall0 = time.perf_counter()
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(items), desc="collect", unit="run")
-    try:
-        rows = _map(_worker, items, jobs or os.cpu_count() or 1, bar)
-    finally:
-        if bar is not None:
-            bar.close()
-    for row in rows:
-        row["folder"] = os.path.relpath(row["folder"], out)
+    runner = Runner(RunCache(out, layout=_layout), jobs=int(jobs or os.cpu_count() or 1), scheduler=scheduler,
+                    force=force, progress=progress, desc="collect", log=log)
+    with runner:
+        records = runner.run(specs, simulate_task)
+    rows = [_row(rec, out) for rec in records]
     summary = {
         "command": "collect",
         "plant": base.plant,
@@ -140,6 +133,7 @@ def collect(
         "sensors": _sensor_dict(base),
         "seeds": seeds,
         "runs": rows,
+        "complete": all(r["status"] not in ("interrupted", "not_run") for r in rows),
         "wall_time": time.perf_counter() - wall0,
     }
     write_json(out / "summary.json", summary)
@@ -153,12 +147,12 @@ def _sensor_dict(spec: SimulationSpec) -> dict[str, Any]:
 
 
 def format_table(summary: dict[str, Any]) -> str:
-    lines = [f"{'run':28s} {'status':16s} {'passed':>6s} {'v_y est. RMS':>13s}  reason", "-" * 90]
+    lines = [f"{'run':40s} {'status':16s} {'passed':>6s} {'v_y est. RMS':>13s}  reason", "-" * 90]
     for r in summary["runs"]:
         est = r.get("state_estimate") or {}
         vy = est.get("vy_rms")
         lines.append(
-            f"{r['folder']:28s} {r['status']:16s} {str(r['passed']):>6s} "
+            f"{str(r['folder']):40s} {r['status']:16s} {str(r['passed']):>6s} "
             f"{'-' if vy is None else f'{1e3 * vy:9.1f} mm/s':>13s}  {r['reason']}"
         )
     return "\n".join(lines)
@@ -176,6 +170,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--plant", choices=PLANTS, default="highfidelity", help="plant (default: highfidelity)")
     p.add_argument("--seeds", default="0", help="sensor-noise seeds, comma-separated (default 0)")
     p.add_argument("--jobs", type=int, default=None, help="worker processes (default: all cores)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run on an existing Dask cluster (tcp://HOST:8786) instead of local processes")
+    p.add_argument("--force", action="store_true", help="redo runs that are already in the folder")
     p.add_argument("--ts", type=float, default=0.05, help="controller sampling time [s] (default: 0.05)")
     add_plant_and_solver_arguments(p)
     p.add_argument("--out", type=Path, required=True, help="data folder")
@@ -202,8 +199,16 @@ def run(args: argparse.Namespace) -> int:
         base = replace(base, scenario="dlc-ca", detection_range=args.detection_range)
         if any(k.scenario != "dlc-ca" for k in runs):
             raise ValueError("--detection-range is invalid here: it applies to dlc-ca only, and --runs has dlc runs")
-    summary = collect(args.out, runs, base=base, seeds=parse_seeds(args.seeds), jobs=args.jobs,
-                      progress=not args.no_progress)
+    import sys
+
+    from lmpcc import interrupt
+
+    with interrupt.stop_on_signals():
+        summary = collect(args.out, runs, base=base, seeds=parse_seeds(args.seeds), jobs=args.jobs,
+                          scheduler=args.scheduler, force=args.force, progress=not args.no_progress,
+                          log=lambda text: print(f"lmpcc collect: {text}", file=sys.stderr, flush=True))
     print(format_table(summary))
     print(f"lmpcc collect: wrote {args.out} ({len(summary['runs'])} runs) in {summary['wall_time']:.0f} s")
+    if not summary["complete"]:
+        return interrupt.exit_code() or 130
     return 0

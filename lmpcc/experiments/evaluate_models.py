@@ -240,8 +240,13 @@ def register(subparsers: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from lmpcc.experiments.checks import check_input_dir, check_output_dir
+
     wall0 = time.perf_counter()
+    check_input_dir(args.model, "--model")
     model = MismatchModel.load(args.model)
+    out = Path(args.out) if args.out else Path(args.model) / "evaluation"
+    check_output_dir(out)
     options = dataclasses.replace(model.target_options, state=args.state)
     ds, paths = load_dataset(args, model.params, model.feature_spec, options, "test")
     truth = None
@@ -257,7 +262,6 @@ def run(args: argparse.Namespace) -> int:
         print("at the plant's true state (the learned function, without the estimate's error): " + ", ".join(
             f"{c} {_fmt(v['rms_nominal'], '.4g')} -> {_fmt(v['rmse'], '.4g')} ({_fmt(v['reduction_pct'], '.1f')} %)"
             for c, v in at_truth.items()))
-    out = Path(args.out) if args.out else Path(args.model) / "evaluation"
     figures = [] if args.no_figures else plot_runs(model, ds, out)
     write_json(out / "summary.json", {
         "command": "evaluate-models",
