@@ -294,6 +294,7 @@ def test_posterior_files_of_the_single_kernel_format_still_load():
              "kernel": {"kind": "matern52", "lengthscale": [0.7, 1.3], "outputscale": 1.7}}
     post = Posterior.from_state(state)
     assert post.kernel.kind == "matern52" and str(post.kernel) == "Scale(Matern(nu=2.5))"
-    r = np.sqrt((((U[:, None, :] - U[None, :1, :]) / [0.7, 1.3]) ** 2).sum(-1) + 1e-12)
-    ref = 1.7 * (1 + np.sqrt(5) * r + 5 / 3 * r**2) * np.exp(-np.sqrt(5) * r)
+    d2 = (((U[:, None, :] - U[None, :1, :]) / [0.7, 1.3]) ** 2).sum(-1)
+    r = np.sqrt(d2 + 1e-12)  # the floor under the square root (CasADi derivatives at r = 0)
+    ref = 1.7 * (1 + np.sqrt(5) * r + 5 / 3 * d2) * np.exp(-np.sqrt(5) * r)
     np.testing.assert_allclose(kernel_matrix(post.kernel, U, U[:1]), ref, rtol=1e-12)
