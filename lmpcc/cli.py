@@ -23,6 +23,7 @@ COMMANDS: tuple[str, ...] = (
     "train",
     "evaluate_models",
     "outlier_study",
+    "reproduce",
 )
 """Experiment modules that contribute a subcommand, in the order ``--help`` lists them."""
 
