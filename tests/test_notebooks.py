@@ -16,7 +16,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 NB_DIR = ROOT / "notebooks"
-EXPECTED = ("01_vehicle_models.ipynb", "02_mismatch_models.ipynb", "03_closed_loop_mpcc.ipynb")
+EXPECTED = ("01_vehicle_models.ipynb", "02_mismatch_models.ipynb", "03_closed_loop_mpcc.ipynb", "04_reproduce.ipynb")
 NOTEBOOKS = [NB_DIR / name for name in EXPECTED]
 ids = [p.stem for p in NOTEBOOKS]
 
@@ -39,7 +39,7 @@ def _source(cell: dict) -> str:
     return src if isinstance(src, str) else "".join(src)
 
 
-def test_the_numbered_notebooks_are_the_three_documented_ones():
+def test_the_numbered_notebooks_are_the_documented_ones():
     assert sorted(p.name for p in NB_DIR.glob("[0-9][0-9]_*.ipynb")) == list(EXPECTED)
 
 

@@ -103,7 +103,8 @@ def plot_mismatch(frames: Mapping[str, Any], path: str | Path) -> Path:
     runs = [] if first is None else sorted({(int(r), s, float(v)) for r, s, v in
                                              zip(first["run"], first["scenario"], first["speed_kmh"])})
     ncol = max(len(runs), 1)
-    fig, axes = new_figure(3, ncol, width=7.5, height=2.6, squeeze=False)
+    fig, axes = new_figure(3, ncol, width=7.5, height=2.6)
+    axes = np.asarray(axes).reshape(3, ncol)
     colours = {"gp": STYLE["lmpcc-gp"]["color"], "stp": STYLE["lmpcc-stp"]["color"]}
     for j, (run, scen, speed) in enumerate(runs):
         for i, (ch, ylabel, scale) in enumerate(channels):

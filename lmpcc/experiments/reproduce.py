@@ -497,8 +497,15 @@ def reproduce(
     scheduler: str | None = None,
     redo: Sequence[str] = (),
     progress: bool = True,
+    stop_after: str | None = None,
 ) -> dict[str, Any]:
-    """Run (or resume) the study in ``out`` and write its outputs; returns ``summary.json``'s content."""
+    """Run (or resume) the study in ``out`` and write its outputs; returns ``summary.json``'s content.
+
+    ``stop_after="evaluate"`` runs only collect, train (or import) and evaluate and returns
+    ``{"complete": False, "stopped_after": "evaluate", "stages", "evaluation"}`` without writing the outputs:
+    for looking at a changed model setting before the closed-loop stages."""
+    if stop_after not in (None, "evaluate"):
+        raise ValueError(f"stop_after = {stop_after!r} is invalid: allowed None, 'evaluate'")
     from lmpcc import interrupt
     from lmpcc.experiments.checks import check_output_dir
     from lmpcc.io import write_json
@@ -526,6 +533,11 @@ def reproduce(
             for k, st in trained.items():
                 study.model_dirs[k] = None if st.result.get("failed") else st.path(st.result["model"])
             evaluated = {k: _evaluate_stage(study, k, trained[k], collected) for k in MODELS}
+            if stop_after == "evaluate":
+                display.close()
+                return {"complete": False, "stopped_after": "evaluate", "stages": _stages(study),
+                        "evaluation": {k: v.result.get("metrics") for k, v in evaluated.items()},
+                        "wall_time": time.perf_counter() - wall0}
             runnable = [c for c in labels if c not in MODEL_OF or study.model_dirs.get(MODEL_OF[c]) is not None]
             sweeps: dict[str, StageResult] = {}
             for label in runnable + [BOUND]:
