@@ -138,6 +138,8 @@ def plot_mismatch(frames: Mapping[str, Any], path: str | Path) -> Path:
                 ax.set_title(f"test run: {scen} {speed:g} km/h")
             if i == 2:
                 ax.set_xlabel("t [s]")
+    fig.suptitle("Mismatch on the test runs: true (plant) and measured target vs each model's mean ± 2σ (latent)",
+                 fontsize=11)
     if runs:
         axes[0, 0].legend(loc="upper left", fontsize=8, ncol=3)
     else:

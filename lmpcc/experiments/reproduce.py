@@ -183,10 +183,10 @@ class StudySettings:
 
 FULL = StudySettings()
 """The full study: three seeds, 5 km/h grid bisected to 1 km/h, IPOPT, 300-point dictionaries."""
-QUICK = StudySettings(seeds=(0,), solver="rti", collect_solver="rti", sweep_speeds_kmh=(60.0, 66.0, 72.0),
-                      resolution_kmh=3.0, n_dict=60, max_iter=15)
-"""``--quick``: one seed, a 6 km/h grid bisected to 3 km/h, the real-time-iteration solver, 60-point
-dictionaries and 15 optimiser iterations."""
+QUICK = StudySettings(seeds=(0,), solver="rti", collect_solver="rti", sweep_speeds_kmh=(55.0, 65.0),
+                      resolution_kmh=5.0, n_dict=60, max_iter=15)
+"""``--quick``: one seed, the speeds 55 and 65 km/h bisected to 5 km/h (at most three runs per course and
+controller), the real-time-iteration solver, 60-point dictionaries and 15 optimiser iterations."""
 
 
 def sim_spec(label: str, scenario: str, speed_kmh: float, seed: int, settings: StudySettings,
@@ -621,7 +621,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="use the GP and STP of another study (its --out, or a folder with gp/ and stp/) "
                         "instead of training: e.g. high-fidelity models on --plant commonroad")
     p.add_argument("--quick", action="store_true",
-                   help="reduced settings (1 seed, 6 km/h grid bisected to 3, rti solver, 60-point "
+                   help="reduced settings (1 seed, 55 and 65 km/h bisected to 5, rti solver, 60-point "
                         "dictionaries, 15 iterations): every output in minutes")
     p.add_argument("--seeds", default=None, help="sensor-noise seeds of the sweeps, e.g. 0,1,2 (default: 0,1,2; "
                                                  "--quick: 0)")
