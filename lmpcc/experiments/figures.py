@@ -67,7 +67,8 @@ def plot_fig1(runs: Mapping[str, Any], outcomes: Mapping[str, str], scenario: An
         ax_delta.plot(X, np.degrees(log["true_delta"]), **kw)
     ax_tr.legend(loc="upper left", fontsize=9, ncol=4)
     ax_tr.set_title(title, fontsize=12)
-    ax_tr.set_ylim(-6.0, 10.0)
+    ys = [e.y for e in scenario.edges] or [-2.0, 6.0]
+    ax_tr.set_ylim(min(ys) - 1.5, max(ys) + 2.5)  # the road and room for the legend
     mu = 1.0
     th = np.linspace(0, 2 * math.pi, 200)
     ax_gg.plot(mu * np.cos(th), mu * np.sin(th), color="0.7", lw=0.8, ls=":")
@@ -162,20 +163,23 @@ def plot_limits(limits: Mapping[str, Mapping[str, Any]], path: str | Path, *, gr
             lim = (limits[label] or {}).get(course) or {}
             by_seed = {int(k): v for k, v in (lim.get("limit_kmh_by_seed") or {}).items()}
             if not lim.get("available"):
-                ax.text(i, 0.5, "n/a\n(not in\nthis build)", ha="center", va="center", fontsize=8, color="0.4",
+                ax.text(i, 0.22, "n/a\n(not in\nthis build)", ha="center", va="center", fontsize=8, color="0.4",
                         transform=ax.get_xaxis_transform())
                 continue
             vals = [v for v in by_seed.values() if v is not None]
             if not vals:
-                ax.text(i, 0.5, "fails at the\nlowest speed", ha="center", va="center", fontsize=8,
+                low = lim.get("lowest_tested_kmh")
+                ax.text(i, 0.22, "failed at the\nlowest tested\nspeed" + (f" ({low:g})" if low is not None else ""),
+                        ha="center", va="center", fontsize=8,
                         color=st["color"], transform=ax.get_xaxis_transform())
                 continue
             jitter = np.linspace(-0.12, 0.12, len(vals)) if len(vals) > 1 else np.zeros(1)
             ax.plot(i + jitter, vals, "o", color=st["color"], ms=7, alpha=0.85,
-                    label="per seed" if i == 0 else None)
+                    label="limit at one seed" if i == 0 else None)
             med = lim.get("limit_kmh_median")
             if med is not None:
-                ax.plot([i - 0.25, i + 0.25], [med, med], color=st["color"], lw=2.5)
+                ax.plot([i - 0.25, i + 0.25], [med, med], color=st["color"], lw=2.5,
+                        label="median over seeds" if i == 0 else None)
                 ax.annotate(f"{med:g}", (i + 0.27, med), va="center", fontsize=9, color=st["color"])
         if grid_kmh:
             ax.axhline(max(grid_kmh), color="0.6", ls=":", lw=1)
@@ -183,15 +187,17 @@ def plot_limits(limits: Mapping[str, Mapping[str, Any]], path: str | Path, *, gr
                         color="0.45")
         if headline_kmh is not None and course == "dlc-ca":
             ax.axhline(headline_kmh, color="tab:red", ls="--", lw=0.8)
-            ax.annotate(f"paper's headline {headline_kmh:g} km/h", (-0.4, headline_kmh), va="bottom", fontsize=8,
-                        color="tab:red")
+            ax.annotate(f"paper's headline {headline_kmh:g} km/h", (len(labels) - 0.55, headline_kmh), ha="right",
+                        va="bottom", fontsize=8, color="tab:red")
         ax.set_xticks(range(len(labels)), [_style(lb)["label"].replace(" (bound)", "\n(bound)") for lb in labels],
                       fontsize=9)
         ax.set_xlim(-0.5, len(labels) - 0.5)
+        if grid_kmh:
+            ax.set_ylim(min(grid_kmh) - 6.0, max(grid_kmh) + 3.0)
         ax.set_title(name)
         ax.grid(axis="y", alpha=0.3)
     axes[0].set_ylabel("highest passing entry speed [km/h]")
-    axes[0].legend(loc="lower left", fontsize=8)
+    axes[0].legend(loc="upper left", fontsize=8)
     return save_figure(fig, path, dpi=110)
 
 

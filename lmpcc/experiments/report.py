@@ -179,7 +179,10 @@ def limits_from_sweeps(sweeps: Mapping[str, Mapping[str, Any]], labels: Sequence
         out[label] = {}
         for course, _ in COURSES:
             agg = next((a for a in (res or {}).get("limits", []) if a["scenario"] == course), None)
+            tested = [run["speed_kmh"] for r in (res or {}).get("results", []) if r.get("scenario") == course
+                      for run in r.get("runs", [])]
             out[label][course] = {"available": agg is not None,
+                                  "lowest_tested_kmh": min(tested) if tested else None,
                                   **{k: (agg or {}).get(k) for k in ("limit_kmh_by_seed", "limit_kmh_min",
                                                                      "limit_kmh_median", "limit_kmh_max")}}
     return out
@@ -304,8 +307,16 @@ def claims(rows: Sequence[Mapping[str, Any]], limits: Mapping[str, Any], case: s
     lim_s = (limits.get("lmpcc-stp") or {}).get("dlc-ca") or {}
     vb, vs = _num(lim_b.get("limit_kmh_median")), _num(lim_s.get("limit_kmh_median"))
     if vs is None or vb is None:
-        out.append(_claim(5, f"MPCC limit on DLC-CA {'-' if vb is None else f'{vb:g} km/h'} (median over seeds)",
-                          "not tested", missing if not lim_s.get("available") else "no limit speed"))
+        def _lim(v: float | None, lim: Mapping[str, Any]) -> str:
+            if v is not None:
+                return f"{v:g} km/h"
+            low = lim.get("lowest_tested_kmh")
+            return f"< {low:g} km/h" if low is not None else "-"
+
+        out.append(_claim(5, f"median limit on DLC-CA: MPCC {_lim(vb, lim_b)}"
+                             + (f", L-MPCC+STP {_lim(vs, lim_s)}" if lim_s.get("available") else ""),
+                          "not tested", missing if not lim_s.get("available") else
+                          "a controller failed at the lowest tested speed: lower the sweep's speeds"))
     else:
         gain = 100.0 * (vs / vb - 1.0)
         ours = f"median limit on DLC-CA: L-MPCC+STP {vs:g} km/h vs MPCC {vb:g} km/h ({gain:+.1f} %)"
@@ -396,6 +407,8 @@ def format_results_md(rows: Sequence[Mapping[str, Any]], evaluation: Mapping[str
             lim = by_course.get(course) or {}
             if not lim.get("available"):
                 cells.append(NOT_AVAILABLE)
+            elif lim.get("limit_kmh_median") is None and lim.get("lowest_tested_kmh") is not None:
+                cells.append(f"< {lim['lowest_tested_kmh']:g} (failed at the lowest tested speed)")
             else:
                 cells.append(" / ".join(_f(lim.get(f"limit_kmh_{k}"), "g") for k in ("min", "median", "max")))
         lines.append(f"| {LABEL.get(label, label)} | {cells[0]} | {cells[1]} |")
