@@ -438,8 +438,13 @@ def format_report(claim_list: Sequence[Mapping[str, Any]], context: Mapping[str,
                  "seed (the paper's 65 km/h is the headline where its baseline fails; our set-up's limit differs); "
                  "claim 5 on the sweeps' median limit speeds. A qualitative reproduction (ordering, pass/fail) is "
                  "expected, not matching digits.")
+    s = context["settings"]
+    lines += ["", f"Study settings: seeds {', '.join(map(str, s.seeds))}; MPCC solver {s.solver} (logs collected "
+              f"with {s.collect_solver}); sweep grid {', '.join(f'{v:g}' for v in s.sweep_speeds_kmh)} km/h bisected "
+              f"to {s.resolution_kmh:g} km/h; dictionaries of {s.n_dict} points, {s.max_iter} optimiser iterations."]
     if context.get("quick"):
-        lines += ["", "**Quick study**: one seed, coarse sweep, small dictionaries; indicative only."]
+        lines += ["", "**Quick study**: one seed, coarse sweep, small dictionaries and the real-time-iteration "
+                  "solver (which leaves the course at lower speeds than IPOPT); indicative only."]
     lines += ["", "| # | paper | ours | verdict | reason |", "|---|---|---|---|---|"]
     for c in claim_list:
         lines.append(f"| {c['number']} | {c['paper']} | {c['ours']} | **{c['verdict']}** | {c['reason'] or '-'} |")
