@@ -456,7 +456,7 @@ def _closed_loop_stage(study: Study, labels: Sequence[str], speeds: Mapping[str,
 
 # ---- the study ---------------------------------------------------------------------------------------
 class _Progress:
-    """The study's one progress display: a bar over the stages, a line per stage."""
+    """The study's one progress display: a bar over the stages (``enabled``), a line per stage."""
 
     def __init__(self, total: int, enabled: bool) -> None:
         self.bar = None
@@ -469,7 +469,7 @@ class _Progress:
     def write(self, text: str) -> None:
         if self.bar is not None:
             self.bar.write(text, file=sys.stderr)
-        elif self.enabled:
+        else:  # without the bar (--no-progress) the stage lines still say what happens
             print(text, file=sys.stderr, flush=True)
 
     def __call__(self, name: str, state: str, res: StageResult | None) -> None:
