@@ -35,7 +35,8 @@ Outputs in ``--out``: ``fig1.png`` (the paper's Fig. 1 at the critical speed), `
 ``limits.png``, ``results.md``, ``results.csv`` (:mod:`lmpcc.experiments.report`), ``report.md`` (the
 paper's claims 1-6 against our numbers) and ``summary.json`` with the keys:
 
-- ``command``, ``complete`` (false when stopped by a signal; then only ``stages`` and ``interrupted``),
+- ``command``, ``complete`` (false when stopped by a signal; then only ``interrupted``, ``reason``, ``stages``
+  and ``wall_time``),
   ``interrupted`` (signal name or null), ``quick``, ``settings`` (:class:`StudySettings`, SI except the
   ``*_kmh`` speeds), ``plant``, ``models_from`` (null or the folder), ``lmpcc_available`` (bool),
   ``controllers`` (labels), ``bound`` (``oracle``), ``wall_time`` [s];
@@ -46,11 +47,11 @@ paper's claims 1-6 against our numbers) and ``summary.json`` with the keys:
   ``rmse_true``, ``reduction_true_pct``, ``rms_nominal``, ``rmse``, ``rmse_reduction_pct``, ``mpld``,
   ``coverage_2sigma``, ... in N, N, rad/s);
 - ``critical_speed_kmh`` (null when the baseline passed every tested speed at some seed),
-  ``headline_speed_kmh`` (65);
+  ``headline_speed_kmh`` (65); ``claims_case`` (``critical``, or ``paper`` without a critical speed);
 - ``closed_loop``: rows per (controller, ``case`` ``paper`` / ``critical``) -- the columns of
   ``results.csv`` (:data:`lmpcc.experiments.report.RESULT_COLUMNS`);
-- ``limits``: per (scenario, controller) ``limit_kmh_by_seed``, ``limit_kmh_min`` / ``_median`` / ``_max``
-  (null: not available or no limit) and ``available``;
+- ``limits``: per controller and course ``limit_kmh_by_seed``, ``limit_kmh_min`` / ``_median`` / ``_max``
+  (null: not available, or the lowest tested speed failed), ``lowest_tested_kmh`` and ``available``;
 - ``claims``: per claim ``number``, ``claim``, ``paper``, ``ours``, ``verdict`` (``holds`` / ``partly holds``
   / ``does not hold`` / ``not tested``), ``reason``; ``setup_differences`` (list of text);
 - ``files``: the output file names.
