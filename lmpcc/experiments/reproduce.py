@@ -359,9 +359,12 @@ def _evaluate_stage(study: Study, kind: str, trained: StageResult, collected: St
         if not paths:
             return {"failed": True, "error": "no test log was collected", "metrics": {}, "predictions": None}
         args = (model.params, model.feature_spec, model.target_options)
-        ds = MismatchDataset.from_logs(paths, *args).select_runs(PAPER_TEST_RUNS)
-        truth = MismatchDataset.from_logs(paths, *args, signals="true").select_runs(PAPER_TEST_RUNS)
-        metrics = evaluate(model, ds, truth)
+        try:
+            ds = MismatchDataset.from_logs(paths, *args).select_runs(PAPER_TEST_RUNS)
+            truth = MismatchDataset.from_logs(paths, *args, signals="true").select_runs(PAPER_TEST_RUNS)
+            metrics = evaluate(model, ds, truth)
+        except (ValueError, RuntimeError, OSError) as exc:  # e.g. a log refused on reading: a row, not a crash
+            return {"failed": True, "error": f"{type(exc).__name__}: {exc}", "metrics": {}, "predictions": None}
         pred = model.predict(ds.features)
         info = {r.run: r for r in ds.runs}
         frame = {"run": ds.run, "t": ds.t,
