@@ -141,6 +141,7 @@ class StudySettings:
         max_iter: optimiser iterations of the hyperparameter fits.
         detection_range: DLC-CA obstacle detection range [m] (None: the scenario's 15 m).
         estimator: the controllers' state (``kf`` | ``ideal`` | ``raw``).
+        stp_min_deg_free: lower bound of the STP's Student-t nu (>= 2; :class:`TrainSpec.min_deg_free`).
     """
 
     plant: str = "highfidelity"
@@ -154,6 +155,7 @@ class StudySettings:
     max_iter: int = 100
     detection_range: float | None = None
     estimator: str = "kf"
+    stp_min_deg_free: float = 2.0
 
     def __post_init__(self) -> None:
         o = type(self).__name__
@@ -180,6 +182,7 @@ class StudySettings:
             raise ValueError(f"{o}.max_iter = {self.max_iter!r} is invalid: expected an integer in [1, 10000]")
         if self.detection_range is not None:
             check_range(o, "detection_range", self.detection_range, 0.0, 1e4, unit="m")
+        check_range(o, "stp_min_deg_free", self.stp_min_deg_free, 2.0, 1e3, low_open=False)
 
 
 FULL = StudySettings()
@@ -284,7 +287,8 @@ def _train_stage(study: Study, kind: str, collected: StageResult) -> StageResult
     from lmpcc.experiments.train import TrainSpec
 
     s = study.settings
-    spec = TrainSpec(model=kind, n_dict=s.n_dict, max_iter=s.max_iter)
+    extra = {"min_deg_free": s.stp_min_deg_free} if kind == "stp" else {}
+    spec = TrainSpec(model=kind, n_dict=s.n_dict, max_iter=s.max_iter, **extra)
 
     def fn(folder: Path) -> dict[str, Any]:
         from lmpcc.data.dataset import MismatchDataset
