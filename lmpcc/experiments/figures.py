@@ -163,7 +163,7 @@ def plot_limits(limits: Mapping[str, Mapping[str, Any]], path: str | Path, *, gr
             lim = (limits[label] or {}).get(course) or {}
             by_seed = {int(k): v for k, v in (lim.get("limit_kmh_by_seed") or {}).items()}
             if not lim.get("available"):
-                ax.text(i, 0.22, "n/a\n(not in\nthis build)", ha="center", va="center", fontsize=8, color="0.4",
+                ax.text(i, 0.22, "n/a\n(not run)", ha="center", va="center", fontsize=8, color="0.4",
                         transform=ax.get_xaxis_transform())
                 continue
             vals = [v for v in by_seed.values() if v is not None]

@@ -50,7 +50,7 @@ VERDICTS = ("holds", "partly holds", "does not hold", "not tested")
 NOT_AVAILABLE = "not available in this build"
 
 RESULT_COLUMNS: tuple[str, ...] = (
-    ("controller", "case", "scenario", "speed_kmh", "available", "state", "status", "passed", "x_first_m",
+    ("controller", "case", "scenario", "speed_kmh", "available", "state", "status", "reason", "passed", "x_first_m",
      "boundary", "side")
     + tuple(f"rms_true_{c}_{CHANNEL_UNITS[c]}" for c in CHANNELS)
     + tuple(f"rms_meas_{c}_{CHANNEL_UNITS[c]}" for c in CHANNELS)
@@ -124,11 +124,12 @@ def closed_loop_row(label: str, case: str, spec: Any, summary: Mapping[str, Any]
     row = _empty_row(label, case, spec.scenario, float(spec.speed_kmh))
     row.update(available=True, state=state, folder=os.path.relpath(folder, root) if folder is not None else None)
     if summary is None:
-        row.update(status="error", passed=False, boundary=error)
+        row.update(status="error", reason=error, passed=False)
         return row
     m, tr = summary.get("metrics") or {}, summary.get("track") or {}
     row.update(
-        status=summary.get("status"), passed=bool(summary.get("passed")), x_first_m=_num(tr.get("x_first")),
+        status=summary.get("status"), reason=summary.get("reason"), passed=bool(summary.get("passed")),
+        x_first_m=_num(tr.get("x_first")),
         boundary=tr.get("boundary") or None, side=tr.get("side") or None,
         peak_sideslip_rad=_num(m.get("peak_sideslip")),
         peak_lateral_acceleration_mps2=_num(m.get("peak_lateral_acceleration")),
@@ -224,7 +225,9 @@ def _where(r: Mapping[str, Any]) -> str:
         return "passed"
     if r.get("x_first_m") is not None:
         return f"left at x = {r['x_first_m']:.0f} m ({r.get('boundary')}, {r.get('side')})"
-    return f"failed ({r.get('status')})"
+    if r.get("status") == "error":
+        return f"run raised: {str(r.get('reason'))[:120]}"
+    return f"failed ({r.get('status')}: {str(r.get('reason') or '')[:80]})"
 
 
 def claims(rows: Sequence[Mapping[str, Any]], limits: Mapping[str, Any], case: str = "critical",
@@ -406,7 +409,7 @@ def format_results_md(rows: Sequence[Mapping[str, Any]], evaluation: Mapping[str
         for course, _ in COURSES:
             lim = by_course.get(course) or {}
             if not lim.get("available"):
-                cells.append(NOT_AVAILABLE)
+                cells.append((context.get("unavailable") or {}).get(label, NOT_AVAILABLE))
             elif lim.get("limit_kmh_median") is None and lim.get("lowest_tested_kmh") is not None:
                 cells.append(f"< {lim['lowest_tested_kmh']:g} (failed at the lowest tested speed)")
             else:
@@ -473,7 +476,7 @@ def assemble_rows(context: Mapping[str, Any]) -> list[dict[str, Any]]:
             if (label, case) in got:
                 rows.append(dict(got[(label, case)]))
             else:
-                why = NOT_AVAILABLE if not context.get("lmpcc_available") else "not run: its model failed to train"
+                why = (context.get("unavailable") or {}).get(label, NOT_AVAILABLE)
                 rows.append(unavailable_row(label, case, "dlc-ca", v, why))
     return add_reductions(rows)
 

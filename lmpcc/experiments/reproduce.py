@@ -547,15 +547,17 @@ def reproduce(
                         "evaluation": {k: v.result.get("metrics") for k, v in evaluated.items()},
                         "wall_time": time.perf_counter() - wall0}
             runnable = [c for c in labels if c not in MODEL_OF or study.model_dirs.get(MODEL_OF[c]) is not None]
+            # the oracle predicts with the double-track plant's own physics: no bound on another plant
+            bound = [BOUND] if settings.plant == "highfidelity" else []
             sweeps: dict[str, StageResult] = {}
-            for label in runnable + [BOUND]:
+            for label in runnable + bound:
                 deps = {"model": trained[MODEL_OF[label]]} if label in MODEL_OF else {}
                 sweeps[label] = _sweep_stage(study, label, deps)
             crit = critical_speed(sweeps["mpcc"].result)
             speeds = {"paper": float(settings.headline_kmh)}
             if crit is not None and crit != settings.headline_kmh:
                 speeds["critical"] = crit
-            closed = _closed_loop_stage(study, runnable + [BOUND], speeds,
+            closed = _closed_loop_stage(study, runnable + bound, speeds,
                                         {f"model-{k}": v for k, v in trained.items()})
             _check_stop()
     except StageIncomplete as exc:
@@ -577,6 +579,11 @@ def reproduce(
         "lmpcc_available": available,
         "controllers": list(CONTROLLERS) + [BOUND],
         "runnable": runnable,
+        "unavailable": {
+            **{c: ("not available in this build" if not available else "not run: its model failed to train")
+               for c in CONTROLLERS if c not in runnable},
+            **({} if bound else {BOUND: f"not run: the oracle needs the double-track plant, not {settings.plant}"}),
+        },
         "bound": BOUND,
         "trained": {k: v.result for k, v in trained.items()},
         "model_folders": {k: (study.rel(v) if v is not None else None) for k, v in study.model_dirs.items()},
