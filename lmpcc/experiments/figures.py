@@ -182,13 +182,10 @@ def plot_limits(limits: Mapping[str, Mapping[str, Any]], path: str | Path, *, gr
                         label="median over seeds" if i == 0 else None)
                 ax.annotate(f"{med:g}", (i + 0.27, med), va="center", fontsize=9, color=st["color"])
         if grid_kmh:
-            ax.axhline(max(grid_kmh), color="0.6", ls=":", lw=1)
-            ax.annotate("top of the grid", (len(labels) - 0.5, max(grid_kmh)), ha="right", va="bottom", fontsize=8,
-                        color="0.45")
+            ax.axhline(max(grid_kmh), color="0.6", ls=":", lw=1.2,
+                       label="top of the grid (every tested speed passed)" if course == "dlc" else None)
         if headline_kmh is not None and course == "dlc-ca":
-            ax.axhline(headline_kmh, color="tab:red", ls="--", lw=0.8)
-            ax.annotate(f"paper's headline {headline_kmh:g} km/h", (len(labels) - 0.55, headline_kmh), ha="right",
-                        va="bottom", fontsize=8, color="tab:red")
+            ax.axhline(headline_kmh, color="tab:red", ls="--", lw=0.8, label=f"paper's headline {headline_kmh:g} km/h")
         ax.set_xticks(range(len(labels)), [_style(lb)["label"].replace(" (bound)", "\n(bound)") for lb in labels],
                       fontsize=9)
         ax.set_xlim(-0.5, len(labels) - 0.5)
@@ -197,7 +194,13 @@ def plot_limits(limits: Mapping[str, Mapping[str, Any]], path: str | Path, *, gr
         ax.set_title(name)
         ax.grid(axis="y", alpha=0.3)
     axes[0].set_ylabel("highest passing entry speed [km/h]")
-    axes[0].legend(loc="upper left", fontsize=8)
+    handles, names = [], []
+    for ax in axes:
+        for h, n in zip(*ax.get_legend_handles_labels()):
+            if n not in names:
+                handles.append(h)
+                names.append(n)
+    fig.legend(handles, names, loc="outside lower center", ncol=4, fontsize=9)
     return save_figure(fig, path, dpi=110)
 
 
