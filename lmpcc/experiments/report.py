@@ -413,7 +413,10 @@ def format_results_md(rows: Sequence[Mapping[str, Any]], evaluation: Mapping[str
             elif lim.get("limit_kmh_median") is None and lim.get("lowest_tested_kmh") is not None:
                 cells.append(f"< {lim['lowest_tested_kmh']:g} (failed at the lowest tested speed)")
             else:
-                cells.append(" / ".join(_f(lim.get(f"limit_kmh_{k}"), "g") for k in ("min", "median", "max")))
+                text = " / ".join(_f(lim.get(f"limit_kmh_{k}"), "g") for k in ("min", "median", "max"))
+                if _num(lim.get("limit_kmh_max")) is not None and lim["limit_kmh_max"] >= max(s.sweep_speeds_kmh):
+                    text += " (top of the grid reached: at least this)"
+                cells.append(text)
         lines.append(f"| {LABEL.get(label, label)} | {cells[0]} | {cells[1]} |")
     lines += ["", f"Sweep grid {', '.join(f'{v:g}' for v in s.sweep_speeds_kmh)} km/h, bisected to "
               f"{s.resolution_kmh:g} km/h; the oracle MPCC predicts with the plant's own physics (the bound).",
