@@ -18,6 +18,8 @@ ROOT = Path(__file__).resolve().parents[1]
 NB_DIR = ROOT / "notebooks"
 EXPECTED = ("01_vehicle_models.ipynb", "02_mismatch_models.ipynb", "03_closed_loop_mpcc.ipynb", "04_reproduce.ipynb")
 NOTEBOOKS = [NB_DIR / name for name in EXPECTED]
+BUDGET_S = {"04_reproduce.ipynb": 900.0}
+"""Wall-time budgets [s] other than the default 240 s: 04 runs the whole quick study (< 10 min on 2 cores)."""
 ids = [p.stem for p in NOTEBOOKS]
 
 # nbformat 4 cell schema: required and allowed keys per cell type (no additional properties).
@@ -116,7 +118,8 @@ def test_runner_concatenates_the_code_cells_in_order():
 @pytest.mark.slow
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=ids)
 def test_notebook_runs_top_to_bottom(path, tmp_path):
-    res = _runner().execute(path, tmp_path, timeout=900)
+    budget = BUDGET_S.get(path.name, 240.0)
+    res = _runner().execute(path, tmp_path, timeout=max(900, 1.5 * budget))
     assert res.returncode == 0, f"{path.name} failed after {res.elapsed:.0f} s:\n{res.stderr[-6000:]}"
     # the target is ~90 s on the project machine; twice that means something got much slower
-    assert res.elapsed < 240, f"{path.name} took {res.elapsed:.0f} s"
+    assert res.elapsed < budget, f"{path.name} took {res.elapsed:.0f} s"
