@@ -113,6 +113,12 @@ class TrainSpec:
         dictionary: ``"fps"`` (farthest-point, default) or ``"random"`` (:meth:`MismatchDataset.dictionary`).
         min_deg_free: lower bound of the Student-t likelihood's nu (>= 2). Near 2 the Gaussian-equivalent
             variance sigma^2 nu / (nu - 2) the MPC propagates grows without bound; e.g. 2.5 caps it at 5 sigma^2.
+        init: starting hyperparameters of the Student-t models (``stp``, ``svgp-t``): ``"gp"`` (default)
+            fits the exact GP on the same points first and starts from its kernel, with sigma^2 set so that
+            the Student-t variance sigma^2 nu / (nu - 2) equals the GP's noise; ``"default"`` starts from
+            the fixed initial values. Measured on the paper's logs: from the fixed values the front-force
+            STP fit stopped at nu ~ 2 with a scale of ~16 N, interpolating a subset of the points, and made
+            the true mismatch worse than no model.
     """
 
     model: str = "stp"
@@ -127,6 +133,7 @@ class TrainSpec:
     deg_free: float = 4.0
     min_deg_free: float = 2.0
     dictionary: str = "fps"
+    init: str = "gp"
 
     def __post_init__(self) -> None:
         o = type(self).__name__
@@ -150,6 +157,8 @@ class TrainSpec:
         if self.optimizer not in ("lbfgs", "adam"):
             raise ValueError(f"{o}: optimizer = {self.optimizer!r} is invalid: allowed lbfgs, adam")
         config.check_range(o, "noise_fraction", self.noise_fraction, 0.0, 10.0)
+        if self.init not in INITS:
+            raise ValueError(f"{o}: init = {self.init!r} is invalid: allowed {', '.join(INITS)}")
         if self.dictionary not in DICTIONARY_METHODS:
             raise ValueError(
                 f"{o}: dictionary = {self.dictionary!r} is invalid: allowed {', '.join(DICTIONARY_METHODS)}"
@@ -168,6 +177,36 @@ def _kernel(expr: str, d: int, feature_names: Sequence[str] | None = None) -> gp
     if len(names) != d:
         raise ValueError(f"build_model: {len(names)} feature names for {d} input columns")
     return build_kernel(expr, names)
+
+
+INITS: tuple[str, ...] = ("gp", "default")
+"""Starting points of the Student-t fits (:attr:`TrainSpec.init`)."""
+
+
+def warm_start_from_gp(model: torch.nn.Module, spec: TrainSpec, z: np.ndarray, y: np.ndarray,
+                       feature_names: Sequence[str] | None = None) -> dict[str, Any]:
+    """Fit the exact GP on (z, y) and copy its kernel and noise into the Student-t ``model`` (see
+    :attr:`TrainSpec.init`). Returns a small record of the GP fit."""
+    import dataclasses
+
+    import torch
+
+    from lmpcc.models import fit
+
+    gp = build_model(dataclasses.replace(spec, model="gp"), z, y, None, feature_names)
+    rec = fit(gp, optimizer=spec.optimizer, max_iter=spec.max_iter, seed=spec.seed, progress=False)
+    with torch.no_grad():
+        model.covar_module.load_state_dict(gp.covar_module.state_dict())
+        if hasattr(model, "mean_module") and hasattr(gp, "mean_module"):
+            try:
+                model.mean_module.load_state_dict(gp.mean_module.state_dict())
+            except RuntimeError:  # different mean classes: keep the model's own
+                pass
+        lik = model.likelihood
+        nu = float(lik.deg_free.detach().reshape(-1)[0])
+        gp_noise = float(gp.likelihood.noise.detach().reshape(-1)[0])
+        lik.noise = gp_noise * (nu - 2.0) / nu
+    return {"gp_log_marginal_likelihood": float(rec.best_value), "gp_noise": gp_noise}
 
 
 def build_model(spec: TrainSpec, z: np.ndarray, y: np.ndarray, inducing: np.ndarray | None = None,
@@ -575,6 +614,10 @@ def train(dataset: MismatchDataset, spec: TrainSpec, params: VehicleParams, opti
         torch.manual_seed(spec.seed)
         model = build_model(spec, dataset.features[idx], dataset.target(name)[idx], inducing,
                             feature_names=dataset.spec.names)
+        warm = None
+        if spec.init == "gp" and spec.model in ("stp", "svgp-t"):
+            warm = warm_start_from_gp(model, spec, dataset.features[idx], dataset.target(name)[idx],
+                                      dataset.spec.names)
         try:
             # Mode-search failures at trial hyperparameters are part of the search (the objective rejects
             # them); they are counted, not printed. Only a failure at the final values fails the channel.
@@ -605,6 +648,7 @@ def train(dataset: MismatchDataset, spec: TrainSpec, params: VehicleParams, opti
             "message": str(rec.message) + (f"; {why}" if why else ""),
             "note": note,
             "trial_mode_failures": sum(issubclass(w.category, LaplaceConvergenceWarning) for w in trial_warnings),
+            "warm_start": warm,
         }
         state = "FAILED" if failed else ("converged" if rec.converged else "NOT converged")
         log(f"  {name:10s} n = {idx.size:5d}  log ML = {rec.best_value:12.3f}  "
@@ -704,6 +748,8 @@ def register(subparsers: Any) -> None:
                         "each summand gets one output scale, e.g. "
                         "\"matern52[alpha_front,alpha_rear] + linear[vx]\"")
     p.add_argument("--n-dict", type=int, default=300, help="dictionary / inducing points per channel (default 300)")
+    p.add_argument("--init", choices=INITS, default="gp",
+                   help="Student-t models: start from the exact GP's fit (gp, default) or from fixed values")
     p.add_argument("--dictionary", choices=DICTIONARY_METHODS, default="fps",
                    help="dictionary selection: fps (farthest-point in standardised z, default) or random")
     p.add_argument("--channels", nargs="+", choices=TARGET_NAMES, default=list(TARGET_NAMES),
@@ -761,7 +807,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--kernel: {err}") from None
     spec = TrainSpec(model=args.model, kernel=args.kernel, n_dict=args.n_dict, channels=tuple(args.channels),
                      max_iter=args.max_iter, restarts=args.restarts, optimizer=args.optimizer, seed=args.seed,
-                     deg_free=args.deg_free, min_deg_free=args.min_deg_free, dictionary=args.dictionary)
+                     deg_free=args.deg_free, min_deg_free=args.min_deg_free, dictionary=args.dictionary, init=args.init)
     params = vehicle_params(args.vehicle)
     fspec = FeatureSpec(tuple(args.features))
     options = TargetOptions(input_profile=args.input_profile, state=args.state)
