@@ -190,6 +190,8 @@ class Runner:
                 threads_per_worker=1,
                 processes=True,
                 dashboard_address=None,
+                # no dashboard; the scheduler's small HTTP server on a free port, not a busy 8787
+                scheduler_kwargs={"dashboard": False, "dashboard_address": ":0"},
                 silence_logs=logging.ERROR,
             )
         finally:
