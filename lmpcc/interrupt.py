@@ -5,8 +5,9 @@ A ``KeyboardInterrupt`` raised inside a native solver is lost: CasADi's IPOPT in
 a ``RuntimeError``. Inside :func:`stop_on_signals` the first SIGINT or SIGTERM only *records* the
 signal; the solver in flight finishes its call undisturbed, and the loops that call it (the closed loop
 once per controller step, the sweep runner between runs) ask :func:`requested` and stop cleanly, keeping
-what they have. A second signal of the same kind raises (``KeyboardInterrupt`` / ``SystemExit``) for a
-user who does not want to wait.
+what they have. The same signal again within :data:`FORCE_AFTER` seconds is ignored (a user pressing
+Ctrl-C three times must not lose the log being written); after that it raises (``KeyboardInterrupt`` /
+``SystemExit``) for a user whose program did not stop.
 
 Usage::
 
@@ -28,16 +29,20 @@ from __future__ import annotations
 import contextlib
 import signal
 import threading
+import time
 from collections.abc import Iterator
 from typing import Any
 
-__all__ = ["EXIT_CODES", "clear", "exit_code", "request", "requested", "signal_name", "stop_on_signals"]
+__all__ = ["EXIT_CODES", "FORCE_AFTER", "clear", "exit_code", "request", "requested", "signal_name", "stop_on_signals"]
 
 EXIT_CODES: dict[int, int] = {int(signal.SIGINT): 130, int(signal.SIGTERM): 143}
 """Shell convention: 128 + the signal number."""
 
+FORCE_AFTER = 3.0
+"""Seconds after the first signal from which a repeated one stops the program at once."""
+
 _lock = threading.Lock()
-_state: dict[str, Any] = {"signum": None, "depth": 0, "previous": {}}
+_state: dict[str, Any] = {"signum": None, "since": 0.0, "depth": 0, "previous": {}}
 
 
 def requested() -> int | None:
@@ -48,6 +53,7 @@ def requested() -> int | None:
 def request(signum: int = int(signal.SIGINT)) -> None:
     """Ask for a stop as if ``signum`` had arrived (tests, other threads, a supervising process)."""
     _state["signum"] = int(signum)
+    _state["since"] = time.monotonic()
 
 
 def clear() -> None:
@@ -72,12 +78,14 @@ def exit_code(signum: int | None = None) -> int:
 
 
 def _handler(signum: int, frame: Any) -> None:
-    if _state["signum"] == signum:
-        # The second identical signal: the user insists, stop now.
-        if signum == signal.SIGINT:
-            raise KeyboardInterrupt
-        raise SystemExit(exit_code(signum))
-    _state["signum"] = int(signum)
+    if _state["signum"] is not None:
+        if _state["signum"] == signum and time.monotonic() - _state["since"] > FORCE_AFTER:
+            # the program did not stop in time and the user insists: stop now
+            if signum == signal.SIGINT:
+                raise KeyboardInterrupt
+            raise SystemExit(exit_code(signum))
+        return
+    request(signum)
 
 
 @contextlib.contextmanager

@@ -113,17 +113,29 @@ def test_signal_context_nests_and_restores_handlers():
     assert interrupt.exit_code() == 130 and interrupt.exit_code(signal.SIGTERM) == 143
     with interrupt.stop_on_signals():
         assert interrupt.requested() is None  # a fresh outermost context starts clean
+        for _ in range(3):  # Ctrl-C pressed three times in a row: still a clean stop, no exception
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.02)
+        assert interrupt.requested() == signal.SIGINT
+        interrupt._state["since"] -= interrupt.FORCE_AFTER + 1  # ... but a program that does not stop
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.05)
 
 
-@pytest.mark.parametrize("solver, sig, code", [("ipopt", signal.SIGINT, 130), ("sqp", signal.SIGTERM, 143)])
-def test_simulate_mpcc_stops_on_a_signal_inside_the_solver(tmp_path, solver, sig, code):
-    """IPOPT used to swallow Ctrl-C (one failed solve + fallback per interrupt, then PASSED, exit 0)."""
+@pytest.mark.parametrize("solver, sig, code, times",
+                         [("ipopt", signal.SIGINT, 130, 3), ("sqp", signal.SIGTERM, 143, 1)])
+def test_simulate_mpcc_stops_on_a_signal_inside_the_solver(tmp_path, solver, sig, code, times):
+    """IPOPT used to swallow Ctrl-C (one failed solve + fallback per interrupt, then PASSED, exit 0; the
+    issue pressed Ctrl-C three times)."""
     out, err = tmp_path / "run", tmp_path / "stderr.txt"
     proc = start(["simulate", "--speed", "40", "--controller", "mpcc", "--solver", solver, "--out", str(out)], err)
     try:
         # the progress bar says when the loop runs (a few controller steps done)
         wait_for(lambda: re.search(r"\b([3-9]|\d\d+)/\d+ ", err.read_text()) is not None, 120, proc)
-        proc.send_signal(sig)
+        for _ in range(times):
+            proc.send_signal(sig)
+            time.sleep(0.1)
         stdout, _ = proc.communicate(timeout=60)
     finally:
         kill_session(proc)
