@@ -124,3 +124,23 @@ def test_unreachable_scheduler_is_a_named_error():
         with Runner(None, scheduler=address, connect_timeout=2) as runner:
             runner.run([SimulationSpec(controller="pursuit", t_max=1.0)], simulate_task)
     assert address in str(err.value) and isinstance(err.value, ValueError)  # the CLI's one-line error, exit 2
+
+
+def test_a_cluster_without_workers_fails_the_runs_instead_of_hanging(tmp_path):
+    from lmpcc.experiments.runner import Runner
+    from lmpcc.experiments.simulate import SimulationSpec, simulate_task
+
+    port = _free_port()
+    log = open(tmp_path / "dask.log", "w")
+    sched = subprocess.Popen([sys.executable, "-m", "dask", "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                              "--no-dashboard"], stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        notes: list[str] = []
+        with Runner(None, scheduler=f"tcp://127.0.0.1:{port}", connect_timeout=60, worker_timeout=2,
+                    log=notes.append) as runner:
+            (rec,) = runner.run([SimulationSpec(controller="pursuit", t_max=1.0)], simulate_task)
+        assert rec.state == "error" and "no Dask worker" in rec.error
+        assert any("0 worker(s)" in n for n in notes)
+    finally:
+        _stop([sched])
+        log.close()

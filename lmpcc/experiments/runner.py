@@ -92,6 +92,8 @@ class Runner:
         desc: the bar's label.
         log: receives one-line notes (cached runs skipped, cluster started); ``None``: silent.
         connect_timeout: seconds to wait for the scheduler.
+        worker_timeout: with ``scheduler``: the runs still pending fail (``error``) when the cluster has had
+            no worker for this long, instead of waiting for ever.
     """
 
     def __init__(
@@ -105,6 +107,7 @@ class Runner:
         desc: str = "runs",
         log: Callable[[str], None] | None = None,
         connect_timeout: float = 20.0,
+        worker_timeout: float = 120.0,
     ) -> None:
         if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
             raise ValueError(f"--jobs = {jobs!r} is invalid: expected an integer >= 1")
@@ -116,6 +119,7 @@ class Runner:
         self.desc = desc
         self.log = log
         self.connect_timeout = connect_timeout
+        self.worker_timeout = worker_timeout
         self.interrupted: int | None = None
         self._client: Any = None
         self._cluster: Any = None
@@ -276,12 +280,30 @@ class Runner:
             for rec in todo
         }
         pending = dict(futures)
+        last_check, no_workers_since = time.monotonic(), None
         try:
             while pending:
                 if interrupt.requested() is not None:
                     break
                 done = [f for f in pending if f.done()]
                 if not done:
+                    now = time.monotonic()
+                    if self.scheduler is not None and now - last_check > 1.0:
+                        last_check = now
+                        if client.nthreads():
+                            no_workers_since = None
+                        elif no_workers_since is None:
+                            no_workers_since = now
+                        elif now - no_workers_since > self.worker_timeout:
+                            for rec in pending.values():
+                                rec.state = "error"
+                                rec.error = (f"no Dask worker at {self.scheduler} for {self.worker_timeout:g} s; "
+                                             "start one with 'dask worker ADDRESS'")
+                            self._note(f"no worker at {self.scheduler} for {self.worker_timeout:g} s: "
+                                       f"{len(pending)} run(s) not done")
+                            client.cancel(list(pending), force=True)
+                            pending.clear()
+                            break
                     time.sleep(0.05)
                     continue
                 for fut in done:
