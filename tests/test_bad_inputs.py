@@ -411,10 +411,16 @@ def test_bad_vehicle_files_are_one_line_errors(tmp_path, logs, capsys, name, tex
 
 BAD_INPUTS = {
     "output folders": 2 * 5 + 1,
-    "sweep / simulate options": len(SWEEP_BAD) + 1 + len(SIMULATE_BAD),
+    "sweep / simulate options": len(SWEEP_BAD) + 1 + len(SIMULATE_BAD) + 4,  # + Runner(jobs=0, -1, 1.5, True)
     "run logs": len(LOG_BAD) + 2,
     "model folders": len(MODEL_BAD) + 2,
     "files on disk": 1 + 2,
     "config files": len(CONFIG_BAD),
+    "physical parameters": 183,  # test_finite_params.py: 61 float fields x (inf, -inf, nan)
 }
-"""Bad inputs tried per group (+ the 183 non-finite physical parameters of test_finite_params.py)."""
+"""Bad inputs tried per group (faults besides: interrupts, a killed parent, a lost worker, an unreachable
+scheduler and one without workers, in test_interrupts.py / test_dask_sweep.py)."""
+
+
+def test_bad_input_count():
+    assert sum(BAD_INPUTS.values()) == 252
