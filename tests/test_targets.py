@@ -284,3 +284,41 @@ def test_smoothed_state_reduces_the_errors_in_variables_of_a_noisy_vy():
     assert not np.allclose(est["meas_vy"], f["meas_vy"])
     with pytest.raises(ValueError, match="state"):
         TargetOptions(state="kalman")
+
+
+def test_true_mismatch_added_to_the_model_reproduces_the_plants_one_step_states():
+    """On the high-fidelity plant (exact sensors, so the estimate is the truth): with d = [true dF_y, true dr]
+    the prediction model's step lands on the plant's next yaw rate, and the force part alone removes most of
+    the nominal model's one-step v_y error."""
+    from lmpcc.control.closed_loop import run
+    from lmpcc.control.pursuit import PursuitController
+    from lmpcc.scenarios import get_scenario
+    from lmpcc.sim.factory import make_plant
+
+    plant = make_plant("double_track", noise=False)
+    scenario = get_scenario("dlc", 55 / 3.6, plant.params)
+    f = run(PursuitController(plant.params, ts=0.05), plant, scenario, progress=False, estimator="raw").log
+    opts = TargetOptions(state="measured")
+    tg = compute_targets(f, plant.params, opts)
+    model = SingleTrack(plant.params)
+    x = f[[f"meas_{n}" for n in ("X", "Y", "psi", "vx", "vy", "r")]].to_numpy()
+    u = f[["meas_delta", "meas_fx_front", "meas_fx_rear"]].to_numpy()
+    d_true = tg[["dfy_front_true", "dfy_rear_true", "dr_true"]].to_numpy()
+    err_r_nom, err_r, err_vy_nom, err_vy = [], [], [], []
+    busy = np.flatnonzero(np.abs(x[:-1, 5]) > 0.02)  # the lane changes, not the straight run-up
+    for k in busy[::2]:
+        ax = float(model.longitudinal_acceleration(x[k], u[k]))
+        xs_nom, xs = x[k].copy(), x[k].copy()
+        for j in range(20):  # the targets' linear actuator profile, finely sub-stepped
+            um = u[k] + (j + 0.5) / 20 * (u[k + 1] - u[k])
+            xs_nom = model.step(xs_nom, um, None, 0.05 / 20, ax=ax)
+            xs = model.step(xs, um, np.r_[d_true[k, :2], 0.0], 0.05 / 20, ax=ax)
+        xs[5] += d_true[k, 2]
+        err_r_nom.append(x[k + 1, 5] - xs_nom[5])
+        err_r.append(x[k + 1, 5] - xs[5])
+        err_vy_nom.append(x[k + 1, 4] - xs_nom[4])
+        err_vy.append(x[k + 1, 4] - xs[4] + 0.0)
+    rms = lambda v: float(np.sqrt(np.mean(np.square(v))))  # noqa: E731
+    assert rms(err_r_nom) > 2e-3  # the nominal model errs visibly on the plant
+    assert rms(err_r) < 0.05 * rms(err_r_nom)  # true dF + true dr: the next yaw rate (up to sub-stepping)
+    assert rms(err_vy) < 0.5 * rms(err_vy_nom)
