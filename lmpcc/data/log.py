@@ -351,6 +351,21 @@ def validate_time(frame: pd.DataFrame, where: str = "log") -> None:
             raise LogTimeError(f"{where}: step does not increase at row {k + 1} ({step[k + 1]:g} after {step[k]:g})")
 
 
+def _level_changes(x: np.ndarray, k: int, factor: float, window: int = 5) -> bool:
+    """Whether the median magnitude over ``window`` rows after row k differs from the one up to row k by
+    ``factor`` (either way, within 25 %)."""
+    before = np.abs(x[max(0, k - window + 1) : k + 1])
+    after = np.abs(x[k + 1 : k + 1 + window])
+    before, after = before[np.isfinite(before)], after[np.isfinite(after)]
+    if before.size < 2 or after.size < 2:
+        return True  # too short to tell: keep the jump
+    lo, hi = float(np.median(before)), float(np.median(after))
+    if lo <= 0 or hi <= 0:
+        return False
+    ratio = hi / lo
+    return abs(ratio / factor - 1) < 0.25 or abs(ratio * factor - 1) < 0.25
+
+
 def validate_units(frame: pd.DataFrame, where: str = "log", ts: float | None = None) -> None:
     """Each signal within :data:`PLAUSIBLE` of its SI unit, measured and true values of one signal in the
     same unit, no jump by a unit factor inside a column, and (with ``ts``) the sampling interval of the
@@ -389,9 +404,11 @@ def validate_units(frame: pd.DataFrame, where: str = "log", ts: float | None = N
                 r = np.abs(b / a)
                 jump = (np.abs(a) > scale) & (np.abs(b - a) > 2 * scale) & (
                     (np.abs(r / factor - 1) < 0.05) | (np.abs(r * factor - 1) < 0.05))
-            hits = np.flatnonzero(jump)
-            if hits.size:
-                k = int(hits[0])
+            # A unit switch persists; a single sensor outlier (a gyro spike of 15 sigma) does not: keep the
+            # jumps after which the level stays changed by the factor over the next rows.
+            hits = [int(k) for k in np.flatnonzero(jump) if _level_changes(x, int(k), factor)]
+            if hits:
+                k = hits[0]
                 raise LogUnitError(
                     f"{where}: column {prefix + sig!r} jumps from {a[k]:g} to {b[k]:g} between rows {k} and {k + 1}: "
                     f"a factor {r[k]:.3g}, mixed units ({other} and {_SI[sig]}); expected {_SI[sig]} throughout"
