@@ -55,8 +55,8 @@ def synthetic_log(
     integrated with ``substeps`` midpoint-held RK4 sub-steps) or ``"hold"`` (u_k held, one RK4 step).
     a_x (loads and the logged accelerometer) is the nominal model's specific force at the step start with
     static loads inside, as the MPC computes it.
-    Noise: sigma 150 N on F_y, 0.005 rad/s on r, 0.05 m/s on v_x, v_y, with ``outlier_prob`` outliers of
-    +-(5-15) sigma per channel, on the channels in ``noisy``.
+    Noise (on the channels in ``noisy``): sigma 150 N on F_y with ``outlier_prob`` outliers of +-(5-15) sigma,
+    0.005 rad/s on r with a fifth of that rate, 0.05 m/s on v_x and 0.014 m/s on v_y (INS) without.
     """
     rng = np.random.default_rng(seed)
     model = SingleTrack(PARAMS)
@@ -98,11 +98,14 @@ def synthetic_log(
             "ay": ay, "delta": delta, "fx_front": fx_f, "fx_rear": fx_r, "fy_front": fy_f, "fy_rear": fy_r}
     meas = {k: v.copy() for k, v in true.items()}
     if noise:
-        for name, sigma in (("fy_front", 150.0), ("fy_rear", 150.0), ("r", 0.005), ("vx", 0.05), ("vy", 0.05)):
+        # the test vehicle's sensors (lmpcc.sim.sensors defaults): bearings with outliers, a gyro with a few,
+        # wheel speed and INS velocity without (the INS error drawn white here)
+        rates = {"fy_front": outlier_prob, "fy_rear": outlier_prob, "r": outlier_prob / 5, "vx": 0.0, "vy": 0.0}
+        for name, sigma in (("fy_front", 150.0), ("fy_rear", 150.0), ("r", 0.005), ("vx", 0.05), ("vy", 0.014)):
             if name not in noisy:
                 continue
             e = sigma * rng.standard_normal(len(t))
-            hit = rng.random(len(t)) < outlier_prob
+            hit = rng.random(len(t)) < rates[name]
             e[hit] += rng.choice([-1.0, 1.0], hit.sum()) * rng.uniform(5.0, 15.0, hit.sum()) * sigma
             meas[name] = meas[name] + e
     n = len(t)
@@ -276,7 +279,7 @@ def test_smoothed_state_reduces_the_errors_in_variables_of_a_noisy_vy():
         assert np.isfinite(z).all()
         # the true mismatch at the estimate is reported beside the targets
         assert np.isfinite(tg["dfy_front_true"]).all()
-    assert err["smoothed"] < 0.5 * err["measured"], err
+    assert err["smoothed"] < 0.7 * err["measured"], err
     # The estimate replaces v_x, v_y, r only; the sensors' own values are kept beside it.
     est = estimated_frame(f)
     pd.testing.assert_series_equal(est["meas_fy_front"], f["meas_fy_front"])

@@ -216,8 +216,8 @@ def compute_targets(
     frame = estimated_frame(frame, options)
     x = measured_state(frame)
     u = measured_inputs(frame)
-    other = _columns(frame, ("meas_fy_front", "meas_fy_rear", "t", "step"), where)
-    fy_meas, t, step = other[:, 0:2], other[:, 2], other[:, 3]
+    fy_meas = _columns(frame, ("meas_fy_front", "meas_fy_rear"), where)
+    _columns(frame, ("t", "step"), where)  # the one-step prediction needs them: a named error here
     n = len(x)
 
     ok = np.all(np.isfinite(x), axis=1) & np.all(np.isfinite(u), axis=1) & (x[:, 3] >= options.min_speed)

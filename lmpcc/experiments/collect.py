@@ -35,7 +35,13 @@ from pathlib import Path
 from typing import Any
 
 from lmpcc.data.dataset import PAPER_TEST_RUNS, PAPER_TRAIN_RUNS, RunKey
-from lmpcc.experiments.simulate import CONTROLLERS, PLANTS, SCENARIOS, SimulationSpec, add_plant_and_solver_arguments
+from lmpcc.experiments.simulate import (
+    CONTROLLERS,
+    PLANTS,
+    SCENARIOS,
+    SimulationSpec,
+    add_plant_and_solver_arguments,
+)
 from lmpcc.io import write_json
 
 __all__ = ["PAPER_RUNS", "collect", "parse_runs", "register", "run"]
@@ -152,7 +158,7 @@ def format_table(summary: dict[str, Any]) -> str:
         est = r.get("state_estimate") or {}
         vy = est.get("vy_rms")
         lines.append(
-            f"{str(r['folder']):40s} {r['status']:16s} {str(r['passed']):>6s} "
+            f"{r['folder']!s:40s} {r['status']:16s} {r['passed']!s:>6s} "
             f"{'-' if vy is None else f'{1e3 * vy:9.1f} mm/s':>13s}  {r['reason']}"
         )
     return "\n".join(lines)

@@ -113,12 +113,15 @@ class TrainSpec:
         dictionary: ``"fps"`` (farthest-point, default) or ``"random"`` (:meth:`MismatchDataset.dictionary`).
         min_deg_free: lower bound of the Student-t likelihood's nu (>= 2). Near 2 the Gaussian-equivalent
             variance sigma^2 nu / (nu - 2) the MPC propagates grows without bound; e.g. 2.5 caps it at 5 sigma^2.
-        init: starting hyperparameters of the Student-t models (``stp``, ``svgp-t``): ``"gp"`` (default)
-            fits the exact GP on the same points first and starts from its kernel, with sigma^2 set so that
-            the Student-t variance sigma^2 nu / (nu - 2) equals the GP's noise; ``"default"`` starts from
-            the fixed initial values. Measured on the paper's logs: from the fixed values the front-force
-            STP fit stopped at nu ~ 2 with a scale of ~16 N, interpolating a subset of the points, and made
-            the true mismatch worse than no model.
+        init: starting hyperparameters of the Student-t models (``stp``, ``svgp-t``): ``"gp"`` fits the
+            exact GP on the same points first and starts from its kernel, with sigma^2 set so that the
+            Student-t variance sigma^2 nu / (nu - 2) equals the GP's noise; ``"default"`` (default) starts
+            from the fixed initial values; ``"both"`` fits from each and keeps the higher Laplace evidence
+            (which need not be the one that predicts better). On small synthetic logs (240 rows, 25
+            iterations) the GP start made the front channel worse than the fixed one, so it is an option.
+            Measured on the paper's logs: from the fixed values the front-force STP stopped at nu ~ 2 with a
+            16 N scale and made the true mismatch worse than no model (-37 %); from the GP it removed 25 %;
+            but with 10 % bearing outliers the GP itself collapses and a start from it inherits that.
     """
 
     model: str = "stp"
@@ -133,7 +136,7 @@ class TrainSpec:
     deg_free: float = 4.0
     min_deg_free: float = 2.0
     dictionary: str = "fps"
-    init: str = "gp"
+    init: str = "default"
 
     def __post_init__(self) -> None:
         o = type(self).__name__
@@ -179,8 +182,43 @@ def _kernel(expr: str, d: int, feature_names: Sequence[str] | None = None) -> gp
     return build_kernel(expr, names)
 
 
-INITS: tuple[str, ...] = ("gp", "default")
+INITS: tuple[str, ...] = ("both", "gp", "default")
 """Starting points of the Student-t fits (:attr:`TrainSpec.init`)."""
+
+
+def _fit_student_t_aware(spec: TrainSpec, model: torch.nn.Module, dataset: Any, idx: np.ndarray, name: str,
+                         inducing: np.ndarray | None, progress: bool) -> tuple[Any, Any, Any, int]:
+    """Fit ``model`` from the start(s) of ``spec.init`` (Student-t models) and return (model, record,
+    warm-start record, trial mode-search failures) of the fit with the higher objective."""
+    import warnings
+
+    from lmpcc.models import fit
+    from lmpcc.models.laplace import LaplaceConvergenceWarning
+
+    starts = ["default"]
+    if spec.model in ("stp", "svgp-t"):
+        starts = {"both": ["gp", "default"], "gp": ["gp"], "default": ["default"]}[spec.init]
+    z, y = dataset.features[idx], dataset.target(name)[idx]
+    best: tuple[Any, Any, Any, int] | None = None
+    for k, start in enumerate(starts):
+        m = model if k == 0 else build_model(spec, z, y, inducing, dataset.spec.names)
+        warm = warm_start_from_gp(m, spec, z, y, dataset.spec.names) if start == "gp" else None
+        # Mode-search failures at trial hyperparameters are part of the search (the objective rejects
+        # them); they are counted, not printed. Only a failure at the final values fails the channel.
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", LaplaceConvergenceWarning)
+            rec = fit(m, optimizer=spec.optimizer, max_iter=spec.max_iter, restarts=spec.restarts,
+                      progress=progress, seed=spec.seed)
+        failures = sum(issubclass(w.category, LaplaceConvergenceWarning) for w in caught)
+        warm = {**(warm or {}), "start": start, "log_marginal_likelihood": float(rec.best_value)}
+        if best is None or (math.isfinite(rec.best_value) and rec.best_value > best[1].best_value):
+            if best is not None:
+                warm["other_start"] = best[2]
+            best = (m, rec, warm, failures)
+        else:
+            best[2]["other_start"] = warm
+    assert best is not None
+    return best
 
 
 def warm_start_from_gp(model: torch.nn.Module, spec: TrainSpec, z: np.ndarray, y: np.ndarray,
@@ -592,12 +630,7 @@ def train(dataset: MismatchDataset, spec: TrainSpec, params: VehicleParams, opti
     """Fit one model per channel of ``spec.channels`` on ``dataset`` (module docstring).
 
     ``log`` receives one line per fitted channel; ``progress`` shows the optimiser's progress bar."""
-    import warnings
-
     import torch
-
-    from lmpcc.models import fit
-    from lmpcc.models.laplace import LaplaceConvergenceWarning
 
     if len(dataset) == 0:
         raise ValueError("train: the data set is empty (no log row has finite features and targets)")
@@ -614,17 +647,9 @@ def train(dataset: MismatchDataset, spec: TrainSpec, params: VehicleParams, opti
         torch.manual_seed(spec.seed)
         model = build_model(spec, dataset.features[idx], dataset.target(name)[idx], inducing,
                             feature_names=dataset.spec.names)
-        warm = None
-        if spec.init == "gp" and spec.model in ("stp", "svgp-t"):
-            warm = warm_start_from_gp(model, spec, dataset.features[idx], dataset.target(name)[idx],
-                                      dataset.spec.names)
         try:
-            # Mode-search failures at trial hyperparameters are part of the search (the objective rejects
-            # them); they are counted, not printed. Only a failure at the final values fails the channel.
-            with warnings.catch_warnings(record=True) as trial_warnings:
-                warnings.simplefilter("always", LaplaceConvergenceWarning)
-                rec = fit(model, optimizer=spec.optimizer, max_iter=spec.max_iter, restarts=spec.restarts,
-                          progress=progress, seed=spec.seed)
+            model, rec, warm, trial_failures = _fit_student_t_aware(spec, model, dataset, idx, name, inducing,
+                                                                    progress)
         except (RuntimeError, ValueError, torch.linalg.LinAlgError) as exc:
             records[name] = {"n": int(idx.size), "n_available": int(valid.size), "converged": False,
                              "failed": True, "message": f"fit raised {type(exc).__name__}: {exc}", "note": ""}
@@ -647,7 +672,7 @@ def train(dataset: MismatchDataset, spec: TrainSpec, params: VehicleParams, opti
             "failed": failed,
             "message": str(rec.message) + (f"; {why}" if why else ""),
             "note": note,
-            "trial_mode_failures": sum(issubclass(w.category, LaplaceConvergenceWarning) for w in trial_warnings),
+            "trial_mode_failures": trial_failures,
             "warm_start": warm,
         }
         state = "FAILED" if failed else ("converged" if rec.converged else "NOT converged")
@@ -748,8 +773,9 @@ def register(subparsers: Any) -> None:
                         "each summand gets one output scale, e.g. "
                         "\"matern52[alpha_front,alpha_rear] + linear[vx]\"")
     p.add_argument("--n-dict", type=int, default=300, help="dictionary / inducing points per channel (default 300)")
-    p.add_argument("--init", choices=INITS, default="gp",
-                   help="Student-t models: start from the exact GP's fit (gp, default) or from fixed values")
+    p.add_argument("--init", choices=INITS, default="default",
+                   help="Student-t models: start from fixed values (default), from the exact GP's fit (gp; "
+                        "better on the paper's logs, see README), or from both keeping the higher evidence")
     p.add_argument("--dictionary", choices=DICTIONARY_METHODS, default="fps",
                    help="dictionary selection: fps (farthest-point in standardised z, default) or random")
     p.add_argument("--channels", nargs="+", choices=TARGET_NAMES, default=list(TARGET_NAMES),
