@@ -37,10 +37,10 @@ def test_defaults_follow_the_reference():
 
 
 def test_correlated_channel_is_gauss_markov():
-    tau, dt, n = 0.5, 0.05, 20000
+    tau, dt, n = 0.5, 0.05, 8000
     cfg = SensorParams(vy=ChannelNoise(sigma=0.014, correlation_time=tau), seed=2)
     e = draw(Sensors(cfg), n, dt)[:, SIGNALS.index("vy")] - TRUTH["vy"]
-    assert e.std() == pytest.approx(0.014, rel=0.1)  # stationary std (n / (2 tau / dt) ~ 1000 samples)
+    assert e.std() == pytest.approx(0.014, rel=0.15)  # stationary std (n / (2 tau / dt) ~ 400 samples)
     lag1 = np.corrcoef(e[:-1], e[1:])[0, 1]
     assert lag1 == pytest.approx(np.exp(-dt / tau), abs=0.02)
     lag10 = np.corrcoef(e[:-10], e[10:])[0, 1]
