@@ -189,12 +189,15 @@ def test_mismatch_hook_enters_the_prediction():
 
 
 def test_variance_hook_propagates_sigma():
+    """Sigma of (v_y, r) is carried by 3 stage-wise states: the stage dynamics propagate it with the
+    Jacobians of the stage map (checked by finite differences) and the cost penalises it over N_prob."""
     sig2 = np.array([4e4, 9e4])  # (200 N)^2, (300 N)^2
     xs, us = ca.SX.sym("x", 6), ca.SX.sym("u", 3)
     hook = VarianceHook(ca.Function("v", [xs, us], [ca.DM(sig2)]))
     path = ReferencePath([0.0, 100.0], [0.0, 0.0])
     prm = MPCCParams(horizon=6, n_prob=4, weights=MPCCWeights(q_sigma_vy=1.0, q_sigma_r=2.0))
     form = MPCCFormulation(SingleTrack(VEH), path, prm, uncertainty=hook)
+    assert form.nx == 13 and form.state_names[-3:] == ("sigma_vy_vy", "sigma_vy_r", "sigma_r_r")
     N = prm.horizon
     X = np.zeros((N + 1, 10))
     X[:, 3] = 15.0
@@ -203,7 +206,31 @@ def test_variance_hook_propagates_sigma():
     X[:, 4], X[:, 5], X[:, 7] = 0.1, 0.05, 0.02
     U = np.zeros((N, 4))
     U[:, 3] = 15.0
-    w = form.pack(X, U)
+    # numpy reference: finite-difference Jacobians of the stage map, Sigma_{k+1} = A S A' + B Sd B'
+    S, expect, sig3 = np.zeros((2, 2)), 0.0, [np.zeros(3)]
+    idx = [4, 5]
+    for k in range(N):
+        if k < prm.n_prob:
+            h = 1e-6
+            A = np.zeros((2, 2))
+            for j, i in enumerate(idx):
+                e = np.zeros(10)
+                e[i] = h
+                A[:, j] = (
+                    np.asarray(form.stage_map(X[k] + e, U[k], np.zeros(0))).ravel()[idx]
+                    - np.asarray(form.stage_map(X[k] - e, U[k], np.zeros(0))).ravel()[idx]
+                ) / (2 * h)
+            Bd = np.asarray(form.variance_jac(X[k], U[k], np.zeros(0))[1])
+            S = A @ S @ A.T + Bd @ np.diag(sig2) @ Bd.T
+            expect += 1.0 * S[0, 0] + 2.0 * S[1, 1]
+        sig3.append(np.array([S[0, 0], S[0, 1], S[1, 1]]))
+    Xf = np.hstack([X, np.array(sig3)])
+    # the gap of the Sigma states is zero on this trajectory
+    for k in range(N):
+        dyn = form.stage_dynamics if k < prm.n_prob else form.stage_dynamics_hold
+        got = np.asarray(dyn(Xf[k], U[k], np.zeros(0))).ravel()[10:]
+        np.testing.assert_allclose(got, Xf[k + 1, 10:], rtol=1e-6, atol=1e-14)
+    w = form.pack(Xf, U)
     weights = {n: float(getattr(prm.weights, n)) for n in MPCCWeights.__dataclass_fields__}
     p = form.parameters(
         X[0],
@@ -214,22 +241,6 @@ def test_variance_hook_propagates_sigma():
         theta_bar=X[:, 6],
     )
     value = float(np.asarray(form.cost_terms(w, p)).ravel()[COST_TERMS.index("variance")])
-    # numpy reference: finite-difference Jacobians of the stage map, Sigma_{k+1} = A S A' + B Sd B'
-    S, expect = np.zeros((2, 2)), 0.0
-    idx = [4, 5]
-    for k in range(prm.n_prob):
-        h = 1e-6
-        A = np.zeros((2, 2))
-        for j, i in enumerate(idx):
-            e = np.zeros(10)
-            e[i] = h
-            A[:, j] = (
-                np.asarray(form.stage_map(X[k] + e, U[k], np.zeros(0))).ravel()[idx]
-                - np.asarray(form.stage_map(X[k] - e, U[k], np.zeros(0))).ravel()[idx]
-            ) / (2 * h)
-        Bd = np.asarray(form.variance_jac(X[k], U[k], np.zeros(0), np.zeros(0))[1])
-        S = A @ S @ A.T + Bd @ np.diag(sig2) @ Bd.T
-        expect += 1.0 * S[0, 0] + 2.0 * S[1, 1]
     assert value == pytest.approx(expect, rel=1e-5)
     # B_d is the sensitivity of the stage map to [dF_yF, dF_yR]: check it by finite differences of a
     # formulation whose mismatch is a per-stage parameter
@@ -238,7 +249,7 @@ def test_variance_hook_propagates_sigma():
         ca.Function("d", [xs, us, ps], [ps]), n_params=3, parameters=lambda X, U: np.zeros((len(U), 3))
     )
     form_d = MPCCFormulation(SingleTrack(VEH), path, MPCCParams(horizon=6, n_prob=4), mismatch=param_hook)
-    Bd0 = np.asarray(form.variance_jac(X[0], U[0], np.zeros(0), np.zeros(0))[1])
+    Bd0 = np.asarray(form.variance_jac(X[0], U[0], np.zeros(0))[1])
     fd = np.zeros((2, 2))
     for j in range(2):
         e = np.zeros(3)

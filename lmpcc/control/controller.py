@@ -43,6 +43,7 @@ from lmpcc.control.mpcc import (
     NX,
     STATE_NAMES,
     WEIGHT_NAMES,
+    LearnedHook,
     MismatchHook,
     MPCCFormulation,
     VarianceHook,
@@ -95,6 +96,11 @@ class ControlResult:
         wall_time: wall time of the whole call (projection, parameters, solve) [s].
         solve_cpu_time: process CPU time of the solver call [s].
         infeasibility: largest constraint violation of the solver's result (scaled units; NaN if none).
+        learned_mean: (N, 3) learned mismatch [dF_yF N, dF_yR N, dr rad/s] at the stages of the plan in use
+            (as the NLP saw it; empty without a learned hook).
+        sigma: (N+1, 3) propagated [S_vv, S_vr, S_rr] of (v_y, r) along the plan [(m/s)^2, m/s rad/s,
+            (rad/s)^2] (empty without a variance).
+        hook_time: wall time of the learned parameters' refresh [s] (part of ``wall_time``).
     """
 
     command: Command
@@ -113,6 +119,9 @@ class ControlResult:
     wall_time: float = 0.0
     solve_cpu_time: float = 0.0
     infeasibility: float = math.nan
+    learned_mean: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    sigma: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    hook_time: float = 0.0
 
 
 class ControllerFailure(RuntimeError):
@@ -155,7 +164,9 @@ class MPCCController:
     Args:
         model: prediction model (see :class:`lmpcc.control.mpcc.PredictionModel`).
         params: MPCC parameters (defaults: vehicle-mpcc.md §7).
-        mismatch, uncertainty: L-MPCC hooks (None for the baseline).
+        mismatch, uncertainty: the older pair of L-MPCC hooks (None for the baseline).
+        learned: the learned door (:class:`lmpcc.control.learned.LearnedHook`) -- the L-MPCC; give it or the
+            pair, not both.
         name: label for logs.
         path_resolution: arc-length spacing of the reference spline [m].
         path_method: ``"pchip"`` (default; no overshoot between gate centres) or ``"cubic"``.
@@ -166,7 +177,11 @@ class MPCCController:
     reference path means a rebuild.
     """
 
-    state_names = STATE_NAMES
+    @property
+    def state_names(self) -> tuple[str, ...]:
+        """Names of the predicted states (10, or 13 with the Sigma states)."""
+        f = self.formulation
+        return f.state_names if f is not None else STATE_NAMES
 
     def __init__(
         self,
@@ -175,6 +190,7 @@ class MPCCController:
         mismatch: MismatchHook | None = None,
         uncertainty: VarianceHook | None = None,
         *,
+        learned: LearnedHook | None = None,
         name: str = "mpcc",
         path_resolution: float = 0.5,
         path_method: str = "pchip",
@@ -194,6 +210,7 @@ class MPCCController:
         self.model = model
         self.mismatch = mismatch
         self.uncertainty = uncertainty
+        self.learned = learned
         self.name = name
         self.path_resolution = path_resolution
         self.path_method = path_method
@@ -212,7 +229,10 @@ class MPCCController:
     def build(self, path: ReferencePath) -> None:
         """Build the formulation and the solver for ``path`` (called by :meth:`reset`)."""
         self.path = path
-        self.formulation = MPCCFormulation(self.model, path, self.params, self.mismatch, self.uncertainty)
+        self.formulation = MPCCFormulation(
+            self.model, path, self.params, self.mismatch, self.uncertainty, learned=self.learned
+        )
+        self._mean_map = self.formulation.mismatch_function.map(self.formulation.N)
         f = self.formulation
         self.solver = NLPSolver(f.nlp, f.lbg, f.ubg, self.params.solver, f.structure)
 
@@ -252,6 +272,7 @@ class MPCCController:
         self._lam: tuple[np.ndarray, np.ndarray] | None = None
         self._theta: float | None = None
         self._X = None
+        self._pl = None
         x0 = self._initial_state(measurement)
         self._X, self._U, self._S = self._initial_guess(x0)
 
@@ -313,7 +334,7 @@ class MPCCController:
         xr, yr = self.path.position(th)
         phi = self.path.heading(th)
         phi = phi + 2.0 * math.pi * np.round((x0[IPSI] - phi[0]) / (2.0 * math.pi))
-        Xg = np.zeros((N + 1, NX))
+        Xg = np.zeros((N + 1, f.nx))
         Xg[:, IX], Xg[:, IY], Xg[:, IPSI] = xr, yr, phi
         Xg[:, IVX] = v
         Xg[:, ITHETA] = th
@@ -324,16 +345,19 @@ class MPCCController:
         )
         Xg[:, IFXF] = x0[IFXF]
         Xg[:, IFXR] = x0[IFXR]
-        Xg[0] = x0
+        Xg[0, :NX] = x0
         Ug = np.zeros((N, 4))
         Ug[:, IVTHETA] = v
         return Xg, Ug, np.zeros((N, f.ns))
 
     def _shift(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The previous plan advanced by one stage; the last stage repeats the last input."""
+        """The previous plan advanced by one stage; the last stage repeats the last input and is predicted
+        with the last stage's learned parameters of the previous call (mean included)."""
         f = self.formulation
         X, U, S = self._X, self._U, self._S
-        x_last = np.asarray(f.stage_map(X[-1], U[-1], np.zeros(f.n_md))).reshape(-1)
+        pl = np.zeros(f.n_lp) if self._pl is None else self._pl[-1]
+        dyn = f.stage_dynamics if f.N - 1 < f.params.n_prob else f.stage_dynamics_hold
+        x_last = np.asarray(dyn(X[-1], U[-1], pl)).reshape(-1)
         Xs = np.vstack([X[1:], x_last[None, :]])
         Us = np.vstack([U[1:], U[-1:]])
         Ss = np.vstack([S[1:], S[-1:]]) if S.size else S
@@ -348,11 +372,12 @@ class MPCCController:
         stages = lam_x[: N * ss].reshape(N, ss)
         lx = np.concatenate([stages[1:].reshape(-1), stages[-1], lam_x[N * ss :]])
         # g = [gap_0, init, path_0, gap_1, path_1, ...]: drop the init block, shift, put it back
-        b = NX + f.ng_path
-        init = lam_g[NX : 2 * NX]
-        gst = np.concatenate([lam_g[:NX], lam_g[2 * NX :]]).reshape(N, b)
+        nx = f.nx
+        b = nx + f.ng_path
+        init = lam_g[nx : 2 * nx]
+        gst = np.concatenate([lam_g[:nx], lam_g[2 * nx :]]).reshape(N, b)
         gst = np.vstack([gst[1:], gst[-1:]])
-        lg = np.concatenate([gst[0, :NX], init, gst[0, NX:], gst[1:].reshape(-1)])
+        lg = np.concatenate([gst[0, :nx], init, gst[0, nx:], gst[1:].reshape(-1)])
         return lx, lg
 
     def _weights(self, lam: float) -> dict[str, float]:
@@ -363,10 +388,12 @@ class MPCCController:
             out["q_obs"] = w.q_obs * lam
         return out
 
-    def _hook_params(self, hook: Any, X: np.ndarray, U: np.ndarray) -> np.ndarray | None:
-        if hook is None or hook.n_params == 0:
+    def _learned_params(self, X: np.ndarray, U: np.ndarray) -> np.ndarray | None:
+        """(N, n_lp) learned parameters at the stages of the plan X (N+1, nx), U (N, 4), or None."""
+        f = self.formulation
+        if f.hook is None or f.n_lp == 0:
             return None
-        return np.asarray(hook.parameters(X[:-1], U), dtype=float)
+        return f.hook.stage_parameters(X[:-1, :NX], U)
 
     # ------------------------------------------------------------------------------------------------
     @property
@@ -406,7 +433,9 @@ class MPCCController:
         x0 = self._initial_state(measurement)
         Xs, Us, Ss = self._shift()
         Xw = Xs.copy()
-        Xw[0] = x0
+        Xw[0, :NX] = x0
+        if f.nx > NX:
+            Xw[0, NX:] = 0.0  # Sigma_0 = 0
         veh = self.vehicle
         self._update_obstacles(float(x0[IX]))
         ttc = costs.time_to_collision(x0[IX], x0[IY], x0[IVX], self._known, veh.length, veh.width)
@@ -415,16 +444,17 @@ class MPCCController:
         theta_bar = np.clip(Xs[:, ITHETA] - Xs[0, ITHETA] + x0[ITHETA], 0.0, self.path.length)
         Xw[:, ITHETA] = theta_bar
         edges = costs.edge_slots(self.edges, Xw[:, IX], prm.max_edges, 0.5 * veh.length)
-        p = f.parameters(
-            x0,
-            self.v_ref,
-            self._weights(lam),
-            self._obstacle_slots,
-            edges,
-            self._hook_params(self.mismatch, Xw, Us),
-            self._hook_params(self.uncertainty, Xw, Us),
-            theta_bar,
-        )
+        t_hook = time.perf_counter()
+        try:
+            pl = self._learned_params(Xw, Us)
+        except Exception as exc:  # noqa: BLE001 -- a broken refresh keeps the previous stage parameters
+            if self._pl is None:
+                raise
+            pl = np.vstack([self._pl[1:], self._pl[-1:]])
+            self._last_status = f"hook: {type(exc).__name__}: {exc}"
+        hook_time = time.perf_counter() - t_hook
+        self._pl = pl
+        p = f.parameters(x0, self.v_ref, self._weights(lam), self._obstacle_slots, edges, pl, theta_bar)
         lbw, ubw = f.bounds(self.v_ref, theta_bar)
         w0 = np.clip(f.pack(Xw, Us, Ss), lbw, ubw)
         duals = self._shift_duals()
@@ -474,6 +504,11 @@ class MPCCController:
         self._last_command = cmd
         self._theta = float(self._X[1, ITHETA])
         terms = np.asarray(f.cost_terms(w_used, p)).reshape(-1)
+        learned_mean = np.zeros((0, 3))
+        if f.hook is not None:
+            plm = np.zeros((f.N, 0)) if pl is None else pl
+            learned_mean = np.asarray(self._mean_map(self._X[:-1, :NX].T, plm.T), dtype=float).T
+        sigma = self._X[:, NX:].copy() if f.nx > NX else np.zeros((0, 3))
         result = ControlResult(
             command=Command(*(float(v) for v in cmd)),
             status=status,
@@ -491,6 +526,9 @@ class MPCCController:
             wall_time=time.perf_counter() - t_call,
             solve_cpu_time=float(out.cpu_time) if out is not None else 0.0,
             infeasibility=float(out.infeasibility) if out is not None else math.nan,
+            learned_mean=learned_mean,
+            sigma=sigma,
+            hook_time=hook_time,
         )
         if self._failures >= prm.solver.max_consecutive_failures:
             raise ControllerFailure(
@@ -523,9 +561,12 @@ class MPCCController:
                 ]
             )
         d = None
-        if self.mismatch is not None and self.mismatch.n_params == 0:
-            out = self.mismatch.function(x6, u3)
-            d = np.asarray(out[0] if isinstance(out, (list, tuple)) else out, dtype=float).reshape(-1)
+        f = self.formulation
+        if f is not None and f.hook is not None:
+            # the learned mean as the NLP's stage 0 sees it (linearised: this call's stage-0 parameters)
+            p0 = None if not f.n_lp or self._pl is None else self._pl[0]
+            mean, _ = f.hook.evaluate(x6, u3, p0)
+            d = np.asarray(mean, dtype=float).reshape(-1)
         # the load transfer as the NLP computes it (the model's own a_x), not the measured a_x
         ax = self.formulation._ax(x6, u3, d) if self.formulation is not None else None
         fy_f, fy_r = fn(x6, u3, None if ax is None else float(ax))

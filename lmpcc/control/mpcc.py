@@ -1,51 +1,48 @@
-"""The MPCC optimal-control problem, written once, with hooks for learned mismatch and variance models.
+"""The MPCC optimal-control problem, described per stage, with one door for learned terms.
 
-Augmented state and input (vehicle-mpcc.md §1):
+Stage variables (vehicle-mpcc.md §1, §8):
 
-    x = [X, Y, psi, v_x, v_y, r, theta, delta, F_x,F, F_x,R]     (10)
-    u = [delta_dot, F_x,F_dot, F_x,R_dot, v_theta]              (4)
+    x = [X, Y, psi, v_x, v_y, r, theta, delta, F_x,F, F_x,R (, S_vv, S_vr, S_rr)]     (10, or 13 with Sigma)
+    u = [delta_dot, F_x,F_dot, F_x,R_dot, v_theta]                                   (4)
+    s = slacks of the soft constraints at x_k (>= 0)                                 (ns)
 
-The body part follows the prediction model's ``rhs(x6, [delta, F_xF, F_xR], d, ax)`` (paper eq. 1); the
-rest is theta_dot = v_theta, delta_dot, F_x_dot. One explicit RK4 step per stage of length T_s, with u
-and the mismatch d_k held over the stage:
+and per-stage parameters p_k (scene: weights, v_ref, obstacles, the edges and path model at stage k; and
+the learned hook's p_k). The OCP, in the form acados describes it:
 
-    x_{k+1} = RK4(f(., u_k, d_k, a_x,k), x_k, T_s),    d_k = mismatch(x_k, u_k) (zero for the baseline),
+- **dynamics** ``x_{k+1} = F(x_k, u_k, p_k)`` (:meth:`MPCCFormulation.stage_dynamics`): one explicit RK4
+  step of length T_s of the body model ``rhs(x6, [delta, F_xF, F_xR], d_k, a_x,k)`` (paper eq. 1) with
+  theta_dot = v_theta and the actuator rates, d_k = the learned mean at (x_k, u_k) held over the stage,
+  a_x,k the *nominal* model's a_x at the stage start (the loads the targets use), plus the model's
+  per-step correction e_r dr (Delta r placement ``"stage"``); with a variance, the 3 unique entries of
+  Sigma over [v_y, r] follow ``Sigma_{k+1} = A_k Sigma_k A_k^T + B_k diag(var_k) B_k^T`` for
+  k < N_prob and are held after (:mod:`lmpcc.control.uncertainty`), A_k, B_k the Jacobians of the body
+  stage map with respect to [v_y, r] and [dF_yF, dF_yR] (``MPCCParams.sigma_jacobian``);
+- **stage constraints** ``h(x_k, s_k, p_k) >= 0`` (:meth:`MPCCFormulation.stage_constraints`): friction
+  limits |F_x,i| <= friction_fraction mu F_z,i (kN), soft obstacle rows a_j (h_j(p_i) - 1) + s_j >= 0 for
+  each body disc centre p_i, soft edge rows a d_f/r + s_e >= 0 (front and rear corner, one slack), and
+  optionally the soft friction circle F_x,i^2 + (F_y,i + dF_y,i)^2 <= (mu F_z,i)^2 (+ s, kN^2); an inactive
+  slot (a = 0) gets a constant offset so that its row never duplicates the bound s >= 0; the friction
+  rows of x_0 are kept but not enforced (x_0 is measured);
+- **stage cost** ``l(x_k, u_k, s_k, p_k)`` (:meth:`MPCCFormulation.stage_cost`), paper eq. (2): the input
+  and slack terms of stage k (k = 0..N-1) and the state terms of x_k (k = 1..N; x_0 is fixed)
 
-with d_k and the load-transfer acceleration a_x,k evaluated at the stage start and held over the step.
+      q_con,eff e_Con^2 + q_lag e_Lag^2 + q_vel (v_x - v_ref)^2 + q_obs,eff mean_i e_Obs,j(p_i)^2
+      + q_edge mean_{f,r} e_Edg,k^2 + [1 <= k <= N_prob] (q_sigma_vy S_vv + q_sigma_r S_rr)
+      + q_steer_rate delta_dot^2 + q_fx_rate (F_xF_dot^2 + F_xR_dot^2) + q_v_theta (v_theta - v_x)^2
+      + q_fx (F_xF^2 + F_xR^2) + slack_quadratic |s|^2 + slack_linear sum s
+        (edge slacks x edge_slack_factor: the explicit obstacle-vs-edge rule, ``MPCCParams``)
 
-Constraints are ordered stage by stage, ``[gap_0, x_0 - x_meas, path_0, gap_1, path_1, ...]`` with
-gap_k = x_{k+1} - F(x_k, u_k) (the form FATROP detects) and path_k the friction and soft constraints at stage k.
-Decision variables, stage by stage (the order FATROP/HPIPM expect):
-``w = [x_0, u_0, s_0, x_1, u_1, s_1, ..., x_{N-1}, u_{N-1}, s_{N-1}, x_N]`` in scaled units
-(forces in kN, force rates in 10 kN/s), with s_k >= 0 the slacks of the soft constraints at x_k.
+  with the terminal cost = the state terms at x_N. Obstacle and edge expressions are written once
+  (:meth:`_obstacle_rows`, :meth:`_edge_rows`) and used by both the constraints and the cost.
 
-Cost (paper eq. 2), i = 1..N on the states and i = 0..N-1 on the inputs:
+The solver layer stacks N copies: constraints ordered stage by stage,
+``[gap_0, x_0 - x_meas, h_0, gap_1, h_1, ...]`` with gap_k = x_{k+1} - F(x_k, u_k, p_k) (the form
+FATROP detects), decision variables ``w = [x_0, u_0, s_0, ..., x_{N-1}, u_{N-1}, s_{N-1}, x_N]`` in scaled
+units (forces in kN, force rates in 10 kN/s, Sigma in 1e-3 units), and :attr:`structure` gives HPIPM the
+block sizes.
 
-    J = sum_i [ q_obs,eff sum_j a_j e_Obs,j^2 + q_edge sum_k a_k e_Edg,k^2 + q_con,eff e_Con^2 + q_lag e_Lag^2
-               + q_vel (v_x - v_ref)^2 ]
-      (e_Edg,k^2: the mean over the front and rear corners on the edge's side)
-      + sum_k [ q_steer_rate delta_dot_k^2 + q_fx_rate (F_xF_dot_k^2 + F_xR_dot_k^2) + q_v_theta (v_theta,k - v_x,k)^2
-               + q_fx (F_xF,k^2 + F_xR,k^2)
-               + sum (slack_quadratic s_k^2 + slack_linear s_k) ]
-      + sum_{j=1..N_prob} (q_sigma_vy Sigma_j[0,0] + q_sigma_r Sigma_j[1,1])      (only with a variance hook)
-
-with a_j the active flags. Constraints: x_0 = measured x (equality on a parameter), the dynamics, the bounds
-|delta| <= delta_max, |delta_dot| <= rate_max, F_x,F in [-, 0], F_x,R <= drive_max, |F_x_dot| <= rate_max,
-v_x >= vx_min, 0 <= v_theta <= factor v_ref (set per call in the variable bounds), the friction limits
-|F_x,i| <= friction_fraction mu F_z,i (as stage constraints, F_z with load transfer), the soft obstacle
-constraints a_j (h_j(p_i) - 1) + s >= 0 for each body disc centre p_i (one slack per obstacle; the cost
-term is the mean of e_Obs^2 over the discs; :mod:`lmpcc.control.costs`) and soft edge constraints a_k d_k,f/r + s >= 0 (front and rear corner,
-one slack) at x_0..x_{N-1} (an inactive slot, a = 0, gets a constant offset instead so that its row never
-duplicates the bound s >= 0), and optionally the soft friction circle
-F_x,i^2 + (F_y,i + dF_y,i)^2 <= (mu F_z,i)^2 (+ s, in kN^2). The friction rows of x_0 are kept but not
-enforced (x_0 is measured).
-
-With a variance hook, Sigma over s = [v_y, r] follows Sigma_{k+1} = A_k Sigma_k A_k^T + B_d,k Sigma_d,k B_d,k^T
-from Sigma_0 = 0 over the first N_prob stages (vehicle-mpcc.md §8), with A_k and B_d,k the CasADi
-Jacobians of the RK4 stage map, so Sigma is symbolic in the decision variables.
-
-All weights, v_ref, the obstacles, the per-stage edges and (default) the local path model are NLP
-parameters, so the solver is built once and, with the local path model, reused for any scenario.
+All weights, v_ref, the obstacles, the per-stage edges, the local path model and the learned parameters
+are NLP parameters, so the solver is built once and reused for any scenario.
 """
 
 from __future__ import annotations
@@ -58,8 +55,10 @@ import casadi as ca
 import numpy as np
 
 from lmpcc.control import costs
+from lmpcc.control.learned import LearnedHook, combine_hooks
 from lmpcc.control.params import MPCCParams, MPCCWeights
 from lmpcc.control.path import LOCAL_FIELDS, ReferencePath, local_errors
+from lmpcc.control.uncertainty import N_SIGMA, SIGMA_NAMES, propagate
 from lmpcc.vehicle.integrators import rk4_step
 from lmpcc.vehicle.params import VehicleParams
 
@@ -70,6 +69,7 @@ __all__ = [
     "NX",
     "STATE_NAMES",
     "WEIGHT_NAMES",
+    "LearnedHook",
     "MPCCFormulation",
     "MismatchHook",
     "PredictionModel",
@@ -81,6 +81,7 @@ INPUT_NAMES = ("delta_dot", "fx_front_dot", "fx_rear_dot", "v_theta")
 IX, IY, IPSI, IVX, IVY, IR, ITHETA, IDELTA, IFXF, IFXR = range(10)
 IDDELTA, IDFXF, IDFXR, IVTHETA = range(4)
 NX, NU = 10, 4
+"""Body + path + actuator states (the Sigma states, when present, follow at NX..NX+2)."""
 WEIGHT_NAMES = tuple(f.name for f in fields(MPCCWeights))
 """Weight names in the order of the NLP's weight parameters (the fields of :class:`MPCCWeights`)."""
 COST_TERMS = (
@@ -101,8 +102,9 @@ COST_TERMS = (
 # far from active, instead of the row s >= 0 that would duplicate the slack's bound (degenerate for IPOPT).
 _OFF = 10.0
 
-# Decision-variable scaling: physical = scale * scaled. Forces in kN, force rates in 10 kN/s.
+# Decision-variable scaling: physical = scale * scaled. Forces in kN, force rates in 10 kN/s, Sigma in 1e-3.
 _X_SCALE = np.array([1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1e3, 1e3])
+_SIGMA_SCALE = 1e-3
 _U_SCALE = np.array([1.0, 1e4, 1e4, 1.0])
 
 
@@ -114,7 +116,8 @@ class PredictionModel(Protocol):
     d = [dF_yF, dF_yR, dr] (or None), ax [m/s^2] (or None: static loads), and return the 6x1 derivative.
     ``params`` are the vehicle parameters (geometry, friction, limits). ``normal_loads(ax)`` and
     ``lateral_forces(x, u, ax)`` are used by the friction constraints when present;
-    ``longitudinal_acceleration(x, u, d, ax)`` by the load transfer.
+    ``longitudinal_acceleration(x, u, d, ax)`` by the load transfer; ``stage_correction(d)`` (6-vector)
+    is added after each RK4 step.
     """
 
     params: VehicleParams
@@ -124,15 +127,13 @@ class PredictionModel(Protocol):
 
 @dataclass(frozen=True)
 class MismatchHook:
-    """Learned model mismatch d_k = mean(x_k, u_k[, p_k]) added to the prediction model (L-MPCC).
+    """A learned mean alone (d_k = mean(x_k, u_k[, p_k])); kept for the older two-hook API: the
+    formulation turns it, with an optional :class:`VarianceHook`, into one :class:`LearnedHook`.
 
     Attributes:
-        function: CasADi function with inputs ``(x6, u3)`` or ``(x6, u3, p)`` returning the 3x1 mismatch
-            ``[dF_yF, dF_yR, dr]`` (an exported posterior mean composed with the feature map).
-        n_params: length of the per-stage parameter vector p (0 for a closed-form mean; e.g. the
-            coefficients of a per-stage Taylor model refreshed every call).
-        parameters: ``parameters(states (N, 10), inputs (N, 4)) -> (N, n_params)``, evaluated by the
-            controller on the shifted previous plan before each solve; required when n_params > 0.
+        function: CasADi function ``(x6, u3[, p])`` returning the 3x1 ``[dF_yF, dF_yR, dr]``.
+        n_params: length of the per-stage parameter vector p (0 for a closed form).
+        parameters: ``parameters(states (N, 10), inputs (N, 4)) -> (N, n_params)``.
     """
 
     function: ca.Function
@@ -145,12 +146,8 @@ class MismatchHook:
 
 @dataclass(frozen=True)
 class VarianceHook:
-    """Predictive variance of the lateral tyre forces for the uncertainty propagation (§8).
-
-    Attributes:
-        function: CasADi function ``(x6, u3)`` or ``(x6, u3, p)`` -> 2x1 ``[sigma^2_FyF, sigma^2_FyR]`` [N^2].
-        n_params, parameters: as in :class:`MismatchHook`.
-    """
+    """Predictive variances ``(x6, u3[, p]) -> [sigma^2_FyF, sigma^2_FyR]`` [N^2] alone (older API; see
+    :class:`MismatchHook`)."""
 
     function: ca.Function
     n_params: int = 0
@@ -188,12 +185,13 @@ class MPCCFormulation:
             oracle wrapping the plant's physics with the same ``rhs`` signature.
         path: the reference path.
         params: horizon, weights and options.
-        mismatch: learned mean hook (None: the nominal model, d = 0).
-        uncertainty: variance hook for the propagated-Sigma cost (None: no variance cost).
+        learned: the learned door (:class:`lmpcc.control.learned.LearnedHook`); None: the nominal model.
+        mismatch, uncertainty: the older pair of hooks (combined into one ``learned`` hook).
 
     Attributes (after construction): ``nlp`` (dict x, p, f, g for ``casadi.nlpsol``), ``lbg``, ``ubg``,
-    ``n_w``, ``n_p``, the index helpers, and the functions ``stage_map`` (one RK4 step of the augmented
-    model), ``cost_terms`` and ``unpack``.
+    ``n_w``, ``n_p``, ``nx`` (10, or 13 with the Sigma states), ``state_names``, the index helpers, and
+    the functions ``stage_map`` (the 10-state RK4 step), ``stage_dynamics`` (the full stage, Sigma
+    included), ``mismatch_function``, ``variance_jac``, ``cost_terms``, ``stage_cost_terms``.
     """
 
     def __init__(
@@ -201,8 +199,10 @@ class MPCCFormulation:
         model: Any,
         path: ReferencePath,
         params: MPCCParams | None = None,
-        mismatch: MismatchHook | None = None,
+        mismatch: MismatchHook | LearnedHook | None = None,
         uncertainty: VarianceHook | None = None,
+        *,
+        learned: LearnedHook | None = None,
     ) -> None:
         params = MPCCParams() if params is None else params
         if not isinstance(params, MPCCParams):
@@ -216,19 +216,22 @@ class MPCCFormulation:
                 f"MPCCFormulation: model = {model!r} is invalid: expected a prediction model with rhs(x, u, d, ax) "
                 "and VehicleParams in .params"
             )
-        if mismatch is not None and not isinstance(mismatch, MismatchHook):
+        if mismatch is not None and not isinstance(mismatch, (MismatchHook, LearnedHook)):
             raise ValueError(
-                f"MPCCFormulation: mismatch = {mismatch!r} is invalid: expected MismatchHook or None"
+                f"MPCCFormulation: mismatch = {mismatch!r} is invalid: expected MismatchHook, LearnedHook or None"
             )
         if uncertainty is not None and not isinstance(uncertainty, VarianceHook):
             raise ValueError(
                 f"MPCCFormulation: uncertainty = {uncertainty!r} is invalid: expected VarianceHook or None"
             )
+        if learned is not None and not isinstance(learned, LearnedHook):
+            raise ValueError(f"MPCCFormulation: learned = {learned!r} is invalid: expected LearnedHook or None")
+        if learned is not None and (mismatch is not None or uncertainty is not None):
+            raise ValueError("MPCCFormulation: give either learned= or the mismatch/uncertainty pair, not both")
+        self.hook: LearnedHook | None = learned if learned is not None else combine_hooks(mismatch, uncertainty)
         self.model = model
         self.path = path
         self.params = params
-        self.mismatch = mismatch
-        self.uncertainty = uncertainty
         self.vehicle: VehicleParams = model.params
         self.N = params.horizon
         self.ts = params.ts
@@ -236,47 +239,56 @@ class MPCCFormulation:
         self.n_edge = params.max_edges
         self.n_fc = 2 if params.friction_circle else 0
         self.ns = self.n_obs + self.n_edge + self.n_fc
-        self.n_md = mismatch.n_params if mismatch is not None else 0
-        self.n_vd = uncertainty.n_params if uncertainty is not None else 0
-        self.x_scale = _X_SCALE.copy()
+        self.n_lp = self.hook.n_params if self.hook is not None else 0
+        self.has_sigma = bool(self.hook is not None and self.hook.n_var > 0 and params.n_prob > 0)
+        self.nx = NX + (N_SIGMA if self.has_sigma else 0)
+        self.state_names = STATE_NAMES + (SIGMA_NAMES if self.has_sigma else ())
+        self.x_scale = np.concatenate([_X_SCALE, np.full(self.nx - NX, _SIGMA_SCALE)])
         self.u_scale = _U_SCALE.copy()
         self._build()
+
+    @property
+    def n_md(self) -> int:
+        """Per-stage learned parameters (alias of ``n_lp``)."""
+        return self.n_lp
+
+    @property
+    def uses_learned_mean(self) -> bool:
+        return self.hook is not None
 
     # ------------------------------------------------------------------------------------------------
     # layout
     @property
     def stage_size(self) -> int:
         """Decision variables per stage k < N: x_k, u_k, s_k."""
-        return NX + NU + self.ns
+        return self.nx + NU + self.ns
 
     @property
     def n_w(self) -> int:
-        return self.N * self.stage_size + NX
+        return self.N * self.stage_size + self.nx
 
     def x_index(self, k: int) -> slice:
         """Slice of x_k in w."""
         o = k * self.stage_size
-        return slice(o, o + NX)
+        return slice(o, o + self.nx)
 
     def u_index(self, k: int) -> slice:
-        o = k * self.stage_size + NX
+        o = k * self.stage_size + self.nx
         return slice(o, o + NU)
 
     def s_index(self, k: int) -> slice:
-        o = k * self.stage_size + NX + NU
+        o = k * self.stage_size + self.nx + NU
         return slice(o, o + self.ns)
 
-    # parameter vector layout
     def _param_layout(self) -> dict[str, slice]:
         sizes = [
-            ("x0", NX),
+            ("x0", self.nx),
             ("v_ref", 1),
             ("weights", len(WEIGHT_NAMES)),
             ("obstacles", self.n_obs * len(costs.OBSTACLE_FIELDS)),
             ("edges", (self.N + 1) * self.n_edge * len(costs.EDGE_FIELDS)),
             ("path", (self.N + 1) * len(LOCAL_FIELDS) if self.params.path_model == "local" else 0),
-            ("mismatch", self.N * self.n_md),
-            ("variance", self.N * self.n_vd),
+            ("learned", self.N * self.n_lp),
         ]
         out, o = {}, 0
         for name, n in sizes:
@@ -287,14 +299,14 @@ class MPCCFormulation:
 
     # ------------------------------------------------------------------------------------------------
     # model pieces
+    def _learned(self, x6: Any, u3: Any, pk: Any) -> tuple[Any, Any]:
+        """(mean d (3x1) or None, var (2x1) or None) of the learned door at a stage."""
+        if self.hook is None:
+            return None, None
+        return self.hook.evaluate(x6, u3, pk if self.n_lp else None)
+
     def _mismatch(self, x6: Any, u3: Any, pk: Any) -> Any:
-        if self.mismatch is None:
-            return None
-        args = [x6, u3] + ([pk] if self.n_md else [])
-        out = self.mismatch.function(*args)
-        if isinstance(out, (list, tuple)):
-            out = out[0]
-        return ca.reshape(out, 3, 1)
+        return self._learned(x6, u3, pk)[0]
 
     def _ax(self, x6: Any, u3: Any, d: Any = None) -> Any:
         """a_x for the load transfer: the *nominal* model's longitudinal specific force with static loads
@@ -323,91 +335,201 @@ class MPCCFormulation:
         body = self.model.rhs(x6, u3, d, ax)
         return ca.vertcat(body, u[IVTHETA], u[IDDELTA], u[IDFXF], u[IDFXR])
 
+    def _body_step(self, x: Any, u: Any, d: Any, ax: Any) -> Any:
+        """x_{k+1} (10) of the body/path/actuator states: RK4 with d and a_x held, plus the stage correction."""
+        x_next = rk4_step(lambda xx, uu: self.augmented_rhs(xx, uu, d, ax), x, u, self.ts, 1)
+        return x_next + self._stage_correction(d)
+
     def _disc_points(self, x: Any) -> list[tuple[Any, Any]]:
         """Centres (X + s_i cos psi, Y + s_i sin psi) of the body discs kept out of the obstacles."""
         offsets, _ = costs.body_discs(self.vehicle.length, self.vehicle.width, self.params.obstacle_discs)
         c, s = ca.cos(x[IPSI]), ca.sin(x[IPSI])
         return [(x[IX] + o * c, x[IY] + o * s) if o else (x[IX], x[IY]) for o in offsets]
 
-    def _build(self) -> None:
-        N, ts, prm = self.N, self.ts, self.params
-        veh = self.vehicle
-        lay = self._param_layout()
-        self.layout = lay
-        P = ca.SX.sym("p", self.n_p)
-        x0 = P[lay["x0"]]
-        v_ref = P[lay["v_ref"]][0]
-        wv = P[lay["weights"]]
-        W = {n: wv[i] for i, n in enumerate(WEIGHT_NAMES)}
-        obs = ca.reshape(P[lay["obstacles"]], len(costs.OBSTACLE_FIELDS), self.n_obs) if self.n_obs else None
-        edg = P[lay["edges"]]
-        nef = len(costs.EDGE_FIELDS)
-
-        # One RK4 stage map in physical units (also used by the controller for rollouts).
+    # ------------------------------------------------------------------------------------------------
+    # per-stage pieces
+    def _build_maps(self) -> None:
+        """The stage dynamics as CasADi functions (physical units), also used for rollouts and shifts."""
         xs_ = ca.SX.sym("x", NX)
         us_ = ca.SX.sym("u", NU)
-        pm_ = ca.SX.sym("pm", self.n_md)
+        pl_ = ca.SX.sym("p_learned", self.n_lp)
         u3_ = ca.vertcat(xs_[IDELTA], xs_[IFXF], xs_[IFXR])
-        d_ = self._mismatch(xs_[0:6], u3_, pm_)
+        d_, var_ = self._learned(xs_[0:6], u3_, pl_)
         # d and a_x are evaluated at the stage start and held over the RK4 step (one extra tyre evaluation
         # per stage instead of one per RK4 sub-stage)
         ax_ = self._ax(xs_[0:6], u3_, d_)
-        x_next = rk4_step(lambda xx, uu: self.augmented_rhs(xx, uu, d_, ax_), xs_, us_, ts, 1)
-        x_next = x_next + self._stage_correction(d_)
+        x_next = self._body_step(xs_, us_, d_, ax_)
         self.stage_map = ca.Function(
-            "mpcc_stage", [xs_, us_, pm_], [x_next], ["x", "u", "p_mismatch"], ["x_next"]
+            "mpcc_stage", [xs_, us_, pl_], [x_next], ["x", "u", "p_mismatch"], ["x_next"]
         )
-        zero_d = d_ if d_ is not None else ca.DM.zeros(3)
         self.mismatch_function = ca.Function(
-            "mpcc_mismatch", [xs_, pm_], [zero_d], ["x", "p_mismatch"], ["d"]
+            "mpcc_mismatch", [xs_, pl_], [d_ if d_ is not None else ca.DM.zeros(3)], ["x", "p_mismatch"], ["d"]
+        )
+        xf_ = ca.SX.sym("xf", self.nx)
+        if not self.has_sigma:
+            self.stage_dynamics = ca.Function("mpcc_stage_dynamics", [xf_, us_, pl_], [self.stage_map(xf_, us_, pl_)])
+            self.stage_dynamics_hold = self.stage_dynamics
+            return
+        # Sigma over s = [v_y, r] with d = [dF_yF, dF_yR]: A, B from the body stage map (learned mean in it)
+        dd_ = ca.SX.sym("dd", 2)
+        d_full = d_ + ca.vertcat(dd_, 0.0)
+        if self.params.sigma_jacobian == "rk4":
+            xn_d = self._body_step(xs_, us_, d_full, ax_)
+        else:  # explicit Euler of the same right-hand side: A = I + T_s df/ds, B = T_s df/dd
+            xn_d = xs_ + self.ts * self.augmented_rhs(xs_, us_, d_full, ax_) + self._stage_correction(d_full)
+        sidx = [IVY, IR]
+        A_ = ca.substitute(ca.jacobian(xn_d[sidx], xs_[sidx]), dd_, ca.DM.zeros(2))
+        B_ = ca.substitute(ca.jacobian(xn_d[sidx], dd_), dd_, ca.DM.zeros(2))
+        self.variance_jac = ca.Function(
+            "mpcc_sigma_terms", [xs_, us_, pl_], [A_, B_, var_], ["x", "u", "p_learned"], ["A", "B", "var"]
+        )
+        sig_ = ca.SX.sym("sigma", N_SIGMA)
+        sig_next = ca.vertcat(*propagate(A_, B_, sig_, var_))
+        self.sigma_map = ca.Function("mpcc_sigma", [xs_, us_, pl_, sig_], [sig_next])
+        self.stage_dynamics = ca.Function(
+            "mpcc_stage_dynamics",
+            [xf_, us_, pl_],
+            [ca.vertcat(self.stage_map(xf_[:NX], us_, pl_), self.sigma_map(xf_[:NX], us_, pl_, xf_[NX:]))],
+        )
+        # past N_prob the covariance is held (and not penalised)
+        self.stage_dynamics_hold = ca.Function(
+            "mpcc_stage_dynamics_hold", [xf_, us_, pl_], [ca.vertcat(self.stage_map(xf_[:NX], us_, pl_), xf_[NX:])]
         )
 
-        # Variance propagation pieces (Sigma over s = [v_y, r], d = [dF_yF, dF_yR]).
-        if self.uncertainty is not None:
-            dd_ = ca.SX.sym("dd", 2)
-            d_full = ca.vertcat(dd_, 0.0) if d_ is None else d_ + ca.vertcat(dd_, 0.0)
-            ax_d = self._ax(xs_[0:6], u3_, d_full)
-            xn_d = rk4_step(lambda xx, uu: self.augmented_rhs(xx, uu, d_full, ax_d), xs_, us_, ts, 1)
-            xn_d = xn_d + self._stage_correction(d_full)
-            sidx = [IVY, IR]
-            A_ = ca.jacobian(xn_d[sidx], xs_[sidx])
-            B_ = ca.jacobian(xn_d[sidx], dd_)
-            A_ = ca.substitute(A_, dd_, ca.DM.zeros(2))
-            B_ = ca.substitute(B_, dd_, ca.DM.zeros(2))
-            pv_ = ca.SX.sym("pv", self.n_vd)
-            vargs = [xs_[0:6], u3_] + ([pv_] if self.n_vd else [])
-            var_out = self.uncertainty.function(*vargs)
-            if isinstance(var_out, (list, tuple)):
-                var_out = var_out[0]
-            self.variance_jac = ca.Function(
-                "mpcc_sigma_terms",
-                [xs_, us_, pm_, pv_],
-                [A_, B_, ca.vec(var_out)],
-                ["x", "u", "p_mismatch", "p_var"],
-                ["A", "B", "var"],
-            )
+    def _scene(self, P: Any, k: int) -> dict[str, Any]:
+        """Views of the parameter vector that stage k uses."""
+        lay, nef, nl = self.layout, len(costs.EDGE_FIELDS), len(LOCAL_FIELDS)
+        wv = P[lay["weights"]]
+        edg = P[lay["edges"]]
+        return {
+            "W": {n: wv[i] for i, n in enumerate(WEIGHT_NAMES)},
+            "v_ref": P[lay["v_ref"]][0],
+            "obstacles": [
+                P[lay["obstacles"]][j * len(costs.OBSTACLE_FIELDS) : (j + 1) * len(costs.OBSTACLE_FIELDS)]
+                for j in range(self.n_obs)
+            ],
+            "edges": [edg[(k * self.n_edge + e) * nef : (k * self.n_edge + e + 1) * nef] for e in range(self.n_edge)],
+            "path": P[lay["path"]][k * nl : (k + 1) * nl] if self.params.path_model == "local" else None,
+            "learned": P[lay["learned"]][min(k, self.N - 1) * self.n_lp : (min(k, self.N - 1) + 1) * self.n_lp],
+        }
 
-        half_w = 0.5 * veh.width
-        half_l = 0.5 * veh.length
-        # the edge terms see the body inflated by edge_margin on each side
-        half_w_e = half_w + prm.edge_margin
-        half_l_e = half_l + prm.edge_margin
-        mu = veh.tyre.mu
-        ff = prm.friction_fraction
-        n_ord = prm.obstacle_order
+    def _obstacle_rows(self, x: Any, pj: Any) -> tuple[list[Any], Any]:
+        """Obstacle j at state x: the soft-constraint rows a (h_i - 1) + (1 - a) _OFF (>= -s_j) of the
+        body discs, and the cost a mean_i e_Obs(h_i)^2 (before q_obs)."""
+        n_ord = self.params.obstacle_order
+        hs = [costs.obstacle_h(px, py, pj, n_ord) for px, py in self._disc_points(x)]
+        rows = [pj[6] * (h - 1.0) + (1.0 - pj[6]) * _OFF for h in hs]
+        e2 = sum(costs.obstacle_error(h, self.params.obstacle_decay, n_ord) ** 2 for h in hs)
+        return rows, pj[6] * e2 / len(hs)
+
+    def _edge_rows(self, x: Any, pe: Any) -> tuple[list[Any], Any]:
+        """Edge slot at state x: rows a_f d_f + (1 - a_f) _OFF and the same for the rear corner (>= -s_e),
+        and the cost 0.5 (a_f e_Edg(d_f)^2 + a_r e_Edg(d_r)^2) (before q_edge); the body is inflated by
+        ``edge_margin``."""
+        prm, veh = self.params, self.vehicle
+        d_f, d_r = costs.edge_clearances(
+            x[IX], x[IY], x[IPSI], pe, 0.5 * veh.width + prm.edge_margin, 0.5 * veh.length + prm.edge_margin
+        )
+        a_f, a_r = pe[4], pe[5]
+        rows = [a_f * d_f + (1.0 - a_f) * _OFF, a_r * d_r + (1.0 - a_r) * _OFF]
+        cost = 0.5 * (a_f * costs.edge_error(d_f, prm.edge_decay) ** 2 + a_r * costs.edge_error(d_r, prm.edge_decay) ** 2)
+        return rows, cost
+
+    def stage_constraints(self, k: int, x: Any, s: Any, scene: dict[str, Any]) -> list[tuple[Any, np.ndarray, np.ndarray]]:
+        """Stage k's path constraints ``lb <= h(x_k, s_k, p_k) <= ub`` as (expression, lb, ub) blocks:
+        friction limits (kN), obstacle rows, edge rows, friction circle (kN^2)."""
+        veh, prm = self.vehicle, self.params
+        mu, ff = veh.tyre.mu, prm.friction_fraction
+        u3 = ca.vertcat(x[IDELTA], x[IFXF], x[IFXR])
+        ax = self._ax(x[0:6], u3)
+        fzf, fzr = self._normal_loads(ax)
+        out = [
+            (
+                ca.vertcat(x[IFXF] + ff * mu * fzf, x[IFXR] + ff * mu * fzr, ff * mu * fzr - x[IFXR]) / 1e3,
+                # x_0 is fixed by the measurement: its friction rows stay in g (uniform stage structure) but
+                # are not enforced, or a measured state just past the limit would make the NLP infeasible.
+                np.zeros(3) if k > 0 else np.full(3, -np.inf),
+                np.full(3, np.inf),
+            )
+        ]
+        for j, pj in enumerate(scene["obstacles"]):
+            rows, _ = self._obstacle_rows(x, pj)
+            out.append((ca.vertcat(*rows) + s[j], np.zeros(len(rows)), np.full(len(rows), np.inf)))
+        for e, pe in enumerate(scene["edges"]):
+            rows, _ = self._edge_rows(x, pe)
+            out.append((ca.vertcat(*rows) + s[self.n_obs + e], np.zeros(2), np.full(2, np.inf)))
+        if self.n_fc:
+            d, _ = self._learned(x[0:6], u3, scene["learned"])
+            fyf, fyr = self._lateral_forces(x[0:6], u3, ax)
+            if d is not None:
+                fyf, fyr = fyf + d[0], fyr + d[1]
+            sfc = s[self.n_obs + self.n_edge :]
+            out.append(
+                (
+                    ca.vertcat(
+                        ((mu * fzf) ** 2 - x[IFXF] ** 2 - fyf**2) / 1e6 + sfc[0],
+                        ((mu * fzr) ** 2 - x[IFXR] ** 2 - fyr**2) / 1e6 + sfc[1],
+                    ),
+                    np.zeros(2),
+                    np.full(2, np.inf),
+                )
+            )
+        return out
+
+    def stage_cost(self, k: int, x: Any, u: Any, s: Any, scene: dict[str, Any]) -> dict[str, Any]:
+        """Stage k's cost terms (module docstring): input and slack terms when ``u`` is given (k < N), state
+        terms when k >= 1, the variance term when 1 <= k <= N_prob."""
+        W, prm = scene["W"], self.params
+        t: dict[str, Any] = {name: 0 for name in COST_TERMS}
+        if u is not None:
+            t["steer_rate"] = W["q_steer_rate"] * u[IDDELTA] ** 2
+            t["fx_rate"] = W["q_fx_rate"] * (u[IDFXF] ** 2 + u[IDFXR] ** 2)
+            t["v_theta"] = W["q_v_theta"] * (u[IVTHETA] - x[IVX]) ** 2
+            t["fx"] = W["q_fx"] * (x[IFXF] ** 2 + x[IFXR] ** 2)
+            if self.ns:
+                so, se = s[: self.n_obs], s[self.n_obs : self.n_obs + self.n_edge]
+                fe = prm.edge_slack_factor
+                t["slack"] = (
+                    W["slack_quadratic"] * (ca.sumsqr(so) + fe * ca.sumsqr(se))
+                    + W["slack_linear"] * (ca.sum1(so) + fe * ca.sum1(se))
+                )
+                if self.n_fc:
+                    t["slack"] += W["friction_slack"] * ca.sumsqr(s[self.n_obs + self.n_edge :])
+        if k >= 1:
+            if prm.path_model == "local":
+                e_con, e_lag = local_errors(x[IX], x[IY], x[ITHETA], scene["path"])
+            else:
+                e_con, e_lag = self.path.casadi_errors(x[IX], x[IY], x[ITHETA])
+            t["contouring"] = W["q_con"] * e_con**2
+            t["lag"] = W["q_lag"] * e_lag**2
+            t["velocity"] = W["q_vel"] * (x[IVX] - scene["v_ref"]) ** 2
+            t["obstacle"] = W["q_obs"] * sum(self._obstacle_rows(x, pj)[1] for pj in scene["obstacles"])
+            t["edge"] = W["q_edge"] * sum(self._edge_rows(x, pe)[1] for pe in scene["edges"])
+            if self.has_sigma and k <= prm.n_prob:
+                # paper eq. (2) penalises the variances sigma^2_vy = Sigma[0,0] and sigma^2_r = Sigma[1,1]
+                t["variance"] = W["q_sigma_vy"] * x[NX] + W["q_sigma_r"] * x[NX + 2]
+        return t
+
+    # ------------------------------------------------------------------------------------------------
+    def _build(self) -> None:
+        """Stack N stages and the terminal stage into the NLP (module docstring)."""
+        N, prm, veh = self.N, self.params, self.vehicle
+        lay = self._param_layout()
+        self.layout = lay
+        self._build_maps()
+        P = ca.SX.sym("p", self.n_p)
+        x0 = P[lay["x0"]]
         lim = veh.limits
 
         w_parts, lbw, ubw = [], [], []
         g_parts, lbg, ubg = [], [], []
-        terms = {t: 0 for t in COST_TERMS}
         Xs, Us, Ss = [], [], []
-
         for k in range(N + 1):
-            xk_s = ca.SX.sym(f"x{k}", NX)
+            xk_s = ca.SX.sym(f"x{k}", self.nx)
             Xs.append(xk_s)
             w_parts.append(xk_s)
-            lo = np.full(NX, -np.inf)
-            hi = np.full(NX, np.inf)
+            lo = np.full(self.nx, -np.inf)
+            hi = np.full(self.nx, np.inf)
             lo[IDELTA], hi[IDELTA] = -lim.steer_max, lim.steer_max
             lo[IFXF], hi[IFXF] = -np.inf, 0.0
             hi[IFXR] = lim.fx_rear_drive_max
@@ -426,112 +548,35 @@ class MPCCFormulation:
                 uhi = np.array([lim.steer_rate_max, lim.fx_rate_max, lim.fx_rate_max, np.inf])
                 lbw += [ulo / self.u_scale, np.zeros(self.ns)]
                 ubw += [uhi / self.u_scale, np.full(self.ns, np.inf)]
-
         xphys = [self.x_scale * Xs[k] for k in range(N + 1)]
         uphys = [self.u_scale * Us[k] for k in range(N)]
 
-        for k in range(N):
-            xk, uk, sk = xphys[k], uphys[k], Ss[k]
-            pm_k = P[lay["mismatch"]][k * self.n_md : (k + 1) * self.n_md]
-            # dynamics gap
-            g_parts.append((xphys[k + 1] - self.stage_map(xk, uk, pm_k)) / self.x_scale)
-            lbg.append(np.zeros(NX))
-            ubg.append(np.zeros(NX))
-            if k == 0:
-                # initial condition: an equality on a parameter (as FATROP wants), a stage-0 constraint
-                g_parts.append((xphys[0] - x0) / self.x_scale)
-                lbg.append(np.zeros(NX))
-                ubg.append(np.zeros(NX))
-            # friction limits |F_x,i| <= ff mu F_z,i (kN)
-            u3 = ca.vertcat(xk[IDELTA], xk[IFXF], xk[IFXR])
-            dk = self._mismatch(xk[0:6], u3, pm_k)
-            ax = self._ax(xk[0:6], u3, dk)
-            fzf, fzr = self._normal_loads(ax)
-            g_parts.append(
-                ca.vertcat(xk[IFXF] + ff * mu * fzf, xk[IFXR] + ff * mu * fzr, ff * mu * fzr - xk[IFXR]) / 1e3
-            )
-            # x_0 is fixed by the measurement: its friction rows stay in g (uniform stage structure) but
-            # are not enforced, or a measured state just past the limit would make the NLP infeasible.
-            lbg.append(np.zeros(3) if k > 0 else np.full(3, -np.inf))
-            ubg.append(np.full(3, np.inf))
-            # soft obstacle constraints at x_k
-            for j in range(self.n_obs):
-                pj = obs[:, j]
-                hs = [costs.obstacle_h(px, py, pj, n_ord) for px, py in self._disc_points(xk)]
-                g_parts.append(ca.vertcat(*[pj[6] * (h - 1.0) + (1.0 - pj[6]) * _OFF + sk[j] for h in hs]))
-                lbg.append(np.zeros(len(hs)))
-                ubg.append(np.full(len(hs), np.inf))
-            for e in range(self.n_edge):
-                pe = edg[(k * self.n_edge + e) * nef : (k * self.n_edge + e + 1) * nef]
-                a_f, a_r = pe[4], pe[5]
-                d_f, d_r = costs.edge_clearances(xk[IX], xk[IY], xk[IPSI], pe, half_w_e, half_l_e)
-                s_e = sk[self.n_obs + e]
-                g_parts.append(ca.vertcat(a_f * d_f + (1.0 - a_f) * _OFF, a_r * d_r + (1.0 - a_r) * _OFF) + s_e)
-                lbg.append(np.zeros(2))
-                ubg.append(np.full(2, np.inf))
-            if self.n_fc:
-                fyf, fyr = self._lateral_forces(xk[0:6], u3, ax)
-                if dk is not None:
-                    fyf, fyr = fyf + dk[0], fyr + dk[1]
-                sfc = sk[self.n_obs + self.n_edge :]
-                g_parts.append(
-                    ca.vertcat(
-                        ((mu * fzf) ** 2 - xk[IFXF] ** 2 - fyf**2) / 1e6 + sfc[0],
-                        ((mu * fzr) ** 2 - xk[IFXR] ** 2 - fyr**2) / 1e6 + sfc[1],
-                    )
-                )
-                lbg.append(np.zeros(2))
-                ubg.append(np.full(2, np.inf))
-
-            # input-rate, progress and slack costs of stage k
-            terms["steer_rate"] += W["q_steer_rate"] * uk[IDDELTA] ** 2
-            terms["fx_rate"] += W["q_fx_rate"] * (uk[IDFXF] ** 2 + uk[IDFXR] ** 2)
-            terms["v_theta"] += W["q_v_theta"] * (uk[IVTHETA] - xk[IVX]) ** 2
-            terms["fx"] += W["q_fx"] * (xk[IFXF] ** 2 + xk[IFXR] ** 2)
-            if self.ns:
-                s_soft = sk[: self.n_obs + self.n_edge]
-                terms["slack"] += W["slack_quadratic"] * ca.sumsqr(s_soft) + W["slack_linear"] * ca.sum1(
-                    s_soft
-                )
-                if self.n_fc:
-                    terms["slack"] += W["friction_slack"] * ca.sumsqr(sk[self.n_obs + self.n_edge :])
-
-        # state costs, i = 1..N
-        for i in range(1, N + 1):
-            xi = xphys[i]
-            th = xi[ITHETA]
-            if prm.path_model == "local":
-                nl = len(LOCAL_FIELDS)
-                e_con, e_lag = local_errors(xi[IX], xi[IY], th, P[lay["path"]][i * nl : (i + 1) * nl])
+        terms: dict[str, Any] = {t: 0 for t in COST_TERMS}
+        stage_terms = []
+        for k in range(N + 1):
+            scene = self._scene(P, k)
+            xk = xphys[k]
+            if k < N:
+                uk, sk = uphys[k], Ss[k]
+                dyn = self.stage_dynamics if k < prm.n_prob else self.stage_dynamics_hold
+                g_parts.append((xphys[k + 1] - dyn(xk, uk, scene["learned"])) / self.x_scale)
+                lbg.append(np.zeros(self.nx))
+                ubg.append(np.zeros(self.nx))
+                if k == 0:
+                    # initial condition: an equality on a parameter (as FATROP wants), a stage-0 constraint
+                    g_parts.append((xphys[0] - x0) / self.x_scale)
+                    lbg.append(np.zeros(self.nx))
+                    ubg.append(np.zeros(self.nx))
+                for expr, lo_, hi_ in self.stage_constraints(k, xk, sk, scene):
+                    g_parts.append(expr)
+                    lbg.append(lo_)
+                    ubg.append(hi_)
+                tk = self.stage_cost(k, xk, uk, sk, scene)
             else:
-                e_con, e_lag = self.path.casadi_errors(xi[IX], xi[IY], th)
-            terms["contouring"] += W["q_con"] * e_con**2
-            terms["lag"] += W["q_lag"] * e_lag**2
-            terms["velocity"] += W["q_vel"] * (xi[IVX] - v_ref) ** 2
-            for j in range(self.n_obs):
-                pj = obs[:, j]
-                pts = self._disc_points(xi)
-                e2 = sum(
-                    costs.obstacle_error(costs.obstacle_h(px, py, pj, n_ord), prm.obstacle_decay, n_ord) ** 2
-                    for px, py in pts
-                )
-                terms["obstacle"] += W["q_obs"] * pj[6] * e2 / len(pts)
-            for e_ in range(self.n_edge):
-                pe = edg[(i * self.n_edge + e_) * nef : (i * self.n_edge + e_ + 1) * nef]
-                d_f, d_r = costs.edge_clearances(xi[IX], xi[IY], xi[IPSI], pe, half_w_e, half_l_e)
-                e2 = pe[4] * costs.edge_error(d_f, prm.edge_decay) ** 2 + pe[5] * costs.edge_error(d_r, prm.edge_decay) ** 2
-                terms["edge"] += W["q_edge"] * 0.5 * e2
-
-        # propagated variance (paper: over the first N_prob stages)
-        if self.uncertainty is not None and prm.n_prob > 0:
-            sigma = ca.SX.zeros(2, 2)
-            for k in range(prm.n_prob):
-                pm_k = P[lay["mismatch"]][k * self.n_md : (k + 1) * self.n_md]
-                pv_k = P[lay["variance"]][k * self.n_vd : (k + 1) * self.n_vd]
-                A, B, var = self.variance_jac(xphys[k], uphys[k], pm_k, pv_k)
-                sigma = A @ sigma @ A.T + B @ ca.diag(var) @ B.T
-                # paper eq. (2) penalises the variances sigma^2_vy = Sigma[0,0] and sigma^2_r = Sigma[1,1] themselves
-                terms["variance"] += W["q_sigma_vy"] * sigma[0, 0] + W["q_sigma_r"] * sigma[1, 1]
+                tk = self.stage_cost(k, xk, None, None, scene)
+            stage_terms.append(tk)
+            for name in COST_TERMS:
+                terms[name] = terms[name] + tk[name]
 
         w = ca.vertcat(*w_parts)
         g = ca.vertcat(*g_parts)
@@ -542,19 +587,24 @@ class MPCCFormulation:
         self.lbg = np.concatenate(lbg)
         self.ubg = np.concatenate(ubg)
         self.n_g = int(g.shape[0])
-        self.ng_path = (self.n_g - NX * (N + 1)) // N
+        self.ng_path = (self.n_g - self.nx * (N + 1)) // N
         """Constraints per stage besides the dynamics gap (and the stage-0 initial condition)."""
         self.structure = {
             "N": N,
-            "nx": [NX] * (N + 1),
+            "nx": [self.nx] * (N + 1),
             "nu": [NU + self.ns] * N + [0],
-            "ng": [NX + self.ng_path] + [self.ng_path] * (N - 1) + [0],
+            "ng": [self.nx + self.ng_path] + [self.ng_path] * (N - 1) + [0],
         }
         """OCP block structure for HPIPM: slacks count as controls."""
-        term_vec = ca.vertcat(
-            *[ca.SX(terms[t]) if not isinstance(terms[t], ca.SX) else terms[t] for t in COST_TERMS]
-        )
+
+        def col(v: Any) -> Any:
+            return v if isinstance(v, ca.SX) else ca.SX(v)
+
+        term_vec = ca.vertcat(*[col(terms[t]) for t in COST_TERMS])
         self.cost_terms = ca.Function("mpcc_cost_terms", [w, P], [term_vec], ["w", "p"], ["terms"])
+        stage_mat = ca.horzcat(*[ca.vertcat(*[col(tk[t]) for t in COST_TERMS]) for tk in stage_terms])
+        self.stage_cost_terms = ca.Function("mpcc_stage_cost_terms", [w, P], [stage_mat], ["w", "p"], ["terms"])
+        """(len(COST_TERMS), N+1) cost of each term at each stage."""
         self.constraint_function = ca.Function("mpcc_g", [w, P], [g], ["w", "p"], ["g"])
         # v_theta bounds depend on v_ref: index of every v_theta in w
         self.v_theta_index = np.array([self.u_index(k).start + IVTHETA for k in range(N)])
@@ -587,10 +637,14 @@ class MPCCFormulation:
     # ------------------------------------------------------------------------------------------------
     # numeric helpers
     def pack(self, X: np.ndarray, U: np.ndarray, S: np.ndarray | None = None) -> np.ndarray:
-        """Decision vector (scaled) from physical states (N+1, 10), inputs (N, 4) and slacks (N, ns)."""
+        """Decision vector (scaled) from physical states (N+1, nx) -- or (N+1, 10), the Sigma states then
+        0 --, inputs (N, 4) and slacks (N, ns)."""
+        X = np.asarray(X, dtype=float)
+        if X.shape[1] < self.nx:
+            X = np.hstack([X, np.zeros((X.shape[0], self.nx - X.shape[1]))])
         w = np.zeros(self.n_w)
         for k in range(self.N + 1):
-            w[self.x_index(k)] = X[k] / self.x_scale
+            w[self.x_index(k)] = X[k, : self.nx] / self.x_scale
             if k < self.N:
                 w[self.u_index(k)] = U[k] / self.u_scale
                 if self.ns and S is not None:
@@ -598,7 +652,7 @@ class MPCCFormulation:
         return w
 
     def unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Physical states (N+1, 10), inputs (N, 4) and slacks (N, ns) from a scaled decision vector."""
+        """Physical states (N+1, nx), inputs (N, 4) and slacks (N, ns) from a scaled decision vector."""
         w = np.asarray(w, dtype=float).reshape(-1)
         X = np.stack([w[self.x_index(k)] * self.x_scale for k in range(self.N + 1)])
         U = np.stack([w[self.u_index(k)] * self.u_scale for k in range(self.N)])
@@ -612,27 +666,28 @@ class MPCCFormulation:
         weights: dict[str, float],
         obstacles: np.ndarray,
         edges: np.ndarray,
-        mismatch: np.ndarray | None = None,
-        variance: np.ndarray | None = None,
+        learned: np.ndarray | None = None,
         theta_bar: np.ndarray | None = None,
     ) -> np.ndarray:
         """NLP parameter vector.
 
         Args:
-            x0: measured augmented state (10,).
+            x0: measured augmented state (10,) (Sigma_0 = 0 is appended) or (nx,).
             v_ref: reference speed [m/s].
             weights: every name of :data:`WEIGHT_NAMES` (effective, after prioritisation).
             obstacles: (max_obstacles, 7) from :func:`costs.obstacle_slots`.
-            edges: (N+1, max_edges, 6) from :func:`costs.edge_slots`.
-            mismatch, variance: (N, n_params) per-stage hook parameters (when the hooks have any).
+            edges: (N+1, max_edges, 9) from :func:`costs.edge_slots`.
+            learned: (N, n_lp) per-stage parameters of the learned hook (when it has any).
             theta_bar: (N+1,) expansion points of the local path model [m] (required with it).
         """
         p = np.zeros(self.n_p)
         L = self.layout
         x0 = np.asarray(x0, dtype=float).reshape(-1)
-        if x0.shape != (NX,) or not np.all(np.isfinite(x0)):
+        if x0.shape == (NX,) and self.nx > NX:
+            x0 = np.concatenate([x0, np.zeros(self.nx - NX)])
+        if x0.shape != (self.nx,) or not np.all(np.isfinite(x0)):
             raise ValueError(
-                f"MPCCFormulation.parameters: x0 = {x0!r} is invalid: expected 10 finite values {STATE_NAMES}"
+                f"MPCCFormulation.parameters: x0 = {x0!r} is invalid: expected {self.nx} finite values {self.state_names}"
             )
         p[L["x0"]] = x0
         p[L["v_ref"]] = v_ref
@@ -645,7 +700,7 @@ class MPCCFormulation:
             raise ValueError(
                 f"MPCCFormulation.parameters: obstacles have shape {obstacles.shape}, expected ({self.n_obs}, 7)"
             )
-        p[L["obstacles"]] = obstacles.reshape(-1)  # slot-major, as ca.reshape(., 7, n) reads it
+        p[L["obstacles"]] = obstacles.reshape(-1)  # slot-major
         edges = np.asarray(edges, dtype=float)
         if edges.shape != (self.N + 1, self.n_edge, len(costs.EDGE_FIELDS)):
             raise ValueError(
@@ -659,14 +714,13 @@ class MPCCFormulation:
                     f"MPCCFormulation.parameters: theta_bar = {theta_bar!r} is invalid: expected {self.N + 1} finite values"
                 )
             p[L["path"]] = self.path.local_parameters(tb).reshape(-1)
-        for name, n, val in (("mismatch", self.n_md, mismatch), ("variance", self.n_vd, variance)):
-            if n:
-                arr = np.asarray(val, dtype=float)
-                if arr.shape != (self.N, n):
-                    raise ValueError(
-                        f"MPCCFormulation.parameters: {name} has shape {arr.shape}, expected ({self.N}, {n})"
-                    )
-                p[L[name]] = arr.reshape(-1)
+        if self.n_lp:
+            arr = np.asarray(learned, dtype=float)
+            if arr.shape != (self.N, self.n_lp):
+                raise ValueError(
+                    f"MPCCFormulation.parameters: learned has shape {arr.shape}, expected ({self.N}, {self.n_lp})"
+                )
+            p[L["learned"]] = arr.reshape(-1)
         return p
 
     def bounds(self, v_ref: float, theta_bar: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -684,10 +738,15 @@ class MPCCFormulation:
                 ubw[i] = min(ubw[i], theta_bar[k] + win)
         return lbw, ubw
 
-    def rollout(self, x0: np.ndarray, U: np.ndarray, p_mismatch: np.ndarray | None = None) -> np.ndarray:
-        """States (len(U)+1, 10) from x0 under inputs U with the stage map (the model the NLP sees)."""
-        X = [np.asarray(x0, dtype=float)]
+    def rollout(self, x0: np.ndarray, U: np.ndarray, p_learned: np.ndarray | None = None) -> np.ndarray:
+        """States (len(U)+1, nx) from x0 (10 or nx; Sigma_0 = 0) under inputs U with the stage dynamics
+        (the model the NLP sees); ``p_learned`` (len(U), n_lp) the per-stage learned parameters."""
+        x = np.asarray(x0, dtype=float).reshape(-1)
+        if x.size == NX and self.nx > NX:
+            x = np.concatenate([x, np.zeros(self.nx - NX)])
+        X = [x]
         for k, u in enumerate(U):
-            pm = np.zeros(self.n_md) if p_mismatch is None else p_mismatch[min(k, len(p_mismatch) - 1)]
-            X.append(np.asarray(self.stage_map(X[-1], u, pm)).reshape(-1))
+            pm = np.zeros(self.n_lp) if p_learned is None else p_learned[min(k, len(p_learned) - 1)]
+            dyn = self.stage_dynamics if k < self.params.n_prob else self.stage_dynamics_hold
+            X.append(np.asarray(dyn(X[-1], u, pm)).reshape(-1))
         return np.stack(X)

@@ -260,6 +260,14 @@ class MPCCParams:
             noise on the measured actuator value by e^{-T_s/tau} / (1 - e^{-T_s/tau}) (0.58 for the
             steering at tau = T_s = 0.05 s, 1.54 for the forces at tau = 0.1 s); the plants' actuator
             channels are exact by default, as a steering-angle sensor and the brake/drive controllers are.
+        sigma_jacobian: how A_k = d[v_y, r]_{k+1}/d[v_y, r]_k and B_k = d[v_y, r]_{k+1}/d[dF_yF, dF_yR] of the
+            covariance propagation are taken: ``"rk4"`` -- the Jacobians of the RK4 stage map itself (exact
+            for the model the NLP predicts with); ``"euler"`` -- of one explicit Euler step of the same
+            right-hand side, A = I + T_s df/ds, B = T_s df/dd (first order in T_s, cheaper derivatives) [-].
+        edge_slack_factor: the explicit obstacle-vs-road-edge rule: a road-edge slack costs this many times
+            an obstacle slack of the same size (quadratic and linear weight), so when both soft constraints
+            cannot hold the plan gives up obstacle margin (``obstacle_margin``, a buffer beyond the inflated
+            body) before it leaves the road (the track itself). 1 weighs them alike [-].
         weights: cost weights.
         solver: solver back-end and limits.
     """
@@ -288,6 +296,8 @@ class MPCCParams:
     prioritisation: bool | None = None
     steer_lag: float = 0.0
     fx_lag: float = 0.0
+    sigma_jacobian: str = "rk4"
+    edge_slack_factor: float = 1.0
     weights: MPCCWeights = field(default_factory=MPCCWeights)
     solver: SolverParams = field(default_factory=SolverParams)
 
@@ -323,6 +333,9 @@ class MPCCParams:
         check_range(o, "con_reduction", self.con_reduction, 0.0, 1.0, low_open=False, high_open=False)
         check_range(o, "steer_lag", self.steer_lag, 0.0, 5.0, low_open=False, unit="s")
         check_range(o, "fx_lag", self.fx_lag, 0.0, 5.0, low_open=False, unit="s")
+        if self.sigma_jacobian not in ("rk4", "euler"):
+            raise ValueError(f"{o}.sigma_jacobian = {self.sigma_jacobian!r} is invalid: allowed 'rk4', 'euler'")
+        check_range(o, "edge_slack_factor", self.edge_slack_factor, 0.0, 1e6, unit="")
         if self.prioritisation is not None and not isinstance(self.prioritisation, bool):
             raise ValueError(
                 f"{o}.prioritisation = {self.prioritisation!r} is invalid: expected true, false or none"

@@ -1,0 +1,352 @@
+"""The one door for learned terms: a hook that gives the MPC the mismatch mean and variance at a stage.
+
+A :class:`LearnedHook` is a CasADi function of the stage's body state x6 = [X, Y, psi, v_x, v_y, r], its
+actuator values u3 = [delta, F_x,F, F_x,R] and (optionally) a per-stage parameter vector p_k:
+
+    (x6, u3[, p_k]) -> (mean [dF_yF, dF_yR, dr] in N, N, rad/s,  var [sigma^2_FyF, sigma^2_FyR] in N^2)
+
+with ``parameters(X, U) -> (N, n_params)`` evaluated by the controller on the shifted previous plan before
+every solve. Two implementations of the same door:
+
+- :func:`closed_form_hook` -- exact: the posterior mean/variance composed with the feature map z(x, u), no
+  parameters. Cost in the NLP O(M d) (mean) and O(M^2) (variance) per stage and per derivative.
+- :func:`linearised_hook` -- real time: per stage k a first-order model in the features,
+
+      mean_k(z) = mu_k + J_k (z - z_k),     var_k(z) = v_k exp(b tanh(G_k (z - z_k) / b)),  b = 3,
+
+  z = z(x, u) the exact (nonlinear) feature map, z_k the features of the shifted plan at stage k,
+  mu_k, v_k the exact mean and variance there and J_k, G_k = d log var / d z their Jacobians. The
+  variance model is positive, equals v_k at z_k, has the exact first derivative there
+  (d var / dz = v_k G_k) and stays within v_k e^(+-3) far from it. The NLP sees affine terms in z only.
+  The parameters of all stages are computed in one vectorised evaluation (numpy/BLAS over the stacked
+  stage features, :class:`LinearisedRefresh`), with forward differences in z for the Jacobians
+  (``jacobian="fd"``, default; relative step 1e-6 of each feature's scale) or the CasADi Jacobian of the
+  exported closed form (``jacobian="casadi"``; exact, ~10x slower).
+
+Shapes (N stages, d features): ``parameters`` maps the plan's states (N, 10) and inputs (N, 4) of
+:mod:`lmpcc.control.mpcc` to (N, n_params), n_params = d + 3 + 3 d + 2 + 2 d.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+__all__ = [
+    "CHANNELS",
+    "EXPORTS",
+    "LearnedHook",
+    "LinearisedRefresh",
+    "closed_form_hook",
+    "combine_hooks",
+    "linearised_hook",
+]
+
+CHANNELS = ("dfy_front", "dfy_rear", "dr")
+"""Mismatch channels in the order of the hook's mean output."""
+EXPORTS = ("linearised", "closed_form")
+"""Implementations of the learned door a controller can be built with (``callback``: see
+:func:`refuse_callback`)."""
+N_VAR = 2  # variances of the two force channels
+_VAR_BOUND = 3.0  # b in var = v exp(b tanh(G dz / b))
+_VAR_FLOOR = 1e-12  # [N^2]: below it log(var) is taken at the floor
+
+
+@dataclass(frozen=True)
+class LearnedHook:
+    """Learned mismatch mean (and optionally variance) at a stage (module docstring).
+
+    Attributes:
+        function: inputs ``(x6, u3)`` or ``(x6, u3, p)``; outputs ``mean`` (3) and, when ``n_var`` > 0,
+            ``var`` (``n_var``).
+        n_params: length of p_k (0 for a closed form).
+        parameters: ``parameters(states (N, 10), inputs (N, 4)) -> (N, n_params)``; required when
+            n_params > 0.
+        n_var: number of variance outputs (0: mean only; 2: the two lateral-force channels).
+        export: label of the implementation (``closed_form``, ``linearised``, ``custom``).
+    """
+
+    function: ca.Function
+    n_params: int = 0
+    parameters: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
+    n_var: int = 0
+    export: str = "custom"
+
+    def __post_init__(self) -> None:
+        o = "LearnedHook"
+        fn = self.function
+        if not isinstance(fn, ca.Function):
+            raise ValueError(f"{o}.function = {fn!r} is invalid: expected a casadi.Function")
+        n = self.n_params
+        if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+            raise ValueError(f"{o}.n_params = {n!r} is invalid: expected an integer >= 0")
+        n_in = 3 if n > 0 else 2
+        if fn.n_in() != n_in:
+            raise ValueError(f"{o}.function has {fn.n_in()} inputs, expected {n_in} (x6, u3{', p' if n else ''})")
+        sizes = [fn.numel_in(i) for i in range(n_in)]
+        want = [6, 3] + ([n] if n else [])
+        if sizes != want:
+            raise ValueError(f"{o}.function input sizes {sizes} are invalid: expected {want}")
+        if self.n_var not in (0, N_VAR):
+            raise ValueError(f"{o}.n_var = {self.n_var!r} is invalid: allowed 0 or {N_VAR}")
+        if fn.n_out() < (2 if self.n_var else 1) or fn.numel_out(0) != 3:
+            raise ValueError(f"{o}.function must return the 3 means first{' and the variances second' if self.n_var else ''}")
+        if self.n_var and fn.numel_out(1) != self.n_var:
+            raise ValueError(f"{o}.function returns {fn.numel_out(1)} variances, expected n_var = {self.n_var}")
+        if n > 0 and not callable(self.parameters):
+            raise ValueError(f"{o}.parameters is invalid: a callable is required when n_params > 0")
+
+    def evaluate(self, x6: Any, u3: Any, p: Any = None) -> tuple[Any, Any]:
+        """(mean (3), var (n_var) or None) at (x6, u3[, p]); numeric or symbolic."""
+        args = [x6, u3] + ([np.zeros(0) if p is None else p] if self.n_params else [])
+        out = self.function(*args)
+        out = out if isinstance(out, (list, tuple)) else [out]
+        mean = ca.reshape(out[0], 3, 1)
+        var = ca.reshape(out[1], self.n_var, 1) if self.n_var else None
+        return mean, var
+
+    def stage_parameters(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """(N, n_params) parameters at the plan's states (N, 10) and inputs (N, 4); (N, 0) for none."""
+        N = int(np.asarray(X).shape[0])
+        if self.n_params == 0:
+            return np.zeros((N, 0))
+        p = np.asarray(self.parameters(X, U), dtype=float)
+        if p.shape != (N, self.n_params) or not np.all(np.isfinite(p)):
+            raise ValueError(
+                f"LearnedHook.parameters returned shape {p.shape} (finite: {bool(np.all(np.isfinite(p)))}), "
+                f"expected ({N}, {self.n_params}) finite values"
+            )
+        return p
+
+
+def combine_hooks(mismatch: Any = None, uncertainty: Any = None) -> LearnedHook | None:
+    """One :class:`LearnedHook` from the older pair of hooks (a mean hook and a variance hook, each with
+    ``function``, ``n_params`` and ``parameters``); p_k = [p_mean, p_var]."""
+    if mismatch is None and uncertainty is None:
+        return None
+    if isinstance(mismatch, LearnedHook) and uncertainty is None:
+        return mismatch
+    nm = mismatch.n_params if mismatch is not None else 0
+    nv = uncertainty.n_params if uncertainty is not None else 0
+    x6, u3, p = ca.SX.sym("x", 6), ca.SX.sym("u", 3), ca.SX.sym("p", nm + nv)
+
+    def call(h: Any, pp: Any) -> Any:
+        out = h.function(*([x6, u3] + ([pp] if h.n_params else [])))
+        return out[0] if isinstance(out, (list, tuple)) else out
+
+    mean = ca.reshape(call(mismatch, p[:nm]), 3, 1) if mismatch is not None else ca.SX.zeros(3, 1)
+    outs = [mean]
+    if uncertainty is not None:
+        outs.append(ca.reshape(call(uncertainty, p[nm:]), N_VAR, 1))
+    inputs = [x6, u3] + ([p] if nm + nv else [])
+    fn = ca.Function("learned", inputs, outs)
+
+    def parameters(X: np.ndarray, U: np.ndarray) -> np.ndarray:
+        parts = []
+        for h in (mismatch, uncertainty):
+            if h is not None and h.n_params:
+                parts.append(np.asarray(h.parameters(X, U), dtype=float))
+        return np.hstack(parts) if parts else np.zeros((len(X), 0))
+
+    return LearnedHook(fn, nm + nv, parameters if nm + nv else None, N_VAR if uncertainty is not None else 0)
+
+
+# ----------------------------------------------------------------------------------------------------
+# implementations
+def closed_form_hook(function: ca.Function, variance: bool = True) -> LearnedHook:
+    """The exact door: ``function`` ``(x6, u3) -> (mean (3), var (>= 2))``, e.g.
+    ``MismatchModel.casadi_function`` (closed-form posteriors composed with the features); the first
+    two variances (the force channels) are used when ``variance``."""
+    x6, u3 = ca.SX.sym("x", 6), ca.SX.sym("u", 3)
+    out = function(x6, u3)
+    out = out if isinstance(out, (list, tuple)) else [out]
+    outs = [ca.reshape(out[0], 3, 1)]
+    if variance:
+        if len(out) < 2:
+            raise ValueError("closed_form_hook: the function has no variance output (pass variance=False)")
+        outs.append(ca.reshape(out[1], -1, 1)[0:N_VAR])
+    fn = ca.Function("learned_closed_form", [x6, u3], outs)
+    return LearnedHook(fn, 0, None, N_VAR if variance else 0, export="closed_form")
+
+
+def _n_params(d: int, variance: bool) -> int:
+    return d + 3 + 3 * d + ((N_VAR + N_VAR * d) if variance else 0)
+
+
+def _linearised_symbolic(features: ca.Function, d: int, variance: bool) -> ca.Function:
+    x6, u3 = ca.SX.sym("x", 6), ca.SX.sym("u", 3)
+    p = ca.SX.sym("p", _n_params(d, variance))
+    z = ca.reshape(features(x6, u3), d, 1)
+    z0, mu0 = p[0:d], p[d : d + 3]
+    J = ca.reshape(p[d + 3 : d + 3 + 3 * d], 3, d)
+    dz = z - z0
+    outs = [mu0 + ca.mtimes(J, dz)]
+    if variance:
+        o = d + 3 + 3 * d
+        lv0 = p[o : o + N_VAR]
+        G = ca.reshape(p[o + N_VAR : o + N_VAR + N_VAR * d], N_VAR, d)
+        b = _VAR_BOUND
+        outs.append(ca.exp(lv0 + b * ca.tanh(ca.mtimes(G, dz) / b)))
+    return ca.Function("learned_linearised", [x6, u3, p], outs)
+
+
+class LinearisedRefresh:
+    """The per-stage parameters of :func:`linearised_hook`, for all stages in one evaluation.
+
+    Args:
+        posteriors: ``{channel: Posterior}`` for a subset of :data:`CHANNELS` (missing channels: zero mean
+            and zero variance); each takes the same features z (d).
+        features: numpy feature map ``features(x6 (n, 6), u3 (n, 3)) -> z (n, d)``.
+        variance: also linearise the two force variances.
+        observed: the variance to use -- ``False``: latent sigma^2_f (default of :func:`linearised_hook`),
+            ``True``: the posterior's own observation variance added (the caller converts it first).
+        n_var_stages: stages whose variance is needed (the N_prob stages that propagate Sigma); later stages
+            get the variance of the last of them.
+        jacobian: ``"fd"`` (forward differences, vectorised) or ``"casadi"`` (exact, ``exact`` required).
+        exact: CasADi ``z -> (mean (3), var (2))`` for ``jacobian="casadi"``.
+        feature_scale: (d,) typical magnitude of each feature (the step is 1e-6 of it); default 1.
+    """
+
+    def __init__(
+        self,
+        posteriors: Mapping[str, Any],
+        features: Callable[[np.ndarray, np.ndarray], np.ndarray],
+        d: int,
+        *,
+        variance: bool = True,
+        observed: bool = False,
+        n_var_stages: int | None = None,
+        jacobian: str = "fd",
+        exact: ca.Function | None = None,
+        feature_scale: np.ndarray | None = None,
+    ) -> None:
+        unknown = [c for c in posteriors if c not in CHANNELS]
+        if unknown:
+            raise ValueError(f"LinearisedRefresh: channels {unknown} are invalid: allowed {', '.join(CHANNELS)}")
+        if jacobian not in ("fd", "casadi"):
+            raise ValueError(f"LinearisedRefresh: jacobian = {jacobian!r} is invalid: allowed 'fd', 'casadi'")
+        if jacobian == "casadi" and exact is None:
+            raise ValueError("LinearisedRefresh: jacobian = 'casadi' needs the exact closed form (exact=...)")
+        if variance and not all(c in posteriors for c in CHANNELS[:2]):
+            raise ValueError(
+                "LinearisedRefresh: variance = True needs models of both force channels "
+                f"({', '.join(CHANNELS[:2])}); have {', '.join(posteriors) or 'none'}"
+            )
+        self.posteriors = dict(posteriors)
+        self.features = features
+        self.d = int(d)
+        self.variance = bool(variance)
+        self.observed = bool(observed)
+        self.n_var_stages = n_var_stages
+        self.jacobian = jacobian
+        self.exact = exact
+        self.scale = np.ones(self.d) if feature_scale is None else np.maximum(np.abs(feature_scale), 1e-9)
+        self.n_params = _n_params(self.d, self.variance)
+        self._exact_maps: dict[int, ca.Function] = {}
+
+    def _mean_var(self, Z: np.ndarray, with_var: bool) -> tuple[np.ndarray, np.ndarray | None]:
+        """Exact means (n, 3) and force variances (n, 2) at features Z (n, d)."""
+        n = Z.shape[0]
+        mean = np.zeros((n, 3))
+        for i, c in enumerate(CHANNELS):
+            post = self.posteriors.get(c)
+            if post is not None:
+                mean[:, i] = post.mean(Z)
+        if not with_var:
+            return mean, None
+        var = np.zeros((n, N_VAR))
+        for i, c in enumerate(CHANNELS[:N_VAR]):
+            var[:, i] = self.posteriors[c].variance(Z, observed=self.observed)
+        return mean, var
+
+    def taylor(self, Z: np.ndarray, n_var: int | None = None) -> dict[str, np.ndarray]:
+        """Means (n, 3), mean Jacobians (n, 3, d), variances (n, 2) and their Jacobians (n, 2, d) at
+        features Z (n, d); the variance parts only for the first ``n_var`` rows (default all)."""
+        Z = np.atleast_2d(np.asarray(Z, dtype=float))
+        n, d = Z.shape
+        if d != self.d:
+            raise ValueError(f"LinearisedRefresh.taylor: Z has {d} features, the model takes {self.d}")
+        nv = n if n_var is None else max(0, min(int(n_var), n))
+        if self.jacobian == "casadi":
+            return self._taylor_casadi(Z, nv)
+        h = 1e-6 * self.scale
+        # all points at once: Z, then Z + h_j e_j for each feature j
+        pts = np.concatenate([Z] + [Z + h[j] * np.eye(d)[j] for j in range(d)], axis=0)
+        mean_all, _ = self._mean_var(pts, False)
+        mean = mean_all[:n]
+        Jm = np.stack([(mean_all[(j + 1) * n : (j + 2) * n] - mean) / h[j] for j in range(d)], axis=-1)
+        out = {"mean": mean, "mean_jac": Jm}
+        if self.variance and nv > 0:
+            vpts = np.concatenate([Z[:nv]] + [Z[:nv] + h[j] * np.eye(d)[j] for j in range(d)], axis=0)
+            _, var_all = self._mean_var(vpts, True)
+            var = var_all[:nv]
+            Jv = np.stack([(var_all[(j + 1) * nv : (j + 2) * nv] - var) / h[j] for j in range(d)], axis=-1)
+            out["var"], out["var_jac"] = var, Jv
+        return out
+
+    def _taylor_casadi(self, Z: np.ndarray, nv: int) -> dict[str, np.ndarray]:
+        n, d = Z.shape
+        fn = self._exact_maps.get(n)
+        if fn is None:
+            z = ca.SX.sym("z", d)
+            m, v = self.exact(z)
+            m, v = ca.reshape(m, 3, 1), ca.reshape(v, -1, 1)[0:N_VAR]
+            fn = ca.Function("taylor", [z], [m, ca.jacobian(m, z), v, ca.jacobian(v, z)]).map(n)
+            self._exact_maps[n] = fn
+        m, Jm, v, Jv = (np.asarray(a, dtype=float) for a in fn(Z.T))
+        out = {"mean": m.T, "mean_jac": Jm.reshape(3, n, d, order="F").transpose(1, 0, 2)}
+        if self.variance and nv > 0:
+            out["var"] = v.T[:nv]
+            out["var_jac"] = Jv.reshape(N_VAR, n, d, order="F").transpose(1, 0, 2)[:nv]
+        return out
+
+    def from_features(self, Z: np.ndarray) -> np.ndarray:
+        """(n, n_params) parameter rows at stage features Z (n, d)."""
+        n = Z.shape[0]
+        nv = n if self.n_var_stages is None else min(n, max(1, int(self.n_var_stages)))
+        t = self.taylor(Z, nv if self.variance else 0)
+        rows = [Z, t["mean"], t["mean_jac"].reshape(n, -1, order="F")]
+        if self.variance:
+            var = np.maximum(t["var"], _VAR_FLOOR)
+            G = t["var_jac"] / var[:, :, None]
+            lv, Gf = np.log(var), G.reshape(nv, -1, order="F")
+            if nv < n:  # stages past N_prob: the last propagated stage's values (unused by the NLP)
+                lv = np.vstack([lv, np.repeat(lv[-1:], n - nv, axis=0)])
+                Gf = np.vstack([Gf, np.zeros((n - nv, Gf.shape[1]))])
+            rows += [lv, Gf]
+        return np.hstack(rows)
+
+    def __call__(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """(N, n_params) at the plan's augmented states X (N, 10) (body state and actuator states)."""
+        X = np.asarray(X, dtype=float)
+        x6, u3 = X[:, 0:6], X[:, 7:10]
+        Z = np.atleast_2d(np.asarray(self.features(x6, u3), dtype=float))
+        return self.from_features(Z)
+
+
+def linearised_hook(
+    refresh: LinearisedRefresh,
+    features: ca.Function,
+) -> LearnedHook:
+    """The real-time door (module docstring): the symbolic first-order model over the exact CasADi feature
+    map ``features`` ``(x6, u3) -> z``, with ``refresh`` computing its per-stage parameters."""
+    if not isinstance(refresh, LinearisedRefresh):
+        raise ValueError(f"linearised_hook: refresh = {refresh!r} is invalid: expected LinearisedRefresh")
+    fn = _linearised_symbolic(features, refresh.d, refresh.variance)
+    return LearnedHook(fn, refresh.n_params, refresh, N_VAR if refresh.variance else 0, export="linearised")
+
+
+def refuse_callback() -> None:
+    """Raise the error for the torch-callback door (:class:`lmpcc.export.TorchCallback`)."""
+    raise ValueError(
+        "export = 'callback' is invalid for the MPCC: the NLP is an SX graph whose exact Hessian "
+        "(IPOPT, sqp/RTI) needs second derivatives the torch callback does not provide (CasADi: "
+        "'Hessian generation failed'), and a Python call per stage and iteration is far from real time. "
+        "Use export = 'linearised' (real time; the per-stage Taylor model refreshed from the plan) or "
+        "'closed_form' (exact posterior in the NLP); a model without a closed form can be linearised "
+        "through its numpy/torch predictor with LinearisedRefresh."
+    )
