@@ -34,6 +34,7 @@ import numpy as np
 import pandas as pd
 
 from lmpcc.config import check_range
+from lmpcc.control.diagnostics import controller_row
 from lmpcc.data import log as runlog
 
 __all__ = ["STATUSES", "Controller", "FaultInjector", "RunResult", "run"]
@@ -63,6 +64,9 @@ class RunResult:
         track: the footprint check on ``trajectory`` (``TrackCheck``).
         metadata: scenario / controller / plant / speed / versions, as written to the log file.
         wall_time: wall-clock duration of the run [s].
+        controller_log: one row per controller step of the controller's diagnostics (prioritisation, every
+            cost term, learned means and propagated variances along the horizon, timings;
+            :mod:`lmpcc.control.diagnostics`).
     """
 
     log: pd.DataFrame
@@ -73,6 +77,11 @@ class RunResult:
     track: Any
     metadata: dict[str, Any] = field(default_factory=dict)
     wall_time: float = 0.0
+    controller_rows: list[dict[str, Any]] = field(default_factory=list)
+
+    @property
+    def controller_log(self) -> pd.DataFrame:
+        return pd.DataFrame(self.controller_rows)
 
     @property
     def passed(self) -> bool:
@@ -233,6 +242,7 @@ def run(
     controller.reset(scenario, meas)
 
     rows: list[dict[str, Any]] = []
+    ctrl_rows: list[dict[str, Any]] = []
     traj: list[tuple[float, ...]] = []
 
     def sample_truth() -> Any:
@@ -289,6 +299,7 @@ def run(
                 fallback=bool(getattr(result, "fallback", False)),
             )
             rows.append(row)
+            ctrl_rows.append(controller_row(result, t, k))
             # Any command type with delta / fx_front / fx_rear reaches the plant as an ActuatorCommand.
             actuator = (
                 command
@@ -346,6 +357,7 @@ def run(
         track=track,
         metadata=meta,
         wall_time=time.perf_counter() - wall0,
+        controller_rows=ctrl_rows,
     )
 
 

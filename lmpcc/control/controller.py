@@ -234,7 +234,8 @@ class MPCCController:
         )
         self._mean_map = self.formulation.mismatch_function.map(self.formulation.N)
         f = self.formulation
-        self.solver = NLPSolver(f.nlp, f.lbg, f.ubg, self.params.solver, f.structure)
+        keep = None if self.params.solver.sigma_curvature else ~f.sigma_rows
+        self.solver = NLPSolver(f.nlp, f.lbg, f.ubg, self.params.solver, f.structure, curvature_rows=keep)
 
     def reset(self, scenario: Any, measurement: Any) -> None:
         """Start a run: (re)build for the scenario's reference if needed, initialise the plan."""
@@ -452,9 +453,17 @@ class MPCCController:
                 raise
             pl = np.vstack([self._pl[1:], self._pl[-1:]])
             self._last_status = f"hook: {type(exc).__name__}: {exc}"
-        hook_time = time.perf_counter() - t_hook
         self._pl = pl
-        p = f.parameters(x0, self.v_ref, self._weights(lam), self._obstacle_slots, edges, pl, theta_bar)
+        if f.n_sl:
+            ps = f.sigma_parameters(Xw, Us, pl)
+            # warm start on the exactly propagated Sigma along the shifted plan (held after N_prob)
+            nk = ps.shape[0]
+            Xw[:nk, NX:] = ps[:, -3:]
+            Xw[nk:, NX:] = ps[-1, :3]
+        else:
+            ps = None
+        hook_time = time.perf_counter() - t_hook
+        p = f.parameters(x0, self.v_ref, self._weights(lam), self._obstacle_slots, edges, pl, theta_bar, ps)
         lbw, ubw = f.bounds(self.v_ref, theta_bar)
         w0 = np.clip(f.pack(Xw, Us, Ss), lbw, ubw)
         duals = self._shift_duals()

@@ -12,19 +12,31 @@ every solve. Two implementations of the same door:
   parameters. Cost in the NLP O(M d) (mean) and O(M^2) (variance) per stage and per derivative.
 - :func:`linearised_hook` -- real time: per stage k a first-order model in the features,
 
-      mean_k(z) = mu_k + J_k (z - z_k),     var_k(z) = v_k exp(b tanh(G_k (z - z_k) / b)),  b = 3,
+      mean_k(z) = mu_k + J_k (z - z_k),     var_k(z) = v_k exp(b_k tanh(G_k (z - z_k) / b_k)),
 
   z = z(x, u) the exact (nonlinear) feature map, z_k the features of the shifted plan at stage k,
   mu_k, v_k the exact mean and variance there and J_k, G_k = d log var / d z their Jacobians. The
   variance model is positive, equals v_k at z_k, has the exact first derivative there
-  (d var / dz = v_k G_k) and stays within v_k e^(+-3) far from it. The NLP sees affine terms in z only.
-  The parameters of all stages are computed in one vectorised evaluation (numpy/BLAS over the stacked
-  stage features, :class:`LinearisedRefresh`), with forward differences in z for the Jacobians
-  (``jacobian="fd"``, default; relative step 1e-6 of each feature's scale) or the CasADi Jacobian of the
-  exported closed form (``jacobian="casadi"``; exact, ~10x slower).
+  (d var / dz = v_k G_k) and stays within v_k e^(+-b_k), b_k = clip(log(v_max / v_k), 0.05, 1), far
+  from it: never above the channel's prior variance v_max (the largest a posterior variance can be;
+  an unbounded exponential let a real-time iteration's step blow the propagated Sigma up by 20x). The
+  NLP sees affine terms in z only.
+  The parameters of all stages are computed in one vectorised evaluation over the stacked stage features
+  (:class:`LinearisedRefresh`), with the Jacobians
+
+  - ``jacobian="analytic"`` (default): for the stationary kernels k = s phi(d2), d2 = |(z_s - u)/l|^2 of
+    the posteriors, dk/dz_s = s phi'(d2) 2 (z_s - u)/l^2, so with K = k(U, Z) (M x n) and any weights
+    W (M x n) the sum sum_i W_i dk_i/dz is two BLAS products; the mean uses W = a, the latent
+    variance s_v (s - k^T C k) uses W = -2 s_v C K. O(M^2 N_prob + M d N) per refresh;
+  - ``jacobian="fd"``: forward differences (relative step 1e-6 of each feature's scale) on the
+    posteriors' own numpy ``mean``/``variance`` -- any kernel the posterior evaluates, ~d x slower;
+  - ``jacobian="casadi"``: the CasADi Jacobian of the exported closed form (exact, slowest; the reference
+    of the tests).
+
+  A kernel kind without an analytic slope here falls back to ``fd``.
 
 Shapes (N stages, d features): ``parameters`` maps the plan's states (N, 10) and inputs (N, 4) of
-:mod:`lmpcc.control.mpcc` to (N, n_params), n_params = d + 3 + 3 d + 2 + 2 d.
+:mod:`lmpcc.control.mpcc` to (N, n_params), n_params = d + 3 + 3 d + 2 + 2 d + 2.
 """
 
 from __future__ import annotations
@@ -52,7 +64,8 @@ EXPORTS = ("linearised", "closed_form")
 """Implementations of the learned door a controller can be built with (``callback``: see
 :func:`refuse_callback`)."""
 N_VAR = 2  # variances of the two force channels
-_VAR_BOUND = 3.0  # b in var = v exp(b tanh(G dz / b))
+JACOBIANS = ("analytic", "fd", "casadi")
+_VAR_BOUND = (0.05, 1.0)  # range of b_k in var = v exp(b_k tanh(G dz / b_k))
 _VAR_FLOOR = 1e-12  # [N^2]: below it log(var) is taken at the floor
 
 
@@ -174,7 +187,7 @@ def closed_form_hook(function: ca.Function, variance: bool = True) -> LearnedHoo
 
 
 def _n_params(d: int, variance: bool) -> int:
-    return d + 3 + 3 * d + ((N_VAR + N_VAR * d) if variance else 0)
+    return d + 3 + 3 * d + ((2 * N_VAR + N_VAR * d) if variance else 0)
 
 
 def _linearised_symbolic(features: ca.Function, d: int, variance: bool) -> ca.Function:
@@ -189,7 +202,7 @@ def _linearised_symbolic(features: ca.Function, d: int, variance: bool) -> ca.Fu
         o = d + 3 + 3 * d
         lv0 = p[o : o + N_VAR]
         G = ca.reshape(p[o + N_VAR : o + N_VAR + N_VAR * d], N_VAR, d)
-        b = _VAR_BOUND
+        b = p[o + N_VAR + N_VAR * d : o + 2 * N_VAR + N_VAR * d]
         outs.append(ca.exp(lv0 + b * ca.tanh(ca.mtimes(G, dz) / b)))
     return ca.Function("learned_linearised", [x6, u3, p], outs)
 
@@ -206,9 +219,11 @@ class LinearisedRefresh:
             ``True``: the posterior's own observation variance added (the caller converts it first).
         n_var_stages: stages whose variance is needed (the N_prob stages that propagate Sigma); later stages
             get the variance of the last of them.
-        jacobian: ``"fd"`` (forward differences, vectorised) or ``"casadi"`` (exact, ``exact`` required).
+        jacobian: ``"analytic"``, ``"fd"`` or ``"casadi"`` (module docstring; ``exact`` required for casadi).
         exact: CasADi ``z -> (mean (3), var (2))`` for ``jacobian="casadi"``.
         feature_scale: (d,) typical magnitude of each feature (the step is 1e-6 of it); default 1.
+        variance_order: 1 (default): the variance is first order in z; 0: frozen at the expansion point
+            (Sigma then depends on the plan only through A_k, B_k).
     """
 
     def __init__(
@@ -220,15 +235,16 @@ class LinearisedRefresh:
         variance: bool = True,
         observed: bool = False,
         n_var_stages: int | None = None,
-        jacobian: str = "fd",
+        jacobian: str = "analytic",
         exact: ca.Function | None = None,
         feature_scale: np.ndarray | None = None,
+        variance_order: int = 1,
     ) -> None:
         unknown = [c for c in posteriors if c not in CHANNELS]
         if unknown:
             raise ValueError(f"LinearisedRefresh: channels {unknown} are invalid: allowed {', '.join(CHANNELS)}")
-        if jacobian not in ("fd", "casadi"):
-            raise ValueError(f"LinearisedRefresh: jacobian = {jacobian!r} is invalid: allowed 'fd', 'casadi'")
+        if jacobian not in JACOBIANS:
+            raise ValueError(f"LinearisedRefresh: jacobian = {jacobian!r} is invalid: allowed {', '.join(JACOBIANS)}")
         if jacobian == "casadi" and exact is None:
             raise ValueError("LinearisedRefresh: jacobian = 'casadi' needs the exact closed form (exact=...)")
         if variance and not all(c in posteriors for c in CHANNELS[:2]):
@@ -242,10 +258,19 @@ class LinearisedRefresh:
         self.variance = bool(variance)
         self.observed = bool(observed)
         self.n_var_stages = n_var_stages
+        if jacobian == "analytic" and not all(_analytic_ok(p) for p in self.posteriors.values()):
+            jacobian = "fd"  # a kernel without an analytic slope here
         self.jacobian = jacobian
         self.exact = exact
         self.scale = np.ones(self.d) if feature_scale is None else np.maximum(np.abs(feature_scale), 1e-9)
         self.n_params = _n_params(self.d, self.variance)
+        if variance_order not in (0, 1):
+            raise ValueError(f"LinearisedRefresh: variance_order = {variance_order!r} is invalid: allowed 0, 1")
+        self.variance_order = variance_order
+        self.var_max = np.array(
+            [_prior_variance(self.posteriors[c], self.observed) if c in self.posteriors else 1.0 for c in CHANNELS[:N_VAR]]
+        )
+        """Prior (largest) variance of each force channel [N^2], the ceiling of the linearised variance."""
         self._exact_maps: dict[int, ca.Function] = {}
 
     def _mean_var(self, Z: np.ndarray, with_var: bool) -> tuple[np.ndarray, np.ndarray | None]:
@@ -273,6 +298,8 @@ class LinearisedRefresh:
         nv = n if n_var is None else max(0, min(int(n_var), n))
         if self.jacobian == "casadi":
             return self._taylor_casadi(Z, nv)
+        if self.jacobian == "analytic":
+            return self._taylor_analytic(Z, nv)
         h = 1e-6 * self.scale
         # all points at once: Z, then Z + h_j e_j for each feature j
         pts = np.concatenate([Z] + [Z + h[j] * np.eye(d)[j] for j in range(d)], axis=0)
@@ -288,6 +315,22 @@ class LinearisedRefresh:
             out["var"], out["var_jac"] = var, Jv
         return out
 
+    def _taylor_analytic(self, Z: np.ndarray, nv: int) -> dict[str, np.ndarray]:
+        n, d = Z.shape
+        out = {"mean": np.zeros((n, 3)), "mean_jac": np.zeros((n, 3, d))}
+        if self.variance and nv > 0:
+            out["var"], out["var_jac"] = np.zeros((nv, N_VAR)), np.zeros((nv, N_VAR, d))
+        for i, c in enumerate(CHANNELS):
+            post = self.posteriors.get(c)
+            if post is None:
+                continue
+            want = self.variance and nv > 0 and i < N_VAR
+            t = _analytic_terms(post, Z, nv if want else 0, self.observed)
+            out["mean"][:, i], out["mean_jac"][:, i, :] = t["mean"], t["mean_jac"]
+            if want:
+                out["var"][:, i], out["var_jac"][:, i, :] = t["var"], t["var_jac"]
+        return out
+
     def _taylor_casadi(self, Z: np.ndarray, nv: int) -> dict[str, np.ndarray]:
         n, d = Z.shape
         fn = self._exact_maps.get(n)
@@ -298,10 +341,10 @@ class LinearisedRefresh:
             fn = ca.Function("taylor", [z], [m, ca.jacobian(m, z), v, ca.jacobian(v, z)]).map(n)
             self._exact_maps[n] = fn
         m, Jm, v, Jv = (np.asarray(a, dtype=float) for a in fn(Z.T))
-        out = {"mean": m.T, "mean_jac": Jm.reshape(3, n, d, order="F").transpose(1, 0, 2)}
+        out = {"mean": m.T, "mean_jac": Jm.reshape(3, n, d).transpose(1, 0, 2)}
         if self.variance and nv > 0:
             out["var"] = v.T[:nv]
-            out["var_jac"] = Jv.reshape(N_VAR, n, d, order="F").transpose(1, 0, 2)[:nv]
+            out["var_jac"] = Jv.reshape(N_VAR, n, d).transpose(1, 0, 2)[:nv]
         return out
 
     def from_features(self, Z: np.ndarray) -> np.ndarray:
@@ -312,12 +355,14 @@ class LinearisedRefresh:
         rows = [Z, t["mean"], t["mean_jac"].reshape(n, -1, order="F")]
         if self.variance:
             var = np.maximum(t["var"], _VAR_FLOOR)
-            G = t["var_jac"] / var[:, :, None]
+            G = t["var_jac"] / var[:, :, None] * float(self.variance_order)
             lv, Gf = np.log(var), G.reshape(nv, -1, order="F")
+            b = np.clip(np.log(self.var_max[None, :] / var), *_VAR_BOUND)
             if nv < n:  # stages past N_prob: the last propagated stage's values (unused by the NLP)
                 lv = np.vstack([lv, np.repeat(lv[-1:], n - nv, axis=0)])
                 Gf = np.vstack([Gf, np.zeros((n - nv, Gf.shape[1]))])
-            rows += [lv, Gf]
+                b = np.vstack([b, np.repeat(b[-1:], n - nv, axis=0)])
+            rows += [lv, Gf, b]
         return np.hstack(rows)
 
     def __call__(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
@@ -326,6 +371,88 @@ class LinearisedRefresh:
         x6, u3 = X[:, 0:6], X[:, 7:10]
         Z = np.atleast_2d(np.asarray(self.features(x6, u3), dtype=float))
         return self.from_features(Z)
+
+
+def _profile_slope(kind: str, d2: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray]:
+    """Unit kernel phi(d2) and its slope d phi / d d2 for a squared scaled distance d2 (>= 0); the Matern
+    forms take the distance as sqrt(d2 + eps), as :func:`lmpcc.models.posterior.kernel_matrix` does."""
+    if kind == "rbf":
+        phi = np.exp(-0.5 * d2)
+        return phi, -0.5 * phi
+    r = np.sqrt(d2 + eps)
+    if kind == "matern12":
+        e = np.exp(-r)
+        return e, -e / (2.0 * r)
+    if kind == "matern32":
+        s3 = np.sqrt(3.0) * r
+        e = np.exp(-s3)
+        return (1.0 + s3) * e, -1.5 * e
+    if kind == "matern52":
+        s5 = np.sqrt(5.0) * r
+        e = np.exp(-s5)
+        # d/dd2 of (1 + sqrt5 r + 5/3 d2) e^{-sqrt5 r} with dr/dd2 = 1 / (2 r)
+        return (1.0 + s5 + 5.0 / 3.0 * d2) * e, e * (5.0 / 3.0 - 2.5 - 5.0 * np.sqrt(5.0) / 6.0 * d2 / r)
+    raise ValueError(f"no analytic kernel slope for kind {kind!r}")
+
+
+def _prior_variance(post: Any, observed: bool) -> float:
+    """The variance far from all data, s_v s_f^2 (+ the observation variance), physical units [N^2]."""
+    lat = post.variance_scale * post.kernel.outputscale
+    obs = post.observation_variance if observed and np.isfinite(post.observation_variance) else 0.0
+    return float(post.output_scale**2 * (lat + obs))
+
+
+def _analytic_ok(post: Any) -> bool:
+    """True when the posterior's kernel is one :func:`_profile_slope` knows and it reproduces the
+    posterior's own kernel values (checked at a few points)."""
+    try:
+        from lmpcc.models.posterior import _D2_EPS, kernel_matrix
+
+        kernel = post.kernel
+        U = np.asarray(post.inputs, dtype=float)[:5]
+        zq = U[:3] + 0.3
+        ls = np.asarray(kernel.lengthscale, dtype=float)
+        d2 = np.sum(((U[:, None, :] - zq[None, :, :]) / ls) ** 2, axis=-1)
+        mine = kernel.outputscale * _profile_slope(kernel.kind, d2, _D2_EPS)[0]
+        return bool(np.allclose(mine, kernel_matrix(kernel, U, zq), rtol=1e-10, atol=1e-14))
+    except Exception:  # noqa: BLE001 -- any unknown kernel structure: use finite differences
+        return False
+
+
+def _analytic_terms(post: Any, Z: np.ndarray, nv: int, observed: bool) -> dict[str, np.ndarray]:
+    """Mean (n,), its gradient (n, d) and, for the first ``nv`` rows, the variance and its gradient, in
+    physical units, of one posterior at physical features Z (n, d) (module docstring)."""
+    from lmpcc.models.posterior import _D2_EPS
+
+    scale = np.asarray(post.input_scale, dtype=float)
+    zs = (Z - np.asarray(post.input_shift, dtype=float)) / scale
+    kern = post.kernel
+    ls2 = np.asarray(kern.lengthscale, dtype=float) ** 2
+    U = np.asarray(post.inputs, dtype=float)
+    d2 = np.sum(U * U / ls2, axis=1)[:, None] + np.sum(zs * zs / ls2, axis=1)[None, :] - 2.0 * (U / ls2) @ zs.T
+    d2 = np.maximum(d2, 0.0)
+    phi, dphi = _profile_slope(kern.kind, d2, _D2_EPS)
+    K, dK = kern.outputscale * phi, kern.outputscale * dphi  # (M, n)
+
+    def weighted_grad(Wt: np.ndarray, cols: slice) -> np.ndarray:
+        """sum_i W_i dk_i/dz at the rows ``cols`` of Z, physical z (n, d)."""
+        Wd = Wt * dK[:, cols]
+        return 2.0 * (np.sum(Wd, axis=0)[:, None] * zs[cols] - Wd.T @ U) / ls2 / scale
+
+    a = np.asarray(post.a, dtype=float)
+    out = {
+        "mean": post.output_shift + post.output_scale * (post.mean_constant + K.T @ a),
+        "mean_jac": post.output_scale * weighted_grad(a[:, None], slice(None)),
+    }
+    if nv > 0:
+        Kv = K[:, :nv]
+        CK = np.asarray(post.C, dtype=float) @ Kv
+        lat = post.variance_scale * (kern.outputscale - np.sum(Kv * CK, axis=0))
+        var = np.maximum(lat, 0.0) + (post.observation_variance if observed else 0.0)
+        s2 = post.output_scale**2
+        out["var"] = s2 * var
+        out["var_jac"] = s2 * post.variance_scale * weighted_grad(-2.0 * CK, slice(0, nv))
+    return out
 
 
 def linearised_hook(

@@ -38,7 +38,7 @@ the learned hook's p_k). The OCP, in the form acados describes it:
 The solver layer stacks N copies: constraints ordered stage by stage,
 ``[gap_0, x_0 - x_meas, h_0, gap_1, h_1, ...]`` with gap_k = x_{k+1} - F(x_k, u_k, p_k) (the form
 FATROP detects), decision variables ``w = [x_0, u_0, s_0, ..., x_{N-1}, u_{N-1}, s_{N-1}, x_N]`` in scaled
-units (forces in kN, force rates in 10 kN/s, Sigma in 1e-3 units), and :attr:`structure` gives HPIPM the
+units (forces in kN, force rates in 10 kN/s, Sigma in 1e-2 units), and :attr:`structure` gives HPIPM the
 block sizes.
 
 All weights, v_ref, the obstacles, the per-stage edges, the local path model and the learned parameters
@@ -102,9 +102,9 @@ COST_TERMS = (
 # far from active, instead of the row s >= 0 that would duplicate the slack's bound (degenerate for IPOPT).
 _OFF = 10.0
 
-# Decision-variable scaling: physical = scale * scaled. Forces in kN, force rates in 10 kN/s, Sigma in 1e-3.
+# Decision-variable scaling: physical = scale * scaled. Forces in kN, force rates in 10 kN/s, Sigma in 1e-2.
 _X_SCALE = np.array([1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1e3, 1e3])
-_SIGMA_SCALE = 1e-3
+_SIGMA_SCALE = 1e-2
 _U_SCALE = np.array([1.0, 1e4, 1e4, 1.0])
 
 
@@ -244,6 +244,10 @@ class MPCCFormulation:
         self.nx = NX + (N_SIGMA if self.has_sigma else 0)
         self.state_names = STATE_NAMES + (SIGMA_NAMES if self.has_sigma else ())
         self.x_scale = np.concatenate([_X_SCALE, np.full(self.nx - NX, _SIGMA_SCALE)])
+        affine = self.has_sigma and params.sigma_dynamics == "affine"
+        self.n_sl = (N_SIGMA + N_SIGMA * (NX + NU + N_SIGMA) + NX + NU + N_SIGMA) if affine else 0
+        """Per-stage parameters of the affine Sigma step: [f, vec F_x, vec F_u, vec F_S, x_bar, u_bar, S_bar]."""
+        self.n_prob_sl = params.n_prob if affine else 0
         self.u_scale = _U_SCALE.copy()
         self._build()
 
@@ -289,6 +293,7 @@ class MPCCFormulation:
             ("edges", (self.N + 1) * self.n_edge * len(costs.EDGE_FIELDS)),
             ("path", (self.N + 1) * len(LOCAL_FIELDS) if self.params.path_model == "local" else 0),
             ("learned", self.N * self.n_lp),
+            ("sigma", self.n_prob_sl * self.n_sl),
         ]
         out, o = {}, 0
         for name, n in sizes:
@@ -386,6 +391,28 @@ class MPCCFormulation:
         sig_ = ca.SX.sym("sigma", N_SIGMA)
         sig_next = ca.vertcat(*propagate(A_, B_, sig_, var_))
         self.sigma_map = ca.Function("mpcc_sigma", [xs_, us_, pl_, sig_], [sig_next])
+        self._sigma_maps = None
+        self.sigma_taylor = ca.Function(
+            "mpcc_sigma_taylor",
+            [xs_, us_, pl_, sig_],
+            [sig_next, ca.jacobian(sig_next, xs_), ca.jacobian(sig_next, us_), ca.jacobian(sig_next, sig_)],
+        )
+        if self.n_sl:
+            ps_ = ca.SX.sym("p_sigma", self.n_sl)
+            o, n3 = 0, N_SIGMA
+            fbar = ps_[o : o + n3]
+            o += n3
+            Fx = ca.reshape(ps_[o : o + n3 * NX], n3, NX)
+            o += n3 * NX
+            Fu = ca.reshape(ps_[o : o + n3 * NU], n3, NU)
+            o += n3 * NU
+            FS = ca.reshape(ps_[o : o + n3 * n3], n3, n3)
+            o += n3 * n3
+            xbar, ubar, sbar = ps_[o : o + NX], ps_[o + NX : o + NX + NU], ps_[o + NX + NU : o + NX + NU + n3]
+            sig_aff = fbar + ca.mtimes(Fx, xf_[:NX] - xbar) + ca.mtimes(Fu, us_ - ubar) + ca.mtimes(FS, xf_[NX:] - sbar)
+            self.stage_dynamics_affine = ca.Function(
+                "mpcc_stage_dynamics_affine", [xf_, us_, pl_, ps_], [ca.vertcat(self.stage_map(xf_[:NX], us_, pl_), sig_aff)]
+            )
         self.stage_dynamics = ca.Function(
             "mpcc_stage_dynamics",
             [xf_, us_, pl_],
@@ -536,6 +563,10 @@ class MPCCFormulation:
             lo[ITHETA] = 0.0  # the upper bound, the path length, is set per call in bounds()
             if k > 0:
                 lo[IVX] = prm.vx_min
+            if self.has_sigma:
+                # variances are >= 0: without the bound a QP step can drive the linearised Sigma below 0,
+                # which the linear variance cost rewards
+                lo[NX], lo[NX + 2] = 0.0, 0.0
             lbw.append(lo / self.x_scale)
             ubw.append(hi / self.x_scale)
             if k < N:
@@ -553,24 +584,33 @@ class MPCCFormulation:
 
         terms: dict[str, Any] = {t: 0 for t in COST_TERMS}
         stage_terms = []
+        sigma_rows: list[np.ndarray] = []
         for k in range(N + 1):
             scene = self._scene(P, k)
             xk = xphys[k]
             if k < N:
                 uk, sk = uphys[k], Ss[k]
-                dyn = self.stage_dynamics if k < prm.n_prob else self.stage_dynamics_hold
-                g_parts.append((xphys[k + 1] - dyn(xk, uk, scene["learned"])) / self.x_scale)
+                if k < self.n_prob_sl:
+                    ps = P[lay["sigma"]][k * self.n_sl : (k + 1) * self.n_sl]
+                    x_next = self.stage_dynamics_affine(xk, uk, scene["learned"], ps)
+                else:
+                    dyn = self.stage_dynamics if k < prm.n_prob else self.stage_dynamics_hold
+                    x_next = dyn(xk, uk, scene["learned"])
+                g_parts.append((xphys[k + 1] - x_next) / self.x_scale)
                 lbg.append(np.zeros(self.nx))
                 ubg.append(np.zeros(self.nx))
+                sigma_rows.append(np.arange(self.nx) >= NX)
                 if k == 0:
                     # initial condition: an equality on a parameter (as FATROP wants), a stage-0 constraint
                     g_parts.append((xphys[0] - x0) / self.x_scale)
                     lbg.append(np.zeros(self.nx))
                     ubg.append(np.zeros(self.nx))
+                    sigma_rows.append(np.zeros(self.nx, dtype=bool))
                 for expr, lo_, hi_ in self.stage_constraints(k, xk, sk, scene):
                     g_parts.append(expr)
                     lbg.append(lo_)
                     ubg.append(hi_)
+                    sigma_rows.append(np.zeros(len(lo_), dtype=bool))
                 tk = self.stage_cost(k, xk, uk, sk, scene)
             else:
                 tk = self.stage_cost(k, xk, None, None, scene)
@@ -587,6 +627,9 @@ class MPCCFormulation:
         self.lbg = np.concatenate(lbg)
         self.ubg = np.concatenate(ubg)
         self.n_g = int(g.shape[0])
+        self.sigma_rows = np.concatenate(sigma_rows)
+        """Mask of the rows of g that are Sigma gap constraints (their curvature can be left out of the
+        Hessian: ``SolverParams.sigma_curvature``)."""
         self.ng_path = (self.n_g - self.nx * (N + 1)) // N
         """Constraints per stage besides the dynamics gap (and the stage-0 initial condition)."""
         self.structure = {
@@ -668,6 +711,7 @@ class MPCCFormulation:
         edges: np.ndarray,
         learned: np.ndarray | None = None,
         theta_bar: np.ndarray | None = None,
+        sigma: np.ndarray | None = None,
     ) -> np.ndarray:
         """NLP parameter vector.
 
@@ -679,6 +723,8 @@ class MPCCFormulation:
             edges: (N+1, max_edges, 9) from :func:`costs.edge_slots`.
             learned: (N, n_lp) per-stage parameters of the learned hook (when it has any).
             theta_bar: (N+1,) expansion points of the local path model [m] (required with it).
+            sigma: (N_prob, n_sl) parameters of the affine Sigma step (:meth:`sigma_parameters`; required with
+                ``sigma_dynamics = "affine"`` and a variance).
         """
         p = np.zeros(self.n_p)
         L = self.layout
@@ -721,7 +767,44 @@ class MPCCFormulation:
                     f"MPCCFormulation.parameters: learned has shape {arr.shape}, expected ({self.N}, {self.n_lp})"
                 )
             p[L["learned"]] = arr.reshape(-1)
+        if self.n_sl:
+            arr = None if sigma is None else np.asarray(sigma, dtype=float)
+            if arr is None or arr.shape != (self.n_prob_sl, self.n_sl) or not np.all(np.isfinite(arr)):
+                raise ValueError(
+                    f"MPCCFormulation.parameters: sigma = {None if arr is None else arr.shape} is invalid: expected "
+                    f"({self.n_prob_sl}, {self.n_sl}) finite values (sigma_parameters)"
+                )
+            p[L["sigma"]] = arr.reshape(-1)
         return p
+
+    def sigma_parameters(self, X: np.ndarray, U: np.ndarray, p_learned: np.ndarray | None = None) -> np.ndarray | None:
+        """(N_prob, n_sl) parameters of the affine Sigma step around the plan X (N+1, nx or 10), U (N, 4):
+        Sigma_bar propagated exactly from Sigma_0 = 0 along the plan, and at each stage the value and the
+        Jacobians of f_Sigma there (None without the affine Sigma step)."""
+        if not self.n_sl:
+            return None
+        X = np.asarray(X, dtype=float)
+        n = self.n_prob_sl
+        pl = np.zeros((n, self.n_lp)) if p_learned is None else np.asarray(p_learned, dtype=float)[:n]
+        if self._sigma_maps is None:
+            self._sigma_maps = (self.variance_jac.map(n), self.sigma_taylor.map(n))
+        jac_map, taylor_map = self._sigma_maps
+        Xb, Ub = X[:n, :NX].T, np.asarray(U, dtype=float)[:n].T
+        A, B, V = (np.asarray(v, dtype=float) for v in jac_map(Xb, Ub, pl.T))
+        A, B = A.reshape(2, n, 2, order="F"), B.reshape(2, n, 2, order="F")
+        S = np.zeros((n + 1, N_SIGMA))
+        for k in range(n):  # the exact recursion along the plan (numpy, 2x2)
+            S[k + 1] = propagate(A[:, k, :], B[:, k, :], S[k], V[:, k])
+        f, Fx, Fu, FS = (np.asarray(v, dtype=float) for v in taylor_map(Xb, Ub, pl.T, S[:n].T))
+        n3 = N_SIGMA
+        Fx = Fx.reshape(n3, n, NX).transpose(1, 0, 2)
+        Fu = Fu.reshape(n3, n, NU).transpose(1, 0, 2)
+        FS = FS.reshape(n3, n, n3).transpose(1, 0, 2)
+
+        def vec(M: np.ndarray) -> np.ndarray:  # column-major per stage, as ca.reshape reads it
+            return M.transpose(0, 2, 1).reshape(n, -1)
+
+        return np.hstack([f.T, vec(Fx), vec(Fu), vec(FS), Xb.T, Ub.T, S[:n]])
 
     def bounds(self, v_ref: float, theta_bar: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Variable bounds (scaled): 0 <= v_theta <= v_theta_max_factor v_ref and, with the local path

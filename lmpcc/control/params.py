@@ -119,6 +119,9 @@ class SolverParams:
             ``max_iter`` iterations with finite cost and a primal infeasibility below ``sqp_max_infeasibility``
             is accepted (status ``ok:max_iter``) [-].
         sqp_max_infeasibility: largest constraint violation (inf-norm, scaled units) accepted then [-].
+        sigma_curvature: keep the second derivatives of the Sigma gap constraints (the covariance states of
+            an L-MPCC with a variance cost) in the Hessian of the Lagrangian; False (default) leaves them out,
+            a generalised Gauss-Newton step for those rows (``ipopt`` and ``sqp`` with an exact Hessian) [-].
         max_solve_time: a solve taking longer than this wall time is treated as late and falls back to
             the shifted previous plan [s]; ``inf`` disables the check.
         max_consecutive_failures: failed/late solves in a row after which the controller reports a terminal
@@ -143,6 +146,7 @@ class SolverParams:
     sqp_min_iter: int = 0
     sqp_accept_max_iter: bool = True
     sqp_max_infeasibility: float = 1e-2
+    sigma_curvature: bool = False
     max_solve_time: float = math.inf
     max_consecutive_failures: int = 5
     print_level: int = 0
@@ -264,6 +268,13 @@ class MPCCParams:
             covariance propagation are taken: ``"rk4"`` -- the Jacobians of the RK4 stage map itself (exact
             for the model the NLP predicts with); ``"euler"`` -- of one explicit Euler step of the same
             right-hand side, A = I + T_s df/ds, B = T_s df/dd (first order in T_s, cheaper derivatives) [-].
+        sigma_dynamics: the Sigma gap constraints in the NLP: ``"affine"`` -- the covariance step
+            f_Sigma(x_k, u_k, Sigma_k) linearised around the shifted previous plan (its value, and its
+            Jacobians in x, u and Sigma, refreshed as NLP parameters each step, with Sigma along the plan
+            propagated exactly): Sigma stays symbolic (affine) in the decision variables, so the variance
+            cost pulls on the plan with its exact first-order sensitivity, while the gap rows are linear and
+            one QP step satisfies them (measured: the exact nonlinear rows made the real-time iteration
+            reject 3 % of its steps and leave the DLC-CA); ``"exact"`` -- the nonlinear f_Sigma in the NLP [-].
         edge_slack_factor: the explicit obstacle-vs-road-edge rule: a road-edge slack costs this many times
             an obstacle slack of the same size (quadratic and linear weight), so when both soft constraints
             cannot hold the plan gives up obstacle margin (``obstacle_margin``, a buffer beyond the inflated
@@ -296,7 +307,8 @@ class MPCCParams:
     prioritisation: bool | None = None
     steer_lag: float = 0.0
     fx_lag: float = 0.0
-    sigma_jacobian: str = "rk4"
+    sigma_jacobian: str = "euler"
+    sigma_dynamics: str = "affine"
     edge_slack_factor: float = 1.0
     weights: MPCCWeights = field(default_factory=MPCCWeights)
     solver: SolverParams = field(default_factory=SolverParams)
@@ -335,6 +347,8 @@ class MPCCParams:
         check_range(o, "fx_lag", self.fx_lag, 0.0, 5.0, low_open=False, unit="s")
         if self.sigma_jacobian not in ("rk4", "euler"):
             raise ValueError(f"{o}.sigma_jacobian = {self.sigma_jacobian!r} is invalid: allowed 'rk4', 'euler'")
+        if self.sigma_dynamics not in ("affine", "exact"):
+            raise ValueError(f"{o}.sigma_dynamics = {self.sigma_dynamics!r} is invalid: allowed 'affine', 'exact'")
         check_range(o, "edge_slack_factor", self.edge_slack_factor, 0.0, 1e6, unit="")
         if self.prioritisation is not None and not isinstance(self.prioritisation, bool):
             raise ValueError(

@@ -61,6 +61,10 @@ class NLPSolver:
         lbg, ubg: constraint bounds.
         params: solver choice and limits.
         structure: the OCP block structure ``{"N", "nx", "nu", "ng"}`` (lists per stage) for HPIPM.
+        curvature_rows: optional mask of the rows of g whose curvature enters the Hessian of the Lagrangian
+            (None: all). The MPCC leaves out its Sigma gap rows unless ``SolverParams.sigma_curvature``: a
+            generalised Gauss-Newton treatment of the covariance propagation, whose exact second
+            derivatives (third derivatives of the stage map) are expensive and indefinite.
     """
 
     def __init__(
@@ -70,6 +74,7 @@ class NLPSolver:
         ubg: np.ndarray,
         params: SolverParams,
         structure: dict[str, Any] | None = None,
+        curvature_rows: np.ndarray | None = None,
     ) -> None:
         if not isinstance(params, SolverParams):
             raise ValueError(f"NLPSolver: params = {params!r} is invalid: expected SolverParams")
@@ -79,14 +84,37 @@ class NLPSolver:
         self._g = ca.Function("g", [nlp["x"], nlp["p"]], [nlp["g"]])
         self.name = params.name
         self._nlp = nlp
+        self._curvature = None if curvature_rows is None or bool(np.all(curvature_rows)) else np.asarray(curvature_rows, bool)
         self.solver = ca.nlpsol("mpcc_" + params.name, self._plugin(), nlp, self._options(structure))
 
     def _plugin(self) -> str:
         return {"ipopt": "ipopt", "sqp": "sqpmethod", "fatrop": "fatrop"}[self.params.name]
 
+    def _masked_hessian(self) -> ca.Function | None:
+        """Hessian of lam_f f + sum over the kept rows of lam_g g (``curvature_rows``), or None."""
+        if self._curvature is None:
+            return None
+        w, par, g = self._nlp["x"], self._nlp["p"], self._nlp["g"]
+        lam_f = ca.SX.sym("lam_f")
+        lam_g = ca.SX.sym("lam_g", g.shape[0])
+        keep = np.flatnonzero(self._curvature).tolist()
+        lag = lam_f * self._nlp["f"] + ca.dot(lam_g[keep], g[keep])
+        hess = ca.hessian(lag, w)[0]
+        if self.params.name == "ipopt":  # IPOPT takes the upper triangle
+            return ca.Function(
+                "nlp_hess_l", [w, par, lam_f, lam_g], [ca.triu(hess)], ["x", "p", "lam_f", "lam_g"],
+                ["triu_hess_gamma_x_x"],
+            )
+        return ca.Function(
+            "nlp_hess_l", [w, par, lam_f, lam_g], [hess], ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"]
+        )
+
     def _options(self, structure: dict[str, Any] | None) -> dict[str, Any]:
         p = self.params
         common: dict[str, Any] = {"print_time": False, "error_on_fail": False}
+        masked = self._masked_hessian() if p.name in ("ipopt", "sqp") and p.sqp_hessian == "exact" else None
+        if masked is not None:
+            common["hess_lag"] = masked
         if p.name == "ipopt":
             ipopt = {
                 "print_level": p.print_level,

@@ -7,6 +7,9 @@ Example::
 Output folder:
 
 - ``log.parquet``: one row per controller step (schema :mod:`lmpcc.data.log`, metadata included);
+- ``controller.parquet``: per step the controller's diagnostics -- prioritisation lambda, every cost term,
+  the learned means and the propagated sigma^2_vy, sigma^2_r along the horizon, timings
+  (:mod:`lmpcc.control.diagnostics`);
 - ``summary.json``: the keys below;
 - ``run.png``: the trajectory with cones, lanes, edges, obstacles and the footprint at the first
   violation; speeds; steering and longitudinal forces.
@@ -27,6 +30,8 @@ Output folder:
   acceleration [m/s^2], RMS/max contouring error [m], minimum obstacle clearance [m], solve-time
   median/p95/max [s], fallbacks, mean speed in the manoeuvre section [m/s], model-mismatch RMS per
   channel [N, N, rad/s]).
+- ``model`` (``lmpcc`` only, else null): ``dir``, ``digest`` (``sha256:`` over model.json and model.pt),
+  ``kind`` (stp, gp, ...), ``options`` (:class:`lmpcc.experiments.learned_mpcc.LMPCCOptions`).
 - ``wall_time`` [s]; ``versions`` (lmpcc, python, numpy, casadi); ``files`` (paths written).
 """
 
@@ -54,7 +59,7 @@ __all__ = [
     "simulate",
 ]
 
-CONTROLLERS = ("mpcc", "pursuit", "oracle")
+CONTROLLERS = ("mpcc", "lmpcc", "pursuit", "oracle")
 PLANTS = ("highfidelity", "commonroad")
 SCENARIOS = ("dlc", "dlc-ca")
 SOLVER_CHOICES = ("ipopt", "rti", "sqp", "fatrop")
@@ -78,6 +83,9 @@ class SimulationSpec:
         solver: MPCC solver (:data:`SOLVER_CHOICES`; ignored by the pursuit controller).
         detection_range: ``dlc-ca`` only: obstacles become known to the controller within this distance of
             the vehicle's front [m]; ``None``: the scenario's default (15 m).
+        model: ``lmpcc`` only (and required there): the trained model directory (``lmpcc train --out``).
+        export: ``lmpcc`` only: how the learned terms enter the NLP, ``linearised`` (real time) or
+            ``closed_form`` (:mod:`lmpcc.experiments.learned_mpcc`).
     """
 
     scenario: str = "dlc"
@@ -90,9 +98,21 @@ class SimulationSpec:
     mu: float | None = None
     solver: str = "ipopt"
     detection_range: float | None = None
+    model: str | None = None
+    export: str = "linearised"
 
     def __post_init__(self) -> None:
         o = type(self).__name__
+        if self.controller == "lmpcc" and not self.model:
+            raise ValueError(f"{o}.model = {self.model!r} is invalid: controller 'lmpcc' needs a model directory (--model DIR)")
+        if self.model is not None and self.controller != "lmpcc":
+            raise ValueError(
+                f"{o}.model = {self.model!r} is invalid for controller {self.controller!r}: only 'lmpcc' takes a model"
+            )
+        from lmpcc.experiments.learned_mpcc import EXPORT_CHOICES
+
+        if self.export not in EXPORT_CHOICES:
+            raise ValueError(f"{o}.export = {self.export!r} is invalid: allowed {', '.join(map(repr, EXPORT_CHOICES))}")
         if self.detection_range is not None:
             check_range(o, "detection_range", self.detection_range, 0.0, 1e4, unit="m")
             if self.scenario != "dlc-ca":
@@ -168,12 +188,24 @@ def _mpcc_params(ts: float, solver: str, plant: Any = None, max_obstacles: int |
 
 
 def make_controller(
-    name: str, plant: Any, *, ts: float = 0.05, solver: str = "ipopt", max_obstacles: int | None = None
+    name: str,
+    plant: Any,
+    *,
+    ts: float = 0.05,
+    solver: str = "ipopt",
+    max_obstacles: int | None = None,
+    model: str | Path | Any = None,
+    export: str = "linearised",
+    estimator: str | None = None,
 ) -> Any:
     """The controller ``name`` set up for ``plant`` (its nominal parameters and actuator lags; the oracle
     its physics). ``max_obstacles`` sizes the MPCC's obstacle slots (default ``MPCCParams``'s 2);
     :func:`simulate` sizes them to the scenario, since every unused slot still costs its constraint rows
-    in each solve (on the DLC, none instead of two: fast-path median 11.8 -> 8.9 ms)."""
+    in each solve (on the DLC, none instead of two: fast-path median 11.8 -> 8.9 ms).
+
+    ``lmpcc``: the L-MPCC with the trained ``model`` (a directory or a loaded ``MismatchModel``), built
+    by :func:`lmpcc.experiments.learned_mpcc.build_lmpcc` with ``export``; the model is checked against
+    the plant's nominal parameters (and ``estimator`` when given)."""
     if name == "pursuit":
         from lmpcc.control.pursuit import PursuitController
 
@@ -183,6 +215,15 @@ def make_controller(
         from lmpcc.vehicle.single_track import SingleTrack
 
         return MPCCController(SingleTrack(plant.params, tyre="smooth"), _mpcc_params(ts, solver, plant, max_obstacles), name="mpcc")
+    if name == "lmpcc":
+        from lmpcc.experiments.learned_mpcc import LMPCCOptions, build_lmpcc
+
+        if model is None:
+            raise ValueError("controller = 'lmpcc' needs a model (--model DIR, a directory written by lmpcc train)")
+        return build_lmpcc(
+            model, plant.params, _mpcc_params(ts, solver, plant, max_obstacles), LMPCCOptions(export=export),
+            estimator=estimator,
+        )
     if name == "oracle":
         from lmpcc.control.oracle import oracle_controller
 
@@ -201,6 +242,21 @@ def _versions() -> dict[str, str]:
         "python": platform.python_version(),
         "numpy": numpy.__version__,
         "casadi": casadi.__version__,
+    }
+
+
+def _model_fields(controller: Any, spec: SimulationSpec) -> dict[str, Any] | None:
+    """The learned model behind an L-MPCC: directory, digest, kind and how it enters the NLP (else None)."""
+    if spec.controller != "lmpcc":
+        return None
+    from dataclasses import asdict
+
+    opts = getattr(controller, "lmpcc_options", None)
+    return {
+        "dir": getattr(controller, "model_dir", spec.model),
+        "digest": getattr(controller, "model_digest", None),
+        "kind": getattr(controller, "model_kind", None),
+        "options": asdict(opts) if opts is not None else None,
     }
 
 
@@ -227,7 +283,13 @@ def simulate(
     extra = {} if spec.detection_range is None else {"detection_range": spec.detection_range}
     scenario = get_scenario(spec.scenario, spec.speed, plant.params, **extra)
     controller = make_controller(
-        spec.controller, plant, ts=spec.ts, solver=spec.solver, max_obstacles=len(scenario.obstacles)
+        spec.controller,
+        plant,
+        ts=spec.ts,
+        solver=spec.solver,
+        max_obstacles=len(scenario.obstacles),
+        model=spec.model,
+        export=spec.export,
     )
     run_fields = {
         "scenario": spec.scenario,
@@ -241,6 +303,7 @@ def simulate(
         "detection_range": spec.detection_range,
         "obstacle_detection_range": getattr(scenario, "detection_range", None),
         "controller_params": _controller_params(controller),
+        "model": _model_fields(controller, spec),
     }
     meta = {**run_fields, "versions": _versions()}
     result = closed_loop(
@@ -273,6 +336,11 @@ def simulate(
         out.mkdir(parents=True, exist_ok=True)
         write_log(out / "log.parquet", result.log, result.metadata)
         summary["files"]["log"] = "log.parquet"
+        if result.controller_rows:
+            from lmpcc.control.diagnostics import write_controller_log
+
+            write_controller_log(out / "controller.parquet", result.controller_rows)
+            summary["files"]["controller_log"] = "controller.parquet"
         if figure:
             plot_run(
                 result,
@@ -372,6 +440,25 @@ def add_plant_and_solver_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
+def add_model_arguments(p: argparse.ArgumentParser) -> None:
+    """``--model`` and ``--export`` of the L-MPCC, shared by ``simulate`` and ``sweep``."""
+    from lmpcc.experiments.learned_mpcc import EXPORT_CHOICES
+
+    p.add_argument(
+        "--model",
+        type=Path,
+        default=None,
+        help="lmpcc: trained model directory (lmpcc train --out); exact GP -> L-MPCC+GP, stp -> L-MPCC+STP",
+    )
+    p.add_argument(
+        "--export",
+        choices=EXPORT_CHOICES,
+        default="linearised",
+        help="lmpcc: learned terms in the NLP, linearised (real time, default) or closed_form (exact); "
+        "callback is refused with the reason",
+    )
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "simulate",
@@ -384,6 +471,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--scenario", choices=SCENARIOS, default="dlc", help="course (default: dlc)")
     p.add_argument("--speed", type=float, required=True, help="entry speed [km/h]")
     p.add_argument("--controller", choices=CONTROLLERS, default="mpcc", help="controller (default: mpcc)")
+    add_model_arguments(p)
     p.add_argument("--plant", choices=PLANTS, default="highfidelity", help="plant (default: highfidelity)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--seed", type=int, default=0, help="sensor-noise seed (default: 0)")
@@ -408,6 +496,8 @@ def run(args: argparse.Namespace) -> int:
         mu=args.mu,
         solver=args.solver,
         detection_range=args.detection_range,
+        model=None if args.model is None else str(args.model),
+        export=args.export,
     )
     summary = simulate(spec, args.out, progress=not args.no_progress)
     m = summary["metrics"]

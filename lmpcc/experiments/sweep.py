@@ -22,7 +22,8 @@ Limit speed. Passing need not be monotone in speed, so two numbers are reported 
 - ``highest_pass_kmh``: the highest speed that passed anywhere in the sweep.
 
 ``summary.json`` keys: ``scenarios``, ``controllers``, ``plant``, ``speeds_kmh`` (the grid),
-``bisect``, ``resolution_kmh``, ``seed`` (null with several), ``seeds``, ``mu``, ``solver``, ``jobs``,
+``bisect``, ``resolution_kmh``, ``seed`` (null with several), ``seeds``, ``mu``, ``solver``, ``model``
+(the L-MPCC's model directory or null), ``export``, ``jobs``,
 ``wall_time`` [s]; ``limits``: per (scenario, controller) ``limit_kmh_by_seed`` ({seed: limit}),
 ``limit_kmh_min`` (null if some seed has no limit), ``limit_kmh_median``, ``limit_kmh_max``; and
 ``results``: a list with,
@@ -53,6 +54,7 @@ from lmpcc.experiments.simulate import (
     PLANTS,
     SCENARIOS,
     SimulationSpec,
+    add_model_arguments,
     add_plant_and_solver_arguments,
 )
 
@@ -200,6 +202,8 @@ def run_sweep(
     mu: float | None = None,
     solver: str = "ipopt",
     detection_range: float | None = None,
+    model: str | Path | None = None,
+    export: str = "linearised",
     out: str | Path | None = None,
     progress: bool = True,
     worker: Callable[[tuple[SimulationSpec, str | None]], dict[str, Any]] = _worker,
@@ -207,6 +211,8 @@ def run_sweep(
     """Run the grid (and the bisections) and return the sweep summary (module docstring keys)."""
     if resolution <= 0:
         raise ValueError(f"--resolution = {resolution!r} is invalid: must be > 0 km/h")
+    if "lmpcc" in controllers and model is None:
+        raise ValueError("--model is required with --controller lmpcc (a directory written by lmpcc train)")
     jobs = jobs or os.cpu_count() or 1
     if jobs < 1:
         raise ValueError(f"--jobs = {jobs!r} is invalid: must be >= 1")
@@ -233,6 +239,8 @@ def run_sweep(
                 mu=mu,
                 solver=solver,
                 detection_range=detection_range if s == "dlc-ca" else None,
+                model=str(model) if c == "lmpcc" and model is not None else None,
+                export=export,
             )
             for s, c, k, v in keys_speeds
         ]
@@ -295,6 +303,8 @@ def run_sweep(
         "mu": mu,
         "solver": solver,
         "detection_range": detection_range,
+        "model": None if model is None else str(model),
+        "export": export,
         "jobs": jobs,
         "wall_time": time.perf_counter() - wall0,
         "results": results,
@@ -404,6 +414,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--t-max", type=float, default=None, help="simulated-time limit per run [s]")
     add_plant_and_solver_arguments(p)
+    add_model_arguments(p)
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(func=run)
@@ -423,6 +434,8 @@ def run(args: argparse.Namespace) -> int:
         mu=args.mu,
         solver=args.solver,
         detection_range=args.detection_range,
+        model=args.model,
+        export=args.export,
         out=args.out,
         progress=not args.no_progress,
     )
