@@ -195,8 +195,16 @@ def test_variance_hook_propagates_sigma():
     xs, us = ca.SX.sym("x", 6), ca.SX.sym("u", 3)
     hook = VarianceHook(ca.Function("v", [xs, us], [ca.DM(sig2)]))
     path = ReferencePath([0.0, 100.0], [0.0, 0.0])
-    prm = MPCCParams(horizon=6, n_prob=4, weights=MPCCWeights(q_sigma_vy=1.0, q_sigma_r=2.0))
+    prm = MPCCParams(
+        horizon=6, n_prob=4, weights=MPCCWeights(q_sigma_vy=1.0, q_sigma_r=2.0), sigma_jacobian="rk4",
+        sigma_dynamics="exact",
+    )
     form = MPCCFormulation(SingleTrack(VEH), path, prm, uncertainty=hook)
+    # the default linearised-RK4 Jacobians are close to the RK4 ones
+    euler = MPCCFormulation(SingleTrack(VEH), path, MPCCParams(horizon=6, n_prob=4), uncertainty=hook)
+    xe = np.array([0.0, 0.0, 0.0, 15.0, 0.1, 0.05, 60.0, 0.02, 0.0, 0.0])
+    for a_rk, a_eu in zip(form.variance_jac(xe, np.zeros(4), np.zeros(0))[:2], euler.variance_jac(xe, np.zeros(4), np.zeros(0))[:2]):
+        np.testing.assert_allclose(np.asarray(a_eu), np.asarray(a_rk), rtol=0.05, atol=0.02 * np.abs(np.asarray(a_rk)).max())
     assert form.nx == 13 and form.state_names[-3:] == ("sigma_vy_vy", "sigma_vy_r", "sigma_r_r")
     N = prm.horizon
     X = np.zeros((N + 1, 10))

@@ -378,13 +378,30 @@ class MPCCFormulation:
         # Sigma over s = [v_y, r] with d = [dF_yF, dF_yR]: A, B from the body stage map (learned mean in it)
         dd_ = ca.SX.sym("dd", 2)
         d_full = d_ + ca.vertcat(dd_, 0.0)
-        if self.params.sigma_jacobian == "rk4":
-            xn_d = self._body_step(xs_, us_, d_full, ax_)
-        else:  # explicit Euler of the same right-hand side: A = I + T_s df/ds, B = T_s df/dd
-            xn_d = xs_ + self.ts * self.augmented_rhs(xs_, us_, d_full, ax_) + self._stage_correction(d_full)
         sidx = [IVY, IR]
-        A_ = ca.substitute(ca.jacobian(xn_d[sidx], xs_[sidx]), dd_, ca.DM.zeros(2))
-        B_ = ca.substitute(ca.jacobian(xn_d[sidx], dd_), dd_, ca.DM.zeros(2))
+        mode = self.params.sigma_jacobian
+        if mode == "rk4":
+            xn_d = self._body_step(xs_, us_, d_full, ax_)
+            A_ = ca.substitute(ca.jacobian(xn_d[sidx], xs_[sidx]), dd_, ca.DM.zeros(2))
+            B_ = ca.substitute(ca.jacobian(xn_d[sidx], dd_), dd_, ca.DM.zeros(2))
+        else:
+            # continuous Jacobians at the stage start: J = df_s/ds, Bc = df_s/dd (+ the stage correction)
+            f_ = self.augmented_rhs(xs_, us_, d_full, ax_)[sidx]
+            J = ca.substitute(ca.jacobian(f_, xs_[sidx]), dd_, ca.DM.zeros(2))
+            Bc = ca.substitute(ca.jacobian(f_, dd_), dd_, ca.DM.zeros(2))
+            h = self.ts
+            if mode == "euler":  # A = I + T_s J, B = T_s Bc
+                A_, B_ = ca.DM.eye(2) + h * J, h * Bc
+            else:  # "linear_rk4": RK4 of the linearised system, A = sum_{i<=4} (hJ)^i/i!, B = h sum_{i<4} (hJ)^i/(i+1)! Bc
+                hJ = h * J
+                hJ2 = ca.mtimes(hJ, hJ)
+                hJ3 = ca.mtimes(hJ2, hJ)
+                I2 = ca.DM.eye(2)
+                A_ = I2 + hJ + hJ2 / 2.0 + hJ3 / 6.0 + ca.mtimes(hJ3, hJ) / 24.0
+                B_ = h * ca.mtimes(I2 + hJ / 2.0 + hJ2 / 6.0 + hJ3 / 24.0, Bc)
+            dd3 = ca.vertcat(dd_, 0.0)
+            corr = ca.jacobian(self._stage_correction(d_ + dd3)[sidx], dd_) if d_ is not None else 0
+            B_ = B_ + ca.substitute(corr, dd_, ca.DM.zeros(2)) if d_ is not None else B_
         self.variance_jac = ca.Function(
             "mpcc_sigma_terms", [xs_, us_, pl_], [A_, B_, var_], ["x", "u", "p_learned"], ["A", "B", "var"]
         )

@@ -266,8 +266,12 @@ class MPCCParams:
             channels are exact by default, as a steering-angle sensor and the brake/drive controllers are.
         sigma_jacobian: how A_k = d[v_y, r]_{k+1}/d[v_y, r]_k and B_k = d[v_y, r]_{k+1}/d[dF_yF, dF_yR] of the
             covariance propagation are taken: ``"rk4"`` -- the Jacobians of the RK4 stage map itself (exact
-            for the model the NLP predicts with); ``"euler"`` -- of one explicit Euler step of the same
-            right-hand side, A = I + T_s df/ds, B = T_s df/dd (first order in T_s, cheaper derivatives) [-].
+            for the model the NLP predicts with; second derivatives of four tyre evaluations in the NLP,
+            measured 10 ms of Jacobian per RTI call); ``"linear_rk4"`` (default) -- RK4 of the system
+            linearised at the stage start, A = sum_{i=0..4} (T_s J)^i / i!, B = T_s sum_{i=0..3} (T_s J)^i /
+            (i+1)! B_c with J = df_s/ds, B_c = df_s/dd (one tyre evaluation; equal to the RK4 Jacobian for a
+            linear model); ``"euler"`` -- A = I + T_s J, B = T_s B_c (poor where T_s times the lateral
+            eigenvalue is not small: at 15 m/s T_s J ~ -0.56 gives A_vv = 0.44 against 0.56) [-].
         sigma_dynamics: the Sigma gap constraints in the NLP: ``"affine"`` -- the covariance step
             f_Sigma(x_k, u_k, Sigma_k) linearised around the shifted previous plan (its value, and its
             Jacobians in x, u and Sigma, refreshed as NLP parameters each step, with Sigma along the plan
@@ -307,7 +311,7 @@ class MPCCParams:
     prioritisation: bool | None = None
     steer_lag: float = 0.0
     fx_lag: float = 0.0
-    sigma_jacobian: str = "euler"
+    sigma_jacobian: str = "linear_rk4"
     sigma_dynamics: str = "affine"
     edge_slack_factor: float = 1.0
     weights: MPCCWeights = field(default_factory=MPCCWeights)
@@ -345,8 +349,10 @@ class MPCCParams:
         check_range(o, "con_reduction", self.con_reduction, 0.0, 1.0, low_open=False, high_open=False)
         check_range(o, "steer_lag", self.steer_lag, 0.0, 5.0, low_open=False, unit="s")
         check_range(o, "fx_lag", self.fx_lag, 0.0, 5.0, low_open=False, unit="s")
-        if self.sigma_jacobian not in ("rk4", "euler"):
-            raise ValueError(f"{o}.sigma_jacobian = {self.sigma_jacobian!r} is invalid: allowed 'rk4', 'euler'")
+        if self.sigma_jacobian not in ("rk4", "linear_rk4", "euler"):
+            raise ValueError(
+                f"{o}.sigma_jacobian = {self.sigma_jacobian!r} is invalid: allowed 'rk4', 'linear_rk4', 'euler'"
+            )
         if self.sigma_dynamics not in ("affine", "exact"):
             raise ValueError(f"{o}.sigma_dynamics = {self.sigma_dynamics!r} is invalid: allowed 'affine', 'exact'")
         check_range(o, "edge_slack_factor", self.edge_slack_factor, 0.0, 1e6, unit="")

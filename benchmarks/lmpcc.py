@@ -1,0 +1,161 @@
+"""Benchmark: the L-MPCC's cost per step against the baseline MPCC, on the DLC-CA closed loop.
+
+Not part of the test run. From the repository root::
+
+    .venv/bin/python benchmarks/lmpcc.py --gp models/gp --stp models/stp --out results/bench_lmpcc
+    .venv/bin/python benchmarks/lmpcc.py --stp models/stp --solvers rti --exports linearised   # the fast path
+
+Set-up: one closed-loop run per configuration of ``lmpcc.scenarios`` ``dlc-ca`` at ``--speed-kmh`` on the
+high-fidelity double-track plant (``lmpcc simulate``'s plant, sensors seeded by ``--seed``), for the
+baseline MPCC and for the L-MPCC with each given model (``--gp``: L-MPCC+GP, ``--stp``: L-MPCC+STP), each
+export (``linearised``, ``closed_form``) and each solver (``rti``, ``ipopt``), all in this one process,
+one after the other. Threads are pinned to one (OPENBLAS/OMP/MKL) before numpy/casadi are imported. The
+machine may be shared: the CPU times (process time of the solver call) are less sensitive to other
+processes than the wall times.
+
+Per configuration (``summary.json`` in ``--out``, and a table on stdout):
+
+    build_s                   controller construction + NLP/solver build (first reset) [s]
+    passed, status, fallbacks the run's outcome
+    solve_ms                  wall time of the solver call: median / p95 / max
+    solve_cpu_ms              process CPU time of the solver call: median / p95 / max
+    step_ms                   wall time of the whole controller call (projection, the learned and Sigma
+                              parameters' refresh, solve): median / p95 / max
+    hook_ms                   the refresh of the learned (and Sigma) parameters: median / max
+    variance_vs_obstacle      max over the steps with prioritisation lambda > 0.5 of cost_variance /
+                              cost_obstacle, and max cost_variance / q_obs over the run (q_sigma tuning)
+    targets                   fast path: step median <= 10 ms and max < 50 ms (met_median, met_max)
+"""
+
+from __future__ import annotations
+
+import os
+
+for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_v] = "1"
+
+import argparse
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+TARGET_MEDIAN_MS = 10.0
+TARGET_MAX_MS = 50.0
+
+
+def _stats(values: np.ndarray) -> dict[str, float | None]:
+    v = np.asarray(values, dtype=float)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return {"median": None, "p95": None, "max": None}
+    return {"median": float(1e3 * np.median(v)), "p95": float(1e3 * np.percentile(v, 95)), "max": float(1e3 * v.max())}
+
+
+def run_config(name: str, model: str | None, export: str, solver: str, args: argparse.Namespace) -> dict[str, Any]:
+    """One closed-loop DLC-CA run of a configuration; the measured numbers."""
+    from lmpcc.control.closed_loop import run
+    from lmpcc.experiments.simulate import make_controller, make_plant
+    from lmpcc.scenarios import get_scenario
+
+    plant = make_plant("highfidelity", seed=args.seed)
+    extra = {} if args.detection_range is None else {"detection_range": args.detection_range}
+    scenario = get_scenario("dlc-ca", args.speed_kmh / 3.6, plant.params, **extra)
+    t0 = time.perf_counter()
+    ctrl = make_controller(
+        "mpcc" if model is None else "lmpcc", plant, solver=solver, max_obstacles=len(scenario.obstacles),
+        model=model, export=export,
+    )
+    from lmpcc.sim.plant import PlantInitialState
+
+    st = scenario.start
+    ctrl.reset(scenario, plant.reset(PlantInitialState(X=st.X, Y=st.Y, psi=st.psi, vx=st.vx, vy=st.vy, r=st.r), seed=args.seed))
+    build = time.perf_counter() - t0  # model load, hook and NLP/solver build
+    res = run(ctrl, plant, scenario, ts=0.05, t_max=args.t_max, seed=args.seed, progress=False)
+    cl, log = res.controller_log, res.log
+    lam = cl["prioritisation"].to_numpy(float)
+    active = lam > 0.5
+    q_obs = float(ctrl.params.weights.q_obs)
+    var, obs = cl["cost_variance"].to_numpy(float), cl["cost_obstacle"].to_numpy(float)
+    step = _stats(cl["wall_time"])
+    out = {
+        "controller": name,
+        "model": model,
+        "export": export if model is not None else None,
+        "solver": solver,
+        "build_s": build,
+        "status": res.status,
+        "passed": bool(res.passed),
+        "steps": int(len(log)),
+        "fallbacks": int(log["fallback"].astype(bool).sum()),
+        "mean_iterations": float(log["iterations"].mean()) if len(log) else None,
+        "solve_ms": _stats(log["solve_time"]),
+        "solve_cpu_ms": _stats(cl["solve_cpu_time"]),
+        "step_ms": step,
+        "hook_ms": {k: v for k, v in _stats(cl["hook_time"]).items() if k != "p95"},
+        "variance_vs_obstacle": {
+            "max_ratio_when_prioritised": float(np.max(var[active] / np.maximum(obs[active], 1e-12))) if active.any() else None,
+            "max_variance_over_q_obs": float(np.nanmax(var) / q_obs) if var.size else None,
+            "max_cost_variance": float(np.nanmax(var)) if var.size else None,
+        },
+        "q_sigma": [float(ctrl.params.weights.q_sigma_vy), float(ctrl.params.weights.q_sigma_r)],
+    }
+    if solver == "rti":
+        out["targets"] = {
+            "step_median_ms_max": TARGET_MEDIAN_MS,
+            "step_max_ms_max": TARGET_MAX_MS,
+            "met_median": step["median"] is not None and step["median"] <= TARGET_MEDIAN_MS,
+            "met_max": step["max"] is not None and step["max"] < TARGET_MAX_MS,
+        }
+    return out
+
+
+def _fmt(s: dict[str, Any]) -> str:
+    return "/".join("-" if s.get(k) is None else f"{s[k]:.1f}" for k in ("median", "p95", "max") if k in s)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--gp", type=str, default=None, help="exact-GP model directory (L-MPCC+GP)")
+    p.add_argument("--stp", type=str, default=None, help="STP model directory (L-MPCC+STP)")
+    p.add_argument("--speed-kmh", type=float, default=55.0)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--t-max", type=float, default=None, help="simulated-time limit per run [s]")
+    p.add_argument("--detection-range", type=float, default=None)
+    p.add_argument("--solvers", nargs="+", default=["rti", "ipopt"], choices=("rti", "ipopt", "sqp", "fatrop"))
+    p.add_argument("--exports", nargs="+", default=["linearised", "closed_form"], choices=("linearised", "closed_form"))
+    p.add_argument("--no-baseline", action="store_true")
+    p.add_argument("--out", type=Path, default=None)
+    args = p.parse_args(argv)
+    configs = []
+    for solver in args.solvers:
+        if not args.no_baseline:
+            configs.append(("mpcc", None, "-", solver))
+        for label, model in (("lmpcc+gp", args.gp), ("lmpcc+stp", args.stp)):
+            if model is None:
+                continue
+            for export in args.exports:
+                configs.append((label, model, export, solver))
+    results = []
+    print(f"{'controller':<10} {'export':<12} {'solver':<6} {'pass':<5} {'fb':>3} {'it':>4}  "
+          "solve ms med/p95/max   solve CPU ms          step ms (incl. params)  hook ms med/max  build s  var/obs")
+    for name, model, export, solver in configs:
+        r = run_config(name, model, export, solver, args)
+        results.append(r)
+        vo = r["variance_vs_obstacle"]["max_ratio_when_prioritised"]
+        print(f"{name:<10} {export:<12} {solver:<6} {str(r['passed']):<5} {r['fallbacks']:>3} "
+              f"{(r['mean_iterations'] or 0):>4.2f}  {_fmt(r['solve_ms']):<22} {_fmt(r['solve_cpu_ms']):<21} "
+              f"{_fmt(r['step_ms']):<23} {_fmt(r['hook_ms']):<16} {r['build_s'] or 0:>7.1f}  "
+              f"{'-' if vo is None else f'{vo:.3f}'}", flush=True)
+    if args.out is not None:
+        from lmpcc.io import write_json
+
+        args.out.mkdir(parents=True, exist_ok=True)
+        write_json(args.out / "summary.json", {"config": vars(args) | {"out": str(args.out)}, "results": results})
+        print(f"wrote {args.out / 'summary.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
