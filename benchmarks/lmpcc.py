@@ -30,6 +30,10 @@ Per configuration (``summary.json`` in ``--out``, and a table on stdout):
 from __future__ import annotations
 
 import os
+import sys
+
+# this file is named like the package: keep its folder off the import path
+sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirname(os.path.abspath(__file__))]
 
 for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_v] = "1"

@@ -56,6 +56,7 @@ __all__ = [
     "closed_form_hook",
     "combine_hooks",
     "linearised_hook",
+    "prior_variance",
 ]
 
 CHANNELS = ("dfy_front", "dfy_rear", "dr")
@@ -268,7 +269,7 @@ class LinearisedRefresh:
             raise ValueError(f"LinearisedRefresh: variance_order = {variance_order!r} is invalid: allowed 0, 1")
         self.variance_order = variance_order
         self.var_max = np.array(
-            [_prior_variance(self.posteriors[c], self.observed) if c in self.posteriors else 1.0 for c in CHANNELS[:N_VAR]]
+            [prior_variance(self.posteriors[c], self.observed) if c in self.posteriors else 1.0 for c in CHANNELS[:N_VAR]]
         )
         """Prior (largest) variance of each force channel [N^2], the ceiling of the linearised variance."""
         self._exact_maps: dict[int, ca.Function] = {}
@@ -395,7 +396,7 @@ def _profile_slope(kind: str, d2: np.ndarray, eps: float) -> tuple[np.ndarray, n
     raise ValueError(f"no analytic kernel slope for kind {kind!r}")
 
 
-def _prior_variance(post: Any, observed: bool) -> float:
+def prior_variance(post: Any, observed: bool) -> float:
     """The variance far from all data, s_v s_f^2 (+ the observation variance), physical units [N^2]."""
     lat = post.variance_scale * post.kernel.outputscale
     obs = post.observation_variance if observed and np.isfinite(post.observation_variance) else 0.0

@@ -360,7 +360,11 @@ def build_lmpcc(
     params = config.replace(params, friction_circle=options.friction_circle)
     hook = learned_hook(model, options, params.n_prob)
     if hook.n_var:
-        q_vy, q_r = options.q_sigma or sigma_weights(hook.parameters.var_max, vehicle, params, options.sigma_budget)
+        from lmpcc.control.learned import CHANNELS, prior_variance
+
+        posts, observed = converted_posteriors(model, options.variance, options.nu_floor)
+        var_max = np.array([prior_variance(posts[c], observed) for c in CHANNELS[:2]])
+        q_vy, q_r = options.q_sigma or sigma_weights(var_max, vehicle, params, options.sigma_budget)
         params = config.replace(params, weights=config.replace(params.weights, q_sigma_vy=q_vy, q_sigma_r=q_r))
     ctrl = MPCCController(
         SingleTrack(vehicle, tyre="smooth"), params, learned=hook, name=name or f"lmpcc-{model.spec.model}"

@@ -86,6 +86,8 @@ class SimulationSpec:
         model: ``lmpcc`` only (and required there): the trained model directory (``lmpcc train --out``).
         export: ``lmpcc`` only: how the learned terms enter the NLP, ``linearised`` (real time) or
             ``closed_form`` (:mod:`lmpcc.experiments.learned_mpcc`).
+        variance: ``lmpcc`` only: the Gaussian conversion of the learned variance for the propagated-variance
+            cost, ``latent`` | ``capped`` | ``observed`` | ``none`` (no variance cost).
     """
 
     scenario: str = "dlc"
@@ -100,6 +102,7 @@ class SimulationSpec:
     detection_range: float | None = None
     model: str | None = None
     export: str = "linearised"
+    variance: str = "latent"
 
     def __post_init__(self) -> None:
         o = type(self).__name__
@@ -109,8 +112,12 @@ class SimulationSpec:
             raise ValueError(
                 f"{o}.model = {self.model!r} is invalid for controller {self.controller!r}: only 'lmpcc' takes a model"
             )
-        from lmpcc.experiments.learned_mpcc import EXPORT_CHOICES
+        from lmpcc.experiments.learned_mpcc import EXPORT_CHOICES, VARIANCE_MODES
 
+        if self.variance not in VARIANCE_MODES:
+            raise ValueError(
+                f"{o}.variance = {self.variance!r} is invalid: allowed {', '.join(map(repr, VARIANCE_MODES))}"
+            )
         if self.export not in EXPORT_CHOICES:
             raise ValueError(f"{o}.export = {self.export!r} is invalid: allowed {', '.join(map(repr, EXPORT_CHOICES))}")
         if self.detection_range is not None:
@@ -196,6 +203,7 @@ def make_controller(
     max_obstacles: int | None = None,
     model: str | Path | Any = None,
     export: str = "linearised",
+    variance: str = "latent",
     estimator: str | None = None,
 ) -> Any:
     """The controller ``name`` set up for ``plant`` (its nominal parameters and actuator lags; the oracle
@@ -221,7 +229,7 @@ def make_controller(
         if model is None:
             raise ValueError("controller = 'lmpcc' needs a model (--model DIR, a directory written by lmpcc train)")
         return build_lmpcc(
-            model, plant.params, _mpcc_params(ts, solver, plant, max_obstacles), LMPCCOptions(export=export),
+            model, plant.params, _mpcc_params(ts, solver, plant, max_obstacles), LMPCCOptions(export=export, variance=variance),
             estimator=estimator,
         )
     if name == "oracle":
@@ -290,6 +298,7 @@ def simulate(
         max_obstacles=len(scenario.obstacles),
         model=spec.model,
         export=spec.export,
+        variance=spec.variance,
     )
     run_fields = {
         "scenario": spec.scenario,
@@ -336,7 +345,7 @@ def simulate(
         out.mkdir(parents=True, exist_ok=True)
         write_log(out / "log.parquet", result.log, result.metadata)
         summary["files"]["log"] = "log.parquet"
-        if result.controller_rows:
+        if any(math.isfinite(r.get("cost_contouring", math.nan)) for r in result.controller_rows):
             from lmpcc.control.diagnostics import write_controller_log
 
             write_controller_log(out / "controller.parquet", result.controller_rows)
@@ -457,6 +466,15 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
         help="lmpcc: learned terms in the NLP, linearised (real time, default) or closed_form (exact); "
         "callback is refused with the reason",
     )
+    from lmpcc.experiments.learned_mpcc import VARIANCE_MODES
+
+    p.add_argument(
+        "--variance",
+        choices=VARIANCE_MODES,
+        default="latent",
+        help="lmpcc: variance for the propagated-variance cost: latent sigma_f^2 (default), capped "
+        "(+ Student-t noise with nu >= 4), observed (as trained) or none (no variance cost)",
+    )
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -498,6 +516,7 @@ def run(args: argparse.Namespace) -> int:
         detection_range=args.detection_range,
         model=None if args.model is None else str(args.model),
         export=args.export,
+        variance=args.variance,
     )
     summary = simulate(spec, args.out, progress=not args.no_progress)
     m = summary["metrics"]

@@ -204,6 +204,7 @@ def run_sweep(
     detection_range: float | None = None,
     model: str | Path | None = None,
     export: str = "linearised",
+    variance: str = "latent",
     out: str | Path | None = None,
     progress: bool = True,
     worker: Callable[[tuple[SimulationSpec, str | None]], dict[str, Any]] = _worker,
@@ -241,6 +242,7 @@ def run_sweep(
                 detection_range=detection_range if s == "dlc-ca" else None,
                 model=str(model) if c == "lmpcc" and model is not None else None,
                 export=export,
+                variance=variance,
             )
             for s, c, k, v in keys_speeds
         ]
@@ -305,6 +307,7 @@ def run_sweep(
         "detection_range": detection_range,
         "model": None if model is None else str(model),
         "export": export,
+        "variance": variance,
         "jobs": jobs,
         "wall_time": time.perf_counter() - wall0,
         "results": results,
@@ -436,6 +439,7 @@ def run(args: argparse.Namespace) -> int:
         detection_range=args.detection_range,
         model=args.model,
         export=args.export,
+        variance=args.variance,
         out=args.out,
         progress=not args.no_progress,
     )
