@@ -17,9 +17,12 @@ from lmpcc import __version__
 COMMANDS: tuple[str, ...] = (
     "compare_models",
     "simulate",
+    "collect",
+    "import_log",
     "sweep",
     "train",
     "evaluate_models",
+    "outlier_study",
 )
 """Experiment modules that contribute a subcommand, in the order ``--help`` lists them."""
 

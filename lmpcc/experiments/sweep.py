@@ -23,7 +23,8 @@ Limit speed. Passing need not be monotone in speed, so two numbers are reported 
 
 ``summary.json`` keys: ``scenarios``, ``controllers``, ``plant``, ``speeds_kmh`` (the grid),
 ``bisect``, ``resolution_kmh``, ``seed`` (null with several), ``seeds``, ``mu``, ``solver``, ``model``
-(the L-MPCC's model directory or null), ``export``, ``jobs``,
+(the L-MPCC's model directory or null), ``export``, ``variance``, ``estimator``,
+``sensors`` (the sensor settings, :class:`lmpcc.sim.SensorParams`), ``jobs``,
 ``wall_time`` [s]; ``limits``: per (scenario, controller) ``limit_kmh_by_seed`` ({seed: limit}),
 ``limit_kmh_min`` (null if some seed has no limit), ``limit_kmh_median``, ``limit_kmh_max``; and
 ``results``: a list with,
@@ -56,7 +57,9 @@ from lmpcc.experiments.simulate import (
     SimulationSpec,
     add_model_arguments,
     add_plant_and_solver_arguments,
+    sensors_from_args,
 )
+from lmpcc.sim.sensors import SensorParams
 
 __all__ = ["format_table", "limit_speed", "parse_seeds", "parse_speeds", "register", "run", "run_sweep"]
 
@@ -205,6 +208,8 @@ def run_sweep(
     model: str | Path | None = None,
     export: str = "linearised",
     variance: str = "latent",
+    sensors: Any = None,
+    estimator: str = "kf",
     out: str | Path | None = None,
     progress: bool = True,
     worker: Callable[[tuple[SimulationSpec, str | None]], dict[str, Any]] = _worker,
@@ -243,6 +248,8 @@ def run_sweep(
                 model=str(model) if c == "lmpcc" and model is not None else None,
                 export=export,
                 variance=variance,
+                sensors=sensors,
+                estimator=estimator,
             )
             for s, c, k, v in keys_speeds
         ]
@@ -304,6 +311,8 @@ def run_sweep(
         "seeds": seeds,
         "mu": mu,
         "solver": solver,
+        "estimator": estimator,
+        "sensors": (sensors if sensors is not None else SensorParams()).to_dict(),
         "detection_range": detection_range,
         "model": None if model is None else str(model),
         "export": export,
@@ -440,6 +449,8 @@ def run(args: argparse.Namespace) -> int:
         model=args.model,
         export=args.export,
         variance=args.variance,
+        sensors=sensors_from_args(args),
+        estimator=args.estimator,
         out=args.out,
         progress=not args.no_progress,
     )

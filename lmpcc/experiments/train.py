@@ -14,7 +14,11 @@ Models (``--model``):
 - ``sgpr``: collapsed sparse GP (VFE) on all training rows, the dictionary as inducing inputs.
 - ``svgp-t``: sparse variational GP with a Student-t likelihood on all rows, the dictionary as inducing inputs.
 
-Kernel (``--kernel``): ARD ``matern52`` (paper, default), ``matern32`` or ``rbf``, each with an output scale.
+Kernel (``--kernel``): an expression over the feature names (:mod:`lmpcc.models.kernel_expr`), e.g.
+``matern52`` (the paper's ARD Matern 5/2 with an output scale over all features, default), ``rbf``,
+``"matern52[alpha_front,alpha_rear] + linear[vx]"`` or ``"rbf[vx] * periodic[r] + constant"``: kernels
+matern12/32/52, rbf, rq, periodic, linear, poly1..poly9, constant; ``+`` and ``*``, brackets select features
+(default all), each summand gets one output scale. Every such kernel exports to CasADi.
 
 Model directory (``--out``):
 
@@ -29,7 +33,12 @@ Model directory (``--out``):
   (:meth:`MismatchDataset.summary`) and ``channels.<name>`` with ``n`` (training points of the model),
   ``n_available`` (rows with a finite target), ``hyperparameters`` (kernel lengthscales and output scale,
   likelihood noise / degrees of freedom, in standardised units), ``log_marginal_likelihood`` (total, nats),
-  ``fit_time`` [s], ``iterations``, ``converged``, ``message``; ``wall_time`` [s].
+  ``fit_time`` [s], ``iterations``, ``converged`` (the optimiser met its stopping rule, not just
+  ``--max-iter``), ``failed`` (the fit raised, or the objective is not finite or the Laplace mode search
+  fails at the final hyperparameters), ``message``, ``note`` (``"≈ GP"`` when a Student-t nu ran to
+  >= 1e3), ``trial_mode_failures`` (Laplace mode searches that failed at trial hyperparameters during the
+  fit; the optimiser rejects those points); ``failed_channels``; ``wall_time`` [s]. A failed channel makes ``train`` exit 1 unless
+  ``--allow-failed``; a channel whose fit raised is left out of the model.
 
 :class:`MismatchModel` loads a directory, predicts all channels at features z and builds the CasADi
 function ``(x, u) -> (mean, var)`` of the three mismatches that the MPC's hooks take.
@@ -39,6 +48,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from collections.abc import Sequence
@@ -57,7 +67,7 @@ from lmpcc.data.dataset import (
     MismatchDataset,
 )
 from lmpcc.data.features import DEFAULT_FEATURES, FEATURES, FeatureSpec, features
-from lmpcc.data.targets import INPUT_PROFILES, TARGET_NAMES, TargetOptions
+from lmpcc.data.targets import INPUT_PROFILES, STATE_SOURCES, TARGET_NAMES, TargetOptions
 from lmpcc.io import write_json
 from lmpcc.vehicle.params import VehicleParams
 
@@ -91,7 +101,7 @@ class TrainSpec:
 
     Attributes:
         model: one of :data:`MODEL_KINDS`.
-        kernel: one of :data:`KERNELS`.
+        kernel: a kernel expression (:mod:`lmpcc.models.kernel_expr`; e.g. one of :data:`KERNELS`).
         n_dict: dictionary size per channel (inducing inputs for the sparse models), 1..5000.
         channels: which mismatch channels get a model (default all three).
         max_iter: optimiser iterations per run; restarts: extra random restarts.
@@ -121,8 +131,12 @@ class TrainSpec:
         o = type(self).__name__
         if self.model not in MODEL_KINDS:
             raise ValueError(f"{o}: model = {self.model!r} is invalid: allowed {', '.join(MODEL_KINDS)}")
-        if self.kernel not in KERNELS:
-            raise ValueError(f"{o}: kernel = {self.kernel!r} is invalid: allowed {', '.join(KERNELS)}")
+        from lmpcc.models.kernel_expr import parse as parse_kernel
+
+        try:
+            parse_kernel(self.kernel, FEATURES)
+        except ValueError as err:
+            raise ValueError(f"{o}: kernel = {self.kernel!r} is invalid: {err}") from None
         for name, lo, hi in (("n_dict", 1, 5000), ("max_iter", 1, 100000), ("restarts", 0, 100)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
@@ -145,23 +159,23 @@ class TrainSpec:
 
 # ----------------------------------------------------------------------------------------------------
 # models
-def _kernel(name: str, d: int) -> gpytorch.kernels.Kernel:
-    import gpytorch
+def _kernel(expr: str, d: int, feature_names: Sequence[str] | None = None) -> gpytorch.kernels.Kernel:
+    """The gpytorch kernel of a ``--kernel`` expression over the feature columns (default names f0, f1, ...)."""
+    from lmpcc.models.kernel_expr import build as build_kernel
 
-    from lmpcc.models.kernels import default_kernel
-
-    if name == "matern52":
-        return default_kernel(d, 2.5)
-    if name == "matern32":
-        return default_kernel(d, 1.5)
-    return gpytorch.kernels.ScaleKernel(gpytorch.kernels.RBFKernel(ard_num_dims=d)).double()
+    names = tuple(feature_names) if feature_names is not None else tuple(f"f{i}" for i in range(d))
+    if len(names) != d:
+        raise ValueError(f"build_model: {len(names)} feature names for {d} input columns")
+    return build_kernel(expr, names)
 
 
-def build_model(spec: TrainSpec, z: np.ndarray, y: np.ndarray, inducing: np.ndarray | None = None) -> torch.nn.Module:
+def build_model(spec: TrainSpec, z: np.ndarray, y: np.ndarray, inducing: np.ndarray | None = None,
+                feature_names: Sequence[str] | None = None) -> torch.nn.Module:
     """The untrained model of ``spec.model`` on inputs ``z`` (n, d) and targets ``y`` (n,), standardised.
 
     The noise starts at ``spec.noise_fraction`` of the target's standard deviation (variance
-    noise_fraction^2 in standardised units); ``inducing`` (M, d) are the sparse models' inducing inputs.
+    noise_fraction^2 in standardised units); ``inducing`` (M, d) are the sparse models' inducing inputs;
+    ``feature_names`` name the columns of z for the kernel expression ``spec.kernel``.
     """
     import torch
 
@@ -171,7 +185,7 @@ def build_model(spec: TrainSpec, z: np.ndarray, y: np.ndarray, inducing: np.ndar
     t = torch.as_tensor(y, dtype=torch.float64)
     d = x.shape[1]
     s2 = spec.noise_fraction**2
-    kernel = _kernel(spec.kernel, d)
+    kernel = _kernel(spec.kernel, d, feature_names)
     if spec.model == "stp":
         lik = StudentTLikelihood(deg_free=spec.deg_free, noise=s2, min_deg_free=spec.min_deg_free)
         return LaplaceGP(x, t, likelihood=lik, covar_module=kernel, transform="standardize")
@@ -210,8 +224,11 @@ def hyperparameters(model: torch.nn.Module) -> dict[str, Any]:
     if cov is not None:
         ks = kernel_spec(cov, int(model.train_x.shape[1]))
         out["kernel"] = ks.kind
-        out["lengthscale"] = [float(v) for v in ks.lengthscale]
-        out["outputscale"] = float(ks.outputscale)
+        if ks.kind in ("rbf", "matern12", "matern32", "matern52"):
+            out["lengthscale"] = [float(v) for v in ks.children[0].params["lengthscale"]]
+            out["outputscale"] = float(ks.params["outputscale"][0])
+        else:
+            out["kernel_tree"] = ks.to_state()
     lik = getattr(model, "likelihood", None)
     if lik is not None:
         out["likelihood"] = type(lik).__name__
@@ -407,9 +424,12 @@ def train(dataset: MismatchDataset, spec: TrainSpec, params: VehicleParams, opti
     """Fit one model per channel of ``spec.channels`` on ``dataset`` (module docstring).
 
     ``log`` receives one line per fitted channel; ``progress`` shows the optimiser's progress bar."""
+    import warnings
+
     import torch
 
     from lmpcc.models import fit
+    from lmpcc.models.laplace import LaplaceConvergenceWarning
 
     if len(dataset) == 0:
         raise ValueError("train: the data set is empty (no log row has finite features and targets)")
@@ -424,24 +444,77 @@ def train(dataset: MismatchDataset, spec: TrainSpec, params: VehicleParams, opti
         else:
             idx, inducing = np.sort(dicts[name]), None
         torch.manual_seed(spec.seed)
-        model = build_model(spec, dataset.features[idx], dataset.target(name)[idx], inducing)
-        rec = fit(model, optimizer=spec.optimizer, max_iter=spec.max_iter, restarts=spec.restarts,
-                  progress=progress, seed=spec.seed)
+        model = build_model(spec, dataset.features[idx], dataset.target(name)[idx], inducing,
+                            feature_names=dataset.spec.names)
+        try:
+            # Mode-search failures at trial hyperparameters are part of the search (the objective rejects
+            # them); they are counted, not printed. Only a failure at the final values fails the channel.
+            with warnings.catch_warnings(record=True) as trial_warnings:
+                warnings.simplefilter("always", LaplaceConvergenceWarning)
+                rec = fit(model, optimizer=spec.optimizer, max_iter=spec.max_iter, restarts=spec.restarts,
+                          progress=progress, seed=spec.seed)
+        except (RuntimeError, ValueError, torch.linalg.LinAlgError) as exc:
+            records[name] = {"n": int(idx.size), "n_available": int(valid.size), "converged": False,
+                             "failed": True, "message": f"fit raised {type(exc).__name__}: {exc}", "note": ""}
+            log(f"  {name:10s} FAILED: {records[name]['message']}")
+            continue
         model.eval()
+        failed, why = final_state_check(model)
+        hyp = hyperparameters(model)
+        nu = hyp.get("deg_free")
+        note = "≈ GP" if nu is not None and float(nu) >= NU_GAUSSIAN else ""
         models[name], rows[name] = model, idx
         records[name] = {
             "n": int(idx.size),
             "n_available": int(valid.size),
-            "hyperparameters": hyperparameters(model),
+            "hyperparameters": hyp,
             "log_marginal_likelihood": float(rec.best_value),
             "fit_time": float(rec.time),
             "iterations": int(rec.iterations),
             "converged": bool(rec.converged),
-            "message": str(rec.message),
+            "failed": failed,
+            "message": str(rec.message) + (f"; {why}" if why else ""),
+            "note": note,
+            "trial_mode_failures": sum(issubclass(w.category, LaplaceConvergenceWarning) for w in trial_warnings),
         }
+        state = "FAILED" if failed else ("converged" if rec.converged else "NOT converged")
         log(f"  {name:10s} n = {idx.size:5d}  log ML = {rec.best_value:12.3f}  "
-            f"fit {rec.time:6.2f} s  ({rec.iterations} iterations, {rec.message})")
+            f"fit {rec.time:6.2f} s  ({rec.iterations} iterations, {state}: {records[name]['message']})"
+            f"{'  ' + note if note else ''}")
+    if not models:
+        raise ValueError("train: every channel's fit failed: " + "; ".join(r["message"] for r in records.values()))
     return MismatchModel(models, spec, params, dataset.spec, options, dataset, rows, records)
+
+
+NU_GAUSSIAN = 1e3
+"""A Student-t nu at or above this is reported as "≈ GP" (the likelihood is Gaussian in effect)."""
+
+
+def final_state_check(model: torch.nn.Module) -> tuple[bool, str]:
+    """(failed, reason) of a fitted model at its final hyperparameters: the objective must be finite and,
+    for Laplace models, the mode search must converge (its warning is turned into a failure here)."""
+    import warnings
+
+    import torch
+
+    from lmpcc.models.laplace import LaplaceConvergenceWarning
+
+    was_training = model.training
+    model.train()
+    try:
+        with warnings.catch_warnings(record=True) as caught, torch.no_grad():
+            warnings.simplefilter("always", LaplaceConvergenceWarning)
+            value = float(model.log_marginal_likelihood())
+    except (RuntimeError, ValueError, torch.linalg.LinAlgError) as exc:
+        return True, f"objective at the final hyperparameters raised {type(exc).__name__}: {exc}"
+    finally:
+        model.train(was_training)
+    mode = [w for w in caught if issubclass(w.category, LaplaceConvergenceWarning)]
+    if mode:
+        return True, f"Laplace mode search failed at the final hyperparameters: {mode[0].message}"
+    if not math.isfinite(value):
+        return True, f"log marginal likelihood at the final hyperparameters is {value}"
+    return False, ""
 
 
 def collect_logs(paths: Sequence[str | Path]) -> list[Path]:
@@ -495,7 +568,12 @@ def register(subparsers: Any) -> None:
     p.add_argument("--model", choices=MODEL_KINDS, default="stp",
                    help="stp: GP + Student-t likelihood + Laplace (paper); gp: exact GP; tp: Student-t process; "
                         "sgpr: sparse GP (VFE); svgp-t: sparse variational Student-t (default stp)")
-    p.add_argument("--kernel", choices=KERNELS, default="matern52", help="ARD kernel (default matern52, the paper's)")
+    p.add_argument("--kernel", default="matern52", metavar="EXPR",
+                   help="kernel expression over the feature names (default matern52, the paper's ARD Matern 5/2 "
+                        "with an output scale): kernels matern12, matern32, matern52, rbf, rq, periodic, linear, "
+                        "poly1..poly9, constant; '+' and '*' and parentheses; [a,b] selects features (default all); "
+                        "each summand gets one output scale, e.g. "
+                        "\"matern52[alpha_front,alpha_rear] + linear[vx]\"")
     p.add_argument("--n-dict", type=int, default=300, help="dictionary / inducing points per channel (default 300)")
     p.add_argument("--dictionary", choices=DICTIONARY_METHODS, default="fps",
                    help="dictionary selection: fps (farthest-point in standardised z, default) or random")
@@ -505,9 +583,9 @@ def register(subparsers: Any) -> None:
                    help=f"feature vector z (default {' '.join(DEFAULT_FEATURES)})")
     p.add_argument("--input-profile", choices=INPUT_PROFILES, default="linear",
                    help="actuator values over the one-step yaw-rate prediction of the dr target (default linear)")
-    p.add_argument("--state-median", type=int, default=1, metavar="N",
-                   help="centred running median over N samples (odd) of the measured v_x, v_y, r before targets "
-                        "and features (offline de-noising of the state estimate; default 1 = off)")
+    p.add_argument("--state", choices=STATE_SOURCES, default="smoothed",
+                   help="state estimate of targets and features: smoothed (robust RTS smoother over the log's "
+                        "sensors, default), logged (the causal estimate the controller had), measured (raw sensors)")
     p.add_argument("--vehicle", metavar="FILE", help="vehicle parameters (TOML/YAML/JSON; default: the sedan)")
     p.add_argument("--deg-free", type=float, default=4.0, help="initial Student-t degrees of freedom (default 4)")
     p.add_argument("--min-deg-free", type=float, default=2.0,
@@ -518,6 +596,8 @@ def register(subparsers: Any) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", metavar="DIR", help="model directory (default out/train/<model>)")
     p.add_argument("--no-progress", action="store_true", help="hide the optimiser's progress bar")
+    p.add_argument("--allow-failed", action="store_true",
+                   help="exit 0 even when a channel's fit or Laplace mode search failed (it is marked in summary.json)")
     p.set_defaults(func=run)
 
 
@@ -527,12 +607,18 @@ def vehicle_params(path: str | None) -> VehicleParams:
 
 def run(args: argparse.Namespace) -> int:
     wall0 = time.perf_counter()
+    from lmpcc.models.kernel_expr import parse as parse_kernel
+
+    try:  # the kernel's feature names against the chosen features, before any data are read
+        parse_kernel(args.kernel, FeatureSpec(tuple(args.features)).names)
+    except ValueError as err:
+        raise ValueError(f"--kernel: {err}") from None
     spec = TrainSpec(model=args.model, kernel=args.kernel, n_dict=args.n_dict, channels=tuple(args.channels),
                      max_iter=args.max_iter, restarts=args.restarts, optimizer=args.optimizer, seed=args.seed,
                      deg_free=args.deg_free, min_deg_free=args.min_deg_free, dictionary=args.dictionary)
     params = vehicle_params(args.vehicle)
     fspec = FeatureSpec(tuple(args.features))
-    options = TargetOptions(input_profile=args.input_profile, state_median=args.state_median)
+    options = TargetOptions(input_profile=args.input_profile, state=args.state)
     out = Path(args.out) if args.out else Path("out") / "train" / args.model
     ds, paths = load_dataset(args, params, fspec, options, "train")
     print(f"lmpcc train: {spec.model} ({spec.kernel}) on {len(ds)} rows of {len(set(ds.run.tolist()))} run(s) "
@@ -540,6 +626,7 @@ def run(args: argparse.Namespace) -> int:
           f"dropped {ds.dropped}")
     model = train(ds, spec, params, options, progress=not args.no_progress and sys.stderr.isatty())
     model.save(out)
+    failed = [name for name, rec in model.records.items() if rec.get("failed")]
     summary = {
         "command": "train",
         "model": spec.model,
@@ -556,6 +643,11 @@ def run(args: argparse.Namespace) -> int:
         "files": {"model": "model.pt", "model_json": "model.json", "train_set": "train.parquet",
                   **{f"{c}_posterior": f"{c}.posterior.json" for c in model.channels}},
     }
+    summary["failed_channels"] = failed
     write_json(out / "summary.json", summary)
     print(f"lmpcc train: wrote {out} (summary.json, model.json) in {summary['wall_time']:.1f} s")
+    if failed and not args.allow_failed:
+        print(f"lmpcc train: channel(s) {', '.join(failed)} failed (see summary.json); exit 1 "
+              "(--allow-failed keeps the model and exits 0)", file=sys.stderr)
+        return 1
     return 0
