@@ -13,7 +13,7 @@ from lmpcc.control.controller import MPCCController
 from lmpcc.control.learned import LearnedHook, LinearisedRefresh, closed_form_hook, linearised_hook
 from lmpcc.control.params import MPCCParams
 from lmpcc.control.uncertainty import propagate
-from lmpcc.models.posterior import KernelSpec, Posterior
+from lmpcc.models.posterior import Posterior, stationary_spec
 from lmpcc.scenarios import Scenario, StartState
 from lmpcc.vehicle.params import VehicleParams
 from lmpcc.vehicle.single_track import SingleTrack
@@ -36,7 +36,7 @@ def gp_posterior(z, y, noise=0.05, ls=(0.8, 0.8), kind="matern52"):
     """Exact-GP posterior in closed form (standardised inputs and outputs): a = (K + s I)^-1 y_s, C = (K + s I)^-1."""
     shift, scale = z.mean(0), z.std(0)
     ys, yc = y.std() or 1.0, y.mean()
-    kern = KernelSpec(kind, np.asarray(ls, float), 1.0)
+    kern = stationary_spec(kind, np.asarray(ls, float), 1.0)
     U = (z - shift) / scale
     from lmpcc.models.posterior import kernel_matrix
 

@@ -397,25 +397,59 @@ def _profile_slope(kind: str, d2: np.ndarray, eps: float) -> tuple[np.ndarray, n
 
 
 def prior_variance(post: Any, observed: bool) -> float:
-    """The variance far from all data, s_v s_f^2 (+ the observation variance), physical units [N^2]."""
-    lat = post.variance_scale * post.kernel.outputscale
+    """The variance far from all data, s_v k(z, z) (+ the observation variance), physical units [N^2]
+    (k(z, z) of a stationary kernel, evaluated at the first training input)."""
+    from lmpcc.models.posterior import kernel_diag
+
+    kzz = float(np.max(kernel_diag(post.kernel, np.asarray(post.inputs, dtype=float)[:1])))
+    lat = post.variance_scale * kzz
     obs = post.observation_variance if observed and np.isfinite(post.observation_variance) else 0.0
     return float(post.output_scale**2 * (lat + obs))
+
+
+_NU_KIND = {0.5: "matern12", 1.5: "matern32", 2.5: "matern52"}
+
+
+def _stationary(kernel: Any) -> tuple[str, np.ndarray, float] | None:
+    """(kind, lengthscale (d,), outputscale) of a ``ScaleKernel(MaternKernel | RBFKernel)`` over all inputs
+    (the kernels whose slope :func:`_profile_slope` knows), else None."""
+    try:
+        if kernel.type != "ScaleKernel" or len(kernel.children) != 1 or kernel.active_dims is not None:
+            return None
+        base = kernel.children[0]
+        if base.active_dims is not None:
+            return None
+        if base.type == "RBFKernel":
+            kind = "rbf"
+        elif base.type == "MaternKernel":
+            kind = _NU_KIND.get(float(base.params["nu"]))
+            if kind is None:
+                return None
+        else:
+            return None
+        d = int(kernel.input_dim)
+        ls = np.broadcast_to(np.asarray(base.params["lengthscale"], dtype=float).reshape(-1), (d,)).copy()
+        return kind, ls, float(np.asarray(kernel.params["outputscale"], dtype=float).reshape(-1)[0])
+    except (AttributeError, KeyError, TypeError, ValueError):
+        return None
 
 
 def _analytic_ok(post: Any) -> bool:
     """True when the posterior's kernel is one :func:`_profile_slope` knows and it reproduces the
     posterior's own kernel values (checked at a few points)."""
     try:
-        from lmpcc.models.posterior import _D2_EPS, kernel_matrix
+        from lmpcc.models.kernel_forms import D2_EPS
+        from lmpcc.models.posterior import kernel_matrix
 
-        kernel = post.kernel
+        st = _stationary(post.kernel)
+        if st is None:
+            return False
+        kind, ls, outputscale = st
         U = np.asarray(post.inputs, dtype=float)[:5]
         zq = U[:3] + 0.3
-        ls = np.asarray(kernel.lengthscale, dtype=float)
         d2 = np.sum(((U[:, None, :] - zq[None, :, :]) / ls) ** 2, axis=-1)
-        mine = kernel.outputscale * _profile_slope(kernel.kind, d2, _D2_EPS)[0]
-        return bool(np.allclose(mine, kernel_matrix(kernel, U, zq), rtol=1e-10, atol=1e-14))
+        mine = outputscale * _profile_slope(kind, d2, D2_EPS)[0]
+        return bool(np.allclose(mine, kernel_matrix(post.kernel, U, zq), rtol=1e-10, atol=1e-14))
     except Exception:  # noqa: BLE001 -- any unknown kernel structure: use finite differences
         return False
 
@@ -423,17 +457,17 @@ def _analytic_ok(post: Any) -> bool:
 def _analytic_terms(post: Any, Z: np.ndarray, nv: int, observed: bool) -> dict[str, np.ndarray]:
     """Mean (n,), its gradient (n, d) and, for the first ``nv`` rows, the variance and its gradient, in
     physical units, of one posterior at physical features Z (n, d) (module docstring)."""
-    from lmpcc.models.posterior import _D2_EPS
+    from lmpcc.models.kernel_forms import D2_EPS
 
+    kind, ls, outputscale = _stationary(post.kernel)
     scale = np.asarray(post.input_scale, dtype=float)
     zs = (Z - np.asarray(post.input_shift, dtype=float)) / scale
-    kern = post.kernel
-    ls2 = np.asarray(kern.lengthscale, dtype=float) ** 2
+    ls2 = ls**2
     U = np.asarray(post.inputs, dtype=float)
     d2 = np.sum(U * U / ls2, axis=1)[:, None] + np.sum(zs * zs / ls2, axis=1)[None, :] - 2.0 * (U / ls2) @ zs.T
     d2 = np.maximum(d2, 0.0)
-    phi, dphi = _profile_slope(kern.kind, d2, _D2_EPS)
-    K, dK = kern.outputscale * phi, kern.outputscale * dphi  # (M, n)
+    phi, dphi = _profile_slope(kind, d2, D2_EPS)
+    K, dK = outputscale * phi, outputscale * dphi  # (M, n)
 
     def weighted_grad(Wt: np.ndarray, cols: slice) -> np.ndarray:
         """sum_i W_i dk_i/dz at the rows ``cols`` of Z, physical z (n, d)."""
@@ -441,14 +475,16 @@ def _analytic_terms(post: Any, Z: np.ndarray, nv: int, observed: bool) -> dict[s
         return 2.0 * (np.sum(Wd, axis=0)[:, None] * zs[cols] - Wd.T @ U) / ls2 / scale
 
     a = np.asarray(post.a, dtype=float)
+    w = getattr(post, "mean_weights", None)
+    prior = post.mean_constant + (zs @ w if w is not None else 0.0)
     out = {
-        "mean": post.output_shift + post.output_scale * (post.mean_constant + K.T @ a),
-        "mean_jac": post.output_scale * weighted_grad(a[:, None], slice(None)),
+        "mean": post.output_shift + post.output_scale * (prior + K.T @ a),
+        "mean_jac": post.output_scale * (weighted_grad(a[:, None], slice(None)) + (w / scale if w is not None else 0.0)),
     }
     if nv > 0:
         Kv = K[:, :nv]
         CK = np.asarray(post.C, dtype=float) @ Kv
-        lat = post.variance_scale * (kern.outputscale - np.sum(Kv * CK, axis=0))
+        lat = post.variance_scale * (outputscale - np.sum(Kv * CK, axis=0))
         var = np.maximum(lat, 0.0) + (post.observation_variance if observed else 0.0)
         s2 = post.output_scale**2
         out["var"] = s2 * var
