@@ -261,3 +261,55 @@ def test_bad_selections_are_refused_with_the_alternatives():
         refuse_callback()
     with pytest.raises(ValueError, match="sigma_dynamics"):
         MPCCParams(sigma_dynamics="frozen")
+
+
+def test_affine_sigma_step_equals_the_exact_one_at_the_plan(posteriors):
+    """The NLP's affine Sigma step (parameters from the plan) equals the nonlinear covariance step at the
+    expansion point, stage by stage along the exactly propagated Sigma."""
+    from lmpcc.control.mpcc import MPCCFormulation
+    from lmpcc.control.path import ReferencePath
+
+    x6s, u3s = ca.SX.sym("x", 6), ca.SX.sym("u", 3)
+    feat = ca.Function("z", [x6s, u3s], [slip_features(x6s, u3s)])
+    hook = linearised_hook(LinearisedRefresh(posteriors, slip_features, 2, n_var_stages=8), feat)
+    prm = MPCCParams(horizon=10, n_prob=8)
+    f = MPCCFormulation(SingleTrack(VEH), ReferencePath([0.0, 300.0], [0.0, 0.0]), prm, learned=hook)
+    assert f.nx == 13 and f.n_sl > 0 and f.sigma_rows.sum() == 3 * prm.horizon
+    X, U = plan(11, np.random.default_rng(5))
+    pl = hook.stage_parameters(X[:-1], U[:-1])
+    ps = f.sigma_parameters(X, U[:-1], pl)
+    s = np.zeros(3)
+    for k in range(prm.n_prob):
+        xk = np.concatenate([X[k], s])
+        exact = np.asarray(f.stage_dynamics(xk, U[k], pl[k])).ravel()
+        affine = np.asarray(f.stage_dynamics_affine(xk, U[k], pl[k], ps[k])).ravel()
+        np.testing.assert_allclose(affine, exact, rtol=1e-9, atol=1e-15)
+        s = exact[10:]
+    assert s[0] > 0 and s[2] > 0
+
+
+@pytest.mark.slow
+def test_lmpcc_drives_the_dlc_ca_with_a_model_from_baseline_logs(tmp_path):
+    """End to end: baseline logs -> lmpcc train (STP) -> lmpcc simulate --controller lmpcc on the DLC-CA
+    (fast path); the run completes, the summary records the model's digest and the controller log holds
+    the learned means, sigma^2 along the horizon and the cost terms."""
+    from lmpcc.control.diagnostics import read_controller_log
+    from lmpcc.experiments.simulate import SimulationSpec, simulate
+
+    for scen, v in (("dlc", 55.0), ("dlc-ca", 55.0)):
+        simulate(SimulationSpec(scenario=scen, speed_kmh=v, solver="rti"), tmp_path / "runs" / f"{scen}{v:g}",
+                 progress=False, figure=False)
+    from lmpcc.cli import main
+
+    assert main(["train", "--logs", str(tmp_path / "runs"), "--model", "stp", "--n-dict", "60",
+                 "--out", str(tmp_path / "stp"), "--no-progress"]) == 0
+    out = tmp_path / "l55"
+    summary = simulate(SimulationSpec(scenario="dlc-ca", speed_kmh=55.0, controller="lmpcc", solver="rti",
+                                      model=str(tmp_path / "stp")), out, progress=False, figure=False)
+    assert summary["status"] == "completed"
+    assert summary["model"]["digest"].startswith("sha256:") and summary["model"]["kind"] == "stp"
+    cl = read_controller_log(out / "controller.arrow")
+    assert len(cl) > 100 and all(len(v) == 30 for v in cl["learned_dfy_front"])
+    assert all(len(v) == 31 for v in cl["sigma2_vy"]) and np.nanmax([v.max() for v in cl["sigma2_vy"]]) > 0
+    # q_sigma budget: the variance cost stays below the obstacle cost scale q_obs
+    assert cl["cost_variance"].max() < 50.0

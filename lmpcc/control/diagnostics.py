@@ -1,7 +1,8 @@
 """Per-step controller diagnostics: what the MPC's model and cost said, beside the run log.
 
-``controller.parquet`` (written by ``lmpcc simulate`` next to ``log.parquet``) has one row per controller
-step, joined to the run log by ``step``:
+``controller.arrow`` (Arrow IPC / Feather, written by ``lmpcc simulate`` next to ``log.parquet``; not
+Parquet, so that a folder of run logs given to ``lmpcc train --logs`` holds only run logs) has one row per
+controller step, joined to the run log by ``step``:
 
 - ``t`` [s], ``step`` [-];
 - ``prioritisation`` [-]: lambda in [0, 1] of the collision-avoidance prioritisation; ``ttc`` [s] the time
@@ -26,7 +27,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 import pyarrow as pa
-import pyarrow.parquet as pq
+import pyarrow.feather as feather
 
 from lmpcc.control.mpcc import COST_TERMS
 from lmpcc.io import atomic_path
@@ -67,12 +68,12 @@ def _schema() -> pa.Schema:
 
 
 def write_controller_log(path: str | Path, rows: list[dict[str, Any]]) -> Path:
-    """Write the rows (:func:`controller_row`) to ``path`` (Parquet) atomically."""
+    """Write the rows (:func:`controller_row`) to ``path`` (Arrow IPC) atomically."""
     schema = _schema()
     table = pa.Table.from_pylist([{n: r.get(n) for n in schema.names} for r in rows], schema=schema)
     path = Path(path)
     with atomic_path(path) as tmp:
-        pq.write_table(table, tmp)
+        feather.write_feather(table, str(tmp))
     return path
 
 
@@ -81,7 +82,7 @@ def read_controller_log(path: str | Path) -> pd.DataFrame:
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"controller log {str(path)!r} does not exist")
-    frame = pq.read_table(path).to_pandas()
+    frame = feather.read_table(str(path)).to_pandas()
     for name in LIST_COLUMNS:
         frame[name] = [np.asarray(v, dtype=float) for v in frame[name]]
     return frame

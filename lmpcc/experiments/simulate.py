@@ -7,7 +7,7 @@ Example::
 Output folder:
 
 - ``log.parquet``: one row per controller step (schema :mod:`lmpcc.data.log`, metadata included);
-- ``controller.parquet``: per step the controller's diagnostics -- prioritisation lambda, every cost term,
+- ``controller.arrow``: per step the controller's diagnostics -- prioritisation lambda, every cost term,
   the learned means and the propagated sigma^2_vy, sigma^2_r along the horizon, timings
   (:mod:`lmpcc.control.diagnostics`);
 - ``summary.json``: the keys below;
@@ -374,8 +374,8 @@ def simulate(
         if any(math.isfinite(r.get("cost_contouring", math.nan)) for r in result.controller_rows):
             from lmpcc.control.diagnostics import write_controller_log
 
-            write_controller_log(out / "controller.parquet", result.controller_rows)
-            summary["files"]["controller_log"] = "controller.parquet"
+            write_controller_log(out / "controller.arrow", result.controller_rows)
+            summary["files"]["controller_log"] = "controller.arrow"
         if figure:
             plot_run(
                 result,
