@@ -152,11 +152,12 @@ def main(argv: list[str] | None = None) -> int:
               f"{(r['mean_iterations'] or 0):>4.2f}  {_fmt(r['solve_ms']):<22} {_fmt(r['solve_cpu_ms']):<21} "
               f"{_fmt(r['step_ms']):<23} {_fmt(r['hook_ms']):<16} {r['build_s'] or 0:>7.1f}  "
               f"{'-' if vo is None else f'{vo:.3f}'}", flush=True)
-    if args.out is not None:
-        from lmpcc.io import write_json
+        if args.out is not None:  # after every configuration: an interrupted benchmark keeps what it measured
+            from lmpcc.io import write_json
 
-        args.out.mkdir(parents=True, exist_ok=True)
-        write_json(args.out / "summary.json", {"config": vars(args) | {"out": str(args.out)}, "results": results})
+            args.out.mkdir(parents=True, exist_ok=True)
+            write_json(args.out / "summary.json", {"config": vars(args) | {"out": str(args.out)}, "results": results})
+    if args.out is not None:
         print(f"wrote {args.out / 'summary.json'}")
     return 0
 

@@ -446,13 +446,14 @@ class MPCCController:
         Xw[:, ITHETA] = theta_bar
         edges = costs.edge_slots(self.edges, Xw[:, IX], prm.max_edges, 0.5 * veh.length)
         t_hook = time.perf_counter()
+        hook_note = ""
         try:
             pl = self._learned_params(Xw, Us)
         except Exception as exc:  # noqa: BLE001 -- a broken refresh keeps the previous stage parameters
             if self._pl is None:
                 raise
             pl = np.vstack([self._pl[1:], self._pl[-1:]])
-            self._last_status = f"hook: {type(exc).__name__}: {exc}"
+            hook_note = f" (learned parameters kept from the last step: {type(exc).__name__}: {exc})"
         self._pl = pl
         if f.n_sl:
             ps = f.sigma_parameters(Xw, Us, pl)
@@ -498,6 +499,7 @@ class MPCCController:
             self._failures += 1
             self._X, self._U, self._S = Xs, Us, Ss
             w_used = f.pack(Xs, Us, Ss)
+        status += hook_note
         self._last_status = status
         x1 = self._X[1]
         lim = veh.limits
