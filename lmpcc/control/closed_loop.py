@@ -15,7 +15,9 @@ Ending. The run ends
 - ``failed``: the controller raised (a terminal failure; a failed solve that the controller handles by
   a fallback command is *not* terminal: it is logged with ``fallback = True`` and the run goes on), or
   returned no command;
-- ``timeout``: ``t_max`` elapsed before ``x_end``.
+- ``timeout``: ``t_max`` elapsed before ``x_end``;
+- ``interrupted``: SIGINT or SIGTERM arrived (checked once per controller step, :mod:`lmpcc.interrupt`;
+  the solve in flight finishes first); the log so far is kept.
 
 State estimate. The controller never sees the raw sensors' v_x, v_y, r: ``estimator``
 (:class:`lmpcc.estimation.StateEstimator`, default the causal kinematic Kalman filter) replaces them at
@@ -38,13 +40,14 @@ from typing import Any, Protocol
 import numpy as np
 import pandas as pd
 
+from lmpcc import interrupt
 from lmpcc.config import check_range
 from lmpcc.control.diagnostics import controller_row
 from lmpcc.data import log as runlog
 
 __all__ = ["STATUSES", "Controller", "FaultInjector", "RunResult", "estimator_errors", "run"]
 
-STATUSES = ("completed", "loss_of_control", "failed", "timeout")
+STATUSES = ("completed", "loss_of_control", "failed", "timeout", "interrupted")
 """Possible values of :attr:`RunResult.status`."""
 
 
@@ -290,8 +293,14 @@ def run(
         from tqdm import tqdm
 
         bar = tqdm(total=n_steps, desc=str(getattr(scenario, "name", "run")), unit="step", leave=False)
+    stops = interrupt.stop_on_signals()
+    stops.__enter__()
     try:
         for k in range(n_steps):
+            if interrupt.requested() is not None:
+                status = "interrupted"
+                reason = f"{interrupt.signal_name(interrupt.requested())} received; stopped at t = {plant.time:.3f} s"
+                break
             t = float(plant.time)
             row: dict[str, Any] = {"t": t, "step": k}
             row.update(_truth_row(truth))
@@ -354,6 +363,7 @@ def run(
                 status, reason = "completed", f"x_end = {float(scenario.x_end):g} m reached"
                 break
     finally:
+        stops.__exit__(None, None, None)
         if bar is not None:
             bar.close()
 

@@ -22,7 +22,8 @@ Output folder:
   start, or no obstacles); ``controller_params`` (the controller's parameters, e.g. every
   :class:`lmpcc.control.params.MPCCParams` field incl. ``steer_lag``/``fx_lag`` [s] and the solver);
   ``ts`` [s] controller sampling time; ``t_max`` [s].
-- ``status`` (``completed`` | ``loss_of_control`` | ``failed`` | ``timeout``), ``reason``, ``passed``
+- ``status`` (``completed`` | ``loss_of_control`` | ``failed`` | ``timeout`` | ``interrupted``: SIGINT or
+  SIGTERM, the log so far is written and the command exits 130 / 143), ``reason``, ``passed``
   (completed and the footprint stayed on the track and off the obstacles), ``t_end`` [s].
 - ``track``: the footprint check (``passed``, ``x_first`` [m] CG x at the first violation,
   ``boundary``, ``kind`` gate/edge/obstacle, ``side``, ``index``, ``excess`` [m], ``n_violating``).
@@ -48,6 +49,7 @@ from pathlib import Path
 from typing import Any
 
 from lmpcc.config import check_range
+from lmpcc.scenarios.iso3888 import MAX_SPEED as _SCENARIO_MAX_SPEED
 
 __all__ = [
     "CONTROLLERS",
@@ -60,11 +62,23 @@ __all__ = [
     "register",
     "run",
     "simulate",
+    "simulate_task",
 ]
 
 CONTROLLERS = ("mpcc", "lmpcc", "pursuit", "oracle")
 PLANTS = ("highfidelity", "commonroad")
 SCENARIOS = ("dlc", "dlc-ca")
+SPEED_RANGE_KMH = (10.0, round(_SCENARIO_MAX_SPEED * 3.6, 6))
+"""Entry speeds [km/h] that ``simulate`` and ``sweep`` accept: the half-open interval (10, 180], the
+courses' own limit (:data:`lmpcc.scenarios.iso3888.MAX_SPEED`, 50 m/s)."""
+
+
+def check_speed(owner: str, value: float) -> None:
+    """Raise ``ValueError`` unless ``value`` [km/h] is in :data:`SPEED_RANGE_KMH` (one rule for every command)."""
+    lo, hi = SPEED_RANGE_KMH
+    check_range(owner, "speed_kmh", value, lo, hi, high_open=False, unit="km/h")
+
+
 SOLVER_CHOICES = ("ipopt", "rti", "sqp", "fatrop")
 """MPCC solver settings: a back-end of :mod:`lmpcc.control.solvers` with its defaults, or ``rti``
 (:meth:`lmpcc.control.params.SolverParams.rti`, the adaptive real-time-iteration fast path)."""
@@ -156,12 +170,16 @@ class SimulationSpec:
                     f"{o}.{name} = {getattr(self, name)!r} is invalid: "
                     f"allowed {', '.join(map(repr, allowed))}"
                 )
-        check_range(o, "speed_kmh", self.speed_kmh, 10.0, 250.0, high_open=False, unit="km/h")
+        check_speed(o, self.speed_kmh)
         if self.t_max is not None:
             check_range(o, "t_max", self.t_max, 0.0, 1e4, unit="s")
         check_range(o, "ts", self.ts, 0.0, 1.0, unit="s")
         if self.mu is not None:
             check_range(o, "mu", self.mu, 0.0, 2.0, high_open=False)
+            if self.plant == "commonroad":
+                raise ValueError(
+                    f"{o}.mu = {self.mu!r} is invalid for plant 'commonroad': its tyre data fix the friction"
+                )
 
     @property
     def speed(self) -> float:
@@ -308,6 +326,10 @@ def simulate(
 
     from lmpcc.estimation import StateEstimator
 
+    if out is not None:
+        from lmpcc.experiments.checks import check_output_dir
+
+        check_output_dir(out)
     plant = make_plant(spec.plant, mu=spec.mu, seed=spec.seed, sensors=spec.sensors)
     extra = {} if spec.detection_range is None else {"detection_range": spec.detection_range}
     scenario = get_scenario(spec.scenario, spec.speed, plant.params, **extra)
@@ -391,6 +413,20 @@ def simulate(
         summary["files"]["summary"] = "summary.json"
         write_summary(out / "summary.json", summary)
     return summary
+
+
+def simulate_task(spec: SimulationSpec) -> Any:
+    """:func:`simulate` as a runner task (:mod:`lmpcc.experiments.runner`): the run is written to a
+    temporary folder on whichever machine runs it, and its files come back as bytes with the summary
+    (:class:`lmpcc.experiments.cache.TaskOutput`)."""
+    import tempfile
+
+    from lmpcc.experiments.cache import TaskOutput
+
+    with tempfile.TemporaryDirectory(prefix="lmpcc-run-") as tmp:
+        summary = simulate(spec, tmp, progress=False)
+        files = {p.name: p.read_bytes() for p in sorted(Path(tmp).iterdir()) if p.is_file()}
+    return TaskOutput(result=summary, files=files)
 
 
 def plot_run(
@@ -588,7 +624,10 @@ def run(args: argparse.Namespace) -> int:
         sensors=sensors_from_args(args),
         estimator=args.estimator,
     )
-    summary = simulate(spec, args.out, progress=not args.no_progress)
+    from lmpcc import interrupt
+
+    with interrupt.stop_on_signals():
+        summary = simulate(spec, args.out, progress=not args.no_progress)
     m = summary["metrics"]
     tr = summary["track"]
     where = (
@@ -609,4 +648,6 @@ def run(args: argparse.Namespace) -> int:
         f"mm/s (max {1e3 * (summary['state_estimate']['vy_max'] or 0.0):.1f}), r RMS "
         f"{1e3 * (summary['state_estimate']['r_rms'] or 0.0):.1f} mrad/s\n  wrote {args.out}"
     )
+    if summary["status"] == "interrupted":
+        return interrupt.exit_code() or 130
     return 0
