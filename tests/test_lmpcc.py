@@ -284,6 +284,7 @@ def test_affine_sigma_step_equals_the_exact_one_at_the_plan(posteriors):
         exact = np.asarray(f.stage_dynamics(xk, U[k], pl[k])).ravel()
         affine = np.asarray(f.stage_dynamics_affine(xk, U[k], pl[k], ps[k])).ravel()
         np.testing.assert_allclose(affine, exact, rtol=1e-9, atol=1e-15)
+        np.testing.assert_allclose(ps[k, -3:], s, rtol=1e-9, atol=1e-15)  # Sigma_bar is the exact Sigma
         s = exact[10:]
     assert s[0] > 0 and s[2] > 0
 

@@ -808,10 +808,11 @@ class MPCCFormulation:
         jac_map, taylor_map = self._sigma_maps
         Xb, Ub = X[:n, :NX].T, np.asarray(U, dtype=float)[:n].T
         A, B, V = (np.asarray(v, dtype=float) for v in jac_map(Xb, Ub, pl.T))
-        A, B = A.reshape(2, n, 2, order="F"), B.reshape(2, n, 2, order="F")
+        # a mapped 2x2 output is [A_0 | A_1 | ...] (2 x 2n): column 2k + j is column j of A_k
+        A, B = A.reshape(2, 2, n, order="F"), B.reshape(2, 2, n, order="F")
         S = np.zeros((n + 1, N_SIGMA))
         for k in range(n):  # the exact recursion along the plan (numpy, 2x2)
-            S[k + 1] = propagate(A[:, k, :], B[:, k, :], S[k], V[:, k])
+            S[k + 1] = propagate(A[:, :, k], B[:, :, k], S[k], V[:, k])
         f, Fx, Fu, FS = (np.asarray(v, dtype=float) for v in taylor_map(Xb, Ub, pl.T, S[:n].T))
         n3 = N_SIGMA
         Fx = Fx.reshape(n3, n, NX).transpose(1, 0, 2)
