@@ -28,11 +28,12 @@ predictive distribution to a Gaussian variance:
 - ``none``: no variance cost (mean only).
 
 Measured (``benchmarks/lmpcc.py``, DLC-CA at 55 km/h on the high-fidelity plant, tiny models trained on three
-baseline runs with ``--n-dict 100``, a shared and loaded 2-core machine, CPU time of the solver call
-median/p95/max): baseline RTI 12.0/30.8/33.4 ms; L-MPCC+STP linearised RTI 16.2/46.5/66.8 ms (passed, no
-fallback; refresh of the learned and Sigma parameters 6.7 ms median); closed form RTI 74/191/259 ms; IPOPT
-baseline 74/96/693 ms, L-MPCC+GP linearised 120/167/1243 ms, closed form 11.7 s per solve. The L-MPCC+GP
-(tiny exact GP) left the course on the fast path (4 fallbacks) but passed with IPOPT.
+baseline runs with ``--n-dict 100``, a shared 2-core machine; controller call incl. parameters, median/p95/max):
+baseline RTI 14.9/35.2/74.9 ms (solve 11.4 ms median); L-MPCC+STP linearised RTI 30.9/65.4/140.9 ms (solve
+20.8 ms, learned + Sigma parameters 2.9 ms median; passed, no fallback; max variance cost 0.08 q_obs, at
+most 0.007 of the obstacle cost while prioritised). With this tiny exact GP the L-MPCC+GP left the course
+on the fast path (4 fallbacks) and passed with IPOPT. Closed form: 5-10x slower on RTI, 11.7 s per IPOPT
+solve (M = 100).
 
 Compatibility (:class:`ModelCompatibilityError`, a ``ValueError`` naming the field and both values): the
 model's vehicle parameters must equal the controller's (the MPC's nominal model is the one the targets
