@@ -27,7 +27,8 @@ Limit speed. Passing need not be monotone in speed, so two numbers are reported 
 - ``highest_pass_kmh``: the highest speed that passed anywhere in the sweep.
 
 ``summary.json`` keys: ``scenarios``, ``controllers``, ``plant``, ``speeds_kmh`` (the grid),
-``bisect``, ``resolution_kmh``, ``seed`` (null with several), ``seeds``, ``mu``, ``solver``, ``estimator``,
+``bisect``, ``resolution_kmh``, ``seed`` (null with several), ``seeds``, ``mu``, ``solver``, ``model`` (the
+L-MPCC's model directory or null), ``export``, ``variance``, ``estimator``,
 ``sensors`` (the sensor settings, :class:`lmpcc.sim.SensorParams`), ``jobs``,
 ``scheduler`` (address or null), ``complete`` (false when stopped by a signal), ``interrupted`` (``SIGINT``
 / ``SIGTERM`` or null), ``runs_cached`` / ``runs_done`` / ``runs_error`` (runs reused from the cache, run
@@ -63,6 +64,7 @@ from lmpcc.experiments.simulate import (
     SCENARIOS,
     SPEED_RANGE_KMH,
     SimulationSpec,
+    add_model_arguments,
     add_plant_and_solver_arguments,
     sensors_from_args,
 )
@@ -195,6 +197,9 @@ def run_sweep(
     detection_range: float | None = None,
     sensors: Any = None,
     estimator: str = "kf",
+    model: str | Path | None = None,
+    export: str = "linearised",
+    variance: str = "latent",
     out: str | Path | None = None,
     progress: bool = True,
     scheduler: str | None = None,
@@ -248,8 +253,11 @@ def run_sweep(
 
     def make_spec(s: str, c: str, k: int, v: float) -> SimulationSpec:
         dr = detection_range if (s == "dlc-ca" or not has_obstacles) else None
+        lm = c == "lmpcc"
         return SimulationSpec(scenario=s, speed_kmh=v, controller=c, plant=plant, seed=k, t_max=t_max, mu=mu,
-                              solver=solver, detection_range=dr, sensors=sensors, estimator=estimator)
+                              solver=solver, detection_range=dr, sensors=sensors, estimator=estimator,
+                              model=str(model) if lm and model is not None else None, export=export,
+                              variance=variance)
 
     grid_keys = [(s, c, k, v) for s in scenarios for c in controllers for k in seeds for v in grid]
     grid_specs = [make_spec(*key) for key in grid_keys]  # refuses a bad option before any run
@@ -321,6 +329,9 @@ def run_sweep(
         "mu": mu,
         "solver": solver,
         "estimator": estimator,
+        "model": None if model is None else str(model),
+        "export": export,
+        "variance": variance,
         "sensors": (sensors if sensors is not None else SensorParams()).to_dict(),
         "detection_range": detection_range,
         "jobs": int(jobs),
@@ -470,6 +481,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--t-max", type=float, default=None, help="simulated-time limit per run [s]")
     add_plant_and_solver_arguments(p)
+    add_model_arguments(p)
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(func=run)
@@ -496,6 +508,9 @@ def run(args: argparse.Namespace) -> int:
             detection_range=args.detection_range,
             sensors=sensors_from_args(args),
             estimator=args.estimator,
+            model=args.model,
+            export=args.export,
+            variance=args.variance,
             out=args.out,
             progress=not args.no_progress,
             scheduler=args.scheduler,
