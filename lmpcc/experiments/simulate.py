@@ -186,6 +186,15 @@ class SimulationSpec:
         """Entry speed [m/s]."""
         return self.speed_kmh / 3.6
 
+    def cache_inputs(self) -> dict[str, Any] | None:
+        """What the run depends on beyond the fields (:func:`lmpcc.experiments.cache.spec_key`): the model
+        folder's content, so a model retrained into the same folder is a new run."""
+        if not self.model:
+            return None
+        from lmpcc.experiments.cache import content_digest
+
+        return {"model": content_digest(self.model)}
+
 
 def make_plant(name: str, *, mu: float | None = None, seed: int = 0, sensors: Any = None) -> Any:
     """The plant ``name`` (``highfidelity`` | ``commonroad``) with ``sensors`` (default: the test-vehicle
