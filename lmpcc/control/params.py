@@ -119,6 +119,9 @@ class SolverParams:
             ``max_iter`` iterations with finite cost and a primal infeasibility below ``sqp_max_infeasibility``
             is accepted (status ``ok:max_iter``) [-].
         sqp_max_infeasibility: largest constraint violation (inf-norm, scaled units) accepted then [-].
+        sigma_curvature: keep the second derivatives of the Sigma gap constraints (the covariance states of
+            an L-MPCC with a variance cost) in the Hessian of the Lagrangian; False (default) leaves them out,
+            a generalised Gauss-Newton step for those rows (``ipopt`` and ``sqp`` with an exact Hessian) [-].
         max_solve_time: a solve taking longer than this wall time is treated as late and falls back to
             the shifted previous plan [s]; ``inf`` disables the check.
         max_consecutive_failures: failed/late solves in a row after which the controller reports a terminal
@@ -143,6 +146,7 @@ class SolverParams:
     sqp_min_iter: int = 0
     sqp_accept_max_iter: bool = True
     sqp_max_infeasibility: float = 1e-2
+    sigma_curvature: bool = False
     max_solve_time: float = math.inf
     max_consecutive_failures: int = 5
     print_level: int = 0
@@ -260,6 +264,25 @@ class MPCCParams:
             noise on the measured actuator value by e^{-T_s/tau} / (1 - e^{-T_s/tau}) (0.58 for the
             steering at tau = T_s = 0.05 s, 1.54 for the forces at tau = 0.1 s); the plants' actuator
             channels are exact by default, as a steering-angle sensor and the brake/drive controllers are.
+        sigma_jacobian: how A_k = d[v_y, r]_{k+1}/d[v_y, r]_k and B_k = d[v_y, r]_{k+1}/d[dF_yF, dF_yR] of the
+            covariance propagation are taken: ``"rk4"`` -- the Jacobians of the RK4 stage map itself (exact
+            for the model the NLP predicts with; second derivatives of four tyre evaluations in the NLP,
+            measured 10 ms of Jacobian per RTI call); ``"linear_rk4"`` (default) -- RK4 of the system
+            linearised at the stage start, A = sum_{i=0..4} (T_s J)^i / i!, B = T_s sum_{i=0..3} (T_s J)^i /
+            (i+1)! B_c with J = df_s/ds, B_c = df_s/dd (one tyre evaluation; equal to the RK4 Jacobian for a
+            linear model); ``"euler"`` -- A = I + T_s J, B = T_s B_c (poor where T_s times the lateral
+            eigenvalue is not small: at 15 m/s T_s J ~ -0.56 gives A_vv = 0.44 against 0.56) [-].
+        sigma_dynamics: the Sigma gap constraints in the NLP: ``"affine"`` -- the covariance step
+            f_Sigma(x_k, u_k, Sigma_k) linearised around the shifted previous plan (its value, and its
+            Jacobians in x, u and Sigma, refreshed as NLP parameters each step, with Sigma along the plan
+            propagated exactly): Sigma stays symbolic (affine) in the decision variables, so the variance
+            cost pulls on the plan with its exact first-order sensitivity, while the gap rows are linear and
+            one QP step satisfies them (measured: the exact nonlinear rows made the real-time iteration
+            reject 3 % of its steps and leave the DLC-CA); ``"exact"`` -- the nonlinear f_Sigma in the NLP [-].
+        edge_slack_factor: the explicit obstacle-vs-road-edge rule: a road-edge slack costs this many times
+            an obstacle slack of the same size (quadratic and linear weight), so when both soft constraints
+            cannot hold the plan gives up obstacle margin (``obstacle_margin``, a buffer beyond the inflated
+            body) before it leaves the road (the track itself). 1 weighs them alike [-].
         weights: cost weights.
         solver: solver back-end and limits.
     """
@@ -288,6 +311,9 @@ class MPCCParams:
     prioritisation: bool | None = None
     steer_lag: float = 0.0
     fx_lag: float = 0.0
+    sigma_jacobian: str = "linear_rk4"
+    sigma_dynamics: str = "affine"
+    edge_slack_factor: float = 1.0
     weights: MPCCWeights = field(default_factory=MPCCWeights)
     solver: SolverParams = field(default_factory=SolverParams)
 
@@ -323,6 +349,13 @@ class MPCCParams:
         check_range(o, "con_reduction", self.con_reduction, 0.0, 1.0, low_open=False, high_open=False)
         check_range(o, "steer_lag", self.steer_lag, 0.0, 5.0, low_open=False, unit="s")
         check_range(o, "fx_lag", self.fx_lag, 0.0, 5.0, low_open=False, unit="s")
+        if self.sigma_jacobian not in ("rk4", "linear_rk4", "euler"):
+            raise ValueError(
+                f"{o}.sigma_jacobian = {self.sigma_jacobian!r} is invalid: allowed 'rk4', 'linear_rk4', 'euler'"
+            )
+        if self.sigma_dynamics not in ("affine", "exact"):
+            raise ValueError(f"{o}.sigma_dynamics = {self.sigma_dynamics!r} is invalid: allowed 'affine', 'exact'")
+        check_range(o, "edge_slack_factor", self.edge_slack_factor, 0.0, 1e6, unit="")
         if self.prioritisation is not None and not isinstance(self.prioritisation, bool):
             raise ValueError(
                 f"{o}.prioritisation = {self.prioritisation!r} is invalid: expected true, false or none"
