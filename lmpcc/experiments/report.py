@@ -292,8 +292,8 @@ def claims(rows: Sequence[Mapping[str, Any]], limits: Mapping[str, Any], case: s
         faster = None if None in vals["mean_speed_dlc_mps"] else vals["mean_speed_dlc_mps"][0] > vals["mean_speed_dlc_mps"][1]
         lower = [v is not None and v > 0 for v in red.values()]
         pct = {k: ("-" if v is None else f"{-v:+.0f} %") for k, v in red.items()}
-        ours = (f"peak |β| {_deg(vals['peak_sideslip_rad'][0])} vs {_deg(vals['peak_sideslip_rad'][1])} "
-                f"({pct['peak_sideslip_rad']}), peak |v_y| {pct['peak_vy_mps']}; "
+        ours = (f"peak abs(β) {_deg(vals['peak_sideslip_rad'][0])} vs {_deg(vals['peak_sideslip_rad'][1])} "
+                f"({pct['peak_sideslip_rad']}), peak abs(v_y) {pct['peak_vy_mps']}; "
                 f"mean speed in the DLC {_kmh(vals['mean_speed_dlc_mps'][0])} vs {_kmh(vals['mean_speed_dlc_mps'][1])}")
         if all(lower) and faster:
             verdict, reason = "holds", "lower peaks at a higher mean speed"
