@@ -402,7 +402,9 @@ def validate_units(frame: pd.DataFrame, where: str = "log", ts: float | None = N
             a, b = x[:-1], x[1:]
             with np.errstate(invalid="ignore", divide="ignore"):
                 r = np.abs(b / a)
-                jump = (np.abs(a) > scale) & (np.abs(b - a) > 2 * scale) & (
+                # a unit switch scales the value, so it keeps its sign (a steering angle crossing zero
+                # on its way back to centre is not one)
+                jump = (np.abs(a) > scale) & (np.abs(b - a) > 2 * scale) & (a * b > 0) & (
                     (np.abs(r / factor - 1) < 0.05) | (np.abs(r * factor - 1) < 0.05))
             # A unit switch persists; a single sensor outlier (a gyro spike of 15 sigma) does not: keep the
             # jumps after which the level stays changed by the factor over the next rows.
