@@ -18,7 +18,7 @@ dr definition) is the pipeline's default.
 
 Output in ``--out``: ``outliers.png`` (true-mismatch RMS against the outlier rate per channel, one line
 per model, the nominal model's RMS dashed), a table on stdout, and ``summary.json``: ``command``,
-``logs``, ``split``, ``rates`` [fraction], ``models``, ``seed``, ``n_dict``, ``max_iter``, ``results``:
+``logs``, ``split``, ``rates`` [fraction], ``models``, ``seed``, ``n_dict``, ``max_iter``, ``init``, ``results``:
 per rate and model ``rate``, ``model``, ``channels.<name>`` (the metrics of ``evaluate-models``: ``rmse_true``,
 ``rms_nominal_true``, ``reduction_true_pct``, ``rmse``, ``mpld``, ``coverage_2sigma``, ``fit``, ...);
 ``rise``: per model and channel the true-mismatch RMS at the highest rate minus the one at the lowest;
@@ -39,7 +39,7 @@ from lmpcc.data.dataset import PAPER_TEST_RUNS, PAPER_TRAIN_RUNS, MismatchDatase
 from lmpcc.data.log import RunLog, read_log
 from lmpcc.data.targets import TARGET_NAMES, TargetOptions
 from lmpcc.experiments.evaluate_models import evaluate
-from lmpcc.experiments.train import MODEL_KINDS, TrainSpec, collect_logs, train
+from lmpcc.experiments.train import INITS, MODEL_KINDS, TrainSpec, collect_logs, train
 from lmpcc.io import write_json
 from lmpcc.vehicle.params import VehicleParams
 
@@ -84,6 +84,7 @@ def outlier_study(
     seed: int = 0,
     n_dict: int = 300,
     max_iter: int = 100,
+    init: str = "default",
     params: VehicleParams | None = None,
     log: Any = print,
 ) -> dict[str, Any]:
@@ -96,7 +97,7 @@ def outlier_study(
         ds = MismatchDataset.from_logs(noisy, params, options=options, sources=list(sources))
         train_set, test_set = ds.select_runs(PAPER_TRAIN_RUNS), ds.select_runs(PAPER_TEST_RUNS)
         for kind in models:
-            spec = TrainSpec(model=kind, n_dict=n_dict, max_iter=max_iter, seed=seed)
+            spec = TrainSpec(model=kind, n_dict=n_dict, max_iter=max_iter, seed=seed, init=init)
             model = train(train_set, spec, params, options, log=lambda *_: None)
             metrics = evaluate(model, test_set)
             results.append({"rate": rate, "model": kind, "channels": metrics})
@@ -110,6 +111,7 @@ def outlier_study(
         last = next(r for r in results if r["model"] == kind and r["rate"] == hi)
         rise[kind] = {c: last["channels"][c]["rmse_true"] - first["channels"][c]["rmse_true"] for c in first["channels"]}
     return {"rates": list(rates), "models": list(models), "seed": seed, "n_dict": n_dict, "max_iter": max_iter,
+            "init": init,
             "split": "paper", "results": results, "rise": rise}
 
 
@@ -177,6 +179,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--n-dict", type=int, default=300, help="dictionary size per channel (default 300)")
     p.add_argument("--max-iter", type=int, default=100, help="optimiser iterations (default 100)")
     p.add_argument("--seed", type=int, default=0, help="seed of the injected noise (default 0)")
+    p.add_argument("--init", choices=INITS, default="default",
+                   help="Student-t start (as lmpcc train --init): default, gp or both")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.set_defaults(func=run)
 
@@ -189,7 +193,8 @@ def run(args: argparse.Namespace) -> int:
     logs = [read_log(p) for p in paths]
     wall0 = time.perf_counter()
     print(f"lmpcc outlier-study: {len(logs)} logs, rates {[round(100 * r) for r in rates]} %, models {args.models}")
-    summary = outlier_study(logs, [str(p) for p in paths], rates=rates, models=args.models, seed=args.seed, n_dict=args.n_dict, max_iter=args.max_iter)
+    summary = outlier_study(logs, [str(p) for p in paths], rates=rates, models=args.models, seed=args.seed,
+                            init=args.init, n_dict=args.n_dict, max_iter=args.max_iter)
     args.out.mkdir(parents=True, exist_ok=True)
     plot(summary, args.out / "outliers.png")
     summary = {"command": "outlier-study", "logs": [str(p) for p in paths], **summary,
