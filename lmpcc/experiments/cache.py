@@ -30,6 +30,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from lmpcc.io import atomic_dir, write_json
 
 __all__ = ["CACHE_VERSION", "RunCache", "TaskOutput", "canonical", "content_digest", "spec_key"]
@@ -67,13 +69,8 @@ def canonical(obj: Any) -> Any:
         return obj
     if isinstance(obj, Path):
         return str(obj)
-    try:
-        import numpy as np
-
-        if isinstance(obj, np.generic):
-            obj = obj.item()
-    except ImportError:  # pragma: no cover
-        pass
+    if isinstance(obj, np.generic):
+        obj = obj.item()
     if isinstance(obj, int):
         return obj
     if isinstance(obj, float):

@@ -36,6 +36,8 @@ registry on the torch side, :mod:`lmpcc.export` on the CasADi side.
 
 from __future__ import annotations
 
+import abc
+
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -205,8 +207,9 @@ def _check_dims(spec: KernelSpec, width: int, called: bool = True) -> None:
 
 
 # ---- pair backends --------------------------------------------------------------------------------
-class Pairs:
-    """Pairwise quantities of two input sets over the columns in view (see the module docstring)."""
+class Pairs(abc.ABC):
+    """Pairwise quantities of two input sets over the columns in view (see the module docstring); each
+    backend (numpy cross / diagonal, CasADi cross / diagonal) implements the three primitives."""
 
     diagonal = False
 
@@ -224,14 +227,17 @@ class Pairs:
         new.dims = tuple(self.dims[i] for i in active_dims)
         return new
 
-    def diff(self, i: int) -> Any:  # u_i - z_i
-        raise NotImplementedError
+    @abc.abstractmethod
+    def diff(self, i: int) -> Any:
+        """u_i - z_i over the pairs."""
 
-    def prod(self, i: int) -> Any:  # u_i z_i
-        raise NotImplementedError
+    @abc.abstractmethod
+    def prod(self, i: int) -> Any:
+        """u_i z_i over the pairs."""
 
+    @abc.abstractmethod
     def ones(self) -> Any:
-        raise NotImplementedError
+        """A ones array / expression shaped like the pairs."""
 
 
 class NumpyCross(Pairs):
