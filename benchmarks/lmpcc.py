@@ -4,6 +4,7 @@ Not part of the test run. From the repository root::
 
     .venv/bin/python benchmarks/lmpcc.py --gp models/gp --stp models/stp --out results/bench_lmpcc
     .venv/bin/python benchmarks/lmpcc.py --stp models/stp --solvers rti --exports linearised   # the fast path
+    .venv/bin/python benchmarks/lmpcc.py --stp models/stp --solvers rti --exports linearised --codegen both
 
 Set-up: one closed-loop run per configuration of ``lmpcc.scenarios`` ``dlc-ca`` at ``--speed-kmh`` on the
 high-fidelity double-track plant (``lmpcc simulate``'s plant, sensors seeded by ``--seed``), for the
@@ -15,7 +16,9 @@ processes than the wall times.
 
 Per configuration (``summary.json`` in ``--out``, and a table on stdout):
 
-    build_s                   controller construction + NLP/solver build (first reset) [s]
+    build_s                   controller construction + NLP/solver build (first reset; with --codegen the
+                              compile of a new NLP structure, or the load of the cached library) [s]
+    codegen                   whether the NLP derivatives ran as compiled C
     passed, status, fallbacks the run's outcome
     solve_ms                  wall time of the solver call: median / p95 / max
     solve_cpu_ms              process CPU time of the solver call: median / p95 / max
@@ -57,7 +60,8 @@ def _stats(values: np.ndarray) -> dict[str, float | None]:
     return {"median": float(1e3 * np.median(v)), "p95": float(1e3 * np.percentile(v, 95)), "max": float(1e3 * v.max())}
 
 
-def run_config(name: str, model: str | None, export: str, solver: str, args: argparse.Namespace) -> dict[str, Any]:
+def run_config(name: str, model: str | None, export: str, solver: str, args: argparse.Namespace,
+               codegen: bool = False) -> dict[str, Any]:
     """One closed-loop DLC-CA run of a configuration; the measured numbers."""
     from lmpcc.control.closed_loop import run
     from lmpcc.experiments.simulate import make_controller, make_plant
@@ -69,7 +73,7 @@ def run_config(name: str, model: str | None, export: str, solver: str, args: arg
     t0 = time.perf_counter()
     ctrl = make_controller(
         "mpcc" if model is None else "lmpcc", plant, solver=solver, max_obstacles=len(scenario.obstacles),
-        model=model, export=export,
+        model=model, export=export, codegen=codegen,
     )
     from lmpcc.sim.plant import PlantInitialState
 
@@ -88,6 +92,7 @@ def run_config(name: str, model: str | None, export: str, solver: str, args: arg
         "model": model,
         "export": export if model is not None else None,
         "solver": solver,
+        "codegen": codegen,
         "build_s": build,
         "status": res.status,
         "passed": bool(res.passed),
@@ -130,25 +135,29 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--solvers", nargs="+", default=["rti", "ipopt"], choices=("rti", "ipopt", "sqp", "fatrop"))
     p.add_argument("--exports", nargs="+", default=["linearised", "closed_form"], choices=("linearised", "closed_form"))
     p.add_argument("--no-baseline", action="store_true")
+    p.add_argument("--codegen", choices=("off", "on", "both"), default="off",
+                   help="NLP derivatives compiled to C (SolverParams.codegen): off, on, or both (each config twice)")
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args(argv)
     configs = []
+    modes = {"off": [False], "on": [True], "both": [False, True]}[args.codegen]
     for solver in args.solvers:
-        if not args.no_baseline:
-            configs.append(("mpcc", None, "-", solver))
-        for label, model in (("lmpcc+gp", args.gp), ("lmpcc+stp", args.stp)):
-            if model is None:
-                continue
-            for export in args.exports:
-                configs.append((label, model, export, solver))
+        for cg in modes:
+            if not args.no_baseline:
+                configs.append(("mpcc", None, "-", solver, cg))
+            for label, model in (("lmpcc+gp", args.gp), ("lmpcc+stp", args.stp)):
+                if model is None:
+                    continue
+                for export in args.exports:
+                    configs.append((label, model, export, solver, cg))
     results = []
-    print(f"{'controller':<10} {'export':<12} {'solver':<6} {'pass':<5} {'fb':>3} {'it':>4}  "
+    print(f"{'controller':<10} {'export':<12} {'solver':<6} {'C':<2} {'pass':<5} {'fb':>3} {'it':>4}  "
           "solve ms med/p95/max   solve CPU ms          step ms (incl. params)  hook ms med/max  build s  var/obs")
-    for name, model, export, solver in configs:
-        r = run_config(name, model, export, solver, args)
+    for name, model, export, solver, cg in configs:
+        r = run_config(name, model, export, solver, args, codegen=cg)
         results.append(r)
         vo = r["variance_vs_obstacle"]["max_ratio_when_prioritised"]
-        print(f"{name:<10} {export:<12} {solver:<6} {str(r['passed']):<5} {r['fallbacks']:>3} "
+        print(f"{name:<10} {export:<12} {solver:<6} {'y' if cg else 'n':<2} {str(r['passed']):<5} {r['fallbacks']:>3} "
               f"{(r['mean_iterations'] or 0):>4.2f}  {_fmt(r['solve_ms']):<22} {_fmt(r['solve_cpu_ms']):<21} "
               f"{_fmt(r['step_ms']):<23} {_fmt(r['hook_ms']):<16} {r['build_s'] or 0:>7.1f}  "
               f"{'-' if vo is None else f'{vo:.3f}'}", flush=True)

@@ -129,6 +129,12 @@ class SolverParams:
         print_level: solver verbosity (0 = silent) [-].
         warm_start_dual: warm start the multipliers from the shifted previous solution (IPOPT uses
             ``warm_start_init_point``) [-].
+        codegen: evaluate the NLP's derivatives (Hessian of the Lagrangian, constraint Jacobian, objective
+            gradient) as compiled C instead of CasADi's interpreter (``ipopt`` and ``sqp``;
+            :mod:`lmpcc.control.codegen`). The numbers are the same; the first build of an NLP structure
+            compiles for minutes, later builds load the cached library [-].
+        codegen_flags: compiler flags of ``codegen`` (``-O1``: the measured optimum of compile time
+            against speed; ``-O0`` compiles ~7x faster and runs ~3x slower) [-].
     """
 
     name: str = "ipopt"
@@ -151,9 +157,19 @@ class SolverParams:
     max_consecutive_failures: int = 5
     print_level: int = 0
     warm_start_dual: bool = True
+    codegen: bool = False
+    codegen_flags: tuple[str, ...] = ("-O1",)
 
     def __post_init__(self) -> None:
         o = type(self).__name__
+        if not isinstance(self.codegen, bool):
+            raise ValueError(f"{o}.codegen = {self.codegen!r} is invalid: expected True or False")
+        flags = (self.codegen_flags,) if isinstance(self.codegen_flags, str) else tuple(self.codegen_flags)
+        if not all(isinstance(f, str) and f.startswith("-") for f in flags):
+            raise ValueError(f"{o}.codegen_flags = {self.codegen_flags!r} is invalid: expected compiler flags such as ('-O1',)")
+        object.__setattr__(self, "codegen_flags", flags)
+        if self.codegen and self.name == "fatrop":
+            raise ValueError(f"{o}.codegen = True is invalid for name = 'fatrop': allowed with 'ipopt' and 'sqp'")
         if self.name not in SOLVERS:
             raise ValueError(f"{o}.name = {self.name!r} is invalid: allowed {', '.join(SOLVERS)}")
         if self.qpsol not in QPSOLVERS:

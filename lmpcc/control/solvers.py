@@ -90,14 +90,15 @@ class NLPSolver:
     def _plugin(self) -> str:
         return {"ipopt": "ipopt", "sqp": "sqpmethod", "fatrop": "fatrop"}[self.params.name]
 
-    def _masked_hessian(self) -> ca.Function | None:
-        """Hessian of lam_f f + sum over the kept rows of lam_g g (``curvature_rows``), or None."""
-        if self._curvature is None:
+    def _hessian(self, masked_only: bool = True) -> ca.Function | None:
+        """Hessian of lam_f f + sum over the kept rows of lam_g g (``curvature_rows``; all rows without a
+        mask), in the layout the back-end takes; None when ``masked_only`` and there is no mask."""
+        if self._curvature is None and masked_only:
             return None
         w, par, g = self._nlp["x"], self._nlp["p"], self._nlp["g"]
         lam_f = ca.SX.sym("lam_f")
         lam_g = ca.SX.sym("lam_g", g.shape[0])
-        keep = np.flatnonzero(self._curvature).tolist()
+        keep = list(range(g.shape[0])) if self._curvature is None else np.flatnonzero(self._curvature).tolist()
         lag = lam_f * self._nlp["f"] + ca.dot(lam_g[keep], g[keep])
         hess = ca.hessian(lag, w)[0]
         if self.params.name == "ipopt":  # IPOPT takes the upper triangle
@@ -109,10 +110,33 @@ class NLPSolver:
             "nlp_hess_l", [w, par, lam_f, lam_g], [hess], ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"]
         )
 
+    def _compiled(self, options: dict[str, Any]) -> dict[str, Any]:
+        """``options`` with the derivative functions the back-end calls every iteration compiled to C
+        (:mod:`lmpcc.control.codegen`): the Hessian (the given one or the exact one), and the objective
+        gradient and constraint Jacobian (``jac_fg`` for sqpmethod, ``grad_f`` and ``jac_g`` for IPOPT)."""
+        from lmpcc.control.codegen import compile_function
+
+        flags = self.params.codegen_flags
+        w, par, f, g = self._nlp["x"], self._nlp["p"], self._nlp["f"], self._nlp["g"]
+        out = dict(options)
+        hess = out.get("hess_lag") or self._hessian(masked_only=False)
+        out["hess_lag"] = compile_function(hess, flags)
+        grad = ca.gradient(f, w)
+        jac = ca.jacobian(g, w)
+        if self.params.name == "sqp":
+            out["jac_fg"] = compile_function(
+                ca.Function("nlp_jac_fg", [w, par], [f, grad, g, jac], ["x", "p"], ["f", "grad_f_x", "g", "jac_g_x"]),
+                flags,
+            )
+        else:
+            out["grad_f"] = compile_function(ca.Function("nlp_grad_f", [w, par], [f, grad], ["x", "p"], ["f", "grad_f_x"]), flags)
+            out["jac_g"] = compile_function(ca.Function("nlp_jac_g", [w, par], [g, jac], ["x", "p"], ["g", "jac_g_x"]), flags)
+        return out
+
     def _options(self, structure: dict[str, Any] | None) -> dict[str, Any]:
         p = self.params
         common: dict[str, Any] = {"print_time": False, "error_on_fail": False}
-        masked = self._masked_hessian() if p.name in ("ipopt", "sqp") and p.sqp_hessian == "exact" else None
+        masked = self._hessian() if p.name in ("ipopt", "sqp") and p.sqp_hessian == "exact" else None
         if masked is not None:
             common["hess_lag"] = masked
         if p.name == "ipopt":
@@ -139,7 +163,8 @@ class NLPSolver:
                         "mu_init": p.ipopt_mu_init,
                     }
                 )
-            return {**common, "ipopt": ipopt}
+            opts = {**common, "ipopt": ipopt}
+            return self._compiled(opts) if p.codegen else opts
         if p.name == "sqp":
             qp_opts: dict[str, Any] = {"error_on_fail": False}
             if p.qpsol == "qrqp":
@@ -166,7 +191,7 @@ class NLPSolver:
                     ["x", "p", "lam_f", "lam_g"],
                     ["hess_gamma_x_x"],
                 )
-            return {
+            opts = {
                 **common,
                 **extra,
                 "qpsol": p.qpsol,
@@ -183,6 +208,7 @@ class NLPSolver:
                 "min_iter": p.sqp_min_iter,
                 "min_step_size": 1e-12,
             }
+            return self._compiled(opts) if p.codegen else opts
         return {
             **common,
             "structure_detection": "auto",

@@ -58,7 +58,9 @@ class TaskOutput:
 def canonical(obj: Any) -> Any:
     """``obj`` as plain JSON data with one spelling per value (for hashing)."""
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: canonical(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+        # a field with metadata {"cache_key": False} is an execution option (same results): not hashed
+        return {f.name: canonical(getattr(obj, f.name)) for f in dataclasses.fields(obj)
+                if f.metadata.get("cache_key", True)}
     if isinstance(obj, Mapping):
         return {str(k): canonical(v) for k, v in sorted(obj.items(), key=lambda kv: str(kv[0]))}
     if isinstance(obj, (list, tuple)):

@@ -200,6 +200,7 @@ def run(args: argparse.Namespace) -> int:
         detection_range=None,
         sensors=sensors_from_args(args),
         estimator=args.estimator,
+        codegen=args.codegen,
     )
     if args.detection_range is not None:
         base = replace(base, scenario="dlc-ca", detection_range=args.detection_range)

@@ -44,7 +44,7 @@ from __future__ import annotations
 import argparse
 import math
 import platform
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -109,6 +109,9 @@ class SimulationSpec:
             ``seed``); ``None``: the test-vehicle defaults.
         estimator: the state the controller gets (:data:`lmpcc.estimation.ESTIMATORS`): ``kf`` (causal
             kinematic Kalman filter, default), ``ideal`` (the plant's true v_x, v_y, r) or ``raw``.
+        codegen: the MPCC's NLP derivatives as compiled C (:attr:`lmpcc.control.params.SolverParams.codegen`;
+            ``ipopt`` / ``sqp`` / ``rti``). An execution option: the same numbers, so it is not part of the
+            run's cache key.
     """
 
     scenario: str = "dlc"
@@ -126,6 +129,7 @@ class SimulationSpec:
     variance: str = "latent"
     sensors: Any = None
     estimator: str = "kf"
+    codegen: bool = field(default=False, metadata={"cache_key": False})
 
     def __post_init__(self) -> None:
         from lmpcc.estimation import ESTIMATORS
@@ -171,6 +175,10 @@ class SimulationSpec:
                     f"allowed {', '.join(map(repr, allowed))}"
                 )
         check_speed(o, self.speed_kmh)
+        if not isinstance(self.codegen, bool):
+            raise ValueError(f"{o}.codegen = {self.codegen!r} is invalid: expected True or False")
+        if self.codegen and self.solver == "fatrop":
+            raise ValueError(f"{o}.codegen = True is invalid with solver 'fatrop': allowed with 'ipopt', 'sqp', 'rti'")
         if self.t_max is not None:
             check_range(o, "t_max", self.t_max, 0.0, 1e4, unit="s")
         check_range(o, "ts", self.ts, 0.0, 1.0, unit="s")
@@ -221,7 +229,8 @@ def make_plant(name: str, *, mu: float | None = None, seed: int = 0, sensors: An
     raise ValueError(f"plant = {name!r} is invalid: allowed {', '.join(map(repr, PLANTS))}")
 
 
-def _mpcc_params(ts: float, solver: str, plant: Any = None, max_obstacles: int | None = None) -> Any:
+def _mpcc_params(ts: float, solver: str, plant: Any = None, max_obstacles: int | None = None,
+                 codegen: bool = False) -> Any:
     from lmpcc.control.params import MPCCParams, SolverParams
     from lmpcc.sim.factory import actuator_lags
 
@@ -233,7 +242,7 @@ def _mpcc_params(ts: float, solver: str, plant: Any = None, max_obstacles: int |
         extra["max_obstacles"] = int(max_obstacles)
     return MPCCParams(
         ts=ts,
-        solver=SolverParams.rti() if solver == "rti" else SolverParams(name=solver),
+        solver=SolverParams.rti(codegen=codegen) if solver == "rti" else SolverParams(name=solver, codegen=codegen),
         steer_lag=steer_lag,
         fx_lag=fx_lag,
         **extra,
@@ -251,6 +260,7 @@ def make_controller(
     export: str = "linearised",
     variance: str = "latent",
     estimator: str | None = None,
+    codegen: bool = False,
 ) -> Any:
     """The controller ``name`` set up for ``plant`` (its nominal parameters and actuator lags; the oracle
     its physics). ``max_obstacles`` sizes the MPCC's obstacle slots (default ``MPCCParams``'s 2);
@@ -259,7 +269,8 @@ def make_controller(
 
     ``lmpcc``: the L-MPCC with the trained ``model`` (a directory or a loaded ``MismatchModel``), built
     by :func:`lmpcc.experiments.learned_mpcc.build_lmpcc` with ``export``; the model is checked against
-    the plant's nominal parameters (and ``estimator`` when given)."""
+    the plant's nominal parameters (and ``estimator`` when given). ``codegen``: compiled NLP derivatives
+    (:attr:`lmpcc.control.params.SolverParams.codegen`)."""
     if name == "pursuit":
         from lmpcc.control.pursuit import PursuitController
 
@@ -268,20 +279,20 @@ def make_controller(
         from lmpcc.control.controller import MPCCController
         from lmpcc.vehicle.single_track import SingleTrack
 
-        return MPCCController(SingleTrack(plant.params, tyre="smooth"), _mpcc_params(ts, solver, plant, max_obstacles), name="mpcc")
+        return MPCCController(SingleTrack(plant.params, tyre="smooth"), _mpcc_params(ts, solver, plant, max_obstacles, codegen), name="mpcc")
     if name == "lmpcc":
         from lmpcc.experiments.learned_mpcc import LMPCCOptions, build_lmpcc
 
         if model is None:
             raise ValueError("controller = 'lmpcc' needs a model (--model DIR, a directory written by lmpcc train)")
         return build_lmpcc(
-            model, plant.params, _mpcc_params(ts, solver, plant, max_obstacles), LMPCCOptions(export=export, variance=variance),
+            model, plant.params, _mpcc_params(ts, solver, plant, max_obstacles, codegen), LMPCCOptions(export=export, variance=variance),
             estimator=estimator,
         )
     if name == "oracle":
         from lmpcc.control.oracle import oracle_controller
 
-        return oracle_controller(plant, ts=ts, params=_mpcc_params(ts, solver, plant, max_obstacles))
+        return oracle_controller(plant, ts=ts, params=_mpcc_params(ts, solver, plant, max_obstacles, codegen))
     raise ValueError(f"controller = {name!r} is invalid: allowed {', '.join(map(repr, CONTROLLERS))}")
 
 
@@ -352,6 +363,7 @@ def simulate(
         export=spec.export,
         variance=spec.variance,
         estimator=spec.estimator,
+        codegen=spec.codegen,
     )
     run_fields = {
         "scenario": spec.scenario,
@@ -554,6 +566,13 @@ def add_plant_and_solver_arguments(p: argparse.ArgumentParser) -> None:
         help="MPCC solver: ipopt (reference), rti (adaptive real-time iteration), sqp, fatrop",
     )
     p.add_argument(
+        "--codegen",
+        action="store_true",
+        help="evaluate the MPCC's NLP derivatives as compiled C (ipopt, sqp, rti; needs a C compiler): the same "
+        "numbers, faster solves; the first build of an NLP compiles for minutes, later ones load the cache "
+        "($LMPCC_CODEGEN_CACHE, default ~/.cache/lmpcc/codegen)",
+    )
+    p.add_argument(
         "--detection-range",
         type=float,
         default=None,
@@ -632,6 +651,7 @@ def run(args: argparse.Namespace) -> int:
         variance=args.variance,
         sensors=sensors_from_args(args),
         estimator=args.estimator,
+        codegen=args.codegen,
     )
     from lmpcc import interrupt
 

@@ -200,6 +200,7 @@ def run_sweep(
     model: str | Path | None = None,
     export: str = "linearised",
     variance: str = "latent",
+    codegen: bool = False,
     out: str | Path | None = None,
     progress: bool = True,
     scheduler: str | None = None,
@@ -257,7 +258,7 @@ def run_sweep(
         return SimulationSpec(scenario=s, speed_kmh=v, controller=c, plant=plant, seed=k, t_max=t_max, mu=mu,
                               solver=solver, detection_range=dr, sensors=sensors, estimator=estimator,
                               model=str(model) if lm and model is not None else None, export=export,
-                              variance=variance)
+                              variance=variance, codegen=codegen)
 
     grid_keys = [(s, c, k, v) for s in scenarios for c in controllers for k in seeds for v in grid]
     grid_specs = [make_spec(*key) for key in grid_keys]  # refuses a bad option before any run
@@ -511,6 +512,7 @@ def run(args: argparse.Namespace) -> int:
             model=args.model,
             export=args.export,
             variance=args.variance,
+            codegen=args.codegen,
             out=args.out,
             progress=not args.no_progress,
             scheduler=args.scheduler,

@@ -1,0 +1,61 @@
+"""Compiled NLP derivatives (SolverParams.codegen): same closed loop as the interpreter, cached, refused
+cleanly without a compiler."""
+
+import shutil
+
+import numpy as np
+import pytest
+
+from lmpcc.control.closed_loop import run
+from lmpcc.control.codegen import CodegenError, compile_function
+from lmpcc.control.controller import MPCCController
+from lmpcc.control.params import MPCCParams, SolverParams
+from lmpcc.experiments.cache import spec_key
+from lmpcc.experiments.simulate import SimulationSpec, make_plant
+from lmpcc.scenarios import get_scenario
+from lmpcc.vehicle.single_track import SingleTrack
+
+pytestmark = pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler")
+
+
+def _loop(solver: str, codegen: bool):
+    plant = make_plant("highfidelity", seed=0)
+    scenario = get_scenario("dlc", 50 / 3.6, plant.params)
+    make = SolverParams.rti if solver == "rti" else (lambda **kw: SolverParams(name=solver, **kw))
+    params = MPCCParams(horizon=6, n_prob=4, max_obstacles=0, solver=make(codegen=codegen, codegen_flags=("-O0",)))
+    ctrl = MPCCController(SingleTrack(plant.params, tyre="smooth"), params, name="mpcc")
+    return run(ctrl, plant, scenario, ts=0.05, t_max=0.6, seed=0, progress=False).log
+
+
+@pytest.mark.parametrize("solver", ["rti", "ipopt"])
+def test_compiled_derivatives_give_the_same_closed_loop(solver, tmp_path, monkeypatch):
+    monkeypatch.setenv("LMPCC_CODEGEN_CACHE", str(tmp_path))
+    ref = _loop(solver, False)
+    cg = _loop(solver, True)
+    assert sorted(p.name.split("-")[0] for p in tmp_path.glob("*.so")) == (
+        ["nlp_hess_l", "nlp_jac_fg"] if solver == "rti" else ["nlp_grad_f", "nlp_hess_l", "nlp_jac_g"]
+    )
+    cols = ["cmd_delta", "cmd_fx_front", "cmd_fx_rear", "true_X", "true_Y", "true_vy", "true_r", "iterations"]
+    np.testing.assert_allclose(cg[cols].to_numpy(float), ref[cols].to_numpy(float), rtol=1e-9, atol=1e-9)
+    built = {p: p.stat().st_mtime_ns for p in tmp_path.glob("*.so")}
+    _loop(solver, True)  # the second build loads the cached libraries
+    assert {p: p.stat().st_mtime_ns for p in tmp_path.glob("*.so")} == built
+
+
+def test_missing_compiler_is_a_named_error(tmp_path, monkeypatch):
+    import casadi as ca
+
+    monkeypatch.setenv("CC", "no-such-cc-lmpcc")
+    x = ca.SX.sym("x")
+    with pytest.raises(CodegenError, match="no-such-cc-lmpcc.*not found"):
+        compile_function(ca.Function("f", [x], [x * x]), folder=tmp_path)
+
+
+def test_codegen_is_an_execution_option():
+    a = SimulationSpec(scenario="dlc", speed_kmh=60, solver="rti")
+    b = SimulationSpec(scenario="dlc", speed_kmh=60, solver="rti", codegen=True)
+    assert spec_key(a) == spec_key(b)
+    with pytest.raises(ValueError, match="codegen = True is invalid with solver 'fatrop'"):
+        SimulationSpec(solver="fatrop", codegen=True)
+    with pytest.raises(ValueError, match="codegen_flags"):
+        SolverParams(codegen_flags=("O1",))
