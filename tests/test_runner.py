@@ -43,6 +43,29 @@ def test_spec_key_covers_every_field_and_spells_numbers_once():
         spec_key({"x": 1})
 
 
+def test_fields_added_later_keep_the_old_keys_until_set():
+    """``max_failures`` (hashed when set) and ``codegen`` (never hashed) leave a default spec's key as
+    it was before they existed: the digest of the fields without them."""
+    import hashlib
+    import json
+
+    from lmpcc.experiments.cache import CACHE_VERSION, _type_name, canonical
+
+    a = SimulationSpec(speed_kmh=60)
+    fields = {k: v for k, v in canonical(a).items()}
+    assert "max_failures" not in fields and "codegen" not in fields
+    doc = {"cache_version": CACHE_VERSION, "type": _type_name(a), "fields": fields}
+    old = hashlib.sha256(json.dumps(doc, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+    assert spec_key(a) == old == spec_key(dataclasses.replace(a, codegen=True))
+    assert spec_key(dataclasses.replace(a, max_failures=40)) != old
+    with pytest.raises(ValueError, match="max_failures = 0 is invalid"):
+        SimulationSpec(max_failures=0)
+    from lmpcc.experiments.simulate import make_controller, make_plant
+
+    ctrl = make_controller("mpcc", make_plant("highfidelity"), max_failures=40)
+    assert ctrl.params.solver.max_consecutive_failures == 40
+
+
 def test_cache_put_get_and_incomplete_folders(tmp_path):
     cache = RunCache(tmp_path, layout=lambda s: f"toy/{s.name}/{s.x:g}")
     spec = Toy(1.5)

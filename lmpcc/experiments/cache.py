@@ -58,9 +58,17 @@ class TaskOutput:
 def canonical(obj: Any) -> Any:
     """``obj`` as plain JSON data with one spelling per value (for hashing)."""
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        # a field with metadata {"cache_key": False} is an execution option (same results): not hashed
-        return {f.name: canonical(getattr(obj, f.name)) for f in dataclasses.fields(obj)
-                if f.metadata.get("cache_key", True)}
+        # metadata {"cache_key": False}: an execution option (same results), never hashed;
+        # {"cache_key": "non_default"}: a field added later whose default reproduces the old behaviour,
+        # hashed only when set, so the runs cached before it existed keep their keys
+        out = {}
+        for f in dataclasses.fields(obj):
+            mode = f.metadata.get("cache_key", True)
+            value = getattr(obj, f.name)
+            if mode is False or (mode == "non_default" and value == f.default):
+                continue
+            out[f.name] = canonical(value)
+        return out
     if isinstance(obj, Mapping):
         return {str(k): canonical(v) for k, v in sorted(obj.items(), key=lambda kv: str(kv[0]))}
     if isinstance(obj, (list, tuple)):

@@ -201,6 +201,7 @@ def run(args: argparse.Namespace) -> int:
         sensors=sensors_from_args(args),
         estimator=args.estimator,
         codegen=args.codegen,
+        max_failures=args.max_failures,
     )
     if args.detection_range is not None:
         base = replace(base, scenario="dlc-ca", detection_range=args.detection_range)

@@ -112,6 +112,10 @@ class SimulationSpec:
         codegen: the MPCC's NLP derivatives as compiled C (:attr:`lmpcc.control.params.SolverParams.codegen`;
             ``ipopt`` / ``sqp`` / ``rti``). An execution option: the same numbers, so it is not part of the
             run's cache key.
+        max_failures: failed or late MPCC solves in a row after which the controller gives up (a terminal
+            failure ends the run); ``None``: :attr:`lmpcc.control.params.SolverParams.max_consecutive_failures`
+            (5). Data collection at the limit may want more: the shifted previous plan drives through the
+            failures and later solves often succeed again.
     """
 
     scenario: str = "dlc"
@@ -130,6 +134,7 @@ class SimulationSpec:
     sensors: Any = None
     estimator: str = "kf"
     codegen: bool = field(default=False, metadata={"cache_key": False})
+    max_failures: int | None = field(default=None, metadata={"cache_key": "non_default"})
 
     def __post_init__(self) -> None:
         from lmpcc.estimation import ESTIMATORS
@@ -175,6 +180,11 @@ class SimulationSpec:
                     f"allowed {', '.join(map(repr, allowed))}"
                 )
         check_speed(o, self.speed_kmh)
+        if self.max_failures is not None and (
+            isinstance(self.max_failures, bool) or not isinstance(self.max_failures, int)
+            or not 1 <= self.max_failures <= 100000
+        ):
+            raise ValueError(f"{o}.max_failures = {self.max_failures!r} is invalid: expected None or an integer in [1, 100000]")
         if not isinstance(self.codegen, bool):
             raise ValueError(f"{o}.codegen = {self.codegen!r} is invalid: expected True or False")
         if self.codegen and self.solver == "fatrop":
@@ -230,19 +240,22 @@ def make_plant(name: str, *, mu: float | None = None, seed: int = 0, sensors: An
 
 
 def _mpcc_params(ts: float, solver: str, plant: Any = None, max_obstacles: int | None = None,
-                 codegen: bool = False) -> Any:
+                 codegen: bool = False, max_failures: int | None = None) -> Any:
     from lmpcc.control.params import MPCCParams, SolverParams
     from lmpcc.sim.factory import actuator_lags
 
     if solver not in SOLVER_CHOICES:
         raise ValueError(f"solver = {solver!r} is invalid: allowed {', '.join(map(repr, SOLVER_CHOICES))}")
     steer_lag, fx_lag = actuator_lags(plant)
+    sp: dict[str, Any] = {"codegen": codegen}
+    if max_failures is not None:
+        sp["max_consecutive_failures"] = int(max_failures)
     extra: dict[str, Any] = {}
     if max_obstacles is not None:
         extra["max_obstacles"] = int(max_obstacles)
     return MPCCParams(
         ts=ts,
-        solver=SolverParams.rti(codegen=codegen) if solver == "rti" else SolverParams(name=solver, codegen=codegen),
+        solver=SolverParams.rti(**sp) if solver == "rti" else SolverParams(name=solver, **sp),
         steer_lag=steer_lag,
         fx_lag=fx_lag,
         **extra,
@@ -261,6 +274,7 @@ def make_controller(
     variance: str = "latent",
     estimator: str | None = None,
     codegen: bool = False,
+    max_failures: int | None = None,
 ) -> Any:
     """The controller ``name`` set up for ``plant`` (its nominal parameters and actuator lags; the oracle
     its physics). ``max_obstacles`` sizes the MPCC's obstacle slots (default ``MPCCParams``'s 2);
@@ -270,7 +284,8 @@ def make_controller(
     ``lmpcc``: the L-MPCC with the trained ``model`` (a directory or a loaded ``MismatchModel``), built
     by :func:`lmpcc.experiments.learned_mpcc.build_lmpcc` with ``export``; the model is checked against
     the plant's nominal parameters (and ``estimator`` when given). ``codegen``: compiled NLP derivatives
-    (:attr:`lmpcc.control.params.SolverParams.codegen`)."""
+    (:attr:`lmpcc.control.params.SolverParams.codegen`); ``max_failures``: failed solves in a row before the
+    MPCC gives up (None: the solver default)."""
     if name == "pursuit":
         from lmpcc.control.pursuit import PursuitController
 
@@ -279,20 +294,20 @@ def make_controller(
         from lmpcc.control.controller import MPCCController
         from lmpcc.vehicle.single_track import SingleTrack
 
-        return MPCCController(SingleTrack(plant.params, tyre="smooth"), _mpcc_params(ts, solver, plant, max_obstacles, codegen), name="mpcc")
+        return MPCCController(SingleTrack(plant.params, tyre="smooth"), _mpcc_params(ts, solver, plant, max_obstacles, codegen, max_failures), name="mpcc")
     if name == "lmpcc":
         from lmpcc.experiments.learned_mpcc import LMPCCOptions, build_lmpcc
 
         if model is None:
             raise ValueError("controller = 'lmpcc' needs a model (--model DIR, a directory written by lmpcc train)")
         return build_lmpcc(
-            model, plant.params, _mpcc_params(ts, solver, plant, max_obstacles, codegen), LMPCCOptions(export=export, variance=variance),
+            model, plant.params, _mpcc_params(ts, solver, plant, max_obstacles, codegen, max_failures), LMPCCOptions(export=export, variance=variance),
             estimator=estimator,
         )
     if name == "oracle":
         from lmpcc.control.oracle import oracle_controller
 
-        return oracle_controller(plant, ts=ts, params=_mpcc_params(ts, solver, plant, max_obstacles, codegen))
+        return oracle_controller(plant, ts=ts, params=_mpcc_params(ts, solver, plant, max_obstacles, codegen, max_failures))
     raise ValueError(f"controller = {name!r} is invalid: allowed {', '.join(map(repr, CONTROLLERS))}")
 
 
@@ -364,6 +379,7 @@ def simulate(
         variance=spec.variance,
         estimator=spec.estimator,
         codegen=spec.codegen,
+        max_failures=spec.max_failures,
     )
     run_fields = {
         "scenario": spec.scenario,
@@ -573,6 +589,14 @@ def add_plant_and_solver_arguments(p: argparse.ArgumentParser) -> None:
         "($LMPCC_CODEGEN_CACHE, default ~/.cache/lmpcc/codegen)",
     )
     p.add_argument(
+        "--max-failures",
+        type=int,
+        default=None,
+        metavar="N",
+        help="failed MPCC solves in a row before the controller gives up and the run ends (default 5); "
+        "the shifted previous plan drives in between",
+    )
+    p.add_argument(
         "--detection-range",
         type=float,
         default=None,
@@ -652,6 +676,7 @@ def run(args: argparse.Namespace) -> int:
         sensors=sensors_from_args(args),
         estimator=args.estimator,
         codegen=args.codegen,
+        max_failures=args.max_failures,
     )
     from lmpcc import interrupt
 

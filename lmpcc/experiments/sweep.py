@@ -201,6 +201,7 @@ def run_sweep(
     export: str = "linearised",
     variance: str = "latent",
     codegen: bool = False,
+    max_failures: int | None = None,
     out: str | Path | None = None,
     progress: bool = True,
     scheduler: str | None = None,
@@ -258,7 +259,7 @@ def run_sweep(
         return SimulationSpec(scenario=s, speed_kmh=v, controller=c, plant=plant, seed=k, t_max=t_max, mu=mu,
                               solver=solver, detection_range=dr, sensors=sensors, estimator=estimator,
                               model=str(model) if lm and model is not None else None, export=export,
-                              variance=variance, codegen=codegen)
+                              variance=variance, codegen=codegen, max_failures=max_failures)
 
     grid_keys = [(s, c, k, v) for s in scenarios for c in controllers for k in seeds for v in grid]
     grid_specs = [make_spec(*key) for key in grid_keys]  # refuses a bad option before any run
@@ -513,6 +514,7 @@ def run(args: argparse.Namespace) -> int:
             export=args.export,
             variance=args.variance,
             codegen=args.codegen,
+            max_failures=args.max_failures,
             out=args.out,
             progress=not args.no_progress,
             scheduler=args.scheduler,
