@@ -97,6 +97,20 @@ def test_settings_refuse_bad_values_naming_the_field():
     with pytest.raises(ValueError, match="speed_kmh"):
         StudySettings(sweep_speeds_kmh=(5.0,))
     assert QUICK.seeds == (0,) and QUICK.solver == "rti"
+    with pytest.raises(ValueError, match="stp_init = 'warm' is invalid"):
+        StudySettings(stp_init="warm")
+
+
+def test_command_line_overrides_the_sweep_grid():
+    import argparse
+
+    from lmpcc.experiments.reproduce import register, settings_from_args
+
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers())
+    args = parser.parse_args(["reproduce", "--out", "x", "--speeds", "60:70:5", "--resolution", "2"])
+    s = settings_from_args(args)
+    assert s.sweep_speeds_kmh == (60.0, 65.0, 70.0) and s.resolution_kmh == 2.0 and s.stp_init == "gp"
 
 
 def test_controllers_are_data():
