@@ -236,7 +236,8 @@ def claims(rows: Sequence[Mapping[str, Any]], limits: Mapping[str, Any], case: s
     sweeps' limits: one record per claim with ``ours``, ``verdict`` (:data:`VERDICTS`) and ``reason``."""
     at = f" at {speed_kmh:g} km/h" if speed_kmh is not None else ""
     base, gp, stp = (_row(rows, c, case) for c in ("mpcc", "lmpcc-gp", "lmpcc-stp"))
-    missing = "L-MPCC not available in this build (or its model failed to train): not run"
+    missing = ("L-MPCC not run (not in this build, its model failed to train, or the model is for another "
+               "vehicle: see results.md)")
     out = []
 
     # 1 -- pass / fail and where

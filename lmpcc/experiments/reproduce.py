@@ -303,14 +303,15 @@ def _train_stage(study: Study, kind: str, collected: StageResult) -> StageResult
         from lmpcc.data.dataset import MismatchDataset
         from lmpcc.data.features import FeatureSpec
         from lmpcc.data.targets import TargetOptions
+        from lmpcc.experiments.simulate import make_plant
         from lmpcc.experiments.train import train
-        from lmpcc.vehicle.params import VehicleParams
 
         paths = _logs(study, collected, PAPER_TRAIN_RUNS)
         try:
             if not paths:
                 raise ValueError("no training log was collected")
-            params, options = VehicleParams(), TargetOptions()
+            # the nominal vehicle the study's controllers are given (commonroad: its BMW 320i)
+            params, options = make_plant(s.plant).params, TargetOptions()
             ds = MismatchDataset.from_logs(paths, params, FeatureSpec(), options).select_runs(PAPER_TRAIN_RUNS)
             model = train(ds, spec, params, options, log=study.log)
         except (ValueError, RuntimeError) as exc:  # a failed fit is a row of the study, not a crash
@@ -347,11 +348,27 @@ def _import_stage(study: Study, kind: str) -> StageResult:
     assert study.models_from is not None
     src = _find_model(study.models_from, kind)
 
+    s = study.settings
+
     def fn(folder: Path) -> dict[str, Any]:
+        import json
+
+        from lmpcc.experiments.learned_mpcc import ModelCompatibilityError, check_compatibility
+        from lmpcc.experiments.simulate import make_plant
+
         shutil.copytree(src, folder / "model")
+        # a model is the nominal model's mismatch for one vehicle: on a plant with another vehicle its
+        # L-MPCC cannot run (the controller would refuse it at every run); say so once, as the row's reason
+        try:
+            meta = json.loads((folder / "model" / "model.json").read_text())
+            check_compatibility(meta, make_plant(s.plant).params, estimator=s.estimator, source=str(src))
+        except ModelCompatibilityError as exc:
+            return {"failed": True, "error": f"the {kind} model does not fit the {s.plant} plant's controller "
+                    f"({exc}); train on this plant instead (omit --models)", "model": "model", "source": str(src)}
         return {"failed": False, "error": None, "model": "model", "source": str(src)}
 
-    return study.graph.stage(f"import-{kind}", {"digest": content_digest(src)}, fn)
+    return study.graph.stage(f"import-{kind}", {"digest": content_digest(src), "plant": s.plant,
+                                                "estimator": s.estimator}, fn)
 
 
 def _evaluate_stage(study: Study, kind: str, trained: StageResult, collected: StageResult) -> StageResult:
@@ -589,7 +606,8 @@ def reproduce(
         "controllers": list(CONTROLLERS) + [BOUND],
         "runnable": runnable,
         "unavailable": {
-            **{c: ("not available in this build" if not available else "not run: its model failed to train")
+            **{c: ("not available in this build" if not available
+                   else f"not run: {trained[MODEL_OF[c]].result.get('error') or 'its model failed to train'}")
                for c in CONTROLLERS if c not in runnable},
             **({} if bound else {BOUND: f"not run: the oracle needs the double-track plant, not {settings.plant}"}),
         },
