@@ -32,6 +32,8 @@ def test_collect_writes_a_data_folder(data):
         log = read_log(data / r["folder"] / "log.parquet")
         assert log.metadata["sensors"]["fy_front"]["outlier_prob"] == 0.08
         assert r["state_estimate"]["vy_rms"] < 0.03
+        # a collection run's MPCC drives through more failed solves than a study's (collect docstring)
+        assert json.loads((data / r["folder"] / "spec.json").read_text())["spec"]["max_failures"] == 40
 
 
 def test_train_and_evaluate_on_collected_logs(data, tmp_path):
