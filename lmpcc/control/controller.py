@@ -260,6 +260,7 @@ class MPCCController:
         self.prioritise = bool(getattr(scenario, "prioritisation", False)) if prio is None else prio
         self.detection_range = getattr(scenario, "detection_range", None)
         self._known = None  # forces the slots to be rebuilt for this scenario
+        self._event_left = 0
         self._update_obstacles(float(_meas(measurement, "X", 0.0)))
         self._last_command = np.array(
             [
@@ -412,6 +413,8 @@ class MPCCController:
             seen = self._known or ()
             known = tuple(ob for ob in self.obstacles if ob in seen or ob.x_min - front <= self.detection_range)
         if known != self._known:
+            if len(known) > len(self._known or ()):
+                self._event_left = self.params.solver.event_steps  # a new obstacle: SolverParams.event_calls
             self._known = known
             veh = self.vehicle
             self._obstacle_slots = costs.obstacle_slots(
@@ -471,7 +474,10 @@ class MPCCController:
         out: SolveOutput | None = None
         status = ""
         try:
-            out = self.solver.solve(w0, p, lbw, ubw, *(duals if duals is not None else (None, None)))
+            extra = prm.solver.event_calls if self._event_left > 0 else 0
+            self._event_left = max(0, self._event_left - 1)
+            out = self.solver.solve(w0, p, lbw, ubw, *(duals if duals is not None else (None, None)),
+                                    extra_calls=extra)
             ok = out.success
             if ok:
                 status = out.status if out.status.startswith("ok") else "ok"

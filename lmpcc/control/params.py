@@ -129,6 +129,13 @@ class SolverParams:
         print_level: solver verbosity (0 = silent) [-].
         warm_start_dual: warm start the multipliers from the shifted previous solution (IPOPT uses
             ``warm_start_init_point``) [-].
+        event_calls: ``sqp`` only: extra solver calls (each up to ``max_iter`` more iterations, continued from
+            the last iterate and its multipliers) allowed while a solve has not converged, during the
+            ``event_steps`` steps after an obstacle becomes known: the real-time iteration's few iterations
+            cannot turn a plan round an obstacle that appears 15 m ahead (measured, DLC-CA 60 km/h: with 3
+            iterations every MPC hit O1; with 10 iterations at every step it passed but 77 of 267 steps
+            used all 10). 0: off [-].
+        event_steps: steps after a newly known obstacle in which ``event_calls`` apply [-].
         codegen: evaluate the NLP's derivatives (Hessian of the Lagrangian, constraint Jacobian, objective
             gradient) as compiled C instead of CasADi's interpreter (``ipopt`` and ``sqp``;
             :mod:`lmpcc.control.codegen`). The numbers are the same; the first build of an NLP structure
@@ -157,6 +164,8 @@ class SolverParams:
     max_consecutive_failures: int = 5
     print_level: int = 0
     warm_start_dual: bool = True
+    event_calls: int = 0
+    event_steps: int = 10
     codegen: bool = False
     codegen_flags: tuple[str, ...] = ("-O1",)
 
@@ -201,6 +210,8 @@ class SolverParams:
             )
         _check_int(o, "max_consecutive_failures", self.max_consecutive_failures, 1, 100000)
         _check_int(o, "print_level", self.print_level, 0, 12)
+        _check_int(o, "event_calls", self.event_calls, 0, 100)
+        _check_int(o, "event_steps", self.event_steps, 0, 100000)
 
     @classmethod
     def rti(cls, qpsol: str = "hpipm", **kwargs) -> SolverParams:
@@ -215,6 +226,11 @@ class SolverParams:
         reaches the offset lane, and the car cut its end cone (nominal plant at 60 km/h, high-fidelity
         plant at 60 km/h). A fixed single iteration let the dynamics violation build up to 0.2 near
         that gate (24 of 280 calls rejected).
+
+        For the 10 steps after an obstacle becomes known one more call (up to 3 more iterations) is
+        allowed while a solve is at its limit (``event_calls``): on DLC-CA at 60 km/h on the high-fidelity
+        plant, with obstacles appearing 15 m ahead, the baseline hit O1 without it and passed with it
+        (20 of 268 steps used 6 iterations).
         """
         opts = {
             "name": "sqp",
@@ -224,6 +240,8 @@ class SolverParams:
             "sqp_tol_pr": 0.02,
             "sqp_tol_du": 30.0,
             "sqp_max_infeasibility": 0.1,
+            "event_calls": 1,
+            "event_steps": 10,
         }
         opts.update(kwargs)
         return cls(**opts)

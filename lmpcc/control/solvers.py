@@ -237,8 +237,11 @@ class NLPSolver:
         ubw: np.ndarray,
         lam_x0: np.ndarray | None = None,
         lam_g0: np.ndarray | None = None,
+        extra_calls: int = 0,
     ) -> SolveOutput:
-        """Solve from the initial guess ``w0`` (and multipliers, if given)."""
+        """Solve from the initial guess ``w0`` (and multipliers, if given). ``extra_calls`` (sqpmethod):
+        while a call ends at its iteration limit, call again from its iterate and multipliers, at most
+        this many more times (:attr:`SolverParams.event_calls`)."""
         args: dict[str, Any] = {"x0": w0, "p": p, "lbx": lbw, "ubx": ubw, "lbg": self.lbg, "ubg": self.ubg}
         if lam_x0 is not None and lam_g0 is not None and self.params.warm_start_dual:
             args["lam_x0"] = lam_x0
@@ -246,14 +249,23 @@ class NLPSolver:
         c0 = time.process_time()
         t0 = time.perf_counter()
         sol = self.solver(**args)
+        stats = self.solver.stats()
+        iterations = int(stats.get("iter_count", 0) or 0)
+        calls = 0
+        while (self.params.name == "sqp" and calls < extra_calls
+               and str(stats.get("return_status")) == "Maximum_Iterations_Exceeded"
+               and np.all(np.isfinite(np.asarray(sol["x"])))):
+            calls += 1
+            args.update({"x0": sol["x"], "lam_x0": sol["lam_x"], "lam_g0": sol["lam_g"]})
+            sol = self.solver(**args)
+            stats = self.solver.stats()
+            iterations += int(stats.get("iter_count", 0) or 0)
         dt = time.perf_counter() - t0
         dc = time.process_time() - c0
-        stats = self.solver.stats()
         w = np.asarray(sol["x"]).reshape(-1)
         cost = float(sol["f"])
         status = str(stats.get("return_status", "unknown"))
         success = bool(stats.get("success", False))
-        iterations = int(stats.get("iter_count", 0) or 0)
         finite = np.all(np.isfinite(w)) and np.isfinite(cost)
         infeas = self.infeasibility(w, p, lbw, ubw) if finite else float("inf")
         if (
@@ -262,7 +274,7 @@ class NLPSolver:
             and self.params.name == "sqp"
             and self.params.sqp_accept_max_iter
             and self.params.max_iter > 0
-            and iterations >= self.params.max_iter
+            and iterations >= self.params.max_iter and status == "Maximum_Iterations_Exceeded"
             and infeas <= self.params.sqp_max_infeasibility
         ):
             success, status = True, f"ok:max_iter ({status})"

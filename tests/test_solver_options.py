@@ -1,4 +1,4 @@
-"""Compiled NLP derivatives (SolverParams.codegen): same closed loop as the interpreter, cached, refused
+"""Solver options: compiled NLP derivatives (SolverParams.codegen: the same closed loop as the interpreter,
 cleanly without a compiler."""
 
 import shutil
@@ -59,3 +59,39 @@ def test_codegen_is_an_execution_option():
         SimulationSpec(solver="fatrop", codegen=True)
     with pytest.raises(ValueError, match="codegen_flags"):
         SolverParams(codegen_flags=("O1",))
+
+
+def test_extra_calls_continue_an_sqp_solve_at_its_limit():
+    """SolverParams.event_calls: a call that ends at max_iter is continued from its iterate and multipliers."""
+    import casadi as ca
+
+    from lmpcc.control.solvers import NLPSolver
+
+    x = ca.SX.sym("x", 2)
+    nlp = {"x": x, "p": ca.SX.sym("p", 0), "f": (x[0] - 1) ** 4 + (x[1] + 2) ** 2 + ca.exp(x[0] * x[1]), "g": x[0] + x[1]}
+    params = SolverParams(name="sqp", max_iter=1, sqp_accept_max_iter=False)
+    solver = NLPSolver(nlp, np.array([-10.0]), np.array([10.0]), params)
+    lb, ub = np.full(2, -np.inf), np.full(2, np.inf)
+    one = solver.solve(np.zeros(2), np.zeros(0), lb, ub)
+    more = solver.solve(np.zeros(2), np.zeros(0), lb, ub, extra_calls=50)
+    assert one.iterations == 1 and not one.success
+    assert 1 < more.iterations <= 51 and more.success
+    full = NLPSolver(nlp, np.array([-10.0]), np.array([10.0]), SolverParams(name="ipopt"))
+    ref = full.solve(np.zeros(2), np.zeros(0), lb, ub)
+    np.testing.assert_allclose(more.w, ref.w, atol=1e-5)
+
+
+def test_more_rti_iterations_only_after_an_obstacle_appears():
+    plant = make_plant("highfidelity", seed=0)
+    scenario = get_scenario("dlc-ca", 50 / 3.6, plant.params)
+    params = MPCCParams(horizon=10, n_prob=5, max_obstacles=len(scenario.obstacles), solver=SolverParams.rti())
+    ctrl = MPCCController(SingleTrack(plant.params, tyre="smooth"), params, name="mpcc")
+    first = min(ob.x_min for ob in scenario.obstacles)
+    log = run(ctrl, plant, scenario, ts=0.05, t_max=(first + 5.0) / (50 / 3.6), seed=0, progress=False).log
+    front = log["est_X"].to_numpy() + 0.5 * plant.params.length
+    seen = np.flatnonzero(first - front <= scenario.detection_range)
+    assert seen.size, "the first obstacle never became known"
+    many = np.flatnonzero(log["iterations"].to_numpy() > params.solver.max_iter)
+    assert many.size > 0, "no step needed the extra call"
+    # the extra call is spent within event_steps steps of the detection, and only there
+    assert np.all((many >= seen[0] - 1) & (many <= seen[0] + params.solver.event_steps))
