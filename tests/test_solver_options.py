@@ -1,5 +1,5 @@
 """Solver options: compiled NLP derivatives (SolverParams.codegen: the same closed loop as the interpreter,
-cleanly without a compiler."""
+cached, refused cleanly without a compiler) and the RTI's extra call after an obstacle appears."""
 
 import shutil
 
