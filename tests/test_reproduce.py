@@ -281,3 +281,12 @@ def test_quick_study_writes_every_output_and_reruns_from_the_cache(tmp_path):
     s2 = json.loads((out / "summary.json").read_text())
     assert all(st["state"] == "cached" for st in s2["stages"].values())
     assert again < 60 and again < first
+
+
+def test_share_of_the_oracle_gap_closed():
+    limits = {c: {"dlc": {"limit_kmh_median": v}, "dlc-ca": {"limit_kmh_median": w}}
+              for c, v, w in (("mpcc", 63, 66), ("lmpcc-stp", 69, 68), ("oracle", 75, 66))}
+    report.add_gap_closed(limits)
+    assert limits["lmpcc-stp"]["dlc"]["gap_closed_pct"] == pytest.approx(50.0)
+    assert limits["lmpcc-stp"]["dlc-ca"]["gap_closed_pct"] is None  # the bound is not above the baseline
+    assert limits["mpcc"]["dlc"]["gap_closed_pct"] is None and limits["oracle"]["dlc"]["gap_closed_pct"] is None

@@ -186,7 +186,24 @@ def limits_from_sweeps(sweeps: Mapping[str, Mapping[str, Any]], labels: Sequence
                                   "lowest_tested_kmh": min(tested) if tested else None,
                                   **{k: (agg or {}).get(k) for k in ("limit_kmh_by_seed", "limit_kmh_min",
                                                                      "limit_kmh_median", "limit_kmh_max")}}
+    add_gap_closed(out)
     return out
+
+
+def add_gap_closed(limits: dict[str, Any], baseline: str = "mpcc", bound: str = "oracle") -> None:
+    """Per controller and course ``gap_closed_pct``: the share of the gap between the baseline's and the
+    bound's median limit that the controller's median limit closes, 100 (L - B) / (O - B) [%]; None where
+    a median is missing or the bound is not above the baseline (and for the baseline and the bound)."""
+    for label, by_course in limits.items():
+        for course, lim in by_course.items():
+            value = None
+            if label not in (baseline, bound):
+                b = _num(((limits.get(baseline) or {}).get(course) or {}).get("limit_kmh_median"))
+                o = _num(((limits.get(bound) or {}).get(course) or {}).get("limit_kmh_median"))
+                c = _num(lim.get("limit_kmh_median"))
+                if None not in (b, o, c) and o > b:
+                    value = 100.0 * (c - b) / (o - b)
+            lim["gap_closed_pct"] = value
 
 
 # ---- claims --------------------------------------------------------------------------------------------
@@ -419,6 +436,14 @@ def format_results_md(rows: Sequence[Mapping[str, Any]], evaluation: Mapping[str
                     text += " (top of the grid reached: at least this)"
                 cells.append(text)
         lines.append(f"| {LABEL.get(label, label)} | {cells[0]} | {cells[1]} |")
+    gaps = [(label, [((by_course.get(course) or {}).get("gap_closed_pct")) for course, _ in COURSES])
+            for label, by_course in limits.items()]
+    gaps = [(label, g) for label, g in gaps if any(v is not None for v in g)]
+    if gaps:
+        lines += ["", "Share of the gap between the baseline's and the oracle's median limit that a controller's "
+                  "median limit closes [%] (100: as far as the bound; a limit at the top of the grid makes it a "
+                  "lower bound):", "", "| controller | DLC | DLC-CA |", "|---|---|---|"]
+        lines += [f"| {LABEL.get(label, label)} | {_f(g[0], '.0f')} | {_f(g[1], '.0f')} |" for label, g in gaps]
     lines += ["", f"Sweep grid {', '.join(f'{v:g}' for v in s.sweep_speeds_kmh)} km/h, bisected to "
               f"{s.resolution_kmh:g} km/h; the oracle MPCC predicts with the plant's own physics (the bound).",
               "", "## Mismatch models on the test runs (DLC 60, DLC-CA 60 km/h; offline)", "",

@@ -51,7 +51,9 @@ paper's claims 1-6 against our numbers) and ``summary.json`` with the keys:
 - ``closed_loop``: rows per (controller, ``case`` ``paper`` / ``critical``) -- the columns of
   ``results.csv`` (:data:`lmpcc.experiments.report.RESULT_COLUMNS`);
 - ``limits``: per controller and course ``limit_kmh_by_seed``, ``limit_kmh_min`` / ``_median`` / ``_max``
-  (null: not available, or the lowest tested speed failed), ``lowest_tested_kmh`` and ``available``;
+  (null: not available, or the lowest tested speed failed), ``lowest_tested_kmh``, ``available`` and
+  ``gap_closed_pct`` (the share of the baseline-to-oracle gap of the median limits the controller closes,
+  100 (L - B) / (O - B); null for the baseline, the oracle, or without both medians);
 - ``claims``: per claim ``number``, ``claim``, ``paper``, ``ours``, ``verdict`` (``holds`` / ``partly holds``
   / ``does not hold`` / ``not tested``), ``reason``; ``setup_differences`` (list of text);
 - ``files``: the output file names.
