@@ -263,12 +263,14 @@ def _check_stop() -> None:
 
 def _collect_stage(study: Study) -> StageResult:
     from lmpcc.data.dataset import PAPER_TEST_RUNS
-    from lmpcc.experiments.collect import COLLECT_MAX_FAILURES, PAPER_RUNS, collect
+    from lmpcc.experiments.collect import PAPER_RUNS, collect
 
     s = study.settings
     runs = PAPER_TEST_RUNS if study.models_from is not None else PAPER_RUNS
-    base = SimulationSpec(plant=s.plant, solver=s.collect_solver, estimator=s.estimator,
-                          max_failures=COLLECT_MAX_FAILURES)
+    # The study collects at sensor seed 0, where the baseline's DLC 80 km/h run reaches the end with the
+    # solver's default failure limit; `lmpcc collect`'s higher limit (COLLECT_MAX_FAILURES) would give the
+    # same logs under another cache key and invalidate every study cached before it.
+    base = SimulationSpec(plant=s.plant, solver=s.collect_solver, estimator=s.estimator)
     specs = [dataclasses.replace(base, scenario=k.scenario, speed_kmh=k.speed_kmh, seed=0) for k in runs]
     work = study.runs / "collect"
 
