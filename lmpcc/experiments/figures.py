@@ -86,11 +86,19 @@ def plot_fig1(runs: Mapping[str, Any], outcomes: Mapping[str, str], scenario: An
     ax_info.axis("off")
     y = 0.95
     ax_info.text(0.0, y, "outcome", fontsize=11, weight="bold", transform=ax_info.transAxes, va="top")
+    import textwrap
+
+    y -= 0.12
     for label in list(runs) + [k for k in outcomes if ":" not in k and k not in runs]:
-        y -= 0.16
         st = _style(label)
-        ax_info.text(0.0, y, f"{st['label']}: {outcomes.get(label, '')}", color=st["color"], fontsize=9,
-                     transform=ax_info.transAxes, va="top", wrap=True)
+        # a long reason (e.g. why a controller was not run) is cut to three lines: results.md has it whole
+        lines = textwrap.wrap(f"{st['label']}: {outcomes.get(label, '')}", width=52)
+        if len(lines) > 3:
+            lines = lines[:3]
+            lines[-1] = lines[-1][:49] + "..."
+        ax_info.text(0.0, y, "\n".join(lines), color=st["color"], fontsize=9, transform=ax_info.transAxes,
+                     va="top")
+        y -= 0.07 * len(lines) + 0.05
     return save_figure(fig, path, dpi=100)
 
 
