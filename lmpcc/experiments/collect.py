@@ -28,7 +28,8 @@ The controller of a collection run gives up only after :data:`COLLECT_MAX_FAILUR
 failures are the high-slip data the models need: measured at sensor seed 1, the baseline's DLC 80 km/h run
 ended at t = 5.75 s on five IPOPT iteration limits with the default; with 40 it drove on to the end of the
 course, and the STP trained on the paper split went from -34.5 / 2.0 / 4.8 % to 23.0 / 18.2 / 4.4 % reduction
-of the true mismatch (front / rear / dr; the GP from -344 / -40 / -1.9 % to 17.1 / -23.2 / -10.3 %).
+of the true mismatch (front / rear / dr; the GP from -344 / -40 / -1.9 % to 17.1 / -23.2 / -10.3 %); at seed 2
+the STP went from -52.5 / 9.6 / 5.2 % to 2.2 / 19.6 / -8.6 %.
 """
 
 from __future__ import annotations
