@@ -465,18 +465,23 @@ def format_report(claim_list: Sequence[Mapping[str, Any]], context: Mapping[str,
     """``report.md``: each claim beside our numbers, with its verdict and reason, and the set-up differences."""
     lines = [f"# The paper's claims against this study ({context['plant']} plant"
              f"{', models from ' + str(context['models_from']) if context.get('models_from') else ''})", ""]
-    lines.append("Claims 1-4 and 6 are judged on DLC-CA at the critical speed"
-                 f"{'' if case_speed is None else f' ({case_speed:g} km/h)'}, where our baseline fails at every "
-                 "seed (the paper's 65 km/h is the headline where its baseline fails; our set-up's limit differs); "
-                 "claim 5 on the sweeps' median limit speeds. A qualitative reproduction (ordering, pass/fail) is "
-                 "expected, not matching digits.")
+    at = '' if case_speed is None else f' ({case_speed:g} km/h)'
+    if context.get("critical_speed_kmh") is not None:
+        where = (f"Claims 1-4 and 6 are judged on DLC-CA at the critical speed{at}, where our baseline fails at "
+                 "every seed (the paper's 65 km/h is the headline where its baseline fails; our set-up's limit "
+                 "differs)")
+    else:
+        where = (f"Claims 1-4 and 6 are judged on DLC-CA at the paper's headline speed{at}: our baseline passed "
+                 "every tested speed at some seed, so this set-up has no critical speed in the grid")
+    lines.append(where + "; claim 5 on the sweeps' median limit speeds. A qualitative reproduction (ordering, "
+                 "pass/fail) is expected, not matching digits.")
     s = context["settings"]
     lines += ["", f"Study settings: seeds {', '.join(map(str, s.seeds))}; MPCC solver {s.solver} (logs collected "
               f"with {s.collect_solver}); sweep grid {', '.join(f'{v:g}' for v in s.sweep_speeds_kmh)} km/h bisected "
               f"to {s.resolution_kmh:g} km/h; dictionaries of {s.n_dict} points, {s.max_iter} optimiser iterations."]
     if context.get("quick"):
         lines += ["", "**Quick study**: one seed, coarse sweep, small dictionaries and the real-time-iteration "
-                  "solver (which leaves the course at lower speeds than IPOPT); indicative only."]
+                  "solver; indicative only."]
     lines += ["", "| # | paper | ours | verdict | reason |", "|---|---|---|---|---|"]
     for c in claim_list:
         lines.append(f"| {c['number']} | {c['paper']} | {c['ours']} | **{c['verdict']}** | {c['reason'] or '-'} |")
