@@ -442,7 +442,8 @@ def format_results_md(rows: Sequence[Mapping[str, Any]], evaluation: Mapping[str
     if gaps:
         lines += ["", "Share of the gap between the baseline's and the oracle's median limit that a controller's "
                   "median limit closes [%] (100: as far as the bound; a limit at the top of the grid makes it a "
-                  "lower bound):", "", "| controller | DLC | DLC-CA |", "|---|---|---|"]
+                  "lower bound; where the oracle's median is within a few km/h of the baseline's the share is "
+                  "large and says little):", "", "| controller | DLC | DLC-CA |", "|---|---|---|"]
         lines += [f"| {LABEL.get(label, label)} | {_f(g[0], '.0f')} | {_f(g[1], '.0f')} |" for label, g in gaps]
     lines += ["", f"Sweep grid {', '.join(f'{v:g}' for v in s.sweep_speeds_kmh)} km/h, bisected to "
               f"{s.resolution_kmh:g} km/h; the oracle MPCC predicts with the plant's own physics (the bound).",
