@@ -15,7 +15,7 @@ from lmpcc.experiments.simulate import SimulationSpec, make_plant
 from lmpcc.scenarios import get_scenario
 from lmpcc.vehicle.single_track import SingleTrack
 
-pytestmark = pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler")
+needs_cc = pytest.mark.skipif(shutil.which("cc") is None, reason="codegen compiles: no C compiler here")
 
 
 def _loop(solver: str, codegen: bool):
@@ -27,6 +27,7 @@ def _loop(solver: str, codegen: bool):
     return run(ctrl, plant, scenario, ts=0.05, t_max=0.6, seed=0, progress=False).log
 
 
+@needs_cc
 @pytest.mark.parametrize("solver", ["rti", "ipopt"])
 def test_compiled_derivatives_give_the_same_closed_loop(solver, tmp_path, monkeypatch):
     monkeypatch.setenv("LMPCC_CODEGEN_CACHE", str(tmp_path))

@@ -235,16 +235,18 @@ def warm_start_from_gp(model: torch.nn.Module, spec: TrainSpec, z: np.ndarray, y
     rec = fit(gp, optimizer=spec.optimizer, max_iter=spec.max_iter, seed=spec.seed, progress=False)
     with torch.no_grad():
         model.covar_module.load_state_dict(gp.covar_module.state_dict())
+        mean_copied = False
         if hasattr(model, "mean_module") and hasattr(gp, "mean_module"):
             try:
                 model.mean_module.load_state_dict(gp.mean_module.state_dict())
-            except RuntimeError:  # different mean classes: keep the model's own
-                pass
+                mean_copied = True
+            except RuntimeError:  # different mean classes: the model keeps its own (recorded below)
+                mean_copied = False
         lik = model.likelihood
         nu = float(lik.deg_free.detach().reshape(-1)[0])
         gp_noise = float(gp.likelihood.noise.detach().reshape(-1)[0])
         lik.noise = gp_noise * (nu - 2.0) / nu
-    return {"gp_log_marginal_likelihood": float(rec.best_value), "gp_noise": gp_noise}
+    return {"gp_log_marginal_likelihood": float(rec.best_value), "gp_noise": gp_noise, "gp_mean_copied": mean_copied}
 
 
 def build_model(spec: TrainSpec, z: np.ndarray, y: np.ndarray, inducing: np.ndarray | None = None,
