@@ -216,3 +216,15 @@ def test_paper_protocol_on_closed_loop_logs_of_the_high_fidelity_plant(tmp_path)
     for name in ("dfy_front", "dfy_rear"):
         assert m[name]["rmse_reduction_pct"] > 20.0, name
         assert 0.9 <= m[name]["coverage_2sigma"] <= 1.0
+
+
+def test_gp_start_copies_the_gp_kernel_and_mean_and_records_it(logs, tmp_path):
+    """``--init gp`` (the study's STP start): the warm start is recorded per channel, with the GP's mean copied."""
+    out = tmp_path / "stp-gp"
+    assert main(["train", "--logs", *map(str, logs), "--model", "stp", "--init", "gp", "--n-dict", "60",
+                 "--max-iter", "10", "--out", str(out), "--allow-failed"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    for name in ("dfy_front", "dfy_rear", "dr"):
+        warm = summary["channels"][name]["warm_start"]
+        assert warm["start"] == "gp" and warm["gp_mean_copied"] is True
+        assert np.isfinite(warm["gp_log_marginal_likelihood"]) and warm["gp_noise"] > 0
