@@ -530,6 +530,17 @@ def read_log(path: str | Path, *, validate: bool = True) -> RunLog:
     return RunLog(frame=frame, metadata=metadata)
 
 
+def read_log_metadata(path: str | Path) -> dict[str, Any]:
+    """The metadata of a log written by :func:`write_log`, without reading its rows."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"log file {str(path)!r} does not exist")
+    raw = (pq.read_schema(path).metadata or {}).get(METADATA_KEY)
+    if raw is None:
+        raise LogSchemaError(f"log file {str(path)!r} has no lmpcc metadata (not written by write_log)")
+    return json.loads(raw.decode("utf-8"))
+
+
 def predicted_horizon(frame: pd.DataFrame, row: int) -> np.ndarray:
     """The predicted horizon of log row ``row`` as an (N+1, n_x) array ((0, 0) without prediction)."""
     nx = int(frame["predicted_nx"].iloc[row])

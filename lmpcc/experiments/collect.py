@@ -15,7 +15,7 @@ The folder is what ``lmpcc train --logs DIR --split paper`` and ``lmpcc evaluate
 paper`` take as it is:
 
 - ``<scenario>_<speed>kmh[_seed<k>]-<key>/log.parquet``, ``summary.json``, ``run.png`` per run;
-- ``summary.json``: ``command``, ``plant``, ``controller``, ``solver``, ``estimator``, ``sensors`` (the
+- ``summary.json``: ``command``, ``plant``, ``vehicle`` (name or null), ``controller``, ``solver``, ``estimator``, ``sensors`` (the
   sensor settings), ``seeds``, ``runs`` (per run ``scenario``, ``speed_kmh``, ``seed``, ``folder``,
   ``status``, ``passed``, ``reason``, ``state_estimate`` (estimator error against the plant) and
   ``n_steps``, ``cached``), ``complete`` (false when stopped by a signal), ``wall_time`` [s].
@@ -132,6 +132,8 @@ def collect(
         raise ValueError(f"--seeds = {seeds!r} is invalid: expected integers >= 0")
     if jobs is not None and jobs < 1:
         raise ValueError(f"--jobs = {jobs!r} is invalid: must be >= 1")
+    from lmpcc.sim.vehicles import vehicle_label
+
     out = Path(out)
     check_output_dir(out)
     specs = [replace(base, scenario=k.scenario, speed_kmh=k.speed_kmh, seed=s) for k in runs for s in seeds]
@@ -144,6 +146,7 @@ def collect(
     summary = {
         "command": "collect",
         "plant": base.plant,
+        "vehicle": vehicle_label(base.vehicle),
         "controller": base.controller,
         "solver": base.solver,
         "estimator": base.estimator,
@@ -198,7 +201,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from lmpcc.experiments.simulate import sensors_from_args
+    from lmpcc.experiments.simulate import sensors_from_args, vehicle_from_args
     from lmpcc.experiments.sweep import parse_seeds
 
     runs = parse_runs(args.runs) if args.runs is not None else PAPER_RUNS
@@ -213,6 +216,7 @@ def run(args: argparse.Namespace) -> int:
         estimator=args.estimator,
         codegen=args.codegen,
         max_failures=COLLECT_MAX_FAILURES if args.max_failures is None else args.max_failures,
+        vehicle=vehicle_from_args(args),
     )
     if args.detection_range is not None:
         base = replace(base, scenario="dlc-ca", detection_range=args.detection_range)

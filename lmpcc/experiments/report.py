@@ -380,6 +380,12 @@ SETUP_DIFFERENCES = (
 
 
 # ---- tables and files ----------------------------------------------------------------------------------
+def plant_title(context: Mapping[str, Any]) -> str:
+    """``"<plant> plant"``, with the car when the study chose one (``--vehicle``)."""
+    car = context.get("vehicle")
+    return f"{context['plant']} plant" + (f" driving the {car} car" if car else "")
+
+
 def _f(v: Any, spec: str, scale: float = 1.0) -> str:
     x = _num(v)
     return "-" if x is None else format(scale * x, spec)
@@ -389,7 +395,7 @@ def format_results_md(rows: Sequence[Mapping[str, Any]], evaluation: Mapping[str
                       context: Mapping[str, Any]) -> str:
     """``results.md``: closed-loop rows, limit speeds and the offline model evaluation."""
     s = context["settings"]
-    lines = [f"# Results ({'quick' if context.get('quick') else 'full'} study, {context['plant']} plant)", ""]
+    lines = [f"# Results ({'quick' if context.get('quick') else 'full'} study, {plant_title(context)})", ""]
     crit = context.get("critical_speed_kmh")
     lines.append(f"Seeds {', '.join(map(str, s.seeds))}; solver {s.solver}; critical speed "
                  f"{'-' if crit is None else f'{crit:g} km/h'}"
@@ -464,7 +470,7 @@ def format_results_md(rows: Sequence[Mapping[str, Any]], evaluation: Mapping[str
 
 def format_report(claim_list: Sequence[Mapping[str, Any]], context: Mapping[str, Any], case_speed: float | None) -> str:
     """``report.md``: each claim beside our numbers, with its verdict and reason, and the set-up differences."""
-    lines = [f"# The paper's claims against this study ({context['plant']} plant"
+    lines = [f"# The paper's claims against this study ({plant_title(context)}"
              f"{', models from ' + str(context['models_from']) if context.get('models_from') else ''})", ""]
     at = '' if case_speed is None else f' ({case_speed:g} km/h)'
     if context.get("critical_speed_kmh") is not None:
@@ -539,6 +545,7 @@ def build_outputs(context: Mapping[str, Any]) -> dict[str, Any]:
         "quick": bool(context.get("quick")),
         "settings": asdict(context["settings"]),
         "plant": context["plant"],
+        "vehicle": context.get("vehicle"),
         "models_from": context.get("models_from"),
         "lmpcc_available": bool(context.get("lmpcc_available")),
         "controllers": list(context["controllers"]),

@@ -4,7 +4,9 @@ Example::
 
     lmpcc reproduce --quick --out results/quick                       # < 10 min on 2 cores
     lmpcc reproduce --seeds 0,1,2 --out results/full                    # the full study (IPOPT)
-    lmpcc reproduce --plant commonroad --models results/full --out results/commonroad
+    lmpcc reproduce --plant commonroad --out results/commonroad      # trained on the commonroad plant
+    lmpcc reproduce --vehicle bmw320i --out results/hf-bmw            # the high-fidelity plant as the BMW
+    lmpcc reproduce --plant commonroad --models results/hf-bmw --out results/transfer
 
 Stages (:mod:`lmpcc.experiments.stages`; each keyed by a hash of its settings and its inputs' keys, reused
 when still valid, redone with ``--redo NAME``):
@@ -38,7 +40,8 @@ paper's claims 1-6 against our numbers) and ``summary.json`` with the keys:
 - ``command``, ``complete`` (false when stopped by a signal; then only ``interrupted``, ``reason``, ``stages``
   and ``wall_time``),
   ``interrupted`` (signal name or null), ``quick``, ``settings`` (:class:`StudySettings`, SI except the
-  ``*_kmh`` speeds), ``plant``, ``models_from`` (null or the folder), ``lmpcc_available`` (bool),
+  ``*_kmh`` speeds), ``plant``, ``vehicle`` (the car's name, ``custom`` or null: the plant's own),
+  ``models_from`` (null or the folder), ``lmpcc_available`` (bool),
   ``controllers`` (labels), ``bound`` (``oracle``), ``wall_time`` [s];
 - ``stages``: per stage ``key`` (hex), ``state`` (``cached`` / ``done``), ``folder`` (relative),
   ``wall_time`` [s];
@@ -148,6 +151,9 @@ class StudySettings:
             paper's logs (seed 0) it removed 25.0 / 19.1 / 12.9 % of the true mismatch at the estimate where
             the fixed start (``"default"``) reached less on the front channel, and it drove the L-MPCC through
             DLC-CA at 67 km/h at seeds 0, 1, 2 where the baseline failed.
+        vehicle: the car (:attr:`lmpcc.experiments.simulate.SimulationSpec.vehicle`): None (the plant's own),
+            a name of :data:`lmpcc.sim.vehicles.VEHICLES` or :class:`VehicleParams`. ``bmw320i`` on the
+            high-fidelity plant trains models that fit the commonroad plant's controller (the transfer study).
     """
 
     plant: str = "highfidelity"
@@ -163,11 +169,16 @@ class StudySettings:
     estimator: str = "kf"
     stp_min_deg_free: float = 2.0
     stp_init: str = "gp"
+    vehicle: Any = None
 
     def __post_init__(self) -> None:
         o = type(self).__name__
         if self.plant not in PLANTS:
             raise ValueError(f"{o}.plant = {self.plant!r} is invalid: allowed {', '.join(map(repr, PLANTS))}")
+        try:  # the simulator's check of the car on this plant, with its message
+            SimulationSpec(plant=self.plant, vehicle=self.vehicle)
+        except ValueError as exc:
+            raise ValueError(str(exc).replace("SimulationSpec.", f"{o}.")) from None
         for name in ("solver", "collect_solver"):
             if getattr(self, name) not in SOLVER_CHOICES:
                 raise ValueError(f"{o}.{name} = {getattr(self, name)!r} is invalid: allowed "
@@ -212,6 +223,7 @@ def sim_spec(label: str, scenario: str, speed_kmh: float, seed: int, settings: S
         scenario=scenario,
         speed_kmh=float(speed_kmh),
         plant=settings.plant,
+        vehicle=settings.vehicle,
         seed=int(seed),
         solver=settings.solver,
         detection_range=settings.detection_range if scenario == "dlc-ca" else None,
@@ -270,7 +282,7 @@ def _collect_stage(study: Study) -> StageResult:
     # The study collects at sensor seed 0, where the baseline's DLC 80 km/h run reaches the end with the
     # solver's default failure limit; `lmpcc collect`'s higher limit (COLLECT_MAX_FAILURES) would give the
     # same logs under another cache key and invalidate every study cached before it.
-    base = SimulationSpec(plant=s.plant, solver=s.collect_solver, estimator=s.estimator)
+    base = SimulationSpec(plant=s.plant, solver=s.collect_solver, estimator=s.estimator, vehicle=s.vehicle)
     specs = [dataclasses.replace(base, scenario=k.scenario, speed_kmh=k.speed_kmh, seed=0) for k in runs]
     work = study.runs / "collect"
 
@@ -316,7 +328,7 @@ def _train_stage(study: Study, kind: str, collected: StageResult) -> StageResult
             if not paths:
                 raise ValueError("no training log was collected")
             # the nominal vehicle the study's controllers are given (commonroad: its BMW 320i)
-            params, options = make_plant(s.plant).params, TargetOptions()
+            params, options = make_plant(s.plant, vehicle=s.vehicle).params, TargetOptions()
             ds = MismatchDataset.from_logs(paths, params, FeatureSpec(), options).select_runs(PAPER_TRAIN_RUNS)
             model = train(ds, spec, params, options, log=study.log)
         except (ValueError, RuntimeError) as exc:  # a failed fit is a row of the study, not a crash
@@ -324,7 +336,13 @@ def _train_stage(study: Study, kind: str, collected: StageResult) -> StageResult
         model.save(folder / "model")
         return {"failed": False, "error": None, "model": "model", "records": model.records, "n_rows": len(ds)}
 
-    return study.graph.stage(f"train-{kind}", {"spec": asdict(spec)}, fn, deps={"collect": collected})
+    return study.graph.stage(f"train-{kind}", {"spec": asdict(spec), **_vehicle_key(s)}, fn,
+                             deps={"collect": collected})
+
+
+def _vehicle_key(s: StudySettings) -> dict[str, Any]:
+    """The car in a stage's key only when set: stages cached before the setting existed keep their keys."""
+    return {} if s.vehicle is None else {"vehicle": s.vehicle}
 
 
 def _find_model(source: Path, kind: str) -> Path:
@@ -366,14 +384,16 @@ def _import_stage(study: Study, kind: str) -> StageResult:
         # L-MPCC cannot run (the controller would refuse it at every run); say so once, as the row's reason
         try:
             meta = json.loads((folder / "model" / "model.json").read_text())
-            check_compatibility(meta, make_plant(s.plant).params, estimator=s.estimator, source=str(src))
+            check_compatibility(meta, make_plant(s.plant, vehicle=s.vehicle).params, estimator=s.estimator,
+                                source=str(src))
         except ModelCompatibilityError as exc:
             return {"failed": True, "error": f"the {kind} model does not fit the {s.plant} plant's controller "
-                    f"({exc}); train on this plant instead (omit --models)", "model": "model", "source": str(src)}
+                    f"({exc}); train on this plant instead (omit --models), or train on the high-fidelity plant "
+                    "with this plant's car (--vehicle)", "model": "model", "source": str(src)}
         return {"failed": False, "error": None, "model": "model", "source": str(src)}
 
     return study.graph.stage(f"import-{kind}", {"digest": content_digest(src), "plant": s.plant,
-                                                "estimator": s.estimator}, fn)
+                                                "estimator": s.estimator, **_vehicle_key(s)}, fn)
 
 
 def _evaluate_stage(study: Study, kind: str, trained: StageResult, collected: StageResult) -> StageResult:
@@ -439,10 +459,10 @@ def _sweep_stage(study: Study, label: str, deps: Mapping[str, StageResult]) -> S
     work = study.runs / f"sweep-{label}"
     params = {"scenarios": SCENARIOS, "speeds": s.sweep_speeds_kmh, "resolution": s.resolution_kmh,
               "seeds": s.seeds, "plant": s.plant, "solver": s.solver, "estimator": s.estimator,
-              "detection_range": s.detection_range, **kwargs}
+              "detection_range": s.detection_range, **kwargs, **_vehicle_key(s)}
 
     def fn(folder: Path) -> dict[str, Any]:
-        summary = run_sweep(SCENARIOS, speeds=s.sweep_speeds_kmh, plant=s.plant, bisect=True,
+        summary = run_sweep(SCENARIOS, speeds=s.sweep_speeds_kmh, plant=s.plant, vehicle=s.vehicle, bisect=True,
                             resolution=s.resolution_kmh, jobs=study.jobs, seed=list(s.seeds), solver=s.solver,
                             detection_range=s.detection_range, estimator=s.estimator, out=work, progress=False,
                             scheduler=study.scheduler, log=study.log, **kwargs)
@@ -600,12 +620,14 @@ def reproduce(
         return summary
     display.write("lmpcc reproduce: writing figures, results and report")
     from lmpcc.experiments.report import build_outputs
+    from lmpcc.sim.vehicles import vehicle_label
 
     context = {
         "out": out,
         "quick": quick,
         "settings": settings,
         "plant": settings.plant,
+        "vehicle": vehicle_label(settings.vehicle),
         "models_from": None if models_path is None else str(models_path),
         "lmpcc_available": available,
         "controllers": list(CONTROLLERS) + [BOUND],
@@ -654,10 +676,15 @@ def settings_from_args(args: argparse.Namespace) -> StudySettings:
         changes["sweep_speeds_kmh"] = tuple(args.speeds)
     if args.resolution is not None:
         changes["resolution_kmh"] = args.resolution
+    if args.vehicle is not None:
+        from lmpcc.experiments.simulate import vehicle_from_args
+
+        changes["vehicle"] = vehicle_from_args(args)
     return dataclasses.replace(base, **changes)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from lmpcc.experiments.simulate import add_vehicle_argument
     from lmpcc.experiments.sweep import _arg_type, parse_speeds
 
     p = subparsers.add_parser(
@@ -670,6 +697,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--out", type=Path, required=True, help="study folder")
     p.add_argument("--plant", choices=PLANTS, default="highfidelity", help="plant (default: highfidelity)")
+    add_vehicle_argument(p)
     p.add_argument("--models", type=Path, default=None, metavar="FROM_DIR",
                    help="use the GP and STP of another study (its --out, or a folder with gp/ and stp/) "
                         "instead of training: e.g. high-fidelity models on --plant commonroad")

@@ -16,7 +16,9 @@ Output folder:
 
 ``summary.json`` keys (SI units unless the key says ``_kmh``):
 
-- ``scenario``, ``controller``, ``plant``: names; ``speed_kmh`` (entry speed as given), ``speed`` [m/s];
+- ``scenario``, ``controller``, ``plant``: names; ``vehicle``: the car's name (null: the plant's own;
+  ``custom``: a vehicle file), ``vehicle_params``: the nominal :class:`VehicleParams` every controller
+  was given (``lmpcc train`` reads them from the logs); ``speed_kmh`` (entry speed as given), ``speed`` [m/s];
   ``seed``; ``mu`` (plant friction override or null); ``solver``; ``detection_range`` [m] (dlc-ca
   override or null); ``obstacle_detection_range`` [m] (the one used; null: obstacles known from the
   start, or no obstacles); ``controller_params`` (the controller's parameters, e.g. every
@@ -135,6 +137,7 @@ class SimulationSpec:
     estimator: str = "kf"
     codegen: bool = field(default=False, metadata={"cache_key": False})
     max_failures: int | None = field(default=None, metadata={"cache_key": "non_default"})
+    vehicle: Any = field(default=None, metadata={"cache_key": "non_default"})
 
     def __post_init__(self) -> None:
         from lmpcc.estimation import ESTIMATORS
@@ -189,6 +192,23 @@ class SimulationSpec:
             raise ValueError(f"{o}.codegen = {self.codegen!r} is invalid: expected True or False")
         if self.codegen and self.solver == "fatrop":
             raise ValueError(f"{o}.codegen = True is invalid with solver 'fatrop': allowed with 'ipopt', 'sqp', 'rti'")
+        if self.vehicle is not None:
+            from lmpcc.sim.vehicles import VEHICLES, resolve_vehicle
+            from lmpcc.vehicle.params import VehicleParams
+
+            if not isinstance(self.vehicle, VehicleParams) and self.vehicle not in VEHICLES:
+                raise ValueError(
+                    f"{o}.vehicle = {self.vehicle!r} is invalid: allowed None, {', '.join(map(repr, VEHICLES))} "
+                    "or VehicleParams (a file is read into VehicleParams by resolve_vehicle)"
+                )
+            if self.plant == "commonroad":
+                from lmpcc.sim.vehicles import COMMONROAD_IDS, commonroad_id
+
+                if commonroad_id(resolve_vehicle(self.vehicle)) is None:
+                    raise ValueError(
+                        f"{o}.vehicle = {self.vehicle!r} is invalid for plant 'commonroad': it drives its own cars "
+                        f"only ({', '.join(map(repr, COMMONROAD_IDS))})"
+                    )
         if self.t_max is not None:
             check_range(o, "t_max", self.t_max, 0.0, 1e4, unit="s")
         check_range(o, "ts", self.ts, 0.0, 1.0, unit="s")
@@ -214,28 +234,42 @@ class SimulationSpec:
         return {"model": content_digest(self.model)}
 
 
-def make_plant(name: str, *, mu: float | None = None, seed: int = 0, sensors: Any = None) -> Any:
+def make_plant(name: str, *, mu: float | None = None, seed: int = 0, sensors: Any = None,
+               vehicle: Any = None) -> Any:
     """The plant ``name`` (``highfidelity`` | ``commonroad``) with ``sensors`` (default: the test-vehicle
     defaults) seeded by ``seed``.
 
-    ``mu`` (double-track plant only) sets the road friction *and* the nominal ``tyre.mu`` of the
-    vehicle parameters the controllers are given: the MPC knows the road, the mismatch stays structural.
+    ``vehicle`` (:func:`lmpcc.sim.vehicles.resolve_vehicle`: None, a name of
+    :data:`lmpcc.sim.vehicles.VEHICLES`, a vehicle file or :class:`VehicleParams`) is the car: on the
+    double-track plant any nominal vehicle (default the sedan), on the commonroad plant one of its own
+    parameter sets (default the BMW 320i). ``mu`` (double-track plant only) sets the road friction *and*
+    the nominal ``tyre.mu`` of the vehicle parameters the controllers are given: the MPC knows the road,
+    the mismatch stays structural.
     """
     from lmpcc.sim.factory import make_plant as build
+    from lmpcc.sim.vehicles import COMMONROAD_IDS, commonroad_id, resolve_vehicle
 
+    params = resolve_vehicle(vehicle)
     if name == "highfidelity":
-        vehicle = None
         if mu is not None:
             from lmpcc.config import replace
             from lmpcc.vehicle.params import VehicleParams
 
-            base = VehicleParams()
-            vehicle = replace(base, tyre=replace(base.tyre, mu=float(mu)))
-        return build("double_track", seed=seed, vehicle=vehicle, sensors=sensors)
+            base = params if params is not None else VehicleParams()
+            params = replace(base, tyre=replace(base.tyre, mu=float(mu)))
+        return build("double_track", seed=seed, vehicle=params, sensors=sensors)
     if name == "commonroad":
         if mu is not None:
             raise ValueError("--mu is invalid with --plant commonroad: its tyre data fix the friction")
-        return build("commonroad_mb", seed=seed, sensors=sensors)
+        if params is None:
+            return build("commonroad_mb", seed=seed, sensors=sensors)
+        vid = commonroad_id(params)
+        if vid is None:
+            raise ValueError(
+                f"vehicle = {vehicle!r} is invalid with plant 'commonroad': it drives its own cars only "
+                f"({', '.join(COMMONROAD_IDS)}); other cars run on --plant highfidelity"
+            )
+        return build("commonroad_mb", seed=seed, sensors=sensors, vehicle_id=vid)
     raise ValueError(f"plant = {name!r} is invalid: allowed {', '.join(map(repr, PLANTS))}")
 
 
@@ -359,13 +393,15 @@ def simulate(
     from lmpcc.data.log import write_log, write_summary
     from lmpcc.scenarios import get_scenario
 
+    from lmpcc.config import to_dict
     from lmpcc.estimation import StateEstimator
+    from lmpcc.sim.vehicles import vehicle_label
 
     if out is not None:
         from lmpcc.experiments.checks import check_output_dir
 
         check_output_dir(out)
-    plant = make_plant(spec.plant, mu=spec.mu, seed=spec.seed, sensors=spec.sensors)
+    plant = make_plant(spec.plant, mu=spec.mu, seed=spec.seed, sensors=spec.sensors, vehicle=spec.vehicle)
     extra = {} if spec.detection_range is None else {"detection_range": spec.detection_range}
     scenario = get_scenario(spec.scenario, spec.speed, plant.params, **extra)
     controller = make_controller(
@@ -385,6 +421,8 @@ def simulate(
         "scenario": spec.scenario,
         "controller": spec.controller,
         "plant": spec.plant,
+        "vehicle": vehicle_label(spec.vehicle),
+        "vehicle_params": to_dict(plant.params),
         "speed_kmh": spec.speed_kmh,
         "speed": spec.speed,
         "seed": spec.seed,
@@ -570,10 +608,34 @@ def sensors_from_args(args: argparse.Namespace) -> Any:
     return with_overrides(base, args.sensor)
 
 
+def vehicle_from_args(args: argparse.Namespace) -> Any:
+    """``--vehicle`` for a :class:`SimulationSpec`: None, a preset name as given, or a file read into
+    :class:`VehicleParams` (so the run's cache key holds the parameters, not the path)."""
+    from lmpcc.sim.vehicles import VEHICLES, resolve_vehicle
+
+    value = getattr(args, "vehicle", None)
+    if value is None or value in VEHICLES:
+        return value
+    return resolve_vehicle(value, "--vehicle")
+
+
+def add_vehicle_argument(p: argparse.ArgumentParser) -> None:
+    from lmpcc.sim.vehicles import VEHICLES
+
+    p.add_argument(
+        "--vehicle",
+        default=None,
+        metavar="NAME|FILE",
+        help=f"the car: {', '.join(VEHICLES)} or a vehicle file (TOML/YAML/JSON); default the plant's own "
+        "(highfidelity: sedan, commonroad: bmw320i). The same car on both plants gives the same nominal model",
+    )
+
+
 def add_plant_and_solver_arguments(p: argparse.ArgumentParser) -> None:
-    """``--mu``, ``--solver``, ``--detection-range`` and the sensor options, shared by ``simulate`` and
-    ``sweep``."""
+    """``--vehicle``, ``--mu``, ``--solver``, ``--detection-range`` and the sensor options, shared by
+    ``simulate``, ``sweep`` and ``collect``."""
     add_sensor_arguments(p)
+    add_vehicle_argument(p)
     p.add_argument("--mu", type=float, default=None, help="plant tyre-road friction (default: the plant's)")
     p.add_argument(
         "--solver",
@@ -677,6 +739,7 @@ def run(args: argparse.Namespace) -> int:
         estimator=args.estimator,
         codegen=args.codegen,
         max_failures=args.max_failures,
+        vehicle=vehicle_from_args(args),
     )
     from lmpcc import interrupt
 

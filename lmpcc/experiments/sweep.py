@@ -26,8 +26,8 @@ Limit speed. Passing need not be monotone in speed, so two numbers are reported 
   ``--resolution`` km/h (default 1), assuming pass/fail is monotone inside that interval;
 - ``highest_pass_kmh``: the highest speed that passed anywhere in the sweep.
 
-``summary.json`` keys: ``scenarios``, ``controllers``, ``plant``, ``speeds_kmh`` (the grid),
-``bisect``, ``resolution_kmh``, ``seed`` (null with several), ``seeds``, ``mu``, ``solver``, ``model`` (the
+``summary.json`` keys: ``scenarios``, ``controllers``, ``plant``, ``vehicle`` (the car's name or null),
+``speeds_kmh`` (the grid), ``bisect``, ``resolution_kmh``, ``seed`` (null with several), ``seeds``, ``mu``, ``solver``, ``model`` (the
 L-MPCC's model directory or null), ``export``, ``variance``, ``estimator``,
 ``sensors`` (the sensor settings, :class:`lmpcc.sim.SensorParams`), ``jobs``,
 ``scheduler`` (address or null), ``complete`` (false when stopped by a signal), ``interrupted`` (``SIGINT``
@@ -67,6 +67,7 @@ from lmpcc.experiments.simulate import (
     add_model_arguments,
     add_plant_and_solver_arguments,
     sensors_from_args,
+    vehicle_from_args,
 )
 from lmpcc.sim.sensors import SensorParams
 
@@ -202,6 +203,7 @@ def run_sweep(
     variance: str = "latent",
     codegen: bool = False,
     max_failures: int | None = None,
+    vehicle: Any = None,
     out: str | Path | None = None,
     progress: bool = True,
     scheduler: str | None = None,
@@ -221,6 +223,7 @@ def run_sweep(
     from lmpcc.experiments.cache import RunCache
     from lmpcc.experiments.runner import Runner
     from lmpcc.experiments.simulate import simulate_task
+    from lmpcc.sim.vehicles import vehicle_label
 
     check_range("sweep", "resolution", resolution, 0.0, 250.0, unit="km/h")
     if jobs is None:
@@ -259,7 +262,8 @@ def run_sweep(
         return SimulationSpec(scenario=s, speed_kmh=v, controller=c, plant=plant, seed=k, t_max=t_max, mu=mu,
                               solver=solver, detection_range=dr, sensors=sensors, estimator=estimator,
                               model=str(model) if lm and model is not None else None, export=export,
-                              variance=variance, codegen=codegen, max_failures=max_failures)
+                              variance=variance, codegen=codegen, max_failures=max_failures,
+                              vehicle=vehicle)
 
     grid_keys = [(s, c, k, v) for s in scenarios for c in controllers for k in seeds for v in grid]
     grid_specs = [make_spec(*key) for key in grid_keys]  # refuses a bad option before any run
@@ -323,6 +327,7 @@ def run_sweep(
         "scenarios": list(scenarios),
         "controllers": list(controllers),
         "plant": plant,
+        "vehicle": vehicle_label(vehicle),
         "speeds_kmh": grid,
         "bisect": bisect,
         "resolution_kmh": resolution,
@@ -515,6 +520,7 @@ def run(args: argparse.Namespace) -> int:
             variance=args.variance,
             codegen=args.codegen,
             max_failures=args.max_failures,
+            vehicle=vehicle_from_args(args),
             out=args.out,
             progress=not args.no_progress,
             scheduler=args.scheduler,

@@ -789,7 +789,10 @@ def register(subparsers: Any) -> None:
     p.add_argument("--state", choices=STATE_SOURCES, default="smoothed",
                    help="state estimate of targets and features: smoothed (robust RTS smoother over the log's "
                         "sensors, default), logged (the causal estimate the controller had), measured (raw sensors)")
-    p.add_argument("--vehicle", metavar="FILE", help="vehicle parameters (TOML/YAML/JSON; default: the sedan)")
+    p.add_argument("--vehicle", metavar="NAME|FILE",
+                   help="nominal vehicle of the targets: a name (sedan, ford_escort, bmw320i, vw_vanagon) or a "
+                        "vehicle file (TOML/YAML/JSON); default: the one the logs record (lmpcc simulate / collect "
+                        "logs do), else the sedan")
     p.add_argument("--deg-free", type=float, default=4.0, help="initial Student-t degrees of freedom (default 4)")
     p.add_argument("--min-deg-free", type=float, default=2.0,
                    help="lower bound of the Student-t nu (default 2; >2 bounds the Gaussian-equivalent variance)")
@@ -804,12 +807,44 @@ def register(subparsers: Any) -> None:
     p.set_defaults(func=run)
 
 
-def vehicle_params(path: str | None) -> VehicleParams:
-    if path is None:
-        return VehicleParams()
-    from lmpcc.experiments.checks import check_input_file
+def logs_vehicle(paths: Sequence[Path]) -> VehicleParams | None:
+    """The nominal vehicle the logs record (``vehicle_params`` in their metadata; None when none does).
+    Logs that record different vehicles are refused: one model is the mismatch of one nominal model."""
+    from lmpcc.data.log import read_log_metadata
 
-    return VehicleParams.load(check_input_file(path, "--vehicle"))
+    found: dict[str, VehicleParams] = {}
+    for path in paths:
+        data = read_log_metadata(path).get("vehicle_params")
+        if data is not None:
+            found[str(path)] = config.from_dict(VehicleParams, data, _where=f"{path}: vehicle_params")
+    if not found:
+        return None
+    first_path, first = next(iter(found.items()))
+    for path, params in found.items():
+        if params != first:
+            raise ValueError(
+                f"--logs: {path!r} records another vehicle than {first_path!r} (mass {params.mass:g} vs "
+                f"{first.mass:g} kg, ...): train one model per car"
+            )
+    return first
+
+
+def vehicle_params(value: str | None, paths: Sequence[Path] = ()) -> VehicleParams:
+    """``--vehicle`` (a name or a file) checked against the vehicle the logs record; without it the logs'
+    vehicle, else the sedan."""
+    from lmpcc.sim.vehicles import resolve_vehicle
+
+    recorded = logs_vehicle(paths) if paths else None
+    if value is None:
+        return recorded if recorded is not None else VehicleParams()
+    params = resolve_vehicle(value, "--vehicle")
+    if recorded is not None and params != recorded:
+        raise ValueError(
+            f"--vehicle = {value!r} is invalid for these logs: they record another nominal vehicle (mass "
+            f"{recorded.mass:g} kg, l_f {recorded.l_f:g} m; --vehicle has {params.mass:g} kg, {params.l_f:g} m); "
+            "omit --vehicle to use theirs"
+        )
+    return params
 
 
 def check_model_out(out: Path) -> Path:
@@ -836,7 +871,7 @@ def run(args: argparse.Namespace) -> int:
     spec = TrainSpec(model=args.model, kernel=args.kernel, n_dict=args.n_dict, channels=tuple(args.channels),
                      max_iter=args.max_iter, restarts=args.restarts, optimizer=args.optimizer, seed=args.seed,
                      deg_free=args.deg_free, min_deg_free=args.min_deg_free, dictionary=args.dictionary, init=args.init)
-    params = vehicle_params(args.vehicle)
+    params = vehicle_params(args.vehicle, collect_logs(args.logs))
     fspec = FeatureSpec(tuple(args.features))
     options = TargetOptions(input_profile=args.input_profile, state=args.state)
     out = Path(args.out) if args.out else Path("out") / "train" / args.model
