@@ -96,3 +96,27 @@ def test_more_rti_iterations_only_after_an_obstacle_appears():
     assert many.size > 0, "no step needed the extra call"
     # the extra call is spent within event_steps steps of the detection, and only there
     assert np.all((many >= seen[0] - 1) & (many <= seen[0] + params.solver.event_steps))
+
+
+def test_hpipm_tolerance_reaches_the_qp_and_a_looser_one_keeps_the_plan():
+    """SolverParams.hpipm_tol: the RTI's QP exit tolerance; the commands of a short DLC loop barely move."""
+    assert SolverParams.rti().hpipm_tol == 1e-3 and SolverParams().hpipm_tol is None
+    with pytest.raises(ValueError, match=r"hpipm_tol = -1.0 is invalid"):
+        SolverParams(hpipm_tol=-1.0)
+    with pytest.raises(ValueError, match=r"hpipm_iter_max = 0 is invalid"):
+        SolverParams(hpipm_iter_max=0)
+    plant = make_plant("highfidelity", seed=0)
+    scenario = get_scenario("dlc", 50 / 3.6, plant.params)
+    logs = {}
+    for tol in (None, 1e-3):
+        params = MPCCParams(horizon=8, n_prob=4, max_obstacles=0, solver=SolverParams.rti(hpipm_tol=tol))
+        ctrl = MPCCController(SingleTrack(plant.params, tyre="smooth"), params, name="mpcc")
+        logs[tol] = run(ctrl, plant, scenario, ts=0.05, t_max=1.0, seed=0, progress=False).log
+        hp = ctrl.solver.options["qpsol_options"]["hpipm"]
+        if tol is None:
+            assert "res_g_max" not in hp
+        else:
+            assert hp["res_g_max"] == 1e-3 and hp["res_m_max"] == pytest.approx(1e-4)
+    a, b = logs[None], logs[1e-3]
+    assert not a["fallback"].any() and not b["fallback"].any()
+    np.testing.assert_allclose(b["cmd_delta"].to_numpy(), a["cmd_delta"].to_numpy(), atol=2e-3)

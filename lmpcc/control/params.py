@@ -106,6 +106,13 @@ class SolverParams:
         hpipm_mode: HPIPM's mode (``"speed_abs"``, ``"speed"``, ``"balance"``, ``"robust"``); measured on the
             60 km/h DLC (RTI, CPU time per step): speed_abs 5.9 ms median / 8.1 ms max, speed 6.2 / 21 ms,
             balance 6.4 / 24 ms, all passing the track.
+        hpipm_tol: HPIPM's exit tolerance on the stationarity residual (the equality, inequality and
+            complementarity residuals at a tenth of it); ``None`` keeps the mode's defaults. An RTI step
+            needs a QP solution only to the accuracy of its linearisation: measured on the L-MPCC+STP RTI,
+            DLC-CA 60 km/h (269 steps, CPU per solve, loaded machine), defaults 9.9 / 48.5 / 59.3 ms median /
+            p95 / max, 1e-4: 8.6 / 40.0 / 51.1, 1e-3: 8.1 / 37.8 / 49.9, the same 1.87 SQP iterations per
+            step and the course passed each time.
+        hpipm_iter_max: HPIPM's interior-point iteration limit [-].
         sqp_hessian: ``"exact"`` -- the Hessian of the Lagrangian (default); ``"objective"`` -- the exact
             Hessian of the cost only (constraint curvature dropped, Gauss-Newton-like; about 10x cheaper
             to evaluate, but with 2 iterations it failed the 60 km/h DLC on the nominal plant: 154 of
@@ -153,6 +160,8 @@ class SolverParams:
     ipopt_mu_init: float = 1e-2
     qpsol: str = "qrqp"
     hpipm_mode: str = "speed_abs"
+    hpipm_tol: float | None = None
+    hpipm_iter_max: int = 100
     sqp_hessian: str = "exact"
     sqp_tol_pr: float = 1e-6
     sqp_tol_du: float = 1e-6
@@ -192,6 +201,9 @@ class SolverParams:
                 f"{o}.sqp_hessian = {self.sqp_hessian!r} is invalid: allowed 'objective', 'exact'"
             )
         _check_int(o, "max_iter", self.max_iter, 0, 100000)
+        _check_int(o, "hpipm_iter_max", self.hpipm_iter_max, 1, 10000)
+        if self.hpipm_tol is not None:
+            check_range(o, "hpipm_tol", self.hpipm_tol, 0.0, 1.0)
         check_range(o, "tol", self.tol, 0.0, 1.0)
         check_range(o, "acceptable_tol", self.acceptable_tol, 0.0, 1.0)
         _check_int(o, "acceptable_iter", self.acceptable_iter, 0, 1000)
@@ -231,10 +243,13 @@ class SolverParams:
         allowed while a solve is at its limit (``event_calls``): on DLC-CA at 60 km/h on the high-fidelity
         plant, with obstacles appearing 15 m ahead, the baseline hit O1 without it and passed with it
         (20 of 268 steps used 6 iterations).
+
+        The QPs are solved to ``hpipm_tol`` = 1e-3 (see there: 18 % less solver CPU per step, same iterations).
         """
         opts = {
             "name": "sqp",
             "qpsol": qpsol,
+            "hpipm_tol": 1e-3,
             "max_iter": 3,
             "sqp_min_iter": 1,
             "sqp_tol_pr": 0.02,

@@ -85,7 +85,8 @@ class NLPSolver:
         self.name = params.name
         self._nlp = nlp
         self._curvature = None if curvature_rows is None or bool(np.all(curvature_rows)) else np.asarray(curvature_rows, bool)
-        self.solver = ca.nlpsol("mpcc_" + params.name, self._plugin(), nlp, self._options(structure))
+        self.options = self._options(structure)  # as given to nlpsol (inspection, tests)
+        self.solver = ca.nlpsol("mpcc_" + params.name, self._plugin(), nlp, self.options)
 
     def _plugin(self) -> str:
         return {"ipopt": "ipopt", "sqp": "sqpmethod", "fatrop": "fatrop"}[self.params.name]
@@ -177,7 +178,11 @@ class NLPSolver:
                 if structure is None:
                     raise ValueError("SolverParams.qpsol = 'hpipm' needs the OCP structure (N, nx, nu, ng)")
                 qp_opts.update(structure)
-                qp_opts["hpipm"] = {"warm_start": 0, "mode": p.hpipm_mode, "iter_max": 100}
+                qp_opts["hpipm"] = {"warm_start": 0, "mode": p.hpipm_mode, "iter_max": p.hpipm_iter_max}
+                if p.hpipm_tol is not None:
+                    # stationarity to tol, the equality, inequality and complementarity residuals a tenth of it
+                    qp_opts["hpipm"].update({"res_g_max": p.hpipm_tol, "res_b_max": 0.1 * p.hpipm_tol,
+                                             "res_d_max": 0.1 * p.hpipm_tol, "res_m_max": 0.1 * p.hpipm_tol})
             extra: dict[str, Any] = {}
             if p.sqp_hessian == "objective":
                 w, par = self._nlp["x"], self._nlp["p"]
@@ -218,9 +223,11 @@ class NLPSolver:
             "fatrop": {"print_level": p.print_level, "max_iter": p.max_iter, "tol": p.tol, "mu_init": 1e-2},
         }
 
-    def infeasibility(self, w: np.ndarray, p: np.ndarray, lbw: np.ndarray, ubw: np.ndarray) -> float:
-        """max(0, lbg - g, g - ubg, lbw - w, w - ubw) at ``w`` (scaled units)."""
-        g = np.asarray(self._g(w, p)).reshape(-1)
+    def infeasibility(self, w: np.ndarray, p: np.ndarray, lbw: np.ndarray, ubw: np.ndarray,
+                      g: np.ndarray | None = None) -> float:
+        """max(0, lbg - g, g - ubg, lbw - w, w - ubw) at ``w`` (scaled units); ``g``: the constraints at ``w``
+        when known (the solver returns them), else evaluated."""
+        g = np.asarray(self._g(w, p) if g is None else g).reshape(-1)
         viol = [
             np.maximum(self.lbg - g, 0.0),
             np.maximum(g - self.ubg, 0.0),
@@ -267,7 +274,8 @@ class NLPSolver:
         status = str(stats.get("return_status", "unknown"))
         success = bool(stats.get("success", False))
         finite = np.all(np.isfinite(w)) and np.isfinite(cost)
-        infeas = self.infeasibility(w, p, lbw, ubw) if finite else float("inf")
+        # the solver's g is at its returned x: no second evaluation of the constraints
+        infeas = self.infeasibility(w, p, lbw, ubw, g=np.asarray(sol["g"])) if finite else float("inf")
         if (
             not success
             and finite
