@@ -273,6 +273,7 @@ class LinearisedRefresh:
         )
         """Prior (largest) variance of each force channel [N^2], the ceiling of the linearised variance."""
         self._exact_maps: dict[int, ca.Function] = {}
+        self._analytic: dict[str, AnalyticTerms] = {}  # prepared per channel on first use
 
     def _mean_var(self, Z: np.ndarray, with_var: bool) -> tuple[np.ndarray, np.ndarray | None]:
         """Exact means (n, 3) and force variances (n, 2) at features Z (n, d)."""
@@ -326,7 +327,10 @@ class LinearisedRefresh:
             if post is None:
                 continue
             want = self.variance and nv > 0 and i < N_VAR
-            t = _analytic_terms(post, Z, nv if want else 0, self.observed)
+            terms = self._analytic.get(c)
+            if terms is None:
+                terms = self._analytic[c] = AnalyticTerms(post)
+            t = terms(Z, nv if want else 0, self.observed)
             out["mean"][:, i], out["mean_jac"][:, i, :] = t["mean"], t["mean_jac"]
             if want:
                 out["var"][:, i], out["var_jac"][:, i, :] = t["var"], t["var_jac"]
@@ -454,42 +458,74 @@ def _analytic_ok(post: Any) -> bool:
         return False
 
 
+class AnalyticTerms:
+    """Mean, variance and their feature gradients of one posterior with a stationary kernel
+    (:func:`_stationary`), in closed form, with everything that does not depend on the query features
+    prepared once (the refresh runs every control step).
+
+    With u_i the M training inputs and z the standardised query, d2_i = sum_j (u_ij - z_j)^2 / l_j^2,
+    k_i = s phi(d2_i), and dk_i/dz = 2 s phi'(d2_i) (z - u_i) / l^2 (divided by the input scale for the
+    physical z). Mean m = mu_0 + w.z + k^T a; variance s_v (s - k^T C k) (+ the observation variance).
+    """
+
+    def __init__(self, post: Any) -> None:
+        from lmpcc.models.kernel_forms import D2_EPS
+
+        st = _stationary(post.kernel)
+        if st is None:
+            raise ValueError("AnalyticTerms: the posterior's kernel is not a ScaleKernel over one Matern / RBF kernel")
+        self.kind, ls, self.outputscale = st
+        self.eps = D2_EPS
+        self.ls2 = ls**2
+        self.scale = np.asarray(post.input_scale, dtype=float)
+        self.shift = np.asarray(post.input_shift, dtype=float)
+        self.U = np.ascontiguousarray(np.asarray(post.inputs, dtype=float))
+        self.U_ls2 = self.U / self.ls2
+        self.U_norm = np.sum(self.U * self.U_ls2, axis=1)
+        self.a = np.asarray(post.a, dtype=float)
+        self.C = np.ascontiguousarray(np.asarray(post.C, dtype=float))
+        w = getattr(post, "mean_weights", None)
+        self.w = None if w is None else np.asarray(w, dtype=float)
+        self.mean_constant = float(post.mean_constant)
+        self.output_shift, self.output_scale = float(post.output_shift), float(post.output_scale)
+        self.variance_scale = float(post.variance_scale)
+        self.observation_variance = float(post.observation_variance)
+
+    def __call__(self, Z: np.ndarray, nv: int, observed: bool) -> dict[str, np.ndarray]:
+        """Mean (n,), its gradient (n, d) and, for the first ``nv`` rows, the variance and its gradient, in
+        physical units, at physical features Z (n, d)."""
+        zs = (Z - self.shift) / self.scale
+        d2 = self.U_norm[:, None] + np.sum(zs * zs / self.ls2, axis=1)[None, :] - 2.0 * (self.U_ls2 @ zs.T)
+        np.maximum(d2, 0.0, out=d2)
+        phi, dphi = _profile_slope(self.kind, d2, self.eps)
+        K, dK = self.outputscale * phi, self.outputscale * dphi  # (M, n)
+
+        def weighted_grad(Wt: np.ndarray, cols: slice) -> np.ndarray:
+            """sum_i W_i dk_i/dz at the rows ``cols`` of Z, physical z (n, d)."""
+            Wd = Wt * dK[:, cols]
+            return 2.0 * (np.sum(Wd, axis=0)[:, None] * zs[cols] - Wd.T @ self.U) / self.ls2 / self.scale
+
+        w = self.w
+        prior = self.mean_constant + (zs @ w if w is not None else 0.0)
+        out = {
+            "mean": self.output_shift + self.output_scale * (prior + K.T @ self.a),
+            "mean_jac": self.output_scale * (weighted_grad(self.a[:, None], slice(None))
+                                             + (w / self.scale if w is not None else 0.0)),
+        }
+        if nv > 0:
+            Kv = K[:, :nv]
+            CK = self.C @ Kv
+            lat = self.variance_scale * (self.outputscale - np.sum(Kv * CK, axis=0))
+            var = np.maximum(lat, 0.0) + (self.observation_variance if observed else 0.0)
+            s2 = self.output_scale**2
+            out["var"] = s2 * var
+            out["var_jac"] = s2 * self.variance_scale * weighted_grad(-2.0 * CK, slice(0, nv))
+        return out
+
+
 def _analytic_terms(post: Any, Z: np.ndarray, nv: int, observed: bool) -> dict[str, np.ndarray]:
-    """Mean (n,), its gradient (n, d) and, for the first ``nv`` rows, the variance and its gradient, in
-    physical units, of one posterior at physical features Z (n, d) (module docstring)."""
-    from lmpcc.models.kernel_forms import D2_EPS
-
-    kind, ls, outputscale = _stationary(post.kernel)
-    scale = np.asarray(post.input_scale, dtype=float)
-    zs = (Z - np.asarray(post.input_shift, dtype=float)) / scale
-    ls2 = ls**2
-    U = np.asarray(post.inputs, dtype=float)
-    d2 = np.sum(U * U / ls2, axis=1)[:, None] + np.sum(zs * zs / ls2, axis=1)[None, :] - 2.0 * (U / ls2) @ zs.T
-    d2 = np.maximum(d2, 0.0)
-    phi, dphi = _profile_slope(kind, d2, D2_EPS)
-    K, dK = outputscale * phi, outputscale * dphi  # (M, n)
-
-    def weighted_grad(Wt: np.ndarray, cols: slice) -> np.ndarray:
-        """sum_i W_i dk_i/dz at the rows ``cols`` of Z, physical z (n, d)."""
-        Wd = Wt * dK[:, cols]
-        return 2.0 * (np.sum(Wd, axis=0)[:, None] * zs[cols] - Wd.T @ U) / ls2 / scale
-
-    a = np.asarray(post.a, dtype=float)
-    w = getattr(post, "mean_weights", None)
-    prior = post.mean_constant + (zs @ w if w is not None else 0.0)
-    out = {
-        "mean": post.output_shift + post.output_scale * (prior + K.T @ a),
-        "mean_jac": post.output_scale * (weighted_grad(a[:, None], slice(None)) + (w / scale if w is not None else 0.0)),
-    }
-    if nv > 0:
-        Kv = K[:, :nv]
-        CK = np.asarray(post.C, dtype=float) @ Kv
-        lat = post.variance_scale * (outputscale - np.sum(Kv * CK, axis=0))
-        var = np.maximum(lat, 0.0) + (post.observation_variance if observed else 0.0)
-        s2 = post.output_scale**2
-        out["var"] = s2 * var
-        out["var_jac"] = s2 * post.variance_scale * weighted_grad(-2.0 * CK, slice(0, nv))
-    return out
+    """:class:`AnalyticTerms` of ``post`` at Z, prepared for this one call."""
+    return AnalyticTerms(post)(Z, nv, observed)
 
 
 def linearised_hook(
