@@ -27,7 +27,10 @@ Per configuration (``summary.json`` in ``--out``, and a table on stdout):
     hook_ms                   the refresh of the learned (and Sigma) parameters: median / max
     variance_vs_obstacle      max over the steps with prioritisation lambda > 0.5 of cost_variance /
                               cost_obstacle, and max cost_variance / q_obs over the run (q_sigma tuning)
-    targets                   fast path: step median <= 10 ms and max < 50 ms (met_median, met_max)
+    latency_ms                wall time until the command is ready (step_ms without the diagnostics computed
+                              after it: cost terms and learned means along the plan): median / p95 / max
+    targets                   fast path: step median <= 10 ms and max < 50 ms (met_median, met_max), and the
+                              same for the latency (latency_met_median, latency_met_max)
 """
 
 from __future__ import annotations
@@ -87,6 +90,7 @@ def run_config(name: str, model: str | None, export: str, solver: str, args: arg
     q_obs = float(ctrl.params.weights.q_obs)
     var, obs = cl["cost_variance"].to_numpy(float), cl["cost_obstacle"].to_numpy(float)
     step = _stats(cl["wall_time"])
+    latency = _stats(cl["latency"])
     out = {
         "controller": name,
         "model": model,
@@ -102,6 +106,7 @@ def run_config(name: str, model: str | None, export: str, solver: str, args: arg
         "solve_ms": _stats(log["solve_time"]),
         "solve_cpu_ms": _stats(cl["solve_cpu_time"]),
         "step_ms": step,
+        "latency_ms": latency,
         "hook_ms": {k: v for k, v in _stats(cl["hook_time"]).items() if k != "p95"},
         "variance_vs_obstacle": {
             "max_ratio_when_prioritised": float(np.max(var[active] / np.maximum(obs[active], 1e-12))) if active.any() else None,
@@ -116,6 +121,8 @@ def run_config(name: str, model: str | None, export: str, solver: str, args: arg
             "step_max_ms_max": TARGET_MAX_MS,
             "met_median": step["median"] is not None and step["median"] <= TARGET_MEDIAN_MS,
             "met_max": step["max"] is not None and step["max"] < TARGET_MAX_MS,
+            "latency_met_median": latency["median"] is not None and latency["median"] <= TARGET_MEDIAN_MS,
+            "latency_met_max": latency["max"] is not None and latency["max"] < TARGET_MAX_MS,
         }
     return out
 
@@ -152,14 +159,15 @@ def main(argv: list[str] | None = None) -> int:
                     configs.append((label, model, export, solver, cg))
     results = []
     print(f"{'controller':<10} {'export':<12} {'solver':<6} {'C':<2} {'pass':<5} {'fb':>3} {'it':>4}  "
-          "solve ms med/p95/max   solve CPU ms          step ms (incl. params)  hook ms med/max  build s  var/obs")
+          "solve ms med/p95/max   solve CPU ms          step ms (incl. params)  latency ms              hook ms med/max  "
+          "build s  var/obs")
     for name, model, export, solver, cg in configs:
         r = run_config(name, model, export, solver, args, codegen=cg)
         results.append(r)
         vo = r["variance_vs_obstacle"]["max_ratio_when_prioritised"]
         print(f"{name:<10} {export:<12} {solver:<6} {'y' if cg else 'n':<2} {str(r['passed']):<5} {r['fallbacks']:>3} "
               f"{(r['mean_iterations'] or 0):>4.2f}  {_fmt(r['solve_ms']):<22} {_fmt(r['solve_cpu_ms']):<21} "
-              f"{_fmt(r['step_ms']):<23} {_fmt(r['hook_ms']):<16} {r['build_s'] or 0:>7.1f}  "
+              f"{_fmt(r['step_ms']):<23} {_fmt(r['latency_ms']):<23} {_fmt(r['hook_ms']):<16} {r['build_s'] or 0:>7.1f}  "
               f"{'-' if vo is None else f'{vo:.3f}'}", flush=True)
         if args.out is not None:  # after every configuration: an interrupted benchmark keeps what it measured
             from lmpcc.io import write_json

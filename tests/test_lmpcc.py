@@ -314,3 +314,6 @@ def test_lmpcc_drives_the_dlc_ca_with_a_model_from_baseline_logs(tmp_path):
     assert all(len(v) == 31 for v in cl["sigma2_vy"]) and np.nanmax([v.max() for v in cl["sigma2_vy"]]) > 0
     # q_sigma budget: the variance cost stays below the obstacle cost scale q_obs
     assert cl["cost_variance"].max() < 50.0
+    # the command is ready before the diagnostics: 0 < hook time < latency <= the whole call
+    assert (cl["hook_time"] > 0).all() and (cl["hook_time"] < cl["latency"]).all()
+    assert (cl["latency"] <= cl["wall_time"]).all() and cl["latency"].median() < cl["wall_time"].median()

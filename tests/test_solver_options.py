@@ -111,7 +111,10 @@ def test_hpipm_tolerance_reaches_the_qp_and_a_looser_one_keeps_the_plan():
     for tol in (None, 1e-3):
         params = MPCCParams(horizon=8, n_prob=4, max_obstacles=0, solver=SolverParams.rti(hpipm_tol=tol))
         ctrl = MPCCController(SingleTrack(plant.params, tyre="smooth"), params, name="mpcc")
-        logs[tol] = run(ctrl, plant, scenario, ts=0.05, t_max=1.0, seed=0, progress=False).log
+        res = run(ctrl, plant, scenario, ts=0.05, t_max=1.0, seed=0, progress=False)
+        logs[tol], cl = res.log, res.controller_log
+        # the command is ready before the diagnostics are computed
+        assert (cl["latency"] > 0).all() and (cl["latency"] <= cl["wall_time"]).all()
         hp = ctrl.solver.options["qpsol_options"]["hpipm"]
         if tol is None:
             assert "res_g_max" not in hp

@@ -101,6 +101,9 @@ class ControlResult:
         sigma: (N+1, 3) propagated [S_vv, S_vr, S_rr] of (v_y, r) along the plan [(m/s)^2, m/s rad/s,
             (rad/s)^2] (empty without a variance).
         hook_time: wall time of the learned parameters' refresh [s] (part of ``wall_time``).
+        latency: wall time from the call to the command being ready [s]: projection, parameters and solve,
+            without the diagnostics computed after it (cost terms, learned means along the plan), which a
+            vehicle would log off the control path. ``wall_time`` includes them.
     """
 
     command: Command
@@ -122,6 +125,7 @@ class ControlResult:
     learned_mean: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     sigma: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     hook_time: float = 0.0
+    latency: float = 0.0
 
 
 class ControllerFailure(RuntimeError):
@@ -519,6 +523,7 @@ class MPCCController:
             ]
         )
         self._last_command = cmd
+        latency = time.perf_counter() - t_call  # the command is ready; what follows is diagnostics
         self._theta = float(self._X[1, ITHETA])
         terms = np.asarray(f.cost_terms(w_used, p)).reshape(-1)
         learned_mean = np.zeros((0, 3))
@@ -546,6 +551,7 @@ class MPCCController:
             learned_mean=learned_mean,
             sigma=sigma,
             hook_time=hook_time,
+            latency=latency,
         )
         if self._failures >= prm.solver.max_consecutive_failures:
             raise ControllerFailure(

@@ -15,7 +15,8 @@ controller step, joined to the run log by ``step``:
 - ``sigma2_vy`` [(m/s)^2], ``sigma2_r`` [(rad/s)^2] (list<float64>, N+1 values): the propagated variances
   of v_y and r along the plan (empty without a variance model);
 - ``hook_time`` [s]: refresh of the learned parameters; ``wall_time`` [s]: the whole controller call
-  (projection, parameters, solve); ``solve_cpu_time`` [s].
+  (projection, parameters, solve, diagnostics); ``latency`` [s]: until the command was ready (without the
+  diagnostics); ``solve_cpu_time`` [s].
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ __all__ = ["COST_TERM_COLUMNS", "LIST_COLUMNS", "controller_row", "read_controll
 _TERMS = COST_TERMS
 COST_TERM_COLUMNS = tuple(f"cost_{t}" for t in _TERMS)
 LIST_COLUMNS = ("learned_dfy_front", "learned_dfy_rear", "learned_dr", "sigma2_vy", "sigma2_r")
-_SCALARS = ("t", "step", "prioritisation", "ttc") + COST_TERM_COLUMNS + ("hook_time", "wall_time", "solve_cpu_time")
+_SCALARS = ("t", "step", "prioritisation", "ttc") + COST_TERM_COLUMNS + ("hook_time", "wall_time", "latency", "solve_cpu_time")
 
 
 def controller_row(result: Any, t: float, step: int) -> dict[str, Any]:
@@ -56,7 +57,7 @@ def controller_row(result: Any, t: float, step: int) -> dict[str, Any]:
     row["learned_dfy_front"], row["learned_dfy_rear"], row["learned_dr"] = (mean[:, i].tolist() for i in range(3))
     sig = np.asarray(getattr(result, "sigma", np.zeros((0, 3))), dtype=float).reshape(-1, 3)
     row["sigma2_vy"], row["sigma2_r"] = sig[:, 0].tolist(), sig[:, 2].tolist()
-    for name in ("hook_time", "wall_time", "solve_cpu_time"):
+    for name in ("hook_time", "wall_time", "latency", "solve_cpu_time"):
         row[name] = float(getattr(result, name, math.nan))
     return row
 
