@@ -804,7 +804,13 @@ class MPCCFormulation:
         n = self.n_prob_sl
         pl = np.zeros((n, self.n_lp)) if p_learned is None else np.asarray(p_learned, dtype=float)[:n]
         if self._sigma_maps is None:
-            self._sigma_maps = (self.variance_jac.map(n), self.sigma_taylor.map(n))
+            maps = (self.variance_jac.map(n), self.sigma_taylor.map(n))
+            sp = self.params.solver
+            if sp.codegen:  # on the control path every step: compiled with the NLP (0.95 -> 0.33 ms, measured)
+                from lmpcc.control.codegen import compile_function
+
+                maps = tuple(compile_function(m, sp.codegen_flags) for m in maps)
+            self._sigma_maps = maps
         jac_map, taylor_map = self._sigma_maps
         Xb, Ub = X[:n, :NX].T, np.asarray(U, dtype=float)[:n].T
         A, B, V = (np.asarray(v, dtype=float) for v in jac_map(Xb, Ub, pl.T))
