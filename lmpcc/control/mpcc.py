@@ -696,28 +696,36 @@ class MPCCFormulation:
 
     # ------------------------------------------------------------------------------------------------
     # numeric helpers
+    def _stage_indices(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Index arrays of x_k (N+1, nx), u_k (N, NU) and s_k (N, ns) in w (built once: pack / unpack run
+        every control step)."""
+        idx = getattr(self, "_indices", None)
+        if idx is None:
+            k = np.arange(self.N + 1)[:, None] * self.stage_size
+            idx = (k + np.arange(self.nx), k[:-1] + self.nx + np.arange(NU), k[:-1] + self.nx + NU + np.arange(self.ns))
+            self._indices = idx
+        return idx
+
     def pack(self, X: np.ndarray, U: np.ndarray, S: np.ndarray | None = None) -> np.ndarray:
         """Decision vector (scaled) from physical states (N+1, nx) -- or (N+1, 10), the Sigma states then
         0 --, inputs (N, 4) and slacks (N, ns)."""
         X = np.asarray(X, dtype=float)
         if X.shape[1] < self.nx:
             X = np.hstack([X, np.zeros((X.shape[0], self.nx - X.shape[1]))])
+        xi, ui, si = self._stage_indices()
         w = np.zeros(self.n_w)
-        for k in range(self.N + 1):
-            w[self.x_index(k)] = X[k, : self.nx] / self.x_scale
-            if k < self.N:
-                w[self.u_index(k)] = U[k] / self.u_scale
-                if self.ns and S is not None:
-                    w[self.s_index(k)] = S[k]
+        w[xi] = X[: self.N + 1, : self.nx] / self.x_scale
+        w[ui] = np.asarray(U, dtype=float)[: self.N] / self.u_scale
+        if self.ns and S is not None:
+            w[si] = np.asarray(S, dtype=float)[: self.N]
         return w
 
     def unpack(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Physical states (N+1, nx), inputs (N, 4) and slacks (N, ns) from a scaled decision vector."""
         w = np.asarray(w, dtype=float).reshape(-1)
-        X = np.stack([w[self.x_index(k)] * self.x_scale for k in range(self.N + 1)])
-        U = np.stack([w[self.u_index(k)] * self.u_scale for k in range(self.N)])
-        S = np.stack([w[self.s_index(k)] for k in range(self.N)]) if self.ns else np.zeros((self.N, 0))
-        return X, U, S
+        xi, ui, si = self._stage_indices()
+        S = w[si] if self.ns else np.zeros((self.N, 0))
+        return w[xi] * self.x_scale, w[ui] * self.u_scale, S
 
     def parameters(
         self,

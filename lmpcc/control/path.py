@@ -272,13 +272,23 @@ class ReferencePath:
     def local_parameters(self, theta_bar: Any) -> np.ndarray:
         """(n, 12) local path-model parameters (:data:`LOCAL_FIELDS`) at expansion points theta_bar [m]."""
         th = np.atleast_1d(self._clip(theta_bar))
-        h = 1e-3
-        dk = (self.curvature(th + h) - self.curvature(th - h)) / (2.0 * h)
-        cols = [th]
-        for spl in (self._sx, self._sy):
-            cols += [spl(th), spl(th, 1), spl(th, 2), spl(th, 3)]
-        cols += [self.heading(th), self.curvature(th), dk]
-        return np.column_stack(cols)
+        n, h = th.size, 1e-3
+        # every derivative of both splines at th - h, th, th + h in one piecewise-cubic evaluation each
+        # (runs every control step: 12 separate spline calls took 0.4 ms)
+        pts = np.concatenate([np.clip(th - h, 0.0, self.length), th, np.clip(th + h, 0.0, self.length)])
+        X, Y = _cubic_derivatives(self._sx, pts), _cubic_derivatives(self._sy, pts)
+
+        def kappa(sl: slice) -> np.ndarray:
+            dx, dy, ddx, ddy = X[1, sl], Y[1, sl], X[2, sl], Y[2, sl]
+            return (dx * ddy - dy * ddx) / np.power(dx * dx + dy * dy, 1.5)
+
+        lo, mid, hi = slice(0, n), slice(n, 2 * n), slice(2 * n, 3 * n)
+        # the central difference of kappa over the clipped points, as curvature(th +- h) gives it
+        dk = (kappa(hi) - kappa(lo)) / (2.0 * h)
+        phi = np.arctan2(Y[1, mid], X[1, mid])
+        cont = np.interp(th, self.theta_grid, self._phi_grid)
+        phi = phi + 2.0 * np.pi * np.round((cont - phi) / (2.0 * np.pi))
+        return np.column_stack([th, *X[:, mid], *Y[:, mid], phi, kappa(mid), dk])
 
     # --- projection -------------------------------------------------------------------------------
     def project(
@@ -348,3 +358,14 @@ class ReferencePath:
             iterations=it,
             method=method,
         )
+
+
+def _cubic_derivatives(spl: Any, t: np.ndarray) -> np.ndarray:
+    """(4, n): value and first three derivatives of a scipy ``CubicSpline`` at t (inside its breakpoints),
+    from its piecewise coefficients c[m, i] of (t - x_i)^(3 - m)."""
+    x, c = spl.x, spl.c
+    i = np.clip(np.searchsorted(x, t, side="right") - 1, 0, x.size - 2)
+    d = t - x[i]
+    c0, c1, c2, c3 = c[0, i], c[1, i], c[2, i], c[3, i]
+    return np.stack([((c0 * d + c1) * d + c2) * d + c3, (3.0 * c0 * d + 2.0 * c1) * d + c2, 6.0 * c0 * d + 2.0 * c1,
+                     6.0 * c0])
