@@ -218,7 +218,6 @@ def study_figures(context: Mapping[str, Any], rows: Sequence[Mapping[str, Any]],
     import pandas as pd
 
     from lmpcc.scenarios import get_scenario
-    from lmpcc.vehicle.params import VehicleParams
 
     out = Path(context["out"])
     runs, outcomes = {}, {}
@@ -239,12 +238,18 @@ def study_figures(context: Mapping[str, Any], rows: Sequence[Mapping[str, Any]],
             outcomes[label] = f"left at x = {r['x_first_m']:.0f} m\n({r.get('boundary')}, {r.get('side')})"
             outcomes[f"{label}:x_first"] = r["x_first_m"]
         else:
-            outcomes[label] = f"failed ({r.get('status')})"
-    params = VehicleParams()
+            reason = str(r.get("reason") or "").replace("controller raised ", "")
+            outcomes[label] = f"{r.get('status')}: {reason}" if reason else str(r.get("status"))
+    # the course and the footprints of the study's car (ISO 3888-2 lane widths follow the car's width)
+    from lmpcc.experiments.report import plant_title
+    from lmpcc.experiments.simulate import make_plant
+
+    settings = context["settings"]
+    params = make_plant(context["plant"], vehicle=getattr(settings, "vehicle", None)).params
     scenario = get_scenario("dlc-ca", (speed or 65.0) / 3.6, params)
     plot_fig1(runs, outcomes, scenario, out / "fig1.png",
               title=f"DLC-CA at {speed:g} km/h ({'critical speed' if case == 'critical' else 'paper headline'}), "
-                    f"{context['plant']} plant, seed {context['settings'].seeds[0]}" if speed else "",
+                    f"{plant_title(context)}, seed {settings.seeds[0]}" if speed else "",
               length=params.length, width=params.width)
     frames = {}
     for kind, folder in (context.get("evaluated_folders") or {}).items():
