@@ -237,6 +237,11 @@ class MPCCController:
             self.model, path, self.params, self.mismatch, self.uncertainty, learned=self.learned
         )
         self._mean_map = self.formulation.mismatch_function.map(self.formulation.N)
+        from lmpcc.control.fastcall import BufferedCall
+
+        # diagnostics after every step: numpy in and out without DM conversions
+        self._mean_call = BufferedCall(self._mean_map, squeeze=False)
+        self._terms_call = BufferedCall(self.formulation.cost_terms)
         f = self.formulation
         keep = None if self.params.solver.sigma_curvature else ~f.sigma_rows
         self.solver = NLPSolver(f.nlp, f.lbg, f.ubg, self.params.solver, f.structure, curvature_rows=keep)
@@ -525,11 +530,11 @@ class MPCCController:
         self._last_command = cmd
         latency = time.perf_counter() - t_call  # the command is ready; what follows is diagnostics
         self._theta = float(self._X[1, ITHETA])
-        terms = np.asarray(f.cost_terms(w_used, p)).reshape(-1)
+        terms = self._terms_call(w_used, p)[0].reshape(-1)
         learned_mean = np.zeros((0, 3))
         if f.hook is not None:
             plm = np.zeros((f.N, 0)) if pl is None else pl
-            learned_mean = np.asarray(self._mean_map(self._X[:-1, :NX].T, plm.T), dtype=float).T
+            learned_mean = self._mean_call(self._X[:-1, :NX].T, plm.T)[0].T
         sigma = self._X[:, NX:].copy() if f.nx > NX else np.zeros((0, 3))
         result = ControlResult(
             command=Command(*(float(v) for v in cmd)),

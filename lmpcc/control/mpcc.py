@@ -818,16 +818,19 @@ class MPCCFormulation:
                 from lmpcc.control.codegen import compile_function
 
                 maps = tuple(compile_function(m, sp.codegen_flags) for m in maps)
+            from lmpcc.control.fastcall import BufferedCall
+
             self._sigma_maps = maps
-        jac_map, taylor_map = self._sigma_maps
+            self._sigma_calls = tuple(BufferedCall(m, squeeze=False) for m in maps)
+        jac_map, taylor_map = self._sigma_calls
         Xb, Ub = X[:n, :NX].T, np.asarray(U, dtype=float)[:n].T
-        A, B, V = (np.asarray(v, dtype=float) for v in jac_map(Xb, Ub, pl.T))
+        A, B, V = jac_map(Xb, Ub, pl.T)
         # a mapped 2x2 output is [A_0 | A_1 | ...] (2 x 2n): column 2k + j is column j of A_k
         A, B = A.reshape(2, 2, n, order="F"), B.reshape(2, 2, n, order="F")
         S = np.zeros((n + 1, N_SIGMA))
         for k in range(n):  # the exact recursion along the plan (numpy, 2x2)
             S[k + 1] = propagate(A[:, :, k], B[:, :, k], S[k], V[:, k])
-        f, Fx, Fu, FS = (np.asarray(v, dtype=float) for v in taylor_map(Xb, Ub, pl.T, S[:n].T))
+        f, Fx, Fu, FS = taylor_map(Xb, Ub, pl.T, S[:n].T)
         n3 = N_SIGMA
         Fx = Fx.reshape(n3, n, NX).transpose(1, 0, 2)
         Fu = Fu.reshape(n3, n, NU).transpose(1, 0, 2)

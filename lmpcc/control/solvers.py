@@ -87,6 +87,17 @@ class NLPSolver:
         self._curvature = None if curvature_rows is None or bool(np.all(curvature_rows)) else np.asarray(curvature_rows, bool)
         self.options = self._options(structure)  # as given to nlpsol (inspection, tests)
         self.solver = ca.nlpsol("mpcc_" + params.name, self._plugin(), nlp, self.options)
+        from lmpcc.control.fastcall import BufferedCall
+
+        # numpy in and out without DM conversions (lmpcc.control.fastcall: ~1 ms per call at N = 30)
+        self._call = BufferedCall(self.solver)
+        self._in_names = list(self.solver.name_in())
+        self._out_names = list(self.solver.name_out())
+
+    def _evaluate(self, args: dict[str, Any]) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """One solver call on numpy arguments by name (omitted ones: CasADi's defaults); (solution, stats)."""
+        out = self._call(*(args.get(n) for n in self._in_names))
+        return dict(zip(self._out_names, out)), self._call.stats()
 
     def _plugin(self) -> str:
         return {"ipopt": "ipopt", "sqp": "sqpmethod", "fatrop": "fatrop"}[self.params.name]
@@ -255,22 +266,20 @@ class NLPSolver:
             args["lam_g0"] = lam_g0
         c0 = time.process_time()
         t0 = time.perf_counter()
-        sol = self.solver(**args)
-        stats = self.solver.stats()
+        sol, stats = self._evaluate(args)
         iterations = int(stats.get("iter_count", 0) or 0)
         calls = 0
         while (self.params.name == "sqp" and calls < extra_calls
                and str(stats.get("return_status")) == "Maximum_Iterations_Exceeded"
-               and np.all(np.isfinite(np.asarray(sol["x"])))):
+               and np.all(np.isfinite(sol["x"]))):
             calls += 1
             args.update({"x0": sol["x"], "lam_x0": sol["lam_x"], "lam_g0": sol["lam_g"]})
-            sol = self.solver(**args)
-            stats = self.solver.stats()
+            sol, stats = self._evaluate(args)
             iterations += int(stats.get("iter_count", 0) or 0)
         dt = time.perf_counter() - t0
         dc = time.process_time() - c0
         w = np.asarray(sol["x"]).reshape(-1)
-        cost = float(sol["f"])
+        cost = float(np.asarray(sol["f"]).reshape(-1)[0])
         status = str(stats.get("return_status", "unknown"))
         success = bool(stats.get("success", False))
         finite = np.all(np.isfinite(w)) and np.isfinite(cost)
