@@ -244,7 +244,10 @@ def _where(r: Mapping[str, Any]) -> str:
         return f"left at x = {r['x_first_m']:.0f} m ({r.get('boundary')}, {r.get('side')})"
     if r.get("status") == "error":
         return f"run raised: {str(r.get('reason'))[:120]}"
-    return f"failed ({r.get('status')}: {str(r.get('reason') or '')[:80]})"
+    # "controller raised ControllerFailure: MPCC terminal failure at t = ...: N consecutive failed solves
+    # (limit N); last status: ...": the failure and its time say it; the solver's last status is in the run
+    reason = str(r.get("reason") or "").replace("controller raised ControllerFailure: ", "").split("; last status")[0]
+    return f"failed ({reason[:100]})" if reason else f"failed ({r.get('status')})"
 
 
 def claims(rows: Sequence[Mapping[str, Any]], limits: Mapping[str, Any], case: str = "critical",
