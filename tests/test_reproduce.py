@@ -177,6 +177,20 @@ def test_claims_that_fail_say_so_with_a_reason():
     assert got[6]["verdict"] == "partly holds"
 
 
+def test_claim_6_compares_with_the_controllers_that_reached_the_run_out():
+    rows = report.add_reductions([
+        _row("mpcc", False, (1000, 800, 0.02), ax_after=None, x=150.0, side="right"),
+        _row("lmpcc-gp", True, (800, 700, 0.02), ax_after=2.5),
+        _row("lmpcc-stp", True, (650, 600, 0.008), ax_after=2.0),
+    ])
+    got = {c["number"]: c for c in report.claims(rows, _limits(60, 66), speed_kmh=66)}
+    assert got[6]["verdict"] == "partly holds" and got[6]["reason"] == "compared with GP only"
+    assert "MPCC did not reach the run-out" in got[6]["ours"]
+    rows[2]["peak_ax_after_mps2"] = None
+    got = {c["number"]: c for c in report.claims(rows, _limits(60, 66), speed_kmh=66)}
+    assert got[6]["verdict"] == "not tested" and got[6]["ours"] == "L-MPCC+STP did not reach the run-out"
+
+
 def test_claims_without_the_lmpcc_are_not_tested_not_faked():
     rows = [_row("mpcc", False, (1000, 800, 0.02), x=125.0, side="right"),
             report.unavailable_row("lmpcc-gp", "critical", "dlc-ca", 66.0),

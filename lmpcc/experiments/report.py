@@ -357,15 +357,32 @@ def claims(rows: Sequence[Mapping[str, Any]], limits: Mapping[str, Any], case: s
         out.append(_claim(6, "-", "not tested", missing))
     else:
         a = {k: r.get("peak_ax_after_mps2") for k, r in (("stp", stp), ("mpcc", base), ("gp", gp))}
-        if None in a.values():
-            out.append(_claim(6, "no run reached the run-out", "not tested", "a run ended before the last gate"))
+        names = {"mpcc": "MPCC", "gp": "GP"}
+        others = [k for k in ("mpcc", "gp") if a[k] is not None]
+        if a["stp"] is None or not others:
+            text = ("L-MPCC+STP did not reach the run-out" if a["stp"] is None
+                    else "neither MPCC nor L-MPCC+GP reached the run-out")
+            out.append(_claim(6, text, "not tested", "a run ended before the last gate"))
         else:
-            ours = (f"peak a_x after the manoeuvre: STP {a['stp']:.2f}, MPCC {a['mpcc']:.2f}, "
-                    f"GP {a['gp']:.2f} m/s²")
-            n_lower = (a["stp"] < a["mpcc"]) + (a["stp"] < a["gp"])
-            verdict = {2: "holds", 1: "partly holds", 0: "does not hold"}[n_lower]
-            out.append(_claim(6, ours, verdict, "" if n_lower == 2 else f"lower than {n_lower} of the 2 others"))
+            # the controllers that reached the run-out: a car that left the track has no speed to regain
+            ours = (f"peak a_x after the manoeuvre: STP {a['stp']:.2f}, "
+                    + ", ".join(f"{names[k]} {a[k]:.2f}" for k in others) + " m/s²"
+                    + "".join(f"; {names[k]} did not reach the run-out" for k in ("mpcc", "gp") if k not in others))
+            # lower by more than AX_TOLERANCE: a car that hardly brakes regains ~0.01 m/s^2 either way
+            n_lower = sum(a["stp"] < a[k] - AX_TOLERANCE for k in others)
+            if len(others) == 2:
+                verdict = {2: "holds", 1: "partly holds", 0: "does not hold"}[n_lower]
+                reason = "" if n_lower == 2 else f"lower than {n_lower} of the 2 others (by > {AX_TOLERANCE:g} m/s²)"
+            else:
+                verdict = "partly holds" if n_lower else "does not hold"
+                reason = (f"compared with {names[others[0]]} only"
+                          + ("" if n_lower else f"; not lower by > {AX_TOLERANCE:g} m/s²"))
+            out.append(_claim(6, ours, verdict, reason))
     return out
+
+
+AX_TOLERANCE = 0.05
+"""Claim 6: peak a_x differences up to this [m/s^2] count as equal."""
 
 
 SETUP_DIFFERENCES = (
