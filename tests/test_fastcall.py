@@ -49,7 +49,7 @@ def test_an_nlp_solver_through_its_buffer_matches_the_plain_call_and_reports_its
     opts = {"print_time": False, "print_header": False, "print_iteration": False, "print_status": False,
             "qpsol": "qrqp", "qpsol_options": {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False}}
     solver = ca.nlpsol("s", "sqpmethod", nlp, opts)
-    args = {"x0": np.zeros(2), "p": [1.0], "lbx": -10 * np.ones(2), "ubx": 10 * np.ones(2), "lbg": [-1.0], "ubg": [1.0]}
+    args = {"x0": np.zeros(2), "p": [1.0], "lbx": -10.0, "ubx": 10 * np.ones(2), "lbg": [-1.0], "ubg": [1.0]}
     call = BufferedCall(solver)
     out = dict(zip(solver.name_out(), call(*(args.get(n) for n in solver.name_in()))))
     ref = solver(**args)
@@ -57,3 +57,7 @@ def test_an_nlp_solver_through_its_buffer_matches_the_plain_call_and_reports_its
         np.testing.assert_allclose(out[name], np.asarray(ref[name]).reshape(-1), rtol=0, atol=0)
     stats = call.stats()
     assert stats["success"] and stats["iter_count"] == solver.stats()["iter_count"] > 0
+    # an omitted input takes the solver's default (lbx = -inf, not 0) as in a plain call
+    free = dict(zip(solver.name_out(), call(*(None if n == "lbx" else args.get(n) for n in solver.name_in()))))
+    ref = solver(**{k: v for k, v in args.items() if k != "lbx"})
+    np.testing.assert_allclose(free["x"], np.asarray(ref["x"]).reshape(-1), rtol=0, atol=0)

@@ -7,8 +7,9 @@ and the cost terms and the Sigma maps as many again: about 2 ms of a 12 ms step.
 CasADi's buffer interface (``Function.buffer()``: the function reads and writes numpy memory in place),
 30 us for the same call.
 
-The values are the same as a plain call's: inputs are given dense (any shape, column-major like CasADi) and
-scattered to the input's sparsity; outputs come back dense, shaped as the output (``(n, 1)`` columns as
+The values are the same as a plain call's: inputs are given dense (any shape, column-major like CasADi; a
+scalar fills the input, None gives the input's default) and scattered to the input's sparsity; outputs come
+back dense, shaped as the output (``(n, 1)`` columns as
 ``(n,)`` vectors when ``squeeze``).
 """
 
@@ -64,10 +65,13 @@ class BufferedCall:
             self._bind()
         for i, (value, (shape, pos, store)) in enumerate(zip(args, self._in)):
             if value is None:
-                store[:] = 0.0  # a plain call's default for an omitted input
+                store[:] = self.fn.default_in(i)  # as a plain call fills an omitted input (nlpsol: lbx = -inf)
                 continue
             flat = np.asarray(value, dtype=float).reshape(-1, order="F")
             n = shape[0] * shape[1]
+            if flat.size == 1 and n != 1:  # a scalar for the whole input, as a plain call takes it
+                store[:] = flat[0]
+                continue
             if flat.size != n:
                 raise ValueError(
                     f"BufferedCall({self.fn.name()}): input {i} ({self.fn.name_in(i)}) has {flat.size} values, "
