@@ -263,7 +263,7 @@ def test_bad_selections_are_refused_with_the_alternatives():
         MPCCParams(sigma_dynamics="frozen")
 
 
-def test_affine_sigma_step_equals_the_exact_one_at_the_plan(posteriors, tmp_path, monkeypatch):
+def test_affine_sigma_step_equals_the_exact_one_at_the_plan(posteriors):
     """The NLP's affine Sigma step (parameters from the plan) equals the nonlinear covariance step at the
     expansion point, stage by stage along the exactly propagated Sigma."""
     from lmpcc.control.mpcc import MPCCFormulation
@@ -287,17 +287,29 @@ def test_affine_sigma_step_equals_the_exact_one_at_the_plan(posteriors, tmp_path
         np.testing.assert_allclose(ps[k, -3:], s, rtol=1e-9, atol=1e-15)  # Sigma_bar is the exact Sigma
         s = exact[10:]
     assert s[0] > 0 and s[2] > 0
-    # with compiled derivatives the Sigma maps run as C: the same parameters
-    import shutil
 
-    if shutil.which("cc") is not None:
-        from lmpcc.control.params import SolverParams
 
-        monkeypatch.setenv("LMPCC_CODEGEN_CACHE", str(tmp_path))
-        prm_c = MPCCParams(horizon=10, n_prob=8, solver=SolverParams.rti(codegen=True, codegen_flags=("-O0",)))
-        fc = MPCCFormulation(SingleTrack(VEH), ReferencePath([0.0, 300.0], [0.0, 0.0]), prm_c, learned=hook)
-        np.testing.assert_allclose(fc.sigma_parameters(X, U[:-1], pl), ps, rtol=1e-12, atol=1e-15)
-        assert all(m.is_a("External") for m in fc._sigma_maps)
+@pytest.mark.needs_cc
+def test_compiled_sigma_maps_give_the_same_parameters(posteriors, tmp_path, monkeypatch):
+    """With SolverParams.codegen the Sigma maps on the control path run as compiled C: the same parameters."""
+    from lmpcc.control.mpcc import MPCCFormulation
+    from lmpcc.control.params import SolverParams
+    from lmpcc.control.path import ReferencePath
+
+    monkeypatch.setenv("LMPCC_CODEGEN_CACHE", str(tmp_path))
+    x6s, u3s = ca.SX.sym("x", 6), ca.SX.sym("u", 3)
+    feat = ca.Function("z", [x6s, u3s], [slip_features(x6s, u3s)])
+    hook = linearised_hook(LinearisedRefresh(posteriors, slip_features, 2, n_var_stages=8), feat)
+    path = ReferencePath([0.0, 300.0], [0.0, 0.0])
+    X, U = plan(11, np.random.default_rng(5))
+    pl = hook.stage_parameters(X[:-1], U[:-1])
+    out = {}
+    for codegen in (False, True):
+        prm = MPCCParams(horizon=10, n_prob=8, solver=SolverParams.rti(codegen=codegen, codegen_flags=("-O0",)))
+        f = MPCCFormulation(SingleTrack(VEH), path, prm, learned=hook)
+        out[codegen] = f.sigma_parameters(X, U[:-1], pl)
+        assert all(c.fn.is_a("External") == codegen for c in f._sigma_calls)
+    np.testing.assert_allclose(out[True], out[False], rtol=1e-12, atol=1e-15)
 
 
 @pytest.mark.slow

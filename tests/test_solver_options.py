@@ -1,7 +1,6 @@
 """Solver options: compiled NLP derivatives (SolverParams.codegen: the same closed loop as the interpreter,
 cached, refused cleanly without a compiler) and the RTI's extra call after an obstacle appears."""
 
-import shutil
 
 import numpy as np
 import pytest
@@ -15,7 +14,7 @@ from lmpcc.experiments.simulate import SimulationSpec, make_plant
 from lmpcc.scenarios import get_scenario
 from lmpcc.vehicle.single_track import SingleTrack
 
-needs_cc = pytest.mark.skipif(shutil.which("cc") is None, reason="codegen compiles: no C compiler here")
+needs_cc = pytest.mark.needs_cc  # tests/conftest.py: skipped without a compiler, a failure in CI
 
 
 def _loop(solver: str, codegen: bool):

@@ -523,11 +523,6 @@ class AnalyticTerms:
         return out
 
 
-def _analytic_terms(post: Any, Z: np.ndarray, nv: int, observed: bool) -> dict[str, np.ndarray]:
-    """:class:`AnalyticTerms` of ``post`` at Z, prepared for this one call."""
-    return AnalyticTerms(post)(Z, nv, observed)
-
-
 def linearised_hook(
     refresh: LinearisedRefresh,
     features: ca.Function,

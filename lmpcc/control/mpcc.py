@@ -408,7 +408,7 @@ class MPCCFormulation:
         sig_ = ca.SX.sym("sigma", N_SIGMA)
         sig_next = ca.vertcat(*propagate(A_, B_, sig_, var_))
         self.sigma_map = ca.Function("mpcc_sigma", [xs_, us_, pl_, sig_], [sig_next])
-        self._sigma_maps = None
+        self._sigma_calls = None  # the mapped Sigma functions, built at the first refresh
         self.sigma_taylor = ca.Function(
             "mpcc_sigma_taylor",
             [xs_, us_, pl_, sig_],
@@ -811,7 +811,7 @@ class MPCCFormulation:
         X = np.asarray(X, dtype=float)
         n = self.n_prob_sl
         pl = np.zeros((n, self.n_lp)) if p_learned is None else np.asarray(p_learned, dtype=float)[:n]
-        if self._sigma_maps is None:
+        if self._sigma_calls is None:
             maps = (self.variance_jac.map(n), self.sigma_taylor.map(n))
             sp = self.params.solver
             if sp.codegen:  # on the control path every step: compiled with the NLP (0.95 -> 0.33 ms, measured)
@@ -820,7 +820,6 @@ class MPCCFormulation:
                 maps = tuple(compile_function(m, sp.codegen_flags) for m in maps)
             from lmpcc.control.fastcall import BufferedCall
 
-            self._sigma_maps = maps
             self._sigma_calls = tuple(BufferedCall(m, squeeze=False) for m in maps)
         jac_map, taylor_map = self._sigma_calls
         Xb, Ub = X[:n, :NX].T, np.asarray(U, dtype=float)[:n].T

@@ -737,9 +737,10 @@ def collect_logs(paths: Sequence[str | Path]) -> list[Path]:
 
 
 def load_dataset(args: argparse.Namespace, params: VehicleParams, spec: FeatureSpec,
-                 options: TargetOptions, part: str) -> tuple[MismatchDataset, list[Path]]:
-    """The data set of ``--logs`` (``--split paper``: the paper's ``part`` = train or test runs)."""
-    paths = collect_logs(args.logs)
+                 options: TargetOptions, part: str, paths: list[Path] | None = None) -> tuple[MismatchDataset, list[Path]]:
+    """The data set of ``--logs`` (``--split paper``: the paper's ``part`` = train or test runs); ``paths``:
+    the log files when the caller has collected them already."""
+    paths = collect_logs(args.logs) if paths is None else paths
     ds = MismatchDataset.from_logs(paths, params, spec, options, signals=getattr(args, "signals", "measured"))
     if getattr(args, "split", "all") == "paper":
         ds = ds.select_runs(PAPER_TRAIN_RUNS if part == "train" else PAPER_TEST_RUNS)
@@ -871,12 +872,13 @@ def run(args: argparse.Namespace) -> int:
     spec = TrainSpec(model=args.model, kernel=args.kernel, n_dict=args.n_dict, channels=tuple(args.channels),
                      max_iter=args.max_iter, restarts=args.restarts, optimizer=args.optimizer, seed=args.seed,
                      deg_free=args.deg_free, min_deg_free=args.min_deg_free, dictionary=args.dictionary, init=args.init)
-    params = vehicle_params(args.vehicle, collect_logs(args.logs))
+    log_paths = collect_logs(args.logs)
+    params = vehicle_params(args.vehicle, log_paths)
     fspec = FeatureSpec(tuple(args.features))
     options = TargetOptions(input_profile=args.input_profile, state=args.state)
     out = Path(args.out) if args.out else Path("out") / "train" / args.model
     check_model_out(out)
-    ds, paths = load_dataset(args, params, fspec, options, "train")
+    ds, paths = load_dataset(args, params, fspec, options, "train", log_paths)
     print(f"lmpcc train: {spec.model} ({spec.kernel}) on {len(ds)} rows of {len(set(ds.run.tolist()))} run(s) "
           f"from {len(paths)} log file(s); "
           f"dropped {ds.dropped}")

@@ -17,6 +17,7 @@ A value that is not a name is read as a vehicle file (TOML / YAML / JSON of :cla
 
 from __future__ import annotations
 
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +32,7 @@ VEHICLES = ("sedan", *COMMONROAD_IDS)
 """Names accepted by :func:`vehicle_preset` (and ``--vehicle``)."""
 
 
+@lru_cache(maxsize=None)  # frozen parameters; specs check the car on every construction (sweeps build hundreds)
 def vehicle_preset(name: str) -> VehicleParams:
     """The nominal parameters of the named car (:data:`VEHICLES`)."""
     if name == "sedan":
