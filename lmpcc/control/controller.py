@@ -244,7 +244,9 @@ class MPCCController:
         self._terms_call = BufferedCall(self.formulation.cost_terms)
         f = self.formulation
         keep = None if self.params.solver.sigma_curvature else ~f.sigma_rows
-        self.solver = NLPSolver(f.nlp, f.lbg, f.ubg, self.params.solver, f.structure, curvature_rows=keep)
+        self.solver = NLPSolver(
+            f.nlp, f.lbg, f.ubg, self.params.solver, f.structure, curvature_rows=keep, residuals=f.gauss_newton_residuals
+        )
 
     def reset(self, scenario: Any, measurement: Any) -> None:
         """Start a run: (re)build for the scenario's reference if needed, initialise the plan."""

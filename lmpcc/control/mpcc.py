@@ -457,27 +457,27 @@ class MPCCFormulation:
             "learned": P[lay["learned"]][min(k, self.N - 1) * self.n_lp : (min(k, self.N - 1) + 1) * self.n_lp],
         }
 
-    def _obstacle_rows(self, x: Any, pj: Any) -> tuple[list[Any], Any]:
+    def _obstacle_rows(self, x: Any, pj: Any) -> tuple[list[Any], list[tuple[Any, Any]]]:
         """Obstacle j at state x: the soft-constraint rows a (h_i - 1) + (1 - a) _OFF (>= -s_j) of the
-        body discs, and the cost a mean_i e_Obs(h_i)^2 (before q_obs)."""
+        body discs, and the cost a mean_i e_Obs(h_i)^2 (before q_obs) as (weight, residual) pairs."""
         n_ord = self.params.obstacle_order
         hs = [costs.obstacle_h(px, py, pj, n_ord) for px, py in self._disc_points(x)]
         rows = [pj[6] * (h - 1.0) + (1.0 - pj[6]) * _OFF for h in hs]
-        e2 = sum(costs.obstacle_error(h, self.params.obstacle_decay, n_ord) ** 2 for h in hs)
-        return rows, pj[6] * e2 / len(hs)
+        res = [(pj[6] / len(hs), costs.obstacle_error(h, self.params.obstacle_decay, n_ord)) for h in hs]
+        return rows, res
 
-    def _edge_rows(self, x: Any, pe: Any) -> tuple[list[Any], Any]:
+    def _edge_rows(self, x: Any, pe: Any) -> tuple[list[Any], list[tuple[Any, Any]]]:
         """Edge slot at state x: rows a_f d_f + (1 - a_f) _OFF and the same for the rear corner (>= -s_e),
-        and the cost 0.5 (a_f e_Edg(d_f)^2 + a_r e_Edg(d_r)^2) (before q_edge); the body is inflated by
-        ``edge_margin``."""
+        and the cost 0.5 (a_f e_Edg(d_f)^2 + a_r e_Edg(d_r)^2) (before q_edge) as (weight, residual)
+        pairs; the body is inflated by ``edge_margin``."""
         prm, veh = self.params, self.vehicle
         d_f, d_r = costs.edge_clearances(
             x[IX], x[IY], x[IPSI], pe, 0.5 * veh.width + prm.edge_margin, 0.5 * veh.length + prm.edge_margin
         )
         a_f, a_r = pe[4], pe[5]
         rows = [a_f * d_f + (1.0 - a_f) * _OFF, a_r * d_r + (1.0 - a_r) * _OFF]
-        cost = 0.5 * (a_f * costs.edge_error(d_f, prm.edge_decay) ** 2 + a_r * costs.edge_error(d_r, prm.edge_decay) ** 2)
-        return rows, cost
+        res = [(0.5 * a_f, costs.edge_error(d_f, prm.edge_decay)), (0.5 * a_r, costs.edge_error(d_r, prm.edge_decay))]
+        return rows, res
 
     def stage_constraints(self, k: int, x: Any, s: Any, scene: dict[str, Any]) -> list[tuple[Any, np.ndarray, np.ndarray]]:
         """Stage k's path constraints ``lb <= h(x_k, s_k, p_k) <= ub`` as (expression, lb, ub) blocks:
@@ -520,38 +520,51 @@ class MPCCFormulation:
             )
         return out
 
-    def stage_cost(self, k: int, x: Any, u: Any, s: Any, scene: dict[str, Any]) -> dict[str, Any]:
-        """Stage k's cost terms (module docstring): input and slack terms when ``u`` is given (k < N), state
-        terms when k >= 1, the variance term when 1 <= k <= N_prob."""
+    def stage_residuals(self, k: int, x: Any, u: Any, s: Any, scene: dict[str, Any]) -> dict[str, list[tuple[Any, Any]]]:
+        """The least-squares part of stage k's cost: per cost term, (weight, residual) pairs whose sum of
+        weight * residual^2 is the term (weights >= 0). The same residuals give the Gauss-Newton Hessian
+        (:attr:`gauss_newton_residuals`, ``SolverParams.sqp_hessian = "gauss-newton"``)."""
         W, prm = scene["W"], self.params
-        t: dict[str, Any] = {name: 0 for name in COST_TERMS}
+        r: dict[str, list[tuple[Any, Any]]] = {name: [] for name in COST_TERMS}
         if u is not None:
-            t["steer_rate"] = W["q_steer_rate"] * u[IDDELTA] ** 2
-            t["fx_rate"] = W["q_fx_rate"] * (u[IDFXF] ** 2 + u[IDFXR] ** 2)
-            t["v_theta"] = W["q_v_theta"] * (u[IVTHETA] - x[IVX]) ** 2
-            t["fx"] = W["q_fx"] * (x[IFXF] ** 2 + x[IFXR] ** 2)
+            r["steer_rate"] = [(W["q_steer_rate"], u[IDDELTA])]
+            r["fx_rate"] = [(W["q_fx_rate"], u[IDFXF]), (W["q_fx_rate"], u[IDFXR])]
+            r["v_theta"] = [(W["q_v_theta"], u[IVTHETA] - x[IVX])]
+            r["fx"] = [(W["q_fx"], x[IFXF]), (W["q_fx"], x[IFXR])]
             if self.ns:
                 so, se = s[: self.n_obs], s[self.n_obs : self.n_obs + self.n_edge]
                 fe = prm.edge_slack_factor
-                t["slack"] = (
-                    W["slack_quadratic"] * (ca.sumsqr(so) + fe * ca.sumsqr(se))
-                    + W["slack_linear"] * (ca.sum1(so) + fe * ca.sum1(se))
-                )
+                r["slack"] = [(W["slack_quadratic"], so[i]) for i in range(self.n_obs)]
+                r["slack"] += [(fe * W["slack_quadratic"], se[i]) for i in range(self.n_edge)]
                 if self.n_fc:
-                    t["slack"] += W["friction_slack"] * ca.sumsqr(s[self.n_obs + self.n_edge :])
+                    sfc = s[self.n_obs + self.n_edge :]
+                    r["slack"] += [(W["friction_slack"], sfc[i]) for i in range(self.n_fc)]
         if k >= 1:
             if prm.path_model == "local":
                 e_con, e_lag = local_errors(x[IX], x[IY], x[ITHETA], scene["path"])
             else:
                 e_con, e_lag = self.path.casadi_errors(x[IX], x[IY], x[ITHETA])
-            t["contouring"] = W["q_con"] * e_con**2
-            t["lag"] = W["q_lag"] * e_lag**2
-            t["velocity"] = W["q_vel"] * (x[IVX] - scene["v_ref"]) ** 2
-            t["obstacle"] = W["q_obs"] * sum(self._obstacle_rows(x, pj)[1] for pj in scene["obstacles"])
-            t["edge"] = W["q_edge"] * sum(self._edge_rows(x, pe)[1] for pe in scene["edges"])
-            if self.has_sigma and k <= prm.n_prob:
-                # paper eq. (2) penalises the variances sigma^2_vy = Sigma[0,0] and sigma^2_r = Sigma[1,1]
-                t["variance"] = W["q_sigma_vy"] * x[NX] + W["q_sigma_r"] * x[NX + 2]
+            r["contouring"] = [(W["q_con"], e_con)]
+            r["lag"] = [(W["q_lag"], e_lag)]
+            r["velocity"] = [(W["q_vel"], x[IVX] - scene["v_ref"])]
+            r["obstacle"] = [(W["q_obs"] * a, e) for pj in scene["obstacles"] for a, e in self._obstacle_rows(x, pj)[1]]
+            r["edge"] = [(W["q_edge"] * a, e) for pe in scene["edges"] for a, e in self._edge_rows(x, pe)[1]]
+        return r
+
+    def stage_cost(self, k: int, x: Any, u: Any, s: Any, scene: dict[str, Any]) -> dict[str, Any]:
+        """Stage k's cost terms (module docstring): input and slack terms when ``u`` is given (k < N), state
+        terms when k >= 1, the variance term when 1 <= k <= N_prob; the least-squares parts from
+        :meth:`stage_residuals`, plus the linear slack and variance terms."""
+        W, prm = scene["W"], self.params
+        t: dict[str, Any] = {
+            name: sum((w * e**2 for w, e in pairs), 0) for name, pairs in self.stage_residuals(k, x, u, s, scene).items()
+        }
+        if u is not None and self.ns:
+            so, se = s[: self.n_obs], s[self.n_obs : self.n_obs + self.n_edge]
+            t["slack"] += W["slack_linear"] * (ca.sum1(so) + prm.edge_slack_factor * ca.sum1(se))
+        if k >= 1 and self.has_sigma and k <= prm.n_prob:
+            # paper eq. (2) penalises the variances sigma^2_vy = Sigma[0,0] and sigma^2_r = Sigma[1,1]
+            t["variance"] = W["q_sigma_vy"] * x[NX] + W["q_sigma_r"] * x[NX + 2]
         return t
 
     # ------------------------------------------------------------------------------------------------
@@ -601,6 +614,7 @@ class MPCCFormulation:
 
         terms: dict[str, Any] = {t: 0 for t in COST_TERMS}
         stage_terms = []
+        residuals: list[Any] = []
         sigma_rows: list[np.ndarray] = []
         for k in range(N + 1):
             scene = self._scene(P, k)
@@ -629,8 +643,11 @@ class MPCCFormulation:
                     ubg.append(hi_)
                     sigma_rows.append(np.zeros(len(lo_), dtype=bool))
                 tk = self.stage_cost(k, xk, uk, sk, scene)
+                rk = self.stage_residuals(k, xk, uk, sk, scene)
             else:
                 tk = self.stage_cost(k, xk, None, None, scene)
+                rk = self.stage_residuals(k, xk, None, None, scene)
+            residuals += [ca.sqrt(wt) * e for pairs in rk.values() for wt, e in pairs]
             stage_terms.append(tk)
             for name in COST_TERMS:
                 terms[name] = terms[name] + tk[name]
@@ -639,6 +656,8 @@ class MPCCFormulation:
         g = ca.vertcat(*g_parts)
         f = sum(terms[t] for t in COST_TERMS)
         self.nlp = {"x": w, "p": P, "f": f, "g": g}
+        self.gauss_newton_residuals = ca.vertcat(*residuals)
+        """r(w, p) with f = |r|^2 + (linear slack and variance terms): the Gauss-Newton Hessian is 2 J_r^T J_r."""
         self.lbw = np.concatenate(lbw)
         self.ubw = np.concatenate(ubw)
         self.lbg = np.concatenate(lbg)

@@ -34,6 +34,10 @@ PATH_MODELS = ("local", "global")
 
 QPSOLVERS = ("qrqp", "osqp", "hpipm")
 HPIPM_MODES = ("speed_abs", "speed", "balance", "robust")
+SQP_HESSIANS = ("exact", "objective", "gauss-newton")
+SQP_CONVEXIFY = ("regularize", "stage-clip", "stage-reflect")
+"""``regularize``: CasADi sqpmethod's identity shift of the whole Hessian; ``stage-*``: lmpcc's own SQP
+(:mod:`lmpcc.control.sqp`) with stage-wise convexification."""
 
 
 @dataclass(frozen=True)
@@ -116,7 +120,16 @@ class SolverParams:
         sqp_hessian: ``"exact"`` -- the Hessian of the Lagrangian (default); ``"objective"`` -- the exact
             Hessian of the cost only (constraint curvature dropped, Gauss-Newton-like; about 10x cheaper
             to evaluate, but with 2 iterations it failed the 60 km/h DLC on the nominal plant: 154 of
-            280 solves rejected, measured; kept for experiments).
+            280 solves rejected, measured; kept for experiments); ``"gauss-newton"`` -- 2 J_r^T J_r + eps I
+            from the cost's residuals (``MPCCFormulation.gauss_newton_residuals``), convex by construction.
+        gauss_newton_regularisation: eps of the Gauss-Newton Hessian (scaled units) [-].
+        sqp_convexify: how ``sqp`` makes the QP convex: ``"regularize"`` -- CasADi ``sqpmethod``, one
+            identity shift of the whole Hessian from its Gershgorin bound; ``"stage-clip"`` /
+            ``"stage-reflect"`` -- lmpcc's stage-structured SQP (:mod:`lmpcc.control.sqp`, HPIPM only),
+            each stage block's eigenvalues clipped at / mirrored to at least ``sqp_convexify_margin``.
+        sqp_convexify_margin: smallest eigenvalue of a convexified stage block (scaled units) [-].
+        sqp_line_search: the stage-wise SQP's step-halvings on the l1 merit function per iteration; 0 takes
+            full steps (the classical real-time iteration) [-].
         sqp_tol_pr: sqpmethod stops once the constraint violation (inf-norm, scaled units) is below this
             and the dual infeasibility below ``sqp_tol_du`` [-].
         sqp_tol_du: see ``sqp_tol_pr``; the fast path sets it huge so that only feasibility decides [-].
@@ -163,6 +176,10 @@ class SolverParams:
     hpipm_tol: float | None = None
     hpipm_iter_max: int = 100
     sqp_hessian: str = "exact"
+    gauss_newton_regularisation: float = 1e-4
+    sqp_convexify: str = "regularize"
+    sqp_convexify_margin: float = 1e-4
+    sqp_line_search: int = 4
     sqp_tol_pr: float = 1e-6
     sqp_tol_du: float = 1e-6
     sqp_min_iter: int = 0
@@ -196,10 +213,22 @@ class SolverParams:
             raise ValueError(
                 f"{o}.hpipm_mode = {self.hpipm_mode!r} is invalid: allowed {', '.join(HPIPM_MODES)}"
             )
-        if self.sqp_hessian not in ("objective", "exact"):
+        if self.sqp_hessian not in SQP_HESSIANS:
             raise ValueError(
-                f"{o}.sqp_hessian = {self.sqp_hessian!r} is invalid: allowed 'objective', 'exact'"
+                f"{o}.sqp_hessian = {self.sqp_hessian!r} is invalid: allowed {', '.join(map(repr, SQP_HESSIANS))}"
             )
+        if self.sqp_convexify not in SQP_CONVEXIFY:
+            raise ValueError(
+                f"{o}.sqp_convexify = {self.sqp_convexify!r} is invalid: allowed {', '.join(map(repr, SQP_CONVEXIFY))}"
+            )
+        if self.sqp_convexify != "regularize" and (self.name != "sqp" or self.qpsol != "hpipm"):
+            raise ValueError(
+                f"{o}.sqp_convexify = {self.sqp_convexify!r} is invalid for name = {self.name!r}, qpsol = "
+                f"{self.qpsol!r}: the stage-wise SQP needs name = 'sqp' and qpsol = 'hpipm'"
+            )
+        check_range(o, "sqp_convexify_margin", self.sqp_convexify_margin, 0.0, 1e6)
+        _check_int(o, "sqp_line_search", self.sqp_line_search, 0, 30)
+        check_range(o, "gauss_newton_regularisation", self.gauss_newton_regularisation, 0.0, 1e6, low_open=False)
         _check_int(o, "max_iter", self.max_iter, 0, 100000)
         _check_int(o, "hpipm_iter_max", self.hpipm_iter_max, 1, 10000)
         if self.hpipm_tol is not None:

@@ -20,6 +20,7 @@ import casadi as ca
 import numpy as np
 
 from lmpcc.control.params import SolverParams
+from lmpcc.control.sqp import CONVEXIFY, StageSQP
 
 __all__ = ["NLPSolver", "SolveOutput"]
 
@@ -75,6 +76,7 @@ class NLPSolver:
         params: SolverParams,
         structure: dict[str, Any] | None = None,
         curvature_rows: np.ndarray | None = None,
+        residuals: Any = None,
     ) -> None:
         if not isinstance(params, SolverParams):
             raise ValueError(f"NLPSolver: params = {params!r} is invalid: expected SolverParams")
@@ -84,7 +86,19 @@ class NLPSolver:
         self._g = ca.Function("g", [nlp["x"], nlp["p"]], [nlp["g"]])
         self.name = params.name
         self._nlp = nlp
+        self._residuals = residuals
+        if params.name == "sqp" and params.sqp_hessian == "gauss-newton" and residuals is None:
+            raise ValueError("SolverParams.sqp_hessian = 'gauss-newton' needs the cost's residuals (NLPSolver residuals=)")
         self._curvature = None if curvature_rows is None or bool(np.all(curvature_rows)) else np.asarray(curvature_rows, bool)
+        self.stage_sqp: StageSQP | None = None
+        if params.name == "sqp" and params.sqp_convexify in CONVEXIFY:
+            # lmpcc's own SQP loop (lmpcc.control.sqp): stage-wise convexification
+            if structure is None:
+                raise ValueError(f"SolverParams.sqp_convexify = {params.sqp_convexify!r} needs the OCP structure (N, nx, nu, ng)")
+            self.options = {"qpsol": "hpipm", "qpsol_options": {"hpipm": self._hpipm_options()}}
+            self.solver = None
+            self.stage_sqp = self._stage_sqp(structure)
+            return
         self.options = self._options(structure)  # as given to nlpsol (inspection, tests)
         self.solver = ca.nlpsol("mpcc_" + params.name, self._plugin(), nlp, self.options)
         from lmpcc.control.fastcall import BufferedCall
@@ -96,8 +110,50 @@ class NLPSolver:
 
     def _evaluate(self, args: dict[str, Any]) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         """One solver call on numpy arguments by name (omitted ones: CasADi's defaults); (solution, stats)."""
+        if self.stage_sqp is not None:
+            sol = self.stage_sqp(args["x0"], args["p"], args["lbx"], args["ubx"], args.get("lam_x0"), args.get("lam_g0"))
+            return sol, self.stage_sqp.stats()
         out = self._call(*(args.get(n) for n in self._in_names))
         return dict(zip(self._out_names, out)), self._call.stats()
+
+    def _hpipm_options(self) -> dict[str, Any]:
+        p = self.params
+        opts: dict[str, Any] = {"warm_start": 0, "mode": p.hpipm_mode, "iter_max": p.hpipm_iter_max}
+        if p.hpipm_tol is not None:
+            # stationarity to tol, the equality, inequality and complementarity residuals a tenth of it
+            opts.update({"res_g_max": p.hpipm_tol, "res_b_max": 0.1 * p.hpipm_tol,
+                         "res_d_max": 0.1 * p.hpipm_tol, "res_m_max": 0.1 * p.hpipm_tol})
+        return opts
+
+    def _stage_sqp(self, structure: dict[str, Any]) -> StageSQP:
+        """:class:`lmpcc.control.sqp.StageSQP` on this NLP with the Hessian of ``sqp_hessian``."""
+        p = self.params
+        hess, lam_f, lam_g = self._hessian_expression(p.sqp_hessian)
+        compile_fn = None
+        if p.codegen:
+            from lmpcc.control.codegen import compile_function
+
+            def compile_fn(fn: ca.Function) -> ca.Function:
+                return compile_function(fn, p.codegen_flags)
+
+        return StageSQP(
+            self._nlp, hess, lam_f, lam_g, self.lbg, self.ubg, structure,
+            convexify=p.sqp_convexify, margin=p.sqp_convexify_margin, qp_options=self._hpipm_options(),
+            max_iter=p.max_iter, min_iter=p.sqp_min_iter, tol_pr=p.sqp_tol_pr, tol_du=p.sqp_tol_du,
+            max_ls=p.sqp_line_search, compile=compile_fn,
+        )
+
+    def _hessian_expression(self, kind: str) -> tuple[Any, Any, Any]:
+        """(H, lam_f, lam_g) SX: ``"exact"`` -- the Hessian of lam_f f + lam_g^T g over the kept rows
+        (``curvature_rows``); ``"objective"`` and ``"gauss-newton"``: :meth:`_approximate_hessian`."""
+        if kind != "exact":
+            return self._approx_expr(kind)
+        w, g = self._nlp["x"], self._nlp["g"]
+        lam_f = ca.SX.sym("lam_f")
+        lam_g = ca.SX.sym("lam_g", g.shape[0])
+        keep = list(range(g.shape[0])) if self._curvature is None else np.flatnonzero(self._curvature).tolist()
+        lag = lam_f * self._nlp["f"] + ca.dot(lam_g[keep], g[keep])
+        return ca.hessian(lag, w)[0], lam_f, lam_g
 
     def _plugin(self) -> str:
         return {"ipopt": "ipopt", "sqp": "sqpmethod", "fatrop": "fatrop"}[self.params.name]
@@ -107,17 +163,36 @@ class NLPSolver:
         mask), in the layout the back-end takes; None when ``masked_only`` and there is no mask."""
         if self._curvature is None and masked_only:
             return None
-        w, par, g = self._nlp["x"], self._nlp["p"], self._nlp["g"]
-        lam_f = ca.SX.sym("lam_f")
-        lam_g = ca.SX.sym("lam_g", g.shape[0])
-        keep = list(range(g.shape[0])) if self._curvature is None else np.flatnonzero(self._curvature).tolist()
-        lag = lam_f * self._nlp["f"] + ca.dot(lam_g[keep], g[keep])
-        hess = ca.hessian(lag, w)[0]
+        w, par = self._nlp["x"], self._nlp["p"]
+        hess, lam_f, lam_g = self._hessian_expression("exact")
         if self.params.name == "ipopt":  # IPOPT takes the upper triangle
             return ca.Function(
                 "nlp_hess_l", [w, par, lam_f, lam_g], [ca.triu(hess)], ["x", "p", "lam_f", "lam_g"],
                 ["triu_hess_gamma_x_x"],
             )
+        return ca.Function(
+            "nlp_hess_l", [w, par, lam_f, lam_g], [hess], ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"]
+        )
+
+    def _approx_expr(self, kind: str) -> tuple[Any, Any, Any]:
+        """(H, lam_f, lam_g) of a Hessian approximation: ``"objective"`` -- lam_f times the exact Hessian of
+        f; ``"gauss-newton"`` -- lam_f (2 J_r^T J_r + eps I), J_r the Jacobian of the cost residuals
+        (``residuals``) and eps = ``gauss_newton_regularisation``: no constraint curvature (the
+        multiplier-weighted second derivatives of the dynamics and of the soft constraints), so the QP is
+        convex at any iterate."""
+        w = self._nlp["x"]
+        lam_f = ca.SX.sym("lam_f")
+        lam_g = ca.SX.sym("lam_g", self._nlp["g"].shape[0])
+        if kind == "objective":
+            return lam_f * ca.hessian(self._nlp["f"], w)[0], lam_f, lam_g
+        jr = ca.jacobian(self._residuals, w)
+        eps = self.params.gauss_newton_regularisation
+        return lam_f * (2.0 * ca.mtimes(jr.T, jr) + eps * ca.SX.eye(w.shape[0])), lam_f, lam_g
+
+    def _approximate_hessian(self, kind: str) -> ca.Function:
+        """:meth:`_approx_expr` as the ``hess_lag`` function sqpmethod takes."""
+        hess, lam_f, lam_g = self._approx_expr(kind)
+        w, par = self._nlp["x"], self._nlp["p"]
         return ca.Function(
             "nlp_hess_l", [w, par, lam_f, lam_g], [hess], ["x", "p", "lam_f", "lam_g"], ["hess_gamma_x_x"]
         )
@@ -189,24 +264,14 @@ class NLPSolver:
                 if structure is None:
                     raise ValueError("SolverParams.qpsol = 'hpipm' needs the OCP structure (N, nx, nu, ng)")
                 qp_opts.update(structure)
-                qp_opts["hpipm"] = {"warm_start": 0, "mode": p.hpipm_mode, "iter_max": p.hpipm_iter_max}
-                if p.hpipm_tol is not None:
-                    # stationarity to tol, the equality, inequality and complementarity residuals a tenth of it
-                    qp_opts["hpipm"].update({"res_g_max": p.hpipm_tol, "res_b_max": 0.1 * p.hpipm_tol,
-                                             "res_d_max": 0.1 * p.hpipm_tol, "res_m_max": 0.1 * p.hpipm_tol})
+                qp_opts["hpipm"] = self._hpipm_options()
             extra: dict[str, Any] = {}
-            if p.sqp_hessian == "objective":
-                w, par = self._nlp["x"], self._nlp["p"]
-                lam_f = ca.SX.sym("lam_f")
-                lam_g = ca.SX.sym("lam_g", self._nlp["g"].shape[0])
-                hess = lam_f * ca.hessian(self._nlp["f"], w)[0]
-                extra["hess_lag"] = ca.Function(
-                    "nlp_hess_l",
-                    [w, par, lam_f, lam_g],
-                    [hess],
-                    ["x", "p", "lam_f", "lam_g"],
-                    ["hess_gamma_x_x"],
-                )
+            if p.sqp_hessian in ("objective", "gauss-newton"):
+                extra["hess_lag"] = self._approximate_hessian(p.sqp_hessian)
+            if p.sqp_hessian == "gauss-newton":
+                # 2 J^T J + eps I is positive definite by construction: sqpmethod's Gershgorin-based
+                # regularisation would only add a needless shift to a PSD matrix that is not diagonally dominant
+                extra["convexify_strategy"] = "none"
             opts = {
                 **common,
                 **extra,
@@ -214,7 +279,7 @@ class NLPSolver:
                 "qpsol_options": qp_opts,
                 "max_iter": p.max_iter,
                 "hessian_approximation": "exact",
-                "convexify_strategy": "regularize",
+                "convexify_strategy": extra.pop("convexify_strategy", "regularize"),
                 "convexify_margin": 1e-6,
                 "print_header": False,
                 "print_iteration": p.print_level > 0,

@@ -1,0 +1,234 @@
+"""A real-time SQP on the OCP's stage structure: stage-wise convexified exact Hessian, HPIPM, l1 merit.
+
+CasADi's ``sqpmethod`` makes the Hessian of the Lagrangian positive definite by adding one multiple of the
+identity to the whole matrix, sized from its Gershgorin bound. When the soft obstacle and road-edge
+constraints carry large multipliers (a plan that cannot meet them, e.g. the return after the second
+obstacle of DLC-CA at 69 km/h), the multiplier-weighted curvature of the dynamics makes a few stage blocks
+strongly indefinite (measured: smallest eigenvalue -5.5e4 against a largest of 2e4, scaled units), and the
+shift then damps *every* direction: the QP step becomes a short gradient step (|d| 0.07 against 8 with a
+stage-wise correction) and the real-time iteration stops improving its plan for many steps. Its
+eigenvalue strategies fail on this NLP (status lost after the first iteration, CasADi 3.8).
+
+:class:`StageSQP` convexifies block by block instead. The Lagrangian of an OCP whose stages are coupled
+only through the dynamics gap has a block-diagonal Hessian, one dense block per stage ``[x_k, u_k, s_k]``
+and one for ``x_N``. A block whose Gershgorin bound is above ``-shift_limit`` is shifted by that bound
+(cheap, and tiny where the block is nearly positive); any other block is eigen-decomposed and its
+eigenvalues clipped at ``margin`` (``"stage-clip"``) or mirrored (``"stage-reflect"``, |lambda|, at least
+``margin``). Each iteration then solves the QP
+
+    min_d 1/2 d^T H d + grad_f^T d   s.t.  lbg - g <= J d <= ubg - g,  lbw - w <= d <= ubw - w
+
+with HPIPM and takes the step with an Armijo backtracking line search on the l1 merit function
+phi(w) = f(w) + mu |viol(g(w))|_1, mu >= 1.1 max |lambda_QP| (kept across calls, so that the penalty does
+not oscillate between steps). Multipliers move with the step: lambda += alpha (lambda_QP - lambda).
+
+It stops when the constraint violation is below ``tol_pr`` and the dual infeasibility
+|grad_f + J^T lambda_g + lambda_x|_inf below ``tol_du`` (after ``min_iter`` iterations), or at ``max_iter``
+with status ``"Maximum_Iterations_Exceeded"`` -- the statuses and statistics of ``sqpmethod``, so that
+:class:`lmpcc.control.solvers.NLPSolver` treats both alike.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from lmpcc.control.fastcall import BufferedCall
+
+__all__ = ["CONVEXIFY", "StageSQP"]
+
+CONVEXIFY = ("stage-clip", "stage-reflect")
+"""Stage-wise convexification strategies of :class:`StageSQP`."""
+
+
+class StageSQP:
+    """The SQP of the module docstring for an NLP with the OCP block structure ``structure``.
+
+    Args:
+        nlp: ``{"x", "p", "f", "g"}`` SX expressions, variables ordered stage by stage.
+        hessian: the SX Hessian of the Lagrangian in (x, p, lam_f, lam_g) (the solver's masked one).
+        lam_f, lam_g: its multiplier symbols.
+        lbg, ubg: constraint bounds.
+        structure: ``{"N", "nx", "nu", "ng"}`` per stage (as HPIPM takes it); the stage blocks of the
+            Hessian are ``nx[k] + nu[k]`` wide.
+        convexify: ``"stage-clip"`` or ``"stage-reflect"``.
+        margin: smallest eigenvalue after convexification (scaled units).
+        shift_limit: blocks with a Gershgorin bound above ``-shift_limit`` are shifted, not decomposed.
+        qp_options: HPIPM options (``{"mode", "iter_max", ...}``).
+        max_iter, min_iter, tol_pr, tol_du: iteration limits and stopping tolerances.
+        max_ls: line-search halvings per iteration; the last trial step is taken when none is accepted.
+        compile: a function ``ca.Function -> ca.Function`` (e.g. compiled C) applied to the derivative
+            functions; None evaluates them in CasADi's virtual machine.
+    """
+
+    def __init__(
+        self,
+        nlp: dict[str, Any],
+        hessian: Any,
+        lam_f: Any,
+        lam_g: Any,
+        lbg: np.ndarray,
+        ubg: np.ndarray,
+        structure: dict[str, Any],
+        *,
+        convexify: str = "stage-clip",
+        margin: float = 1e-4,
+        shift_limit: float = 1e-2,
+        qp_options: dict[str, Any] | None = None,
+        max_iter: int = 3,
+        min_iter: int = 1,
+        tol_pr: float = 1e-6,
+        tol_du: float = 1e-6,
+        max_ls: int = 4,
+        compile: Any = None,
+        reset_penalty: bool = True,
+    ) -> None:
+        if convexify not in CONVEXIFY:
+            raise ValueError(f"StageSQP: convexify = {convexify!r} is invalid: allowed {', '.join(CONVEXIFY)}")
+        w, par, f, g = nlp["x"], nlp["p"], nlp["f"], nlp["g"]
+        n = int(w.shape[0])
+        sizes = [int(a) + int(b) for a, b in zip(structure["nx"], structure["nu"])]
+        if sum(sizes) != n:
+            raise ValueError(f"StageSQP: structure blocks sum to {sum(sizes)} variables, the NLP has {n}")
+        self.n, self.sizes = n, sizes
+        self.lbg, self.ubg = np.asarray(lbg, float), np.asarray(ubg, float)
+        self.convexify, self.margin, self.shift_limit = convexify, float(margin), float(shift_limit)
+        self.max_iter, self.min_iter = int(max_iter), int(min_iter)
+        self.tol_pr, self.tol_du, self.max_ls = float(tol_pr), float(tol_du), int(max_ls)
+        self.reset_penalty = bool(reset_penalty)
+        block_sp = ca.diagcat(*[ca.Sparsity.dense(s, s) for s in sizes])
+        compile = compile or (lambda fn: fn)
+        hess_fn = ca.Function("sqp_hess", [w, par, lam_f, lam_g], [ca.project(ca.SX(hessian), block_sp)])
+        jac = ca.jacobian(g, w)
+        jac_fn = ca.Function("sqp_jac_fg", [w, par], [f, ca.gradient(f, w), g, jac])
+        fg_fn = ca.Function("sqp_fg", [w, par], [f, g])
+        self._hess = BufferedCall(compile(hess_fn), nonzeros=True)
+        self._jac = BufferedCall(compile(jac_fn), nonzeros=True)
+        self._fg = BufferedCall(compile(fg_fn))
+        rows, cols = jac.sparsity().get_triplet()
+        self._jrows, self._jcols = np.asarray(rows, np.int64), np.asarray(cols, np.int64)
+        # the block-diagonal pattern stores each block's n_b^2 entries contiguously (column-major)
+        offsets = np.concatenate([[0], np.cumsum([s * s for s in sizes])])
+        # runs of equal consecutive block sizes: (first nonzero, number of blocks, block size)
+        self._groups: list[tuple[int, int, int]] = []
+        for b, s in enumerate(sizes):
+            if self._groups and self._groups[-1][2] == s:
+                lo, nb, _ = self._groups[-1]
+                self._groups[-1] = (lo, nb + 1, s)
+            else:
+                self._groups.append((int(offsets[b]), 1, s))
+        opts = {"error_on_fail": False, **{k: structure[k] for k in ("N", "nx", "nu", "ng")},
+                "hpipm": dict(qp_options or {})}
+        self.qp = ca.conic("sqp_qp", "hpipm", {"h": block_sp, "a": jac.sparsity()}, opts)
+        self._qp = BufferedCall(self.qp, nonzeros=True, rebind=True)
+        self._qp_in = list(self.qp.name_in())
+        self._mu = 0.0
+        self._stats: dict[str, Any] = {}
+
+    # ------------------------------------------------------------------------------------------------
+    def _convexified(self, hnz: np.ndarray) -> tuple[np.ndarray, int]:
+        """The Hessian nonzeros with every stage block made positive definite (module docstring), and the
+        number of blocks that needed an eigen-decomposition. The N equal stage blocks are handled as one
+        (N, n, n) array (a Python loop over them cost 0.6 ms per iteration)."""
+        out = hnz.copy()
+        decomposed = 0
+        for lo, nb, s in self._groups:
+            B = out[lo : lo + nb * s * s].reshape(nb, s, s)  # a view: column- or row-major alike (symmetric)
+            d = np.diagonal(B, axis1=1, axis2=2)
+            gersh = d - (np.abs(B).sum(axis=2) - np.abs(d))
+            low = gersh.min(axis=1)
+            shift = (low < self.margin) & (low >= -self.shift_limit)
+            if shift.any():
+                idx = np.flatnonzero(shift)
+                B[idx[:, None], np.arange(s), np.arange(s)] += (self.margin - low[idx])[:, None]
+            dec = np.flatnonzero(low < -self.shift_limit)
+            if dec.size:
+                ev, V = np.linalg.eigh(0.5 * (B[dec] + B[dec].transpose(0, 2, 1)))
+                ev = np.maximum(ev, self.margin) if self.convexify == "stage-clip" else np.maximum(np.abs(ev), self.margin)
+                B[dec] = (V * ev[:, None, :]) @ V.transpose(0, 2, 1)
+                decomposed += int(dec.size)
+        return out, decomposed
+
+    def _violation(self, g: np.ndarray) -> np.ndarray:
+        return np.maximum(self.lbg - g, 0.0) + np.maximum(g - self.ubg, 0.0)
+
+    def __call__(self, x0: np.ndarray, p: np.ndarray, lbx: np.ndarray, ubx: np.ndarray,
+                 lam_x0: np.ndarray | None = None, lam_g0: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """Iterate from ``x0`` (and multipliers); the ``nlpsol`` outputs ``x, f, g, lam_x, lam_g``.
+        :meth:`stats` describes the call."""
+        lbx, ubx = np.asarray(lbx, float).reshape(-1), np.asarray(ubx, float).reshape(-1)
+        w = np.clip(np.asarray(x0, float).reshape(-1), lbx, ubx)
+        p = np.asarray(p, float).reshape(-1)
+        lam_g = np.zeros(self.lbg.size) if lam_g0 is None else np.asarray(lam_g0, float).reshape(-1).copy()
+        lam_x = np.zeros(self.n) if lam_x0 is None else np.asarray(lam_x0, float).reshape(-1).copy()
+        status, it, n_qp, n_ls, n_dec = "Maximum_Iterations_Exceeded", 0, 0, 0, 0
+        if self.reset_penalty:
+            self._mu = 0.0
+        trace: list[dict[str, float]] = []
+        while True:
+            f, gf, g, jnz = self._jac(w, p)
+            f = float(f[0])
+            viol = self._violation(g)
+            inf_pr = max(float(viol.max(initial=0.0)), float(np.max(np.maximum(lbx - w, 0) + np.maximum(w - ubx, 0), initial=0.0)))
+            grad_l = gf + np.bincount(self._jcols, weights=jnz * lam_g[self._jrows], minlength=self.n) + lam_x
+            inf_du = float(np.abs(grad_l).max(initial=0.0))
+            trace.append({"f": f, "inf_pr": inf_pr, "inf_du": inf_du})
+            if not (np.isfinite(f) and np.isfinite(inf_pr)):
+                status = "Non_Finite_Values"
+                break
+            if it >= self.min_iter and inf_pr <= self.tol_pr and inf_du <= self.tol_du:
+                status = "Solve_Succeeded"
+                break
+            if it >= self.max_iter:
+                status = "Maximum_Iterations_Exceeded"
+                break
+            (hnz,) = self._hess(w, p, 1.0, lam_g)
+            hnz, dec = self._convexified(hnz)
+            n_dec += dec
+            args = {"h": hnz, "g": gf, "a": jnz, "lba": self.lbg - g, "uba": self.ubg - g,
+                    "lbx": lbx - w, "ubx": ubx - w}
+            d, _, lam_a_qp, lam_x_qp = self._qp(*(args.get(k) for k in self._qp_in))
+            n_qp += 1
+            if not np.all(np.isfinite(d)):
+                status = "QP_Failed"
+                break
+            # l1 merit: the penalty must exceed the QP's multipliers for d to be a descent direction
+            self._mu = max(self._mu, 1.1 * float(np.abs(lam_a_qp).max(initial=0.0)))
+            v1 = float(viol.sum())
+            phi0 = f + self._mu * v1
+            slope = float(gf @ d) - self._mu * v1
+            alpha, best = 1.0, (np.inf, 1.0)
+            for trial in range(self.max_ls + 1):
+                f1, g1 = self._fg(w + alpha * d, p)
+                n_ls += 1
+                phi1 = float(f1[0]) + self._mu * float(self._violation(g1).sum())
+                if phi1 <= phi0 + 1e-4 * alpha * min(slope, 0.0):
+                    best = (phi1, alpha)
+                    break
+                best = min(best, (phi1, alpha))
+                alpha *= 0.5
+            # no trial accepted: the one with the lowest merit (the step is still a descent direction
+            # of the QP model; the next iteration or step continues from there)
+            alpha = best[1]
+            trace[-1].update({"step": float(np.abs(d).max(initial=0.0)), "alpha": alpha})
+            w = np.clip(w + alpha * d, lbx, ubx)
+            lam_g += alpha * (lam_a_qp - lam_g)
+            lam_x += alpha * (lam_x_qp - lam_x)
+            it += 1
+        self._stats = {
+            "iter_count": it, "return_status": status, "success": status == "Solve_Succeeded",
+            "n_call_QP": n_qp, "n_call_linesearch": n_ls, "blocks_decomposed": n_dec,
+            "inf_pr": inf_pr, "inf_du": inf_du, "merit_penalty": self._mu, "iterations": trace,
+        }
+        return {"x": w, "f": np.array([f]), "g": g, "lam_x": lam_x, "lam_g": lam_g, "lam_p": np.zeros(p.size)}
+
+    def stats(self) -> dict[str, Any]:
+        """Statistics of the last call (``sqpmethod``'s keys ``iter_count``, ``return_status``, ``success``,
+        plus the QP and line-search counts and the blocks eigen-decomposed)."""
+        return dict(self._stats)
+
+    def reset(self) -> None:
+        """Forget the merit penalty (a new run)."""
+        self._mu = 0.0
