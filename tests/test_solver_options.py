@@ -33,7 +33,7 @@ def test_compiled_derivatives_give_the_same_closed_loop(solver, tmp_path, monkey
     ref = _loop(solver, False)
     cg = _loop(solver, True)
     assert sorted(p.name.split("-")[0] for p in tmp_path.glob("*.so")) == (
-        ["nlp_hess_l", "nlp_jac_fg"] if solver == "rti" else ["nlp_grad_f", "nlp_hess_l", "nlp_jac_g"]
+        ["sqp_fg", "sqp_hess", "sqp_jac_fg"] if solver == "rti" else ["nlp_grad_f", "nlp_hess_l", "nlp_jac_g"]
     )
     cols = ["cmd_delta", "cmd_fx_front", "cmd_fx_rear", "true_X", "true_Y", "true_vy", "true_r", "iterations"]
     np.testing.assert_allclose(cg[cols].to_numpy(float), ref[cols].to_numpy(float), rtol=1e-9, atol=1e-9)

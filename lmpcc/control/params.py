@@ -286,6 +286,7 @@ class SolverParams:
             "sqp_max_infeasibility": 0.1,
             "event_calls": 1,
             "event_steps": 10,
+            "sqp_convexify": "stage-reflect",
         }
         opts.update(kwargs)
         return cls(**opts)

@@ -1,0 +1,140 @@
+"""lmpcc's stage-structured SQP (lmpcc.control.sqp): stage-wise convexification, convergence to IPOPT's
+solution on a nonconvex OCP, the RTI fast path on it, and the Gauss-Newton residuals of the MPCC cost."""
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from lmpcc.control.fastcall import BufferedCall
+from lmpcc.control.params import MPCCParams, SolverParams
+from lmpcc.control.solvers import NLPSolver
+from lmpcc.control.sqp import StageSQP
+
+
+def _pendulum_ocp(N: int = 8):
+    """A swing-up-like OCP in the MPCC's layout: w = [x_0, u_0, ..., x_{N-1}, u_{N-1}, x_N], constraints
+    [gap_0, x_0 - x_meas, h_0, gap_1, h_1, ...]; nonconvex dynamics (sin) and a soft-free path bound."""
+    nx, nu, ts = 2, 1, 0.2
+    P = ca.SX.sym("p", 2)
+    X = [ca.SX.sym(f"x{k}", nx) for k in range(N + 1)]
+    U = [ca.SX.sym(f"u{k}", nu) for k in range(N)]
+    w, g, lbg, ubg, f = [], [], [], [], 0
+    for k in range(N):
+        w += [X[k], U[k]]
+        th, om = X[k][0], X[k][1]
+        nxt = ca.vertcat(th + ts * om, om + ts * (-9.81 * ca.sin(th) + U[k][0]))
+        g.append(X[k + 1] - nxt)
+        lbg += [0, 0]
+        ubg += [0, 0]
+        if k == 0:
+            g.append(X[0] - P)
+            lbg += [0, 0]
+            ubg += [0, 0]
+        g.append(om * ca.cos(th))  # a nonconvex path constraint
+        lbg.append(-2.0)
+        ubg.append(2.0)
+        f += (th - 1.2) ** 2 + 0.1 * om**2 + 0.01 * U[k][0] ** 2
+    w.append(X[N])
+    f += 10 * (X[N][0] - 1.2) ** 2
+    nlp = {"x": ca.vertcat(*w), "p": P, "f": f, "g": ca.vertcat(*g)}
+    structure = {"N": N, "nx": [nx] * (N + 1), "nu": [nu] * N + [0], "ng": [nx + 1] + [1] * (N - 1) + [0]}
+    n = nx * (N + 1) + nu * N
+    lbw, ubw = np.full(n, -np.inf), np.full(n, np.inf)
+    lbw[nx::nx + nu][:N], ubw[nx::nx + nu][:N] = -6.0, 6.0
+    return nlp, np.array(lbg, float), np.array(ubg, float), structure, lbw, ubw
+
+
+@pytest.mark.parametrize("convexify", ["stage-clip", "stage-reflect"])
+def test_stage_sqp_converges_to_ipopts_solution(convexify):
+    nlp, lbg, ubg, structure, lbw, ubw = _pendulum_ocp()
+    p = np.array([0.3, 0.0])
+    w0 = np.zeros(nlp["x"].shape[0])
+    ref = NLPSolver(nlp, lbg, ubg, SolverParams(name="ipopt", tol=1e-10, acceptable_tol=1e-10)).solve(w0, p, lbw, ubw)
+    params = SolverParams(name="sqp", qpsol="hpipm", sqp_convexify=convexify, max_iter=100,
+                          sqp_tol_pr=1e-9, sqp_tol_du=1e-7, hpipm_mode="robust", hpipm_tol=1e-10)
+    solver = NLPSolver(nlp, lbg, ubg, params, structure)
+    out = solver.solve(w0, p, lbw, ubw)
+    assert ref.success and out.success, out.status
+    np.testing.assert_allclose(out.w, ref.w, atol=1e-5)
+    np.testing.assert_allclose(out.cost, ref.cost, rtol=1e-7)
+    # the constraint multipliers are the Lagrangian's (CasADi's sign convention), as IPOPT's
+    np.testing.assert_allclose(out.lam_g, ref.lam_g, atol=1e-4)
+    st = solver.stage_sqp.stats()
+    assert st["return_status"] == "Solve_Succeeded" and st["iterations"][-1]["inf_du"] <= 1e-7
+
+
+def test_stage_convexification_makes_each_block_positive_and_leaves_positive_blocks_alone():
+    nlp, lbg, ubg, structure, _, _ = _pendulum_ocp(N=3)
+    sqp = StageSQP(nlp, ca.hessian(nlp["f"], nlp["x"])[0], ca.SX.sym("lf"), ca.SX.sym("lg", lbg.size), lbg, ubg,
+                   structure, convexify="stage-reflect", margin=1e-3)
+    rng = np.random.default_rng(0)
+    blocks = []
+    for s in sqp.sizes:
+        A = rng.normal(size=(s, s))
+        blocks.append(A @ A.T + 5 * np.eye(s))  # strongly positive: untouched
+    blocks[1] = np.array([[-4.0, 1.0, 0.0], [1.0, 2.0, 0.0], [0.0, 0.0, -1e-3]])  # indefinite
+    hnz = np.concatenate([b.reshape(-1, order="F") for b in blocks])
+    out, decomposed = sqp._convexified(hnz)
+    got = np.split(out, np.cumsum([s * s for s in sqp.sizes])[:-1])
+    assert decomposed == 1
+    for b, (orig, new) in enumerate(zip(blocks, got)):
+        new = new.reshape(orig.shape, order="F")
+        if b == 1:
+            ev_orig, ev_new = np.linalg.eigvalsh(orig), np.linalg.eigvalsh(new)
+            # reflection: the magnitudes are kept, at least the margin
+            np.testing.assert_allclose(np.sort(ev_new), np.sort(np.maximum(np.abs(ev_orig), 1e-3)), atol=1e-12)
+        else:
+            np.testing.assert_array_equal(new, orig)
+
+
+def test_a_conic_buffer_is_rebound_for_every_call():
+    """HPIPM behind CasADi's buffer interface answers every later trigger with its first solution."""
+    H = ca.Sparsity.dense(2, 2)
+    qp = ca.conic("q", "qrqp", {"h": H, "a": ca.Sparsity(0, 2)}, {"print_iter": False, "print_header": False,
+                                                                  "print_info": False})
+    call = BufferedCall(qp, nonzeros=True, rebind=True)
+    names = list(qp.name_in())
+    x1 = call(*({"h": np.array([2.0, 0, 0, 2.0]), "g": np.array([-2.0, -4.0])}.get(n) for n in names))[0]
+    x2 = call(*({"h": np.array([2.0, 0, 0, 2.0]), "g": np.array([2.0, 4.0])}.get(n) for n in names))[0]
+    np.testing.assert_allclose(x1, [1.0, 2.0], atol=1e-9)
+    np.testing.assert_allclose(x2, [-1.0, -2.0], atol=1e-9)
+
+
+def test_stage_options_are_validated():
+    with pytest.raises(ValueError, match=r"sqp_convexify = 'eigen' is invalid: allowed 'regularize', 'stage-clip'"):
+        SolverParams(name="sqp", qpsol="hpipm", sqp_convexify="eigen")
+    with pytest.raises(ValueError, match=r"sqp_convexify = 'stage-clip' is invalid for name = 'ipopt'"):
+        SolverParams(name="ipopt", sqp_convexify="stage-clip")
+    with pytest.raises(ValueError, match=r"sqp_line_search = -1 is invalid"):
+        SolverParams.rti(sqp_line_search=-1)
+    with pytest.raises(ValueError, match=r"sqp_hessian = 'bfgs' is invalid"):
+        SolverParams(sqp_hessian="bfgs")
+    assert SolverParams.rti().sqp_convexify == "stage-reflect"
+
+
+def test_gauss_newton_residuals_reproduce_the_least_squares_cost():
+    """f = |r|^2 + the linear slack and variance terms, at any w and p (the Gauss-Newton Hessian's source)."""
+    from lmpcc.control.mpcc import MPCCFormulation
+    from lmpcc.control.path import ReferencePath
+    from lmpcc.experiments.simulate import make_plant
+    from lmpcc.scenarios import get_scenario
+    from lmpcc.vehicle.single_track import SingleTrack
+
+    plant = make_plant("highfidelity", seed=0)
+    sc = get_scenario("dlc-ca", 60 / 3.6, plant.params)
+    ref = np.asarray(sc.reference, float)
+    path = ReferencePath(ref[:, 0], ref[:, 1])
+    form = MPCCFormulation(SingleTrack(plant.params, tyre="smooth"), path, MPCCParams(horizon=6, n_prob=4, max_obstacles=2))
+    nlp = form.nlp
+    r = ca.Function("r", [nlp["x"], nlp["p"]], [ca.sumsqr(form.gauss_newton_residuals)])
+    f = ca.Function("f", [nlp["x"], nlp["p"]], [nlp["f"]])
+    from lmpcc.control.mpcc import WEIGHT_NAMES
+
+    assert not form.has_sigma
+    rng = np.random.default_rng(1)
+    for _ in range(3):
+        w = rng.normal(size=nlp["x"].shape[0])
+        p = np.abs(rng.normal(size=nlp["p"].shape[0]))  # weights and activations >= 0
+        # without the linear slack weight (and without Sigma states) the cost is all least squares
+        p[form.layout["weights"].start + WEIGHT_NAMES.index("slack_linear")] = 0.0
+        assert float(f(w, p)) == pytest.approx(float(r(w, p)), rel=1e-10)
