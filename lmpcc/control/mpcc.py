@@ -238,7 +238,10 @@ class MPCCFormulation:
         self.n_obs = params.max_obstacles
         self.n_edge = params.max_edges
         self.n_fc = 2 if params.friction_circle else 0
-        self.ns = self.n_obs + self.n_edge + self.n_fc
+        shared = params.edge_slack == "shared" or (params.edge_slack == "auto" and params.solver.stage_sqp)
+        self.n_es = min(self.n_edge, 1) if shared else self.n_edge
+        """Slacks of a stage's edge rows (``MPCCParams.edge_slack``)."""
+        self.ns = self.n_obs + self.n_es + self.n_fc
         self.n_lp = self.hook.n_params if self.hook is not None else 0
         self.has_sigma = bool(self.hook is not None and self.hook.n_var > 0 and params.n_prob > 0)
         self.nx = NX + (N_SIGMA if self.has_sigma else 0)
@@ -501,13 +504,13 @@ class MPCCFormulation:
             out.append((ca.vertcat(*rows) + s[j], np.zeros(len(rows)), np.full(len(rows), np.inf)))
         for e, pe in enumerate(scene["edges"]):
             rows, _ = self._edge_rows(x, pe)
-            out.append((ca.vertcat(*rows) + s[self.n_obs + e], np.zeros(2), np.full(2, np.inf)))
+            out.append((ca.vertcat(*rows) + s[self.n_obs + min(e, self.n_es - 1)], np.zeros(2), np.full(2, np.inf)))
         if self.n_fc:
             d, _ = self._learned(x[0:6], u3, scene["learned"])
             fyf, fyr = self._lateral_forces(x[0:6], u3, ax)
             if d is not None:
                 fyf, fyr = fyf + d[0], fyr + d[1]
-            sfc = s[self.n_obs + self.n_edge :]
+            sfc = s[self.n_obs + self.n_es :]
             out.append(
                 (
                     ca.vertcat(
@@ -532,12 +535,12 @@ class MPCCFormulation:
             r["v_theta"] = [(W["q_v_theta"], u[IVTHETA] - x[IVX])]
             r["fx"] = [(W["q_fx"], x[IFXF]), (W["q_fx"], x[IFXR])]
             if self.ns:
-                so, se = s[: self.n_obs], s[self.n_obs : self.n_obs + self.n_edge]
+                so, se = s[: self.n_obs], s[self.n_obs : self.n_obs + self.n_es]
                 fe = prm.edge_slack_factor
                 r["slack"] = [(W["slack_quadratic"], so[i]) for i in range(self.n_obs)]
-                r["slack"] += [(fe * W["slack_quadratic"], se[i]) for i in range(self.n_edge)]
+                r["slack"] += [(fe * W["slack_quadratic"], se[i]) for i in range(self.n_es)]
                 if self.n_fc:
-                    sfc = s[self.n_obs + self.n_edge :]
+                    sfc = s[self.n_obs + self.n_es :]
                     r["slack"] += [(W["friction_slack"], sfc[i]) for i in range(self.n_fc)]
         if k >= 1:
             if prm.path_model == "local":
@@ -560,7 +563,7 @@ class MPCCFormulation:
             name: sum((w * e**2 for w, e in pairs), 0) for name, pairs in self.stage_residuals(k, x, u, s, scene).items()
         }
         if u is not None and self.ns:
-            so, se = s[: self.n_obs], s[self.n_obs : self.n_obs + self.n_edge]
+            so, se = s[: self.n_obs], s[self.n_obs : self.n_obs + self.n_es]
             t["slack"] += W["slack_linear"] * (ca.sum1(so) + prm.edge_slack_factor * ca.sum1(se))
         if k >= 1 and self.has_sigma and k <= prm.n_prob:
             # paper eq. (2) penalises the variances sigma^2_vy = Sigma[0,0] and sigma^2_r = Sigma[1,1]

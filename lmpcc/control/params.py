@@ -35,6 +35,7 @@ PATH_MODELS = ("local", "global")
 QPSOLVERS = ("qrqp", "osqp", "hpipm")
 HPIPM_MODES = ("speed_abs", "speed", "balance", "robust")
 SQP_HESSIANS = ("exact", "objective", "gauss-newton")
+EDGE_SLACKS = ("auto", "per_slot", "shared")
 SQP_CONVEXIFY = ("regularize", "stage-clip", "stage-reflect")
 """``regularize``: CasADi sqpmethod's identity shift of the whole Hessian; ``stage-*``: lmpcc's own SQP
 (:mod:`lmpcc.control.sqp`) with stage-wise convexification."""
@@ -254,6 +255,11 @@ class SolverParams:
         _check_int(o, "event_calls", self.event_calls, 0, 100)
         _check_int(o, "event_steps", self.event_steps, 0, 100000)
 
+    @property
+    def stage_sqp(self) -> bool:
+        """The solver is lmpcc's stage-structured SQP (:mod:`lmpcc.control.sqp`)."""
+        return self.name == "sqp" and self.sqp_convexify != "regularize"
+
     @classmethod
     def rti(cls, qpsol: str = "hpipm", **kwargs) -> SolverParams:
         """The fast path: an adaptive real-time iteration. One SQP step (HPIPM, exact Hessian) from the
@@ -330,6 +336,14 @@ class MPCCParams:
         edge_decay: rate c in e_Edg = exp(-c d) [1/m].
         max_obstacles: obstacle slots in the NLP (unused slots are switched off) [-].
         max_edges: road-edge slots per stage in the NLP [-].
+        edge_slack: the slacks of a stage's road-edge rows: ``"per_slot"`` -- one per edge slot (penalises
+            the sum of the violations); ``"shared"`` -- one for all slots of the stage (penalises the largest
+            violation; on a road one edge is violated at a time, so the two agree there); ``"auto"`` --
+            shared with the stage-wise SQP of the fast path (``SolverParams.sqp_convexify = "stage-*"``),
+            per slot otherwise. The slacks are controls of the QP, and HPIPM's Riccati recursion costs
+            O(N (n_x + n_u)^3): with the 6 edge slots, sharing takes n_u from 14 to 9 (4 inputs, 2
+            obstacle, 1 edge, 2 friction-circle slacks) and roughly halves the QP time (measured in
+            ``benchmarks/lmpcc.py``).
         ttc_threshold: TTC at which the prioritisation lambda = 0.5 [s].
         ttc_scale: width of the sigmoid in lambda [s].
         con_reduction: q_con,eff = q_con (1 - con_reduction lambda) [-].
@@ -393,11 +407,14 @@ class MPCCParams:
     sigma_jacobian: str = "linear_rk4"
     sigma_dynamics: str = "affine"
     edge_slack_factor: float = 1.0
+    edge_slack: str = "auto"
     weights: MPCCWeights = field(default_factory=MPCCWeights)
     solver: SolverParams = field(default_factory=SolverParams)
 
     def __post_init__(self) -> None:
         o = type(self).__name__
+        if self.edge_slack not in EDGE_SLACKS:
+            raise ValueError(f"{o}.edge_slack = {self.edge_slack!r} is invalid: allowed {', '.join(map(repr, EDGE_SLACKS))}")
         _check_int(o, "horizon", self.horizon, 2, 500)
         check_range(o, "ts", self.ts, 0.0, 1.0, unit="s")
         _check_int(o, "n_prob", self.n_prob, 0, self.horizon)

@@ -30,6 +30,7 @@ with status ``"Maximum_Iterations_Exceeded"`` -- the statuses and statistics of 
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import casadi as ca
@@ -167,6 +168,7 @@ class StageSQP:
         if self.reset_penalty:
             self._mu = 0.0
         trace: list[dict[str, float]] = []
+        t_hess = t_qp = 0.0
         while True:
             f, gf, g, jnz = self._jac(w, p)
             f = float(f[0])
@@ -184,13 +186,17 @@ class StageSQP:
             if it >= self.max_iter:
                 status = "Maximum_Iterations_Exceeded"
                 break
+            t0 = time.perf_counter()
             (hnz,) = self._hess(w, p, 1.0, lam_g)
             hnz, dec = self._convexified(hnz)
             n_dec += dec
+            t1 = time.perf_counter()
+            t_hess += t1 - t0
             args = {"h": hnz, "g": gf, "a": jnz, "lba": self.lbg - g, "uba": self.ubg - g,
                     "lbx": lbx - w, "ubx": ubx - w}
             d, _, lam_a_qp, lam_x_qp = self._qp(*(args.get(k) for k in self._qp_in))
             n_qp += 1
+            t_qp += time.perf_counter() - t1
             if not np.all(np.isfinite(d)):
                 status = "QP_Failed"
                 break
@@ -221,12 +227,14 @@ class StageSQP:
             "iter_count": it, "return_status": status, "success": status == "Solve_Succeeded",
             "n_call_QP": n_qp, "n_call_linesearch": n_ls, "blocks_decomposed": n_dec,
             "inf_pr": inf_pr, "inf_du": inf_du, "merit_penalty": self._mu, "iterations": trace,
+            "t_wall_hessian": t_hess, "t_wall_QP": t_qp,
         }
         return {"x": w, "f": np.array([f]), "g": g, "lam_x": lam_x, "lam_g": lam_g, "lam_p": np.zeros(p.size)}
 
     def stats(self) -> dict[str, Any]:
         """Statistics of the last call (``sqpmethod``'s keys ``iter_count``, ``return_status``, ``success``,
-        plus the QP and line-search counts and the blocks eigen-decomposed)."""
+        plus the QP and line-search counts, the blocks eigen-decomposed, the wall time of the Hessian with
+        its convexification and of the QPs [s], and per iteration f, inf_pr, inf_du, |d| and the step)."""
         return dict(self._stats)
 
     def reset(self) -> None:
