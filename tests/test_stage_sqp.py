@@ -138,3 +138,34 @@ def test_gauss_newton_residuals_reproduce_the_least_squares_cost():
         # without the linear slack weight (and without Sigma states) the cost is all least squares
         p[form.layout["weights"].start + WEIGHT_NAMES.index("slack_linear")] = 0.0
         assert float(f(w, p)) == pytest.approx(float(r(w, p)), rel=1e-10)
+
+
+@pytest.mark.parametrize("edge_slack, solver, expected", [
+    ("per_slot", SolverParams.rti(), 4), ("shared", SolverParams(), 1),
+    ("auto", SolverParams.rti(), 1), ("auto", SolverParams(), 4),
+])
+def test_edge_slack_sharing(edge_slack, solver, expected):
+    """MPCCParams.edge_slack: one slack for all edge rows of a stage (the fast path's default) or one per slot;
+    every edge row of a stage depends on its slack with coefficient 1."""
+    from lmpcc.control.mpcc import NU, MPCCFormulation
+    from lmpcc.control.path import ReferencePath
+    from lmpcc.experiments.simulate import make_plant
+    from lmpcc.scenarios import get_scenario
+    from lmpcc.vehicle.single_track import SingleTrack
+
+    plant = make_plant("highfidelity", seed=0)
+    ref = np.asarray(get_scenario("dlc", 60 / 3.6, plant.params).reference, float)
+    prm = MPCCParams(horizon=4, n_prob=2, max_obstacles=1, max_edges=4, edge_slack=edge_slack, solver=solver)
+    form = MPCCFormulation(SingleTrack(plant.params, tyre="smooth"), ReferencePath(ref[:, 0], ref[:, 1]), prm)
+    assert form.n_es == expected and form.ns == form.n_obs + expected + form.n_fc
+    assert form.structure["nu"][0] == NU + form.ns
+    # stage 1's edge rows: after its gap rows and 3 friction rows and the obstacle's disc rows
+    J = ca.Function("J", [form.nlp["x"], form.nlp["p"]], [ca.jacobian(form.nlp["g"], form.nlp["x"])])
+    jac = np.asarray(J(np.zeros(form.n_w), np.zeros(form.n_p)))
+    s1 = form.s_index(1)
+    edge_cols = jac[:, s1][:, form.n_obs : form.n_obs + form.n_es]
+    rows_per_slack = (edge_cols != 0).sum(axis=0)
+    assert edge_cols[edge_cols != 0].tolist() == [1.0] * int(rows_per_slack.sum())
+    assert rows_per_slack.tolist() == ([2 * 4] if expected == 1 else [2] * 4)
+    with pytest.raises(ValueError, match=r"edge_slack = 'one' is invalid: allowed 'auto', 'per_slot', 'shared'"):
+        MPCCParams(edge_slack="one")
