@@ -19,7 +19,8 @@ the learned hook's p_k). The OCP, in the form acados describes it:
   stage map with respect to [v_y, r] and [dF_yF, dF_yR] (``MPCCParams.sigma_jacobian``);
 - **stage constraints** ``h(x_k, s_k, p_k) >= 0`` (:meth:`MPCCFormulation.stage_constraints`): friction
   limits |F_x,i| <= friction_fraction mu F_z,i (kN), soft obstacle rows a_j (h_j(p_i) - 1) + s_j >= 0 for
-  each body disc centre p_i, soft edge rows a d_f/r + s_e >= 0 (front and rear corner, one slack), and
+  each body disc centre p_i, soft edge rows a d_f/r + s_e >= 0 (front and rear corner, one slack per slot
+  or one per stage: ``MPCCParams.edge_slack``), and
   optionally the soft friction circle F_x,i^2 + (F_y,i + dF_y,i)^2 <= (mu F_z,i)^2 (+ s, kN^2); an inactive
   slot (a = 0) gets a constant offset so that its row never duplicates the bound s >= 0; the friction
   rows of x_0 are kept but not enforced (x_0 is measured);

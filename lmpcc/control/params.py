@@ -36,6 +36,10 @@ QPSOLVERS = ("qrqp", "osqp", "hpipm")
 HPIPM_MODES = ("speed_abs", "speed", "balance", "robust")
 SQP_HESSIANS = ("exact", "objective", "gauss-newton")
 EDGE_SLACKS = ("auto", "per_slot", "shared")
+RTI_REVISION = 2
+"""Revision of the fast path's algorithm (``SolverParams.rti()`` and what ``auto`` settings give it), part of
+the cache key of every ``rti`` run and study stage: bumped when the same spec gives another result.
+1: CasADi sqpmethod (whole-Hessian shift); 2: the stage-wise SQP with shared edge slacks."""
 SQP_CONVEXIFY = ("regularize", "stage-clip", "stage-reflect")
 """``regularize``: CasADi sqpmethod's identity shift of the whole Hessian; ``stage-*``: lmpcc's own SQP
 (:mod:`lmpcc.control.sqp`) with stage-wise convexification."""
@@ -262,17 +266,27 @@ class SolverParams:
 
     @classmethod
     def rti(cls, qpsol: str = "hpipm", **kwargs) -> SolverParams:
-        """The fast path: an adaptive real-time iteration. One SQP step (HPIPM, exact Hessian) from the
-        shifted previous solution; a second and third only while the constraint violation exceeds 0.02
-        or the dual infeasibility exceeds 30 (scaled units); an iterate with a violation up to 0.1 is
-        accepted at the limit.
+        """The fast path: an adaptive real-time iteration with lmpcc's stage-structured SQP
+        (:mod:`lmpcc.control.sqp`: exact Hessian, each stage block's negative eigenvalues mirrored, HPIPM,
+        l1-merit line search). One SQP step from the shifted previous solution; a second and third only
+        while the constraint violation exceeds 0.02 or the dual infeasibility exceeds 100 (scaled units);
+        an iterate with a violation up to 0.1 is accepted at the limit. With ``MPCCParams.edge_slack`` =
+        ``"auto"`` the stage's edge rows share one slack (HPIPM's cost grows with the stage's controls).
 
-        Measured on the 60 km/h DLC (``benchmarks/mpcc.py``, nominal plant, one core): 1.7 iterations
-        per call, median 8.9 ms, maximum 32 ms, no fallback, track passed. Feasibility alone
-        (``sqp_tol_du`` = 1e12) took 1.0 iterations but the plan was not converged where the horizon
-        reaches the offset lane, and the car cut its end cone (nominal plant at 60 km/h, high-fidelity
-        plant at 60 km/h). A fixed single iteration let the dynamics violation build up to 0.2 near
-        that gate (24 of 280 calls rejected).
+        Why not CasADi's sqpmethod (the fast path up to RTI revision 1): it shifts the whole Hessian by its
+        Gershgorin bound. After the second obstacle of DLC-CA at 69 km/h, with the soft constraints' large
+        multipliers, stage blocks reach eigenvalues of -5.5e4 (largest 2e4), the shift turns every QP step
+        into a short gradient step (|d| 0.07 where the stage-wise QP gives 8), the plan stops improving, and
+        the L-MPCC+STP left the right road edge by 2-15 mm at seeds 1 and 2 where IPOPT passes. With the
+        stage-wise SQP it passes at seeds 0, 1 and 2 (``stage-clip`` passed 1 of 2 of those seeds, full
+        steps without the line search failed at the first obstacle).
+
+        Older measurements that set the iteration rule (sqpmethod, nominal plant, 60 km/h DLC):
+        feasibility alone (``sqp_tol_du`` = 1e12) took 1.0 iterations but the plan was not converged where
+        the horizon reaches the offset lane and the car cut its end cone; a fixed single iteration let the
+        dynamics violation build up to 0.2 near that gate (24 of 280 calls rejected). The dual threshold
+        100 (was 30) takes the share of single-iteration steps at 69 km/h from 57 to 65 % with every
+        seed still passing.
 
         For the 10 steps after an obstacle becomes known one more call (up to 3 more iterations) is
         allowed while a solve is at its limit (``event_calls``): on DLC-CA at 60 km/h on the high-fidelity
@@ -288,7 +302,7 @@ class SolverParams:
             "max_iter": 3,
             "sqp_min_iter": 1,
             "sqp_tol_pr": 0.02,
-            "sqp_tol_du": 30.0,
+            "sqp_tol_du": 100.0,
             "sqp_max_infeasibility": 0.1,
             "event_calls": 1,
             "event_steps": 10,

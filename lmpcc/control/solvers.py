@@ -2,9 +2,12 @@
 
 - ``ipopt``: interior point with MUMPS, exact Hessian; the robust reference. Warm start from the shifted
   primal-dual solution (``warm_start_init_point``, small initial barrier).
-- ``sqp``: CasADi ``sqpmethod`` (exact Hessian, regularised to convexity) with a QP solver (``qrqp``,
-  ``osqp`` or ``hpipm``) and a small iteration limit: a real-time-iteration-like scheme. Reaching the limit
-  with a nearly feasible iterate is accepted (``ok:max_iter``), since the limit is the design.
+- ``sqp``: an SQP with a small iteration limit, a real-time-iteration-like scheme. Reaching the limit with a
+  nearly feasible iterate is accepted (``ok:max_iter``), since the limit is the design. Two
+  implementations (``SolverParams.sqp_convexify``): CasADi ``sqpmethod`` (exact Hessian shifted to
+  convexity as a whole; QP by ``qrqp``, ``osqp`` or ``hpipm``), or lmpcc's stage-structured SQP
+  (:mod:`lmpcc.control.sqp`: each stage block convexified on its own, HPIPM, l1-merit line search), the
+  fast path's default (``SolverParams.rti()``).
 - ``fatrop``: structure-exploiting interior point (``structure_detection='auto'``).
 
 Every call returns a :class:`SolveOutput` with the wall time of the solver call alone [s].
@@ -141,6 +144,7 @@ class NLPSolver:
             convexify=p.sqp_convexify, margin=p.sqp_convexify_margin, qp_options=self._hpipm_options(),
             max_iter=p.max_iter, min_iter=p.sqp_min_iter, tol_pr=p.sqp_tol_pr, tol_du=p.sqp_tol_du,
             max_ls=p.sqp_line_search, compile=compile_fn,
+            keep_pr=p.sqp_max_infeasibility if p.sqp_accept_max_iter else np.inf,
         )
 
     def _hessian_expression(self, kind: str) -> tuple[Any, Any, Any]:

@@ -19,8 +19,9 @@ eigenvalues clipped at ``margin`` (``"stage-clip"``) or mirrored (``"stage-refle
     min_d 1/2 d^T H d + grad_f^T d   s.t.  lbg - g <= J d <= ubg - g,  lbw - w <= d <= ubw - w
 
 with HPIPM and takes the step with an Armijo backtracking line search on the l1 merit function
-phi(w) = f(w) + mu |viol(g(w))|_1, mu >= 1.1 max |lambda_QP| (kept across calls, so that the penalty does
-not oscillate between steps). Multipliers move with the step: lambda += alpha (lambda_QP - lambda).
+phi(w) = f(w) + mu |viol(g(w))|_1, mu >= 1.1 max |lambda_QP| (from 0 at each call). Multipliers move with
+the step: lambda += alpha (lambda_QP - lambda). At the iteration limit, an iterate that left the acceptable
+violation is replaced by the latest one within it (``keep_pr``).
 
 It stops when the constraint violation is below ``tol_pr`` and the dual infeasibility
 |grad_f + J^T lambda_g + lambda_x|_inf below ``tol_du`` (after ``min_iter`` iterations), or at ``max_iter``
@@ -59,7 +60,12 @@ class StageSQP:
         shift_limit: blocks with a Gershgorin bound above ``-shift_limit`` are shifted, not decomposed.
         qp_options: HPIPM options (``{"mode", "iter_max", ...}``).
         max_iter, min_iter, tol_pr, tol_du: iteration limits and stopping tolerances.
-        max_ls: line-search halvings per iteration; the last trial step is taken when none is accepted.
+        max_ls: line-search halvings per iteration; the trial step with the lowest merit is taken when
+            none is accepted.
+        reset_penalty: start every call with mu = 0 (mu then grows with the QP multipliers within the call).
+        keep_pr: at the iteration limit, when the last iterate violates the constraints by more than this
+            (inf-norm) and an earlier one did not, the latest such earlier iterate is returned (the solver's
+            acceptance threshold, ``SolverParams.sqp_max_infeasibility``).
         compile: a function ``ca.Function -> ca.Function`` (e.g. compiled C) applied to the derivative
             functions; None evaluates them in CasADi's virtual machine.
     """
@@ -85,6 +91,7 @@ class StageSQP:
         max_ls: int = 4,
         compile: Any = None,
         reset_penalty: bool = True,
+        keep_pr: float = np.inf,
     ) -> None:
         if convexify not in CONVEXIFY:
             raise ValueError(f"StageSQP: convexify = {convexify!r} is invalid: allowed {', '.join(CONVEXIFY)}")
@@ -99,6 +106,7 @@ class StageSQP:
         self.max_iter, self.min_iter = int(max_iter), int(min_iter)
         self.tol_pr, self.tol_du, self.max_ls = float(tol_pr), float(tol_du), int(max_ls)
         self.reset_penalty = bool(reset_penalty)
+        self.keep_pr = float(keep_pr)
         block_sp = ca.diagcat(*[ca.Sparsity.dense(s, s) for s in sizes])
         compile = compile or (lambda fn: fn)
         hess_fn = ca.Function("sqp_hess", [w, par, lam_f, lam_g], [ca.project(ca.SX(hessian), block_sp)])
@@ -169,6 +177,7 @@ class StageSQP:
             self._mu = 0.0
         trace: list[dict[str, float]] = []
         t_hess = t_qp = 0.0
+        kept: tuple[Any, ...] | None = None
         while True:
             f, gf, g, jnz = self._jac(w, p)
             f = float(f[0])
@@ -180,6 +189,8 @@ class StageSQP:
             if not (np.isfinite(f) and np.isfinite(inf_pr)):
                 status = "Non_Finite_Values"
                 break
+            if inf_pr <= self.keep_pr:
+                kept = (w.copy(), f, g.copy(), lam_x.copy(), lam_g.copy(), inf_pr, inf_du, it)
             if it >= self.min_iter and inf_pr <= self.tol_pr and inf_du <= self.tol_du:
                 status = "Solve_Succeeded"
                 break
@@ -223,8 +234,12 @@ class StageSQP:
             lam_g += alpha * (lam_a_qp - lam_g)
             lam_x += alpha * (lam_x_qp - lam_x)
             it += 1
+        returned = it
+        if status == "Maximum_Iterations_Exceeded" and inf_pr > self.keep_pr and kept is not None:
+            # the last step left the acceptable region: the latest iterate inside it is the usable plan
+            w, f, g, lam_x, lam_g, inf_pr, inf_du, returned = kept
         self._stats = {
-            "iter_count": it, "return_status": status, "success": status == "Solve_Succeeded",
+            "iter_count": it, "returned_iterate": returned, "return_status": status, "success": status == "Solve_Succeeded",
             "n_call_QP": n_qp, "n_call_linesearch": n_ls, "blocks_decomposed": n_dec,
             "inf_pr": inf_pr, "inf_du": inf_du, "merit_penalty": self._mu, "iterations": trace,
             "t_wall_hessian": t_hess, "t_wall_QP": t_qp,

@@ -299,7 +299,7 @@ def _collect_stage(study: Study) -> StageResult:
                          "log": study.rel(f) if f is not None and f.is_file() else None})
         return {"runs": logs, "wall_time": summary["wall_time"]}
 
-    return study.graph.stage("collect", {"specs": specs}, fn)
+    return study.graph.stage("collect", {"specs": specs, **_key_extras(s)}, fn)
 
 
 def _logs(study: Study, collected: StageResult, keys: Sequence[Any]) -> list[Path]:
@@ -336,13 +336,20 @@ def _train_stage(study: Study, kind: str, collected: StageResult) -> StageResult
         model.save(folder / "model")
         return {"failed": False, "error": None, "model": "model", "records": model.records, "n_rows": len(ds)}
 
-    return study.graph.stage(f"train-{kind}", {"spec": asdict(spec), **_vehicle_key(s)}, fn,
+    return study.graph.stage(f"train-{kind}", {"spec": asdict(spec), **_key_extras(s)}, fn,
                              deps={"collect": collected})
 
 
-def _vehicle_key(s: StudySettings) -> dict[str, Any]:
-    """The car in a stage's key only when set: stages cached before the setting existed keep their keys."""
-    return {} if s.vehicle is None else {"vehicle": s.vehicle}
+def _key_extras(s: StudySettings) -> dict[str, Any]:
+    """What enters a stage's key only when it applies, so that stages cached before it existed keep their
+    keys: the car when set, and the fast path's revision (:data:`lmpcc.control.params.RTI_REVISION`) when a
+    solver is ``rti``."""
+    from lmpcc.control.params import RTI_REVISION
+
+    out: dict[str, Any] = {} if s.vehicle is None else {"vehicle": s.vehicle}
+    if "rti" in (s.solver, s.collect_solver):
+        out["rti_revision"] = RTI_REVISION
+    return out
 
 
 def _find_model(source: Path, kind: str) -> Path:
@@ -393,7 +400,7 @@ def _import_stage(study: Study, kind: str) -> StageResult:
         return {"failed": False, "error": None, "model": "model", "source": str(src)}
 
     return study.graph.stage(f"import-{kind}", {"digest": content_digest(src), "plant": s.plant,
-                                                "estimator": s.estimator, **_vehicle_key(s)}, fn)
+                                                "estimator": s.estimator, **_key_extras(s)}, fn)
 
 
 def _evaluate_stage(study: Study, kind: str, trained: StageResult, collected: StageResult) -> StageResult:
@@ -459,7 +466,7 @@ def _sweep_stage(study: Study, label: str, deps: Mapping[str, StageResult]) -> S
     work = study.runs / f"sweep-{label}"
     params = {"scenarios": SCENARIOS, "speeds": s.sweep_speeds_kmh, "resolution": s.resolution_kmh,
               "seeds": s.seeds, "plant": s.plant, "solver": s.solver, "estimator": s.estimator,
-              "detection_range": s.detection_range, **kwargs, **_vehicle_key(s)}
+              "detection_range": s.detection_range, **kwargs, **_key_extras(s)}
 
     def fn(folder: Path) -> dict[str, Any]:
         summary = run_sweep(SCENARIOS, speeds=s.sweep_speeds_kmh, plant=s.plant, vehicle=s.vehicle, bisect=True,
@@ -510,7 +517,8 @@ def _closed_loop_stage(study: Study, labels: Sequence[str], speeds: Mapping[str,
         _check_stop()
         return {"speeds_kmh": dict(speeds), "seed": seed, "rows": rows}
 
-    return study.graph.stage("closed-loop", {"specs": specs, "cases": [c[:2] for c in cases]}, fn, deps=deps)
+    return study.graph.stage("closed-loop", {"specs": specs, "cases": [c[:2] for c in cases], **_key_extras(s)}, fn,
+                             deps=deps)
 
 
 # ---- the study ---------------------------------------------------------------------------------------

@@ -226,12 +226,18 @@ class SimulationSpec:
 
     def cache_inputs(self) -> dict[str, Any] | None:
         """What the run depends on beyond the fields (:func:`lmpcc.experiments.cache.spec_key`): the model
-        folder's content, so a model retrained into the same folder is a new run."""
-        if not self.model:
-            return None
-        from lmpcc.experiments.cache import content_digest
+        folder's content, so a model retrained into the same folder is a new run, and with ``rti`` the fast
+        path's revision (:data:`lmpcc.control.params.RTI_REVISION`), so a changed algorithm is a new run."""
+        out: dict[str, Any] = {}
+        if self.solver == "rti":
+            from lmpcc.control.params import RTI_REVISION
 
-        return {"model": content_digest(self.model)}
+            out["rti_revision"] = RTI_REVISION
+        if self.model:
+            from lmpcc.experiments.cache import content_digest
+
+            out["model"] = content_digest(self.model)
+        return out or None
 
 
 def make_plant(name: str, *, mu: float | None = None, seed: int = 0, sensors: Any = None,
