@@ -5,6 +5,8 @@ Not part of the test run. From the repository root::
     .venv/bin/python benchmarks/lmpcc.py --gp models/gp --stp models/stp --out results/bench_lmpcc
     .venv/bin/python benchmarks/lmpcc.py --stp models/stp --solvers rti --exports linearised   # the fast path
     .venv/bin/python benchmarks/lmpcc.py --stp models/stp --solvers rti --exports linearised --codegen both
+    .venv/bin/python benchmarks/lmpcc.py --stp models/stp --solvers rti --exports linearised --codegen on \
+        --rti-sqp stage sqpmethod     # the stage-wise SQP against CasADi's sqpmethod, in one run
 
 Set-up: one closed-loop run per configuration of ``lmpcc.scenarios`` ``dlc-ca`` at ``--speed-kmh`` on the
 high-fidelity double-track plant (``lmpcc simulate``'s plant, sensors seeded by ``--seed``), for the
@@ -19,6 +21,7 @@ Per configuration (``summary.json`` in ``--out``, and a table on stdout):
     build_s                   controller construction + NLP/solver build (first reset; with --codegen the
                               compile of a new NLP structure, or the load of the cached library) [s]
     codegen                   whether the NLP derivatives ran as compiled C
+    rti_sqp                   the RTI's SQP (``--rti-sqp``): ``stage`` (lmpcc.control.sqp) or ``sqpmethod``
     passed, status, fallbacks the run's outcome
     solve_ms                  wall time of the solver call: median / p95 / max
     solve_cpu_ms              process CPU time of the solver call: median / p95 / max
@@ -63,8 +66,13 @@ def _stats(values: np.ndarray) -> dict[str, float | None]:
     return {"median": float(1e3 * np.median(v)), "p95": float(1e3 * np.percentile(v, 95)), "max": float(1e3 * v.max())}
 
 
+RTI_SQP = {"stage": {}, "sqpmethod": {"sqp_convexify": "regularize"}}
+"""``--rti-sqp``: the fast path's SQP, lmpcc's stage-wise one (the default) or CasADi's sqpmethod (the
+convexification of RTI revision 1, with per-slot edge slacks; the iteration rule of the current RTI)."""
+
+
 def run_config(name: str, model: str | None, export: str, solver: str, args: argparse.Namespace,
-               codegen: bool = False) -> dict[str, Any]:
+               codegen: bool = False, rti_sqp: str = "stage") -> dict[str, Any]:
     """One closed-loop DLC-CA run of a configuration; the measured numbers."""
     from lmpcc.control.closed_loop import run
     from lmpcc.experiments.simulate import make_controller, make_plant
@@ -76,7 +84,7 @@ def run_config(name: str, model: str | None, export: str, solver: str, args: arg
     t0 = time.perf_counter()
     ctrl = make_controller(
         "mpcc" if model is None else "lmpcc", plant, solver=solver, max_obstacles=len(scenario.obstacles),
-        model=model, export=export, codegen=codegen,
+        model=model, export=export, codegen=codegen, solver_options=RTI_SQP[rti_sqp] if solver == "rti" else None,
     )
     from lmpcc.sim.plant import PlantInitialState
 
@@ -96,6 +104,7 @@ def run_config(name: str, model: str | None, export: str, solver: str, args: arg
         "model": model,
         "export": export if model is not None else None,
         "solver": solver,
+        "rti_sqp": rti_sqp if solver == "rti" else None,
         "codegen": codegen,
         "build_s": build,
         "status": res.status,
@@ -144,28 +153,31 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-baseline", action="store_true")
     p.add_argument("--codegen", choices=("off", "on", "both"), default="off",
                    help="NLP derivatives compiled to C (SolverParams.codegen): off, on, or both (each config twice)")
+    p.add_argument("--rti-sqp", nargs="+", default=["stage"], choices=tuple(RTI_SQP),
+                   help="the RTI's SQP: stage (lmpcc.control.sqp, default) and/or sqpmethod (CasADi; the whole-Hessian shift of RTI revision 1)")
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args(argv)
     configs = []
     modes = {"off": [False], "on": [True], "both": [False, True]}[args.codegen]
     for solver in args.solvers:
-        for cg in modes:
-            if not args.no_baseline:
-                configs.append(("mpcc", None, "-", solver, cg))
-            for label, model in (("lmpcc+gp", args.gp), ("lmpcc+stp", args.stp)):
-                if model is None:
-                    continue
-                for export in args.exports:
-                    configs.append((label, model, export, solver, cg))
+        for sqp in (args.rti_sqp if solver == "rti" else ["stage"]):
+            for cg in modes:
+                if not args.no_baseline:
+                    configs.append(("mpcc", None, "-", solver, cg, sqp))
+                for label, model in (("lmpcc+gp", args.gp), ("lmpcc+stp", args.stp)):
+                    if model is None:
+                        continue
+                    for export in args.exports:
+                        configs.append((label, model, export, solver, cg, sqp))
     results = []
-    print(f"{'controller':<10} {'export':<12} {'solver':<6} {'C':<2} {'pass':<5} {'fb':>3} {'it':>4}  "
+    print(f"{'controller':<10} {'export':<12} {'solver':<6} {'sqp':<9} {'C':<2} {'pass':<5} {'fb':>3} {'it':>4}  "
           "solve ms med/p95/max   solve CPU ms          step ms (incl. params)  latency ms              hook ms med/max  "
           "build s  var/obs")
-    for name, model, export, solver, cg in configs:
-        r = run_config(name, model, export, solver, args, codegen=cg)
+    for name, model, export, solver, cg, sqp in configs:
+        r = run_config(name, model, export, solver, args, codegen=cg, rti_sqp=sqp)
         results.append(r)
         vo = r["variance_vs_obstacle"]["max_ratio_when_prioritised"]
-        print(f"{name:<10} {export:<12} {solver:<6} {'y' if cg else 'n':<2} {str(r['passed']):<5} {r['fallbacks']:>3} "
+        print(f"{name:<10} {export:<12} {solver:<6} {sqp if solver == 'rti' else '-':<9} {'y' if cg else 'n':<2} {str(r['passed']):<5} {r['fallbacks']:>3} "
               f"{(r['mean_iterations'] or 0):>4.2f}  {_fmt(r['solve_ms']):<22} {_fmt(r['solve_cpu_ms']):<21} "
               f"{_fmt(r['step_ms']):<23} {_fmt(r['latency_ms']):<23} {_fmt(r['hook_ms']):<16} {r['build_s'] or 0:>7.1f}  "
               f"{'-' if vo is None else f'{vo:.3f}'}", flush=True)

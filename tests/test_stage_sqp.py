@@ -169,3 +169,14 @@ def test_edge_slack_sharing(edge_slack, solver, expected):
     assert rows_per_slack.tolist() == ([2 * 4] if expected == 1 else [2] * 4)
     with pytest.raises(ValueError, match=r"edge_slack = 'one' is invalid: allowed 'auto', 'per_slot', 'shared'"):
         MPCCParams(edge_slack="one")
+
+
+def test_solver_options_select_the_rti_sqp():
+    from lmpcc.experiments.simulate import make_controller, make_plant
+
+    plant = make_plant("highfidelity", seed=0)
+    ctrl = make_controller("mpcc", plant, solver="rti", solver_options={"sqp_convexify": "regularize"})
+    assert ctrl.params.solver.sqp_convexify == "regularize" and ctrl.params.solver.max_iter == 3
+    assert make_controller("mpcc", plant, solver="rti").params.solver.stage_sqp
+    with pytest.raises(ValueError, match=r"sqp_convex not a SolverParams field \(allowed: acceptable_iter"):
+        make_controller("mpcc", plant, solver="rti", solver_options={"sqp_convex": 1})

@@ -511,7 +511,7 @@ class MPCCFormulation:
             fyf, fyr = self._lateral_forces(x[0:6], u3, ax)
             if d is not None:
                 fyf, fyr = fyf + d[0], fyr + d[1]
-            sfc = s[self.n_obs + self.n_es :]
+            sfc = s[self.n_obs + self.n_es :, 0]
             out.append(
                 (
                     ca.vertcat(
@@ -536,12 +536,12 @@ class MPCCFormulation:
             r["v_theta"] = [(W["q_v_theta"], u[IVTHETA] - x[IVX])]
             r["fx"] = [(W["q_fx"], x[IFXF]), (W["q_fx"], x[IFXR])]
             if self.ns:
-                so, se = s[: self.n_obs], s[self.n_obs : self.n_obs + self.n_es]
+                so, se = s[: self.n_obs, 0], s[self.n_obs : self.n_obs + self.n_es, 0]
                 fe = prm.edge_slack_factor
                 r["slack"] = [(W["slack_quadratic"], so[i]) for i in range(self.n_obs)]
                 r["slack"] += [(fe * W["slack_quadratic"], se[i]) for i in range(self.n_es)]
                 if self.n_fc:
-                    sfc = s[self.n_obs + self.n_es :]
+                    sfc = s[self.n_obs + self.n_es :, 0]
                     r["slack"] += [(W["friction_slack"], sfc[i]) for i in range(self.n_fc)]
         if k >= 1:
             if prm.path_model == "local":
@@ -564,7 +564,7 @@ class MPCCFormulation:
             name: sum((w * e**2 for w, e in pairs), 0) for name, pairs in self.stage_residuals(k, x, u, s, scene).items()
         }
         if u is not None and self.ns:
-            so, se = s[: self.n_obs], s[self.n_obs : self.n_obs + self.n_es]
+            so, se = s[: self.n_obs, 0], s[self.n_obs : self.n_obs + self.n_es, 0]
             t["slack"] += W["slack_linear"] * (ca.sum1(so) + prm.edge_slack_factor * ca.sum1(se))
         if k >= 1 and self.has_sigma and k <= prm.n_prob:
             # paper eq. (2) penalises the variances sigma^2_vy = Sigma[0,0] and sigma^2_r = Sigma[1,1]

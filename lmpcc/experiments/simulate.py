@@ -46,6 +46,7 @@ from __future__ import annotations
 import argparse
 import math
 import platform
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -280,14 +281,22 @@ def make_plant(name: str, *, mu: float | None = None, seed: int = 0, sensors: An
 
 
 def _mpcc_params(ts: float, solver: str, plant: Any = None, max_obstacles: int | None = None,
-                 codegen: bool = False, max_failures: int | None = None) -> Any:
+                 codegen: bool = False, max_failures: int | None = None,
+                 solver_options: Mapping[str, Any] | None = None) -> Any:
+    import dataclasses
+
     from lmpcc.control.params import MPCCParams, SolverParams
     from lmpcc.sim.factory import actuator_lags
 
     if solver not in SOLVER_CHOICES:
         raise ValueError(f"solver = {solver!r} is invalid: allowed {', '.join(map(repr, SOLVER_CHOICES))}")
     steer_lag, fx_lag = actuator_lags(plant)
-    sp: dict[str, Any] = {"codegen": codegen}
+    allowed = {f.name for f in dataclasses.fields(SolverParams)} - {"name"}
+    unknown = sorted(set(solver_options or {}) - allowed)
+    if unknown:
+        raise ValueError(f"solver_options = {dict(solver_options or {})!r} is invalid: {', '.join(unknown)} "
+                         f"not a SolverParams field (allowed: {', '.join(sorted(allowed))})")
+    sp: dict[str, Any] = {"codegen": codegen, **dict(solver_options or {})}
     if max_failures is not None:
         sp["max_consecutive_failures"] = int(max_failures)
     extra: dict[str, Any] = {}
@@ -315,6 +324,7 @@ def make_controller(
     estimator: str | None = None,
     codegen: bool = False,
     max_failures: int | None = None,
+    solver_options: Mapping[str, Any] | None = None,
 ) -> Any:
     """The controller ``name`` set up for ``plant`` (its nominal parameters and actuator lags; the oracle
     its physics). ``max_obstacles`` sizes the MPCC's obstacle slots (default ``MPCCParams``'s 2);
@@ -325,7 +335,8 @@ def make_controller(
     by :func:`lmpcc.experiments.learned_mpcc.build_lmpcc` with ``export``; the model is checked against
     the plant's nominal parameters (and ``estimator`` when given). ``codegen``: compiled NLP derivatives
     (:attr:`lmpcc.control.params.SolverParams.codegen`); ``max_failures``: failed solves in a row before the
-    MPCC gives up (None: the solver default)."""
+    MPCC gives up (None: the solver default); ``solver_options``: further :class:`SolverParams` fields over
+    the solver's defaults (e.g. ``{"sqp_convexify": "regularize"}``: the RTI on CasADi's sqpmethod)."""
     if name == "pursuit":
         from lmpcc.control.pursuit import PursuitController
 
@@ -334,20 +345,20 @@ def make_controller(
         from lmpcc.control.controller import MPCCController
         from lmpcc.vehicle.single_track import SingleTrack
 
-        return MPCCController(SingleTrack(plant.params, tyre="smooth"), _mpcc_params(ts, solver, plant, max_obstacles, codegen, max_failures), name="mpcc")
+        return MPCCController(SingleTrack(plant.params, tyre="smooth"), _mpcc_params(ts, solver, plant, max_obstacles, codegen, max_failures, solver_options), name="mpcc")
     if name == "lmpcc":
         from lmpcc.experiments.learned_mpcc import LMPCCOptions, build_lmpcc
 
         if model is None:
             raise ValueError("controller = 'lmpcc' needs a model (--model DIR, a directory written by lmpcc train)")
         return build_lmpcc(
-            model, plant.params, _mpcc_params(ts, solver, plant, max_obstacles, codegen, max_failures), LMPCCOptions(export=export, variance=variance),
+            model, plant.params, _mpcc_params(ts, solver, plant, max_obstacles, codegen, max_failures, solver_options), LMPCCOptions(export=export, variance=variance),
             estimator=estimator,
         )
     if name == "oracle":
         from lmpcc.control.oracle import oracle_controller
 
-        return oracle_controller(plant, ts=ts, params=_mpcc_params(ts, solver, plant, max_obstacles, codegen, max_failures))
+        return oracle_controller(plant, ts=ts, params=_mpcc_params(ts, solver, plant, max_obstacles, codegen, max_failures, solver_options))
     raise ValueError(f"controller = {name!r} is invalid: allowed {', '.join(map(repr, CONTROLLERS))}")
 
 
