@@ -161,6 +161,11 @@ class SolverParams:
             iterations every MPC hit O1; with 10 iterations at every step it passed but 77 of 267 steps
             used all 10). 0: off [-].
         event_steps: steps after a newly known obstacle in which ``event_calls`` apply [-].
+        rescue_calls: ``sqp`` only: extra solver calls at any step while a solve ends at its iteration limit
+            with a constraint violation above ``sqp_max_infeasibility``, which would otherwise be a failed
+            solve and a fallback to the shifted plan. Measured (L-MPCC+STP with the quick study's model,
+            DLC-CA 65 km/h): five steps in a row ended at violations 0.106-0.235 after halving it at each of
+            their three iterations, and the MPCC gave up; with one rescue call they pass [-].
         codegen: evaluate the NLP's derivatives (Hessian of the Lagrangian, constraint Jacobian, objective
             gradient) as compiled C instead of CasADi's interpreter (``ipopt`` and ``sqp``;
             :mod:`lmpcc.control.codegen`). The numbers are the same; the first build of an NLP structure
@@ -196,6 +201,7 @@ class SolverParams:
     print_level: int = 0
     warm_start_dual: bool = True
     event_calls: int = 0
+    rescue_calls: int = 0
     event_steps: int = 10
     codegen: bool = False
     codegen_flags: tuple[str, ...] = ("-O1",)
@@ -258,6 +264,7 @@ class SolverParams:
         _check_int(o, "print_level", self.print_level, 0, 12)
         _check_int(o, "event_calls", self.event_calls, 0, 100)
         _check_int(o, "event_steps", self.event_steps, 0, 100000)
+        _check_int(o, "rescue_calls", self.rescue_calls, 0, 100)
 
     @property
     def stage_sqp(self) -> bool:
@@ -306,6 +313,7 @@ class SolverParams:
             "sqp_max_infeasibility": 0.1,
             "event_calls": 1,
             "event_steps": 10,
+            "rescue_calls": 1,
             "sqp_convexify": "stage-reflect",
         }
         opts.update(kwargs)

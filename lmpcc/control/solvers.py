@@ -326,9 +326,10 @@ class NLPSolver:
         lam_g0: np.ndarray | None = None,
         extra_calls: int = 0,
     ) -> SolveOutput:
-        """Solve from the initial guess ``w0`` (and multipliers, if given). ``extra_calls`` (sqpmethod):
-        while a call ends at its iteration limit, call again from its iterate and multipliers, at most
-        this many more times (:attr:`SolverParams.event_calls`)."""
+        """Solve from the initial guess ``w0`` (and multipliers, if given). ``extra_calls`` (sqp): while a
+        call ends at its iteration limit, call again from its iterate and multipliers, at most this many
+        more times (:attr:`SolverParams.event_calls`); then up to :attr:`SolverParams.rescue_calls` more
+        while the iterate's violation is above ``sqp_max_infeasibility``."""
         args: dict[str, Any] = {"x0": w0, "p": p, "lbx": lbw, "ubx": ubw, "lbg": self.lbg, "ubg": self.ubg}
         if lam_x0 is not None and lam_g0 is not None and self.params.warm_start_dual:
             args["lam_x0"] = lam_x0
@@ -337,11 +338,16 @@ class NLPSolver:
         t0 = time.perf_counter()
         sol, stats = self._evaluate(args)
         iterations = int(stats.get("iter_count", 0) or 0)
-        calls = 0
-        while (self.params.name == "sqp" and calls < extra_calls
-               and str(stats.get("return_status")) == "Maximum_Iterations_Exceeded"
-               and np.all(np.isfinite(sol["x"]))):
-            calls += 1
+        calls = rescues = 0
+        while self.params.name == "sqp" and str(stats.get("return_status")) == "Maximum_Iterations_Exceeded" \
+                and np.all(np.isfinite(sol["x"])):
+            if calls < extra_calls:
+                calls += 1
+            elif rescues < self.params.rescue_calls and self.infeasibility(
+                    sol["x"], p, lbw, ubw, g=np.asarray(sol["g"])) > self.params.sqp_max_infeasibility:
+                rescues += 1
+            else:
+                break
             args.update({"x0": sol["x"], "lam_x0": sol["lam_x"], "lam_g0": sol["lam_g"]})
             sol, stats = self._evaluate(args)
             iterations += int(stats.get("iter_count", 0) or 0)
