@@ -180,3 +180,17 @@ def test_solver_options_select_the_rti_sqp():
     assert make_controller("mpcc", plant, solver="rti").params.solver.stage_sqp
     with pytest.raises(ValueError, match=r"sqp_convex not a SolverParams field \(allowed: acceptable_iter"):
         make_controller("mpcc", plant, solver="rti", solver_options={"sqp_convex": 1})
+
+
+def test_a_rescue_call_continues_a_solve_left_above_the_accepted_violation():
+    """SolverParams.rescue_calls: a solve at its iteration limit with a violation above
+    sqp_max_infeasibility gets more calls (at any step, unlike the event calls)."""
+    nlp, lbg, ubg, structure, lbw, ubw = _pendulum_ocp()
+    p, w0 = np.array([0.3, 0.0]), np.zeros(nlp["x"].shape[0])
+    outs = {}
+    for rescue in (0, 2):
+        params = SolverParams(name="sqp", qpsol="hpipm", sqp_convexify="stage-reflect", max_iter=1,
+                              sqp_tol_pr=1e-12, sqp_max_infeasibility=1e-12, rescue_calls=rescue)
+        outs[rescue] = NLPSolver(nlp, lbg, ubg, params, structure).solve(w0, p, lbw, ubw)
+    assert outs[0].iterations == 1 and outs[0].infeasibility > 1e-12 and not outs[0].success
+    assert outs[2].iterations == 3 and outs[2].infeasibility < outs[0].infeasibility
