@@ -62,7 +62,9 @@ class StageSQP:
         max_iter, min_iter, tol_pr, tol_du: iteration limits and stopping tolerances.
         max_ls: line-search halvings per iteration; the trial step with the lowest merit is taken when
             none is accepted.
-        reset_penalty: start every call with mu = 0 (mu then grows with the QP multipliers within the call).
+        reset_penalty: start every call with mu = 0 (mu then grows with the QP multipliers within the call);
+            kept across calls, mu only grew (to 5.7e5 after the second obstacle), the merit then rejected
+            most full steps, and the RTI failed DLC-CA at 69 km/h at seed 1 (measured).
         keep_pr: at the iteration limit, when the last iterate violates the constraints by more than this
             (inf-norm) and an earlier one did not, the latest such earlier iterate is returned (the solver's
             acceptance threshold, ``SolverParams.sqp_max_infeasibility``).
@@ -80,7 +82,7 @@ class StageSQP:
         ubg: np.ndarray,
         structure: dict[str, Any],
         *,
-        convexify: str = "stage-clip",
+        convexify: str = "stage-reflect",
         margin: float = 1e-4,
         shift_limit: float = 1e-2,
         qp_options: dict[str, Any] | None = None,
@@ -251,7 +253,3 @@ class StageSQP:
         plus the QP and line-search counts, the blocks eigen-decomposed, the wall time of the Hessian with
         its convexification and of the QPs [s], and per iteration f, inf_pr, inf_du, |d| and the step)."""
         return dict(self._stats)
-
-    def reset(self) -> None:
-        """Forget the merit penalty (a new run)."""
-        self._mu = 0.0
