@@ -555,14 +555,16 @@ class MPCCFormulation:
             r["edge"] = [(W["q_edge"] * a, e) for pe in scene["edges"] for a, e in self._edge_rows(x, pe)[1]]
         return r
 
-    def stage_cost(self, k: int, x: Any, u: Any, s: Any, scene: dict[str, Any]) -> dict[str, Any]:
+    def stage_cost(self, k: int, x: Any, u: Any, s: Any, scene: dict[str, Any],
+                   residuals: dict[str, list[tuple[Any, Any]]] | None = None) -> dict[str, Any]:
         """Stage k's cost terms (module docstring): input and slack terms when ``u`` is given (k < N), state
         terms when k >= 1, the variance term when 1 <= k <= N_prob; the least-squares parts from
-        :meth:`stage_residuals`, plus the linear slack and variance terms."""
+        :meth:`stage_residuals` (``residuals``, when the caller has them already), plus the linear slack and
+        variance terms."""
         W, prm = scene["W"], self.params
-        t: dict[str, Any] = {
-            name: sum((w * e**2 for w, e in pairs), 0) for name, pairs in self.stage_residuals(k, x, u, s, scene).items()
-        }
+        if residuals is None:
+            residuals = self.stage_residuals(k, x, u, s, scene)
+        t: dict[str, Any] = {name: sum((w * e**2 for w, e in pairs), 0) for name, pairs in residuals.items()}
         if u is not None and self.ns:
             so, se = s[: self.n_obs, 0], s[self.n_obs : self.n_obs + self.n_es, 0]
             t["slack"] += W["slack_linear"] * (ca.sum1(so) + prm.edge_slack_factor * ca.sum1(se))
@@ -646,11 +648,11 @@ class MPCCFormulation:
                     lbg.append(lo_)
                     ubg.append(hi_)
                     sigma_rows.append(np.zeros(len(lo_), dtype=bool))
-                tk = self.stage_cost(k, xk, uk, sk, scene)
                 rk = self.stage_residuals(k, xk, uk, sk, scene)
+                tk = self.stage_cost(k, xk, uk, sk, scene, rk)
             else:
-                tk = self.stage_cost(k, xk, None, None, scene)
                 rk = self.stage_residuals(k, xk, None, None, scene)
+                tk = self.stage_cost(k, xk, None, None, scene, rk)
             residuals += [ca.sqrt(wt) * e for pairs in rk.values() for wt, e in pairs]
             stage_terms.append(tk)
             for name in COST_TERMS:

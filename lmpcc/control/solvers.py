@@ -23,7 +23,7 @@ import casadi as ca
 import numpy as np
 
 from lmpcc.control.params import SolverParams
-from lmpcc.control.sqp import CONVEXIFY, StageSQP
+from lmpcc.control.sqp import StageSQP
 
 __all__ = ["NLPSolver", "SolveOutput"]
 
@@ -94,7 +94,7 @@ class NLPSolver:
             raise ValueError("SolverParams.sqp_hessian = 'gauss-newton' needs the cost's residuals (NLPSolver residuals=)")
         self._curvature = None if curvature_rows is None or bool(np.all(curvature_rows)) else np.asarray(curvature_rows, bool)
         self.stage_sqp: StageSQP | None = None
-        if params.name == "sqp" and params.sqp_convexify in CONVEXIFY:
+        if params.stage_sqp:
             # lmpcc's own SQP loop (lmpcc.control.sqp): stage-wise convexification
             if structure is None:
                 raise ValueError(f"SolverParams.sqp_convexify = {params.sqp_convexify!r} needs the OCP structure (N, nx, nu, ng)")

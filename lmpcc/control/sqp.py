@@ -172,8 +172,8 @@ class StageSQP:
         lbx, ubx = np.asarray(lbx, float).reshape(-1), np.asarray(ubx, float).reshape(-1)
         w = np.clip(np.asarray(x0, float).reshape(-1), lbx, ubx)
         p = np.asarray(p, float).reshape(-1)
-        lam_g = np.zeros(self.lbg.size) if lam_g0 is None else np.asarray(lam_g0, float).reshape(-1).copy()
-        lam_x = np.zeros(self.n) if lam_x0 is None else np.asarray(lam_x0, float).reshape(-1).copy()
+        lam_g = np.zeros(self.lbg.size) if lam_g0 is None else np.asarray(lam_g0, float).reshape(-1)
+        lam_x = np.zeros(self.n) if lam_x0 is None else np.asarray(lam_x0, float).reshape(-1)
         status, it, n_qp, n_ls, n_dec = "Maximum_Iterations_Exceeded", 0, 0, 0, 0
         if self.reset_penalty:
             self._mu = 0.0
@@ -191,8 +191,8 @@ class StageSQP:
             if not (np.isfinite(f) and np.isfinite(inf_pr)):
                 status = "Non_Finite_Values"
                 break
-            if inf_pr <= self.keep_pr:
-                kept = (w.copy(), f, g.copy(), lam_x.copy(), lam_g.copy(), inf_pr, inf_du, it)
+            if inf_pr <= self.keep_pr:  # w, g and the multipliers are new arrays at every iteration
+                kept = (w, f, g, lam_x, lam_g, inf_pr, inf_du, it)
             if it >= self.min_iter and inf_pr <= self.tol_pr and inf_du <= self.tol_du:
                 status = "Solve_Succeeded"
                 break
@@ -219,7 +219,7 @@ class StageSQP:
             phi0 = f + self._mu * v1
             slope = float(gf @ d) - self._mu * v1
             alpha, best = 1.0, (np.inf, 1.0)
-            for trial in range(self.max_ls + 1):
+            for _ in range(self.max_ls + 1):
                 f1, g1 = self._fg(w + alpha * d, p)
                 n_ls += 1
                 phi1 = float(f1[0]) + self._mu * float(self._violation(g1).sum())
@@ -233,8 +233,8 @@ class StageSQP:
             alpha = best[1]
             trace[-1].update({"step": float(np.abs(d).max(initial=0.0)), "alpha": alpha})
             w = np.clip(w + alpha * d, lbx, ubx)
-            lam_g += alpha * (lam_a_qp - lam_g)
-            lam_x += alpha * (lam_x_qp - lam_x)
+            lam_g = lam_g + alpha * (lam_a_qp - lam_g)
+            lam_x = lam_x + alpha * (lam_x_qp - lam_x)
             it += 1
         returned = it
         if status == "Maximum_Iterations_Exceeded" and inf_pr > self.keep_pr and kept is not None:
