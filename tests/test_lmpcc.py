@@ -340,3 +340,54 @@ def test_lmpcc_drives_the_dlc_ca_with_a_model_from_baseline_logs(tmp_path):
     # the command is ready before the diagnostics: 0 < hook time < latency <= the whole call
     assert (cl["hook_time"] > 0).all() and (cl["hook_time"] < cl["latency"]).all()
     assert (cl["latency"] <= cl["wall_time"]).all() and cl["latency"].median() < cl["wall_time"].median()
+
+
+def _whole_and_stage_derivatives(f, curvature):
+    """The fast path's derivative functions of f's NLP, of the whole NLP and stage by stage."""
+    from lmpcc.control.solvers import NLPSolver
+    from lmpcc.control.params import SolverParams
+
+    out = {}
+    for kind in ("whole", "stage"):
+        sp = SolverParams.rti(sqp_derivatives=kind)
+        s = NLPSolver(f.nlp, f.lbg, f.ubg, sp, f.structure, curvature_rows=curvature, stages=f.stage_problems)
+        out[kind] = s.stage_sqp.derivatives
+    return out
+
+
+@pytest.mark.parametrize("learned", [False, True])
+def test_stage_wise_derivatives_equal_the_whole_nlps(posteriors, learned):
+    """f, grad f, g, the Jacobian and the (Sigma-masked) Hessian blocks of the L-MPCC's NLP with Sigma states,
+    and of the baseline's, are the same evaluated stage by stage as with functions of the whole NLP; the
+    stages come in a few kinds (one function each), not one per stage."""
+    from lmpcc.control.mpcc import MPCCFormulation
+    from lmpcc.control.path import ReferencePath
+
+    hook = None
+    if learned:
+        x6s, u3s = ca.SX.sym("x", 6), ca.SX.sym("u", 3)
+        feat = ca.Function("z", [x6s, u3s], [slip_features(x6s, u3s)])
+        hook = linearised_hook(LinearisedRefresh(posteriors, slip_features, 2, n_var_stages=5), feat)
+    prm = MPCCParams(horizon=8, n_prob=5, max_obstacles=2)
+    f = MPCCFormulation(SingleTrack(VEH), ReferencePath([0.0, 300.0], [0.0, 0.0]), prm, learned=hook)
+    assert f.has_sigma == learned
+    curvature = ~f.sigma_rows if learned else None
+    d = _whole_and_stage_derivatives(f, curvature)
+    stages = f.stage_problems()
+    assert len(stages) == prm.horizon + 1
+    from lmpcc.control.stage_functions import StageDerivatives
+
+    sd = StageDerivatives(stages, f.n_w, f.n_p, f.n_g, ca.jacobian_sparsity(f.nlp["g"], f.nlp["x"]), curvature)
+    assert len(sd.kinds) <= 5 and sorted(k for kd in sd.kinds for k in kd.k) == list(range(prm.horizon + 1))
+    rng = np.random.default_rng(2)
+    for _ in range(3):
+        w = 0.3 * rng.normal(size=f.n_w)
+        p = 0.3 * rng.normal(size=f.n_p)
+        lam = rng.normal(size=f.n_g)
+        a, b = d["whole"], d["stage"]
+        fa, gfa, ga, ja = a.jac(w, p)
+        fb, gfb, gb, jb = b.jac(w, p)
+        assert fb == pytest.approx(fa, rel=1e-12)
+        for x, y in [(gfa, gfb), (ga, gb), (ja, jb), (a.hess(w, p, lam), b.hess(w, p, lam)), (a.fg(w, p)[1], b.fg(w, p)[1])]:
+            np.testing.assert_allclose(y, x, rtol=1e-12, atol=1e-12 * max(1.0, np.abs(x).max()))
+        assert b.fg(w, p)[0] == pytest.approx(fa, rel=1e-12)

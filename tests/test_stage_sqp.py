@@ -194,3 +194,64 @@ def test_a_rescue_call_continues_a_solve_left_above_the_accepted_violation():
         outs[rescue] = NLPSolver(nlp, lbg, ubg, params, structure).solve(w0, p, lbw, ubw)
     assert outs[0].iterations == 1 and outs[0].infeasibility > 1e-12 and not outs[0].success
     assert outs[2].iterations == 3 and outs[2].infeasibility < outs[0].infeasibility
+
+
+def _pendulum_stages(N: int = 8):
+    """The pendulum OCP of _pendulum_ocp written per stage (lmpcc.control.stage_functions.StageProblem)."""
+    from lmpcc.control.stage_functions import StageProblem
+
+    nx, nu, ts = 2, 1, 0.2
+    out, row = [], 0
+    for k in range(N + 1):
+        last = k == N
+        z = ca.SX.sym(f"z{k}", nx if last else nx + nu)
+        xn = ca.SX.sym(f"xn{k}", 0 if last else nx)
+        p = ca.SX.sym(f"p{k}", 2 if k == 0 else 0)
+        th, om = z[0], z[1]
+        if last:
+            f, g = 10 * (th - 1.2) ** 2, ca.SX(0, 1)
+        else:
+            nxt = ca.vertcat(th + ts * om, om + ts * (-9.81 * ca.sin(th) + z[2]))
+            rows = [xn - nxt] + ([z[:2] - p] if k == 0 else []) + [om * ca.cos(th)]
+            f, g = (th - 1.2) ** 2 + 0.1 * om**2 + 0.01 * z[2] ** 2, ca.vertcat(*rows)
+        o = k * (nx + nu)
+        ng = int(g.shape[0])
+        out.append(StageProblem(k=k, z=z, x_next=xn, p=p, f=f, g=g, w_index=np.arange(o, o + z.shape[0]),
+                                next_index=np.arange(0) if last else np.arange(o + nx + nu, o + 2 * nx + nu),
+                                p_index=np.arange(2) if k == 0 else np.arange(0), g_index=np.arange(row, row + ng)))
+        row += ng
+    return out
+
+
+def test_stage_sqp_on_stage_derivatives_takes_the_same_iterates():
+    """The SQP on the stage-wise derivatives (three kinds of stage here: the first, the middle ones, the
+    terminal) takes the same iterates as on functions of the whole NLP, and a stage nonlinear in its next
+    state or stages that leave variables out are refused by name."""
+    from lmpcc.control.stage_functions import StageDerivatives, StageProblem
+
+    nlp, lbg, ubg, structure, lbw, ubw = _pendulum_ocp()
+    stages = _pendulum_stages()
+    n_w, n_g = nlp["x"].shape[0], nlp["g"].shape[0]
+    sd = StageDerivatives(stages, n_w, 2, n_g, ca.jacobian_sparsity(nlp["g"], nlp["x"]))
+    assert [kd.k for kd in sd.kinds] == [[0], list(range(1, 8)), [8]]
+    out = {}
+    for kind in ("whole", "stage"):
+        sp = SolverParams(name="sqp", qpsol="hpipm", sqp_convexify="stage-reflect", max_iter=30,
+                          hpipm_mode="robust", hpipm_tol=1e-10, sqp_derivatives=kind)
+        solver = NLPSolver(nlp, lbg, ubg, sp, structure, stages=stages)
+        out[kind] = solver.solve(np.zeros(n_w), np.array([0.1, 0.0]), lbw, ubw)
+        out[kind + "_trace"] = solver.stage_sqp.stats()["iterations"]
+    assert out["stage"].success and out["stage"].iterations == out["whole"].iterations > 2
+    np.testing.assert_allclose(out["stage"].w, out["whole"].w, rtol=1e-9, atol=1e-10)
+    for a, b in zip(out["whole_trace"], out["stage_trace"]):
+        assert b["f"] == pytest.approx(a["f"], rel=1e-9)
+
+    s1 = stages[1]
+    bent = StageProblem(**{**s1.__dict__, "g": ca.vertcat(s1.g[:-1], s1.x_next[0] ** 2)})
+    bad = stages[:1] + [bent] + stages[2:]
+    with pytest.raises(ValueError, match="stage 1 is not linear in its next state"):
+        StageDerivatives(bad, n_w, 2, n_g, ca.jacobian_sparsity(nlp["g"], nlp["x"]))
+    with pytest.raises(ValueError, match="do not partition the NLP's"):
+        StageDerivatives(stages[:-1], n_w, 2, n_g, ca.jacobian_sparsity(nlp["g"], nlp["x"]))
+    with pytest.raises(ValueError, match="sqp_derivatives = 'all' is invalid"):
+        SolverParams(sqp_derivatives="all")

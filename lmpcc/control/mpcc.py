@@ -59,6 +59,7 @@ from lmpcc.control import costs
 from lmpcc.control.learned import LearnedHook, combine_hooks
 from lmpcc.control.params import MPCCParams, MPCCWeights
 from lmpcc.control.path import LOCAL_FIELDS, ReferencePath, local_errors
+from lmpcc.control.stage_functions import StageProblem
 from lmpcc.control.uncertainty import N_SIGMA, SIGMA_NAMES, propagate
 from lmpcc.vehicle.integrators import rk4_step
 from lmpcc.vehicle.params import VehicleParams
@@ -176,6 +177,18 @@ def _check_hook(owner: str, fn: Any, n_params: int, parameters: Any, n_out: int)
         raise ValueError(f"{owner}.function must return {n_out} values as its first output")
     if n_params > 0 and not callable(parameters):
         raise ValueError(f"{owner}.parameters is invalid: a callable is required when n_params > 0")
+
+
+@dataclass(frozen=True)
+class _StageExpressions:
+    """One stage's part of the NLP (:meth:`MPCCFormulation._stage`)."""
+
+    g: Any
+    lbg: np.ndarray
+    ubg: np.ndarray
+    sigma_rows: np.ndarray
+    residuals: dict[str, list[tuple[Any, Any]]]
+    terms: dict[str, Any]
 
 
 class MPCCFormulation:
@@ -574,6 +587,47 @@ class MPCCFormulation:
         return t
 
     # ------------------------------------------------------------------------------------------------
+    def _stage(self, k: int, P: Any, x: Any, u: Any, s: Any, x_next: Any) -> _StageExpressions:
+        """Stage k of the NLP on the given scaled symbols (``u``, ``s``, ``x_next`` None at k = N) and
+        parameter vector ``P``: its constraint rows in the order of the module docstring (gap, the initial
+        condition at k = 0, the path constraints), their bounds, its cost terms and residuals."""
+        prm, lay = self.params, self.layout
+        scene = self._scene(P, k)
+        xk = self.x_scale * x
+        g: list[Any] = []
+        lo: list[np.ndarray] = []
+        hi: list[np.ndarray] = []
+        sig: list[np.ndarray] = []
+        if u is None:
+            rk = self.stage_residuals(k, xk, None, None, scene)
+            tk = self.stage_cost(k, xk, None, None, scene, rk)
+            return _StageExpressions(ca.SX(0, 1), np.zeros(0), np.zeros(0), np.zeros(0, dtype=bool), rk, tk)
+        uk = self.u_scale * u
+        if k < self.n_prob_sl:
+            ps = P[lay["sigma"]][k * self.n_sl : (k + 1) * self.n_sl]
+            xn = self.stage_dynamics_affine(xk, uk, scene["learned"], ps)
+        else:
+            dyn = self.stage_dynamics if k < prm.n_prob else self.stage_dynamics_hold
+            xn = dyn(xk, uk, scene["learned"])
+        g.append((self.x_scale * x_next - xn) / self.x_scale)
+        lo.append(np.zeros(self.nx))
+        hi.append(np.zeros(self.nx))
+        sig.append(np.arange(self.nx) >= NX)
+        if k == 0:
+            # initial condition: an equality on a parameter (as FATROP wants), a stage-0 constraint
+            g.append((xk - P[lay["x0"]]) / self.x_scale)
+            lo.append(np.zeros(self.nx))
+            hi.append(np.zeros(self.nx))
+            sig.append(np.zeros(self.nx, dtype=bool))
+        for expr, lo_, hi_ in self.stage_constraints(k, xk, s, scene):
+            g.append(expr)
+            lo.append(lo_)
+            hi.append(hi_)
+            sig.append(np.zeros(len(lo_), dtype=bool))
+        rk = self.stage_residuals(k, xk, uk, s, scene)
+        tk = self.stage_cost(k, xk, uk, s, scene, rk)
+        return _StageExpressions(ca.vertcat(*g), np.concatenate(lo), np.concatenate(hi), np.concatenate(sig), rk, tk)
+
     def _build(self) -> None:
         """Stack N stages and the terminal stage into the NLP (module docstring)."""
         N, prm, veh = self.N, self.params, self.vehicle
@@ -581,7 +635,6 @@ class MPCCFormulation:
         self.layout = lay
         self._build_maps()
         P = ca.SX.sym("p", self.n_p)
-        x0 = P[lay["x0"]]
         lim = veh.limits
 
         w_parts, lbw, ubw = [], [], []
@@ -615,48 +668,21 @@ class MPCCFormulation:
                 uhi = np.array([lim.steer_rate_max, lim.fx_rate_max, lim.fx_rate_max, np.inf])
                 lbw += [ulo / self.u_scale, np.zeros(self.ns)]
                 ubw += [uhi / self.u_scale, np.full(self.ns, np.inf)]
-        xphys = [self.x_scale * Xs[k] for k in range(N + 1)]
-        uphys = [self.u_scale * Us[k] for k in range(N)]
-
         terms: dict[str, Any] = {t: 0 for t in COST_TERMS}
         stage_terms = []
         residuals: list[Any] = []
         sigma_rows: list[np.ndarray] = []
         for k in range(N + 1):
-            scene = self._scene(P, k)
-            xk = xphys[k]
-            if k < N:
-                uk, sk = uphys[k], Ss[k]
-                if k < self.n_prob_sl:
-                    ps = P[lay["sigma"]][k * self.n_sl : (k + 1) * self.n_sl]
-                    x_next = self.stage_dynamics_affine(xk, uk, scene["learned"], ps)
-                else:
-                    dyn = self.stage_dynamics if k < prm.n_prob else self.stage_dynamics_hold
-                    x_next = dyn(xk, uk, scene["learned"])
-                g_parts.append((xphys[k + 1] - x_next) / self.x_scale)
-                lbg.append(np.zeros(self.nx))
-                ubg.append(np.zeros(self.nx))
-                sigma_rows.append(np.arange(self.nx) >= NX)
-                if k == 0:
-                    # initial condition: an equality on a parameter (as FATROP wants), a stage-0 constraint
-                    g_parts.append((xphys[0] - x0) / self.x_scale)
-                    lbg.append(np.zeros(self.nx))
-                    ubg.append(np.zeros(self.nx))
-                    sigma_rows.append(np.zeros(self.nx, dtype=bool))
-                for expr, lo_, hi_ in self.stage_constraints(k, xk, sk, scene):
-                    g_parts.append(expr)
-                    lbg.append(lo_)
-                    ubg.append(hi_)
-                    sigma_rows.append(np.zeros(len(lo_), dtype=bool))
-                rk = self.stage_residuals(k, xk, uk, sk, scene)
-                tk = self.stage_cost(k, xk, uk, sk, scene, rk)
-            else:
-                rk = self.stage_residuals(k, xk, None, None, scene)
-                tk = self.stage_cost(k, xk, None, None, scene, rk)
-            residuals += [ca.sqrt(wt) * e for pairs in rk.values() for wt, e in pairs]
-            stage_terms.append(tk)
+            st = self._stage(k, P, Xs[k], Us[k] if k < N else None, Ss[k] if k < N else None, Xs[k + 1] if k < N else None)
+            g_parts.append(st.g)
+            lbg.append(st.lbg)
+            ubg.append(st.ubg)
+            sigma_rows.append(st.sigma_rows)
+            residuals += [ca.sqrt(wt) * e for pairs in st.residuals.values() for wt, e in pairs]
+            stage_terms.append(st.terms)
             for name in COST_TERMS:
-                terms[name] = terms[name] + tk[name]
+                terms[name] = terms[name] + st.terms[name]
+        self._stage_symbols = (P, Xs, Us, Ss)
 
         w = ca.vertcat(*w_parts)
         g = ca.vertcat(*g_parts)
@@ -693,6 +719,41 @@ class MPCCFormulation:
         self.constraint_function = ca.Function("mpcc_g", [w, P], [g], ["w", "p"], ["g"])
         # v_theta bounds depend on v_ref: index of every v_theta in w
         self.v_theta_index = np.array([self.u_index(k).start + IVTHETA for k in range(N)])
+
+    def stage_problems(self) -> list[StageProblem]:
+        """Every stage of the NLP (:meth:`_stage`) written on its own symbols: its variables z_k, the next
+        state, and the parameters it reads, with their positions in w, P and g
+        (:class:`lmpcc.control.stage_functions.StageProblem`); the stage-wise derivative evaluation of the
+        fast path's SQP builds on them. Their f sum to the NLP's f and their g stack to its g."""
+        P, Xs, Us, Ss = self._stage_symbols
+        N, nx = self.N, self.nx
+        out, row = [], 0
+        for k in range(N + 1):
+            last = k == N
+            ref = self._stage(k, P, Xs[k], None if last else Us[k], None if last else Ss[k], None if last else Xs[k + 1])
+            cost = sum((ref.terms[t] for t in COST_TERMS), ca.SX(0))
+            # by name: a parameter read only inside a comparison has no derivative, but is read
+            names = [v.name() for v in ca.symvar(ca.vertcat(cost, ref.g)) if v.name().startswith("p_")]
+            p_index = np.array(sorted(int(n[2:]) for n in names), dtype=np.int64)
+            pk = ca.SX.sym(f"p{k}", p_index.size)
+            P_k = ca.SX(self.n_p, 1)
+            P_k[p_index.tolist()] = pk
+            nz = nx if last else self.stage_size
+            z = ca.SX.sym(f"z{k}", nz)
+            xn = ca.SX.sym(f"xn{k}", 0 if last else nx)
+            st = self._stage(k, P_k, z[:nx], None if last else z[nx : nx + NU], None if last else z[nx + NU :],
+                             None if last else xn)
+            o = self.x_index(k).start
+            ng = int(st.g.shape[0])
+            out.append(StageProblem(
+                k=k, z=z, x_next=xn, p=pk, f=sum((st.terms[t] for t in COST_TERMS), ca.SX(0)), g=st.g,
+                w_index=np.arange(o, o + nz), next_index=np.arange(0) if last else np.arange(o + nz, o + nz + nx),
+                p_index=p_index, g_index=np.arange(row, row + ng),
+            ))
+            row += ng
+        if row != self.n_g:
+            raise RuntimeError(f"MPCCFormulation.stage_problems: the stages have {row} rows, the NLP {self.n_g}")
+        return out
 
     def set_path(self, path: ReferencePath) -> None:
         """Use another reference path without rebuilding: possible with the local path model, where the

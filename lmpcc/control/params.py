@@ -35,6 +35,7 @@ PATH_MODELS = ("local", "global")
 QPSOLVERS = ("qrqp", "osqp", "hpipm")
 HPIPM_MODES = ("speed_abs", "speed", "balance", "robust")
 SQP_HESSIANS = ("exact", "objective", "gauss-newton")
+SQP_DERIVATIVES = ("stage", "whole")
 EDGE_SLACKS = ("auto", "per_slot", "shared")
 RTI_REVISION = 2
 """Revision of the fast path's algorithm (``SolverParams.rti()`` and what ``auto`` settings give it), part of
@@ -132,6 +133,12 @@ class SolverParams:
             identity shift of the whole Hessian from its Gershgorin bound; ``"stage-clip"`` /
             ``"stage-reflect"`` -- lmpcc's stage-structured SQP (:mod:`lmpcc.control.sqp`, HPIPM only),
             each stage block's eigenvalues clipped at / mirrored to at least ``sqp_convexify_margin``.
+        sqp_derivatives: how the stage-wise SQP evaluates f, g and their exact derivatives: ``"stage"`` --
+            one compiled function per kind of stage, mapped over the horizon
+            (:mod:`lmpcc.control.stage_functions`; same values: measured equal to the last bit on the
+            L-MPCC's NLP); ``"whole"`` -- functions of the whole NLP. The whole NLP's Hessian is 662 000
+            instructions whose code leaves the caches between two calls: 1.6 ms per call in the closed
+            loop, against 0.46 ms for the mapped stage function [-].
         sqp_convexify_margin: smallest eigenvalue of a convexified stage block (scaled units) [-].
         sqp_line_search: the stage-wise SQP's step-halvings on the l1 merit function per iteration; 0 takes
             full steps (the classical real-time iteration) [-].
@@ -188,6 +195,7 @@ class SolverParams:
     sqp_hessian: str = "exact"
     gauss_newton_regularisation: float = 1e-4
     sqp_convexify: str = "regularize"
+    sqp_derivatives: str = "stage"
     sqp_convexify_margin: float = 1e-4
     sqp_line_search: int = 4
     sqp_tol_pr: float = 1e-6
@@ -227,6 +235,10 @@ class SolverParams:
         if self.sqp_hessian not in SQP_HESSIANS:
             raise ValueError(
                 f"{o}.sqp_hessian = {self.sqp_hessian!r} is invalid: allowed {', '.join(map(repr, SQP_HESSIANS))}"
+            )
+        if self.sqp_derivatives not in SQP_DERIVATIVES:
+            raise ValueError(
+                f"{o}.sqp_derivatives = {self.sqp_derivatives!r} is invalid: allowed {', '.join(map(repr, SQP_DERIVATIVES))}"
             )
         if self.sqp_convexify not in SQP_CONVEXIFY:
             raise ValueError(

@@ -24,6 +24,7 @@ import numpy as np
 
 from lmpcc.control.params import SolverParams
 from lmpcc.control.sqp import StageSQP
+from lmpcc.control.stage_functions import StageDerivatives
 
 __all__ = ["NLPSolver", "SolveOutput"]
 
@@ -69,6 +70,10 @@ class NLPSolver:
             (None: all). The MPCC leaves out its Sigma gap rows unless ``SolverParams.sigma_curvature``: a
             generalised Gauss-Newton treatment of the covariance propagation, whose exact second
             derivatives (third derivatives of the stage map) are expensive and indefinite.
+        residuals: the cost's least-squares residuals (``sqp_hessian = "gauss-newton"``).
+        stages: the NLP per stage (a list of :class:`lmpcc.control.stage_functions.StageProblem`, or a
+            callable returning it, called only when needed): with ``sqp_derivatives = "stage"`` the stage-wise
+            SQP evaluates its exact derivatives stage by stage.
     """
 
     def __init__(
@@ -80,6 +85,7 @@ class NLPSolver:
         structure: dict[str, Any] | None = None,
         curvature_rows: np.ndarray | None = None,
         residuals: Any = None,
+        stages: Any = None,
     ) -> None:
         if not isinstance(params, SolverParams):
             raise ValueError(f"NLPSolver: params = {params!r} is invalid: expected SolverParams")
@@ -90,6 +96,7 @@ class NLPSolver:
         self.name = params.name
         self._nlp = nlp
         self._residuals = residuals
+        self._stages = stages
         if params.name == "sqp" and params.sqp_hessian == "gauss-newton" and residuals is None:
             raise ValueError("SolverParams.sqp_hessian = 'gauss-newton' needs the cost's residuals (NLPSolver residuals=)")
         self._curvature = None if curvature_rows is None or bool(np.all(curvature_rows)) else np.asarray(curvature_rows, bool)
@@ -131,7 +138,6 @@ class NLPSolver:
     def _stage_sqp(self, structure: dict[str, Any]) -> StageSQP:
         """:class:`lmpcc.control.sqp.StageSQP` on this NLP with the Hessian of ``sqp_hessian``."""
         p = self.params
-        hess, lam_f, lam_g = self._hessian_expression(p.sqp_hessian)
         compile_fn = None
         if p.codegen:
             from lmpcc.control.codegen import compile_function
@@ -139,12 +145,20 @@ class NLPSolver:
             def compile_fn(fn: ca.Function) -> ca.Function:
                 return compile_function(fn, p.codegen_flags)
 
+        derivatives, hess, lam_f, lam_g = None, None, None, None
+        if p.sqp_derivatives == "stage" and p.sqp_hessian == "exact" and self._stages is not None:
+            stages = self._stages() if callable(self._stages) else self._stages
+            jac_sp = ca.jacobian_sparsity(self._nlp["g"], self._nlp["x"])
+            derivatives = StageDerivatives(stages, int(self._nlp["x"].shape[0]), int(self._nlp["p"].shape[0]),
+                                           int(self._nlp["g"].shape[0]), jac_sp, curvature=self._curvature)
+        else:
+            hess, lam_f, lam_g = self._hessian_expression(p.sqp_hessian)
         return StageSQP(
             self._nlp, hess, lam_f, lam_g, self.lbg, self.ubg, structure,
             convexify=p.sqp_convexify, margin=p.sqp_convexify_margin, qp_options=self._hpipm_options(),
             max_iter=p.max_iter, min_iter=p.sqp_min_iter, tol_pr=p.sqp_tol_pr, tol_du=p.sqp_tol_du,
             max_ls=p.sqp_line_search, compile=compile_fn,
-            keep_pr=p.sqp_max_infeasibility if p.sqp_accept_max_iter else np.inf,
+            keep_pr=p.sqp_max_infeasibility if p.sqp_accept_max_iter else np.inf, derivatives=derivatives,
         )
 
     def _hessian_expression(self, kind: str) -> tuple[Any, Any, Any]:

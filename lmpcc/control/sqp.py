@@ -50,7 +50,8 @@ class StageSQP:
 
     Args:
         nlp: ``{"x", "p", "f", "g"}`` SX expressions, variables ordered stage by stage.
-        hessian: the SX Hessian of the Lagrangian in (x, p, lam_f, lam_g) (the solver's masked one).
+        hessian: the SX Hessian of the Lagrangian in (x, p, lam_f, lam_g) (the solver's masked one); unused
+            with ``derivatives``.
         lam_f, lam_g: its multiplier symbols.
         lbg, ubg: constraint bounds.
         structure: ``{"N", "nx", "nu", "ng"}`` per stage (as HPIPM takes it); the stage blocks of the
@@ -70,6 +71,10 @@ class StageSQP:
             acceptance threshold, ``SolverParams.sqp_max_infeasibility``).
         compile: a function ``ca.Function -> ca.Function`` (e.g. compiled C) applied to the derivative
             functions; None evaluates them in CasADi's virtual machine.
+        derivatives: f, g and their derivatives evaluated stage by stage
+            (:class:`lmpcc.control.stage_functions.StageDerivatives`: its functions ``jac_fg``, ``hess``,
+            ``fg``, ``jac_sparsity`` and ``n_hess``); None: functions of the whole NLP from ``nlp`` and
+            ``hessian``.
     """
 
     def __init__(
@@ -94,11 +99,11 @@ class StageSQP:
         compile: Any = None,
         reset_penalty: bool = True,
         keep_pr: float = np.inf,
+        derivatives: Any = None,
     ) -> None:
         if convexify not in CONVEXIFY:
             raise ValueError(f"StageSQP: convexify = {convexify!r} is invalid: allowed {', '.join(CONVEXIFY)}")
-        w, par, f, g = nlp["x"], nlp["p"], nlp["f"], nlp["g"]
-        n = int(w.shape[0])
+        n = int(nlp["x"].shape[0])
         sizes = [int(a) + int(b) for a, b in zip(structure["nx"], structure["nu"])]
         if sum(sizes) != n:
             raise ValueError(f"StageSQP: structure blocks sum to {sum(sizes)} variables, the NLP has {n}")
@@ -111,14 +116,15 @@ class StageSQP:
         self.keep_pr = float(keep_pr)
         block_sp = ca.diagcat(*[ca.Sparsity.dense(s, s) for s in sizes])
         compile = compile or (lambda fn: fn)
-        hess_fn = ca.Function("sqp_hess", [w, par, lam_f, lam_g], [ca.project(ca.SX(hessian), block_sp)])
-        jac = ca.jacobian(g, w)
-        jac_fn = ca.Function("sqp_jac_fg", [w, par], [f, ca.gradient(f, w), g, jac])
-        fg_fn = ca.Function("sqp_fg", [w, par], [f, g])
-        self._hess = BufferedCall(compile(hess_fn), nonzeros=True)
-        self._jac = BufferedCall(compile(jac_fn), nonzeros=True)
-        self._fg = BufferedCall(compile(fg_fn))
-        rows, cols = jac.sparsity().get_triplet()
+        if derivatives is None:
+            self.derivatives = _WholeNLP.of_nlp(nlp, hessian, lam_f, lam_g, block_sp, compile)
+        else:
+            if derivatives.n_hess != block_sp.nnz():
+                raise ValueError(f"StageSQP: derivatives give {derivatives.n_hess} Hessian nonzeros, the blocks have {block_sp.nnz()}")
+            self.derivatives = _WholeNLP(derivatives.jac_fg, derivatives.hess, derivatives.fg,
+                                         derivatives.jac_sparsity, derivatives.n_hess, compile)
+        jac_sp = self.derivatives.jac_sparsity
+        rows, cols = jac_sp.get_triplet()
         self._jrows, self._jcols = np.asarray(rows, np.int64), np.asarray(cols, np.int64)
         # the block-diagonal pattern stores each block's n_b^2 entries contiguously (column-major)
         offsets = np.concatenate([[0], np.cumsum([s * s for s in sizes])])
@@ -132,7 +138,7 @@ class StageSQP:
                 self._groups.append((int(offsets[b]), 1, s))
         opts = {"error_on_fail": False, **{k: structure[k] for k in ("N", "nx", "nu", "ng")},
                 "hpipm": dict(qp_options or {})}
-        self.qp = ca.conic("sqp_qp", "hpipm", {"h": block_sp, "a": jac.sparsity()}, opts)
+        self.qp = ca.conic("sqp_qp", "hpipm", {"h": block_sp, "a": jac_sp}, opts)
         self._qp = BufferedCall(self.qp, nonzeros=True, rebind=True)
         self._qp_in = list(self.qp.name_in())
         self._mu = 0.0
@@ -143,7 +149,7 @@ class StageSQP:
         """The Hessian nonzeros with every stage block made positive definite (module docstring), and the
         number of blocks that needed an eigen-decomposition. The N equal stage blocks are handled as one
         (N, n, n) array (a Python loop over them cost 0.6 ms per iteration)."""
-        out = hnz.copy()
+        out = hnz  # the derivatives' fresh array, convexified in place
         decomposed = 0
         for lo, nb, s in self._groups:
             B = out[lo : lo + nb * s * s].reshape(nb, s, s)  # a view: column- or row-major alike (symmetric)
@@ -181,8 +187,7 @@ class StageSQP:
         t_hess = t_qp = 0.0
         kept: tuple[Any, ...] | None = None
         while True:
-            f, gf, g, jnz = self._jac(w, p)
-            f = float(f[0])
+            f, gf, g, jnz = self.derivatives.jac(w, p)
             viol = self._violation(g)
             inf_pr = max(float(viol.max(initial=0.0)), float(np.max(np.maximum(lbx - w, 0) + np.maximum(w - ubx, 0), initial=0.0)))
             grad_l = gf + np.bincount(self._jcols, weights=jnz * lam_g[self._jrows], minlength=self.n) + lam_x
@@ -200,8 +205,7 @@ class StageSQP:
                 status = "Maximum_Iterations_Exceeded"
                 break
             t0 = time.perf_counter()
-            (hnz,) = self._hess(w, p, 1.0, lam_g)
-            hnz, dec = self._convexified(hnz)
+            hnz, dec = self._convexified(self.derivatives.hess(w, p, lam_g))
             n_dec += dec
             t1 = time.perf_counter()
             t_hess += t1 - t0
@@ -220,9 +224,9 @@ class StageSQP:
             slope = float(gf @ d) - self._mu * v1
             alpha, best = 1.0, (np.inf, 1.0)
             for _ in range(self.max_ls + 1):
-                f1, g1 = self._fg(w + alpha * d, p)
+                f1, g1 = self.derivatives.fg(w + alpha * d, p)
                 n_ls += 1
-                phi1 = float(f1[0]) + self._mu * float(self._violation(g1).sum())
+                phi1 = f1 + self._mu * float(self._violation(g1).sum())
                 if phi1 <= phi0 + 1e-4 * alpha * min(slope, 0.0):
                     best = (phi1, alpha)
                     break
@@ -253,3 +257,36 @@ class StageSQP:
         plus the QP and line-search counts, the blocks eigen-decomposed, the wall time of the Hessian with
         its convexification and of the QPs [s], and per iteration f, inf_pr, inf_du, |d| and the step)."""
         return dict(self._stats)
+
+
+class _WholeNLP:
+    """f, g and their derivatives as three CasADi functions (of the whole NLP, or
+    :class:`lmpcc.control.stage_functions.StageDerivatives`'), called on numpy arrays."""
+
+    def __init__(self, jac_fg: ca.Function, hess: ca.Function, fg: ca.Function, jac_sparsity: ca.Sparsity,
+                 n_hess: int, compile: Any) -> None:
+        self.jac_sparsity, self.n_hess = jac_sparsity, int(n_hess)
+        self._hess = BufferedCall(compile(hess), nonzeros=True)
+        self._jac = BufferedCall(compile(jac_fg), nonzeros=True)
+        self._fg = BufferedCall(compile(fg))
+
+    @classmethod
+    def of_nlp(cls, nlp: dict[str, Any], hessian: Any, lam_f: Any, lam_g: Any, block_sp: ca.Sparsity,
+               compile: Any) -> _WholeNLP:
+        """The functions of the whole NLP, with the SX Hessian ``hessian`` projected on the blocks."""
+        w, par, f, g = nlp["x"], nlp["p"], nlp["f"], nlp["g"]
+        jac = ca.jacobian(g, w)
+        hess_fn = ca.Function("sqp_hess", [w, par, lam_f, lam_g], [ca.project(ca.SX(hessian), block_sp)])
+        jac_fn = ca.Function("sqp_jac_fg", [w, par], [f, ca.gradient(f, w), g, jac])
+        return cls(jac_fn, hess_fn, ca.Function("sqp_fg", [w, par], [f, g]), jac.sparsity(), block_sp.nnz(), compile)
+
+    def jac(self, w: np.ndarray, p: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+        f, gf, g, jnz = self._jac(w, p)
+        return float(np.asarray(f).reshape(-1)[0]), gf, g, jnz
+
+    def hess(self, w: np.ndarray, p: np.ndarray, lam_g: np.ndarray) -> np.ndarray:
+        return self._hess(w, p, 1.0, lam_g)[0]
+
+    def fg(self, w: np.ndarray, p: np.ndarray) -> tuple[float, np.ndarray]:
+        f, g = self._fg(w, p)
+        return float(np.asarray(f).reshape(-1)[0]), g
