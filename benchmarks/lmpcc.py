@@ -75,7 +75,7 @@ def run_config(name: str, model: str | None, export: str, solver: str, args: arg
                codegen: bool = False, rti_sqp: str = "stage") -> dict[str, Any]:
     """One closed-loop DLC-CA run of a configuration; the measured numbers."""
     from lmpcc.control.closed_loop import run
-    from lmpcc.experiments.simulate import make_controller, make_plant
+    from lmpcc.experiments.simulate import fast_path_edge_slots, make_controller, make_plant
     from lmpcc.scenarios import get_scenario
 
     plant = make_plant("highfidelity", seed=args.seed)
@@ -85,6 +85,7 @@ def run_config(name: str, model: str | None, export: str, solver: str, args: arg
     ctrl = make_controller(
         "mpcc" if model is None else "lmpcc", plant, solver=solver, max_obstacles=len(scenario.obstacles),
         model=model, export=export, codegen=codegen, solver_options=RTI_SQP[rti_sqp] if solver == "rti" else None,
+        max_edges=fast_path_edge_slots(scenario, plant) if solver == "rti" else None,  # as lmpcc simulate sizes them
     )
     from lmpcc.sim.plant import PlantInitialState
 

@@ -465,3 +465,23 @@ def test_obstacles_become_known_within_the_detection_range(ipopt_ctrl):
             name="bad", gates=(), edges=(), obstacles=(), reference=((0.0, 0.0), (10.0, 0.0)), v_ref=v,
             start=StartState(0.0, 0.0, 0.0, v), x_end=10.0, prioritisation=False, detection_range=-1.0,
         )
+
+
+@pytest.mark.parametrize("scenario, needed", [("dlc", 4), ("dlc-ca", 2)])
+def test_the_fast_path_sizes_the_edge_slots_to_what_the_road_fills(scenario, needed):
+    """Along the whole course no more than ``needed`` slots are ever filled (so the slots the fast path drops
+    are constant rows), and the fast path's NLP has that many."""
+    from lmpcc.control import costs
+    from lmpcc.experiments.simulate import fast_path_edge_slots, make_plant
+    from lmpcc.scenarios import get_scenario
+
+    plant = make_plant("highfidelity", seed=0)
+    sc = get_scenario(scenario, 60 / 3.6, plant.params)
+    half = 0.5 * plant.params.length
+    assert costs.edge_slots_needed(sc.edges, half, 6) == needed == fast_path_edge_slots(sc, plant)
+    xs = np.linspace(-30.0, 320.0, 7001)
+    full = costs.edge_slots(sc.edges, xs, 6, half)
+    assert np.all(full[:, needed:, 4:6] == 0.0)  # the dropped slots are never filled
+    assert np.any(full[:, needed - 1, 4:6] > 0.0)
+    np.testing.assert_array_equal(costs.edge_slots(sc.edges, xs, needed, half), full[:, :needed])
+    assert costs.edge_slots_needed((), half, 6) == 0

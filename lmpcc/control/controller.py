@@ -289,9 +289,12 @@ class MPCCController:
         self._pl = None
         x0 = self._initial_state(measurement)
         self._X, self._U, self._S = self._initial_guess(x0)
-        # The first refresh of the learned parameters prepares the posteriors' prediction terms (measured:
-        # 27-39 ms, against 2-3 ms per refresh after it); done here, it does not count in the first step.
-        self._learned_params(self._X, self._U)
+        # The first refresh of the learned and Sigma parameters prepares the posteriors' prediction terms
+        # and the Sigma maps (measured: 23-39 ms, against 2-3 ms per refresh after it); done here, it does
+        # not count in the first control step.
+        pl = self._learned_params(self._X, self._U)
+        if self.formulation.n_sl:
+            self.formulation.sigma_parameters(self._X, self._U, pl)
 
     # ------------------------------------------------------------------------------------------------
     def _initial_state(self, m: Any) -> np.ndarray:

@@ -244,6 +244,23 @@ def edge_slots(
     return out
 
 
+def edge_slots_needed(edges: Sequence[Any], half_length: float, n_max: int, lead: float = 0.5) -> int:
+    """The most slots :func:`edge_slots` fills at any position along the road (at most ``n_max``).
+
+    The slots' assignment changes only where a corner pair reaches an edge's extent (widened by ``lead``) or
+    a cone comes alongside, so it is evaluated at those positions and between them. A slot that is never
+    filled holds a constant, always-satisfied row: it costs the QP solver time and changes nothing."""
+    finite = []
+    for e in edges:
+        for cx in (e.x_start, e.x_end):
+            if math.isfinite(cx):
+                finite += [cx - lead - half_length, cx - lead + half_length, cx + lead - half_length, cx + lead + half_length]
+    br = np.unique(np.asarray(finite + [0.0], dtype=float))
+    xs = np.concatenate([br - 1e-6, br + 1e-6, 0.5 * (br[1:] + br[:-1])])
+    out = edge_slots(edges, xs, n_max, half_length, lead)
+    return int(((out[:, :, 4] > 0) | (out[:, :, 5] > 0)).sum(axis=1).max(initial=0))
+
+
 def time_to_collision(
     X: float, Y: float, vx: float, obstacles: Sequence[Any], vehicle_length: float, vehicle_width: float
 ) -> float:

@@ -37,10 +37,11 @@ HPIPM_MODES = ("speed_abs", "speed", "balance", "robust")
 SQP_HESSIANS = ("exact", "objective", "gauss-newton")
 SQP_DERIVATIVES = ("stage", "whole")
 EDGE_SLACKS = ("auto", "per_slot", "shared")
-RTI_REVISION = 2
+RTI_REVISION = 3
 """Revision of the fast path's algorithm (``SolverParams.rti()`` and what ``auto`` settings give it), part of
 the cache key of every ``rti`` run and study stage: bumped when the same spec gives another result.
-1: CasADi sqpmethod (whole-Hessian shift); 2: the stage-wise SQP with shared edge slacks."""
+1: CasADi sqpmethod (whole-Hessian shift); 2: the stage-wise SQP with shared edge slacks; 3: the road-edge
+slots sized to the scenario (``lmpcc.experiments.simulate.fast_path_edge_slots``)."""
 SQP_CONVEXIFY = ("regularize", "stage-clip", "stage-reflect")
 """``regularize``: CasADi sqpmethod's identity shift of the whole Hessian; ``stage-*``: lmpcc's own SQP
 (:mod:`lmpcc.control.sqp`) with stage-wise convexification."""

@@ -213,7 +213,9 @@ class StageSQP:
                     "lbx": lbx - w, "ubx": ubx - w}
             d, _, lam_a_qp, lam_x_qp = self._qp(*(args.get(k) for k in self._qp_in))
             n_qp += 1
-            t_qp += time.perf_counter() - t1
+            dt_qp = time.perf_counter() - t1
+            t_qp += dt_qp
+            qp_iter = int(self._qp.stats().get("iter_count", -1))
             if not np.all(np.isfinite(d)):
                 status = "QP_Failed"
                 break
@@ -235,7 +237,8 @@ class StageSQP:
             # no trial accepted: the one with the lowest merit (the step is still a descent direction
             # of the QP model; the next iteration or step continues from there)
             alpha = best[1]
-            trace[-1].update({"step": float(np.abs(d).max(initial=0.0)), "alpha": alpha})
+            trace[-1].update({"step": float(np.abs(d).max(initial=0.0)), "alpha": alpha, "qp_iter": qp_iter,
+                              "t_qp": dt_qp, "t_hessian": t1 - t0})
             w = np.clip(w + alpha * d, lbx, ubx)
             lam_g = lam_g + alpha * (lam_a_qp - lam_g)
             lam_x = lam_x + alpha * (lam_x_qp - lam_x)
@@ -255,7 +258,8 @@ class StageSQP:
     def stats(self) -> dict[str, Any]:
         """Statistics of the last call (``sqpmethod``'s keys ``iter_count``, ``return_status``, ``success``,
         plus the QP and line-search counts, the blocks eigen-decomposed, the wall time of the Hessian with
-        its convexification and of the QPs [s], and per iteration f, inf_pr, inf_du, |d| and the step)."""
+        its convexification and of the QPs [s], and per iteration f, inf_pr, inf_du, |d|, the step, HPIPM's
+        iterations and the QP's and the Hessian's wall times [s])."""
         return dict(self._stats)
 
 
