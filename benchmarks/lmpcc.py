@@ -22,6 +22,8 @@ Per configuration (``summary.json`` in ``--out``, and a table on stdout):
                               compile of a new NLP structure, or the load of the cached library) [s]
     codegen                   whether the NLP derivatives ran as compiled C
     rti_sqp                   the RTI's SQP (``--rti-sqp``): ``stage`` (lmpcc.control.sqp) or ``sqpmethod``
+    time_budget_ms            rti: ``SolverParams.time_budget`` (``--time-budget-ms``) or None
+    time_budget_steps         steps whose solve the budget ended (status ``ok:time_budget`` or ``time budget``)
     passed, status, fallbacks the run's outcome
     solve_ms                  wall time of the solver call: median / p95 / max
     solve_cpu_ms              process CPU time of the solver call: median / p95 / max
@@ -72,7 +74,7 @@ convexification of RTI revision 1, with per-slot edge slacks; the iteration rule
 
 
 def run_config(name: str, model: str | None, export: str, solver: str, args: argparse.Namespace,
-               codegen: bool = False, rti_sqp: str = "stage") -> dict[str, Any]:
+               codegen: bool = False, rti_sqp: str = "stage", budget_ms: float | None = None) -> dict[str, Any]:
     """One closed-loop DLC-CA run of a configuration; the measured numbers."""
     from lmpcc.control.closed_loop import run
     from lmpcc.experiments.simulate import fast_path_edge_slots, make_controller, make_plant
@@ -84,7 +86,9 @@ def run_config(name: str, model: str | None, export: str, solver: str, args: arg
     t0 = time.perf_counter()
     ctrl = make_controller(
         "mpcc" if model is None else "lmpcc", plant, solver=solver, max_obstacles=len(scenario.obstacles),
-        model=model, export=export, codegen=codegen, solver_options=RTI_SQP[rti_sqp] if solver == "rti" else None,
+        model=model, export=export, codegen=codegen,
+        solver_options=({**RTI_SQP[rti_sqp], **({} if budget_ms is None else {"time_budget": budget_ms / 1e3})}
+                        if solver == "rti" else None),
         max_edges=fast_path_edge_slots(scenario, plant) if solver == "rti" else None,  # as lmpcc simulate sizes them
     )
     from lmpcc.sim.plant import PlantInitialState
@@ -106,6 +110,8 @@ def run_config(name: str, model: str | None, export: str, solver: str, args: arg
         "export": export if model is not None else None,
         "solver": solver,
         "rti_sqp": rti_sqp if solver == "rti" else None,
+        "time_budget_ms": budget_ms if solver == "rti" else None,
+        "time_budget_steps": int(log["status"].astype(str).str.contains("time budget|time_budget").sum()),
         "codegen": codegen,
         "build_s": build,
         "status": res.status,
@@ -156,32 +162,36 @@ def main(argv: list[str] | None = None) -> int:
                    help="NLP derivatives compiled to C (SolverParams.codegen): off, on, or both (each config twice)")
     p.add_argument("--rti-sqp", nargs="+", default=["stage"], choices=tuple(RTI_SQP),
                    help="the RTI's SQP: stage (lmpcc.control.sqp, default) and/or sqpmethod (CasADi; the whole-Hessian shift of RTI revision 1)")
+    p.add_argument("--time-budget-ms", type=float, nargs="+", default=[None],
+                   help="rti: SolverParams.time_budget per solve [ms] (several: one configuration each; default none)")
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args(argv)
     configs = []
     modes = {"off": [False], "on": [True], "both": [False, True]}[args.codegen]
     for solver in args.solvers:
         for sqp in (args.rti_sqp if solver == "rti" else ["stage"]):
-            for cg in modes:
-                if not args.no_baseline:
-                    configs.append(("mpcc", None, "-", solver, cg, sqp))
-                for label, model in (("lmpcc+gp", args.gp), ("lmpcc+stp", args.stp)):
-                    if model is None:
-                        continue
-                    for export in args.exports:
-                        configs.append((label, model, export, solver, cg, sqp))
+            for budget in (args.time_budget_ms if solver == "rti" else [None]):
+                for cg in modes:
+                    if not args.no_baseline:
+                        configs.append(("mpcc", None, "-", solver, cg, sqp, budget))
+                    for label, model in (("lmpcc+gp", args.gp), ("lmpcc+stp", args.stp)):
+                        if model is None:
+                            continue
+                        for export in args.exports:
+                            configs.append((label, model, export, solver, cg, sqp, budget))
     results = []
     print(f"{'controller':<10} {'export':<12} {'solver':<6} {'sqp':<9} {'C':<2} {'pass':<5} {'fb':>3} {'it':>4}  "
           "solve ms med/p95/max   solve CPU ms          step ms (incl. params)  latency ms              hook ms med/max  "
-          "build s  var/obs")
-    for name, model, export, solver, cg, sqp in configs:
-        r = run_config(name, model, export, solver, args, codegen=cg, rti_sqp=sqp)
+          "build s  var/obs  budget ms (steps)")
+    for name, model, export, solver, cg, sqp, budget in configs:
+        r = run_config(name, model, export, solver, args, codegen=cg, rti_sqp=sqp, budget_ms=budget)
         results.append(r)
         vo = r["variance_vs_obstacle"]["max_ratio_when_prioritised"]
+        budget_txt = "-" if budget is None else f"{budget:g} ({r['time_budget_steps']})"
         print(f"{name:<10} {export:<12} {solver:<6} {sqp if solver == 'rti' else '-':<9} {'y' if cg else 'n':<2} {str(r['passed']):<5} {r['fallbacks']:>3} "
               f"{(r['mean_iterations'] or 0):>4.2f}  {_fmt(r['solve_ms']):<22} {_fmt(r['solve_cpu_ms']):<21} "
               f"{_fmt(r['step_ms']):<23} {_fmt(r['latency_ms']):<23} {_fmt(r['hook_ms']):<16} {r['build_s'] or 0:>7.1f}  "
-              f"{'-' if vo is None else f'{vo:.3f}'}", flush=True)
+              f"{'-' if vo is None else f'{vo:.3f}':<7}  {budget_txt}", flush=True)
         if args.out is not None:  # after every configuration: an interrupted benchmark keeps what it measured
             from lmpcc.io import write_json
 

@@ -255,3 +255,26 @@ def test_stage_sqp_on_stage_derivatives_takes_the_same_iterates():
         StageDerivatives(stages[:-1], n_w, 2, n_g, ca.jacobian_sparsity(nlp["g"], nlp["x"]))
     with pytest.raises(ValueError, match="sqp_derivatives = 'all' is invalid"):
         SolverParams(sqp_derivatives="all")
+
+
+def test_a_time_budget_ends_the_solve_and_its_iterate_is_used():
+    """With SolverParams.time_budget the stage-wise SQP stops after min_iter iterations once the next one
+    would end past the budget; a nearly feasible iterate is accepted as ok:time_budget. The budget is
+    refused by name with another solver."""
+    nlp, lbg, ubg, structure, lbw, ubw = _pendulum_ocp()
+    n_w = nlp["x"].shape[0]
+    common = dict(name="sqp", qpsol="hpipm", sqp_convexify="stage-reflect", max_iter=30, hpipm_mode="robust",
+                  hpipm_tol=1e-10, sqp_max_infeasibility=10.0, sqp_min_iter=1)
+    free = NLPSolver(nlp, lbg, ubg, SolverParams(**common), structure).solve(np.zeros(n_w), np.array([0.1, 0.0]), lbw, ubw)
+    assert free.success and free.iterations > 3
+    tight = NLPSolver(nlp, lbg, ubg, SolverParams(**common, time_budget=1e-9), structure)
+    out = tight.solve(np.zeros(n_w), np.array([0.1, 0.0]), lbw, ubw)
+    assert out.iterations == 1 and out.success and out.status.startswith("ok:time_budget")
+    assert tight.stage_sqp.iteration_time > 0
+    strict = NLPSolver(nlp, lbg, ubg, SolverParams(**{**common, "sqp_max_infeasibility": 1e-12}, time_budget=1e-9), structure)
+    out = strict.solve(np.zeros(n_w), np.array([0.1, 0.0]), lbw, ubw)
+    assert not out.success and out.status.startswith("time budget: violation")
+    with pytest.raises(ValueError, match="time_budget = 0.01 is invalid with name = 'ipopt'"):
+        SolverParams(time_budget=0.01)
+    with pytest.raises(ValueError, match="time_budget = -1 is invalid"):
+        SolverParams.rti(time_budget=-1)

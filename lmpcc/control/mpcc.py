@@ -36,6 +36,10 @@ the learned hook's p_k). The OCP, in the form acados describes it:
   with the terminal cost = the state terms at x_N. Obstacle and edge expressions are written once
   (:meth:`_obstacle_rows`, :meth:`_edge_rows`) and used by both the constraints and the cost.
 
+One stage's rows, bounds and cost are built by one method (:meth:`MPCCFormulation._stage`) on any symbols:
+the NLP stacks it over the stages, and :meth:`MPCCFormulation.stage_problems` gives each stage on its own
+symbols for the fast path's stage-wise derivatives (:mod:`lmpcc.control.stage_functions`).
+
 The solver layer stacks N copies: constraints ordered stage by stage,
 ``[gap_0, x_0 - x_meas, h_0, gap_1, h_1, ...]`` with gap_k = x_{k+1} - F(x_k, u_k, p_k) (the form
 FATROP detects), decision variables ``w = [x_0, u_0, s_0, ..., x_{N-1}, u_{N-1}, s_{N-1}, x_N]`` in scaled

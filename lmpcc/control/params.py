@@ -155,6 +155,12 @@ class SolverParams:
         sigma_curvature: keep the second derivatives of the Sigma gap constraints (the covariance states of
             an L-MPCC with a variance cost) in the Hessian of the Lagrangian; False (default) leaves them out,
             a generalised Gauss-Newton step for those rows (``ipopt`` and ``sqp`` with an exact Hessian) [-].
+        time_budget: wall time a solve may take, event and rescue calls included [s]; None: no limit. With
+            the stage-wise SQP only: it starts no iteration that it predicts (from the mean iteration of the
+            solve so far, or of the previous solve) to end after the budget, and returns its iterate, accepted
+            if its violation is below ``sqp_max_infeasibility`` (status ``ok:time_budget``); the next step
+            continues from it, as the real-time iteration does. Results then depend on the machine's speed,
+            so it is off by default and not part of any study (a hard real-time guarantee for a deployment).
         max_solve_time: a solve taking longer than this wall time is treated as late and falls back to
             the shifted previous plan [s]; ``inf`` disables the check.
         max_consecutive_failures: failed/late solves in a row after which the controller reports a terminal
@@ -205,6 +211,7 @@ class SolverParams:
     sqp_accept_max_iter: bool = True
     sqp_max_infeasibility: float = 1e-2
     sigma_curvature: bool = False
+    time_budget: float | None = None
     max_solve_time: float = math.inf
     max_consecutive_failures: int = 5
     print_level: int = 0
@@ -269,6 +276,15 @@ class SolverParams:
         check_range(o, "sqp_tol_pr", self.sqp_tol_pr, 0.0)
         check_range(o, "sqp_tol_du", self.sqp_tol_du, 0.0)
         _check_int(o, "sqp_min_iter", self.sqp_min_iter, 0, 1000)
+        if self.time_budget is not None:
+            if not (isinstance(self.time_budget, (int, float)) and 0 < self.time_budget < math.inf):
+                raise ValueError(f"{o}.time_budget = {self.time_budget!r} is invalid: allowed None or a wall time in (0, inf) s")
+            if not self.stage_sqp:
+                raise ValueError(
+                    f"{o}.time_budget = {self.time_budget!r} is invalid with name = {self.name!r}, sqp_convexify = "
+                    f"{self.sqp_convexify!r}: allowed with the stage-wise SQP only (name 'sqp', sqp_convexify "
+                    f"{' or '.join(map(repr, SQP_CONVEXIFY[1:]))}, qpsol 'hpipm')"
+                )
         if not (self.max_solve_time > 0):
             raise ValueError(
                 f"{o}.max_solve_time = {self.max_solve_time!r} is invalid: allowed range (0, inf] s"

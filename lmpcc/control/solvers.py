@@ -118,10 +118,12 @@ class NLPSolver:
         self._in_names = list(self.solver.name_in())
         self._out_names = list(self.solver.name_out())
 
-    def _evaluate(self, args: dict[str, Any]) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        """One solver call on numpy arguments by name (omitted ones: CasADi's defaults); (solution, stats)."""
+    def _evaluate(self, args: dict[str, Any], deadline: float | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """One solver call on numpy arguments by name (omitted ones: CasADi's defaults); (solution, stats).
+        ``deadline``: the stage-wise SQP's (``SolverParams.time_budget``)."""
         if self.stage_sqp is not None:
-            sol = self.stage_sqp(args["x0"], args["p"], args["lbx"], args["ubx"], args.get("lam_x0"), args.get("lam_g0"))
+            sol = self.stage_sqp(args["x0"], args["p"], args["lbx"], args["ubx"], args.get("lam_x0"), args.get("lam_g0"),
+                                 deadline=deadline)
             return sol, self.stage_sqp.stats()
         out = self._call(*(args.get(n) for n in self._in_names))
         return dict(zip(self._out_names, out)), self._call.stats()
@@ -343,16 +345,20 @@ class NLPSolver:
         """Solve from the initial guess ``w0`` (and multipliers, if given). ``extra_calls`` (sqp): while a
         call ends at its iteration limit, call again from its iterate and multipliers, at most this many
         more times (:attr:`SolverParams.event_calls`); then up to :attr:`SolverParams.rescue_calls` more
-        while the iterate's violation is above ``sqp_max_infeasibility``."""
+        while the iterate's violation is above ``sqp_max_infeasibility``; all within
+        :attr:`SolverParams.time_budget` when set."""
         args: dict[str, Any] = {"x0": w0, "p": p, "lbx": lbw, "ubx": ubw, "lbg": self.lbg, "ubg": self.ubg}
         if lam_x0 is not None and lam_g0 is not None and self.params.warm_start_dual:
             args["lam_x0"] = lam_x0
             args["lam_g0"] = lam_g0
         c0 = time.process_time()
         t0 = time.perf_counter()
-        sol, stats = self._evaluate(args)
+        budget = self.params.time_budget
+        deadline = None if budget is None else t0 + budget
+        sol, stats = self._evaluate(args, deadline)
         iterations = int(stats.get("iter_count", 0) or 0)
         calls = rescues = 0
+        budget_hit = str(stats.get("return_status")) == "Time_Budget_Exceeded"
         while self.params.name == "sqp" and str(stats.get("return_status")) == "Maximum_Iterations_Exceeded" \
                 and np.all(np.isfinite(sol["x"])):
             if calls < extra_calls:
@@ -362,9 +368,13 @@ class NLPSolver:
                 rescues += 1
             else:
                 break
+            if deadline is not None and time.perf_counter() + self.stage_sqp.iteration_time > deadline:
+                budget_hit = True
+                break
             args.update({"x0": sol["x"], "lam_x0": sol["lam_x"], "lam_g0": sol["lam_g"]})
-            sol, stats = self._evaluate(args)
+            sol, stats = self._evaluate(args, deadline)
             iterations += int(stats.get("iter_count", 0) or 0)
+            budget_hit = str(stats.get("return_status")) == "Time_Budget_Exceeded"
         dt = time.perf_counter() - t0
         dc = time.process_time() - c0
         w = np.asarray(sol["x"]).reshape(-1)
@@ -374,6 +384,11 @@ class NLPSolver:
         finite = np.all(np.isfinite(w)) and np.isfinite(cost)
         # the solver's g is at its returned x: no second evaluation of the constraints
         infeas = self.infeasibility(w, p, lbw, ubw, g=np.asarray(sol["g"])) if finite else float("inf")
+        if budget_hit and not success:
+            if finite and infeas <= self.params.sqp_max_infeasibility:
+                success, status = True, f"ok:time_budget ({iterations} iterations)"
+            else:
+                status = f"time budget: violation {infeas:.3g} after {iterations} iterations ({status})"
         if (
             not success
             and finite

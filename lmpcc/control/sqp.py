@@ -122,26 +122,32 @@ class StageSQP:
             if derivatives.n_hess != block_sp.nnz():
                 raise ValueError(f"StageSQP: derivatives give {derivatives.n_hess} Hessian nonzeros, the blocks have {block_sp.nnz()}")
             self.derivatives = _WholeNLP(derivatives.jac_fg, derivatives.hess, derivatives.fg,
-                                         derivatives.jac_sparsity, derivatives.n_hess, compile)
+                                         derivatives.jac_sparsity, derivatives.n_hess, compile, derivatives.hess_sparsity)
         jac_sp = self.derivatives.jac_sparsity
         rows, cols = jac_sp.get_triplet()
         self._jrows, self._jcols = np.asarray(rows, np.int64), np.asarray(cols, np.int64)
         # the block-diagonal pattern stores each block's n_b^2 entries contiguously (column-major)
         offsets = np.concatenate([[0], np.cumsum([s * s for s in sizes])])
-        # runs of equal consecutive block sizes: (first nonzero, number of blocks, block size)
-        self._groups: list[tuple[int, int, int]] = []
+        # runs of equal consecutive block sizes: (first nonzero, number of blocks, block size, the variables
+        # coupled to others in any block of the run). The others' rows hold at most their diagonal entry, so
+        # they are their own 1 x 1 blocks and only the coupled part needs an eigen-decomposition (the
+        # MPCC's slacks and Sigma states: 14 of 22 variables coupled, about a quarter of the work).
+        coupled = _coupled_variables(self.derivatives.hess_sparsity, sizes)
+        self._groups: list[tuple[int, int, int, np.ndarray]] = []
         for b, s in enumerate(sizes):
             if self._groups and self._groups[-1][2] == s:
-                lo, nb, _ = self._groups[-1]
-                self._groups[-1] = (lo, nb + 1, s)
+                lo, nb, _, c = self._groups[-1]
+                self._groups[-1] = (lo, nb + 1, s, c | coupled[b])
             else:
-                self._groups.append((int(offsets[b]), 1, s))
+                self._groups.append((int(offsets[b]), 1, s, coupled[b]))
+        self._groups = [(lo, nb, s, np.flatnonzero(c), np.flatnonzero(~c)) for lo, nb, s, c in self._groups]
         opts = {"error_on_fail": False, **{k: structure[k] for k in ("N", "nx", "nu", "ng")},
                 "hpipm": dict(qp_options or {})}
         self.qp = ca.conic("sqp_qp", "hpipm", {"h": block_sp, "a": jac_sp}, opts)
         self._qp = BufferedCall(self.qp, nonzeros=True, rebind=True)
         self._qp_in = list(self.qp.name_in())
         self._mu = 0.0
+        self._t_iter = 0.0
         self._stats: dict[str, Any] = {}
 
     # ------------------------------------------------------------------------------------------------
@@ -151,7 +157,7 @@ class StageSQP:
         (N, n, n) array (a Python loop over them cost 0.6 ms per iteration)."""
         out = hnz  # the derivatives' fresh array, convexified in place
         decomposed = 0
-        for lo, nb, s in self._groups:
+        for lo, nb, s, ci, di in self._groups:
             B = out[lo : lo + nb * s * s].reshape(nb, s, s)  # a view: column- or row-major alike (symmetric)
             d = np.diagonal(B, axis1=1, axis2=2)
             gersh = d - (np.abs(B).sum(axis=2) - np.abs(d))
@@ -162,19 +168,30 @@ class StageSQP:
                 B[idx[:, None], np.arange(s), np.arange(s)] += (self.margin - low[idx])[:, None]
             dec = np.flatnonzero(low < -self.shift_limit)
             if dec.size:
-                ev, V = np.linalg.eigh(0.5 * (B[dec] + B[dec].transpose(0, 2, 1)))
-                ev = np.maximum(ev, self.margin) if self.convexify == "stage-clip" else np.maximum(np.abs(ev), self.margin)
-                B[dec] = (V * ev[:, None, :]) @ V.transpose(0, 2, 1)
+                sub = B[dec[:, None, None], ci[None, :, None], ci[None, None, :]]
+                ev, V = np.linalg.eigh(0.5 * (sub + sub.transpose(0, 2, 1)))
+                ev = self._corrected(ev)
+                B[dec[:, None, None], ci[None, :, None], ci[None, None, :]] = (V * ev[:, None, :]) @ V.transpose(0, 2, 1)
+                if di.size:
+                    B[dec[:, None], di[None, :], di[None, :]] = self._corrected(B[dec[:, None], di[None, :], di[None, :]])
                 decomposed += int(dec.size)
         return out, decomposed
+
+    def _corrected(self, ev: np.ndarray) -> np.ndarray:
+        """Eigenvalues clipped at (``stage-clip``) or mirrored to at least (``stage-reflect``) the margin."""
+        return np.maximum(ev, self.margin) if self.convexify == "stage-clip" else np.maximum(np.abs(ev), self.margin)
 
     def _violation(self, g: np.ndarray) -> np.ndarray:
         return np.maximum(self.lbg - g, 0.0) + np.maximum(g - self.ubg, 0.0)
 
     def __call__(self, x0: np.ndarray, p: np.ndarray, lbx: np.ndarray, ubx: np.ndarray,
-                 lam_x0: np.ndarray | None = None, lam_g0: np.ndarray | None = None) -> dict[str, np.ndarray]:
+                 lam_x0: np.ndarray | None = None, lam_g0: np.ndarray | None = None,
+                 deadline: float | None = None) -> dict[str, np.ndarray]:
         """Iterate from ``x0`` (and multipliers); the ``nlpsol`` outputs ``x, f, g, lam_x, lam_g``.
-        :meth:`stats` describes the call."""
+        ``deadline`` (``time.perf_counter()`` seconds): after ``min_iter`` iterations, start no iteration
+        predicted to end after it (the prediction: the mean iteration of this call, or
+        :attr:`iteration_time`); the call then ends with status ``"Time_Budget_Exceeded"``. :meth:`stats`
+        describes the call."""
         lbx, ubx = np.asarray(lbx, float).reshape(-1), np.asarray(ubx, float).reshape(-1)
         w = np.clip(np.asarray(x0, float).reshape(-1), lbx, ubx)
         p = np.asarray(p, float).reshape(-1)
@@ -185,6 +202,7 @@ class StageSQP:
             self._mu = 0.0
         trace: list[dict[str, float]] = []
         t_hess = t_qp = 0.0
+        t_start = time.perf_counter()
         kept: tuple[Any, ...] | None = None
         while True:
             f, gf, g, jnz = self.derivatives.jac(w, p)
@@ -205,6 +223,9 @@ class StageSQP:
                 status = "Maximum_Iterations_Exceeded"
                 break
             t0 = time.perf_counter()
+            if deadline is not None and it >= self.min_iter and t0 + (self._t_iter if it == 0 else (t0 - t_start) / it) > deadline:
+                status = "Time_Budget_Exceeded"
+                break
             hnz, dec = self._convexified(self.derivatives.hess(w, p, lam_g))
             n_dec += dec
             t1 = time.perf_counter()
@@ -244,7 +265,9 @@ class StageSQP:
             lam_x = lam_x + alpha * (lam_x_qp - lam_x)
             it += 1
         returned = it
-        if status == "Maximum_Iterations_Exceeded" and inf_pr > self.keep_pr and kept is not None:
+        if it:  # the running mean iteration time, the prediction for the first iteration of a later call
+            self._t_iter = 0.8 * self._t_iter + 0.2 * (time.perf_counter() - t_start) / it if self._t_iter else (time.perf_counter() - t_start) / it
+        if status in ("Maximum_Iterations_Exceeded", "Time_Budget_Exceeded") and inf_pr > self.keep_pr and kept is not None:
             # the last step left the acceptable region: the latest iterate inside it is the usable plan
             w, f, g, lam_x, lam_g, inf_pr, inf_du, returned = kept
         self._stats = {
@@ -255,6 +278,11 @@ class StageSQP:
         }
         return {"x": w, "f": np.array([f]), "g": g, "lam_x": lam_x, "lam_g": lam_g, "lam_p": np.zeros(p.size)}
 
+    @property
+    def iteration_time(self) -> float:
+        """Running mean wall time of one iteration over the previous calls [s] (0 before the first)."""
+        return self._t_iter
+
     def stats(self) -> dict[str, Any]:
         """Statistics of the last call (``sqpmethod``'s keys ``iter_count``, ``return_status``, ``success``,
         plus the QP and line-search counts, the blocks eigen-decomposed, the wall time of the Hessian with
@@ -263,13 +291,24 @@ class StageSQP:
         return dict(self._stats)
 
 
+def _coupled_variables(sp: ca.Sparsity, sizes: list[int]) -> list[np.ndarray]:
+    """Per diagonal block of the block-diagonal pattern ``sp``: which of its variables have an off-diagonal
+    structural nonzero."""
+    rows, cols = (np.asarray(a, np.int64) for a in sp.get_triplet())
+    off = rows != cols
+    hit = np.zeros(sum(sizes), dtype=bool)
+    hit[rows[off]] = True
+    edges = np.concatenate([[0], np.cumsum(sizes)])
+    return [hit[edges[b] : edges[b + 1]] for b in range(len(sizes))]
+
+
 class _WholeNLP:
     """f, g and their derivatives as three CasADi functions (of the whole NLP, or
     :class:`lmpcc.control.stage_functions.StageDerivatives`'), called on numpy arrays."""
 
     def __init__(self, jac_fg: ca.Function, hess: ca.Function, fg: ca.Function, jac_sparsity: ca.Sparsity,
-                 n_hess: int, compile: Any) -> None:
-        self.jac_sparsity, self.n_hess = jac_sparsity, int(n_hess)
+                 n_hess: int, compile: Any, hess_sparsity: ca.Sparsity) -> None:
+        self.jac_sparsity, self.n_hess, self.hess_sparsity = jac_sparsity, int(n_hess), hess_sparsity
         self._hess = BufferedCall(compile(hess), nonzeros=True)
         self._jac = BufferedCall(compile(jac_fg), nonzeros=True)
         self._fg = BufferedCall(compile(fg))
@@ -282,7 +321,8 @@ class _WholeNLP:
         jac = ca.jacobian(g, w)
         hess_fn = ca.Function("sqp_hess", [w, par, lam_f, lam_g], [ca.project(ca.SX(hessian), block_sp)])
         jac_fn = ca.Function("sqp_jac_fg", [w, par], [f, ca.gradient(f, w), g, jac])
-        return cls(jac_fn, hess_fn, ca.Function("sqp_fg", [w, par], [f, g]), jac.sparsity(), block_sp.nnz(), compile)
+        return cls(jac_fn, hess_fn, ca.Function("sqp_fg", [w, par], [f, g]), jac.sparsity(), block_sp.nnz(), compile,
+                   ca.project(ca.SX(hessian), block_sp).sparsity().intersect(block_sp))
 
     def jac(self, w: np.ndarray, p: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
         f, gf, g, jnz = self._jac(w, p)

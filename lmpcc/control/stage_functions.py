@@ -102,11 +102,14 @@ class _Kind:
             raise ValueError(f"StageDerivatives: stage {rep.k} is not linear in its next state; no block-diagonal Hessian")
         jac = ca.jacobian(rep.g, v)
         self.jac_sparsity = jac.sparsity()
+        hess = ca.hessian(lag, rep.z)[0]
+        self.hess_sparsity = hess.sparsity()
+        """Structural pattern of the stage's Hessian block (every row's curvature counted)."""
         tag = f"k{rep.k}"
         fns = {
             "fg": ca.Function(f"stage_fg_{tag}", [v, rep.p], [rep.f, rep.g]),
             "jac_fg": ca.Function(f"stage_jac_fg_{tag}", [v, rep.p], [rep.f, ca.gradient(rep.f, v), rep.g, jac.nz[:]]),
-            "hess": ca.Function(f"stage_hess_{tag}", [rep.z, rep.p, lam_f, lam], [ca.vec(ca.densify(ca.hessian(lag, rep.z)[0]))]),
+            "hess": ca.Function(f"stage_hess_{tag}", [rep.z, rep.p, lam_f, lam], [ca.vec(ca.densify(hess))]),
         }
         self.fn = {name: fn if nb == 1 else fn.map(nb) for name, fn in fns.items()}
         self.v_index = np.stack([np.concatenate([s.w_index, s.next_index]) for s in stages]).astype(np.int64)
@@ -134,6 +137,7 @@ class StageDerivatives:
         curvature: optional mask of the rows of g whose curvature enters the Hessian (None: all).
 
     Attributes:
+        hess_sparsity: the structural pattern inside the Hessian's dense blocks.
         jac_fg: ``(w, p) -> (f, grad f, g, Jacobian nonzeros)``.
         hess: ``(w, p, lam_f, lam_g) -> Hessian nonzeros`` of lam_f f + (lam_g masked)^T g.
         fg: ``(w, p) -> (f, g)``.
@@ -167,6 +171,9 @@ class StageDerivatives:
             else:
                 found.append((s, [s], fp))
         self.kinds = [_Kind(members, rep) for rep, members, _ in found]
+        kind_of = {k: kd for kd in self.kinds for k in kd.k}
+        self.hess_sparsity = ca.diagcat(*[kind_of[s.k].hess_sparsity for s in stages])
+        """Structural pattern of the block-diagonal Hessian (its dense storage: ``n_hess`` nonzeros)."""
 
         w, p = ca.MX.sym("w", n_w), ca.MX.sym("p", n_p)
         lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", n_g)
