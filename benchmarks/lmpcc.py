@@ -7,6 +7,8 @@ Not part of the test run. From the repository root::
     .venv/bin/python benchmarks/lmpcc.py --stp models/stp --solvers rti --exports linearised --codegen both
     .venv/bin/python benchmarks/lmpcc.py --stp models/stp --solvers rti --exports linearised --codegen on \
         --rti-sqp stage sqpmethod     # the stage-wise SQP against CasADi's sqpmethod, in one run
+    .venv/bin/python benchmarks/lmpcc.py --stp models/stp --solvers rti --exports linearised --codegen on \
+        --time-budget-ms none 40      # without and with a 40 ms budget per solve
 
 Set-up: one closed-loop run per configuration of ``lmpcc.scenarios`` ``dlc-ca`` at ``--speed-kmh`` on the
 high-fidelity double-track plant (``lmpcc simulate``'s plant, sensors seeded by ``--seed``), for the
@@ -162,8 +164,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="NLP derivatives compiled to C (SolverParams.codegen): off, on, or both (each config twice)")
     p.add_argument("--rti-sqp", nargs="+", default=["stage"], choices=tuple(RTI_SQP),
                    help="the RTI's SQP: stage (lmpcc.control.sqp, default) and/or sqpmethod (CasADi; the whole-Hessian shift of RTI revision 1)")
-    p.add_argument("--time-budget-ms", type=float, nargs="+", default=[None],
-                   help="rti: SolverParams.time_budget per solve [ms] (several: one configuration each; default none)")
+    p.add_argument("--time-budget-ms", type=lambda v: None if v == "none" else float(v), nargs="+", default=[None],
+                   help="rti: SolverParams.time_budget per solve [ms], or none (several: one configuration each; "
+                        "default none)")
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args(argv)
     configs = []

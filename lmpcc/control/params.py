@@ -386,7 +386,8 @@ class MPCCParams:
         obstacle_decay: rate c in e_Obs = exp(-c (sqrt(h) - 1)) [-].
         edge_decay: rate c in e_Edg = exp(-c d) [1/m].
         max_obstacles: obstacle slots in the NLP (unused slots are switched off) [-].
-        max_edges: road-edge slots per stage in the NLP [-].
+        max_edges: road-edge slots per stage in the NLP [-]; ``lmpcc simulate`` sizes them to the scenario on
+            the fast path (``lmpcc.experiments.simulate.fast_path_edge_slots``).
         edge_slack: the slacks of a stage's road-edge rows: ``"per_slot"`` -- one per edge slot (penalises
             the sum of the violations); ``"shared"`` -- one for all slots of the stage (penalises the largest
             violation; on a road one edge is violated at a time, so the two agree there); ``"auto"`` --

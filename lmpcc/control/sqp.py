@@ -23,10 +23,16 @@ phi(w) = f(w) + mu |viol(g(w))|_1, mu >= 1.1 max |lambda_QP| (from 0 at each cal
 the step: lambda += alpha (lambda_QP - lambda). At the iteration limit, an iterate that left the acceptable
 violation is replaced by the latest one within it (``keep_pr``).
 
+f, g and their derivatives come from :mod:`lmpcc.control.stage_functions` (one compiled function per kind
+of stage, mapped over the horizon) or from functions of the whole NLP. Only the variables of a block that
+are coupled to others (structurally) enter its eigen-decomposition; the others (the MPCC's slacks and
+Sigma states) are 1 x 1 blocks.
+
 It stops when the constraint violation is below ``tol_pr`` and the dual infeasibility
 |grad_f + J^T lambda_g + lambda_x|_inf below ``tol_du`` (after ``min_iter`` iterations), or at ``max_iter``
 with status ``"Maximum_Iterations_Exceeded"`` -- the statuses and statistics of ``sqpmethod``, so that
-:class:`lmpcc.control.solvers.NLPSolver` treats both alike.
+:class:`lmpcc.control.solvers.NLPSolver` treats both alike -- or, given a deadline, before an iteration
+predicted to end after it (``"Time_Budget_Exceeded"``, ``SolverParams.time_budget``).
 """
 
 from __future__ import annotations
