@@ -24,15 +24,12 @@ one function.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from collections.abc import Callable
 from typing import Any
 
 import casadi as ca
 import numpy as np
 
-from lmpcc.control.fastcall import BufferedCall
-
-__all__ = ["StageProblem", "StageDerivatives"]
+__all__ = ["StageDerivatives", "StageProblem"]
 
 
 @dataclass(frozen=True)
