@@ -146,3 +146,17 @@ def test_sweep_over_seeds_reports_the_limit_per_seed_and_its_spread(tmp_path):
     assert json.loads((tmp_path / "summary.json").read_text())["limits"][0]["limit_kmh_by_seed"] == {
         "0": 62.0, "1": 58.0, "2": 66.0}
     assert any(r["folder"].startswith("dlc/mpcc/seed1/58kmh-") for r in summary["results"][1]["runs"])
+
+
+def test_a_time_budget_is_for_the_fast_path_and_keys_only_when_set(tmp_path, capsys):
+    """--time-budget: rti only (a named error otherwise); a run without it keeps its cache key."""
+    from lmpcc.experiments.cache import spec_key
+    from lmpcc.experiments.simulate import SimulationSpec
+
+    assert main(["simulate", "--speed", "50", "--solver", "ipopt", "--time-budget", "40", "--out", str(tmp_path)]) == 2
+    assert "time_budget_ms = 40.0 is invalid with solver = 'ipopt'" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="time_budget_ms = -3 is invalid"):
+        SimulationSpec(solver="rti", time_budget_ms=-3)
+    plain = SimulationSpec(solver="rti")
+    assert spec_key(plain) == spec_key(SimulationSpec(solver="rti", time_budget_ms=None))
+    assert spec_key(plain) != spec_key(SimulationSpec(solver="rti", time_budget_ms=40.0))

@@ -39,6 +39,8 @@ Output folder:
   :class:`lmpcc.sim.SensorParams`); ``state_estimate``: the estimate's error against the plant's truth
   over the run, ``vx_rms``, ``vx_max``, ``vy_rms``, ``vy_max`` [m/s], ``r_rms``, ``r_max`` [rad/s].
 - ``wall_time`` [s]; ``versions`` (lmpcc, python, numpy, casadi); ``files`` (paths written).
+- ``time_budget`` (only with ``--time-budget``): ``ms``, the budget per solve, and ``steps``, the steps whose
+  solve it ended.
 """
 
 from __future__ import annotations
@@ -119,6 +121,9 @@ class SimulationSpec:
             failure ends the run); ``None``: :attr:`lmpcc.control.params.SolverParams.max_consecutive_failures`
             (5). Data collection at the limit may want more: the shifted previous plan drives through the
             failures and later solves often succeed again.
+        time_budget_ms: ``rti`` only: a wall-time budget per solve [ms]
+            (:attr:`lmpcc.control.params.SolverParams.time_budget`); None: none. The run then depends on the
+            machine's speed; ``summary.json`` counts the steps the budget ended (``time_budget.steps``).
     """
 
     scenario: str = "dlc"
@@ -139,6 +144,7 @@ class SimulationSpec:
     codegen: bool = field(default=False, metadata={"cache_key": False})
     max_failures: int | None = field(default=None, metadata={"cache_key": "non_default"})
     vehicle: Any = field(default=None, metadata={"cache_key": "non_default"})
+    time_budget_ms: float | None = field(default=None, metadata={"cache_key": "non_default"})
 
     def __post_init__(self) -> None:
         from lmpcc.estimation import ESTIMATORS
@@ -191,6 +197,13 @@ class SimulationSpec:
             raise ValueError(f"{o}.max_failures = {self.max_failures!r} is invalid: expected None or an integer in [1, 100000]")
         if not isinstance(self.codegen, bool):
             raise ValueError(f"{o}.codegen = {self.codegen!r} is invalid: expected True or False")
+        if self.time_budget_ms is not None:
+            if isinstance(self.time_budget_ms, bool) or not isinstance(self.time_budget_ms, (int, float)) \
+                    or not 0 < self.time_budget_ms < math.inf:
+                raise ValueError(f"{o}.time_budget_ms = {self.time_budget_ms!r} is invalid: expected None or a time in (0, inf) ms")
+            if self.solver != "rti":
+                raise ValueError(f"{o}.time_budget_ms = {self.time_budget_ms!r} is invalid with solver = {self.solver!r}: "
+                                 "allowed with solver 'rti' only")
         if self.codegen and self.solver == "fatrop":
             raise ValueError(f"{o}.codegen = True is invalid with solver 'fatrop': allowed with 'ipopt', 'sqp', 'rti'")
         if self.vehicle is not None:
@@ -453,6 +466,7 @@ def simulate(
         estimator=spec.estimator,
         codegen=spec.codegen,
         max_failures=spec.max_failures,
+        solver_options=None if spec.time_budget_ms is None else {"time_budget": spec.time_budget_ms / 1e3},
     )
     run_fields = {
         "scenario": spec.scenario,
@@ -500,6 +514,12 @@ def simulate(
         "versions": meta["versions"],
         "files": {},
     }
+    if spec.time_budget_ms is not None:
+        st = result.log["status"].astype(str) if len(result.log) else None
+        summary["time_budget"] = {
+            "ms": spec.time_budget_ms,
+            "steps": 0 if st is None else int(st.str.contains("time_budget|time budget").sum()),
+        }
     if out is not None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
@@ -688,6 +708,15 @@ def add_plant_and_solver_arguments(p: argparse.ArgumentParser) -> None:
         "($LMPCC_CODEGEN_CACHE, default ~/.cache/lmpcc/codegen)",
     )
     p.add_argument(
+        "--time-budget",
+        type=float,
+        default=None,
+        metavar="MS",
+        help="rti: wall-time budget per MPCC solve [ms]: no SQP iteration predicted to end after it is started "
+        "and the next step continues from the iterate (a hard real-time bound; results then depend on the "
+        "machine's speed; default: none)",
+    )
+    p.add_argument(
         "--max-failures",
         type=int,
         default=None,
@@ -777,6 +806,7 @@ def run(args: argparse.Namespace) -> int:
         codegen=args.codegen,
         max_failures=args.max_failures,
         vehicle=vehicle_from_args(args),
+        time_budget_ms=args.time_budget,
     )
     from lmpcc import interrupt
 

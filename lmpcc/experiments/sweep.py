@@ -204,6 +204,7 @@ def run_sweep(
     codegen: bool = False,
     max_failures: int | None = None,
     vehicle: Any = None,
+    time_budget_ms: float | None = None,
     out: str | Path | None = None,
     progress: bool = True,
     scheduler: str | None = None,
@@ -263,7 +264,7 @@ def run_sweep(
                               solver=solver, detection_range=dr, sensors=sensors, estimator=estimator,
                               model=str(model) if lm and model is not None else None, export=export,
                               variance=variance, codegen=codegen, max_failures=max_failures,
-                              vehicle=vehicle)
+                              vehicle=vehicle, time_budget_ms=time_budget_ms)
 
     grid_keys = [(s, c, k, v) for s in scenarios for c in controllers for k in seeds for v in grid]
     grid_specs = [make_spec(*key) for key in grid_keys]  # refuses a bad option before any run
@@ -521,6 +522,7 @@ def run(args: argparse.Namespace) -> int:
             codegen=args.codegen,
             max_failures=args.max_failures,
             vehicle=vehicle_from_args(args),
+            time_budget_ms=args.time_budget,
             out=args.out,
             progress=not args.no_progress,
             scheduler=args.scheduler,
