@@ -209,10 +209,14 @@ class StudySettings:
 
 FULL = StudySettings()
 """The full study: three seeds, 5 km/h grid bisected to 1 km/h, IPOPT, 300-point dictionaries."""
-QUICK = StudySettings(seeds=(0,), solver="rti", collect_solver="rti", sweep_speeds_kmh=(55.0, 65.0),
-                      resolution_kmh=5.0, n_dict=60, max_iter=15)
+QUICK = StudySettings(seeds=(0,), solver="rti", sweep_speeds_kmh=(55.0, 65.0), resolution_kmh=5.0)
 """``--quick``: one seed, the speeds 55 and 65 km/h bisected to 5 km/h (at most three runs per course and
-controller), the real-time-iteration solver, 60-point dictionaries and 15 optimiser iterations."""
+controller) and the real-time-iteration solver for the sweeps and closed loops. The data and the models are the
+full study's (IPOPT logs, 300-point dictionaries, 100 optimiser iterations): they cost 80 s and 20 s on two
+cores, and smaller ones made the prediction worse. Measured on seed 0: 60-point models with 15 iterations raised
+the RMS true front-force mismatch on the test runs by 176 % (GP) and 191 % (STP) where the full ones lower it
+by 8 and 25 %; RTI-collected logs spin the car in the 80 km/h run, and models trained on that spin predicted
+front-force mismatches of 3 kN at 60 km/h where the truth is 0.1 kN."""
 
 
 def sim_spec(label: str, scenario: str, speed_kmh: float, seed: int, settings: StudySettings,
@@ -710,8 +714,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="use the GP and STP of another study (its --out, or a folder with gp/ and stp/) "
                         "instead of training: e.g. high-fidelity models on --plant commonroad")
     p.add_argument("--quick", action="store_true",
-                   help="reduced settings (1 seed, 55 and 65 km/h bisected to 5, rti solver, 60-point "
-                        "dictionaries, 15 iterations): every output in minutes")
+                   help="reduced settings (1 seed, 55 and 65 km/h bisected to 5, rti solver for the sweeps and "
+                        "closed loops; the full study's data and models): every output in minutes")
     p.add_argument("--seeds", default=None, help="sensor-noise seeds of the sweeps, e.g. 0,1,2 (default: 0,1,2; "
                                                  "--quick: 0)")
     p.add_argument("--solver", choices=SOLVER_CHOICES, default=None,
