@@ -507,8 +507,8 @@ def format_report(claim_list: Sequence[Mapping[str, Any]], context: Mapping[str,
               f"with {s.collect_solver}); sweep grid {', '.join(f'{v:g}' for v in s.sweep_speeds_kmh)} km/h bisected "
               f"to {s.resolution_kmh:g} km/h; dictionaries of {s.n_dict} points, {s.max_iter} optimiser iterations."]
     if context.get("quick"):
-        lines += ["", "**Quick study**: one seed, coarse sweep, small dictionaries and the real-time-iteration "
-                  "solver; indicative only."]
+        lines += ["", "**Quick study**: one seed, a coarse sweep grid and the real-time-iteration solver (the "
+                  "full study's logs and models); indicative only."]
     lines += ["", "| # | paper | ours | verdict | reason |", "|---|---|---|---|---|"]
     for c in claim_list:
         lines.append(f"| {c['number']} | {c['paper']} | {c['ours']} | **{c['verdict']}** | {c['reason'] or '-'} |")
