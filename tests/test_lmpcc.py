@@ -325,7 +325,7 @@ def test_lmpcc_drives_the_dlc_ca_with_a_model_from_baseline_logs(tmp_path):
                  progress=False, figure=False)
     from lmpcc.cli import main
 
-    assert main(["train", "--logs", str(tmp_path / "runs"), "--model", "stp", "--n-dict", "60",
+    assert main(["train", "--logs", str(tmp_path / "runs"), "--model", "stp", "--n-dict", "300",
                  "--out", str(tmp_path / "stp"), "--no-progress"]) == 0
     out = tmp_path / "l55"
     summary = simulate(SimulationSpec(scenario="dlc-ca", speed_kmh=55.0, controller="lmpcc", solver="rti",
