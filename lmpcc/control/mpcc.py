@@ -686,7 +686,7 @@ class MPCCFormulation:
             stage_terms.append(st.terms)
             for name in COST_TERMS:
                 terms[name] = terms[name] + st.terms[name]
-        self._stage_symbols = (P, Xs, Us, Ss)
+        self._P = P  # the parameter symbols, for stage_problems
 
         w = ca.vertcat(*w_parts)
         g = ca.vertcat(*g_parts)
@@ -729,28 +729,25 @@ class MPCCFormulation:
         state, and the parameters it reads, with their positions in w, P and g
         (:class:`lmpcc.control.stage_functions.StageProblem`); the stage-wise derivative evaluation of the
         fast path's SQP builds on them. Their f sum to the NLP's f and their g stack to its g."""
-        P, Xs, Us, Ss = self._stage_symbols
-        N, nx = self.N, self.nx
+        P, N, nx = self._P, self.N, self.nx
         out, row = [], 0
         for k in range(N + 1):
             last = k == N
-            ref = self._stage(k, P, Xs[k], None if last else Us[k], None if last else Ss[k], None if last else Xs[k + 1])
-            cost = sum((ref.terms[t] for t in COST_TERMS), ca.SX(0))
-            # by name: a parameter read only inside a comparison has no derivative, but is read
-            names = [v.name() for v in ca.symvar(ca.vertcat(cost, ref.g)) if v.name().startswith("p_")]
-            p_index = np.array(sorted(int(n[2:]) for n in names), dtype=np.int64)
-            pk = ca.SX.sym(f"p{k}", p_index.size)
-            P_k = ca.SX(self.n_p, 1)
-            P_k[p_index.tolist()] = pk
             nz = nx if last else self.stage_size
             z = ca.SX.sym(f"z{k}", nz)
             xn = ca.SX.sym(f"xn{k}", 0 if last else nx)
-            st = self._stage(k, P_k, z[:nx], None if last else z[nx : nx + NU], None if last else z[nx + NU :],
+            st = self._stage(k, P, z[:nx], None if last else z[nx : nx + NU], None if last else z[nx + NU :],
                              None if last else xn)
+            cost = sum((st.terms[t] for t in COST_TERMS), ca.SX(0))
+            # by name: a parameter read only inside a comparison has no derivative, but is read
+            names = [v.name() for v in ca.symvar(ca.vertcat(cost, st.g)) if v.name().startswith("p_")]
+            p_index = np.array(sorted(int(n[2:]) for n in names), dtype=np.int64)
+            pk = ca.SX.sym(f"p{k}", p_index.size)
+            cost, g = ca.substitute([cost, st.g], [P[p_index.tolist()]], [pk])
             o = self.x_index(k).start
-            ng = int(st.g.shape[0])
+            ng = int(g.shape[0])
             out.append(StageProblem(
-                k=k, z=z, x_next=xn, p=pk, f=sum((st.terms[t] for t in COST_TERMS), ca.SX(0)), g=st.g,
+                k=k, z=z, x_next=xn, p=pk, f=cost, g=g,
                 w_index=np.arange(o, o + nz), next_index=np.arange(0) if last else np.arange(o + nz, o + nz + nx),
                 p_index=p_index, g_index=np.arange(row, row + ng),
             ))

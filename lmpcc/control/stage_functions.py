@@ -212,11 +212,15 @@ class StageDerivatives:
 
     @staticmethod
     def _fingerprint(s: StageProblem) -> tuple[np.ndarray, ...]:
-        """Sizes, and the values of f and g on a random input that is the same for stages of equal sizes
-        (equal values: the same function, up to a coincidence of measure zero)."""
+        """Sizes, and the values of f and g at two random inputs that are the same for stages of equal sizes
+        (equal values: the same function, up to a coincidence of measure zero). Two scales, so that a
+        branch (``if_else``, ``fmax``) taken alike at small inputs cannot hide a difference."""
         v = ca.vertcat(s.z, s.x_next)
         nv, npar = int(v.shape[0]), int(s.p.shape[0])
         fn = ca.Function("fingerprint", [v, s.p], [s.f, s.g])
         rng = np.random.default_rng([nv, npar])
-        f, g = fn(0.3 * rng.standard_normal(nv), 0.3 * rng.standard_normal(npar))
-        return (np.array([nv, npar, s.g.shape[0]]), np.asarray(f, float).ravel(), np.asarray(g, float).ravel())
+        out = [np.array([nv, npar, s.g.shape[0]])]
+        for scale in (0.3, 3.0):
+            f, g = fn(scale * rng.standard_normal(nv), scale * rng.standard_normal(npar))
+            out += [np.asarray(f, float).ravel(), np.asarray(g, float).ravel()]
+        return tuple(out)
