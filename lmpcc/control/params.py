@@ -177,7 +177,7 @@ class SolverParams:
         event_steps: steps after a newly known obstacle in which ``event_calls`` apply [-].
         rescue_calls: ``sqp`` only: extra solver calls at any step while a solve ends at its iteration limit
             with a constraint violation above ``sqp_max_infeasibility``, which would otherwise be a failed
-            solve and a fallback to the shifted plan. Measured (L-MPCC+STP with the quick study's model,
+            solve and a fallback to the shifted plan. Measured (L-MPCC+STP with a 60-point model from RTI logs,
             DLC-CA 65 km/h): five steps in a row ended at violations 0.106-0.235 after halving it at each of
             their three iterations, and the MPCC gave up; with one rescue call they pass [-].
         codegen: evaluate the NLP's derivatives (Hessian of the Lagrangian, constraint Jacobian, objective
