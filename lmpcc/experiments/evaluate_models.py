@@ -142,13 +142,16 @@ def _at_true_state(model: MismatchModel, ds: MismatchDataset | None, name: str) 
 
 
 def fit_status(record: dict[str, Any]) -> dict[str, Any]:
-    """``converged``, ``message``, ``failed`` (the fit or the mode search did not converge) and ``note``
-    (e.g. ``"≈ GP"`` for a Student-t process whose nu ran away) of a channel's training record."""
+    """``converged``, ``message``, ``failed`` (the fit or the mode search did not converge), ``note`` (e.g.
+    ``"≈ GP"`` for a Student-t nu that ran away, and the flags) and ``flags``
+    (:func:`lmpcc.models.flags.hyperparameter_flags`: hyperparameters at a bound, the noise at its floor)
+    of a channel's training record."""
     converged = record.get("converged")
     message = str(record.get("message", ""))
     failed = bool(record.get("failed", converged is False))
     note = record.get("note") or ""
-    return {"converged": converged, "message": message, "failed": failed, "note": note}
+    flags = list(record.get("flags") or [])
+    return {"converged": converged, "message": message, "failed": failed, "note": note, "flags": flags}
 
 
 def _fmt(v: float | None, spec: str) -> str:

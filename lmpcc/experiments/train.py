@@ -137,6 +137,7 @@ class TrainSpec:
     min_deg_free: float = 2.0
     dictionary: str = "fps"
     init: str = "default"
+    prior: str = "default"
 
     def __post_init__(self) -> None:
         o = type(self).__name__
@@ -160,6 +161,10 @@ class TrainSpec:
         if self.optimizer not in ("lbfgs", "adam"):
             raise ValueError(f"{o}: optimizer = {self.optimizer!r} is invalid: allowed lbfgs, adam")
         config.check_range(o, "noise_fraction", self.noise_fraction, 0.0, 10.0)
+        from lmpcc.models.priors import PRIOR_CHOICES
+
+        if self.prior not in PRIOR_CHOICES:
+            raise ValueError(f"{o}: prior = {self.prior!r} is invalid: allowed {', '.join(PRIOR_CHOICES)}")
         if self.init not in INITS:
             raise ValueError(f"{o}: init = {self.init!r} is invalid: allowed {', '.join(INITS)}")
         if self.dictionary not in DICTIONARY_METHODS:
@@ -188,9 +193,16 @@ INITS: tuple[str, ...] = ("both", "gp", "default")
 
 def _fit_student_t_aware(spec: TrainSpec, model: torch.nn.Module, dataset: Any, idx: np.ndarray, name: str,
                          inducing: np.ndarray | None, progress: bool) -> tuple[Any, Any, Any, int]:
-    """Fit ``model`` from the start(s) of ``spec.init`` (Student-t models) and return (model, record,
-    warm-start record, trial mode-search failures) of the fit with the higher objective."""
+    """Fit ``model`` from every start of ``spec.init`` and keep the one with the highest objective (the log
+    posterior under ``spec.prior``, the log marginal likelihood without).
+
+    Starts: ``"gp"`` (the exact GP's optimum on the same points; Student-t models), ``"default"`` (the fixed
+    initial values), and ``spec.restarts`` seeded random draws around each (:func:`lmpcc.models.fit`). A
+    start whose fit reaches no finite objective is recorded and skipped; the channel fails only when every
+    start does. Returns (model, record, start record, trial mode-search failures)."""
     import warnings
+
+    import torch
 
     from lmpcc.models import fit
     from lmpcc.models.laplace import LaplaceConvergenceWarning
@@ -199,26 +211,35 @@ def _fit_student_t_aware(spec: TrainSpec, model: torch.nn.Module, dataset: Any, 
     if spec.model in ("stp", "svgp-t"):
         starts = {"both": ["gp", "default"], "gp": ["gp"], "default": ["default"]}[spec.init]
     z, y = dataset.features[idx], dataset.target(name)[idx]
-    best: tuple[Any, Any, Any, int] | None = None
+    best: tuple[Any, Any, int] | None = None
+    tried: list[dict[str, Any]] = []
+    failures = 0
     for k, start in enumerate(starts):
         m = model if k == 0 else build_model(spec, z, y, inducing, dataset.spec.names)
-        warm = warm_start_from_gp(m, spec, z, y, dataset.spec.names) if start == "gp" else None
+        entry: dict[str, Any] = {"start": start}
         # Mode-search failures at trial hyperparameters are part of the search (the objective rejects
         # them); they are counted, not printed. Only a failure at the final values fails the channel.
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", LaplaceConvergenceWarning)
-            rec = fit(m, optimizer=spec.optimizer, max_iter=spec.max_iter, restarts=spec.restarts,
-                      progress=progress, seed=spec.seed)
-        failures = sum(issubclass(w.category, LaplaceConvergenceWarning) for w in caught)
-        warm = {**(warm or {}), "start": start, "log_marginal_likelihood": float(rec.best_value)}
-        if best is None or (math.isfinite(rec.best_value) and rec.best_value > best[1].best_value):
-            if best is not None:
-                warm["other_start"] = best[2]
-            best = (m, rec, warm, failures)
-        else:
-            best[2]["other_start"] = warm
-    assert best is not None
-    return best
+            try:
+                if start == "gp":
+                    entry.update(warm_start_from_gp(m, spec, z, y, dataset.spec.names))
+                rec = fit(m, optimizer=spec.optimizer, max_iter=spec.max_iter, restarts=spec.restarts,
+                          progress=progress, seed=spec.seed, prior=spec.prior)
+            except (RuntimeError, torch.linalg.LinAlgError) as exc:
+                rec = None
+                entry.update(failed=True, message=f"{type(exc).__name__}: {exc}")
+        failures += sum(issubclass(w.category, LaplaceConvergenceWarning) for w in caught)
+        if rec is not None:
+            entry.update(failed=False, objective=float(rec.best_value),
+                         log_marginal_likelihood=float(rec.log_marginal_likelihood), log_prior=float(rec.log_prior))
+            if best is None or (math.isfinite(rec.best_value) and rec.best_value > best[1].best_value):
+                best = (m, rec, len(tried))
+        tried.append(entry)
+    if best is None:
+        raise RuntimeError("every start failed: " + "; ".join(f"{e['start']}: {e['message']}" for e in tried))
+    m, rec, k_best = best
+    return m, rec, {"kept": tried[k_best]["start"], "starts": tried}, failures
 
 
 def warm_start_from_gp(model: torch.nn.Module, spec: TrainSpec, z: np.ndarray, y: np.ndarray,
@@ -232,7 +253,7 @@ def warm_start_from_gp(model: torch.nn.Module, spec: TrainSpec, z: np.ndarray, y
     from lmpcc.models import fit
 
     gp = build_model(dataclasses.replace(spec, model="gp"), z, y, None, feature_names)
-    rec = fit(gp, optimizer=spec.optimizer, max_iter=spec.max_iter, seed=spec.seed, progress=False)
+    rec = fit(gp, optimizer=spec.optimizer, max_iter=spec.max_iter, seed=spec.seed, progress=False, prior=spec.prior)
     with torch.no_grad():
         model.covar_module.load_state_dict(gp.covar_module.state_dict())
         mean_copied = False
@@ -634,6 +655,8 @@ def train(dataset: MismatchDataset, spec: TrainSpec, params: VehicleParams, opti
     ``log`` receives one line per fitted channel; ``progress`` shows the optimiser's progress bar."""
     import torch
 
+    from lmpcc.models.flags import NU_GAUSSIAN, hyperparameter_flags
+
     if len(dataset) == 0:
         raise ValueError("train: the data set is empty (no log row has finite features and targets)")
     dicts = dataset.dictionary(spec.n_dict, spec.channels, method=spec.dictionary, seed=spec.seed)
@@ -662,20 +685,27 @@ def train(dataset: MismatchDataset, spec: TrainSpec, params: VehicleParams, opti
         hyp = hyperparameters(model)
         nu = hyp.get("deg_free")
         note = "≈ GP" if nu is not None and float(nu) >= NU_GAUSSIAN else ""
+        flags = hyperparameter_flags(model, dataset.spec.names)
+        if flags:
+            note = ", ".join(([note] if note else []) + [f for f in flags if f != "deg_free_gaussian"])
         models[name], rows[name] = model, idx
         records[name] = {
             "n": int(idx.size),
             "n_available": int(valid.size),
             "hyperparameters": hyp,
-            "log_marginal_likelihood": float(rec.best_value),
+            "log_marginal_likelihood": float(rec.log_marginal_likelihood),
             "fit_time": float(rec.time),
             "iterations": int(rec.iterations),
             "converged": bool(rec.converged),
             "failed": failed,
             "message": str(rec.message) + (f"; {why}" if why else ""),
             "note": note,
+            "flags": flags,
             "trial_mode_failures": trial_failures,
-            "warm_start": warm,
+            "starts": warm,
+            "log_posterior": float(rec.best_value) if rec.prior is not None else None,
+            "log_prior": float(rec.log_prior),
+            "prior": rec.prior,
         }
         state = "FAILED" if failed else ("converged" if rec.converged else "NOT converged")
         log(f"  {name:10s} n = {idx.size:5d}  log ML = {rec.best_value:12.3f}  "
@@ -686,8 +716,6 @@ def train(dataset: MismatchDataset, spec: TrainSpec, params: VehicleParams, opti
     return MismatchModel(models, spec, params, dataset.spec, options, dataset, rows, records)
 
 
-NU_GAUSSIAN = 1e3
-"""A Student-t nu at or above this is reported as "≈ GP" (the likelihood is Gaussian in effect)."""
 
 
 def final_state_check(model: torch.nn.Module) -> tuple[bool, str]:

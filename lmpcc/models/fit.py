@@ -37,6 +37,8 @@ from dataclasses import dataclass, field
 
 import torch
 
+from lmpcc.models.priors import HyperPriors, log_prior, resolve_prior
+
 __all__ = ["FitRecord", "fit", "randomize_hyperparameters"]
 
 
@@ -58,6 +60,10 @@ class FitRecord:
         optimizer: ``"lbfgs"`` or ``"adam"``.
         message: why the kept run stopped.
         histories: ``history`` of every run.
+        log_marginal_likelihood: log p(y | theta) at the kept parameters (= ``best_value`` for ML-II).
+        log_prior: log p(theta) there (0 for ML-II without registered priors).
+        prior: the :class:`~lmpcc.models.priors.HyperPriors` used (``to_dict()``), or None (ML-II).
+        threads: torch intra-op threads the fit ran with.
     """
 
     history: list[float]
@@ -73,14 +79,19 @@ class FitRecord:
     optimizer: str
     message: str
     histories: list[list[float]] = field(default_factory=list)
+    log_marginal_likelihood: float = math.nan
+    log_prior: float = 0.0
+    prior: dict | None = None
+    threads: int = 0
 
 
 class _Objective:
     """Loss ``-lml`` and its gradient over a flat vector of the trainable parameters."""
 
-    def __init__(self, model: torch.nn.Module, params: list[torch.nn.Parameter]) -> None:
+    def __init__(self, model: torch.nn.Module, params: list[torch.nn.Parameter], prior=None) -> None:
         self.model = model
         self.params = params
+        self.prior = prior
         self.evaluations = 0
         self.rejected = 0
 
@@ -101,7 +112,7 @@ class _Objective:
         for p in self.params:
             p.grad = None
         try:
-            loss = -self.model.log_marginal_likelihood()
+            loss = -self.model.log_marginal_likelihood() - log_prior(self.model, self.prior)
         except (RuntimeError, ValueError, torch.linalg.LinAlgError) as err:  # a failed factorisation
             if isinstance(err, ValueError) and "invalid" in str(err) and "allowed" in str(err):
                 raise  # a user-facing validation error, not a numerical failure
@@ -361,8 +372,11 @@ def fit(
     progress: bool = True,
     seed: int | None = None,
     gtol: float = 1e-5,
+    prior: str | HyperPriors | None = None,
+    threads: int | str = "auto",
 ) -> FitRecord:
-    """Train the hyperparameters of ``model`` by maximising ``model.log_marginal_likelihood()``.
+    """Train the hyperparameters of ``model`` by maximising ``model.log_marginal_likelihood()`` (ML-II) or,
+    with ``prior``, the log posterior ``log_marginal_likelihood() + log p(theta)`` (MAP-II).
 
     Args:
         model: a :class:`~lmpcc.models.base.ProbabilisticModel` (any module with a differentiable
@@ -377,6 +391,15 @@ def fit(
         progress: show a tqdm progress bar.
         seed: seed of the re-initialisation generator.
         gtol: stop when the largest gradient entry (raw parameters) is below this.
+        prior: hyperparameter priors (:mod:`lmpcc.models.priors`): a :class:`HyperPriors`, ``"default"``
+            or None / ``"none"`` (ML-II, the default of this low-level function; ``lmpcc.learn.train`` and
+            ``lmpcc train`` default to MAP-II). Priors registered on the modules the gpytorch way are
+            always included. Restarts are ranked by this objective.
+        threads: torch intra-op threads during the fit: an integer, or ``"auto"`` (default): one thread
+            up to :data:`SINGLE_THREAD_MAX_N` training points, torch's setting above. A Laplace or exact-GP
+            evaluation at a few hundred points is a chain of small factorisations whose threads only
+            contend: on a busy 2-core machine a 150-point fit took 13x the CPU time with 2 threads.
+            The previous setting is restored afterwards.
 
     Returns:
         A :class:`FitRecord`; the model is left with the parameters of the best run, in its previous
@@ -407,13 +430,18 @@ def fit(
     if not params:
         raise ValueError("fit: the model has no trainable parameters (requires_grad)")
 
+    prior_obj = resolve_prior(prior)
+    n_threads = _fit_threads(model, threads)
+    previous_threads = torch.get_num_threads()
     was_training = model.training
     model.train()
     generator = torch.Generator().manual_seed(int(seed) if seed is not None else 0)
     initial_state = copy.deepcopy(model.state_dict())
-    obj = _Objective(model, params)
+    obj = _Objective(model, params, prior_obj)
     run = _lbfgs if opt == "lbfgs" else _adam
     t0 = time.perf_counter()
+    if n_threads != previous_threads:
+        torch.set_num_threads(n_threads)
 
     best = None
     restart_values: list[float] = []
@@ -441,6 +469,8 @@ def fit(
                 best = (r, f_best, copy.deepcopy(model.state_dict()), hist, conv, msg, its)
     finally:
         elapsed = time.perf_counter() - t0
+        if torch.get_num_threads() != previous_threads:
+            torch.set_num_threads(previous_threads)
     if best is None:
         model.load_state_dict(initial_state)
         model.train(was_training)
@@ -449,6 +479,7 @@ def fit(
         )
     r, f_best, state, hist, conv, msg, its = best
     model.load_state_dict(state)
+    lml, lp = _split_objective(model, prior_obj)
     model.train(was_training)
     return FitRecord(
         history=hist,
@@ -464,4 +495,35 @@ def fit(
         optimizer=opt,
         message=msg,
         histories=histories,
+        log_marginal_likelihood=lml,
+        log_prior=lp,
+        prior=None if prior_obj is None else prior_obj.to_dict(),
+        threads=n_threads,
     )
+
+
+SINGLE_THREAD_MAX_N = 2000
+"""Up to this many training points :func:`fit` runs on one torch thread by default (``threads="auto"``)."""
+
+
+def _fit_threads(model: torch.nn.Module, threads: int | str) -> int:
+    if threads == "auto":
+        n = getattr(model, "num_data", None)
+        if n is None:
+            x = getattr(model, "train_x", None)
+            n = int(x.shape[0]) if isinstance(x, torch.Tensor) else SINGLE_THREAD_MAX_N + 1
+        return 1 if int(n) <= SINGLE_THREAD_MAX_N else torch.get_num_threads()
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise ValueError(f"fit: threads = {threads!r} is invalid: allowed 'auto' or integers >= 1")
+    return int(threads)
+
+
+def _split_objective(model: torch.nn.Module, prior: HyperPriors | None) -> tuple[float, float]:
+    """(log marginal likelihood, log prior) at the model's current parameters."""
+    with torch.no_grad():
+        try:
+            lml = float(model.log_marginal_likelihood())
+        except (RuntimeError, ValueError, torch.linalg.LinAlgError):
+            lml = math.nan
+        lp = float(log_prior(model, prior))
+    return lml, lp
