@@ -1,4 +1,4 @@
-"""Laplace approximation for GP regression with a non-Gaussian (Student-t) likelihood.
+"""Laplace approximation for GP regression with a non-Gaussian likelihood (Student-t, or any factorised one).
 
 Notation (reference ``laplace-student-t.md``): K the latent prior covariance (no noise), m the prior mean,
 f = K alpha + m, lp_i = log p(y_i | f_i), W = -d2lp (may be negative: the Student-t is not log-concave).
@@ -540,6 +540,28 @@ class _FrozenStudentT:
         return self._lik.gaussian_equivalent_variance()
 
 
+class _SearchView:
+    """A :class:`~lmpcc.models.likelihoods.FactorizedLikelihood` as the mode search sees it: terms without
+    graphs and without d3lp (the search never reads it), so an autograd likelihood costs two reverse passes
+    per evaluation instead of three with graphs."""
+
+    def __init__(self, likelihood) -> None:
+        self._lik = likelihood
+
+    @staticmethod
+    def applies(likelihood) -> bool:
+        return isinstance(likelihood, L.FactorizedLikelihood)
+
+    def laplace_terms(self, y: torch.Tensor, f: torch.Tensor):
+        return self._lik.search_terms(y, f)
+
+    def em_weights(self, y: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
+        return self._lik.em_weights(y, f)
+
+    def gaussian_equivalent_variance(self) -> torch.Tensor:
+        return self._lik.gaussian_equivalent_variance()
+
+
 @dataclass(frozen=True)
 class ModeMemory:
     """The converged mode of one evidence evaluation, kept to start the next one (:func:`continue_mode`).
@@ -595,6 +617,8 @@ def find_mode(
         n = y.shape[0]
         if _FrozenStudentT.applies(likelihood):
             likelihood = _FrozenStudentT(likelihood)
+        elif _SearchView.applies(likelihood):
+            likelihood = _SearchView(likelihood)
         warm = None
         if options.warm_start:
             inits = []
@@ -717,7 +741,8 @@ def laplace_evidence(
         K: (n, n) prior covariance of f (may require grad).
         m: (n,) prior mean (may require grad).
         y: (n,) targets.
-        likelihood: an lmpcc or gpytorch Gaussian / Student-t likelihood.
+        likelihood: an lmpcc likelihood (Gaussian, Student-t, logistic, contaminated Gaussian or any
+            :class:`~lmpcc.models.likelihoods.FactorizedLikelihood`) or a gpytorch Gaussian / Student-t one.
         options: :class:`LaplaceOptions`.
         alpha_init: previous alpha for the warm start.
         kernel_contraction: optional callable M -> scalar whose gradient in the kernel hyperparameters equals
