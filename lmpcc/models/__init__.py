@@ -1,7 +1,9 @@
 """lmpcc.models: probabilistic models of the vehicle-model mismatch.
 
 Public API (single-output models share :class:`ProbabilisticModel`): :class:`LaplaceGP` (GP prior +
-Student-t likelihood + Laplace: the paper's STP), :class:`ExactGP` (Gaussian baseline), the likelihoods,
+Student-t likelihood + Laplace: the paper's STP; any factorised likelihood), :class:`ExactGP` (Gaussian
+baseline), the likelihoods (Gaussian, Student-t, logistic, contaminated Gaussian, and
+:class:`FactorizedLikelihood` for a user's own ``log_prob``),
 :func:`fit` (hyperparameter training), :class:`Standardize`, :class:`Posterior` (frozen a/C export form).
 """
 
@@ -16,7 +18,15 @@ from lmpcc.models.laplace import (
     LaplaceOptions,
 )
 from lmpcc.models.laplace_gp import LaplaceGP
-from lmpcc.models.likelihoods import GaussianLikelihood, NoVarianceError, StudentTLikelihood
+from lmpcc.models.likelihoods import (
+    ContaminatedGaussianLikelihood,
+    FactorizedLikelihood,
+    GaussianLikelihood,
+    LogisticLikelihood,
+    NoVarianceError,
+    StudentTLikelihood,
+    register_likelihood,
+)
 from lmpcc.models.posterior import KernelSpec, Posterior
 from lmpcc.models.transforms import Standardize
 from lmpcc.models.inducing import greedy_inducing, kmeans_inducing, select_inducing
@@ -27,7 +37,11 @@ from lmpcc.models.sparse_student_t import SparseStudentT
 from lmpcc.models.student_t_process import StudentTProcess
 
 __all__ = [
+    "ContaminatedGaussianLikelihood",
     "CorruptModelFileError",
+    "FactorizedLikelihood",
+    "LogisticLikelihood",
+    "register_likelihood",
     "IndependentMultiOutput",
     "ModelFileError",
     "ModelMismatchError",

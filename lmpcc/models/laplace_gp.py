@@ -11,7 +11,7 @@ Prediction at a standardised input z (k = K(X, z), reference §5):
 
     mean   = m(z) + k^T alpha,                 alpha = dlp(f_hat)
     var_f  = k(z, z) - k^T Z k,                Z = (K + W^-1)^-1 (indefinite when some W_i < 0)
-    var_y  = var_f + sigma^2 nu/(nu - 2)       (``inf`` for nu <= 2)
+    var_y  = var_f + Var[y | f]                (Student-t: sigma^2 nu/(nu - 2), ``inf`` for nu <= 2)
 
 then mapped to physical units by the stored :class:`~lmpcc.models.transforms.Standardize`.
 
@@ -106,7 +106,8 @@ class LaplaceGP(ProbabilisticModel):
         train_x: (n, d) training inputs (physical units).
         train_y: (n,) targets (physical units).
         likelihood: :class:`StudentTLikelihood` (default ``StudentTLikelihood()``: nu = 4, sigma^2 = 0.1 in
-            standardised units) or a Gaussian likelihood.
+            standardised units), a Gaussian, logistic or contaminated-Gaussian likelihood, or any
+            :class:`~lmpcc.models.likelihoods.FactorizedLikelihood` (a user's ``log_prob``).
         covar_module: gpytorch kernel; default ``ScaleKernel(MaternKernel(nu=2.5, ard_num_dims=d))``.
         mean_module: gpytorch mean; default ``ZeroMean`` (``ConstantMean`` is exportable too).
         transform: ``None`` (identity), ``"standardize"`` or a :class:`Standardize`.
@@ -276,9 +277,13 @@ class LaplaceGP(ProbabilisticModel):
         obs = float(observation_variance(self.likelihood, allow_inf=True).detach())
         lik = self.likelihood
         meta = {"model": "LaplaceGP", "likelihood": type(lik).__name__}
-        if hasattr(lik, "deg_free"):
-            meta["deg_free"] = float(lik.deg_free.detach().reshape(()))
-        meta["noise"] = float(lik.noise.detach().reshape(()))
+        if hasattr(lik, "hyperparameter_values"):  # FactorizedLikelihood: every named hyperparameter
+            meta.update(lik.hyperparameter_values())
+        else:
+            if hasattr(lik, "deg_free"):
+                meta["deg_free"] = float(lik.deg_free.detach().reshape(()))
+            if hasattr(lik, "noise"):
+                meta["noise"] = float(lik.noise.detach().reshape(()))
         if self.diagnostics is not None:
             meta["n_negative_w"] = self.diagnostics.n_negative_w
         return Posterior(
