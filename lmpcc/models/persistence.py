@@ -24,8 +24,13 @@ Supported: :class:`~lmpcc.models.LaplaceGP`, :class:`~lmpcc.models.ExactGP`,
 :class:`~lmpcc.models.SparseStudentT` and :class:`~lmpcc.models.IndependentMultiOutput` of them, with
 any kernel tree of the export registry (:mod:`lmpcc.models.kernel_forms`: Scale/Additive/Product over
 Matern, RBF, RQ, Linear, Periodic, Polynomial, Constant, with active_dims), ``ZeroMean`` / ``ConstantMean`` /
-``LinearMean`` and the lmpcc
-Gaussian / Student-t likelihoods. Constraint bounds are restored; custom constraint transform
+``LinearMean`` and every registered likelihood: the lmpcc Gaussian, Student-t, logistic and contaminated
+Gaussian ones and any user class derived from :class:`~lmpcc.models.FactorizedLikelihood` (or registered with
+:func:`~lmpcc.models.register_likelihood`). A likelihood is saved by its registered name
+(``module.QualifiedName``) and its ``constructor_settings()`` (plain data, e.g. ``learn_weight``); loading
+looks the name up in the registry of the running process, so the class must be imported there, and a
+name that is not registered raises :class:`ModelMismatchError` saying how to register it -- the file
+never supplies code. Constraint bounds are restored; custom constraint transform
 functions are not (the gpytorch defaults are used).
 """
 
@@ -143,28 +148,57 @@ def _build_mean(desc: dict) -> gpytorch.means.Mean:
 
 
 def _describe_likelihood(lik) -> dict:
-    from lmpcc.models.likelihoods import GaussianLikelihood, StudentTLikelihood
+    """``{"type": name}`` for the Gaussian / Student-t; ``{"type": registered name, "settings": {...}}`` for any
+    other registered likelihood (the families of :mod:`lmpcc.models.likelihoods` and user classes)."""
+    from lmpcc.models import likelihoods as L
 
-    if type(lik) in (GaussianLikelihood, StudentTLikelihood):
+    if type(lik) in (L.GaussianLikelihood, L.StudentTLikelihood):
         return {"type": type(lik).__name__}
-    raise ValueError(
-        f"save: likelihood {type(lik).__name__} is not supported: use lmpcc.models.GaussianLikelihood or "
-        "StudentTLikelihood"
-    )
+    name = L.registered_name(type(lik))
+    if name is None:
+        raise ValueError(
+            f"save: likelihood {type(lik).__name__} is not supported: use a likelihood of lmpcc.models.likelihoods, "
+            "derive it from lmpcc.models.FactorizedLikelihood (registered when defined) or call "
+            f"lmpcc.models.register_likelihood({type(lik).__name__})"
+        )
+    settings = lik.constructor_settings() if hasattr(lik, "constructor_settings") else {}
+    if not isinstance(settings, dict):
+        raise ValueError(f"save: {type(lik).__name__}.constructor_settings() must return a dict; got {settings!r}")
+    L.check_plain_settings(settings, f"save: {type(lik).__name__}.constructor_settings()")
+    return {"type": name, "settings": settings}
 
 
 def _build_likelihood(desc: dict | None):
-    from lmpcc.models.likelihoods import GaussianLikelihood, StudentTLikelihood
+    from lmpcc.models import likelihoods as L
 
     if desc is None:
         return None
     t = desc.get("type")
     if t == "GaussianLikelihood":
-        return GaussianLikelihood()
+        return L.GaussianLikelihood()
     if t == "StudentTLikelihood":
         # the constraint (and so nu's lower bound) is restored afterwards; start from a value valid for any
-        return StudentTLikelihood(deg_free=1e3, min_deg_free=1.0)
-    raise CorruptModelFileError(f"model file: unknown likelihood type {t!r}")
+        return L.StudentTLikelihood(deg_free=1e3, min_deg_free=1.0)
+    if not isinstance(t, str):
+        raise CorruptModelFileError(f"model file: likelihood type {t!r} is not a name")
+    cls = L.registered_likelihood(t)
+    if cls is None:
+        short = t.rpartition(".")[2]
+        raise ModelMismatchError(
+            f"model file: likelihood class {t!r} is not registered in this process: import (or define) {short} "
+            "before loading -- subclasses of lmpcc.models.FactorizedLikelihood register themselves when defined, "
+            f"others with lmpcc.models.register_likelihood({short}); a model file never supplies code"
+        )
+    settings = desc.get("settings", {})
+    if not isinstance(settings, dict):
+        raise CorruptModelFileError(f"model file: likelihood {t!r} settings are not a dict")
+    try:
+        return cls(**settings)
+    except (TypeError, ValueError) as err:
+        raise ModelMismatchError(
+            f"model file: likelihood {t!r} cannot be rebuilt as {cls.__name__}(**{settings!r}): {err}; its "
+            "constructor_settings() must return the constructor arguments that rebuild it"
+        ) from err
 
 
 def _describe_transform(t) -> dict:
