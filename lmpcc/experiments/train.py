@@ -9,10 +9,16 @@ Models (``--model``):
 
 - ``stp``: the paper's STP -- GP prior, Student-t likelihood, Laplace (:class:`lmpcc.models.LaplaceGP` +
   :class:`~lmpcc.models.StudentTLikelihood`, nu initialised at 4, sigma at 0.1 std(target)); dictionary.
+  ``--likelihood`` swaps the likelihood of this Laplace model (:data:`LIKELIHOODS`: ``gaussian``,
+  ``student-t`` (default), ``logistic``, ``contaminated``; ``docs/likelihoods.md``).
 - ``gp``: exact GP with Gaussian noise (:class:`~lmpcc.models.ExactGP`); dictionary.
 - ``tp``: Student-t process of Shah et al. (:class:`~lmpcc.models.student_t_process.StudentTProcess`); dictionary.
 - ``sgpr``: collapsed sparse GP (VFE) on all training rows, the dictionary as inducing inputs.
 - ``svgp-t``: sparse variational GP with a Student-t likelihood on all rows, the dictionary as inducing inputs.
+
+The other models have a fixed likelihood (``gp``, ``sgpr``: gaussian; ``svgp-t``: student-t; ``tp``: none, its
+noise is part of the Student-t process prior); another ``--likelihood`` for them is refused with an error that
+names the ``stp`` equivalent (GP prior + that likelihood + Laplace).
 
 Kernel (``--kernel``): an expression over the feature names (:mod:`lmpcc.models.kernel_expr`), e.g.
 ``matern52`` (the paper's ARD Matern 5/2 with an output scale over all features, default), ``rbf``,
@@ -29,7 +35,7 @@ Model directory (``--out``):
 - ``train.parquet``: the training :class:`MismatchDataset` (all rows of the selected runs; provenance);
 - ``<channel>.posterior.json``: the frozen :class:`~lmpcc.models.Posterior` (a, C, inputs, kernel, transform)
   for the CasADi export without torch;
-- ``summary.json``: ``command``, ``model``, ``kernel``, ``features``, ``n_dict``, ``logs``, ``dataset``
+- ``summary.json``: ``command``, ``model``, ``likelihood``, ``kernel``, ``features``, ``n_dict``, ``logs``, ``dataset``
   (:meth:`MismatchDataset.summary`) and ``channels.<name>`` with ``n`` (training points of the model),
   ``n_available`` (rows with a finite target), ``hyperparameters`` (kernel lengthscales and output scale,
   likelihood noise / degrees of freedom, in standardised units), ``log_marginal_likelihood`` (total, nats),
@@ -77,6 +83,7 @@ if TYPE_CHECKING:  # torch and gpytorch load on first use: ``lmpcc --help`` and 
 
 __all__ = [
     "KERNELS",
+    "LIKELIHOODS",
     "MODEL_KINDS",
     "MismatchModel",
     "TrainSpec",
@@ -90,6 +97,16 @@ __all__ = [
 ]
 
 MODEL_KINDS: tuple[str, ...] = ("stp", "gp", "sgpr", "svgp-t", "tp")
+LIKELIHOODS: tuple[str, ...] = ("gaussian", "student-t", "logistic", "contaminated")
+"""Likelihood families of ``--likelihood`` (classes in :data:`lmpcc.models.likelihoods.LIKELIHOOD_FAMILIES`)."""
+_MODEL_LIKELIHOODS: dict[str, tuple[tuple[str | None, ...], str | None]] = {
+    "stp": (LIKELIHOODS, "student-t"),
+    "gp": (("gaussian",), "gaussian"),
+    "sgpr": (("gaussian",), "gaussian"),
+    "svgp-t": (("student-t",), "student-t"),
+    "tp": ((None,), None),
+}
+"""Per model kind: the likelihoods it can take and its default (``tp`` has none: the noise is in its prior)."""
 KERNELS: tuple[str, ...] = ("matern52", "matern32", "rbf")
 SPARSE_KINDS = ("sgpr", "svgp-t")
 FORMAT = "lmpcc-mismatch-model"
@@ -122,6 +139,11 @@ class TrainSpec:
             Measured on the paper's logs: from the fixed values the front-force STP stopped at nu ~ 2 with a
             16 N scale and made the true mismatch worse than no model (-37 %); from the GP it removed 25 %;
             but with 10 % bearing outliers the GP itself collapses and a start from it inherits that.
+        likelihood: the observation model, one of :data:`LIKELIHOODS`; ``None`` (default) takes the model's own
+            (``stp``, ``svgp-t``: student-t; ``gp``, ``sgpr``: gaussian; ``tp``: none) and is replaced by it. With
+            ``model="stp"`` any family gives a LaplaceGP with that likelihood (noise initialised as for the
+            Student-t, the contaminated Gaussian's outlier weight at 0.05 and variance ratio at 100); the other
+            models take only their own.
     """
 
     model: str = "stp"
@@ -137,11 +159,23 @@ class TrainSpec:
     min_deg_free: float = 2.0
     dictionary: str = "fps"
     init: str = "default"
+    likelihood: str | None = None
 
     def __post_init__(self) -> None:
         o = type(self).__name__
         if self.model not in MODEL_KINDS:
             raise ValueError(f"{o}: model = {self.model!r} is invalid: allowed {', '.join(MODEL_KINDS)}")
+        allowed, default = _MODEL_LIKELIHOODS[self.model]
+        lik = default if self.likelihood is None else self.likelihood
+        if lik is not None and lik not in LIKELIHOODS:
+            raise ValueError(f"{o}: likelihood = {lik!r} is invalid: allowed {', '.join(LIKELIHOODS)}")
+        if lik not in allowed:
+            own = "none (the noise is part of the Student-t process prior)" if default is None else default
+            raise ValueError(
+                f"{o}: likelihood = {lik!r} is invalid for model = {self.model!r}, whose likelihood is {own}; "
+                f"a GP prior with the {lik} likelihood under Laplace inference is model = 'stp', likelihood = {lik!r}"
+            )
+        object.__setattr__(self, "likelihood", lik)
         from lmpcc.models.kernel_expr import parse as parse_kernel
 
         try:
@@ -231,7 +265,7 @@ def warm_start_from_gp(model: torch.nn.Module, spec: TrainSpec, z: np.ndarray, y
 
     from lmpcc.models import fit
 
-    gp = build_model(dataclasses.replace(spec, model="gp"), z, y, None, feature_names)
+    gp = build_model(dataclasses.replace(spec, model="gp", likelihood=None), z, y, None, feature_names)
     rec = fit(gp, optimizer=spec.optimizer, max_iter=spec.max_iter, seed=spec.seed, progress=False)
     with torch.no_grad():
         model.covar_module.load_state_dict(gp.covar_module.state_dict())
@@ -243,9 +277,14 @@ def warm_start_from_gp(model: torch.nn.Module, spec: TrainSpec, z: np.ndarray, y
             except RuntimeError:  # different mean classes: the model keeps its own (recorded below)
                 mean_copied = False
         lik = model.likelihood
-        nu = float(lik.deg_free.detach().reshape(-1)[0])
         gp_noise = float(gp.likelihood.noise.detach().reshape(-1)[0])
-        lik.noise = gp_noise * (nu - 2.0) / nu
+        if hasattr(lik, "deg_free"):
+            nu = float(lik.deg_free.detach().reshape(-1)[0])
+            lik.noise = gp_noise * (nu - 2.0) / nu
+        else:  # the other families: Var[y | f] is proportional to noise; match it to the GP's noise
+            from lmpcc.models.likelihoods import observation_variance
+
+            lik.noise = gp_noise * float(lik.noise.detach().reshape(-1)[0]) / float(observation_variance(lik))
     return {"gp_log_marginal_likelihood": float(rec.best_value), "gp_noise": gp_noise, "gp_mean_copied": mean_copied}
 
 
@@ -267,7 +306,12 @@ def build_model(spec: TrainSpec, z: np.ndarray, y: np.ndarray, inducing: np.ndar
     s2 = spec.noise_fraction**2
     kernel = _kernel(spec.kernel, d, feature_names)
     if spec.model == "stp":
-        lik = StudentTLikelihood(deg_free=spec.deg_free, noise=s2, min_deg_free=spec.min_deg_free)
+        if spec.likelihood == "student-t":
+            lik = StudentTLikelihood(deg_free=spec.deg_free, noise=s2, min_deg_free=spec.min_deg_free)
+        else:
+            from lmpcc.models.likelihoods import LIKELIHOOD_FAMILIES
+
+            lik = LIKELIHOOD_FAMILIES[spec.likelihood](noise=s2)
         return LaplaceGP(x, t, likelihood=lik, covar_module=kernel, transform="standardize")
     if spec.model == "gp":
         return ExactGP(x, t, likelihood=GaussianLikelihood(noise=s2), covar_module=kernel, transform="standardize")
@@ -316,6 +360,8 @@ def hyperparameters(model: torch.nn.Module) -> dict[str, Any]:
             out["noise"] = _scalar(lik.noise)
         if hasattr(lik, "deg_free"):
             out["deg_free"] = _scalar(lik.deg_free)
+        if hasattr(lik, "hyperparameter_values"):  # FactorizedLikelihood (logistic, contaminated, user classes)
+            out.update(lik.hyperparameter_values())
     else:
         for name in ("noise", "nu"):
             if hasattr(model, name):
@@ -505,6 +551,7 @@ class MismatchModel:
             for key, value in m.named_parameters():
                 if not bool(value.isfinite().all()):
                     raise ModelFileError(f"{str(path)!r}: channel {name!r} parameter {key!r} is not finite")
+            _check_likelihood(m, spec, f"{str(path)!r}: channel {name!r}")
         rows = {name: np.asarray(info["rows"], dtype=np.int64) for name, info in meta["channels"].items()}
         n = len(train_set)
         for name, r in rows.items():
@@ -514,6 +561,24 @@ class MismatchModel:
                 )
         return cls(models, spec, params, fspec, topt, train_set, rows, meta["records"])
 
+
+def _check_likelihood(model: Any, spec: TrainSpec, where: str) -> None:
+    """A loaded LaplaceGP's likelihood must be the family ``spec.likelihood`` names (model.json and model.pt agree)."""
+    from lmpcc.models import LaplaceGP
+    from lmpcc.models.likelihoods import LIKELIHOOD_FAMILIES
+    from lmpcc.models.persistence import ModelFileError
+
+    if isinstance(model, LaplaceGP) and spec.likelihood in LIKELIHOOD_FAMILIES:
+        want = LIKELIHOOD_FAMILIES[spec.likelihood]
+        if type(model.likelihood) is not want:
+            raise ModelFileError(
+                f"{where} has a {type(model.likelihood).__name__} but model.json key 'spec.likelihood' is "
+                f"{spec.likelihood!r} ({want.__name__})"
+            )
+
+
+_OPTIONAL_SPEC_KEYS = {"likelihood"}
+"""``spec`` keys that model.json files written before they existed lack (their default applies)."""
 
 MODEL_JSON_KEYS: dict[str, type | tuple[type, ...]] = {
     "format": str,
@@ -581,7 +646,7 @@ def check_model_json(meta: Any, where: str = "model.json") -> tuple[TrainSpec, V
         extra = sorted(set(data) - names)
         if extra:
             raise fail(f"{key}.{extra[0]}", f"is unknown (allowed: {', '.join(sorted(names))})")
-        absent = sorted(names - set(data))
+        absent = sorted(names - set(data) - (_OPTIONAL_SPEC_KEYS if cls is TrainSpec else set()))
         if absent:
             raise fail(f"{key}.{absent[0]}", "is missing")
         try:
@@ -769,6 +834,10 @@ def register(subparsers: Any) -> None:
     p.add_argument("--model", choices=MODEL_KINDS, default="stp",
                    help="stp: GP + Student-t likelihood + Laplace (paper); gp: exact GP; tp: Student-t process; "
                         "sgpr: sparse GP (VFE); svgp-t: sparse variational Student-t (default stp)")
+    p.add_argument("--likelihood", choices=LIKELIHOODS, default=None,
+                   help="observation model: with --model stp a GP + that likelihood + Laplace (default student-t, the "
+                        "paper's STP); logistic and contaminated are robust alternatives (docs/likelihoods.md); "
+                        "--model gp/sgpr take only gaussian, svgp-t only student-t")
     p.add_argument("--kernel", default="matern52", metavar="EXPR",
                    help="kernel expression over the feature names (default matern52, the paper's ARD Matern 5/2 "
                         "with an output scale): kernels matern12, matern32, matern52, rbf, rq, periodic, linear, "
@@ -871,7 +940,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--kernel: {err}") from None
     spec = TrainSpec(model=args.model, kernel=args.kernel, n_dict=args.n_dict, channels=tuple(args.channels),
                      max_iter=args.max_iter, restarts=args.restarts, optimizer=args.optimizer, seed=args.seed,
-                     deg_free=args.deg_free, min_deg_free=args.min_deg_free, dictionary=args.dictionary, init=args.init)
+                     deg_free=args.deg_free, min_deg_free=args.min_deg_free, dictionary=args.dictionary, init=args.init,
+                     likelihood=args.likelihood)
     log_paths = collect_logs(args.logs)
     params = vehicle_params(args.vehicle, log_paths)
     fspec = FeatureSpec(tuple(args.features))
@@ -879,7 +949,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("out") / "train" / args.model
     check_model_out(out)
     ds, paths = load_dataset(args, params, fspec, options, "train", log_paths)
-    print(f"lmpcc train: {spec.model} ({spec.kernel}) on {len(ds)} rows of {len(set(ds.run.tolist()))} run(s) "
+    print(f"lmpcc train: {spec.model} ({spec.kernel}, likelihood {spec.likelihood}) on {len(ds)} rows of {len(set(ds.run.tolist()))} run(s) "
           f"from {len(paths)} log file(s); "
           f"dropped {ds.dropped}")
     model = train(ds, spec, params, options, progress=not args.no_progress and sys.stderr.isatty())
@@ -888,6 +958,7 @@ def run(args: argparse.Namespace) -> int:
     summary = {
         "command": "train",
         "model": spec.model,
+        "likelihood": spec.likelihood,
         "kernel": spec.kernel,
         "features": list(fspec.names),
         "n_dict": spec.n_dict,
