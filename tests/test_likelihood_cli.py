@@ -80,3 +80,28 @@ def test_likelihood_and_model_combinations_are_checked(logs, tmp_path, capsys):
     assert "likelihood = 'contaminated' is invalid for model = 'sgpr'" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["train", "--logs", str(logs[0]), "--likelihood", "cauchy"])
+
+
+def test_outlier_study_compares_the_likelihood_families(logs, tmp_path, capsys):
+    from lmpcc.experiments.outlier_study import study_variants
+
+    assert [v["label"] for v in study_variants(["gp", "stp"], ["student-t", "logistic"])] == ["gp", "stp", "logistic"]
+    with pytest.raises(ValueError, match="likelihood = 'cauchy' is invalid"):
+        study_variants(["gp"], ["cauchy"])
+    out = tmp_path / "study"
+    fams = ["gaussian", "student-t", "logistic", "contaminated"]
+    assert main(["outlier-study", "--logs", *map(str, logs), "--rates", "0,20", "--models", "gp",
+                 "--likelihoods", *fams, "--channels", "dfy_front", "--n-dict", "20", "--max-iter", "3",
+                 "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    s = json.loads((out / "summary.json").read_text())
+    labels = ["gp", *fams]
+    assert [v["label"] for v in s["variants"]] == labels and s["likelihoods"] == fams
+    assert [v["likelihood"] for v in s["variants"]] == ["gaussian", *fams]
+    assert [(r["rate"], r["label"]) for r in s["results"]] == [(rate, lab) for rate in (0.0, 0.2) for lab in labels]
+    for r in s["results"]:
+        assert r["model"] == ("gp" if r["label"] == "gp" else "stp")
+        assert np.isfinite(r["channels"]["dfy_front"]["rmse_true"])
+    assert set(s["rise"]) == set(labels) and (out / s["figure"]).is_file()
+    for lab in labels:
+        assert f"{lab:>12s} |" in text

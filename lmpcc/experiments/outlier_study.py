@@ -3,6 +3,8 @@
 Example::
 
     lmpcc outlier-study --logs data/paper --split paper --rates 0,5,10,20 --out results/outliers
+    lmpcc outlier-study --logs data/paper --models gp --likelihoods gaussian student-t logistic contaminated \
+        --out results/outlier-likelihoods
 
 For each outlier rate p, the bearing channels of every log (``meas_fy_front``, ``meas_fy_rear``) are drawn
 again from the plant's truth, reproducibly (seed ``--seed``, the rate and the run)::
@@ -11,18 +13,22 @@ again from the plant's truth, reproducibly (seed ``--seed``, the rate and the ru
 
 with sigma and the outlier magnitudes of the logs' sensor settings (default 150 N, 5-15 sigma), so p = 0
 gives Gaussian bearings and every rate sees the same trajectories; only simulated logs (with ``true_*``
-columns) can be used. Then each model of ``--models`` (default ``gp stp``) is trained on the training runs
+columns) can be used. Then each model of ``--models`` (default ``gp stp``) and each likelihood family of
+``--likelihoods`` (default none; a GP prior with that likelihood under Laplace inference, i.e. ``lmpcc train
+--model stp --likelihood NAME``, so the families differ only in the likelihood) is trained on the training runs
 and scored against the **true** mismatch at the state estimate on the test runs
-(:func:`lmpcc.experiments.evaluate_models.evaluate`). Everything else (features, state estimate, the
-dr definition) is the pipeline's default.
+(:func:`lmpcc.experiments.evaluate_models.evaluate`). A family that repeats a model (``student-t`` is ``stp``)
+is trained once, under the model's label. Everything else (features, state estimate, the dr definition) is the
+pipeline's default.
 
 Output in ``--out``: ``outliers.png`` (true-mismatch RMS against the outlier rate per channel, one line
-per model, the nominal model's RMS dashed), a table on stdout, and ``summary.json``: ``command``,
-``logs``, ``split``, ``rates`` [fraction], ``models``, ``seed``, ``n_dict``, ``max_iter``, ``init``, ``results``:
-per rate and model ``rate``, ``model``, ``channels.<name>`` (the metrics of ``evaluate-models``: ``rmse_true``,
-``rms_nominal_true``, ``reduction_true_pct``, ``rmse``, ``mpld``, ``coverage_2sigma``, ``fit``, ...);
-``rise``: per model and channel the true-mismatch RMS at the highest rate minus the one at the lowest;
-``wall_time`` [s].
+per model or family, the nominal model's RMS dashed), a table on stdout (a row per rate and variant), and
+``summary.json``: ``command``, ``logs``, ``split``, ``rates`` [fraction], ``models``, ``likelihoods``,
+``variants`` (``label``, ``model``, ``likelihood`` of each curve), ``channels``, ``seed``, ``n_dict``,
+``max_iter``, ``init``, ``results``: per rate and variant ``rate``, ``label``, ``model``, ``likelihood``,
+``channels.<name>`` (the metrics of ``evaluate-models``: ``rmse_true``, ``rms_nominal_true``,
+``reduction_true_pct``, ``rmse``, ``mpld``, ``coverage_2sigma``, ``fit``, ...); ``rise``: per variant label and
+channel the true-mismatch RMS at the highest rate minus the one at the lowest; ``wall_time`` [s].
 """
 
 from __future__ import annotations
@@ -39,11 +45,11 @@ from lmpcc.data.dataset import PAPER_TEST_RUNS, PAPER_TRAIN_RUNS, MismatchDatase
 from lmpcc.data.log import RunLog, read_log
 from lmpcc.data.targets import TARGET_NAMES, TargetOptions
 from lmpcc.experiments.evaluate_models import evaluate
-from lmpcc.experiments.train import INITS, MODEL_KINDS, TrainSpec, collect_logs, train
+from lmpcc.experiments.train import INITS, LIKELIHOODS, MODEL_KINDS, TrainSpec, collect_logs, train
 from lmpcc.io import write_json
 from lmpcc.vehicle.params import VehicleParams
 
-__all__ = ["inject_bearing_outliers", "outlier_study", "register", "run"]
+__all__ = ["inject_bearing_outliers", "outlier_study", "register", "run", "study_variants"]
 
 _BEARINGS = ("fy_front", "fy_rear")
 
@@ -75,12 +81,32 @@ def inject_bearing_outliers(log: RunLog, rate: float, seed: int, run: int = 0) -
     return RunLog(frame=frame, metadata=meta)
 
 
+def study_variants(models: Sequence[str], likelihoods: Sequence[str] = ()) -> list[dict[str, Any]]:
+    """The curves of the study: ``{"label", "model", "likelihood"}`` per model of ``models`` (label: the model)
+    and per family of ``likelihoods`` (label: the family; a Laplace GP, ``model="stp"``, with that likelihood),
+    a family that repeats a model's (model, likelihood) pair left out. Raises ``ValueError`` for unknown names."""
+    out: list[dict[str, Any]] = []
+    seen: set[tuple[str, Any]] = set()
+    entries = [(k, k, None) for k in models] + [(lik, "stp", lik) for lik in likelihoods]
+    for label, kind, lik in entries:
+        if lik is not None and lik not in LIKELIHOODS:
+            raise ValueError(f"outlier-study: likelihood = {lik!r} is invalid: allowed {', '.join(LIKELIHOODS)}")
+        resolved = TrainSpec(model=kind, likelihood=lik).likelihood
+        if (kind, resolved) in seen:
+            continue
+        seen.add((kind, resolved))
+        out.append({"label": label, "model": kind, "likelihood": resolved})
+    return out
+
+
 def outlier_study(
     logs: Sequence[RunLog],
     sources: Sequence[str],
     *,
     rates: Sequence[float] = (0.0, 0.05, 0.10, 0.20),
     models: Sequence[str] = ("gp", "stp"),
+    likelihoods: Sequence[str] = (),
+    channels: Sequence[str] = TARGET_NAMES,
     seed: int = 0,
     n_dict: int = 300,
     max_iter: int = 100,
@@ -88,30 +114,34 @@ def outlier_study(
     params: VehicleParams | None = None,
     log: Any = print,
 ) -> dict[str, Any]:
-    """The study over ``rates`` x ``models`` (module docstring); returns the summary without file paths."""
+    """The study over ``rates`` x (``models`` + ``likelihoods``, :func:`study_variants`) (module docstring);
+    returns the summary without file paths."""
     params = VehicleParams() if params is None else params
     options = TargetOptions()
+    variants = study_variants(models, likelihoods)
     results = []
     for rate in rates:
         noisy = [inject_bearing_outliers(lg, rate, seed, i) for i, lg in enumerate(logs)]
         ds = MismatchDataset.from_logs(noisy, params, options=options, sources=list(sources))
         train_set, test_set = ds.select_runs(PAPER_TRAIN_RUNS), ds.select_runs(PAPER_TEST_RUNS)
-        for kind in models:
-            spec = TrainSpec(model=kind, n_dict=n_dict, max_iter=max_iter, seed=seed, init=init)
+        for var in variants:
+            spec = TrainSpec(model=var["model"], likelihood=var["likelihood"], n_dict=n_dict, max_iter=max_iter,
+                             seed=seed, init=init, channels=tuple(channels))
             model = train(train_set, spec, params, options, log=lambda *_: None)
             metrics = evaluate(model, test_set)
-            results.append({"rate": rate, "model": kind, "channels": metrics})
-            log(f"  rate {100 * rate:4.0f} %  {kind:4s}  " + "  ".join(
+            results.append({"rate": rate, **var, "channels": metrics})
+            log(f"  rate {100 * rate:4.0f} %  {var['label']:12s}  " + "  ".join(
                 f"{c} {metrics[c]['rmse_true']:.4g} ({metrics[c]['reduction_true_pct']:+.0f} %)" for c in metrics
             ))
     rise: dict[str, dict[str, float]] = {}
     lo, hi = min(rates), max(rates)
-    for kind in models:
-        first = next(r for r in results if r["model"] == kind and r["rate"] == lo)
-        last = next(r for r in results if r["model"] == kind and r["rate"] == hi)
-        rise[kind] = {c: last["channels"][c]["rmse_true"] - first["channels"][c]["rmse_true"] for c in first["channels"]}
-    return {"rates": list(rates), "models": list(models), "seed": seed, "n_dict": n_dict, "max_iter": max_iter,
-            "init": init,
+    for var in variants:
+        first = next(r for r in results if r["label"] == var["label"] and r["rate"] == lo)
+        last = next(r for r in results if r["label"] == var["label"] and r["rate"] == hi)
+        rise[var["label"]] = {c: last["channels"][c]["rmse_true"] - first["channels"][c]["rmse_true"]
+                              for c in first["channels"]}
+    return {"rates": list(rates), "models": list(models), "likelihoods": list(likelihoods), "variants": variants,
+            "channels": list(channels), "seed": seed, "n_dict": n_dict, "max_iter": max_iter, "init": init,
             "split": "paper", "results": results, "rise": rise}
 
 
@@ -119,7 +149,8 @@ def plot(summary: dict[str, Any], path: Path) -> Path:
     """RMS of the true mismatch against the outlier rate, per channel; a line per model, nominal dashed."""
     from lmpcc.plotting import new_figure, save_figure
 
-    colours = {"gp": "tab:orange", "stp": "tab:blue", "tp": "tab:green", "sgpr": "tab:red", "svgp-t": "tab:purple"}
+    colours = {"gp": "tab:orange", "stp": "tab:blue", "tp": "tab:green", "sgpr": "tab:red", "svgp-t": "tab:purple",
+               "gaussian": "tab:brown", "student-t": "tab:cyan", "logistic": "tab:olive", "contaminated": "tab:pink"}
     chans = [c for c in TARGET_NAMES if c in summary["results"][0]["channels"]]
     fig, axes = new_figure(1, len(chans), width=4.2, height=3.4)
     axes = np.atleast_1d(axes)
@@ -127,11 +158,15 @@ def plot(summary: dict[str, Any], path: Path) -> Path:
     for ax, c in zip(axes, chans):
         scale, unit = (1.0, "N") if c != "dr" else (1e3, "mrad/s")
         nominal = None
-        for kind in summary["models"]:
-            rows = [r for r in summary["results"] if r["model"] == kind]
+        for var in summary["variants"]:
+            label = var["label"]
+            rows = [r for r in summary["results"] if r["label"] == label]
             y = [r["channels"][c]["rmse_true"] * scale for r in rows]
             nominal = [r["channels"][c]["rms_nominal_true"] * scale for r in rows]
-            ax.plot(rates, y, "o-", color=colours.get(kind, None), label=kind.upper())
+            model_row = label in MODEL_KINDS  # thick squares, so that a family drawn on top stays visible
+            name = label.upper() if model_row else f"{label} (Laplace)"
+            ax.plot(rates, y, "s-" if model_row else "o-", lw=3.0 if model_row else 1.5, ms=7 if model_row else 5,
+                    color=colours.get(label, None), label=name)
         if nominal is not None:
             ax.plot(rates, nominal, "--", color="0.4", label="nominal model")
         ax.set_xlabel("bearing outlier rate [%]")
@@ -145,14 +180,14 @@ def plot(summary: dict[str, Any], path: Path) -> Path:
 
 def format_table(summary: dict[str, Any]) -> str:
     chans = [c for c in TARGET_NAMES if c in summary["results"][0]["channels"]]
-    head = f"{'rate':>6s} {'model':>6s} | " + " | ".join(f"{c + ' true RMS (red.)':>26s}" for c in chans)
+    head = f"{'rate':>6s} {'model':>12s} | " + " | ".join(f"{c + ' true RMS (red.)':>26s}" for c in chans)
     lines = [head, "-" * len(head)]
     for r in summary["results"]:
         cells = []
         for c in chans:
             m = r["channels"][c]
             cells.append(f"{m['rmse_true']:14.4g} ({m['reduction_true_pct']:+6.1f} %)")
-        lines.append(f"{100 * r['rate']:5.0f}% {r['model']:>6s} | " + " | ".join(f"{x:>26s}" for x in cells))
+        lines.append(f"{100 * r['rate']:5.0f}% {r['label']:>12s} | " + " | ".join(f"{x:>26s}" for x in cells))
     return "\n".join(lines)
 
 
@@ -169,13 +204,19 @@ def _parse_rates(text: str) -> list[float]:
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "outlier-study",
-        help="true-mismatch RMS of GP and STP as the bearing outlier rate grows (0, 5, 10, 20 %%)",
+        help="true-mismatch RMS of GP and STP (and of likelihood families) as the bearing outlier rate grows "
+             "(0, 5, 10, 20 %%)",
         description=__doc__.split("\n\n")[0] + " Keys of summary.json in lmpcc.experiments.outlier_study.",
     )
     p.add_argument("--logs", nargs="+", required=True, metavar="PATH", help="simulated run logs or folders")
     p.add_argument("--split", choices=("paper",), default="paper", help="train/test runs (the paper's)")
     p.add_argument("--rates", default="0,5,10,20", help="bearing outlier rates [%%] (default 0,5,10,20)")
     p.add_argument("--models", nargs="+", choices=MODEL_KINDS, default=["gp", "stp"], help="models (default gp stp)")
+    p.add_argument("--likelihoods", nargs="+", choices=LIKELIHOODS, default=[], metavar="NAME",
+                   help="likelihood families to compare, each a GP + that likelihood + Laplace "
+                        f"({', '.join(LIKELIHOODS)}; default none); a family that repeats a model is trained once")
+    p.add_argument("--channels", nargs="+", choices=TARGET_NAMES, default=list(TARGET_NAMES),
+                   help="mismatch channels (default all)")
     p.add_argument("--n-dict", type=int, default=300, help="dictionary size per channel (default 300)")
     p.add_argument("--max-iter", type=int, default=100, help="optimiser iterations (default 100)")
     p.add_argument("--seed", type=int, default=0, help="seed of the injected noise (default 0)")
@@ -192,8 +233,10 @@ def run(args: argparse.Namespace) -> int:
     paths = collect_logs(args.logs)
     logs = [read_log(p) for p in paths]
     wall0 = time.perf_counter()
-    print(f"lmpcc outlier-study: {len(logs)} logs, rates {[round(100 * r) for r in rates]} %, models {args.models}")
-    summary = outlier_study(logs, [str(p) for p in paths], rates=rates, models=args.models, seed=args.seed,
+    print(f"lmpcc outlier-study: {len(logs)} logs, rates {[round(100 * r) for r in rates]} %, models {args.models}"
+          + (f", likelihoods {args.likelihoods}" if args.likelihoods else ""))
+    summary = outlier_study(logs, [str(p) for p in paths], rates=rates, models=args.models,
+                            likelihoods=args.likelihoods, channels=args.channels, seed=args.seed,
                             init=args.init, n_dict=args.n_dict, max_iter=args.max_iter)
     args.out.mkdir(parents=True, exist_ok=True)
     plot(summary, args.out / "outliers.png")
