@@ -8,9 +8,7 @@ import math
 import gpytorch
 import numpy as np
 import pytest
-import scipy.linalg
 import scipy.optimize
-import scipy.special
 import scipy.stats
 import torch
 from gpytorch.constraints import GreaterThan, Interval

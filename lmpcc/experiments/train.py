@@ -949,7 +949,8 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("out") / "train" / args.model
     check_model_out(out)
     ds, paths = load_dataset(args, params, fspec, options, "train", log_paths)
-    print(f"lmpcc train: {spec.model} ({spec.kernel}, likelihood {spec.likelihood}) on {len(ds)} rows of {len(set(ds.run.tolist()))} run(s) "
+    print(f"lmpcc train: {spec.model} ({spec.kernel}, likelihood {spec.likelihood}) on {len(ds)} rows of "
+          f"{len(set(ds.run.tolist()))} run(s) "
           f"from {len(paths)} log file(s); "
           f"dropped {ds.dropped}")
     model = train(ds, spec, params, options, progress=not args.no_progress and sys.stderr.isatty())

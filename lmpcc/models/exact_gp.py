@@ -65,7 +65,7 @@ class ExactGP(ProbabilisticModel):
         if not isinstance(likelihood, gpytorch.likelihoods.GaussianLikelihood):
             raise ValueError(
                 f"ExactGP.likelihood must be a GaussianLikelihood; got {type(likelihood).__name__} "
-                "(use LaplaceGP for a Student-t likelihood)"
+                "(use LaplaceGP for a Student-t, logistic, contaminated or other non-Gaussian likelihood)"
             )
         self.transform = as_transform(transform, x, y)
         self.register_buffer("train_x", x)

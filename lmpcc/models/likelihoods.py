@@ -484,10 +484,13 @@ class FactorizedLikelihood(gpytorch.likelihoods.Likelihood):
         (``requires_grad`` False; it stays a parameter so that priors and persistence see it).
         ``self.<name>`` then reads the constrained value and ``self.<name> = v`` sets it."""
         owner = type(self).__name__
-        if not (isinstance(name, str) and name.isidentifier()) or name in self._hyper_names or hasattr(type(self), f"raw_{name}"):
+        taken = name in self._hyper_names or hasattr(type(self), f"raw_{name}")
+        if not (isinstance(name, str) and name.isidentifier()) or taken:
             raise ValueError(f"{owner}.register_hyperparameter: name = {name!r} is invalid or already used")
         if not isinstance(constraint, Interval):
-            raise ValueError(f"{owner}.{name}: constraint must be a gpytorch constraint; got {type(constraint).__name__}")
+            raise ValueError(
+                f"{owner}.{name}: constraint must be a gpytorch constraint; got {type(constraint).__name__}"
+            )
         self.register_parameter(f"raw_{name}", torch.nn.Parameter(torch.zeros(1, dtype=torch.float64)))
         self.register_constraint(f"raw_{name}", constraint)
         self._hyper_names[name] = f"raw_{name}"
@@ -507,7 +510,9 @@ class FactorizedLikelihood(gpytorch.likelihoods.Likelihood):
         """The constrained value of hyperparameter ``name`` (shape (1,), differentiable in ``raw_<name>``)."""
         raw = self._hyper_names.get(name)
         if raw is None:
-            raise AttributeError(f"{type(self).__name__} has no hyperparameter {name!r}; it has {list(self._hyper_names)}")
+            raise AttributeError(
+                f"{type(self).__name__} has no hyperparameter {name!r}; it has {list(self._hyper_names)}"
+            )
         return getattr(self, f"{raw}_constraint").transform(getattr(self, raw))
 
     def hyperparameter_bounds(self, name: str) -> tuple[float, float]:
@@ -517,7 +522,9 @@ class FactorizedLikelihood(gpytorch.likelihoods.Likelihood):
     def set_hyperparameter(self, name: str, value) -> None:
         """Set hyperparameter ``name`` to ``value``, strictly inside its constraint (else ``ValueError``)."""
         if name not in self._hyper_names:
-            raise AttributeError(f"{type(self).__name__} has no hyperparameter {name!r}; it has {list(self._hyper_names)}")
+            raise AttributeError(
+                f"{type(self).__name__} has no hyperparameter {name!r}; it has {list(self._hyper_names)}"
+            )
         t = torch.as_tensor(value, dtype=torch.float64).detach()
         lo, hi = self.hyperparameter_bounds(name)
         ok = t.numel() == 1 and bool(torch.isfinite(t).all()) and lo < float(t.reshape(())) < hi
@@ -868,7 +875,9 @@ class ContaminatedGaussianLikelihood(FactorizedLikelihood):
         if outlier_weight_constraint is None:
             lo, hi = (float(b) for b in outlier_weight_bounds)
             if not (0.0 <= lo < hi <= 1.0):
-                raise ValueError(f"{o}.outlier_weight_bounds = {outlier_weight_bounds!r} is invalid: allowed 0 <= lo < hi <= 1")
+                raise ValueError(
+                    f"{o}.outlier_weight_bounds = {outlier_weight_bounds!r} is invalid: allowed 0 <= lo < hi <= 1"
+                )
             outlier_weight_constraint = Interval(lo, hi)
         if outlier_ratio_constraint is None:
             if not (math.isfinite(ratio_margin) and ratio_margin >= 0.0):
