@@ -102,6 +102,8 @@ def test_outlier_study_compares_the_likelihood_families(logs, tmp_path, capsys):
     for r in s["results"]:
         assert r["model"] == ("gp" if r["label"] == "gp" else "stp")
         assert np.isfinite(r["channels"]["dfy_front"]["rmse_true"])
+        own = r["channels"]["dfy_front"]["mpld_likelihood"]  # each family's own predictive density
+        assert (own is None) if r["likelihood"] == "gaussian" else np.isfinite(own)
     assert set(s["rise"]) == set(labels) and (out / s["figure"]).is_file()
     for lab in labels:
         assert f"{lab:>12s} |" in text

@@ -210,6 +210,18 @@ def test_observation_and_gaussian_equivalent_variances():
     with pytest.raises(ValueError, match="not a normalised density"):
         Unnormalised().observation_variance()
 
+    class Poisson(FactorizedLikelihood):  # not a location family on the real line: log-rate f, counts y
+        def log_prob(self, y, f):
+            return y * f - torch.exp(f) - torch.lgamma(y + 1.0)
+
+    counts = torch.tensor([0.0, 1.0, 3.0, 2.0, 0.0, 5.0])
+    with pytest.raises(ValueError, match="override observation_variance"):
+        Poisson().observation_variance()
+    assert float(Poisson().gaussian_equivalent_variance()) == pytest.approx(1.0)  # 1 / W at f = 0
+    model = LaplaceGP(torch.linspace(0, 1, 6)[:, None], counts, likelihood=Poisson())
+    with torch.no_grad():
+        assert math.isfinite(float(model.log_marginal_likelihood())) and model.diagnostics.converged
+
 
 def test_parameters_constraints_priors_and_errors():
     c = ContaminatedGaussianLikelihood(

@@ -16,7 +16,7 @@ force / yaw rate minus the nominal model at the estimate, the error the controll
   bearing noise and outliers, estimator error);
 - ``mpld``: mean log predictive density (1/m) sum log N(y_i; mu_i, s_i^2) [nats], the Gaussian-equivalent
   density the MPC's variance propagation uses; ``mpld_likelihood``: the same with the model's own
-  predictive (Student-t likelihoods; Gauss-Hermite); null otherwise;
+  predictive (non-Gaussian likelihoods: Student-t, logistic, contaminated, ...; Gauss-Hermite); null otherwise;
 - ``coverage_2sigma``: fraction of |y_i - mu_i| <= 2 s_i; ``coverage_2sigma_true``: the same for y*;
 - ``mean_std``: mean predicted standard deviation s_i; ``n``: m;
 - ``fit``: the channel's fit record from training (``converged``, ``message``, ``failed``, ``note``);
@@ -59,11 +59,12 @@ _UNITS = {"dfy_front": "N", "dfy_rear": "N", "dr": "rad/s"}
 
 
 def _likelihood_lpd(model: torch.nn.Module, y: np.ndarray, mean: np.ndarray, var: np.ndarray) -> float | None:
-    """Mean log predictive density under the model's Student-t likelihood (physical units), or None."""
+    """Mean log predictive density under the model's own non-Gaussian likelihood (Student-t, logistic,
+    contaminated, a user's; physical units), or None."""
     import torch
 
     lik = getattr(model, "likelihood", None)
-    if lik is None or not hasattr(lik, "deg_free") or not hasattr(lik, "log_predictive_density"):
+    if lik is None or not hasattr(lik, "log_predictive_density"):
         return None
     t = model.transform
     with torch.no_grad():

@@ -698,8 +698,13 @@ class FactorizedLikelihood(gpytorch.likelihoods.Likelihood):
         return torch.tensor(var, dtype=torch.float64)
 
     def gaussian_equivalent_variance(self) -> torch.Tensor:
-        """Noise of the Gaussian start of the mode search: Var[y | f] when finite, else 1 / W at r = 0."""
-        v = self.observation_variance(allow_inf=True)
+        """Noise of the Gaussian start of the mode search: Var[y | f] when finite, else 1 / W at y = f = 0
+        (also when the numerical variance does not apply, e.g. a count likelihood: training still works,
+        prediction of the observed variance then needs :meth:`observation_variance` overridden)."""
+        try:
+            v = self.observation_variance(allow_inf=True)
+        except ValueError:
+            v = torch.tensor(math.inf)
         if math.isfinite(float(v)):
             return v
         zero = torch.zeros(1, dtype=torch.float64)
