@@ -103,7 +103,7 @@ def test_autograd_terms_equal_the_hand_written_gaussian_and_student_t(lik):
     hand = lik.laplace_terms(y, f)
     auto = L.autograd_laplace_terms(lik.log_density, y, f)
     for k, (a, b) in enumerate(zip(hand, auto)):
-        assert float((a - b).abs().max()) <= 1e-10 * max(1.0, float(a.abs().max())), f"order {k}"
+        assert float((a - b).detach().abs().max()) <= 1e-10 * max(1.0, float(a.detach().abs().max())), f"order {k}"
     # broadcast shapes (the quadrature over f evaluates (n, points))
     fq = f[:, None] + torch.linspace(-1, 1, 5)
     for a, b in zip(lik.laplace_terms(y[:, None], fq), L.autograd_laplace_terms(lik.log_density, y[:, None], fq)):
@@ -128,7 +128,7 @@ def test_new_family_terms_match_numpy_density_and_finite_differences(family):
     # the hand-written terms equal the autograd path, also in their hyperparameter derivatives
     hand, auto = lik.laplace_terms(y, f), lik.autograd_terms(y, f)
     for k, (a, b) in enumerate(zip(hand, auto)):
-        assert float((a - b).abs().max()) <= 1e-10 * max(1.0, float(a.abs().max())), f"order {k}"
+        assert float((a - b).detach().abs().max()) <= 1e-10 * max(1.0, float(a.detach().abs().max())), f"order {k}"
         ga = torch.autograd.grad(a.sum(), list(lik.parameters()), allow_unused=True, retain_graph=True)
         gb = torch.autograd.grad(b.sum(), list(lik.parameters()), allow_unused=True, retain_graph=True)
         for u, v in zip(ga, gb):
@@ -175,15 +175,16 @@ def test_curvature_signs_and_em_weights():
 
 
 def test_observation_and_gaussian_equivalent_variances():
-    assert float(LogisticLikelihood(noise=0.3).observation_variance()) == pytest.approx(0.3, rel=1e-15)
+    assert float(LogisticLikelihood(noise=0.3).observation_variance().detach()) == pytest.approx(0.3, rel=1e-15)
     c = ContaminatedGaussianLikelihood(noise=0.02, outlier_weight=0.1, outlier_ratio=50.0)
-    assert float(c.observation_variance()) == pytest.approx((0.9 + 0.1 * 50) * 0.02, rel=1e-14)
-    assert float(c.gaussian_equivalent_variance()) == pytest.approx(float(c.observation_variance()), rel=1e-15)
+    assert float(c.observation_variance().detach()) == pytest.approx((0.9 + 0.1 * 50) * 0.02, rel=1e-14)
+    assert float(c.gaussian_equivalent_variance().detach()) == pytest.approx(float(c.observation_variance().detach()),
+                                                                      rel=1e-15)
     # the numerical default (quadrature of exp(log_prob)) agrees with the closed forms
     for lik in (LogisticLikelihood(noise=0.3), c, AutogradContaminated(noise=0.02, outlier_weight=0.1,
                                                                           outlier_ratio=50.0)):
         mean, var = lik.numerical_moments()
-        assert abs(mean) < 1e-12 and var == pytest.approx(float(lik.observation_variance()), rel=1e-10)
+        assert abs(mean) < 1e-12 and var == pytest.approx(float(lik.observation_variance().detach()), rel=1e-10)
     sech = HyperbolicSecant(0.7)
     assert float(sech.observation_variance()) == pytest.approx(0.49, rel=1e-10)
     sech.scale = 0.5  # a new value: the cached moments are recomputed
@@ -242,9 +243,9 @@ def test_parameters_constraints_priors_and_errors():
         assert torch.isfinite(prior.log_prob(closure(c))).all(), name
     # property setters, validated against the constraints
     c.outlier_weight = 0.2
-    assert float(c.outlier_weight) == pytest.approx(0.2, rel=1e-12)
+    assert float(c.outlier_weight.detach()) == pytest.approx(0.2, rel=1e-12)
     c.initialize(noise=0.03)
-    assert float(c.noise) == pytest.approx(0.03, rel=1e-12)
+    assert float(c.noise.detach()) == pytest.approx(0.03, rel=1e-12)
     with pytest.raises(ValueError, match=r"outlier_weight = 0.7 is invalid: allowed \(0.0001, 0.5\)"):
         c.outlier_weight = 0.7
     with pytest.raises(ValueError, match=r"outlier_ratio = 0.5 is invalid"):
@@ -258,7 +259,7 @@ def test_parameters_constraints_priors_and_errors():
     assert [n for n, *_ in lg.named_priors()] == ["noise_prior"] and [n for n, _ in lg.named_parameters()] == ["raw_noise"]
     # GPML likSech2 is parametrised by the standard deviation: noise = sn^2
     lg = LogisticLikelihood.from_gpml([math.log(0.3)])
-    assert float(lg.noise) == pytest.approx(0.09, rel=1e-14)
+    assert float(lg.noise.detach()) == pytest.approx(0.09, rel=1e-14)
     np.testing.assert_allclose(lg.to_gpml(), [math.log(0.3)], rtol=1e-14)
     assert [n for n, *_ in HyperbolicSecant(scale_prior=gpytorch.priors.GammaPrior(2.0, 5.0)).named_priors()] == \
         ["scale_prior"]
@@ -404,11 +405,11 @@ def test_user_likelihood_fits_predicts_saves_reloads_and_exports(tmp_path):
     model = LaplaceGP(x, y, likelihood=HyperbolicSecant(0.3), transform="standardize")
     rec = fit(model, max_iter=15, progress=False)
     assert math.isfinite(rec.best_value) and model.diagnostics.converged
-    assert float(model.likelihood.scale) != pytest.approx(0.3)  # it was trained
+    assert float(model.likelihood.scale.detach()) != pytest.approx(0.3)  # it was trained
     model.eval()
     xq = torch.rand(12, 2, dtype=torch.float64) * 4 - 2
     p = model.predict(xq)
-    s2 = float(model.likelihood.scale) ** 2
+    s2 = float(model.likelihood.scale.detach()) ** 2
     torch.testing.assert_close(p.observed_variance - p.variance,
                                torch.full((12,), s2 * float(model.transform.output_scale) ** 2), rtol=1e-9, atol=0)
     path = save(model, tmp_path / "user.pt")
@@ -417,7 +418,7 @@ def test_user_likelihood_fits_predicts_saves_reloads_and_exports(tmp_path):
     q = back.predict(xq)
     for a, b in ((p.mean, q.mean), (p.variance, q.variance), (p.observed_variance, q.observed_variance)):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
-    assert float(back.likelihood.scale) == float(model.likelihood.scale)
+    assert float(back.likelihood.scale.detach()) == float(model.likelihood.scale.detach())
     # the CasADi export gives the same numbers
     post = back.posterior()
     assert post.meta["likelihood"] == "HyperbolicSecant" and post.meta["scale"] == pytest.approx(s2**0.5)
@@ -452,7 +453,7 @@ def test_families_round_trip_with_constraints_and_settings(family, tmp_path):
     if family == "contaminated":
         assert back.likelihood.raw_outlier_weight.requires_grad is False
         assert back.likelihood.constructor_settings()["learn_weight"] is False
-        assert float(back.likelihood.outlier_weight) == pytest.approx(0.1, rel=1e-12)  # fixed: not trained
+        assert float(back.likelihood.outlier_weight.detach()) == pytest.approx(0.1, rel=1e-12)  # fixed: not trained
         assert float(back.likelihood.raw_outlier_ratio_constraint.lower_bound) == pytest.approx(1.5)
 
 
@@ -502,5 +503,5 @@ def test_gpytorch_expected_log_prob_of_a_factorized_likelihood():
         m, sd = mean[i].item(), math.sqrt(var[i].item())
         ref, _ = scipy.integrate.quad(lambda f: _np_sech(0.4)(y[i].item(), f) * scipy.stats.norm.pdf(f, m, sd),
                                       m - 12 * sd, m + 12 * sd, limit=200)
-        assert float(got[i]) == pytest.approx(ref, rel=1e-3)  # 20-point Gauss-Hermite
+        assert float(got[i].detach()) == pytest.approx(ref, rel=1e-3)  # 20-point Gauss-Hermite
     assert lik(torch.zeros(2)).log_prob(y).shape == (2,)
