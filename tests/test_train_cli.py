@@ -223,12 +223,14 @@ def test_paper_protocol_on_closed_loop_logs_of_the_high_fidelity_plant(tmp_path)
 
 
 def test_gp_start_copies_the_gp_kernel_and_mean_and_records_it(logs, tmp_path):
-    """``--init gp`` (the study's STP start): the warm start is recorded per channel, with the GP's mean copied."""
+    """``--init gp``: the start is recorded per channel, with the GP's mean copied."""
     out = tmp_path / "stp-gp"
     assert main(["train", "--logs", *map(str, logs), "--model", "stp", "--init", "gp", "--n-dict", "60",
                  "--max-iter", "10", "--out", str(out), "--allow-failed"]) == 0
     summary = json.loads((out / "summary.json").read_text())
     for name in ("dfy_front", "dfy_rear", "dr"):
-        warm = summary["channels"][name]["warm_start"]
+        starts = summary["channels"][name]["starts"]
+        assert starts["kept"] == "gp" and len(starts["starts"]) == 1
+        warm = starts["starts"][0]
         assert warm["start"] == "gp" and warm["gp_mean_copied"] is True
         assert np.isfinite(warm["gp_log_marginal_likelihood"]) and warm["gp_noise"] > 0

@@ -122,7 +122,8 @@ class TrainSpec:
         kernel: a kernel expression (:mod:`lmpcc.models.kernel_expr`; e.g. one of :data:`KERNELS`).
         n_dict: dictionary size per channel (inducing inputs for the sparse models), 1..5000.
         channels: which mismatch channels get a model (default all three).
-        max_iter: optimiser iterations per run; restarts: extra random restarts.
+        max_iter: optimiser iterations per run; restarts: extra seeded random restarts around each start
+            (default 0: the two starts of ``init="both"`` are the design; docs/fitting.md has the measurement).
         optimizer: ``"lbfgs"`` or ``"adam"``.
         seed: seed of the restarts and of the sparse models' initialisation.
         noise_fraction: initial noise standard deviation as a fraction of the target's std (paper: 0.1).
@@ -130,15 +131,13 @@ class TrainSpec:
         dictionary: ``"fps"`` (farthest-point, default) or ``"random"`` (:meth:`MismatchDataset.dictionary`).
         min_deg_free: lower bound of the Student-t likelihood's nu (>= 2). Near 2 the Gaussian-equivalent
             variance sigma^2 nu / (nu - 2) the MPC propagates grows without bound; e.g. 2.5 caps it at 5 sigma^2.
-        init: starting hyperparameters of the Student-t models (``stp``, ``svgp-t``): ``"gp"`` fits the
-            exact GP on the same points first and starts from its kernel, with sigma^2 set so that the
-            Student-t variance sigma^2 nu / (nu - 2) equals the GP's noise; ``"default"`` (default) starts
-            from the fixed initial values; ``"both"`` fits from each and keeps the higher Laplace evidence
-            (which need not be the one that predicts better). On small synthetic logs (240 rows, 25
-            iterations) the GP start made the front channel worse than the fixed one, so it is an option.
-            Measured on the paper's logs: from the fixed values the front-force STP stopped at nu ~ 2 with a
-            16 N scale and made the true mismatch worse than no model (-37 %); from the GP it removed 25 %;
-            but with 10 % bearing outliers the GP itself collapses and a start from it inherits that.
+        init: starts of the Student-t models (``stp``, ``svgp-t``): ``"both"`` (default) fits from the exact
+            GP's optimum on the same points (its kernel and mean copied, sigma^2 set so that the Student-t
+            variance sigma^2 nu / (nu - 2) equals the GP's noise) and from the fixed initial values, and keeps
+            the fit with the higher objective (log posterior under ``prior``); ``"gp"`` or ``"default"`` fit
+            from that one start only. A start that reaches no finite objective is skipped.
+        prior: ``"default"`` (MAP-II: :class:`lmpcc.models.priors.HyperPriors`, the weakly informative
+            priors on lengthscales, output scale, noise and nu) or ``"none"`` (ML-II).
         likelihood: the observation model, one of :data:`LIKELIHOODS`; ``None`` (default) takes the model's own
             (``stp``, ``svgp-t``: student-t; ``gp``, ``sgpr``: gaussian; ``tp``: none) and is replaced by it. With
             ``model="stp"`` any family gives a LaplaceGP with that likelihood (noise initialised as for the
@@ -158,7 +157,7 @@ class TrainSpec:
     deg_free: float = 4.0
     min_deg_free: float = 2.0
     dictionary: str = "fps"
-    init: str = "default"
+    init: str = "both"
     prior: str = "default"
     likelihood: str | None = None
 
@@ -598,7 +597,7 @@ def _check_likelihood(model: Any, spec: TrainSpec, where: str) -> None:
             )
 
 
-_OPTIONAL_SPEC_KEYS = {"likelihood"}
+_OPTIONAL_SPEC_KEYS = {"likelihood", "prior"}
 """``spec`` keys that model.json files written before they existed lack (their default applies)."""
 
 MODEL_JSON_KEYS: dict[str, type | tuple[type, ...]] = {
@@ -672,7 +671,8 @@ def check_model_json(meta: Any, where: str = "model.json") -> tuple[TrainSpec, V
             raise fail(f"{key}.{absent[0]}", "is missing")
         try:
             if cls is TrainSpec:
-                data = {**data, "channels": tuple(data.get("channels", TARGET_NAMES))}
+                # model folders from before MAP-II were fitted by ML-II
+                data = {"prior": "none", **data, "channels": tuple(data.get("channels", TARGET_NAMES))}
                 return TrainSpec(**data)
             if cls is VehicleParams:
                 return config.from_dict(VehicleParams, data)
@@ -873,9 +873,13 @@ def register(subparsers: Any) -> None:
                         "each summand gets one output scale, e.g. "
                         "\"matern52[alpha_front,alpha_rear] + linear[vx]\"")
     p.add_argument("--n-dict", type=int, default=300, help="dictionary / inducing points per channel (default 300)")
-    p.add_argument("--init", choices=INITS, default="default",
-                   help="Student-t models: start from fixed values (default), from the exact GP's fit (gp; "
-                        "better on the paper's logs, see README), or from both keeping the higher evidence")
+    p.add_argument("--prior", choices=("default", "none"), default="default",
+                   help="hyperparameter priors: default (MAP-II: weakly informative priors on the lengthscales, "
+                        "output scale, noise and Student-t nu in the standardised space, lmpcc.models.priors) or "
+                        "none (ML-II: the log marginal likelihood alone)")
+    p.add_argument("--init", choices=INITS, default="both",
+                   help="Student-t models' starts: both (default: the exact GP's optimum and the fixed initial values, "
+                        "keeping the higher log posterior), gp, or default (the fixed values only)")
     p.add_argument("--dictionary", choices=DICTIONARY_METHODS, default="fps",
                    help="dictionary selection: fps (farthest-point in standardised z, default) or random")
     p.add_argument("--channels", nargs="+", choices=TARGET_NAMES, default=list(TARGET_NAMES),
@@ -968,7 +972,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--kernel: {err}") from None
     spec = TrainSpec(model=args.model, kernel=args.kernel, n_dict=args.n_dict, channels=tuple(args.channels),
                      max_iter=args.max_iter, restarts=args.restarts, optimizer=args.optimizer, seed=args.seed,
-                     deg_free=args.deg_free, min_deg_free=args.min_deg_free, dictionary=args.dictionary, init=args.init,
+                     deg_free=args.deg_free, min_deg_free=args.min_deg_free, dictionary=args.dictionary, init=args.init, prior=args.prior,
                      likelihood=args.likelihood)
     log_paths = collect_logs(args.logs)
     params = vehicle_params(args.vehicle, log_paths)
