@@ -36,6 +36,8 @@ torch or GPy are imported: on two shared cores, multi-threaded BLAS made GPy 4-6
     sparse_student_t       n, num_inducing, epochs, batch_size, time_s (construction + training),
                            train_time_s, rmse, nu, converged, message
     gaussian_svgp          the same for a Gaussian-likelihood SVGP on the same data (reference for robustness)
+    threads                n, max_iter, repeats, threads1_wall_s, threads1_cpu_s, threads2_wall_s, threads2_cpu_s,
+                           cpu_ratio_2_over_1, wall_ratio_2_over_1 (--threads-n: the small-fit thread choice)
     targets                {"speedup_min": 20, "speedup_to_gpy_rmse_min": 100, "sparse_time_max_s": 120}
 """
 
@@ -116,6 +118,35 @@ def fit_stp(x, y, xt, ft, max_iter: int):
                    "evaluations": rec.evaluations, "converged": rec.converged,
                    "nu": float(model.likelihood.deg_free.detach().reshape(())), "lml": rec.best_value,
                    "time_per_evaluation_s": elapsed / max(rec.evaluations, 1)}
+
+
+def threads_comparison(n: int, max_iter: int, seed: int, repeats: int = 2) -> dict:
+    """A small 1-D STP fit on one torch thread (``fit``'s default for small n) and on two, same run.
+
+    sin(3x) on U[-2, 2] with N(0, 0.1^2) noise and 5 % outliers of +-(1 to 4); each setting is timed
+    ``repeats`` times alternately (the machine is shared) and the medians of wall and process CPU time kept.
+    """
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-2, 2, size=(n, 1))
+    y = np.sin(3 * x[:, 0]) + 0.1 * rng.standard_normal(n)
+    k = rng.random(n) < 0.05
+    y[k] += rng.choice([-1, 1], k.sum()) * rng.uniform(1, 4, k.sum())
+    default_kernel(1)
+    times: dict[int, list[tuple[float, float]]] = {1: [], 2: []}
+    for _ in range(repeats):
+        for threads in (1, 2):
+            model = LaplaceGP(torch.from_numpy(x), torch.from_numpy(y),
+                              likelihood=StudentTLikelihood(deg_free=4.0, noise=0.1), transform="standardize")
+            t0, c0 = time.perf_counter(), time.process_time()
+            fit(model, optimizer="lbfgs", max_iter=max_iter, progress=False, threads=threads)
+            times[threads].append((time.perf_counter() - t0, time.process_time() - c0))
+    out = {"n": n, "max_iter": max_iter, "repeats": repeats}
+    for threads, vals in times.items():
+        out[f"threads{threads}_wall_s"] = float(np.median([v[0] for v in vals]))
+        out[f"threads{threads}_cpu_s"] = float(np.median([v[1] for v in vals]))
+    out["cpu_ratio_2_over_1"] = out["threads2_cpu_s"] / out["threads1_cpu_s"]
+    out["wall_ratio_2_over_1"] = out["threads2_wall_s"] / out["threads1_wall_s"]
+    return out
 
 
 def time_to_rmse(x, y, xt, ft, target: float, budgets) -> dict:
@@ -213,6 +244,8 @@ def main(argv=None) -> dict:
                                                                              40, 50, 70, 100],
                     help="L-BFGS budgets tried (fresh fits, in order) for the time to GPy's test RMSE")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads-n", type=int, default=150,
+                    help="size of the 1-D fit timed on one and on two torch threads (0 skips)")
     args = ap.parse_args(argv)
 
     f = TrueFunction()
@@ -222,6 +255,13 @@ def main(argv=None) -> dict:
                      "targets": {"speedup_min": 20, "speedup_to_gpy_rmse_min": 100, "sparse_time_max_s": 120},
                      "stp_vs_gpy": [], "stp_large": []}
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.threads_n > 0:
+        summary["threads"] = threads_comparison(args.threads_n, args.max_iter, args.seed)
+        t = summary["threads"]
+        print(f"threads, n={t['n']} 1-D STP: 1 thread {t['threads1_wall_s']:.2f} s (CPU {t['threads1_cpu_s']:.2f} s), "
+              f"2 threads {t['threads2_wall_s']:.2f} s (CPU {t['threads2_cpu_s']:.2f} s): CPU ratio "
+              f"{t['cpu_ratio_2_over_1']:.1f}x", flush=True)
+        write_json(args.out / "summary.json", summary)
     last_model = None
     for n in args.n:
         x, y = make_data(f, n, seed=args.seed + n)

@@ -18,6 +18,8 @@ force / yaw rate minus the nominal model at the estimate, the error the controll
   density the MPC's variance propagation uses; ``mpld_likelihood``: the same with the model's own
   predictive (non-Gaussian likelihoods: Student-t, logistic, contaminated, ...; Gauss-Hermite); null otherwise;
 - ``coverage_2sigma``: fraction of |y_i - mu_i| <= 2 s_i; ``coverage_2sigma_true``: the same for y*;
+  ``coverage_2sigma_true_latent``: the same for y* with the latent standard deviation sigma_f*(z) alone (the
+  variance the L-MPCC propagates by default, ``LMPCCOptions.variance = "latent"``);
 - ``mean_std``: mean predicted standard deviation s_i; ``n``: m;
 - ``fit``: the channel's fit record from training (``converged``, ``message``, ``failed``, ``note``);
 - ``at_true_state``: ``rms_nominal``, ``rmse``, ``reduction_pct`` with features *and* mismatch taken at the
@@ -122,6 +124,10 @@ def evaluate(
             "mpld_likelihood": _likelihood_lpd(model.models[name], y, mu, pred["variance"]),
             "coverage_2sigma": float(np.mean(np.abs(err) <= 2.0 * sd)),
             "coverage_2sigma_true": float(np.mean(np.abs(yt - mu)[has_truth] <= 2.0 * sd[has_truth]))
+            if has_truth.any()
+            else None,
+            "coverage_2sigma_true_latent": float(
+                np.mean(np.abs(yt - mu)[has_truth] <= 2.0 * np.sqrt(np.maximum(pred["variance"], 0))[has_truth]))
             if has_truth.any()
             else None,
             "mean_std": float(np.mean(sd)) if finite.all() else math.inf,

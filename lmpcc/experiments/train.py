@@ -773,7 +773,9 @@ def train(dataset: MismatchDataset, spec: TrainSpec, params: VehicleParams, opti
             "prior": rec.prior,
         }
         state = "FAILED" if failed else ("converged" if rec.converged else "NOT converged")
-        log(f"  {name:10s} n = {idx.size:5d}  log ML = {rec.best_value:12.3f}  "
+        objective = (f"log ML = {rec.log_marginal_likelihood:12.3f}  log prior = {rec.log_prior:8.3f}"
+                     if rec.prior is not None else f"log ML = {rec.best_value:12.3f}")
+        log(f"  {name:10s} n = {idx.size:5d}  {objective}  start {warm['kept']}  "
             f"fit {rec.time:6.2f} s  ({rec.iterations} iterations, {state}: {records[name]['message']})"
             f"{'  ' + note if note else ''}")
     if not models:
