@@ -52,7 +52,7 @@ def test_train_cli_writes_a_model_that_loads_and_predicts(trained, logs):
         assert ch["n"] == 100 and ch["n_available"] >= 240
         assert np.isfinite(ch["log_marginal_likelihood"]) and ch["fit_time"] > 0
         hp = ch["hyperparameters"]
-        assert len(hp["lengthscale"]) == 6 and hp["deg_free"] >= 2.5 and hp["noise"] > 0
+        assert len(hp["lengthscale"]) == 7 and hp["deg_free"] >= 2.5 and hp["noise"] > 0
     model = MismatchModel.load(trained)
     assert model.channels == ("dfy_front", "dfy_rear", "dr")
     # model.pt is an ordinary lmpcc model file: the three channel models as one IndependentMultiOutput.

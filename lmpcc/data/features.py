@@ -57,15 +57,7 @@ FEATURE_UNITS: dict[str, str] = {
 beta = atan2(v_y, v_x), road-wheel angle, axle longitudinal forces."""
 
 FEATURES: tuple[str, ...] = tuple(FEATURE_UNITS)
-DEFAULT_FEATURES: tuple[str, ...] = ("alpha_front", "alpha_rear", "r", "delta", "fx_front", "fx_rear")
-"""The default z: the tyres' slip state (slip angles, axle longitudinal forces), the yaw rate and the steer.
-
-The forward speed is left out on purpose. A lateral-force mismatch is a function of the tyre's slip and
-load, and v_x already enters through the slip angles; as a feature of its own it labels each training run
-(the paper's runs are driven at 55 and 80 km/h), and the fit uses it to explain each run's correlated
-state-estimate error as signal, which does not carry over to a test run at another speed. Measured over
-four sensor seeds (docs/results.md, "Mismatch models"): without v_x the STP's learned front-force function
-removed 21-60 % of the true mismatch, with it -105 to 26 %. Add ``vx`` back with ``--features``."""
+DEFAULT_FEATURES: tuple[str, ...] = ("alpha_front", "alpha_rear", "vx", "r", "delta", "fx_front", "fx_rear")
 
 
 @dataclass(frozen=True)

@@ -22,7 +22,7 @@ names the ``stp`` equivalent (GP prior + that likelihood + Laplace).
 
 Kernel (``--kernel``): an expression over the feature names (:mod:`lmpcc.models.kernel_expr`), e.g.
 ``matern52`` (the paper's ARD Matern 5/2 with an output scale over all features, default), ``rbf``,
-``"matern52[alpha_front,alpha_rear] + linear[fx_front]"`` or ``"rbf[vx] * periodic[r] + constant"``: kernels
+``"matern52[alpha_front,alpha_rear] + linear[vx]"`` or ``"rbf[vx] * periodic[r] + constant"``: kernels
 matern12/32/52, rbf, rq, periodic, linear, poly1..poly9, constant; ``+`` and ``*``, brackets select features
 (default all), each summand gets one output scale. Every such kernel exports to CasADi.
 
@@ -873,7 +873,7 @@ def register(subparsers: Any) -> None:
                         "with an output scale): kernels matern12, matern32, matern52, rbf, rq, periodic, linear, "
                         "poly1..poly9, constant; '+' and '*' and parentheses; [a,b] selects features (default all); "
                         "each summand gets one output scale, e.g. "
-                        "\"matern52[alpha_front,alpha_rear] + linear[fx_front]\"")
+                        "\"matern52[alpha_front,alpha_rear] + linear[vx]\"")
     p.add_argument("--n-dict", type=int, default=300, help="dictionary / inducing points per channel (default 300)")
     p.add_argument("--prior", choices=("default", "none"), default="default",
                    help="hyperparameter priors: default (MAP-II: weakly informative priors on the lengthscales, "
