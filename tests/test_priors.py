@@ -53,7 +53,9 @@ def test_the_default_prior_covers_every_hyperparameter_of_an_stp():
     x, y = _outlier_data(20)
     m = LaplaceGP(x, y, likelihood=StudentTLikelihood(), transform="standardize")
     names = {name.rsplit(".", 1)[-1] for name, _ in HyperPriors().terms(m)}
-    assert names == {"lengthscale", "outputscale", "noise", "deg_free"}
+    assert names == {"outputscale", "noise", "deg_free"}  # lengthscales are flat by default
+    with_ls = HyperPriors(lengthscale=Prior1D("lognormal", 0.0, 1.0))
+    assert any(name.endswith("lengthscale") for name, _ in with_ls.terms(m))
     # the density of nu is on nu above its lower bound
     nu_term = [lp for name, lp in HyperPriors().terms(m) if name.endswith("deg_free")][0]
     lo = m.likelihood.min_deg_free

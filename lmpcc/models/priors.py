@@ -19,9 +19,9 @@ the units of a channel:
 =================  ================================================  ==========================================
 hyperparameter      default prior                                      why
 =================  ================================================  ==========================================
-lengthscale l       LogNormal(log 1.5, 1.0) per input                  inputs have unit spread: most mass on
-                                                                      0.2 .. 11 standardised units; an
-                                                                      irrelevant input can still go long
+lengthscale l       flat (None)                                        ARD switches an input off by a long
+                                                                      lengthscale; a prior that pulls it
+                                                                      back makes irrelevant inputs relevant
 output scale s_f^2  LogNormal(log 0.5, 1.0)                            targets have unit variance; the
                                                                       function carries a fraction of it
 noise sigma^2       LogNormal(log 0.05, 1.5)                           the Gaussian noise variance or the
@@ -32,7 +32,9 @@ nu - nu_min         Gamma(2, 0.1) (mean 20 above the bound)            Juarez & 
 outlier weight eps  Beta(1, 9) (mean 0.1)                              contaminated Gaussian: few outliers
 =================  ================================================  ==========================================
 
-Each entry is a :class:`Prior1D`; ``None`` leaves that hyperparameter flat. A hyperparameter is found by
+Each entry is a :class:`Prior1D`; ``None`` leaves that hyperparameter flat. The lengthscales are flat by
+default: with LogNormal(log 1.5, 1) on them the front-force STP pulled the v_x lengthscale from thousands
+(v_x switched off) to 0.64 and, at sensor seed 3, predicted the 60 km/h test runs 185 N off (docs/fitting.md). A hyperparameter is found by
 its name on any submodule: ``lengthscale`` (every base kernel with one; ARD entries each), ``outputscale``
 (``ScaleKernel``), ``noise`` and ``deg_free`` / ``nu`` (likelihoods, and the Student-t process itself),
 ``outlier_weight``. Other kernel parameters (periods, RQ alpha, linear variances) stay flat.
@@ -103,7 +105,7 @@ class Prior1D:
 
 def _default(name: str) -> Prior1D | None:
     return {
-        "lengthscale": Prior1D("lognormal", math.log(1.5), 1.0),
+        "lengthscale": None,
         "outputscale": Prior1D("lognormal", math.log(0.5), 1.0),
         "noise": Prior1D("lognormal", math.log(0.05), 1.5),
         "deg_free": Prior1D("gamma", 2.0, 0.1),
@@ -118,7 +120,7 @@ class HyperPriors:
     ``deg_free``'s ``shift`` is taken from the model: the density is on nu minus nu's lower bound.
     """
 
-    lengthscale: Prior1D | None = field(default_factory=lambda: _default("lengthscale"))
+    lengthscale: Prior1D | None = None
     outputscale: Prior1D | None = field(default_factory=lambda: _default("outputscale"))
     noise: Prior1D | None = field(default_factory=lambda: _default("noise"))
     deg_free: Prior1D | None = field(default_factory=lambda: _default("deg_free"))
