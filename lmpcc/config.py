@@ -11,6 +11,14 @@ and to come back, so that a run is fully described by the files in its output fo
 
 Validation of values belongs to each dataclass's ``__post_init__``; :func:`check_range` gives those
 checks one error format: ``ValueError("VehicleParams.mass = -3.0 is invalid: allowed range (0, inf) kg")``.
+:func:`check_plausible` is the second tier: a value that is possible in principle but not for the object
+the dataclass describes (a 5 kg passenger car) raises :class:`ImplausibleParameterError` naming the field,
+the value, the range and the reason; :class:`InconsistentParametersError` is for values that are each
+plausible but not together (a track wider than the body). Both are ``ValueError``.
+
+Files are parsed with a nesting limit: no parameter file nests deeper than a few tables, so a file that
+nests deeper than :data:`MAX_NESTING` is refused with :class:`NestingDepthError` before, or instead of,
+the parser's own ``RecursionError``.
 """
 
 from __future__ import annotations
@@ -26,7 +34,38 @@ from lmpcc.io import atomic_write_text
 
 T = TypeVar("T")
 
-__all__ = ["check_range", "from_dict", "to_dict", "load", "save", "replace"]
+__all__ = [
+    "MAX_NESTING",
+    "ImplausibleParameterError",
+    "InconsistentParametersError",
+    "NestingDepthError",
+    "check_plausible",
+    "check_range",
+    "from_dict",
+    "load",
+    "load_mapping",
+    "replace",
+    "save",
+    "to_dict",
+]
+
+MAX_NESTING = 32
+"""Deepest nesting of tables and lists a parameter file may have. The deepest lmpcc parameter set nests
+three tables (a plant's vehicle's tyre); 32 leaves room for any hand-written file while staying far below
+the parsers' recursion limit (about 1000), where TOML, YAML and JSON parsers fail with a RecursionError."""
+
+
+class ImplausibleParameterError(ValueError):
+    """A parameter is possible in principle but outside the range of the object it describes (the
+    message names the field, the value, the allowed range and why)."""
+
+
+class InconsistentParametersError(ValueError):
+    """Parameters that are each plausible contradict each other (the message names both and the rule)."""
+
+
+class NestingDepthError(ValueError):
+    """A file or an expression nests deeper than allowed (the message names it, the depth and the limit)."""
 
 
 def check_range(
@@ -62,6 +101,27 @@ def check_range(
         suffix = f" {unit}" if unit else ""
         raise ValueError(
             f"{owner}.{name} = {value!r} is invalid: allowed range {lb}{low:g}, {high:g}{rb}{suffix}"
+        )
+
+
+def check_plausible(
+    owner: str,
+    name: str,
+    value: float,
+    low: float,
+    high: float,
+    *,
+    unit: str = "",
+    why: str,
+) -> None:
+    """Raise :class:`ImplausibleParameterError` unless ``low <= value <= high``; ``why`` names what the
+    range is for ("a passenger car's mass") and ends the message. Call it after :func:`check_range`, so a
+    value that is impossible (negative, NaN) keeps that error."""
+    v = float(value)
+    if not (low <= v <= high):
+        suffix = f" {unit}" if unit else ""
+        raise ImplausibleParameterError(
+            f"{owner}.{name} = {value!r} is implausible: allowed [{low:g}, {high:g}]{suffix} ({why})"
         )
 
 
@@ -170,9 +230,25 @@ def load(cls: type[T], path: str | Path, *, section: str | None = None) -> T:
     return from_dict(cls, data)
 
 
+def _data_depth(obj: Any, limit: int) -> int:
+    """Nesting depth of parsed data, counted up to ``limit + 1`` (iteratively: the data may be deeper than
+    the recursion limit, or refer to itself through a YAML alias)."""
+    best, stack = 0, [(obj, 0)]
+    while stack:
+        item, d = stack.pop()
+        if isinstance(item, (dict, list, tuple)):
+            d += 1
+            best = max(best, d)
+            if d > limit:
+                return d
+            stack.extend((v, d) for v in (item.values() if isinstance(item, dict) else item))
+    return best
+
+
 def load_mapping(path: str | Path) -> Any:
     """The parsed content of a TOML, YAML or JSON file; a missing file, text that is not UTF-8 or a syntax
-    error (YAML tags included) is a ValueError naming the file, never a traceback."""
+    error (YAML tags included) is a ValueError naming the file, never a traceback. A file nested deeper
+    than :data:`MAX_NESTING` is a :class:`NestingDepthError`."""
     path = Path(path)
     s = _suffix(path)
     if not path.is_file():
@@ -182,22 +258,38 @@ def load_mapping(path: str | Path) -> Any:
     except UnicodeDecodeError as exc:
         raise ValueError(f"config file {str(path)!r} is not UTF-8 text ({exc.reason})") from None
     try:
-        if s == ".toml":
-            try:
-                import tomllib
-            except ModuleNotFoundError:  # Python 3.10
-                import tomli as tomllib  # type: ignore[no-redef]
-            return tomllib.loads(text)
-        if s in (".yaml", ".yml"):
-            import yaml
-
-            try:
-                return yaml.safe_load(text) or {}
-            except yaml.YAMLError as exc:  # tags, syntax: one line naming the file
-                raise ValueError(str(exc).replace("\n", " ")) from None
-        return json.loads(text)
+        data = _parse(text, s)
+    except RecursionError:
+        raise NestingDepthError(
+            f"config file {str(path)!r} nests too deep to parse: at most {MAX_NESTING} levels allowed"
+        ) from None
     except ValueError as exc:  # TOMLDecodeError and JSONDecodeError are ValueErrors
         raise ValueError(f"config file {str(path)!r} cannot be parsed: {exc}") from None
+    depth = _data_depth(data, MAX_NESTING)
+    if depth > MAX_NESTING:
+        raise NestingDepthError(
+            f"config file {str(path)!r} nests more than {MAX_NESTING} levels deep: at most {MAX_NESTING} allowed "
+            "(parameter files nest a few tables)"
+        )
+    return data
+
+
+def _parse(text: str, suffix: str) -> Any:
+    """``text`` parsed by the parser of ``suffix``; syntax errors are ``ValueError``."""
+    if suffix == ".toml":
+        try:
+            import tomllib
+        except ModuleNotFoundError:  # Python 3.10
+            import tomli as tomllib  # type: ignore[no-redef]
+        return tomllib.loads(text)
+    if suffix in (".yaml", ".yml"):
+        import yaml
+
+        try:
+            return yaml.safe_load(text) or {}
+        except yaml.YAMLError as exc:  # tags, syntax: one line naming the file
+            raise ValueError(str(exc).replace("\n", " ")) from None
+    return json.loads(text)
 
 
 def dumps(obj: Any, fmt: str) -> str:

@@ -24,7 +24,9 @@ Scales: every summand (a product of factors, or a single kernel) gets one ``Scal
 no selection (no ``active_dims``; the training fast path applies).
 
 :func:`parse` checks the syntax and the feature names without gpytorch; :func:`build` makes the gpytorch
-kernel (float64). Errors are ``ValueError`` naming the expression, the position and what is allowed.
+kernel (float64). Errors are ``ValueError`` naming the expression, the position and what is allowed;
+parentheses nested deeper than :data:`MAX_DEPTH` are a :class:`KernelDepthError` (the parser, the kernel
+builder and gpytorch's kernel tree all recurse once per level).
 """
 
 from __future__ import annotations
@@ -33,7 +35,16 @@ import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-__all__ = ["KERNEL_NAMES", "KernelExpr", "build", "parse"]
+__all__ = ["KERNEL_NAMES", "MAX_DEPTH", "KernelDepthError", "KernelExpr", "build", "parse"]
+
+MAX_DEPTH = 32
+"""Deepest nesting of parentheses in an expression. A sum of products needs one level; 32 is far beyond any
+kernel worth fitting and far below Python's recursion limit (about 1000), which the recursive parser, the
+builder and gpytorch's nested kernels would otherwise hit with a RecursionError."""
+
+
+class KernelDepthError(ValueError):
+    """A kernel expression nests parentheses deeper than :data:`MAX_DEPTH`."""
 
 _LEAVES = {"matern12": 0.5, "matern32": 1.5, "matern52": 2.5, "rbf": None, "rq": None, "periodic": None,
            "linear": None, "constant": None}
@@ -76,6 +87,7 @@ class _Parser:
         self.text, self.features = text, tuple(features)
         self.toks = _tokens(text)
         self.i = 0
+        self.depth = 0
 
     def fail(self, what: str) -> ValueError:
         pos = self.toks[self.i][1] if self.i < len(self.toks) else len(self.text)
@@ -110,9 +122,17 @@ class _Parser:
     def factor(self) -> KernelExpr:
         tok = self.peek()
         if tok == "(":
+            if self.depth >= MAX_DEPTH:
+                pos = self.toks[self.i][1]
+                raise KernelDepthError(
+                    f"kernel expression {self.text[:60]!r}{'...' if len(self.text) > 60 else ''}: parentheses "
+                    f"nest deeper than {MAX_DEPTH} levels at position {pos}: at most {MAX_DEPTH} allowed"
+                )
             self.i += 1
+            self.depth += 1
             e = self.expr()
             self.take(")")
+            self.depth -= 1
             return e
         if tok is None or not re.fullmatch(r"[A-Za-z_][A-Za-z_0-9]*", tok):
             raise self.fail("expected a kernel name or '('")

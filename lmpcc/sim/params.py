@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from lmpcc.config import check_range
+from lmpcc.config import check_plausible, check_range
 from lmpcc.sim.actuators import ActuatorParams
 from lmpcc.sim.sensors import SensorParams
 from lmpcc.vehicle import magic_formula as mf
@@ -38,7 +38,8 @@ class DoubleTrackParams:
         mu: road friction coefficient [-]; ``None`` = the vehicle's nominal ``tyre.mu``.
         roll_stiffness_front: share of the roll stiffness at the front axle, i.e. of the lateral load
             transfer m a_y h carried by the front axle [-].
-        wheel_inertia: spin inertia I_w of one wheel [kg m^2].
+        wheel_inertia: spin inertia I_w of one wheel [kg m^2], 0.2-10 (a passenger-car wheel measures 0.5-3;
+            outside that range the wheel-spin mode is a different machine).
         load_transfer_tau: time constant of the accelerations that drive the quasi-static load transfer
             [s] (a short lag that breaks the algebraic loop loads -> forces -> accelerations -> loads,
             standing in for the heavily damped pitch and roll modes).
@@ -88,6 +89,8 @@ class DoubleTrackParams:
             check_range(o, "mu", self.mu, 0.0, 2.0, high_open=False)
         check_range(o, "roll_stiffness_front", self.roll_stiffness_front, 0.0, 1.0, low_open=False, high_open=False)
         check_range(o, "wheel_inertia", self.wheel_inertia, 0.0, 100.0, unit="kg m^2")
+        check_plausible(o, "wheel_inertia", self.wheel_inertia, 0.2, 10.0, unit="kg m^2",
+                        why="the spin inertia of a passenger-car wheel with tyre and brake disc, 0.5-3 kg m^2")
         check_range(o, "load_transfer_tau", self.load_transfer_tau, 0.0, 1.0, unit="s")
         if not isinstance(self.actuators, ActuatorParams):
             raise ValueError(f"{o}.actuators = {self.actuators!r} is invalid: expected ActuatorParams")

@@ -48,7 +48,19 @@ from lmpcc import config
 from lmpcc.config import check_range
 from lmpcc.sim.plant import SIGNALS, Measurement
 
-__all__ = ["ChannelNoise", "SensorParams", "Sensors", "load_sensor_params", "with_overrides"]
+__all__ = ["MAX_ERROR", "ChannelNoise", "SensorParams", "Sensors", "load_sensor_params", "with_overrides"]
+
+MAX_ERROR: dict[str, tuple[float, str]] = {
+    "X": (10.0, "m"), "Y": (10.0, "m"), "psi": (0.5, "rad"),
+    "vx": (5.0, "m/s"), "vy": (5.0, "m/s"), "r": (1.0, "rad/s"),
+    "ax": (5.0, "m/s^2"), "ay": (5.0, "m/s^2"), "delta": (0.1, "rad"),
+    "fx_front": (5000.0, "N"), "fx_rear": (5000.0, "N"), "fy_front": (5000.0, "N"), "fy_rear": (5000.0, "N"),
+}
+"""Largest noise sigma and largest |bias| of each channel. Each is several times the error of the worst
+sensor of its kind (an unaided GNSS 2-5 m, a consumer gyro 0.05 rad/s, a wheel-speed v_x 0.5 m/s) and of
+the order of the signal's own range in a manoeuvre (a yaw rate of 1 rad/s, axle forces of 5 kN): a channel
+noisier than that carries no signal, and a sigma of 1e30 ends the run in a nonsense error far from its
+cause."""
 
 
 @dataclass(frozen=True)
@@ -115,6 +127,12 @@ class SensorParams:
                 raise ValueError(f"SensorParams.{f.name} = {getattr(self, f.name)!r} is invalid: expected ChannelNoise")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"SensorParams.seed = {self.seed!r} is invalid: expected an integer >= 0")
+        for name, (limit, unit) in MAX_ERROR.items():
+            ch = getattr(self, name)
+            config.check_plausible(f"SensorParams.{name}", "sigma", ch.sigma, 0.0, limit, unit=unit,
+                                   why=f"the noise of a {name} sensor; above it the channel carries no signal")
+            config.check_plausible(f"SensorParams.{name}", "bias", ch.bias, -limit, limit, unit=unit,
+                                   why=f"the offset of a {name} sensor")
 
     @classmethod
     def noise_free(cls, seed: int = 0) -> SensorParams:
