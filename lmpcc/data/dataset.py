@@ -9,6 +9,12 @@ Rows whose features are not finite, or whose three targets are all undefined, ar
 built; :attr:`MismatchDataset.dropped` counts them by reason, and the per-channel accessor
 :meth:`MismatchDataset.channel` drops the rows where that channel's target is NaN.
 
+Every log is checked before it is used (:func:`lmpcc.data.plausibility.check_log`: at least
+:data:`~lmpcc.data.plausibility.MIN_LOG_ROWS` rows, sampling, units, signs and ranges of its signals -- the
+checks ``lmpcc import-log`` runs before it writes a log), and a log given twice (the same file, or two
+files with the same rows) is a :class:`DuplicateLogError`: it would weigh double in the fit. A channel
+needs at least :data:`MIN_TRAIN_ROWS` finite targets to be fitted (:class:`TooFewRowsError`).
+
 Splits: by run (:meth:`split_by_run`, :meth:`split_paper` with the paper's train = DLC 55 + DLC 80 +
 DLC-CA 55 km/h, test = DLC 60 + DLC-CA 60 km/h) or random by row (:meth:`random_split`). Dictionaries:
 :meth:`dictionary`, farthest-point subsampling to n <= 300 per output in standardised z
@@ -30,6 +36,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from lmpcc import config
+from lmpcc.data import plausibility
 from lmpcc.data.features import FeatureSpec, features_from_log
 from lmpcc.data.log import MEASURED_SIGNALS, RunLog, read_log
 from lmpcc.data.subsample import farthest_point_indices
@@ -40,6 +47,9 @@ from lmpcc.vehicle.params import VehicleParams
 __all__ = [
     "DATASET_VERSION",
     "DICTIONARY_METHODS",
+    "MIN_TRAIN_ROWS",
+    "DuplicateLogError",
+    "TooFewRowsError",
     "PAPER_TEST_RUNS",
     "PAPER_TRAIN_RUNS",
     "SIGNAL_SOURCES",
@@ -47,12 +57,52 @@ __all__ = [
     "RunInfo",
     "RunKey",
     "true_signal_frame",
+    "unique_log_paths",
 ]
 
 DATASET_VERSION = 2
 SIGNAL_SOURCES = ("measured", "true")
 DICTIONARY_METHODS = ("fps", "random")
 _META_KEY = b"lmpcc_dataset"
+
+MIN_TRAIN_ROWS = plausibility.MIN_LOG_ROWS
+"""Fewest finite targets a channel needs to be fitted: a kernel over seven features has nine or more
+hyperparameters, and a fit on a few rows (a 3-row log was fitted silently) fixes none of them."""
+
+
+class DuplicateLogError(ValueError):
+    """The same log (one file, or two files with the same rows) is given twice."""
+
+
+class TooFewRowsError(ValueError):
+    """Too few rows to fit a channel (:data:`MIN_TRAIN_ROWS`)."""
+
+
+def unique_log_paths(paths: Sequence[str | Path]) -> tuple[list[Path], list[tuple[Path, Path]]]:
+    """``paths`` without repeats of one file (two spellings of its path, a folder and a file inside it),
+    in order; and the dropped ``(repeat, first)`` pairs."""
+    seen: dict[Path, Path] = {}
+    out: list[Path] = []
+    dropped: list[tuple[Path, Path]] = []
+    for p in map(Path, paths):
+        key = p.resolve()
+        if key in seen:
+            dropped.append((p, seen[key]))
+            continue
+        seen[key] = p
+        out.append(p)
+    return out, dropped
+
+
+def _fingerprint(frame: Any) -> str:
+    """A digest of a log's time and sensor columns: two logs with the same rows are the same drive."""
+    import hashlib
+
+    h = hashlib.sha1()
+    for c in ["t"] + [f"meas_{n}" for n in MEASURED_SIGNALS]:
+        if c in frame.columns:
+            h.update(np.ascontiguousarray(frame[c].to_numpy(dtype=float)).tobytes())
+    return h.hexdigest()
 _SPEED_TOL_KMH = 0.5
 
 
@@ -224,6 +274,7 @@ class MismatchDataset:
             raise ValueError(f"MismatchDataset.from_logs: {len(sources)} sources for {len(logs)} logs")
         zs, ys, yts, rs, ts, runs = [], [], [], [], [], []
         dropped = {"nonfinite_features": 0, "no_target": 0}
+        seen: dict[str, str] = {}
         for i, item in enumerate(logs):
             if isinstance(item, (str, Path)):
                 log = read_log(item)
@@ -237,6 +288,17 @@ class MismatchDataset:
                 )
             if sources is not None:
                 source = str(sources[i])
+            where = f"log file {source!r}" if isinstance(item, (str, Path)) else f"log {source!r}"
+            digest = _fingerprint(log.frame)
+            if digest in seen:
+                raise DuplicateLogError(
+                    f"MismatchDataset.from_logs: {where} holds the same rows as {seen[digest]!r}: a log given twice "
+                    "would weigh double in the fit; give each log once"
+                )
+            seen[digest] = source
+            prefix = "meas_" if signals == "measured" else "true_"
+            if signals == "measured" or np.isfinite(log.frame.get("true_vx", np.full(1, np.nan))).any():
+                plausibility.check_log(log.frame, params, where=where, prefix=prefix)
             frame = estimated_frame(log.frame, options) if signals == "measured" else true_signal_frame(log.frame)
             z = features_from_log(frame, params, spec, options)
             all_targets = compute_targets(frame, params, options)

@@ -5,7 +5,7 @@ Only the signals a test vehicle records are needed -- no controller columns. The
 
 | signal | meaning | units accepted |
 |---|---|---|
-| ``t`` | time | s, ms |
+| ``t`` | time (numbers, or date-times: a Parquet timestamp or ISO 8601 text) | s, ms, us, ns |
 | ``vx`` | longitudinal velocity (wheel speed or INS) | m/s, km/h |
 | ``vy`` | lateral velocity of a GNSS-aided INS | m/s, km/h |
 | ``r`` | yaw rate (gyro) | rad/s, deg/s |
@@ -15,10 +15,10 @@ Only the signals a test vehicle records are needed -- no controller columns. The
 | ``fy_front``, ``fy_rear`` | axle lateral forces (force-sensing bearings) | N, kN |
 
 Optional: ``X``, ``Y`` [m], ``psi`` [rad, deg] (the INS pose; neither targets nor features use it, so it is
-0 when absent).
+0 when absent; when present the checks compare it with the speeds and the yaw rate).
 
-The column map (TOML / YAML / JSON) names the file's column for each signal and, where it is not SI, its
-unit::
+The column map (TOML / YAML / JSON) names the file's column for each signal, where it is not SI its unit,
+and where the logger's axes differ from ISO 8855 (x forward, y left, z up) the sign::
 
     [columns]
     t = "Time"
@@ -30,38 +30,63 @@ unit::
     vx = "km/h"
     r = "deg/s"
     delta = "deg"
+    [signs]
+    r = -1
 
-Checks, each a :class:`LogImportError` subclass naming the signal and what is wrong: a signal without a
-column, or a column missing from the file (:class:`MissingColumnError`); a unit that is not allowed
-(:class:`UnitError`); a v_x that looks like km/h given as m/s (|v_x| above 70 m/s, :class:`UnitError`);
-time that is not strictly increasing -- repeated or going back (:class:`TimeOrderError`); a stretch of more
-than ``max_nan_run`` consecutive non-finite samples in a required signal (:class:`NonFiniteStretchError`).
+Checks, in this order and all before anything is written, each a :class:`LogImportError` subclass (or a
+:class:`~lmpcc.data.plausibility.PlausibilityError`) naming the signal, what was found and what is allowed:
 
-The log is resampled to the controller's sampling time ``ts`` (linear interpolation) when its own rate
-differs, because the yaw-rate target is a one-step error of that step length. The state estimate the
-controller would have had (``est_*``) is filled in by the causal filter of :mod:`lmpcc.estimation`; the
-plant-truth (``true_*``) and controller columns are NaN.
+- the map: a signal without a column or a column missing from the file (:class:`MissingColumnError`), two
+  signals on one column (:class:`DuplicateColumnError`), a unit that is not allowed (:class:`UnitError`);
+- the file: empty, binary, not parseable, a truncated Parquet file (:class:`LogFileError`); text in a
+  numeric column (:class:`NonNumericError`);
+- time: not finite, repeated or going back (:class:`TimeOrderError`); sampled implausibly finely or
+  coarsely -- time in ms declared as s -- or with a gap longer than ``max_nan_run`` samples
+  (:class:`~lmpcc.data.plausibility.SamplingError`), or more coarsely than ``ts`` (resampling would make up
+  rows; :class:`~lmpcc.data.plausibility.SamplingError`);
+- missing samples: a stretch of more than ``max_nan_run`` consecutive non-finite samples
+  (:class:`NonFiniteStretchError`) or more than ``max_nan_fraction`` of a signal's samples
+  (:class:`SparseSignalError`: every other row NaN is half the log made up by interpolation);
+- physics: :func:`lmpcc.data.plausibility.check_log` on the log as it would be written (units that the
+  relations between the signals contradict, sign conventions, ranges against the car's ``steer_max`` and
+  mass), and :func:`lmpcc.data.log.validate_values` -- exactly what ``train`` runs on the log it reads, so
+  import-log never writes a log that training refuses.
+
+Short stretches of missing samples (at most ``max_nan_run``) are filled by linear interpolation, and the log
+is resampled to the controller's sampling time ``ts`` (linear interpolation) when its own rate is finer,
+because the yaw-rate target is a one-step error of that step length. The state estimate the controller
+would have had (``est_*``) is filled in by the causal filter of :mod:`lmpcc.estimation`; the plant-truth
+(``true_*``) and controller columns are NaN.
 """
 
 from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import pandas as pd
 
 from lmpcc import config
 from lmpcc.data import log as runlog
+from lmpcc.data import plausibility
+from lmpcc.data.plausibility import KIND, UNITS
+from lmpcc.vehicle.params import VehicleParams
 
 __all__ = [
+    "MAX_NAN_FRACTION",
     "OPTIONAL",
     "REQUIRED",
     "UNITS",
+    "ColumnMap",
+    "DuplicateColumnError",
+    "LogFileError",
     "LogImportError",
     "MissingColumnError",
     "NonFiniteStretchError",
+    "NonNumericError",
+    "SparseSignalError",
     "TimeOrderError",
     "UnitError",
     "import_log",
@@ -75,24 +100,11 @@ REQUIRED: tuple[str, ...] = (
 OPTIONAL: tuple[str, ...] = ("X", "Y", "psi")
 """Signals a vehicle log may have (0 when absent)."""
 
-_KIND = {
-    "t": "time", "vx": "speed", "vy": "speed", "r": "rate", "ax": "accel", "ay": "accel", "delta": "angle",
-    "psi": "angle", "fx_front": "force", "fx_rear": "force", "fy_front": "force", "fy_rear": "force",
-    "X": "length", "Y": "length",
-}
-UNITS: dict[str, dict[str, float]] = {
-    "time": {"s": 1.0, "ms": 1e-3},
-    "speed": {"m/s": 1.0, "km/h": 1.0 / 3.6},
-    "rate": {"rad/s": 1.0, "deg/s": math.pi / 180.0},
-    "accel": {"m/s^2": 1.0, "g": 9.80665},
-    "angle": {"rad": 1.0, "deg": math.pi / 180.0},
-    "force": {"N": 1.0, "kN": 1e3},
-    "length": {"m": 1.0},
-}
-"""Allowed units per kind of signal, with their factor to SI."""
+MAX_NAN_FRACTION = 0.05
+"""Largest share of a signal's samples that may be missing (and filled in by interpolation): isolated
+dropouts are a logger's normal state, half a signal interpolated is made-up data."""
 
-MAX_SPEED = 70.0
-"""|v_x| above this [m/s] (252 km/h) in a column declared m/s is taken for km/h."""
+LogFileError = runlog.LogFileError
 
 
 class LogImportError(ValueError):
@@ -103,66 +115,188 @@ class MissingColumnError(LogImportError):
     """A required signal has no column in the map, or the mapped column is not in the file."""
 
 
+class DuplicateColumnError(LogImportError):
+    """Two signals are mapped to one file column."""
+
+
 class UnitError(LogImportError):
-    """A unit that is not allowed, or values that do not fit the declared unit."""
+    """A unit that is not allowed for its signal."""
+
+
+class NonNumericError(LogImportError):
+    """A signal's column holds text (or date-times) where numbers are expected."""
 
 
 class TimeOrderError(LogImportError):
-    """Time is repeated or goes back."""
+    """Time is not finite, repeated or goes back."""
 
 
 class NonFiniteStretchError(LogImportError):
-    """A required signal is NaN / inf for longer than allowed."""
+    """A signal is NaN / inf for longer than allowed."""
 
 
-def load_column_map(path: str | Path) -> tuple[dict[str, str], dict[str, str]]:
-    """``(columns, units)`` of a column-map file (module docstring); unknown signals are refused."""
+class SparseSignalError(LogImportError):
+    """A signal is missing in more than :data:`MAX_NAN_FRACTION` of its samples."""
+
+
+class ColumnMap(NamedTuple):
+    """A column map: signal -> file column, signal -> unit (SI when absent), signal -> sign (+1 or -1)."""
+
+    columns: dict[str, str]
+    units: dict[str, str]
+    signs: dict[str, int]
+
+
+def load_column_map(path: str | Path) -> ColumnMap:
+    """The :class:`ColumnMap` of a column-map file (module docstring); unknown tables and signals, values
+    of the wrong type and two signals on one column are refused, naming them."""
     data = config.load_mapping(path)
+    where = f"column map {str(path)!r}"
     if not isinstance(data, dict) or "columns" not in data:
-        raise LogImportError(f"column map {str(path)!r}: expected a [columns] table (signal = file column)")
-    unknown = sorted(set(data) - {"columns", "units"})
+        raise LogImportError(f"{where}: expected a [columns] table (signal = file column)")
+    unknown = sorted(set(data) - {"columns", "units", "signs"})
     if unknown:
-        raise LogImportError(f"column map {str(path)!r}: unknown table(s) {', '.join(unknown)}; allowed columns, units")
-    columns, units = dict(data["columns"]), dict(data.get("units", {}))
+        raise LogImportError(f"{where}: unknown table(s) {', '.join(unknown)}; allowed columns, units, signs")
+    tables = {k: data.get(k, {}) for k in ("columns", "units", "signs")}
     known = set(REQUIRED) | set(OPTIONAL)
-    for table, entries in (("columns", columns), ("units", units)):
+    for table, entries in tables.items():
+        if not isinstance(entries, dict):
+            raise LogImportError(f"{where}: [{table}] = {entries!r} is invalid: expected a table (signal = value)")
         bad = sorted(set(entries) - known)
         if bad:
             raise LogImportError(
-                f"column map {str(path)!r}: [{table}] has unknown signal(s) {', '.join(bad)}; "
-                f"allowed {', '.join(REQUIRED + OPTIONAL)}"
+                f"{where}: [{table}] has unknown signal(s) {', '.join(bad)}; allowed {', '.join(REQUIRED + OPTIONAL)}"
             )
         for k, v in entries.items():
-            if not isinstance(v, str):
-                raise LogImportError(f"column map {str(path)!r}: {table}.{k} = {v!r} is invalid: expected a string")
-    return columns, units
+            if table == "signs":
+                if isinstance(v, bool) or v not in (1, -1):
+                    raise LogImportError(f"{where}: signs.{k} = {v!r} is invalid: allowed 1 or -1")
+            elif not isinstance(v, str):
+                raise LogImportError(f"{where}: {table}.{k} = {v!r} is invalid: expected a string")
+    columns, units, signs = (dict(tables[k]) for k in ("columns", "units", "signs"))
+    check_column_map(columns, units, signs, where)
+    return ColumnMap(columns, units, {k: int(v) for k, v in signs.items()})
+
+
+def check_column_map(columns: dict[str, str], units: dict[str, str], signs: dict[str, int] | None = None,
+                     where: str = "import-log") -> None:
+    """Every required signal mapped, no file column given to two signals, every unit allowed."""
+    for sig in REQUIRED:
+        if sig not in columns:
+            raise MissingColumnError(f"{where}: signal {sig!r} has no column in the column map (required: {', '.join(REQUIRED)})")
+    by_column: dict[str, list[str]] = {}
+    for sig, col in columns.items():
+        by_column.setdefault(col, []).append(sig)
+    shared = {c: sigs for c, sigs in by_column.items() if len(sigs) > 1}
+    if shared:
+        c, sigs = next(iter(shared.items()))
+        raise DuplicateColumnError(
+            f"{where}: signals {' and '.join(map(repr, sigs))} are both mapped to column {c!r}: allowed one signal "
+            "per column (the same values would stand for two measurements)"
+        )
+    for sig, unit in units.items():
+        if sig not in KIND:
+            raise UnitError(f"{where}: units has unknown signal {sig!r}; allowed {', '.join(REQUIRED + OPTIONAL)}")
+        if unit not in UNITS[KIND[sig]]:
+            raise UnitError(f"{where}: units.{sig} = {unit!r} is invalid: allowed {', '.join(UNITS[KIND[sig]])}")
+    for sig, sign in (signs or {}).items():
+        if sig not in KIND or sign not in (1, -1):
+            raise LogImportError(f"{where}: signs.{sig} = {sign!r} is invalid: allowed 1 or -1 for a signal")
 
 
 def _read_table(path: Path) -> pd.DataFrame:
+    """The file as a frame; every way a file can be unreadable is a :class:`LogFileError` naming it."""
     if not path.is_file():
         raise FileNotFoundError(f"import-log: {str(path)!r} does not exist or is not a file")
     suffix = path.suffix.lower()
+    where = f"import-log: {str(path)!r}"
     if suffix == ".csv":
-        return pd.read_csv(path)
+        with open(path, "rb") as fh:
+            head = fh.read(65536)
+        if not head.strip():
+            raise LogFileError(f"{where} is empty: expected a CSV file with a header row and data rows")
+        if b"\x00" in head:
+            raise LogFileError(f"{where} is a binary file (it holds NUL bytes): expected a CSV text file")
+        try:
+            try:
+                table = pd.read_csv(path)
+                encoding = "utf-8"
+            except UnicodeDecodeError:  # an 8-bit logger export ("°/s" in a header): every byte is latin-1
+                encoding = "latin-1"
+                table = pd.read_csv(path, encoding=encoding)
+            if table.shape[1] == 1:  # a European export separates by ";" (or a tab), the decimal comma aside
+                for sep in (";", "\t"):
+                    if sep in str(table.columns[0]):
+                        return pd.read_csv(path, sep=sep, encoding=encoding)
+            return table
+        except pd.errors.EmptyDataError:
+            raise LogFileError(f"{where} has no columns: expected a CSV file with a header row and data rows") from None
+        except (pd.errors.ParserError, ValueError) as exc:
+            raise LogFileError(f"{where} cannot be parsed as CSV: {str(exc).strip()}") from None
     if suffix in (".parquet", ".pq"):
-        return pd.read_parquet(path)
-    raise LogImportError(f"import-log: {str(path)!r} has suffix {suffix!r}; allowed .csv, .parquet")
+        return runlog.read_parquet_table(path, where).to_pandas()
+    raise LogImportError(f"{where} has suffix {suffix!r}; allowed .csv, .parquet")
 
 
 def _longest_nonfinite_run(v: np.ndarray) -> tuple[int, int]:
     """(length, start index) of the longest run of non-finite values."""
     bad = ~np.isfinite(v)
-    best, start, run, run_start = 0, -1, 0, 0
-    for i, b in enumerate(bad):
-        if b:
-            if run == 0:
-                run_start = i
-            run += 1
-            if run > best:
-                best, start = run, run_start
-        else:
-            run = 0
-    return best, start
+    if not bad.any():
+        return 0, -1
+    edges = np.diff(np.concatenate(([0], bad.astype(np.int8), [0])))
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    k = int(np.argmax(ends - starts))
+    return int(ends[k] - starts[k]), int(starts[k])
+
+
+def _time_seconds(series: pd.Series, col: str, unit: str | None) -> tuple[np.ndarray, str]:
+    """Time in s from a numeric column (in ``unit``) or a date-time column (Parquet timestamps, ISO 8601
+    text), relative to the first sample for date-times; and how it was read."""
+    text = not pd.api.types.is_numeric_dtype(series) and not pd.api.types.is_datetime64_any_dtype(series)
+    if pd.api.types.is_datetime64_any_dtype(series) or (text and _looks_like_datetimes(series)):
+        if unit not in (None, "s"):
+            raise UnitError(
+                f"import-log: units.t = {unit!r} is invalid for column {col!r}: it holds date-times, which carry "
+                "their own unit; remove units.t"
+            )
+        stamps = pd.to_datetime(series, errors="coerce", utc=True, format="ISO8601") if text else series
+        if getattr(stamps.dt, "tz", None) is not None:
+            stamps = stamps.dt.tz_convert("UTC").dt.tz_localize(None)
+        missing = stamps.isna().to_numpy()
+        ns = stamps.to_numpy(dtype="datetime64[ns]").astype("int64").astype(float)
+        ns[missing] = np.nan
+        first = ns[~missing][0] if (~missing).any() else 0.0
+        return (ns - first) * 1e-9, "date-time"
+    values = _numeric(series, col, "t")
+    return values * UNITS["time"][unit or "s"], unit or "s"
+
+
+def _looks_like_datetimes(series: pd.Series) -> bool:
+    """Whether a text column holds ISO 8601 date-times (its first 20 entries parse as such)."""
+    sample = series.dropna().astype(str).head(20)
+    if sample.empty or sample.str.fullmatch(r"\s*[-+]?[0-9.eE+-]+\s*").all():
+        return False
+    parsed = pd.to_datetime(sample, errors="coerce", utc=True, format="ISO8601")
+    return bool(parsed.notna().all())
+
+
+def _numeric(series: pd.Series, col: str, sig: str) -> np.ndarray:
+    """A column as float; text or date-times in it are a :class:`NonNumericError` naming the row."""
+    if pd.api.types.is_datetime64_any_dtype(series) or pd.api.types.is_timedelta64_dtype(series):
+        raise NonNumericError(f"import-log: column {col!r} ({sig}) holds date-times: expected numbers")
+    if pd.api.types.is_bool_dtype(series):
+        raise NonNumericError(f"import-log: column {col!r} ({sig}) holds true/false values: expected numbers")
+    if pd.api.types.is_numeric_dtype(series):
+        return series.to_numpy(dtype=float)
+    num = pd.to_numeric(series, errors="coerce")
+    text = series.notna().to_numpy() & num.isna().to_numpy()
+    if text.any():
+        k = int(np.flatnonzero(text)[0])
+        raise NonNumericError(
+            f"import-log: column {col!r} ({sig}) holds text {str(series.iloc[k])!r} at row {k} ({int(text.sum())} "
+            "such row(s)): expected numbers (empty, NaN or NA for a missing sample)"
+        )
+    return num.to_numpy(dtype=float)
 
 
 def import_log(
@@ -170,67 +304,75 @@ def import_log(
     columns: dict[str, str],
     units: dict[str, str] | None = None,
     *,
+    signs: dict[str, int] | None = None,
     ts: float = 0.05,
     max_nan_run: int = 2,
+    max_nan_fraction: float = MAX_NAN_FRACTION,
+    params: VehicleParams | None = None,
     metadata: dict[str, Any] | None = None,
 ) -> runlog.RunLog:
-    """Read a vehicle log, check it (module docstring) and return it as a :class:`RunLog` at ``ts``."""
+    """Read a vehicle log, check it (module docstring) and return it as a :class:`RunLog` at ``ts``.
+
+    ``params`` is the car the checks compare the log with (its mass, geometry, ``steer_max``) -- the one
+    ``train`` will use: given, it is recorded in the metadata (``vehicle_params``); default the sedan, which
+    train also uses for a log that records no vehicle. The metadata's ``checks`` reports what each
+    plausibility check found."""
     path = Path(path)
     units = dict(units or {})
+    signs = dict(signs or {})
     config.check_range("import_log", "ts", ts, 0.0, 1.0, unit="s")
+    config.check_range("import_log", "max_nan_fraction", max_nan_fraction, 0.0, 1.0, low_open=False, high_open=False)
+    if isinstance(max_nan_run, bool) or not isinstance(max_nan_run, int) or max_nan_run < 0:
+        raise ValueError(f"import_log: max_nan_run = {max_nan_run!r} is invalid: expected an integer >= 0")
+    check_column_map(columns, units, signs)
+    vehicle = VehicleParams() if params is None else params
     table = _read_table(path)
-    for sig in REQUIRED:
-        if sig not in columns:
-            raise MissingColumnError(f"import-log: signal {sig!r} has no column in the column map (required: {', '.join(REQUIRED)})")
-    values: dict[str, np.ndarray] = {}
     for sig, col in columns.items():
         if col not in table.columns:
             raise MissingColumnError(
                 f"import-log: signal {sig!r} maps to column {col!r}, which {str(path)!r} does not have "
                 f"(it has {', '.join(map(str, table.columns[:20]))}{' ...' if len(table.columns) > 20 else ''})"
             )
-        kind = _KIND[sig]
-        unit = units.get(sig, next(iter(UNITS[kind])))
-        if unit not in UNITS[kind]:
-            raise UnitError(f"import-log: units.{sig} = {unit!r} is invalid: allowed {', '.join(UNITS[kind])}")
-        try:
-            raw = pd.to_numeric(table[col], errors="coerce").to_numpy(dtype=float)
-        except (TypeError, ValueError):
-            raise LogImportError(f"import-log: column {col!r} ({sig}) is not numeric") from None
-        values[sig] = raw * UNITS[kind][unit]
-    t = values["t"]
-    if len(t) < 3:
-        raise LogImportError(f"import-log: {str(path)!r} has {len(t)} rows; at least 3 are needed")
-    if not np.all(np.isfinite(t)):
-        k = int(np.argmax(~np.isfinite(t)))
-        raise NonFiniteStretchError(f"import-log: time is not finite at row {k}")
-    dt = np.diff(t)
-    if np.any(dt <= 0):
-        k = int(np.argmax(dt <= 0))
-        what = "repeated" if dt[k] == 0 else "going back"
-        raise TimeOrderError(
-            f"import-log: time is {what} at row {k + 1} (t = {t[k]!r} then {t[k + 1]!r} s): "
-            "time must increase strictly"
+    t, time_read = _time_seconds(table[columns["t"]], columns["t"], units.get("t"))
+    values: dict[str, np.ndarray] = {}
+    for sig, col in columns.items():
+        if sig == "t":
+            continue
+        unit = units.get(sig, next(iter(UNITS[KIND[sig]])))
+        values[sig] = _numeric(table[col], col, sig) * UNITS[KIND[sig]][unit] * signs.get(sig, 1)
+    _check_time(t, path)
+    dt_log = plausibility.check_sampling(
+        t, where=f"import-log: {str(path)!r}", max_gap_samples=max_nan_run,
+        unit="s" if time_read == "date-time" else units.get("t", "s"), fix=_fix)
+    if dt_log > 1.01 * ts:
+        raise plausibility.SamplingError(
+            f"import-log: {str(path)!r} samples every {dt_log:g} s (median), more coarsely than ts = {ts:g} s: "
+            f"resampling would make up {1 - ts / dt_log:.0%} of the rows; allowed a log at 1/ts = {1 / ts:g} Hz or "
+            f"faster (or give --ts {dt_log:g})"
         )
-    for sig in REQUIRED[1:]:
-        n_bad, start = _longest_nonfinite_run(values[sig])
+    for sig, v in values.items():
+        n_bad, start = _longest_nonfinite_run(v)
         if n_bad > max_nan_run:
             raise NonFiniteStretchError(
                 f"import-log: signal {sig!r} is NaN/inf for {n_bad} consecutive samples from t = {t[start]:.3f} s "
                 f"(allowed {max_nan_run})"
             )
-    vmax = float(np.nanmax(np.abs(values["vx"])))
-    if units.get("vx", "m/s") == "m/s" and vmax > MAX_SPEED:
-        raise UnitError(
-            f"import-log: vx reaches {vmax:.1f} m/s ({3.6 * vmax:.0f} km/h), which looks like km/h given as m/s: "
-            "set units.vx = \"km/h\" in the column map"
-        )
-    # Resample to the controller's step when the log's own rate differs (the dr target is per step).
-    median_dt = float(np.median(dt))
-    resampled = abs(median_dt - ts) > 0.01 * ts or float(np.max(np.abs(dt - ts))) > 0.01 * ts
+        n_nan = int(np.sum(~np.isfinite(v)))
+        if n_nan > max_nan_fraction * len(v):
+            first = int(np.flatnonzero(~np.isfinite(v))[0])
+            raise SparseSignalError(
+                f"import-log: signal {sig!r} (column {columns[sig]!r}) is NaN/inf in {n_nan} of {len(v)} samples "
+                f"({n_nan / len(v):.0%}, the first at t = {t[first]:.3f} s): allowed {max_nan_fraction:.0%}; more "
+                "would be made up by interpolation (a signal logged at a lower rate? resample it yourself)"
+            )
+        if n_nan:
+            values[sig] = _interp(t, t, v)
+    # Resample to the controller's step when the log's own rate is finer (the dr target is per step).
+    dt = np.diff(t)
+    resampled = abs(dt_log - ts) > 0.01 * ts or float(np.max(np.abs(dt - ts))) > 0.01 * ts
     if resampled:
         grid = t[0] + ts * np.arange(int(math.floor((t[-1] - t[0]) / ts + 1e-9)) + 1)
-        values = {k: (grid if k == "t" else _interp(grid, t, v)) for k, v in values.items()}
+        values = {k: _interp(grid, t, v) for k, v in values.items()}
         t = grid
     n = len(t)
     frame = pd.DataFrame({"t": t - t[0], "step": np.arange(n, dtype=np.int64)})
@@ -247,9 +389,16 @@ def import_log(
     frame["status"] = "imported"
     frame["iterations"] = 0
     frame["fallback"] = False
+    where = f"import-log: {str(path)!r}"
+    declared = {s: units.get(s, next(iter(UNITS[KIND[s]]))) for s in columns if s != "t"}
+    labels = {s: f"{plausibility.NAMES[s]} (column {c!r})" for s, c in columns.items()}
+    # what train runs on the log it reads (lmpcc.data.dataset): the same checks, the same car
+    report = plausibility.check_log(frame, vehicle, where=where, declared=declared, labels=labels, fix=_fix,
+                                    flip=lambda sig: f"set signs.{sig} = {-signs.get(sig, 1)} in the column map")
     _fill_estimate(frame)
     frame = frame[runlog.column_names()]
     runlog.validate_log(frame)
+    runlog.validate_values(frame, where, ts)
     meta = {
         "scenario": "",
         "controller": "vehicle log",
@@ -257,12 +406,39 @@ def import_log(
         "source": str(path),
         "columns": dict(columns),
         "units": units,
+        "signs": signs,
+        "time": time_read,
         "ts": ts,
-        "resampled_from_dt": median_dt if resampled else None,
+        "resampled_from_dt": dt_log if resampled else None,
         "imported": True,
+        "checks": report,
     }
+    if params is not None:
+        meta["vehicle_params"] = config.to_dict(params)
     meta.update(metadata or {})
     return runlog.RunLog(frame=frame, metadata=meta)
+
+
+def _fix(sig: str, unit: str) -> str:
+    return f"declare units.{sig} = \"{unit}\" in the column map"
+
+
+def _check_time(t: np.ndarray, path: Path) -> None:
+    if len(t) < plausibility.MIN_LOG_ROWS:
+        raise plausibility.LogTooShortError(
+            f"import-log: {str(path)!r} has {len(t)} data row(s): at least {plausibility.MIN_LOG_ROWS} are needed"
+        )
+    if not np.all(np.isfinite(t)):
+        k = int(np.argmax(~np.isfinite(t)))
+        raise TimeOrderError(f"import-log: time is not finite at row {k}: every row needs a time")
+    dt = np.diff(t)
+    if np.any(dt <= 0):
+        k = int(np.argmax(dt <= 0))
+        what = "repeated" if dt[k] == 0 else "going back"
+        raise TimeOrderError(
+            f"import-log: time is {what} at row {k + 1} (t = {t[k]!r} then {t[k + 1]!r} s): "
+            "time must increase strictly"
+        )
 
 
 def _interp(grid: np.ndarray, t: np.ndarray, v: np.ndarray) -> np.ndarray:

@@ -41,6 +41,9 @@ failure is a :class:`LogValidationError` (a ``ValueError``) of a named kind:
 - :class:`LogNonFiniteError` (:func:`validate_finite`): a stretch of two or more consecutive NaN / inf
   rows in a ``true_*``, ``meas_*`` or ``cmd_*`` column (a single gap, and the command of the step at
   which a controller gave up, are allowed).
+
+A file that is not a readable Parquet file (truncated, another format) is a :class:`LogFileError` naming the
+file, raised by :func:`read_log` and :func:`read_log_metadata` before any value is read.
 """
 
 from __future__ import annotations
@@ -63,6 +66,7 @@ __all__ = [
     "LOG_COLUMNS",
     "SCHEMA_VERSION",
     "Column",
+    "LogFileError",
     "LogNonFiniteError",
     "LogSchemaError",
     "LogTimeError",
@@ -75,6 +79,8 @@ __all__ = [
     "empty_log",
     "predicted_horizon",
     "read_log",
+    "read_log_metadata",
+    "read_parquet_table",
     "read_summary",
     "validate_finite",
     "validate_log",
@@ -174,6 +180,11 @@ _ARROW_TYPES = {
 
 class LogValidationError(ValueError):
     """A log cannot be used; the subclass says why, the message names the column, rows and values."""
+
+
+class LogFileError(LogValidationError):
+    """A file cannot be read as a log at all: empty, truncated, binary or another format (the message names
+    the file and what the reader found)."""
 
 
 class LogSchemaError(LogValidationError):
@@ -498,13 +509,28 @@ def write_log(path: str | Path, frame: pd.DataFrame, metadata: Mapping[str, Any]
     return path
 
 
+def read_parquet_table(path: str | Path, where: str | None = None, *, schema_only: bool = False) -> Any:
+    """The arrow table (or with ``schema_only`` its schema) of a Parquet file; a file that pyarrow cannot
+    read (truncated, not Parquet) is a :class:`LogFileError` naming it, with pyarrow's reason."""
+    path = Path(path)
+    where = where or f"log file {str(path)!r}"
+    try:
+        return pq.read_schema(path) if schema_only else pq.read_table(path)
+    except (pa.ArrowException, OSError) as exc:
+        reason = str(exc).replace(f"'{path}'", "the file").replace(str(path), "the file").strip()
+        size = path.stat().st_size if path.exists() else 0
+        raise LogFileError(
+            f"{where} is not a readable Parquet file ({size} bytes; truncated or another format?): {reason}"
+        ) from None
+
+
 def read_log(path: str | Path, *, validate: bool = True) -> RunLog:
     """Read a log written by :func:`write_log`; refuses files whose columns or dtypes differ and (with
     ``validate``) whose values fail :func:`validate_values`."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"log file {str(path)!r} does not exist")
-    table = pq.read_table(path)
+    table = read_parquet_table(path)
     _check_columns(table.schema.names, f"log file {str(path)!r}")
     for col in LOG_COLUMNS:
         got = table.schema.field(col.name).type
@@ -535,7 +561,7 @@ def read_log_metadata(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"log file {str(path)!r} does not exist")
-    raw = (pq.read_schema(path).metadata or {}).get(METADATA_KEY)
+    raw = (read_parquet_table(path, schema_only=True).metadata or {}).get(METADATA_KEY)
     if raw is None:
         raise LogSchemaError(f"log file {str(path)!r} has no lmpcc metadata (not written by write_log)")
     return json.loads(raw.decode("utf-8"))

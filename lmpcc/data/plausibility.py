@@ -140,7 +140,7 @@ steering is bounded by the car's ``limits.steer_max`` (+ 0.02 rad of sensor erro
 1.5 m g (an axle carries at most the car's weight, times a friction coefficient of at most 1.5)."""
 
 TOLERANCE: dict[str, float] = {
-    "lateral kinematics": 1.3, "lateral velocity": 1.6, "longitudinal kinematics": 1.5, "heading": 1.3,
+    "lateral kinematics": 1.3, "lateral velocity": 2.0, "longitudinal kinematics": 1.5, "heading": 1.3,
     "position": 1.3, "front lateral force": 2.5, "rear lateral force": 2.5, "front longitudinal force": 3.0,
     "rear longitudinal force": 3.0, "steering": 3.0,
 }
@@ -153,6 +153,11 @@ DECISIVE = 0.25
 
 MAX_WRONG = 2
 """Most signals a unit (or sign) explanation may name at once."""
+
+WINDOW = 0.5
+"""Length of the windows the relations are integrated over [s] (at most a sixth of the log): long enough to
+average sensor noise over 10 samples at 20 Hz, short enough that a lane change (0.3-0.7 Hz) does not
+integrate to zero within one window."""
 
 
 class PlausibilityError(LogValidationError):
@@ -233,7 +238,7 @@ class _Signals:
             self.s[name] = v if ok.all() else np.interp(t, t[ok], v[ok])
         duration = float(t[-1] - t[0])
         dt = float(np.median(np.diff(t)))
-        self.width = max(min(1.0, duration / 6.0), 5 * dt)
+        self.width = max(min(WINDOW, duration / 6.0), 5 * dt)
         w = max(int(round(self.width / dt)), 2)
         step = max(w // 2, 1)
         self.a = np.arange(0, len(t) - w, step)
@@ -482,6 +487,7 @@ def check_signals(
     declared: Mapping[str, str] | None = None,
     labels: Mapping[str, str] | None = None,
     fix: Callable[[str, str], str] | None = None,
+    flip: Callable[[str], str] | None = None,
     max_gap_samples: int = MAX_GAP_SAMPLES,
 ) -> dict[str, str]:
     """Check SI signal arrays of one log (module docstring) and return the report ``{check: finding}``.
@@ -495,10 +501,13 @@ def check_signals(
         declared: the unit each signal was declared in (default SI), for the unit each might really be in.
         labels: how messages name a signal (e.g. with its file column); default :data:`NAMES`.
         fix: ``fix(signal, unit)`` is the advice when ``signal`` looks like ``unit``.
+        flip: ``flip(signal)`` is the advice when ``signal`` has the opposite sign.
+        max_gap_samples: most samples a gap in ``t`` may miss.
     """
     params = VehicleParams() if params is None else params
     declared = {s: SI[s] for s in KIND} | dict(declared or {})
     fix = fix or _log_fix
+    flip = flip or (lambda sig: "flip the sign of the column")
     label = {s: NAMES[s] for s in KIND} | dict(labels or {})
     t = np.asarray(t, dtype=float)
     n = len(t)
@@ -521,19 +530,19 @@ def check_signals(
     if forward < 0:
         raise SignalSignError(
             f"{where}: {label['vx']} is negative in {int(np.sum(vx < 0))} of {n} rows (median {forward:.3g} "
-            f"{SI['vx']}): allowed vx > 0, the models describe a car driving forward; flip the sign of the column"
+            f"{SI['vx']}): allowed vx > 0, the models describe a car driving forward; {flip('vx')}"
         )
     S = _Signals(t, signals)
     candidates = {s: _alternatives(s, declared[s]) for s in KIND if s in S.s and s != "t"}
     rels = _relations(S, params)
     _check_switch(rels, S, candidates, where, label, declared, fix)
-    _diagnose([r for r in rels if r.decisive], S, candidates, where, label, declared, fix)
+    _diagnose([r for r in rels if r.decisive], S, candidates, where, label, declared, fix, flip)
     steer = next((r for r in rels if r.name == "steering"), None)
     rels += _force_relations(S, params, use_delta=steer is not None and steer.decisive)
     for r in rels:
         report[r.name] = r.summary()
     used = [r for r in rels if r.decisive]
-    _diagnose(used, S, candidates, where, label, declared, fix)
+    _diagnose(used, S, candidates, where, label, declared, fix, flip)
     _check_ranges(S, params, where, label, declared, fix)
     for r in used:
         f = abs(r.k)
@@ -547,7 +556,8 @@ def check_signals(
 
 
 def _diagnose(used: list[_Relation], S: _Signals, candidates: dict[str, dict[str, float]], where: str,
-              label: Mapping[str, str], declared: Mapping[str, str], fix: Callable[[str, str], str]) -> None:
+              label: Mapping[str, str], declared: Mapping[str, str], fix: Callable[[str, str], str],
+              flip: Callable[[str], str]) -> None:
     """Name the signals the decisive relations ``used`` accuse: a sign convention, then a unit."""
     flips = _flips(used)
     if flips is None:
@@ -562,8 +572,8 @@ def _diagnose(used: list[_Relation], S: _Signals, candidates: dict[str, dict[str
         names = " and ".join(label[s] for s in flips)
         raise SignalSignError(
             f"{where}: {names} {'has' if len(flips) == 1 else 'have'} the opposite sign convention: {evidence} "
-            f"(allowed: a positive factor, ISO 8855 axes: x forward, y left, z up); flip the sign of "
-            f"{'the column' if len(flips) == 1 else 'the columns'}"
+            f"(allowed: a positive factor, ISO 8855 axes: x forward, y left, z up); "
+            f"{'; '.join(flip(s) for s in flips)}"
         )
     units, _ = _explain(used, lambda r: math.log(abs(r.k)), candidates)
     if units:

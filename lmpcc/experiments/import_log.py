@@ -4,11 +4,15 @@ Example::
 
     lmpcc import-log drive.csv --columns map.toml --scenario dlc-ca --speed 60 --out data/own/ca60
 
-The minimal column set, the units accepted and the checks are in :mod:`lmpcc.data.importer`. Output in
-``--out``: ``log.parquet`` (the :mod:`lmpcc.data.log` schema; plant-truth and controller columns NaN,
-``est_*`` from the causal estimator) and ``summary.json`` with ``command``, ``source``, ``columns``,
-``units``, ``n_rows``, ``duration`` [s], ``ts`` [s], ``resampled_from_dt`` [s] (null when the log was
-already at ``ts``), ``scenario``, ``speed_kmh``.
+The minimal column set, the units accepted and the checks are in :mod:`lmpcc.data.importer` (the physical
+plausibility checks, shared with ``train``, in :mod:`lmpcc.data.plausibility`). ``--out`` and the column map
+are checked before the log is read, and the log is checked whole before anything is written. ``--vehicle``
+names the car the checks compare the log with (its mass, geometry, ``steer_max``); it is recorded in the
+log, so ``train`` uses the same car. Output in ``--out``: ``log.parquet`` (the :mod:`lmpcc.data.log`
+schema; plant-truth and controller columns NaN, ``est_*`` from the causal estimator) and ``summary.json``
+with ``command``, ``source``, ``columns``, ``units``, ``signs``, ``vehicle`` (null: the sedan, as train
+assumes), ``n_rows``, ``duration`` [s], ``ts`` [s], ``resampled_from_dt`` [s] (null when the log was
+already at ``ts``), ``scenario``, ``speed_kmh``, ``checks`` (what each plausibility check found).
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from pathlib import Path
 
 from lmpcc.data.importer import import_log, load_column_map
 from lmpcc.data.log import write_log, write_summary
+from lmpcc.experiments.checks import check_input_file, check_output_dir
 
 __all__ = ["register", "run"]
 
@@ -35,20 +40,33 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--speed", type=float, default=None, help="entry speed [km/h] recorded in the metadata")
     p.add_argument("--ts", type=float, default=0.05, help="controller sampling time to resample to [s] (default 0.05)")
     p.add_argument("--max-nan-run", type=int, default=2,
-                   help="longest run of NaN samples allowed in a required signal (default 2)")
+                   help="longest run of NaN samples (and of samples missing from the time column) filled in by "
+                        "interpolation (default 2)")
+    p.add_argument("--max-nan-fraction", type=float, default=0.05,
+                   help="largest share of a signal's samples that may be missing (default 0.05)")
+    p.add_argument("--vehicle", metavar="NAME|FILE", default=None,
+                   help="the logged car (sedan, ford_escort, bmw320i, vw_vanagon or a vehicle file) for the checks "
+                        "and recorded in the log for train (default: the sedan, as train assumes)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.out.exists() and not args.out.is_dir():
-        raise ValueError(f"--out {str(args.out)!r} is invalid: it is a file, expected a folder")
+    from lmpcc.sim.vehicles import resolve_vehicle
+
+    # everything that can be checked without reading the log, first
     if args.max_nan_run < 0:
         raise ValueError(f"--max-nan-run = {args.max_nan_run!r} is invalid: must be >= 0")
-    columns, units = load_column_map(args.columns)
+    if not 0.0 <= args.max_nan_fraction <= 1.0:
+        raise ValueError(f"--max-nan-fraction = {args.max_nan_fraction!r} is invalid: allowed [0, 1]")
+    check_input_file(args.file, "import-log FILE")
+    cmap = load_column_map(args.columns)
+    params = resolve_vehicle(args.vehicle, "--vehicle")
+    check_output_dir(args.out)
     meta = {"scenario": args.scenario, "speed_kmh": args.speed}
-    log = import_log(args.file, columns, units, ts=args.ts, max_nan_run=args.max_nan_run, metadata=meta)
-    args.out.mkdir(parents=True, exist_ok=True)
+    log = import_log(args.file, cmap.columns, cmap.units, signs=cmap.signs, ts=args.ts, max_nan_run=args.max_nan_run,
+                     max_nan_fraction=args.max_nan_fraction, params=params, metadata=meta)
+    columns, units = cmap.columns, cmap.units
     write_log(args.out / "log.parquet", log.frame, log.metadata)
     t = log.frame["t"].to_numpy()
     summary = {
@@ -56,12 +74,15 @@ def run(args: argparse.Namespace) -> int:
         "source": str(args.file),
         "columns": columns,
         "units": units,
+        "signs": cmap.signs,
+        "vehicle": args.vehicle,
         "n_rows": len(log.frame),
         "duration": float(t[-1] - t[0]) if len(t) else 0.0,
         "ts": args.ts,
         "resampled_from_dt": log.metadata.get("resampled_from_dt"),
         "scenario": args.scenario,
         "speed_kmh": args.speed,
+        "checks": log.metadata.get("checks", {}),
     }
     write_summary(args.out / "summary.json", summary)
     src_dt = summary["resampled_from_dt"]

@@ -640,8 +640,11 @@ def train(dataset: MismatchDataset, spec: TrainSpec, params: VehicleParams, opti
     models, rows, records = {}, {}, {}
     for name in spec.channels:
         valid = np.flatnonzero(dataset.valid(name))
-        if valid.size < 2:
-            raise ValueError(f"train: channel {name!r} has {valid.size} finite target(s); at least 2 are needed")
+        from lmpcc.data.dataset import MIN_TRAIN_ROWS, TooFewRowsError
+
+        if valid.size < MIN_TRAIN_ROWS:
+            raise TooFewRowsError(f"train: channel {name!r} has {valid.size} finite target(s); at least "
+                                  f"{MIN_TRAIN_ROWS} are needed")
         if spec.model in SPARSE_KINDS:
             idx, inducing = valid, dataset.features[dicts[name]]
         else:
@@ -733,6 +736,11 @@ def collect_logs(paths: Sequence[str | Path]) -> list[Path]:
             raise FileNotFoundError(f"--logs: {str(p)!r} does not exist")
     if not out:
         raise ValueError("--logs: give at least one run log")
+    from lmpcc.data.dataset import unique_log_paths
+
+    out, repeats = unique_log_paths(out)  # a log given twice would weigh double in the fit
+    for again, first in repeats:
+        print(f"lmpcc: --logs: {str(again)!r} is {str(first)!r} again; used once", file=sys.stderr)
     return out
 
 
