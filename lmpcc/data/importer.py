@@ -227,7 +227,11 @@ def _read_table(path: Path) -> pd.DataFrame:
             if table.shape[1] == 1:  # a European export separates by ";" (or a tab), the decimal comma aside
                 for sep in (";", "\t"):
                     if sep in str(table.columns[0]):
-                        return pd.read_csv(path, sep=sep, encoding=encoding)
+                        table = pd.read_csv(path, sep=sep, encoding=encoding)
+                        text = [c for c in table.columns if not pd.api.types.is_numeric_dtype(table[c])]
+                        if text and any(table[c].astype(str).str.fullmatch(r"-?\d+,\d*(e-?\d+)?").any() for c in text):
+                            table = pd.read_csv(path, sep=sep, decimal=",", encoding=encoding)
+                        return table
             return table
         except pd.errors.EmptyDataError:
             raise LogFileError(f"{where} has no columns: expected a CSV file with a header row and data rows") from None
