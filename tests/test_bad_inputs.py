@@ -1,7 +1,10 @@
-"""Bad inputs of issue 11, each refused before any work with a named error (exit code 2 at the command line).
+"""Bad inputs of issues 11 and 20, each refused before any work with a named error (exit code 2 at the
+command line).
 
 Groups: output folders, sweep options, run logs, model folders, files on disk (umask, atomic model folder),
-config files. ``BAD_INPUTS`` counts the cases per group (the issue's closing note reports them).
+config files; issue 20: physical parameters of the car and the sensors, training data, parsers (the
+vehicle logs of import-log are in test_import_log.py). ``BAD_INPUTS`` counts the cases per group (the
+issues' closing notes report them).
 """
 
 from __future__ import annotations
@@ -409,6 +412,136 @@ def test_bad_vehicle_files_are_one_line_errors(tmp_path, logs, capsys, name, tex
     assert message in err and "Traceback" not in err
 
 
+# ---- group 7 (issue 20): physical parameters, plausible for a passenger car and consistent ----------------
+from lmpcc.config import ImplausibleParameterError, InconsistentParametersError, NestingDepthError  # noqa: E402
+
+PHYSICS_BAD = [  # (vehicle file, named error, message)
+    ("mass = 5.0\n", ImplausibleParameterError, "VehicleParams.mass = 5.0 is implausible: allowed [300, 4500] kg"),
+    ("mass = 1e6\n", ImplausibleParameterError, "VehicleParams.mass = 1000000.0 is implausible"),
+    ("cg_height = 4.9\n", ImplausibleParameterError, "VehicleParams.cg_height = 4.9 is implausible: allowed [0.2, 1.5] m"),
+    ("cg_height = 0.95\n", InconsistentParametersError, "cg_height = 0.95 m is inconsistent with the track 1.6 m"),
+    ("l_f = 0.05\nl_r = 0.05\n", ImplausibleParameterError, "VehicleParams.l_f = 0.05 is implausible"),
+    ("l_f = 0.4\nl_r = 0.9\n", ImplausibleParameterError, "l_f + l_r = 0.4 + 0.9 = 1.3 m is implausible: allowed wheelbase"),
+    ("l_f = 0.5\nl_r = 2.5\n", InconsistentParametersError, "l_f / (l_f + l_r) = 0.5 / 3 = 0.167 is inconsistent"),
+    ("length = 0.1\n", ImplausibleParameterError, "VehicleParams.length = 0.1 is implausible: allowed [2, 7.5] m"),
+    ("length = 2.5\n", InconsistentParametersError, "length = 2.5 m is inconsistent with l_f + l_r = 2.7 m"),
+    ("track_front = 2.0\nwidth = 1.8\n", InconsistentParametersError, "track_front = 2.0 m is inconsistent with width"),
+    ("yaw_inertia = 1e-9\n", ImplausibleParameterError,
+     "VehicleParams.yaw_inertia = 1e-09 is implausible: allowed [1440, 5760] kg m^2 (0.5-2 x m l_f l_r"),
+    ("yaw_inertia = 1e7\n", ImplausibleParameterError, "VehicleParams.yaw_inertia = 10000000.0 is implausible"),
+    ("wheel_radius = 1.9\n", ImplausibleParameterError, "VehicleParams.wheel_radius = 1.9 is implausible"),
+    ("air_density = 1000.0\n", ImplausibleParameterError, "VehicleParams.air_density = 1000.0 is implausible"),
+    ("drag_area = 100.0\n", ImplausibleParameterError, "VehicleParams.drag_area = 100.0 is implausible"),
+    ("rolling_resistance = 0.9\n", ImplausibleParameterError, "VehicleParams.rolling_resistance = 0.9 is implausible"),
+    ("[tyre]\nc_alpha_front = 1.0\n", ImplausibleParameterError, "FialaParams.c_alpha_front = 1.0 is implausible"),
+    ("[tyre]\nc_alpha_rear = 2e4\n", InconsistentParametersError, "tyre.c_alpha_rear = 20000 N/rad is inconsistent"),
+    ("[limits]\nsteer_max = 1.5\n", ImplausibleParameterError, "InputLimits.steer_max = 1.5 is implausible"),
+]
+SENSOR_BAD = [
+    ("vy.sigma=1e30", "SensorParams.vy.sigma = 1e+30 is implausible: allowed [0, 5] m/s"),
+    ("r.sigma=1e30", "SensorParams.r.sigma = 1e+30 is implausible: allowed [0, 1] rad/s"),
+    ("fy_front.bias=1e30", "SensorParams.fy_front.bias = 1e+30 is implausible: allowed [-5000, 5000] N"),
+    ("psi.sigma=1e6", "SensorParams.psi.sigma = 1000000.0 is implausible"),
+]
+
+
+def test_implausible_or_inconsistent_physics_is_named_before_any_run(tmp_path, logs, capsys):
+    """Each used to run (a 4.9 m CG height, a 0.1 m car, a yaw inertia of 1e-9 kg m^2: failed solves and exit
+    0) or to fail far from its cause (mass = 5 kg as an error about p_ky1). The presets stay valid."""
+    from lmpcc.sim.vehicles import VEHICLES, vehicle_preset
+
+    for name in VEHICLES:
+        vehicle_preset(name)
+    for i, (text, error, message) in enumerate(PHYSICS_BAD):
+        car = tmp_path / f"car{i}.toml"
+        car.write_text(text)
+        with pytest.raises(error) as err:
+            from lmpcc.vehicle.params import VehicleParams
+
+            VehicleParams.load(car)
+        assert message in str(err.value)
+        t0 = time.perf_counter()
+        argv = ["simulate", "--controller", "mpcc", "--speed", "40", "--vehicle", str(car), "--out", str(tmp_path / "s")]
+        assert main(argv) == 2
+        err = _err(capsys)
+        assert message in err and "Traceback" not in err and time.perf_counter() - t0 < 5.0
+    assert main(["train", "--logs", str(logs[0]), "--vehicle", str(tmp_path / "car0.toml"), "--out", str(tmp_path / "m")]) == 2
+    assert "VehicleParams.mass = 5.0 is implausible" in _err(capsys)
+    sensors = tmp_path / "sensors.toml"
+    sensors.write_text("[ay]\nsigma = 1e30\n")
+    assert main(["simulate", "--controller", "pursuit", "--speed", "40", "--sensors", str(sensors), "--out", str(tmp_path / "s")]) == 2
+    assert "SensorParams.ay.sigma = 1e+30 is implausible" in _err(capsys)
+    for item, message in SENSOR_BAD:
+        assert main(["simulate", "--controller", "pursuit", "--speed", "40", "--sensor", item, "--out", str(tmp_path / "s")]) == 2
+        assert message in _err(capsys)
+    assert not (tmp_path / "s" / "log.parquet").exists()
+
+
+# ---- group 8 (issue 20): training data ---------------------------------------------------------------------
+def test_training_data_is_long_enough_and_counted_once(tmp_path, logs, capsys):
+    """A 3-row log was fitted silently; a log given twice (the same path, a folder and a file in it) counted
+    twice."""
+    from lmpcc.data.dataset import DuplicateLogError, MismatchDataset
+    from lmpcc.data.plausibility import LogTooShortError
+
+    short = synthetic_log(n_steps=2, noise=True, seed=1)
+    short_path = write_log(tmp_path / "short.parquet", short.frame, short.metadata)
+    with pytest.raises(LogTooShortError, match="the log has 3 row.s.: at least 20 are needed"):
+        MismatchDataset.from_logs([short_path])
+    train = ["train", "--model", "gp", "--n-dict", "10", "--max-iter", "2", "--channels", "dfy_front", "--no-progress"]
+    assert main(train + ["--logs", str(short_path), "--out", str(tmp_path / "m3")]) == 2
+    assert "has 3 row(s): at least 20 are needed" in _err(capsys) and not (tmp_path / "m3" / "model.json").exists()
+    folder = tmp_path / "logs"
+    folder.mkdir()
+    a = folder / "a.parquet"
+    shutil.copy(logs[0], a)
+    for argv in ([str(a), str(a)], [str(folder), str(a)], [str(a), str(tmp_path / "logs" / "." / "a.parquet")]):
+        assert main(train + ["--logs", *argv, "--out", str(tmp_path / "m")]) == 0
+        assert "again; used once" in _err(capsys)
+        assert json.loads((tmp_path / "m" / "summary.json").read_text())["logs"] == [argv[0] if argv[0] != str(folder) else str(a)]
+    shutil.copy(logs[0], folder / "b.parquet")  # the same rows under another name
+    with pytest.raises(DuplicateLogError, match="holds the same rows as"):
+        MismatchDataset.from_logs([a, folder / "b.parquet"])
+    assert main(train + ["--logs", str(folder), "--out", str(tmp_path / "m2")]) == 2
+    assert "holds the same rows as" in _err(capsys)
+
+
+# ---- group 9 (issue 20): parsers with a nesting limit -------------------------------------------------------
+D = 3000
+NESTED = [
+    ("deep.yaml", "mass: " + "[" * D + "1" + "]" * D + "\n"),
+    ("block.yaml", "".join("  " * i + f"k{i}:\n" for i in range(D)) + "  " * D + "x: 1\n"),
+    ("deep.toml", "mass = " + "[" * D + "1" + "]" * D + "\n"),
+    ("tables.toml", "mass = " + "{a = " * D + "1" + "}" * D + "\n"),
+    ("deep.json", '{"mass": ' + "[" * D + "1" + "]" * D + "}"),
+    ("shallow.json", '{"mass": ' + "[" * 40 + "1" + "]" * 40 + "}"),  # parses, deeper than any parameter file
+]
+
+
+def test_deep_nesting_is_a_named_error_not_a_recursion_error(tmp_path, logs, capsys):
+    from lmpcc.config import load_mapping
+    from lmpcc.models.kernel_expr import KernelDepthError, parse
+
+    for name, text in NESTED:
+        (tmp_path / name).write_text(text)
+        with pytest.raises(NestingDepthError, match=r"nests .*deep.* at most 32"):
+            load_mapping(tmp_path / name)
+        assert main(["simulate", "--controller", "pursuit", "--speed", "40", "--vehicle", str(tmp_path / name),
+                     "--out", str(tmp_path / "s")]) == 2
+        assert "at most 32" in _err(capsys)
+    assert main(["simulate", "--controller", "pursuit", "--speed", "40", "--sensors", str(tmp_path / "deep.yaml"),
+                 "--out", str(tmp_path / "s")]) == 2
+    assert "at most 32" in _err(capsys)
+    feats = ("vx", "r")
+    assert str(parse("(" * 32 + "matern52" + ")" * 32, feats)) == "matern52"
+    for depth in (33, 3000):
+        with pytest.raises(KernelDepthError, match="parentheses nest deeper than 32 levels at position 32"):
+            parse("(" * depth + "matern52" + ")" * depth, feats)
+    assert main(["train", "--logs", str(logs[0]), "--kernel", "(" * 3000 + "rbf" + ")" * 3000, "--out",
+                 str(tmp_path / "m")]) == 2
+    assert "--kernel: kernel expression" in (err := _err(capsys)) and "Traceback" not in err
+
+
 BAD_INPUTS = {
     "output folders": 2 * 5 + 1,
     "sweep / simulate options": len(SWEEP_BAD) + 1 + len(SIMULATE_BAD) + 4,  # + Runner(jobs=0, -1, 1.5, True)
@@ -417,10 +550,14 @@ BAD_INPUTS = {
     "files on disk": 1 + 2,
     "config files": len(CONFIG_BAD),
     "physical parameters": 183,  # test_finite_params.py: 61 float fields x (inf, -inf, nan)
+    # issue 20
+    "plausible physics": len(PHYSICS_BAD) + 1 + 1 + len(SENSOR_BAD),  # + train --vehicle, a sensor file
+    "training data": 1 + 3 + 1,  # a 3-row log; a log twice (same path, folder + file, two spellings); a copy
+    "parsers": len(NESTED) + 1 + 2,  # + a nested sensor file, kernels nested 33 and 3000 deep
 }
 """Bad inputs tried per group (faults besides: interrupts, a killed parent, a lost worker, an unreachable
 scheduler and one without workers, in test_interrupts.py / test_dask_sweep.py)."""
 
 
 def test_bad_input_count():
-    assert sum(BAD_INPUTS.values()) == 252
+    assert sum(BAD_INPUTS.values()) == 252 + 25 + 5 + 9
