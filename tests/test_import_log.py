@@ -138,7 +138,7 @@ def simulated(tmp_path_factory):
 
     run = tmp_path_factory.mktemp("run")
     simulate(SimulationSpec(controller="pursuit", speed_kmh=60, t_max=9.5), run, progress=False, figure=False)
-    synthetic = synthetic_log(n_steps=400, ts=0.01, mismatch=known_mismatch, noise=True, seed=0, profile="hold").frame
+    synthetic = synthetic_log(n_steps=1000, ts=0.01, mismatch=known_mismatch, noise=True, seed=0, profile="hold").frame
     return {"synthetic": synthetic, "closed loop": read_log(run / "log.parquet").frame}
 
 
@@ -167,7 +167,7 @@ WRONG_UNIT = [  # (signal, factor the file's values carry, declared units, named
     ("t", 1.0, {"t": "ms"}, P.SamplingError, "looks like s declared as ms"),
 ]
 CASES = [(src, *c) for src in ("synthetic", "closed loop") for c in WRONG_UNIT
-         if not (src == "closed loop" and c[0] == "fx_front")]  # the pursuit controller never brakes
+         if not (src == "closed loop" and c[0].startswith("fx_"))]  # the pursuit controller holds its speed
 
 
 @pytest.mark.parametrize("source, signal, factor, units, error, message", CASES,
@@ -251,10 +251,10 @@ def _ms(t):
 
 
 MADE_UP = [
-    (_every_other_nan, SparseSignalError, "'vy' .column 'vy'. is NaN/inf in 200 of 401 samples .50%.*allowed 5%"),
-    (_dropout, P.SamplingError, "time t jumps from 1.99 to 102 s at row 200, a gap of 100 s .10000 missing samples"),
+    (_every_other_nan, SparseSignalError, "'vy' .column 'vy'. is NaN/inf in 500 of 1001 samples .50%.*allowed 5%"),
+    (_dropout, P.SamplingError, "time t jumps from 4.99 to 105 s at row 500, a gap of 100 s .10000 missing samples"),
     (_slow, P.SamplingError, "samples every 0.04 s .*more coarsely than ts = 0.02 s: resampling would make up 50%"),
-    (_ms, P.SamplingError, "advances by 10 s per row"),  # a 4 s drive read as 4,000 s of 200,000 made-up rows
+    (_ms, P.SamplingError, "advances by 10 s per row"),  # a 10 s drive read as 10,000 s of 500,000 made-up rows
 ]
 
 

@@ -263,13 +263,15 @@ class _Signals:
         return m[self.b] - m[self.a]
 
 
-def _fit(rel: _Relation, y: np.ndarray, X: np.ndarray, thr_y: float, thr_x: float, starts: np.ndarray) -> None:
-    """Fit ``y = X b`` through the origin over the windows where y or the first regressor is excited, and
-    set ``rel.k = b[0]`` with its standard error ``rel.se``. One regressor: the median of the per-window
-    ratios y / x (robust to a burst of outliers, a kerb strike, a part of the log in another unit); more:
-    least squares with one pass of trimming (windows beyond four robust standard deviations)."""
+def _fit(rel: _Relation, y: np.ndarray, X: np.ndarray, thr_y: float, thr_x: float, starts: np.ndarray,
+         select: np.ndarray | None = None) -> None:
+    """Fit ``y = X b`` through the origin over the windows where y or the first regressor is excited (or
+    those of ``select``), and set ``rel.k = b[0]`` with its standard error ``rel.se``. One regressor: the
+    median of the per-window ratios y / x (robust to a burst of outliers, a kerb strike, a part of the log in
+    another unit); more: least squares with one pass of trimming (windows beyond four robust standard
+    deviations)."""
     X = X.reshape(len(y), -1)
-    sel = (np.abs(y) >= thr_y) | (np.abs(X[:, 0]) >= thr_x)
+    sel = ((np.abs(y) >= thr_y) | (np.abs(X[:, 0]) >= thr_x)) if select is None else select
     rel.n = int(sel.sum())
     with np.errstate(divide="ignore", invalid="ignore"):
         rel.ratios = y[sel] / X[sel, 0]
@@ -329,6 +331,31 @@ def _relations(S: _Signals, params: VehicleParams) -> list[_Relation]:
         path = np.concatenate(([0.0], np.cumsum(np.hypot(np.diff(s["X"]), np.diff(s["Y"])))))
         _fit(pos, S.I(np.hypot(s["vx"], s["vy"])), path[S.b] - path[S.a], 1.0 * W, 1.0 * W, starts)
         rels.append(pos)
+    if S.has("delta", "r", "vx", "ay"):
+        steer = _Relation("steering", "delta = L r / v_x + K a_y (steady state)", {"delta": 1, "r": -1, "vx": 1})
+        vx = s["vx"]
+        linear = (vx > 5.0) & (np.abs(s["ay"]) < 0.5 * params.tyre.mu * GRAVITY)
+        if "vy" in s:
+            linear &= np.abs(s["vy"]) < 0.1 * np.abs(vx)
+        ok_win = np.array([linear[a:b + 1].all() for a, b in zip(S.a, S.b)], dtype=bool)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            pred = np.where(vx > 1.0, params.L * s["r"] / np.where(vx > 1.0, vx, 1.0), 0.0) + params.understeer_gradient * s["ay"]
+        y, x = S.I(s["delta"]), S.I(pred)
+        y = np.where(ok_win, y, 0.0)
+        x = np.where(ok_win, x, 0.0)
+        _fit(steer, y, x, 0.005 * W, 0.005 * W, starts)
+        rels.append(steer)
+    return rels
+
+
+def _force_relations(S: _Signals, params: VehicleParams, use_delta: bool) -> list[_Relation]:
+    """The force balances per axle, a second stage: they compare the forces with the accelerations, the yaw
+    rate and (for the cornering drag F_y,F sin(delta)) the steering angle that the kinematic relations of the
+    first stage found in their units. (Their right-hand sides mix a_y with dr/dt and a_x with the drag, so a
+    unit of a_y or a_x does not scale them by a clean factor.)"""
+    s, W = S.s, S.width
+    starts = S.t[S.a]
+    rels: list[_Relation] = []
     m, lf, lr, L, izz = params.mass, params.l_f, params.l_r, params.L, params.yaw_inertia
     if S.has("ay", "r"):
         iay, dr = S.I(s["ay"]), S.D(s["r"])
@@ -342,36 +369,16 @@ def _relations(S: _Signals, params: VehicleParams) -> list[_Relation]:
             _fit(rel, S.I(s[name]), pred, 500.0 * W, 500.0 * W, starts)
             # fitted as measured / predicted: the factor of the force's unit over a_y's
             rels.append(rel)
-    if S.has("delta", "r", "vx", "ay"):
-        steer = _Relation("steering", "delta = L r / v_x + K a_y (steady state)", {"delta": 1, "r": -1, "vx": 1})
-        vx = s["vx"]
-        linear = (vx > 5.0) & (np.abs(s["ay"]) < 0.5 * params.tyre.mu * GRAVITY)
-        if "vy" in s:
-            linear &= np.abs(s["vy"]) < 0.1 * np.abs(vx)
-        ok_win = np.array([linear[a:b + 1].all() for a, b in zip(S.a, S.b)], dtype=bool)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            pred = np.where(vx > 1.0, L * s["r"] / np.where(vx > 1.0, vx, 1.0), 0.0) + params.understeer_gradient * s["ay"]
-        y, x = S.I(s["delta"]), S.I(pred)
-        y = np.where(ok_win, y, 0.0)
-        x = np.where(ok_win, x, 0.0)
-        _fit(steer, y, x, 0.005 * W, 0.005 * W, starts)
-        rels.append(steer)
-    return rels
-
-
-def _force_relations(S: _Signals, params: VehicleParams, use_delta: bool) -> list[_Relation]:
-    """The longitudinal force balance per axle (a second stage: it needs a_x, v_x and, for the cornering
-    drag F_y,F sin(delta), a steering angle the first stage found in its unit)."""
-    s, W = S.s, S.width
-    starts = S.t[S.a]
-    m = params.mass
-    rels: list[_Relation] = []
     if S.has("ax", "vx", "fx_front", "fx_rear"):
         side = s["fy_front"] * np.sin(s["delta"]) if use_delta and S.has("delta", "fy_front") else 0.0 * s["vx"]
         drag = 0.5 * params.air_density * params.drag_area * s["vx"] * np.abs(s["vx"]) + \
             params.rolling_resistance * m * GRAVITY * np.tanh(s["vx"])
-        y = m * S.I(s["ax"]) + S.I(drag + side)
+        inertial = m * S.I(s["ax"])
+        y = inertial + S.I(drag + side)
         X = np.column_stack([S.I(s["fx_front"]), S.I(s["fx_rear"])])
+        # only windows of real braking or acceleration (0.1 g): at a steady speed the balance is drag and
+        # rolling resistance, whose bookkeeping in a logger's F_x (and the car's values) is not known
+        strong = np.abs(inertial) >= 0.1 * m * GRAVITY * W
         for j, axle in enumerate(("front", "rear")):
             rel = _Relation(f"{axle} longitudinal force", "m a_x + F_drag + F_y,F sin(delta) = F_x,F + F_x,R",
                             {f"fx_{axle}": 1, "ax": -1})
@@ -379,7 +386,7 @@ def _force_relations(S: _Signals, params: VehicleParams, use_delta: bool) -> lis
             if np.ptp(cols[:, 1]) == 0 and np.all(cols[:, 1] == 0):
                 cols = cols[:, :1]
             # regress the measured force on the predicted one: y = X b means F_obs = F_true / b
-            _fit(rel, y, cols, 300.0 * W, 300.0 * W, starts)
+            _fit(rel, y, cols, 0.0, 0.0, starts, select=strong)
             if math.isfinite(rel.k) and rel.k != 0:
                 rel.k, rel.se = 1.0 / rel.k, rel.se / rel.k**2
             rel.ratios = np.zeros(0)  # two regressors: no per-window factor
@@ -422,7 +429,8 @@ def _explain(rels: list[_Relation], values: Callable[[_Relation], float], candid
 
 def _flips(rels: list[_Relation]) -> list[str] | None:
     """The fewest signals whose sign flipped explain the relations fitted with a negative factor (None:
-    no set of at most :data:`MAX_WRONG` does)."""
+    no set of at most :data:`MAX_WRONG` does). ``rels`` are the relations whose magnitude holds (a factor of
+    -0.03 is a broken relation, not a sign convention)."""
     neg = [r for r in rels if r.k < 0]
     if not neg:
         return []
@@ -534,15 +542,14 @@ def check_signals(
         )
     S = _Signals(t, signals)
     candidates = {s: _alternatives(s, declared[s]) for s in KIND if s in S.s and s != "t"}
-    rels = _relations(S, params)
-    _check_switch(rels, S, candidates, where, label, declared, fix)
-    _diagnose([r for r in rels if r.decisive], S, candidates, where, label, declared, fix, flip)
+    rels = _relations(S, params)  # first the kinematics, then the forces against the signals it verified
+    _diagnose(rels, S, candidates, where, label, declared, fix, flip)
     steer = next((r for r in rels if r.name == "steering"), None)
     rels += _force_relations(S, params, use_delta=steer is not None and steer.decisive)
     for r in rels:
         report[r.name] = r.summary()
+    _diagnose(rels, S, candidates, where, label, declared, fix, flip)
     used = [r for r in rels if r.decisive]
-    _diagnose(used, S, candidates, where, label, declared, fix, flip)
     _check_ranges(S, params, where, label, declared, fix)
     for r in used:
         f = abs(r.k)
@@ -555,11 +562,20 @@ def check_signals(
     return report
 
 
-def _diagnose(used: list[_Relation], S: _Signals, candidates: dict[str, dict[str, float]], where: str,
+def _diagnose(rels: list[_Relation], S: _Signals, candidates: dict[str, dict[str, float]], where: str,
               label: Mapping[str, str], declared: Mapping[str, str], fix: Callable[[str, str], str],
               flip: Callable[[str], str]) -> None:
-    """Name the signals the decisive relations ``used`` accuse: a sign convention, then a unit."""
-    flips = _flips(used)
+    """Name the signals the relations accuse: a unit that changes part way (from the factors per window),
+    a sign convention or a unit (from the decisive relations over the whole log)."""
+    _check_switch(rels, S, candidates, where, label, declared, fix)
+    used = [r for r in rels if r.decisive]
+    units, _ = _explain(used, lambda r: math.log(abs(r.k)), candidates)
+
+    def holds(r: _Relation) -> bool:  # its magnitude, with the units found, within the tolerance
+        pred = sum(e * math.log(candidates[s][units[s]]) for s, e in r.exps.items() if s in units)
+        return abs(math.log(abs(r.k)) - pred) <= r.band
+
+    flips = _flips([r for r in used if holds(r)])
     if flips is None:
         bad = [r for r in used if r.k < 0]
         raise SignalSignError(
@@ -575,7 +591,6 @@ def _diagnose(used: list[_Relation], S: _Signals, candidates: dict[str, dict[str
             f"(allowed: a positive factor, ISO 8855 axes: x forward, y left, z up); "
             f"{'; '.join(flip(s) for s in flips)}"
         )
-    units, _ = _explain(used, lambda r: math.log(abs(r.k)), candidates)
     if units:
         raise _unit_error(units, used, S, where, label, declared, fix)
 
@@ -586,14 +601,16 @@ def _check_switch(rels: list[_Relation], S: _Signals, candidates: dict[str, dict
     for r in rels:
         lr = np.log(np.abs(r.ratios[np.isfinite(r.ratios) & (r.ratios != 0)]))
         starts = r.starts[np.isfinite(r.ratios) & (r.ratios != 0)]
-        if lr.size < 5:
+        if lr.size < 6:
             continue
         best = None
-        for j in range(2, lr.size - 1):
+        for j in range(3, lr.size - 2):  # at least three windows on each side
             a, b = np.median(lr[:j]), np.median(lr[j:])
             spread = max(np.median(np.abs(lr[:j] - a)), np.median(np.abs(lr[j:] - b)))
             jump = b - a
-            if abs(jump) > 1.0 and spread < 0.15 and (best is None or abs(jump) > abs(best[1])):
+            # a switch: one part of the log holds the relation, the other is off by a unit factor
+            right = abs(a) <= r.band or abs(b) <= r.band
+            if right and abs(jump) > 1.0 and spread < 0.15 and (best is None or abs(jump) > abs(best[1])):
                 best = (j, jump)
         if best is None:
             continue
