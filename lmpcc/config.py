@@ -17,8 +17,9 @@ the value, the range and the reason; :class:`InconsistentParametersError` is for
 plausible but not together (a track wider than the body). Both are ``ValueError``.
 
 Files are parsed with a nesting limit: no parameter file nests deeper than a few tables, so a file that
-nests deeper than :data:`MAX_NESTING` is refused with :class:`NestingDepthError` before, or instead of,
-the parser's own ``RecursionError``.
+nests deeper than :data:`MAX_NESTING` (or contains itself, or expands through YAML aliases to more than
+:data:`MAX_VALUES` values) is refused with :class:`NestingDepthError` instead of the parser's own
+``RecursionError`` or a hang.
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ T = TypeVar("T")
 
 __all__ = [
     "MAX_NESTING",
+    "MAX_VALUES",
     "ImplausibleParameterError",
     "InconsistentParametersError",
     "NestingDepthError",
@@ -230,19 +232,45 @@ def load(cls: type[T], path: str | Path, *, section: str | None = None) -> T:
     return from_dict(cls, data)
 
 
-def _data_depth(obj: Any, limit: int) -> int:
-    """Nesting depth of parsed data, counted up to ``limit + 1`` (iteratively: the data may be deeper than
-    the recursion limit, or refer to itself through a YAML alias)."""
-    best, stack = 0, [(obj, 0)]
+MAX_VALUES = 100_000
+"""Most values (numbers, strings, tables, lists) a parameter file may expand to. YAML aliases let a few
+lines stand for billions of values (the "billion laughs"), which every later step -- validation, an error
+message that shows the value -- would expand; parameter files hold a few hundred."""
+
+
+def _data_shape(obj: Any) -> tuple[float, float]:
+    """(depth, expanded number of values) of parsed data, without expanding shared parts (YAML aliases)
+    twice; a structure that contains itself has infinite depth. Iterative: the data may be deeper than the
+    recursion limit."""
+    memo: dict[int, tuple[float, float]] = {}
+    active: set[int] = set()
+    stack: list[tuple[Any, bool]] = [(obj, False)]
     while stack:
-        item, d = stack.pop()
-        if isinstance(item, (dict, list, tuple)):
-            d += 1
-            best = max(best, d)
-            if d > limit:
-                return d
-            stack.extend((v, d) for v in (item.values() if isinstance(item, dict) else item))
-    return best
+        item, done = stack.pop()
+        if not isinstance(item, (dict, list, tuple)):
+            continue
+        key = id(item)
+        kids = list(item.values()) if isinstance(item, dict) else list(item)
+        if done:
+            active.discard(key)
+            depth, size = 1.0, 1.0
+            for k in kids:
+                d, n = memo.get(id(k), (0.0, 1.0)) if isinstance(k, (dict, list, tuple)) else (0.0, 1.0)
+                depth, size = max(depth, 1.0 + d), size + n
+            memo[key] = (depth, min(size, math.inf))
+            continue
+        if key in memo:
+            continue
+        if key in active:
+            return math.inf, math.inf
+        active.add(key)
+        stack.append((item, True))
+        for k in kids:
+            if isinstance(k, (dict, list, tuple)):
+                if id(k) in active:
+                    return math.inf, math.inf
+                stack.append((k, False))
+    return memo.get(id(obj), (0.0, 1.0))
 
 
 def load_mapping(path: str | Path) -> Any:
@@ -265,11 +293,16 @@ def load_mapping(path: str | Path) -> Any:
         ) from None
     except ValueError as exc:  # TOMLDecodeError and JSONDecodeError are ValueErrors
         raise ValueError(f"config file {str(path)!r} cannot be parsed: {exc}") from None
-    depth = _data_depth(data, MAX_NESTING)
+    depth, size = _data_shape(data)
     if depth > MAX_NESTING:
+        what = "contains itself (a YAML alias to an enclosing table)" if math.isinf(depth) else \
+            f"nests {depth:.0f} levels deep"
         raise NestingDepthError(
-            f"config file {str(path)!r} nests more than {MAX_NESTING} levels deep: at most {MAX_NESTING} allowed "
-            "(parameter files nest a few tables)"
+            f"config file {str(path)!r} {what}: at most {MAX_NESTING} levels allowed (parameter files nest a few tables)"
+        )
+    if size > MAX_VALUES:
+        raise NestingDepthError(
+            f"config file {str(path)!r} expands to {size:.3g} values (YAML aliases?): at most {MAX_VALUES} allowed"
         )
     return data
 

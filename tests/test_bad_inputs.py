@@ -504,6 +504,12 @@ def test_training_data_is_long_enough_and_counted_once(tmp_path, logs, capsys):
         MismatchDataset.from_logs([a, folder / "b.parquet"])
     assert main(train + ["--logs", str(folder), "--out", str(tmp_path / "m2")]) == 2
     assert "holds the same rows as" in _err(capsys)
+    from lmpcc.data.dataset import SamplingMismatchError
+
+    fast = synthetic_log(n_steps=150, ts=0.02, noise=True, seed=2)
+    fast_path = write_log(tmp_path / "fast.parquet", fast.frame, fast.metadata)
+    with pytest.raises(SamplingMismatchError, match="is sampled every 0.02 s, .* every 0.05 s"):
+        MismatchDataset.from_logs([logs[0], fast_path])
 
 
 # ---- group 9 (issue 20): parsers with a nesting limit -------------------------------------------------------
@@ -515,6 +521,9 @@ NESTED = [
     ("tables.toml", "mass = " + "{a = " * D + "1" + "}" * D + "\n"),
     ("deep.json", '{"mass": ' + "[" * D + "1" + "]" * D + "}"),
     ("shallow.json", '{"mass": ' + "[" * 40 + "1" + "]" * 40 + "}"),  # parses, deeper than any parameter file
+    ("self.yaml", "mass: &m [1, *m]\n"),  # contains itself
+    ("laughs.yaml", "a: &a [x, x, x, x, x, x, x, x, x, x]\n" + "".join(  # 10^9 values in ten lines
+        f"{k}: &{k} [{', '.join([f'*{j}'] * 10)}]\n" for j, k in zip("abcdefgh", "bcdefghi"))),
 ]
 
 
@@ -524,11 +533,11 @@ def test_deep_nesting_is_a_named_error_not_a_recursion_error(tmp_path, logs, cap
 
     for name, text in NESTED:
         (tmp_path / name).write_text(text)
-        with pytest.raises(NestingDepthError, match=r"nests .*deep.* at most 32"):
+        with pytest.raises(NestingDepthError, match=r"(nests .*deep|contains itself|expands to 1.23e\+09 values).* at most"):
             load_mapping(tmp_path / name)
         assert main(["simulate", "--controller", "pursuit", "--speed", "40", "--vehicle", str(tmp_path / name),
                      "--out", str(tmp_path / "s")]) == 2
-        assert "at most 32" in _err(capsys)
+        assert "at most" in _err(capsys)
     assert main(["simulate", "--controller", "pursuit", "--speed", "40", "--sensors", str(tmp_path / "deep.yaml"),
                  "--out", str(tmp_path / "s")]) == 2
     assert "at most 32" in _err(capsys)
@@ -537,6 +546,11 @@ def test_deep_nesting_is_a_named_error_not_a_recursion_error(tmp_path, logs, cap
     for depth in (33, 3000):
         with pytest.raises(KernelDepthError, match="parentheses nest deeper than 32 levels at position 32"):
             parse("(" * depth + "matern52" + ")" * depth, feats)
+    from lmpcc.models.kernel_expr import KernelSizeError
+
+    assert parse(" + ".join(["rbf"] * 64), feats).op == "+"
+    with pytest.raises(KernelSizeError, match="more than 64 kernels .the 65th at position 384.: at most 64 allowed"):
+        parse(" + ".join(["rbf"] * 5000), feats)  # took seconds to build and hung the fit
     assert main(["train", "--logs", str(logs[0]), "--kernel", "(" * 3000 + "rbf" + ")" * 3000, "--out",
                  str(tmp_path / "m")]) == 2
     assert "--kernel: kernel expression" in (err := _err(capsys)) and "Traceback" not in err
@@ -552,12 +566,12 @@ BAD_INPUTS = {
     "physical parameters": 183,  # test_finite_params.py: 61 float fields x (inf, -inf, nan)
     # issue 20
     "plausible physics": len(PHYSICS_BAD) + 1 + 1 + len(SENSOR_BAD),  # + train --vehicle, a sensor file
-    "training data": 1 + 3 + 1,  # a 3-row log; a log twice (same path, folder + file, two spellings); a copy
-    "parsers": len(NESTED) + 1 + 2,  # + a nested sensor file, kernels nested 33 and 3000 deep
+    "training data": 1 + 3 + 1 + 1,  # a 3-row log; a log twice (path, folder + file, spellings); a copy; two ts
+    "parsers": len(NESTED) + 1 + 2 + 1,  # + a nested sensor file, kernels nested 33 and 3000 deep, 5000 kernels
 }
 """Bad inputs tried per group (faults besides: interrupts, a killed parent, a lost worker, an unreachable
 scheduler and one without workers, in test_interrupts.py / test_dask_sweep.py)."""
 
 
 def test_bad_input_count():
-    assert sum(BAD_INPUTS.values()) == 252 + 25 + 5 + 9
+    assert sum(BAD_INPUTS.values()) == 252 + 25 + 6 + 12

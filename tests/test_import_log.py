@@ -187,6 +187,26 @@ def test_a_signal_in_another_unit_is_named_before_anything_is_written(simulated,
     assert not (tmp_path / "out" / "log.parquet").exists()
 
 
+FOREIGN = [  # a signal that no unit explains: named by the relation it breaks, or by its range
+    ({"fy_rear": 0.0}, P.PhysicsMismatchError, "F_y,R = .* does not hold: over .* windows its two sides are unrelated"),
+    ("swap ax ay", P.PhysicsMismatchError, "a_y = r v_x \\+ dv_y/dt does not hold: .* unrelated"),
+    ({"vx": 2.23694}, P.PhysicsMismatchError, "a_y = r v_x \\+ dv_y/dt is off by a factor 0.4.* which no unit of"),
+    ({"delta": 15.0}, P.SignalRangeError, "delta .column 'delta'. reaches .* the road-wheel angle, not the steering-wheel"),
+]
+
+
+@pytest.mark.parametrize("change, error, message", FOREIGN, ids=["dead bearing", "ax-ay swapped", "mph", "steering wheel"])
+def test_a_dead_swapped_or_foreign_signal_is_refused(simulated, tmp_path, change, error, message):
+    frame = simulated["synthetic"]
+    if change == "swap ax ay":
+        path = export(frame, tmp_path / "d.csv")
+        pd.read_csv(path).rename(columns={"ax": "ay", "ay": "ax"}).to_csv(path, index=False)
+    else:
+        path = export(frame, tmp_path / "d.csv", **change)
+    with pytest.raises(error, match=message):
+        import_log(path, SI_MAP)
+
+
 def test_train_runs_the_same_checks_on_a_log_it_reads(simulated, tmp_path, capsys):
     """A run log (not imported) with the yaw rate in deg/s, below the 10 "rad/s" that reading a log refuses:
     train refuses it as import-log would."""

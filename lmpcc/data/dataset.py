@@ -11,8 +11,9 @@ built; :attr:`MismatchDataset.dropped` counts them by reason, and the per-channe
 
 Every log is checked before it is used (:func:`lmpcc.data.plausibility.check_log`: at least
 :data:`~lmpcc.data.plausibility.MIN_LOG_ROWS` rows, sampling, units, signs and ranges of its signals -- the
-checks ``lmpcc import-log`` runs before it writes a log), and a log given twice (the same file, or two
-files with the same rows) is a :class:`DuplicateLogError`: it would weigh double in the fit. A channel
+checks ``lmpcc import-log`` runs before it writes a log), a log given twice (the same file, or two files
+with the same rows) is a :class:`DuplicateLogError` (it would weigh double in the fit), and logs of
+different sampling times are a :class:`SamplingMismatchError` (the yaw-rate target is a one-step error). A channel
 needs at least :data:`MIN_TRAIN_ROWS` finite targets to be fitted (:class:`TooFewRowsError`).
 
 Splits: by run (:meth:`split_by_run`, :meth:`split_paper` with the paper's train = DLC 55 + DLC 80 +
@@ -49,6 +50,7 @@ __all__ = [
     "DICTIONARY_METHODS",
     "MIN_TRAIN_ROWS",
     "DuplicateLogError",
+    "SamplingMismatchError",
     "TooFewRowsError",
     "PAPER_TEST_RUNS",
     "PAPER_TRAIN_RUNS",
@@ -76,6 +78,11 @@ class DuplicateLogError(ValueError):
 
 class TooFewRowsError(ValueError):
     """Too few rows to fit a channel (:data:`MIN_TRAIN_ROWS`)."""
+
+
+class SamplingMismatchError(ValueError):
+    """Logs of one data set sampled at different intervals: the yaw-rate target is a one-step error, so
+    logs at 0.05 and 0.02 s hold targets of two different step lengths."""
 
 
 def unique_log_paths(paths: Sequence[str | Path]) -> tuple[list[Path], list[tuple[Path, Path]]]:
@@ -275,6 +282,7 @@ class MismatchDataset:
         zs, ys, yts, rs, ts, runs = [], [], [], [], [], []
         dropped = {"nonfinite_features": 0, "no_target": 0}
         seen: dict[str, str] = {}
+        steps: dict[str, float] = {}
         for i, item in enumerate(logs):
             if isinstance(item, (str, Path)):
                 log = read_log(item)
@@ -296,6 +304,15 @@ class MismatchDataset:
                     "would weigh double in the fit; give each log once"
                 )
             seen[digest] = source
+            dt = float(np.median(np.diff(log.frame["t"].to_numpy(dtype=float)))) if len(log.frame) > 1 else math.nan
+            first = next(iter(steps.items()), None)
+            if first is not None and math.isfinite(dt) and abs(dt - first[1]) > 0.01 * first[1]:
+                raise SamplingMismatchError(
+                    f"MismatchDataset.from_logs: {where} is sampled every {dt:g} s, {first[0]!r} every {first[1]:g} s: "
+                    "the yaw-rate target is a one-step error, so one data set takes logs of one sampling time "
+                    "(import-log --ts resamples a log)"
+                )
+            steps.setdefault(source, dt)
             prefix = "meas_" if signals == "measured" else "true_"
             if signals == "measured" or np.isfinite(log.frame.get("true_vx", np.full(1, np.nan))).any():
                 plausibility.check_log(log.frame, params, where=where, prefix=prefix)

@@ -148,6 +148,15 @@ TOLERANCE: dict[str, float] = {
 roll of the body; forces and steering: the vehicle parameters of the logged car may differ from those
 given)."""
 
+UNIT_MATCH = math.log(2.0)
+"""A relation explained by a unit must hold within a factor 2 with that unit's factor (tighter than the
+tolerance of the steering and force relations: a steering-wheel angle, 15 x the road-wheel angle, is not
+degrees, 57 x)."""
+
+UNRELATED = 0.5
+"""A relation whose two sides have a cosine below this over six or more windows does not hold at all: a dead
+or stuck sensor, two columns swapped (valid logs measure 0.75 for the steering, 0.97 or more for the rest)."""
+
 DECISIVE = 0.25
 """A relation's fit counts when its standard error is below this fraction of the fitted factor."""
 
@@ -202,6 +211,7 @@ class _Relation:
     k: float = math.nan
     se: float = math.inf
     n: int = 0
+    fit: float = math.nan  # |cosine| between the two sides over the fitted windows (1: they move together)
     ratios: np.ndarray = field(default_factory=lambda: np.zeros(0))
     starts: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
@@ -284,6 +294,7 @@ def _fit(rel: _Relation, y: np.ndarray, X: np.ndarray, thr_y: float, thr_x: floa
             return
         k = float(np.median(q))
         rel.k, rel.se, rel.n = k, 1.4826 * 1.25 * float(np.median(np.abs(q - k))) / math.sqrt(q.size), int(q.size)
+        rel.fit = _cosine(y[sel], X[sel, 0])
         return
     ys, Xs = y[sel], X[sel]
     p = Xs.shape[1]
@@ -304,6 +315,13 @@ def _fit(rel: _Relation, y: np.ndarray, X: np.ndarray, thr_y: float, thr_x: floa
         return
     cov = float(res @ res) / dof * np.linalg.inv(gram)
     rel.k, rel.se, rel.n = float(b[0]), float(math.sqrt(max(cov[0, 0], 0.0))), len(ys)
+    rel.fit = _cosine(ys, Xs @ b)
+
+
+def _cosine(a: np.ndarray, b: np.ndarray) -> float:
+    """|cosine| between two vectors (0 when either is zero)."""
+    na, nb = float(np.sqrt(a @ a)), float(np.sqrt(b @ b))
+    return 0.0 if na == 0.0 or nb == 0.0 else abs(float(a @ b)) / (na * nb)
 
 
 def _relations(S: _Signals, params: VehicleParams) -> list[_Relation]:
@@ -411,7 +429,9 @@ def _explain(rels: list[_Relation], values: Callable[[_Relation], float], candid
         total = 0.0
         for r in rels:
             pred = sum(e * math.log(assign[s][1]) for s, e in r.exps.items() if s in assign)
-            total += max(0.0, abs(values(r) - pred) - r.band) ** 2
+            # a unit must match closely (the factors are 3.6, 9.81, 57.3, 1000 apart), whatever the tolerance
+            band = min(r.band, UNIT_MATCH) if any(s in assign for s in r.exps) else r.band
+            total += max(0.0, abs(values(r) - pred) - band) ** 2
         return total
 
     if excess({}) == 0.0:
@@ -551,13 +571,21 @@ def check_signals(
     _diagnose(rels, S, candidates, where, label, declared, fix, flip)
     used = [r for r in rels if r.decisive]
     _check_ranges(S, params, where, label, declared, fix)
+    for r in rels:
+        if r.n >= 6 and math.isfinite(r.fit) and r.fit < UNRELATED:
+            raise PhysicsMismatchError(
+                f"{where}: {r.text} does not hold: over {r.n} windows its two sides are unrelated (cosine {r.fit:.2f}, "
+                f"allowed >= {UNRELATED:g}); one of {', '.join(label[s] for s in r.exps)} is dead, stuck or another "
+                "signal (a wrong column?)"
+            )
     for r in used:
         f = abs(r.k)
         if not 1.0 / TOLERANCE[r.name] <= f <= TOLERANCE[r.name]:
             raise PhysicsMismatchError(
                 f"{where}: {r.text} is off by a factor {f:.3g} +- {r.se:.2g} over {r.n} windows, which no unit of "
                 f"{', '.join(label[s] for s in r.exps)} explains: allowed 1/{TOLERANCE[r.name]:g} to "
-                f"{TOLERANCE[r.name]:g} (a wrong column, a wrong vehicle, or a sensor fault?)"
+                f"{TOLERANCE[r.name]:g} (a wrong column, a wrong vehicle, or a sensor fault?"
+                f"{' a steering-wheel angle instead of the road-wheel angle?' if r.name == 'steering' else ''})"
             )
     return report
 
@@ -645,7 +673,8 @@ def _check_ranges(S: _Signals, params: VehicleParams, where: str, label: Mapping
     steer = params.limits.steer_max + 0.02
     fmax = 1.5 * params.mass * GRAVITY
     bounds = {s: (lim, why) for s, (lim, why) in RANGES.items()}
-    bounds["delta"] = (steer, f"the car's steer_max {params.limits.steer_max:g} rad + 0.02 rad of sensor error")
+    bounds["delta"] = (steer, f"the car's steer_max {params.limits.steer_max:g} rad + 0.02 rad of sensor error; "
+                              "the road-wheel angle, not the steering-wheel angle")
     for s in ("fx_front", "fx_rear", "fy_front", "fy_rear"):
         bounds[s] = (fmax, f"1.5 m g of a {params.mass:g} kg car")
     for s, (lim, why) in bounds.items():

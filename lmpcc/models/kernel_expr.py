@@ -26,7 +26,8 @@ no selection (no ``active_dims``; the training fast path applies).
 :func:`parse` checks the syntax and the feature names without gpytorch; :func:`build` makes the gpytorch
 kernel (float64). Errors are ``ValueError`` naming the expression, the position and what is allowed;
 parentheses nested deeper than :data:`MAX_DEPTH` are a :class:`KernelDepthError` (the parser, the kernel
-builder and gpytorch's kernel tree all recurse once per level).
+builder and gpytorch's kernel tree all recurse once per level), and more than :data:`MAX_KERNELS` kernels a
+:class:`KernelSizeError`.
 """
 
 from __future__ import annotations
@@ -35,7 +36,8 @@ import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-__all__ = ["KERNEL_NAMES", "MAX_DEPTH", "KernelDepthError", "KernelExpr", "build", "parse"]
+__all__ = ["KERNEL_NAMES", "MAX_DEPTH", "MAX_KERNELS", "KernelDepthError", "KernelExpr", "KernelSizeError", "build",
+           "parse"]
 
 MAX_DEPTH = 32
 """Deepest nesting of parentheses in an expression. A sum of products needs one level; 32 is far beyond any
@@ -45,6 +47,16 @@ builder and gpytorch's nested kernels would otherwise hit with a RecursionError.
 
 class KernelDepthError(ValueError):
     """A kernel expression nests parentheses deeper than :data:`MAX_DEPTH`."""
+
+
+MAX_KERNELS = 64
+"""Most kernels (names) an expression may hold. Each brings its own hyperparameters (an ARD Matern over seven
+features eight of them), so 64 kernels are some 500 hyperparameters on a dictionary of 300 points, more than
+the data identify; an expression of 5,000 summands took seconds to build and hung the fit."""
+
+
+class KernelSizeError(ValueError):
+    """A kernel expression holds more than :data:`MAX_KERNELS` kernels."""
 
 _LEAVES = {"matern12": 0.5, "matern32": 1.5, "matern52": 2.5, "rbf": None, "rq": None, "periodic": None,
            "linear": None, "constant": None}
@@ -88,6 +100,7 @@ class _Parser:
         self.toks = _tokens(text)
         self.i = 0
         self.depth = 0
+        self.kernels = 0
 
     def fail(self, what: str) -> ValueError:
         pos = self.toks[self.i][1] if self.i < len(self.toks) else len(self.text)
@@ -139,6 +152,12 @@ class _Parser:
         name = tok.lower()
         if name not in _LEAVES and not re.fullmatch(r"poly[1-9]", name):
             raise self.fail(f"unknown kernel {tok!r}")
+        self.kernels += 1
+        if self.kernels > MAX_KERNELS:
+            raise KernelSizeError(
+                f"kernel expression {self.text[:60]!r}{'...' if len(self.text) > 60 else ''}: more than {MAX_KERNELS} "
+                f"kernels (the {MAX_KERNELS + 1}th at position {self.toks[self.i][1]}): at most {MAX_KERNELS} allowed"
+            )
         self.i += 1
         feats = None
         if self.peek() == "[":
