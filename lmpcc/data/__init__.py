@@ -1,4 +1,5 @@
-"""lmpcc.data: run-log schema and Parquet I/O (:mod:`lmpcc.data.log`), mismatch targets and data sets."""
+"""lmpcc.data: run-log schema and Parquet I/O (:mod:`lmpcc.data.log`), the physical plausibility of a log
+(:func:`check_log`, :mod:`lmpcc.data.plausibility`), mismatch targets and data sets."""
 
 from lmpcc.data.dataset import PAPER_TEST_RUNS, PAPER_TRAIN_RUNS, MismatchDataset, RunInfo, RunKey
 from lmpcc.data.features import (
@@ -9,6 +10,7 @@ from lmpcc.data.features import (
     features,
     features_from_log,
 )
+from lmpcc.data.plausibility import check_log
 from lmpcc.data.subsample import farthest_point_indices
 from lmpcc.data.targets import TARGET_NAMES, TargetOptions, compute_targets
 
@@ -23,6 +25,7 @@ __all__ = [
     "RunInfo",
     "RunKey",
     "TargetOptions",
+    "check_log",
     "compute_targets",
     "farthest_point_indices",
     "feature_function",

@@ -35,7 +35,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("file", type=Path, help="the vehicle log (.csv or .parquet)")
     p.add_argument("--columns", type=Path, required=True, metavar="MAP",
-                   help="column map (TOML/YAML/JSON): [columns] signal = file column, [units] signal = unit")
+                   help="column map (TOML/YAML/JSON): [columns] signal = file column, [units] signal = unit, "
+                        "[signs] signal = -1 where the logger's axis is reversed")
     p.add_argument("--scenario", default="", help="manoeuvre name recorded in the metadata (e.g. dlc-ca, for --split paper)")
     p.add_argument("--speed", type=float, default=None, help="entry speed [km/h] recorded in the metadata")
     p.add_argument("--ts", type=float, default=0.05, help="controller sampling time to resample to [s] (default 0.05)")

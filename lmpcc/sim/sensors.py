@@ -130,9 +130,9 @@ class SensorParams:
         for name, (limit, unit) in MAX_ERROR.items():
             ch = getattr(self, name)
             config.check_plausible(f"SensorParams.{name}", "sigma", ch.sigma, 0.0, limit, unit=unit,
-                                   why=f"the noise of a {name} sensor; above it the channel carries no signal")
+                                   why=f"the noise of the {name} channel; above it the channel carries no signal")
             config.check_plausible(f"SensorParams.{name}", "bias", ch.bias, -limit, limit, unit=unit,
-                                   why=f"the offset of a {name} sensor")
+                                   why=f"the offset of the {name} channel")
 
     @classmethod
     def noise_free(cls, seed: int = 0) -> SensorParams:
