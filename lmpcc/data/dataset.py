@@ -69,7 +69,7 @@ _META_KEY = b"lmpcc_dataset"
 
 MIN_TRAIN_ROWS = plausibility.MIN_LOG_ROWS
 """Fewest finite targets a channel needs to be fitted: a kernel over seven features has nine or more
-hyperparameters, and a fit on a few rows (a 3-row log was fitted silently) fixes none of them."""
+hyperparameters, and a fit on a few rows fixes none of them."""
 
 
 class DuplicateLogError(ValueError):

@@ -81,7 +81,7 @@ __all__ = [
 MIN_LOG_ROWS = 20
 """Fewest rows a log must have, and fewest with the car moving: one second at the controller's 20 Hz. The
 mismatch targets are one-step errors and the smoother and the plausibility windows need a stretch of
-motion; a log of a few rows carries no manoeuvre and was fitted silently."""
+motion; a log of a few rows carries no manoeuvre, and a fit on it fixes no hyperparameter."""
 
 MIN_DT = 1e-4
 """Shortest median sampling interval [s] (10 kHz): finer than any vehicle data logger (time in s declared
@@ -155,7 +155,8 @@ degrees, 57 x)."""
 
 UNRELATED = 0.5
 """A relation whose two sides have a cosine below this over six or more windows does not hold at all: a dead
-or stuck sensor, two columns swapped (valid logs measure 0.75 for the steering, 0.97 or more for the rest)."""
+or stuck sensor, two columns swapped. Signals that obey a relation move together (a cosine near 1; the
+steady-state steering, the loosest relation, stays well above 0.5 through a lane change)."""
 
 DECISIVE = 0.25
 """A relation's fit counts when its standard error is below this fraction of the fitted factor."""

@@ -52,7 +52,7 @@ class KernelDepthError(ValueError):
 MAX_KERNELS = 64
 """Most kernels (names) an expression may hold. Each brings its own hyperparameters (an ARD Matern over seven
 features eight of them), so 64 kernels are some 500 hyperparameters on a dictionary of 300 points, more than
-the data identify; an expression of 5,000 summands took seconds to build and hung the fit."""
+the data identify; thousands of summands build for seconds and cannot be fitted at all."""
 
 
 class KernelSizeError(ValueError):
