@@ -497,7 +497,7 @@ def test_training_data_is_long_enough_and_counted_once(tmp_path, logs, capsys):
     shutil.copy(logs[0], a)
     for argv in ([str(a), str(a)], [str(folder), str(a)], [str(a), str(tmp_path / "logs" / "." / "a.parquet")]):
         assert main(train + ["--logs", *argv, "--out", str(tmp_path / "m")]) == 0
-        assert "again; used once" in _err(capsys)
+        assert "used once" in _err(capsys)
         assert json.loads((tmp_path / "m" / "summary.json").read_text())["logs"] == [argv[0] if argv[0] != str(folder) else str(a)]
     shutil.copy(logs[0], folder / "b.parquet")  # the same rows under another name
     with pytest.raises(DuplicateLogError, match="holds the same rows as"):

@@ -740,7 +740,8 @@ def collect_logs(paths: Sequence[str | Path]) -> list[Path]:
 
     out, repeats = unique_log_paths(out)  # a log given twice would weigh double in the fit
     for again, first in repeats:
-        print(f"lmpcc: --logs: {str(again)!r} is {str(first)!r} again; used once", file=sys.stderr)
+        what = "given twice" if str(again) == str(first) else f"the file {str(first)!r} again"
+        print(f"lmpcc: --logs: {str(again)!r} is {what}; used once", file=sys.stderr)
     return out
 
 
