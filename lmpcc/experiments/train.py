@@ -638,10 +638,10 @@ def train(dataset: MismatchDataset, spec: TrainSpec, params: VehicleParams, opti
         raise ValueError("train: the data set is empty (no log row has finite features and targets)")
     dicts = dataset.dictionary(spec.n_dict, spec.channels, method=spec.dictionary, seed=spec.seed)
     models, rows, records = {}, {}, {}
+    from lmpcc.data.dataset import MIN_TRAIN_ROWS, TooFewRowsError
+
     for name in spec.channels:
         valid = np.flatnonzero(dataset.valid(name))
-        from lmpcc.data.dataset import MIN_TRAIN_ROWS, TooFewRowsError
-
         if valid.size < MIN_TRAIN_ROWS:
             raise TooFewRowsError(f"train: channel {name!r} has {valid.size} finite target(s); at least "
                                   f"{MIN_TRAIN_ROWS} are needed")
