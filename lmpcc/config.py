@@ -11,6 +11,15 @@ and to come back, so that a run is fully described by the files in its output fo
 
 Validation of values belongs to each dataclass's ``__post_init__``; :func:`check_range` gives those
 checks one error format: ``ValueError("VehicleParams.mass = -3.0 is invalid: allowed range (0, inf) kg")``.
+:func:`check_plausible` is the second tier: a value that is possible in principle but not for the object
+the dataclass describes (a 5 kg passenger car) raises :class:`ImplausibleParameterError` naming the field,
+the value, the range and the reason; :class:`InconsistentParametersError` is for values that are each
+plausible but not together (a track wider than the body). Both are ``ValueError``.
+
+Files are parsed with a nesting limit: no parameter file nests deeper than a few tables, so a file that
+nests deeper than :data:`MAX_NESTING` (or contains itself, or expands through YAML aliases to more than
+:data:`MAX_VALUES` values) is refused with :class:`NestingDepthError` instead of the parser's own
+``RecursionError`` or a hang.
 """
 
 from __future__ import annotations
@@ -26,7 +35,39 @@ from lmpcc.io import atomic_write_text
 
 T = TypeVar("T")
 
-__all__ = ["check_range", "from_dict", "to_dict", "load", "save", "replace"]
+__all__ = [
+    "MAX_NESTING",
+    "MAX_VALUES",
+    "ImplausibleParameterError",
+    "InconsistentParametersError",
+    "NestingDepthError",
+    "check_plausible",
+    "check_range",
+    "from_dict",
+    "load",
+    "load_mapping",
+    "replace",
+    "save",
+    "to_dict",
+]
+
+MAX_NESTING = 32
+"""Deepest nesting of tables and lists a parameter file may have. The deepest lmpcc parameter set nests
+three tables (a plant's vehicle's tyre); 32 leaves room for any hand-written file while staying far below
+the parsers' recursion limit (about 1000), where TOML, YAML and JSON parsers fail with a RecursionError."""
+
+
+class ImplausibleParameterError(ValueError):
+    """A parameter is possible in principle but outside the range of the object it describes (the
+    message names the field, the value, the allowed range and why)."""
+
+
+class InconsistentParametersError(ValueError):
+    """Parameters that are each plausible contradict each other (the message names both and the rule)."""
+
+
+class NestingDepthError(ValueError):
+    """A file or an expression nests deeper than allowed (the message names it, the depth and the limit)."""
 
 
 def check_range(
@@ -62,6 +103,27 @@ def check_range(
         suffix = f" {unit}" if unit else ""
         raise ValueError(
             f"{owner}.{name} = {value!r} is invalid: allowed range {lb}{low:g}, {high:g}{rb}{suffix}"
+        )
+
+
+def check_plausible(
+    owner: str,
+    name: str,
+    value: float,
+    low: float,
+    high: float,
+    *,
+    unit: str = "",
+    why: str,
+) -> None:
+    """Raise :class:`ImplausibleParameterError` unless ``low <= value <= high``; ``why`` names what the
+    range is for ("a passenger car's mass") and ends the message. Call it after :func:`check_range`, so a
+    value that is impossible (negative, NaN) keeps that error."""
+    v = float(value)
+    if not (low <= v <= high):
+        suffix = f" {unit}" if unit else ""
+        raise ImplausibleParameterError(
+            f"{owner}.{name} = {value!r} is implausible: allowed [{low:g}, {high:g}]{suffix} ({why})"
         )
 
 
@@ -170,9 +232,51 @@ def load(cls: type[T], path: str | Path, *, section: str | None = None) -> T:
     return from_dict(cls, data)
 
 
+MAX_VALUES = 100_000
+"""Most values (numbers, strings, tables, lists) a parameter file may expand to. YAML aliases let a few
+lines stand for billions of values (the "billion laughs"), which every later step -- validation, an error
+message that shows the value -- would expand; parameter files hold a few hundred."""
+
+
+def _data_shape(obj: Any) -> tuple[float, float]:
+    """(depth, expanded number of values) of parsed data, without expanding shared parts (YAML aliases)
+    twice; a structure that contains itself has infinite depth. Iterative: the data may be deeper than the
+    recursion limit."""
+    memo: dict[int, tuple[float, float]] = {}
+    active: set[int] = set()
+    stack: list[tuple[Any, bool]] = [(obj, False)]
+    while stack:
+        item, done = stack.pop()
+        if not isinstance(item, (dict, list, tuple)):
+            continue
+        key = id(item)
+        kids = list(item.values()) if isinstance(item, dict) else list(item)
+        if done:
+            active.discard(key)
+            depth, size = 1.0, 1.0
+            for k in kids:
+                d, n = memo.get(id(k), (0.0, 1.0)) if isinstance(k, (dict, list, tuple)) else (0.0, 1.0)
+                depth, size = max(depth, 1.0 + d), size + n
+            memo[key] = (depth, min(size, math.inf))
+            continue
+        if key in memo:
+            continue
+        if key in active:
+            return math.inf, math.inf
+        active.add(key)
+        stack.append((item, True))
+        for k in kids:
+            if isinstance(k, (dict, list, tuple)):
+                if id(k) in active:
+                    return math.inf, math.inf
+                stack.append((k, False))
+    return memo.get(id(obj), (0.0, 1.0))
+
+
 def load_mapping(path: str | Path) -> Any:
     """The parsed content of a TOML, YAML or JSON file; a missing file, text that is not UTF-8 or a syntax
-    error (YAML tags included) is a ValueError naming the file, never a traceback."""
+    error (YAML tags included) is a ValueError naming the file, never a traceback. A file nested deeper
+    than :data:`MAX_NESTING` is a :class:`NestingDepthError`."""
     path = Path(path)
     s = _suffix(path)
     if not path.is_file():
@@ -182,22 +286,43 @@ def load_mapping(path: str | Path) -> Any:
     except UnicodeDecodeError as exc:
         raise ValueError(f"config file {str(path)!r} is not UTF-8 text ({exc.reason})") from None
     try:
-        if s == ".toml":
-            try:
-                import tomllib
-            except ModuleNotFoundError:  # Python 3.10
-                import tomli as tomllib  # type: ignore[no-redef]
-            return tomllib.loads(text)
-        if s in (".yaml", ".yml"):
-            import yaml
-
-            try:
-                return yaml.safe_load(text) or {}
-            except yaml.YAMLError as exc:  # tags, syntax: one line naming the file
-                raise ValueError(str(exc).replace("\n", " ")) from None
-        return json.loads(text)
+        data = _parse(text, s)
+    except RecursionError:
+        raise NestingDepthError(
+            f"config file {str(path)!r} nests too deep to parse: at most {MAX_NESTING} levels allowed"
+        ) from None
     except ValueError as exc:  # TOMLDecodeError and JSONDecodeError are ValueErrors
         raise ValueError(f"config file {str(path)!r} cannot be parsed: {exc}") from None
+    depth, size = _data_shape(data)
+    if depth > MAX_NESTING:
+        what = "contains itself (a YAML alias to an enclosing table)" if math.isinf(depth) else \
+            f"nests {depth:.0f} levels deep"
+        raise NestingDepthError(
+            f"config file {str(path)!r} {what}: at most {MAX_NESTING} levels allowed (parameter files nest a few tables)"
+        )
+    if size > MAX_VALUES:
+        raise NestingDepthError(
+            f"config file {str(path)!r} expands to {size:.3g} values (YAML aliases?): at most {MAX_VALUES} allowed"
+        )
+    return data
+
+
+def _parse(text: str, suffix: str) -> Any:
+    """``text`` parsed by the parser of ``suffix``; syntax errors are ``ValueError``."""
+    if suffix == ".toml":
+        try:
+            import tomllib
+        except ModuleNotFoundError:  # Python 3.10
+            import tomli as tomllib  # type: ignore[no-redef]
+        return tomllib.loads(text)
+    if suffix in (".yaml", ".yml"):
+        import yaml
+
+        try:
+            return yaml.safe_load(text) or {}
+        except yaml.YAMLError as exc:  # tags, syntax: one line naming the file
+            raise ValueError(str(exc).replace("\n", " ")) from None
+    return json.loads(text)
 
 
 def dumps(obj: Any, fmt: str) -> str:

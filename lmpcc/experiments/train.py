@@ -726,10 +726,13 @@ def train(dataset: MismatchDataset, spec: TrainSpec, params: VehicleParams, opti
         raise ValueError("train: the data set is empty (no log row has finite features and targets)")
     dicts = dataset.dictionary(spec.n_dict, spec.channels, method=spec.dictionary, seed=spec.seed)
     models, rows, records = {}, {}, {}
+    from lmpcc.data.dataset import MIN_TRAIN_ROWS, TooFewRowsError
+
     for name in spec.channels:
         valid = np.flatnonzero(dataset.valid(name))
-        if valid.size < 2:
-            raise ValueError(f"train: channel {name!r} has {valid.size} finite target(s); at least 2 are needed")
+        if valid.size < MIN_TRAIN_ROWS:
+            raise TooFewRowsError(f"train: channel {name!r} has {valid.size} finite target(s); at least "
+                                  f"{MIN_TRAIN_ROWS} are needed")
         if spec.model in SPARSE_KINDS:
             idx, inducing = valid, dataset.features[dicts[name]]
         else:
@@ -828,6 +831,12 @@ def collect_logs(paths: Sequence[str | Path]) -> list[Path]:
             raise FileNotFoundError(f"--logs: {str(p)!r} does not exist")
     if not out:
         raise ValueError("--logs: give at least one run log")
+    from lmpcc.data.dataset import unique_log_paths
+
+    out, repeats = unique_log_paths(out)  # a log given twice would weigh double in the fit
+    for again, first in repeats:
+        what = "given twice" if str(again) == str(first) else f"the file {str(first)!r} again"
+        print(f"lmpcc: --logs: {str(again)!r} is {what}; used once", file=sys.stderr)
     return out
 
 
