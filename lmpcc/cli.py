@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
 from typing import Sequence
 
@@ -46,12 +47,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     if getattr(args, "func", None) is None:
         parser.print_help()
         return 2
+    from lmpcc import interrupt
+    from lmpcc.io import DiskFullError
+
     try:
-        return int(args.func(args) or 0)
+        with interrupt.raise_on_signals():
+            return int(args.func(args) or 0)
     except (ValueError, FileNotFoundError) as exc:
         # Bad input reaches the user as one line naming what is wrong, not a traceback.
         print(f"lmpcc {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except DiskFullError as exc:  # the writers left the old files as they were (lmpcc.io)
+        print(f"lmpcc {args.command}: error: {exc.strerror}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM (interrupt.Interrupted), where no loop records it
+        signum = getattr(exc, "signum", int(signal.SIGINT))
+        print(f"lmpcc {args.command}: stopped by {interrupt.signal_name(signum)}; what was being written was "
+              "discarded (the output folder is as it was)", file=sys.stderr)
+        return interrupt.exit_code(signum)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -18,6 +18,11 @@ Usage::
             ...
     code = exit_code()   # 130 after SIGINT, 143 after SIGTERM, 0 without a signal
 
+Commands without such loops (``train``, ``evaluate-models``, ...) stop by an exception instead:
+:func:`raise_on_signals` makes SIGTERM raise :class:`Interrupted` (a ``KeyboardInterrupt``, as SIGINT raises
+by default), so the ``finally`` blocks of the atomic writers run and remove what was half written, and the
+command line turns it into exit 130 / 143 with one line instead of a traceback.
+
 The context nests (inner ones share the outer handlers and flag) and is a no-op outside the main thread
 (signal handlers can only be installed there; such callers see :func:`requested` stay ``None`` unless
 :func:`request` is called). Entering the outermost context clears the flag; leaving it keeps the flag,
@@ -33,7 +38,8 @@ import time
 from collections.abc import Iterator
 from typing import Any
 
-__all__ = ["EXIT_CODES", "FORCE_AFTER", "clear", "exit_code", "request", "requested", "signal_name", "stop_on_signals"]
+__all__ = ["EXIT_CODES", "FORCE_AFTER", "Interrupted", "clear", "exit_code", "raise_on_signals", "request",
+           "requested", "signal_name", "stop_on_signals"]
 
 EXIT_CODES: dict[int, int] = {int(signal.SIGINT): 130, int(signal.SIGTERM): 143}
 """Shell convention: 128 + the signal number."""
@@ -75,6 +81,34 @@ def exit_code(signum: int | None = None) -> int:
     """Process exit code for a stop by ``signum`` (default: the recorded one): 130, 143, 0 for none."""
     s = requested() if signum is None else signum
     return 0 if s is None else EXIT_CODES.get(int(s), 128 + int(s))
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGTERM (or another signal) as an exception: ``signum`` says which (:func:`raise_on_signals`)."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal_name(signum))
+        self.signum = int(signum)
+
+
+def _raise(signum: int, frame: Any) -> None:
+    raise Interrupted(signum)
+
+
+@contextlib.contextmanager
+def raise_on_signals(signals: tuple[int, ...] = (signal.SIGTERM,)) -> Iterator[None]:
+    """Within the block, ``signals`` (default SIGTERM; SIGINT raises ``KeyboardInterrupt`` by itself) raise
+    :class:`Interrupted`. A :func:`stop_on_signals` block inside replaces this with its recording handler for
+    its duration. No-op outside the main thread."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {s: signal.signal(s, _raise) for s in signals}
+    try:
+        yield
+    finally:
+        for s, prev in previous.items():
+            signal.signal(s, prev if prev is not None else signal.SIG_DFL)
 
 
 def _handler(signum: int, frame: Any) -> None:

@@ -5,21 +5,81 @@ target folder, flushed to disk, and renamed over the target (``os.replace`` is a
 that must appear whole (a model directory, a cached run) is built beside its target and renamed into place
 by :func:`atomic_dir`. Files and folders get the permissions of the user's umask (``mkstemp`` alone would
 leave them 0600 / 0700).
+
+A full disk (``ENOSPC``, or a quota: ``EDQUOT``) while writing raises :class:`DiskFullError`, a one-line
+error naming the target, after the temporary file or folder is removed: the target is then exactly as it
+was before the write (the old content, or nothing).
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import math
 import os
 import shutil
+import stat
 import tempfile
 import threading
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
-__all__ = ["atomic_dir", "atomic_path", "atomic_write_text", "atomic_write_bytes", "umask", "write_json"]
+__all__ = ["DiskFullError", "atomic_dir", "atomic_path", "atomic_write_text", "atomic_write_bytes", "disk_full",
+           "file_kind", "plain_json", "umask", "write_json"]
+
+DISK_FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT})
+"""``errno`` values that mean "no room left": the device is full or the user's quota is used up."""
+
+
+class DiskFullError(OSError):
+    """A write ran out of disk space (or quota); the target was left as it was.
+
+    An ``OSError`` (its ``errno`` is the original ``ENOSPC`` / ``EDQUOT``) whose message names the target and
+    says that nothing was replaced, so the command line can print it as one line instead of a traceback.
+    """
+
+
+def disk_full(exc: BaseException, target: str | Path, what: str = "") -> DiskFullError | None:
+    """The :class:`DiskFullError` for ``exc`` when it is a full-disk ``OSError`` (else None): ``target`` is
+    the file or folder that was being written, ``what`` an optional note on what is left."""
+    if isinstance(exc, DiskFullError):
+        return exc
+    if not isinstance(exc, OSError) or exc.errno not in DISK_FULL_ERRNOS:
+        return None
+    reason = "the disk is full" if exc.errno == errno.ENOSPC else "the disk quota is exceeded"
+    left = what or f"{str(target)!r} is as it was before"
+    err = DiskFullError(exc.errno, f"{reason} while writing {str(target)!r}; nothing was replaced: {left}")
+    err.filename = str(target)
+    return err
+
+
+_KINDS = ((stat.S_ISDIR, "a folder"), (stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISCHR, "a character device"),
+          (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
+
+
+def file_kind(path: str | Path) -> str:
+    """``"file"`` for a regular file (also through symlinks), ``"missing"`` when nothing is there, else what
+    it is, for messages: ``"a FIFO (named pipe)"``, ``"a character device (a symlink to /dev/zero)"``,
+    ``"a folder"``, ``"a broken symlink to X"``, ...
+
+    Why: ``Path.is_file()`` is False for a FIFO or a link to ``/dev/zero``, so "does not exist" would be
+    reported for a file that is there, and opening such a file to read it blocks or never ends."""
+    path = Path(path)
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        if os.path.islink(path):
+            return f"a broken symlink to {os.readlink(path)!r}"
+        return "missing"
+    except OSError as exc:
+        return f"unreadable ({exc.strerror})"
+    if stat.S_ISREG(st.st_mode):
+        return "file"
+    kind = next((name for test, name in _KINDS if test(st.st_mode)), "not a regular file")
+    if os.path.islink(path):
+        kind += f" (a symlink to {os.path.realpath(path)!r})"
+    return kind
 
 
 _umask_lock = threading.Lock()
@@ -53,22 +113,36 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
             os.fsync(fh.fileno())
         os.chmod(tmp, 0o666 & ~umask())
         os.replace(tmp, path)
+    except OSError as exc:
+        full = disk_full(exc, path)
+        if full is None:
+            raise
+        raise full from exc
     finally:
         if tmp.exists():
             tmp.unlink()
 
 
 @contextlib.contextmanager
-def atomic_dir(path: str | Path) -> Iterator[Path]:
+def atomic_dir(path: str | Path, *, replace_if: Callable[[Path], bool] | None = None) -> Iterator[Path]:
     """Yield a fresh temporary folder beside ``path``; on success it replaces ``path`` as a whole.
 
     Whatever ``path`` held before is gone afterwards (no stale files of an earlier version); on error the
     temporary folder is removed and ``path`` is left as it was. The swap is two renames (old folder
     aside, new one in), so a crash between them leaves the old content in ``.<name>.old.*`` beside it.
+    ``replace_if(path)`` (checked before the swap, when ``path`` exists and is not empty) says whether the
+    old folder is one the caller may replace; when it says no, :class:`FileExistsError` is raised and
+    ``path`` is kept: a folder of someone else's files is never deleted by a swap.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    try:
+        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    except OSError as exc:
+        full = disk_full(exc, path)
+        if full is None:
+            raise
+        raise full from exc
     try:
         yield tmp
         os.chmod(tmp, 0o777 & ~umask())
@@ -76,11 +150,18 @@ def atomic_dir(path: str | Path) -> Iterator[Path]:
         if path.exists() or path.is_symlink():
             if not path.is_dir() or path.is_symlink():
                 raise FileExistsError(f"{str(path)!r} exists and is not a folder")
+            if replace_if is not None and any(path.iterdir()) and not replace_if(path):
+                raise FileExistsError(f"{str(path)!r} holds files that were not written here; it was not replaced")
             old = Path(tempfile.mkdtemp(prefix=f".{path.name}.old.", dir=path.parent))
             os.replace(path, old / path.name)
         os.replace(tmp, path)
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
+    except OSError as exc:
+        full = disk_full(exc, path)
+        if full is None:
+            raise
+        raise full from exc
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
@@ -125,7 +206,12 @@ def _finite(obj: Any) -> Any:
     return obj
 
 
+def plain_json(data: Any, *, default: Callable[[Any], Any] | None = None) -> Any:
+    """``data`` exactly as :func:`write_json` stores it and ``json.load`` reads it back (tuples as lists,
+    numpy scalars as numbers, non-finite floats as None): for comparing a file with what was written."""
+    return _finite(json.loads(json.dumps(data, default=default or _json_default)))
+
+
 def write_json(path: str | Path, data: Any, *, default: Callable[[Any], Any] | None = None) -> Path:
     """Write ``data`` as indented JSON atomically; non-finite floats become ``null``."""
-    plain = json.loads(json.dumps(data, default=default or _json_default))
-    return atomic_write_text(path, json.dumps(_finite(plain), indent=2) + "\n")
+    return atomic_write_text(path, json.dumps(plain_json(data, default=default), indent=2) + "\n")

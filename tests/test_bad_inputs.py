@@ -364,8 +364,9 @@ def test_retraining_replaces_the_model_folder_as_a_whole(tmp_path, logs):
     out = tmp_path / "m"
     assert main(["train", "--logs", str(logs[0]), "--model", "gp", "--n-dict", "10", "--max-iter", "2",
                  "--channels", "dfy_front", "dr", "--no-progress", "--out", str(out)]) == 0
-    (out / "evaluation").mkdir()
-    (out / "evaluation" / "summary.json").write_text("{}")
+    # the old model's evaluation (evaluate-models' default place) describes the old model: it goes with it
+    assert main(["evaluate-models", "--model", str(out), "--logs", str(logs[1]), "--no-figures"]) == 0
+    assert (out / "evaluation" / "summary.json").exists()
     assert (out / "dfy_front.posterior.json").exists()
     assert main(["train", "--logs", str(logs[0]), "--model", "gp", "--n-dict", "10", "--max-iter", "2",
                  "--channels", "dr", "--no-progress", "--out", str(out)]) == 0

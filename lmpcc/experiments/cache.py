@@ -172,10 +172,12 @@ class RunCache:
         return result if isinstance(result, dict) else None
 
     def put(self, spec: Any, output: TaskOutput, key: str | None = None) -> Path:
-        """Store ``output`` as the complete run of ``spec`` (the folder replaced as a whole)."""
+        """Store ``output`` as the complete run of ``spec`` (the folder replaced as a whole). A folder at that
+        place that is not a run folder (no ``spec.json``: not written here) is kept and ``FileExistsError``
+        raised: the cache never deletes what it did not write."""
         key = key or self.key(spec)
         folder = self.folder(spec, key)
-        with atomic_dir(folder) as tmp:
+        with atomic_dir(folder, replace_if=lambda p: (p / SPEC_FILE).is_file()) as tmp:
             for name, data in output.files.items():
                 rel = Path(name)
                 if rel.is_absolute() or ".." in rel.parts or name in (SPEC_FILE, RESULT_FILE):

@@ -18,7 +18,9 @@ paper`` take as it is:
 - ``summary.json``: ``command``, ``plant``, ``vehicle`` (name or null), ``controller``, ``solver``, ``estimator``, ``sensors`` (the
   sensor settings), ``seeds``, ``runs`` (per run ``scenario``, ``speed_kmh``, ``seed``, ``folder``,
   ``status``, ``passed``, ``reason``, ``state_estimate`` (estimator error against the plant) and
-  ``n_steps``, ``cached``), ``complete`` (false when stopped by a signal), ``wall_time`` [s].
+  ``n_steps``, ``cached``), ``complete`` (false when stopped by a signal or when runs could not run),
+  ``n_complete`` (runs with a result), ``stopped`` (the signal or why runs could not run; null),
+  ``wall_time`` [s], ``files`` (``["summary.json"]``: what it wrote at the folder's top).
 
 Default manoeuvres (:data:`PAPER_RUNS`): the paper's training set (DLC 55 and 80 km/h, DLC-CA 55 km/h) and
 test set (DLC 60 km/h, DLC-CA 60 km/h).
@@ -122,7 +124,7 @@ def collect(
     solver, sensors, estimator; its scenario, speed and seed are replaced) and write the data folder
     ``out`` (module docstring). Returns the summary."""
     from lmpcc.experiments.cache import RunCache
-    from lmpcc.experiments.checks import check_output_dir
+    from lmpcc.experiments.output import OutputFolder
     from lmpcc.experiments.runner import Runner
     from lmpcc.experiments.simulate import simulate_task
 
@@ -132,17 +134,27 @@ def collect(
         raise ValueError(f"--seeds = {seeds!r} is invalid: expected integers >= 0")
     if jobs is not None and jobs < 1:
         raise ValueError(f"--jobs = {jobs!r} is invalid: must be >= 1")
-    from lmpcc.sim.vehicles import vehicle_label
 
     out = Path(out)
-    check_output_dir(out)
     specs = [replace(base, scenario=k.scenario, speed_kmh=k.speed_kmh, seed=s) for k in runs for s in seeds]
     wall0 = time.perf_counter()
     runner = Runner(RunCache(out, layout=_layout), jobs=int(jobs or os.cpu_count() or 1), scheduler=scheduler,
                     force=force, progress=progress, desc="collect", log=log)
-    with runner:
-        records = runner.run(specs, simulate_task)
+    # the folder is checked (a summary.json there must be a collection's) and locked before any run
+    with OutputFolder(out, "collect", whole=False):
+        with runner:
+            records = runner.run(specs, simulate_task)
+        return _summary(out, base, seeds, records, runner, wall0)
+
+
+def _summary(out: Path, base: SimulationSpec, seeds: list[int], records: list[Any], runner: Any,
+             wall0: float) -> dict[str, Any]:
+    """The collection's summary.json (module docstring), written to ``out``."""
+    from lmpcc import interrupt
+    from lmpcc.sim.vehicles import vehicle_label
+
     rows = [_row(rec, out) for rec in records]
+    stopped = interrupt.signal_name(runner.interrupted) or runner.lost
     summary = {
         "command": "collect",
         "plant": base.plant,
@@ -154,7 +166,10 @@ def collect(
         "seeds": seeds,
         "runs": rows,
         "complete": all(r["status"] not in ("interrupted", "not_run") for r in rows),
+        "n_complete": sum(1 for rec in records if rec.complete),
+        "stopped": stopped,
         "wall_time": time.perf_counter() - wall0,
+        "files": ["summary.json"],
     }
     write_json(out / "summary.json", summary)
     return summary
@@ -217,6 +232,7 @@ def run(args: argparse.Namespace) -> int:
         codegen=args.codegen,
         max_failures=COLLECT_MAX_FAILURES if args.max_failures is None else args.max_failures,
         vehicle=vehicle_from_args(args),
+        time_budget_ms=args.time_budget,
     )
     if args.detection_range is not None:
         base = replace(base, scenario="dlc-ca", detection_range=args.detection_range)
@@ -231,7 +247,10 @@ def run(args: argparse.Namespace) -> int:
                           scheduler=args.scheduler, force=args.force, progress=not args.no_progress,
                           log=lambda text: print(f"lmpcc collect: {text}", file=sys.stderr, flush=True))
     print(format_table(summary))
-    print(f"lmpcc collect: wrote {args.out} ({len(summary['runs'])} runs) in {summary['wall_time']:.0f} s")
-    if not summary["complete"]:
-        return interrupt.exit_code() or 130
-    return 0
+    n, done = len(summary["runs"]), summary["n_complete"]
+    if summary["complete"]:
+        print(f"lmpcc collect: wrote {args.out} ({n} runs) in {summary['wall_time']:.0f} s")
+        return 0
+    print(f"lmpcc collect: INCOMPLETE: {done} of {n} runs complete in {args.out} ({summary['stopped']}); "
+          "rerun the same command to continue", file=sys.stderr)
+    return interrupt.exit_code() or 1

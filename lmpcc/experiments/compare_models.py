@@ -720,8 +720,19 @@ def compare_models(
 
     ``settings`` are :class:`CompareSettings` fields (``mu``, ``ay_levels``, ``hold_time``, ...).
     Returns the summary (the content of ``summary.json``) with the printed tables under ``"report"``.
-    ``out=None`` writes nothing.
+    ``out=None`` writes nothing. ``out`` is checked and locked before the comparison and replaced as a whole
+    (:class:`lmpcc.experiments.output.OutputFolder`): it must be new, empty or an earlier comparison's.
     """
+    if out is None:
+        return _compare_models(speed, plants, None, progress, settings)
+    from lmpcc.experiments.output import OutputFolder
+
+    with OutputFolder(out, "compare-models") as folder:
+        return _compare_models(speed, plants, folder, progress, settings)
+
+
+def _compare_models(speed: float, plants: Sequence[str], folder: Any, progress: bool,
+                    settings: dict[str, Any]) -> dict[str, Any]:
     s = CompareSettings(speed=float(speed), **settings)
     plants = tuple(plants)
     if not plants:
@@ -737,14 +748,15 @@ def compare_models(
         "mu": s.mu,
         "tyre": s.tyre,
         "settings": asdict(s),
-        "figure": FIGURE_NAME if out is not None else None,
+        "figure": FIGURE_NAME if folder is not None else None,
         "plants": {n: {k: v for k, v in r.items() if not k.startswith("_")} for n, r in results.items()},
     }
     summary["report"] = format_report(summary)
-    if out is not None:
-        out = Path(out)
-        _figure(results, s, out / FIGURE_NAME)
-        write_json(out / "summary.json", summary)
+    if folder is not None:
+        summary["files"] = [FIGURE_NAME, "summary.json"]
+        with folder.replace() as tmp:  # the old comparison's files are replaced together, or not at all
+            _figure(results, s, tmp / FIGURE_NAME)
+            write_json(tmp / "summary.json", summary)
     return summary
 
 
@@ -777,9 +789,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     check_range("compare-models", "speed", args.speed, 10.0, 200.0, high_open=False, unit="km/h")
     plants = PLANTS if args.plant == "all" else (args.plant,)
-    from lmpcc.experiments.checks import check_output_dir
-
-    check_output_dir(args.out)
     summary = compare_models(
         args.speed / 3.6, plants, args.out, progress=not args.no_progress, mu=args.mu, tyre=args.tyre,
         ay_step_g=args.ay_step, hold_time=args.hold_time,

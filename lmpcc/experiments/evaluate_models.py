@@ -31,7 +31,10 @@ mismatch and the predicted mean with its 2 sigma band over time.
 
 ``summary.json`` (in ``--out``, default ``<model>/evaluation``) holds ``command``, ``model_dir``, ``model``,
 ``kernel``, ``logs``, ``split``, ``signals``, ``state``, ``dataset`` (:meth:`MismatchDataset.summary`),
-``channels.<name>`` with the keys above, ``channel_order``, ``figures`` and ``wall_time`` [s].
+``channels.<name>`` with the keys above, ``channel_order``, ``figures``, ``files`` and ``wall_time`` [s].
+The folder is replaced as a whole and must be new, empty or an earlier evaluation's
+(:class:`lmpcc.experiments.output.OutputFolder`); logs that record another vehicle than the model's are
+refused.
 """
 
 from __future__ import annotations
@@ -239,20 +242,50 @@ def register(subparsers: Any) -> None:
     p.set_defaults(func=run)
 
 
+def check_logs_vehicle(model: MismatchModel, paths: list[Path]) -> None:
+    """Refuse logs that record another nominal vehicle than the model's: a model is the mismatch of one car's
+    nominal model, and its features and targets on another car's logs mean nothing (``train`` and
+    ``simulate`` refuse the same). Logs that record no vehicle (imported ones) are taken as they are."""
+    from lmpcc import config
+    from lmpcc.data.log import read_log_metadata
+    from lmpcc.experiments.learned_mpcc import _first_difference
+
+    mine = config.to_dict(model.params)
+    for path in paths:
+        data = read_log_metadata(path).get("vehicle_params")
+        if data is None:
+            continue
+        diff = _first_difference(mine, data, "params")
+        if diff is not None:
+            key, have, logged = diff
+            raise ValueError(
+                f"--logs: {str(path)!r} records another vehicle than the model: {key} = {logged!r} in the log, "
+                f"{have!r} in the model; evaluate a model on logs of the car it was trained for")
+
+
 def run(args: argparse.Namespace) -> int:
-    from lmpcc.experiments.checks import check_input_dir, check_output_dir
+    from lmpcc.experiments.checks import check_input_dir
+    from lmpcc.experiments.output import OutputFolder
+    from lmpcc.experiments.train import collect_logs
 
     wall0 = time.perf_counter()
     check_input_dir(args.model, "--model")
     model = MismatchModel.load(args.model)
     out = Path(args.out) if args.out else Path(args.model) / "evaluation"
-    check_output_dir(out)
+    paths = collect_logs(args.logs)
+    check_logs_vehicle(model, paths)
+    with OutputFolder(out, "evaluate-models") as folder:
+        return _run(args, model, paths, folder, out, wall0)
+
+
+def _run(args: argparse.Namespace, model: MismatchModel, paths: list[Path], folder: Any, out: Path,
+         wall0: float) -> int:
     options = dataclasses.replace(model.target_options, state=args.state)
-    ds, paths = load_dataset(args, model.params, model.feature_spec, options, "test")
+    ds, paths = load_dataset(args, model.params, model.feature_spec, options, "test", paths)
     truth = None
     if args.signals == "measured" and np.isfinite(ds.true_targets).any():
         truth_args = argparse.Namespace(**{**vars(args), "signals": "true"})
-        truth, _ = load_dataset(truth_args, model.params, model.feature_spec, options, "test")
+        truth, _ = load_dataset(truth_args, model.params, model.feature_spec, options, "test", paths)
     metrics = evaluate(model, ds, truth)
     print(f"lmpcc evaluate-models: {model.spec.model} ({model.spec.kernel}) from {args.model} on {len(ds)} rows "
           f"of {len(set(ds.run.tolist()))} run(s) ({args.signals} signals)")
@@ -262,8 +295,16 @@ def run(args: argparse.Namespace) -> int:
         print("at the plant's true state (the learned function, without the estimate's error): " + ", ".join(
             f"{c} {_fmt(v['rms_nominal'], '.4g')} -> {_fmt(v['rmse'], '.4g')} ({_fmt(v['reduction_pct'], '.1f')} %)"
             for c, v in at_truth.items()))
-    figures = [] if args.no_figures else plot_runs(model, ds, out)
-    write_json(out / "summary.json", {
+    with folder.replace() as tmp:  # the old evaluation's files are replaced together, or not at all
+        figures = [] if args.no_figures else plot_runs(model, ds, tmp)
+        _write_summary(tmp, args, model, paths, ds, figures, metrics, wall0)
+    print(f"lmpcc evaluate-models: wrote {out / 'summary.json'}")
+    return 0
+
+
+def _write_summary(tmp: Path, args: argparse.Namespace, model: MismatchModel, paths: list[Path], ds: Any,
+                   figures: list[str], metrics: dict[str, Any], wall0: float) -> None:
+    write_json(tmp / "summary.json", {
         "command": "evaluate-models",
         "model_dir": str(args.model),
         "model": model.spec.model,
@@ -277,6 +318,5 @@ def run(args: argparse.Namespace) -> int:
         "channels": metrics,
         "channel_order": [c for c in TARGET_NAMES if c in metrics],
         "wall_time": time.perf_counter() - wall0,
+        "files": ["summary.json", *figures],
     })
-    print(f"lmpcc evaluate-models: wrote {out / 'summary.json'}")
-    return 0

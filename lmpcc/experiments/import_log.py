@@ -8,7 +8,8 @@ The minimal column set, the units accepted and the checks are in :mod:`lmpcc.dat
 ``--out``: ``log.parquet`` (the :mod:`lmpcc.data.log` schema; plant-truth and controller columns NaN,
 ``est_*`` from the causal estimator) and ``summary.json`` with ``command``, ``source``, ``columns``,
 ``units``, ``n_rows``, ``duration`` [s], ``ts`` [s], ``resampled_from_dt`` [s] (null when the log was
-already at ``ts``), ``scenario``, ``speed_kmh``.
+already at ``ts``), ``scenario``, ``speed_kmh``, ``files``. The folder is replaced as a whole and must be
+new, empty or an earlier ``import-log``'s (:class:`lmpcc.experiments.output.OutputFolder`).
 """
 
 from __future__ import annotations
@@ -41,15 +42,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.out.exists() and not args.out.is_dir():
-        raise ValueError(f"--out {str(args.out)!r} is invalid: it is a file, expected a folder")
+    from lmpcc.experiments.output import OutputFolder
+
     if args.max_nan_run < 0:
         raise ValueError(f"--max-nan-run = {args.max_nan_run!r} is invalid: must be >= 0")
+    with OutputFolder(args.out, "import-log") as folder:
+        return _run(args, folder)
+
+
+def _run(args: argparse.Namespace, folder: object) -> int:
     columns, units = load_column_map(args.columns)
     meta = {"scenario": args.scenario, "speed_kmh": args.speed}
     log = import_log(args.file, columns, units, ts=args.ts, max_nan_run=args.max_nan_run, metadata=meta)
-    args.out.mkdir(parents=True, exist_ok=True)
-    write_log(args.out / "log.parquet", log.frame, log.metadata)
     t = log.frame["t"].to_numpy()
     summary = {
         "command": "import-log",
@@ -62,8 +66,11 @@ def run(args: argparse.Namespace) -> int:
         "resampled_from_dt": log.metadata.get("resampled_from_dt"),
         "scenario": args.scenario,
         "speed_kmh": args.speed,
+        "files": ["log.parquet", "summary.json"],
     }
-    write_summary(args.out / "summary.json", summary)
+    with folder.replace() as tmp:  # type: ignore[attr-defined]
+        write_log(tmp / "log.parquet", log.frame, log.metadata)
+        write_summary(tmp / "summary.json", summary)
     src_dt = summary["resampled_from_dt"]
     note = "" if src_dt is None else f", resampled from {src_dt:.4g} s"
     print(f"lmpcc import-log: {len(log.frame)} rows ({summary['duration']:.2f} s at {args.ts:g} s{note}) "

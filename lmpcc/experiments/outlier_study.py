@@ -22,7 +22,8 @@ per model, the nominal model's RMS dashed), a table on stdout, and ``summary.jso
 per rate and model ``rate``, ``model``, ``channels.<name>`` (the metrics of ``evaluate-models``: ``rmse_true``,
 ``rms_nominal_true``, ``reduction_true_pct``, ``rmse``, ``mpld``, ``coverage_2sigma``, ``fit``, ...);
 ``rise``: per model and channel the true-mismatch RMS at the highest rate minus the one at the lowest;
-``wall_time`` [s].
+``files``; ``wall_time`` [s]. The folder is replaced as a whole and must be new, empty or an earlier
+``outlier-study``'s (:class:`lmpcc.experiments.output.OutputFolder`).
 """
 
 from __future__ import annotations
@@ -186,20 +187,26 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.out.exists() and not args.out.is_dir():
-        raise ValueError(f"--out {str(args.out)!r} is invalid: it is a file, expected a folder")
+    from lmpcc.experiments.output import OutputFolder
+
     rates = _parse_rates(args.rates)
+    with OutputFolder(args.out, "outlier-study") as folder:
+        return _run(args, rates, folder)
+
+
+def _run(args: argparse.Namespace, rates: list[float], folder: Any) -> int:
     paths = collect_logs(args.logs)
     logs = [read_log(p) for p in paths]
     wall0 = time.perf_counter()
     print(f"lmpcc outlier-study: {len(logs)} logs, rates {[round(100 * r) for r in rates]} %, models {args.models}")
     summary = outlier_study(logs, [str(p) for p in paths], rates=rates, models=args.models, seed=args.seed,
                             init=args.init, n_dict=args.n_dict, max_iter=args.max_iter)
-    args.out.mkdir(parents=True, exist_ok=True)
-    plot(summary, args.out / "outliers.png")
     summary = {"command": "outlier-study", "logs": [str(p) for p in paths], **summary,
-               "figure": "outliers.png", "wall_time": time.perf_counter() - wall0}
-    write_json(args.out / "summary.json", summary)
+               "figure": "outliers.png", "files": ["outliers.png", "summary.json"],
+               "wall_time": time.perf_counter() - wall0}
+    with folder.replace() as tmp:  # the old study's files are replaced together, or not at all
+        plot(summary, tmp / "outliers.png")
+        write_json(tmp / "summary.json", summary)
     print(format_table(summary))
     for kind, rise in summary["rise"].items():
         print(f"  rise {kind}: " + ", ".join(f"{c} {v:+.4g}" for c, v in rise.items()))

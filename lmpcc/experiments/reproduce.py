@@ -154,6 +154,9 @@ class StudySettings:
         vehicle: the car (:attr:`lmpcc.experiments.simulate.SimulationSpec.vehicle`): None (the plant's own),
             a name of :data:`lmpcc.sim.vehicles.VEHICLES` or :class:`VehicleParams`. ``bmw320i`` on the
             high-fidelity plant trains models that fit the commonroad plant's controller (the transfer study).
+        t_max: simulated-time limit of every run [s] (:attr:`SimulationSpec.t_max`); None: each run drives the
+            whole course. A few seconds make a smoke test of the pipeline (every stage and output in about a
+            minute) whose numbers mean nothing: the runs end in ``timeout`` on the run-up.
     """
 
     plant: str = "highfidelity"
@@ -170,6 +173,7 @@ class StudySettings:
     stp_min_deg_free: float = 2.0
     stp_init: str = "gp"
     vehicle: Any = None
+    t_max: float | None = None
 
     def __post_init__(self) -> None:
         o = type(self).__name__
@@ -200,6 +204,8 @@ class StudySettings:
             raise ValueError(f"{o}.max_iter = {self.max_iter!r} is invalid: expected an integer in [1, 10000]")
         if self.detection_range is not None:
             check_range(o, "detection_range", self.detection_range, 0.0, 1e4, unit="m")
+        if self.t_max is not None:
+            check_range(o, "t_max", self.t_max, 0.0, 1e4, unit="s")
         check_range(o, "stp_min_deg_free", self.stp_min_deg_free, 2.0, 1e3, low_open=False)
         from lmpcc.experiments.train import INITS
 
@@ -232,6 +238,7 @@ def sim_spec(label: str, scenario: str, speed_kmh: float, seed: int, settings: S
         solver=settings.solver,
         detection_range=settings.detection_range if scenario == "dlc-ca" else None,
         estimator=settings.estimator,
+        t_max=settings.t_max,
         **controller_fields(label, models),
     )
 
@@ -286,7 +293,8 @@ def _collect_stage(study: Study) -> StageResult:
     # The study collects at sensor seed 0, where the baseline's DLC 80 km/h run reaches the end with the
     # solver's default failure limit; `lmpcc collect`'s higher limit (COLLECT_MAX_FAILURES) would give the
     # same logs under another cache key and invalidate every study cached before it.
-    base = SimulationSpec(plant=s.plant, solver=s.collect_solver, estimator=s.estimator, vehicle=s.vehicle)
+    base = SimulationSpec(plant=s.plant, solver=s.collect_solver, estimator=s.estimator, vehicle=s.vehicle,
+                          t_max=s.t_max)
     specs = [dataclasses.replace(base, scenario=k.scenario, speed_kmh=k.speed_kmh, seed=0) for k in runs]
     work = study.runs / "collect"
 
@@ -351,6 +359,8 @@ def _key_extras(s: StudySettings) -> dict[str, Any]:
     from lmpcc.control.params import RTI_REVISION
 
     out: dict[str, Any] = {} if s.vehicle is None else {"vehicle": s.vehicle}
+    if s.t_max is not None:
+        out["t_max"] = s.t_max
     if "rti" in (s.solver, s.collect_solver):
         out["rti_revision"] = RTI_REVISION
     return out
@@ -474,6 +484,7 @@ def _sweep_stage(study: Study, label: str, deps: Mapping[str, StageResult]) -> S
 
     def fn(folder: Path) -> dict[str, Any]:
         summary = run_sweep(SCENARIOS, speeds=s.sweep_speeds_kmh, plant=s.plant, vehicle=s.vehicle, bisect=True,
+                            t_max=s.t_max,
                             resolution=s.resolution_kmh, jobs=study.jobs, seed=list(s.seeds), solver=s.solver,
                             detection_range=s.detection_range, estimator=s.estimator, out=work, progress=False,
                             scheduler=study.scheduler, log=study.log, **kwargs)
@@ -558,6 +569,14 @@ class _Progress:
             self.bar.close()
 
 
+def stage_names(models_from: str | Path | None = None) -> tuple[str, ...]:
+    """The names of the study's stages (what ``--redo`` takes, besides ``*``): with ``--models`` the models
+    are imported (``import-gp``, ``import-stp``) instead of trained (``train-gp``, ``train-stp``)."""
+    get = "import" if models_from is not None else "train"
+    return ("collect", *(f"{get}-{k}" for k in MODELS), *(f"evaluate-{k}" for k in MODELS),
+            *(f"sweep-{label}" for label in CONTROLLERS + (BOUND,)), "closed-loop")
+
+
 def reproduce(
     out: str | Path,
     settings: StudySettings = FULL,
@@ -574,21 +593,40 @@ def reproduce(
 
     ``stop_after="evaluate"`` runs only collect, train (or import) and evaluate and returns
     ``{"complete": False, "stopped_after": "evaluate", "stages", "evaluation"}`` without writing the outputs:
-    for looking at a changed model setting before the closed-loop stages."""
+    for looking at a changed model setting before the closed-loop stages.
+
+    Checked before any stage runs: ``jobs`` (an integer >= 1, None: all cores), ``redo`` (names of
+    :func:`stage_names` or ``*``), ``models_from`` (a folder), and ``out``: its outputs (summary.json,
+    results.md, ...) must be a study's, and no other process may be writing it
+    (:class:`lmpcc.experiments.output.OutputFolder`)."""
     if stop_after not in (None, "evaluate"):
         raise ValueError(f"stop_after = {stop_after!r} is invalid: allowed None, 'evaluate'")
-    from lmpcc import interrupt
-    from lmpcc.experiments.checks import check_output_dir
-    from lmpcc.io import write_json
-
-    wall0 = time.perf_counter()
-    out = check_output_dir(Path(out))
-    jobs = int(jobs or os.cpu_count() or 1)
-    if jobs < 1:
-        raise ValueError(f"--jobs = {jobs!r} is invalid: expected an integer >= 1")
+    if jobs is not None and (isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1):
+        raise ValueError(f"--jobs = {jobs!r} is invalid: expected an integer >= 1 (default: all cores)")
+    allowed = stage_names(models_from)
+    unknown = [r for r in redo if r != "*" and r not in allowed]
+    if unknown:
+        also = (" (with --models the models are imported: import-gp, import-stp)"
+                if any(r.startswith("train-") for r in unknown) and models_from is not None else "")
+        raise ValueError(f"--redo {unknown[0]!r} is invalid: allowed {', '.join(allowed)} or '*'{also}")
     models_path = Path(models_from) if models_from is not None else None
     if models_path is not None and not models_path.is_dir():
         raise FileNotFoundError(f"--models = {str(models_path)!r} is not a folder")
+    from lmpcc.experiments.output import OutputFolder
+
+    with OutputFolder(out, "reproduce", whole=False) as folder:
+        return _reproduce(folder.path, settings, quick=quick, models_path=models_path,
+                          jobs=int(jobs or os.cpu_count() or 1), scheduler=scheduler, redo=redo, progress=progress,
+                          stop_after=stop_after)
+
+
+def _reproduce(out: Path, settings: StudySettings, *, quick: bool, models_path: Path | None, jobs: int,
+               scheduler: str | None, redo: Sequence[str], progress: bool, stop_after: str | None) -> dict[str, Any]:
+    """:func:`reproduce` after its checks."""
+    from lmpcc import interrupt
+    from lmpcc.io import write_json
+
+    wall0 = time.perf_counter()
     available = lmpcc_available()
     labels = [c for c in CONTROLLERS if c == "mpcc" or available]
     n_stages = 1 + 2 * len(MODELS) + len(labels) + 1 + 1
@@ -692,6 +730,9 @@ def settings_from_args(args: argparse.Namespace) -> StudySettings:
         from lmpcc.experiments.simulate import vehicle_from_args
 
         changes["vehicle"] = vehicle_from_args(args)
+    for name in ("t_max", "n_dict", "max_iter"):
+        if getattr(args, name, None) is not None:
+            changes[name] = getattr(args, name)
     return dataclasses.replace(base, **changes)
 
 
@@ -724,6 +765,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="the sweeps' speed grid in km/h, e.g. 60:75:5 or 60,65,70 (default 60:75:5; --quick: 55,65)")
     p.add_argument("--resolution", type=float, default=None, metavar="KMH",
                    help="bisection resolution of the sweeps in km/h (default 1; --quick: 5)")
+    p.add_argument("--n-dict", type=int, default=None, metavar="N",
+                   help="dictionary points per channel of the GP and the STP (default 300)")
+    p.add_argument("--max-iter", type=int, default=None, metavar="N",
+                   help="optimiser iterations of the model fits (default 100)")
+    p.add_argument("--t-max", type=float, default=None, metavar="S",
+                   help="end every run after S simulated seconds: a smoke test of the whole pipeline in about a "
+                        "minute (e.g. --quick --speeds 65 --t-max 2 --n-dict 20 --max-iter 5); its numbers mean "
+                        "nothing (default: each run drives the whole course)")
     p.add_argument("--jobs", type=int, default=None, help="local worker processes (default: all cores)")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="run the closed-loop runs on an existing Dask cluster (tcp://HOST:8786)")
@@ -742,7 +791,7 @@ def run(args: argparse.Namespace) -> int:
                         scheduler=args.scheduler, redo=args.redo, progress=not args.no_progress)
     if not summary["complete"]:
         print(f"lmpcc reproduce: stopped ({summary['reason']}); rerun the same command to resume", file=sys.stderr)
-        return interrupt.exit_code() or 130
+        return interrupt.exit_code() or 1  # not a signal: a stage could not complete (a lost cluster)
     print((args.out / "results.md").read_text())
     print(f"lmpcc reproduce: wrote {args.out} in {summary['wall_time']:.0f} s")
     return 0

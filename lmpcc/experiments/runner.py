@@ -23,11 +23,21 @@ spec key is not redone (``force=True`` redoes it). The others run
 Results and files come back to the client over the futures and are written there, so workers need no
 shared disk. A worker lost mid-run is retried on another (Dask's ``allowed-failures``, 3 by default).
 
+An existing cluster is checked before any run: the scheduler must answer Dask's handshake within
+``connect_timeout`` (a port that accepts TCP but is something else, or answers garbage, is a
+:class:`SchedulerError`, not a silent hang), and at least one worker must join within ``worker_timeout``
+(else :class:`SchedulerError`: a cluster without workers runs nothing). The connection is made in a helper
+thread, so SIGINT / SIGTERM stop the wait at once. When every worker is lost mid-run and none comes back
+within ``worker_timeout``, the runs not done are ``not_run`` (they never ran: they are not failures) and
+:attr:`Runner.lost` says why.
+
 Interrupts: inside the runner SIGINT / SIGTERM are recorded (:mod:`lmpcc.interrupt`); the runner then
 cancels what is pending or running, closes its local workers (no child process is left; the embedded
 cluster's workers also exit when this process is killed) and returns. Every record says what happened
 (``state``): ``cached``, ``done``, ``error`` (the task raised; ``error`` holds the message),
 ``interrupted`` (stopped mid-run: not cached) or ``not_run``. :attr:`Runner.interrupted` holds the signal.
+A full disk while storing a result (:class:`lmpcc.io.DiskFullError`) stops the runner and is raised: the
+remaining runs could not be stored either.
 """
 
 from __future__ import annotations
@@ -35,6 +45,7 @@ from __future__ import annotations
 import logging
 import os
 import signal
+import threading
 import time
 import uuid
 from collections.abc import Callable, Sequence
@@ -44,6 +55,7 @@ from typing import Any
 
 from lmpcc import interrupt
 from lmpcc.experiments.cache import RunCache, TaskOutput, spec_key
+from lmpcc.io import DiskFullError
 
 __all__ = ["STATES", "RunRecord", "Runner", "SchedulerError"]
 
@@ -91,9 +103,10 @@ class Runner:
         progress: a tqdm bar over the runs of each :meth:`run` call.
         desc: the bar's label.
         log: receives one-line notes (cached runs skipped, cluster started); ``None``: silent.
-        connect_timeout: seconds to wait for the scheduler.
-        worker_timeout: with ``scheduler``: the runs still pending fail (``error``) when the cluster has had
-            no worker for this long, instead of waiting for ever.
+        connect_timeout: seconds to wait for the scheduler's handshake.
+        worker_timeout: with ``scheduler``: seconds to wait for a first worker before any run
+            (:class:`SchedulerError`), and for one to come back when all are lost mid-run (the runs not done
+            are then ``not_run``, :attr:`lost` says why) instead of waiting for ever.
     """
 
     def __init__(
@@ -121,6 +134,7 @@ class Runner:
         self.connect_timeout = connect_timeout
         self.worker_timeout = worker_timeout
         self.interrupted: int | None = None
+        self.lost: str | None = None
         self._client: Any = None
         self._cluster: Any = None
         self._stops: Any = None
@@ -171,14 +185,13 @@ class Runner:
         except ImportError as exc:  # pragma: no cover -- a dependency of lmpcc
             raise SchedulerError(f"Dask is not installed ({exc}); pip install 'dask[distributed]'") from None
         if self.scheduler is not None:
-            try:
-                self._client = Client(self.scheduler, timeout=f"{self.connect_timeout}s")
-            except (OSError, TimeoutError, ValueError) as exc:
-                raise SchedulerError(
-                    f"--scheduler = {self.scheduler!r}: cannot connect ({type(exc).__name__}: {exc}); start one "
-                    "with 'dask scheduler' and workers with 'dask worker ADDRESS'"
-                ) from None
-            n = len(self._client.scheduler_info().get("workers", {}))
+            client = self._connect(Client)
+            if client is None:
+                return None
+            self._client = client
+            n = self._wait_for_workers(client)
+            if n is None:
+                return None
             self._note(f"connected to {self.scheduler} ({n} worker(s))")
             return self._client
         # Single-threaded numerics in each worker; workers ignore a terminal's Ctrl-C (this process
@@ -204,6 +217,80 @@ class Runner:
         self._client = Client(self._cluster)
         self._note(f"started {self.jobs} local worker process(es)")
         return self._client
+
+    def _connect(self, client_cls: Any) -> Any:
+        """A client of ``self.scheduler``, made in a helper thread: distributed's own timeout does not cover
+        the handshake (a port that accepts TCP and never answers blocked for good, and swallowed SIGTERM),
+        and a peer that answers garbage raised from deep inside (a 3 EiB allocation). None when a signal
+        stopped the wait; :class:`SchedulerError` when no Dask scheduler answered within ``connect_timeout``."""
+        where = f"--scheduler = {self.scheduler!r}"
+        hint = "start one with 'dask scheduler' and workers with 'dask worker ADDRESS'"
+        box: dict[str, Any] = {}
+
+        def connect() -> None:
+            try:
+                box["client"] = client_cls(self.scheduler, timeout=f"{self.connect_timeout}s")
+            except BaseException as exc:  # noqa: BLE001 -- reported to the waiting thread below
+                box["error"] = exc
+
+        thread = threading.Thread(target=connect, name="lmpcc-dask-connect", daemon=True)
+        thread.start()
+        deadline = time.monotonic() + self.connect_timeout + 2.0
+        while thread.is_alive():
+            if interrupt.requested() is not None:
+                self._abandon(thread, box)
+                return None
+            if time.monotonic() > deadline:
+                self._abandon(thread, box)
+                raise SchedulerError(
+                    f"{where}: no Dask handshake within {self.connect_timeout:g} s (something accepts connections "
+                    f"there but does not answer as a Dask scheduler); {hint}")
+            thread.join(0.1)
+        if "error" in box:
+            exc = box["error"]
+            if isinstance(exc, (OSError, TimeoutError, ValueError)):
+                raise SchedulerError(f"{where}: cannot connect ({type(exc).__name__}: {exc}); {hint}") from None
+            raise SchedulerError(
+                f"{where}: the peer does not speak Dask's protocol ({type(exc).__name__}: {str(exc)[:200]}); {hint}"
+            ) from None
+        return box["client"]
+
+    @staticmethod
+    def _abandon(thread: threading.Thread, box: dict[str, Any]) -> None:
+        """Leave a connection attempt that hangs (its thread is a daemon); close its client should it come."""
+
+        def closer() -> None:
+            thread.join()
+            client = box.get("client")
+            if client is not None:
+                try:
+                    client.close(timeout=2)
+                except Exception:  # noqa: BLE001
+                    pass
+
+        threading.Thread(target=closer, daemon=True).start()
+
+    def _wait_for_workers(self, client: Any) -> int | None:
+        """Workers of the connected cluster after waiting up to ``worker_timeout`` for the first (None when a
+        signal stopped the wait); :class:`SchedulerError` when none joined: a cluster without workers runs
+        nothing, and its runs must not be reported as failed."""
+        deadline, noted = time.monotonic() + self.worker_timeout, False
+        while True:
+            n = len(client.nthreads())
+            if n:
+                return n
+            if interrupt.requested() is not None:
+                return None
+            if time.monotonic() > deadline:
+                self.close()
+                raise SchedulerError(
+                    f"--scheduler = {self.scheduler!r}: no Dask worker joined within {self.worker_timeout:g} s; "
+                    f"start one with 'dask worker {self.scheduler}'")
+            if not noted:
+                self._note(f"connected to {self.scheduler}, which has no worker yet: waiting up to "
+                           f"{self.worker_timeout:g} s for one ('dask worker {self.scheduler}')")
+                noted = True
+            time.sleep(0.2)
 
     # ---- running ---------------------------------------------------------------------------------
     def run(self, specs: Sequence[Any], task: Callable[[Any], TaskOutput]) -> list[RunRecord]:
@@ -233,6 +320,10 @@ class Runner:
         if n_cached:
             self._note(f"{n_cached} of {len(by_key)} run(s) already complete in {self.cache.root} (same spec): "
                        "skipped (--force redoes them)")
+        if self.lost is not None:  # the cluster lost its workers in an earlier call: these cannot run either
+            for rec in todo:
+                rec.state, rec.error = "not_run", self.lost
+            return records
         if not todo or self.interrupted is not None:
             return records
         bar = None
@@ -267,13 +358,24 @@ class Runner:
                 if interrupt.requested() is not None:
                     rec.state = "interrupted"  # stopped mid-run: its partial result is not a cached run
                     break
-                self._finish(rec, out)
+                try:
+                    self._finish(rec, out)
+                except DiskFullError:
+                    raise
+                except Exception as exc:  # noqa: BLE001 -- e.g. a foreign folder where the run would go
+                    rec.state, rec.error = "error", f"{type(exc).__name__}: {exc}"
             if bar is not None:
                 bar.update(1)
         self.interrupted = interrupt.requested()
 
     def _run_dask(self, todo: list[RunRecord], task: Callable[[Any], TaskOutput], bar: Any) -> None:
         client = self._dask_client()
+        if client is None:  # a signal stopped the connection or the wait for a worker
+            for rec in todo:
+                rec.state = "interrupted"
+            self.interrupted = interrupt.requested()
+            self.close()
+            return
         futures = {
             client.submit(_execute, task, rec.spec, key=f"lmpcc-run-{rec.key[:16]}-{uuid.uuid4().hex[:8]}",
                           pure=False): rec
@@ -295,12 +397,12 @@ class Runner:
                         elif no_workers_since is None:
                             no_workers_since = now
                         elif now - no_workers_since > self.worker_timeout:
+                            self.lost = (f"every Dask worker of {self.scheduler} was lost and none came back within "
+                                         f"{self.worker_timeout:g} s; {len(pending)} run(s) not run (start one with "
+                                         f"'dask worker {self.scheduler}' and rerun: the runs done are kept)")
                             for rec in pending.values():
-                                rec.state = "error"
-                                rec.error = (f"no Dask worker at {self.scheduler} for {self.worker_timeout:g} s; "
-                                             "start one with 'dask worker ADDRESS'")
-                            self._note(f"no worker at {self.scheduler} for {self.worker_timeout:g} s: "
-                                       f"{len(pending)} run(s) not done")
+                                rec.state, rec.error = "not_run", self.lost
+                            self._note(self.lost)
                             client.cancel(list(pending), force=True)
                             pending.clear()
                             break
@@ -311,6 +413,8 @@ class Runner:
                     if fut.status == "finished":
                         try:
                             self._finish(rec, fut.result())
+                        except DiskFullError:
+                            raise
                         except Exception as exc:  # noqa: BLE001 -- e.g. a result that cannot be stored
                             rec.state, rec.error = "error", f"{type(exc).__name__}: {exc}"
                     else:

@@ -436,20 +436,31 @@ def _controller_params(controller: Any) -> dict[str, Any] | None:
 def simulate(
     spec: SimulationSpec, out: str | Path | None = None, *, progress: bool = True, figure: bool = True
 ) -> dict[str, Any]:
-    """Run ``spec``; with ``out`` write log.parquet, summary.json and run.png there. Returns the summary."""
+    """Run ``spec``; with ``out`` write log.parquet, summary.json and run.png there. Returns the summary.
+
+    ``out`` is checked and locked before the run (:class:`lmpcc.experiments.output.OutputFolder`): a folder
+    holding files ``simulate`` did not write (a model folder, a user's files) is refused, and so is one
+    another process is writing. The run's files are built beside it and replace it as a whole, so a rerun
+    (say a pursuit run into an MPCC run's folder) leaves only the new run's files, and a full disk or an
+    error while writing leaves the old folder as it was."""
+    if out is None:
+        return _simulate(spec, None, progress=progress, figure=figure)
+    from lmpcc.experiments.output import OutputFolder
+
+    with OutputFolder(out, "simulate") as folder:
+        return _simulate(spec, folder.replace, progress=progress, figure=figure)
+
+
+def _simulate(spec: SimulationSpec, destination: Any, *, progress: bool, figure: bool) -> dict[str, Any]:
+    """:func:`simulate`; ``destination()`` (when given) is a context that yields the folder to write into."""
     from lmpcc.control.closed_loop import run as closed_loop
     from lmpcc.control.metrics import scenario_metrics
-    from lmpcc.data.log import write_log, write_summary
     from lmpcc.scenarios import get_scenario
 
     from lmpcc.config import to_dict
     from lmpcc.estimation import StateEstimator
     from lmpcc.sim.vehicles import vehicle_label
 
-    if out is not None:
-        from lmpcc.experiments.checks import check_output_dir
-
-        check_output_dir(out)
     plant = make_plant(spec.plant, mu=spec.mu, seed=spec.seed, sensors=spec.sensors, vehicle=spec.vehicle)
     extra = {} if spec.detection_range is None else {"detection_range": spec.detection_range}
     scenario = get_scenario(spec.scenario, spec.speed, plant.params, **extra)
@@ -500,6 +511,7 @@ def simulate(
     )
     metrics = scenario_metrics(result, scenario, length=plant.params.length, width=plant.params.width)
     summary: dict[str, Any] = {
+        "command": "simulate",
         **run_fields,
         "ts": spec.ts,
         "t_max": spec.t_max,
@@ -520,43 +532,51 @@ def simulate(
             "ms": spec.time_budget_ms,
             "steps": 0 if st is None else int(st.str.contains("time_budget|time budget").sum()),
         }
-    if out is not None:
-        out = Path(out)
-        out.mkdir(parents=True, exist_ok=True)
-        write_log(out / "log.parquet", result.log, result.metadata)
-        summary["files"]["log"] = "log.parquet"
-        if any(math.isfinite(r.get("cost_contouring", math.nan)) for r in result.controller_rows):
-            from lmpcc.control.diagnostics import write_controller_log
-
-            write_controller_log(out / "controller.arrow", result.controller_rows)
-            summary["files"]["controller_log"] = "controller.arrow"
-        if figure:
-            plot_run(
-                result,
-                scenario,
-                out / "run.png",
-                title=f"{spec.controller} on {spec.plant}, "
-                f"{spec.scenario} at {spec.speed_kmh:g} km/h: {result.status}"
-                f"{'' if result.passed else ' (not passed)'}",
-                length=plant.params.length,
-                width=plant.params.width,
-            )
-            summary["files"]["figure"] = "run.png"
-        summary["files"]["summary"] = "summary.json"
-        write_summary(out / "summary.json", summary)
+    if destination is not None:
+        with destination() as out:
+            _write_run(out, summary, result, scenario, plant, spec, figure)
     return summary
+
+
+def _write_run(out: Path, summary: dict[str, Any], result: Any, scenario: Any, plant: Any, spec: SimulationSpec,
+               figure: bool) -> None:
+    """The run's files in ``out``; ``summary["files"]`` lists them (the folder's ownership marker)."""
+    from lmpcc.data.log import write_log, write_summary
+
+    write_log(out / "log.parquet", result.log, result.metadata)
+    summary["files"]["log"] = "log.parquet"
+    if any(math.isfinite(r.get("cost_contouring", math.nan)) for r in result.controller_rows):
+        from lmpcc.control.diagnostics import write_controller_log
+
+        write_controller_log(out / "controller.arrow", result.controller_rows)
+        summary["files"]["controller_log"] = "controller.arrow"
+    if figure:
+        plot_run(
+            result,
+            scenario,
+            out / "run.png",
+            title=f"{spec.controller} on {spec.plant}, "
+            f"{spec.scenario} at {spec.speed_kmh:g} km/h: {result.status}"
+            f"{'' if result.passed else ' (not passed)'}",
+            length=plant.params.length,
+            width=plant.params.width,
+        )
+        summary["files"]["figure"] = "run.png"
+    summary["files"]["summary"] = "summary.json"
+    write_summary(out / "summary.json", summary)
 
 
 def simulate_task(spec: SimulationSpec) -> Any:
     """:func:`simulate` as a runner task (:mod:`lmpcc.experiments.runner`): the run is written to a
     temporary folder on whichever machine runs it, and its files come back as bytes with the summary
     (:class:`lmpcc.experiments.cache.TaskOutput`)."""
+    import contextlib
     import tempfile
 
     from lmpcc.experiments.cache import TaskOutput
 
     with tempfile.TemporaryDirectory(prefix="lmpcc-run-") as tmp:
-        summary = simulate(spec, tmp, progress=False)
+        summary = _simulate(spec, lambda: contextlib.nullcontext(Path(tmp)), progress=False, figure=True)
         files = {p.name: p.read_bytes() for p in sorted(Path(tmp).iterdir()) if p.is_file()}
     return TaskOutput(result=summary, files=files)
 

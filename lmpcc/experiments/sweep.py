@@ -30,8 +30,10 @@ Limit speed. Passing need not be monotone in speed, so two numbers are reported 
 ``speeds_kmh`` (the grid), ``bisect``, ``resolution_kmh``, ``seed`` (null with several), ``seeds``, ``mu``, ``solver``, ``model`` (the
 L-MPCC's model directory or null), ``export``, ``variance``, ``estimator``,
 ``sensors`` (the sensor settings, :class:`lmpcc.sim.SensorParams`), ``jobs``,
-``scheduler`` (address or null), ``complete`` (false when stopped by a signal), ``interrupted`` (``SIGINT``
-/ ``SIGTERM`` or null), ``runs_cached`` / ``runs_done`` / ``runs_error`` (runs reused from the cache, run
+``scheduler`` (address or null), ``complete`` (false when stopped by a signal, or when runs could not run:
+a cluster that lost its workers; exit 1 then), ``interrupted`` (``SIGINT`` / ``SIGTERM`` or null),
+``stopped`` (why it is incomplete, or null), ``command`` (``sweep``), ``files`` (the files of the folder's
+top it wrote: summary.json, table.txt), ``runs_cached`` / ``runs_done`` / ``runs_error`` (runs reused from the cache, run
 now, raised), ``runs_incomplete`` (scenario, controller, seed, speed_kmh, state of each run not completed),
 ``wall_time`` [s]; ``limits``: per (scenario, controller) ``limit_kmh_by_seed`` ({seed: limit}),
 ``limit_kmh_min`` (null if some seed has no limit), ``limit_kmh_median``, ``limit_kmh_max``; and
@@ -182,6 +184,25 @@ def _row(spec: SimulationSpec, record: Any, out: Path | None) -> dict[str, Any]:
     }
 
 
+def _holding_out(fn: Callable[..., dict[str, Any]]) -> Callable[..., dict[str, Any]]:
+    """Run ``fn`` with its ``out`` folder checked and locked (:class:`lmpcc.experiments.output.OutputFolder`):
+    a summary.json or table.txt there that a sweep did not write is refused, and so is a folder another
+    process is writing, before any run."""
+    import functools
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> dict[str, Any]:
+        if kwargs.get("out") is None:
+            return fn(*args, **kwargs)
+        from lmpcc.experiments.output import OutputFolder
+
+        with OutputFolder(kwargs["out"], "sweep", whole=False):
+            return fn(*args, **kwargs)
+
+    return wrapper
+
+
+@_holding_out
 def run_sweep(
     scenarios: Sequence[str],
     controllers: Sequence[str],
@@ -248,10 +269,6 @@ def run_sweep(
             "pass --yes to run it"
         )
     out_path = Path(out) if out is not None else None
-    if out_path is not None:
-        from lmpcc.experiments.checks import check_output_dir
-
-        check_output_dir(out_path)
 
     # --detection-range applies to the obstacle course; with only courses it does not apply to, the spec
     # refuses it as `simulate` does.
@@ -290,7 +307,7 @@ def run_sweep(
 
     with runner:
         execute(grid_keys, grid_specs)
-        while bisect and runner.interrupted is None:
+        while bisect and runner.interrupted is None and runner.lost is None:
             # Bisection rounds run all (scenario, controller, seed) together, one speed each; the runs
             # already in the cache come back from it, so an interrupted bisection resumes where it was.
             pending = []
@@ -325,6 +342,7 @@ def run_sweep(
             }
         )
     summary = {
+        "command": "sweep",
         "scenarios": list(scenarios),
         "controllers": list(controllers),
         "plant": plant,
@@ -344,8 +362,10 @@ def run_sweep(
         "detection_range": detection_range,
         "jobs": int(jobs),
         "scheduler": scheduler,
-        "complete": stopped is None,
+        "complete": stopped is None and not incomplete,
         "interrupted": interrupt.signal_name(stopped) or None,
+        "stopped": interrupt.signal_name(stopped) or runner.lost or (f"{len(incomplete)} run(s) not run"
+                                                                       if incomplete else None),
         "runs_cached": counts["cached"],
         "runs_done": counts["done"],
         "runs_error": counts["error"],
@@ -357,6 +377,7 @@ def run_sweep(
     if out_path is not None:
         from lmpcc.io import atomic_write_text, write_json
 
+        summary["files"] = ["summary.json", "table.txt"]
         write_json(out_path / "summary.json", summary)
         atomic_write_text(out_path / "table.txt", format_table(summary) + "\n")
     return summary
@@ -423,8 +444,9 @@ def format_table(summary: dict[str, Any]) -> str:
     lines.append("limit = highest speed with every lower tested speed passing; speeds in km/h")
     if summary.get("complete") is False:
         missing = summary.get("runs_incomplete", [])
+        why = f"stopped by {summary['interrupted']}" if summary.get("interrupted") else summary.get("stopped")
         lines.append(
-            f"INCOMPLETE: stopped by {summary.get('interrupted')}; {summary.get('runs_cached', 0)} run(s) from the "
+            f"INCOMPLETE: {why}; {summary.get('runs_cached', 0)} run(s) from the "
             f"cache, {summary.get('runs_done', 0)} run(s) completed now, {len(missing)} not completed: "
             + ", ".join(f"{m['scenario']}/{m['controller']}/seed{m['seed']}/{m['speed_kmh']:g}" for m in missing)
             + "; rerun the same command to resume"
@@ -533,5 +555,8 @@ def run(args: argparse.Namespace) -> int:
         print(format_table(summary))
         print(f"wrote {args.out / 'summary.json'}")
     if not summary["complete"]:
+        if interrupt.requested() is None:  # not stopped by a signal: runs could not run (a lost cluster)
+            print(f"lmpcc sweep: incomplete: {summary['stopped']}", file=sys.stderr)
+            return 1
         return interrupt.exit_code() or 130
     return 0

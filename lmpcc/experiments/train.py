@@ -25,7 +25,12 @@ Model directory (``--out``):
 - ``model.pt``: the fitted :class:`~lmpcc.models.IndependentMultiOutput` (one model per channel, named by
   channel) written by :func:`lmpcc.models.persistence.save` (training data, settings, state, digest);
 - ``model.json``: format, model kind, kernel, feature names, vehicle parameters, target options, fit
-  records, and per channel the training rows (indices into ``train.parquet``) and file names;
+  records, per channel the training rows (indices into ``train.parquet``) and file names, and ``digests``
+  (SHA-256 of ``model.pt``, ``train.parquet`` and each posterior file). ``model.pt`` holds a copy of the rest
+  of ``model.json``: :meth:`MismatchModel.load` refuses a folder whose ``model.json`` was edited (say
+  ``spec.model``, ``params.mass`` or ``features.names``) or whose files come from another model, naming the
+  key or file that differs (format version 2; folders of version 1 are read with the checks model.pt alone
+  allows: model class and input size);
 - ``train.parquet``: the training :class:`MismatchDataset` (all rows of the selected runs; provenance);
 - ``<channel>.posterior.json``: the frozen :class:`~lmpcc.models.Posterior` (a, C, inputs, kernel, transform)
   for the CasADi export without torch;
@@ -93,7 +98,9 @@ MODEL_KINDS: tuple[str, ...] = ("stp", "gp", "sgpr", "svgp-t", "tp")
 KERNELS: tuple[str, ...] = ("matern52", "matern32", "rbf")
 SPARSE_KINDS = ("sgpr", "svgp-t")
 FORMAT = "lmpcc-mismatch-model"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READ_VERSIONS = (1, 2)
+"""Versions of model.json this lmpcc reads: 2 binds model.json to model.pt (module docstring), 1 did not."""
 
 
 @dataclass(frozen=True)
@@ -441,26 +448,28 @@ class MismatchModel:
     def save(self, out: str | Path) -> Path:
         """Write the model directory (module docstring) as a whole: it is built beside ``out`` and replaces
         it (:func:`lmpcc.io.atomic_dir`), so no file of an earlier model (another channel's posterior, an
-        old evaluation) is left in it."""
-        from lmpcc.io import atomic_dir
+        old evaluation) is left in it. ``out`` must be new, empty or a model folder: anything else is
+        refused (:class:`lmpcc.experiments.output.ForeignFilesError`) and kept."""
+        from lmpcc.experiments.output import OutputFolder
 
-        out = Path(out)
-        with atomic_dir(out) as tmp:
+        with OutputFolder(out, "train", option="MismatchModel.save: out") as folder, folder.replace() as tmp:
             self._write(tmp)
-        return out
+        return Path(out)
 
     def _write(self, out: Path) -> None:
-        self.train_set.save(out / "train.parquet")
+        """The folder's files; model.json last, with the digests of the others, and model.pt with a copy of
+        model.json's content, so that each of the two vouches for the other (:meth:`load`)."""
+        from lmpcc.io import plain_json
         from lmpcc.models import IndependentMultiOutput
         from lmpcc.models.persistence import save as save_model
 
-        save_model(IndependentMultiOutput(dict(self.models)), out / "model.pt")
+        self.train_set.save(out / "train.parquet")
         chans: dict[str, Any] = {}
         posts = self.posteriors()
         for name in self.models:
             write_json(out / f"{name}.posterior.json", posts[name].to_state())
             chans[name] = {"rows": self.rows[name].tolist(), "posterior": f"{name}.posterior.json"}
-        write_json(out / "model.json", {
+        meta = plain_json({
             "format": FORMAT,
             "version": FORMAT_VERSION,
             "model_file": "model.pt",
@@ -471,6 +480,9 @@ class MismatchModel:
             "channels": chans,
             "records": self.records,
         })
+        save_model(IndependentMultiOutput(dict(self.models)), out / "model.pt", context={"model_json": meta})
+        files = ["model.pt", "train.parquet", *(info["posterior"] for info in chans.values())]
+        write_json(out / "model.json", {**meta, "digests": {f: _sha256(out / f) for f in files}})
 
     @classmethod
     def load(cls, path: str | Path) -> MismatchModel:
@@ -479,22 +491,37 @@ class MismatchModel:
         ``model.json`` is checked against its schema first (:func:`check_model_json`) and the model's
         parameters must be finite: a bad file raises :class:`lmpcc.models.persistence.ModelFileError`
         naming the key."""
-        from lmpcc.models.persistence import ModelFileError
+        from lmpcc.io import file_kind
+        from lmpcc.models.persistence import CorruptModelFileError, ModelFileError
 
         path = Path(path)
         meta_file = path / "model.json"
-        if not meta_file.exists():
+        kind = file_kind(meta_file)
+        if kind == "missing":
             raise FileNotFoundError(f"model directory {str(path)!r} has no model.json (not written by lmpcc train)")
+        if kind != "file":
+            raise ModelFileError(f"{str(meta_file)!r} is not a regular file: it is {kind}")
+        if meta_file.stat().st_size > MAX_MODEL_JSON_BYTES:
+            raise ModelFileError(f"{str(meta_file)!r} is invalid: {meta_file.stat().st_size} bytes, more than "
+                                 f"{MAX_MODEL_JSON_BYTES} (not a model.json written by lmpcc train)")
         try:
             meta = json.loads(meta_file.read_text())
         except (UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise ModelFileError(f"{str(meta_file)!r} is not valid JSON: {exc}") from None
         spec, params, fspec, topt = check_model_json(meta, str(meta_file))
         from lmpcc.models import IndependentMultiOutput
-        from lmpcc.models.persistence import load as load_model
+        from lmpcc.models.persistence import load_with_context
 
+        for name in ["train.parquet", meta["model_file"], *(i["posterior"] for i in meta["channels"].values())]:
+            kind = file_kind(path / name)
+            if kind not in ("file", "missing"):
+                raise ModelFileError(f"{str(path / name)!r} is not a regular file: it is {kind}")
         train_set = MismatchDataset.load(path / "train.parquet")
-        multi = load_model(path / meta["model_file"], expected=IndependentMultiOutput)
+        multi, context, _ = load_with_context(path / meta["model_file"], expected=IndependentMultiOutput)
+        if meta["version"] >= 2:
+            _check_bound(path, meta, context)
+        else:
+            _check_legacy(path, meta, spec, fspec, multi)
         if list(multi.names) != list(meta["channels"]):
             raise ModelFileError(
                 f"{str(path)!r}: model.pt holds outputs {multi.names}, model.json key 'channels' lists "
@@ -515,6 +542,72 @@ class MismatchModel:
         return cls(models, spec, params, fspec, topt, train_set, rows, meta["records"])
 
 
+MAX_MODEL_JSON_BYTES = 256 << 20
+"""A model.json larger than this is not one lmpcc wrote (a 5000-point dictionary is a few MB)."""
+
+
+def _sha256(path: Path) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _check_bound(path: Path, meta: dict[str, Any], context: Any) -> None:
+    """Version 2: every file has the digest model.json records, and model.json is the one model.pt was saved
+    with; otherwise :class:`~lmpcc.models.persistence.CorruptModelFileError` naming the file or the key."""
+    from lmpcc.experiments.learned_mpcc import _first_difference
+    from lmpcc.models.persistence import CorruptModelFileError
+
+    files = {"train.parquet", meta["model_file"], *(info["posterior"] for info in meta["channels"].values())}
+    if set(meta["digests"]) != files:
+        raise CorruptModelFileError(
+            f"{str(path / 'model.json')!r}: key 'digests' lists {sorted(meta['digests'])}, expected the model's "
+            f"files {sorted(files)}: model.json was edited; retrain, or restore the model.json lmpcc train wrote")
+    for name, want in meta["digests"].items():
+        got = _sha256(path / name) if (path / name).is_file() else None
+        if got != want:
+            what = "is missing" if got is None else f"has SHA-256 {got[:12]}..., model.json records {str(want)[:12]}..."
+            raise CorruptModelFileError(
+                f"{str(path / name)!r} is not the file this model was saved with: it {what} (a file of another "
+                "model, or an altered one); retrain, or restore the folder as lmpcc train wrote it")
+    bound = context.get("model_json") if isinstance(context, dict) else None
+    if not isinstance(bound, dict):
+        raise CorruptModelFileError(f"{str(path / meta['model_file'])!r} holds no copy of model.json (not saved by "
+                                    "lmpcc train with model.json format version 2)")
+    mine = {k: v for k, v in meta.items() if k != "digests"}
+    diff = _first_difference(mine, bound, "model.json")
+    if diff is not None:
+        key, have, saved = diff
+        raise CorruptModelFileError(
+            f"{str(path / 'model.json')!r}: {key[len('model.json.'):] or key} = {have!r} differs from what "
+            f"{meta['model_file']} was saved with ({saved!r}): model.json was edited or belongs to another "
+            "model; retrain, or restore the model.json lmpcc train wrote")
+
+
+_MODEL_CLASSES = {"stp": "LaplaceGP", "gp": "ExactGP", "tp": "StudentTProcess", "sgpr": "SparseGP",
+                  "svgp-t": "SparseStudentT"}
+
+
+def _check_legacy(path: Path, meta: dict[str, Any], spec: TrainSpec, fspec: FeatureSpec, multi: Any) -> None:
+    """Version 1 (model.json not bound to model.pt): what model.pt itself tells, its model class and input
+    size, must agree with model.json."""
+    from lmpcc.models.persistence import CorruptModelFileError
+
+    for name, m in multi.items():
+        if type(m).__name__ != _MODEL_CLASSES[spec.model]:
+            raise CorruptModelFileError(
+                f"{str(path / 'model.json')!r}: spec.model = {spec.model!r} but {meta['model_file']} holds a "
+                f"{type(m).__name__} for channel {name!r} (expected {_MODEL_CLASSES[spec.model]})")
+        if int(m.input_dim) != fspec.dim:
+            raise CorruptModelFileError(
+                f"{str(path / 'model.json')!r}: features lists {fspec.dim} names but {meta['model_file']}'s "
+                f"channel {name!r} takes {int(m.input_dim)} inputs")
+
+
 MODEL_JSON_KEYS: dict[str, type | tuple[type, ...]] = {
     "format": str,
     "version": int,
@@ -526,7 +619,10 @@ MODEL_JSON_KEYS: dict[str, type | tuple[type, ...]] = {
     "channels": dict,
     "records": dict,
 }
-"""The keys of ``model.json`` and their JSON types (every key required, no other allowed)."""
+"""The keys of ``model.json`` and their JSON types (every key required, no other allowed; version 2 adds
+``digests``, :data:`MODEL_JSON_KEYS_V2`)."""
+
+MODEL_JSON_KEYS_V2: dict[str, type | tuple[type, ...]] = {**MODEL_JSON_KEYS, "digests": dict}
 
 
 def _finite_numbers(obj: Any, where: str) -> None:
@@ -560,18 +656,26 @@ def check_model_json(meta: Any, where: str = "model.json") -> tuple[TrainSpec, V
 
     if not isinstance(meta, dict):
         raise ModelFileError(f"{where}: expected a JSON object, got {type(meta).__name__}")
-    unknown = sorted(set(meta) - set(MODEL_JSON_KEYS))
+    fmt, version = meta.get("format"), meta.get("version")
+    if isinstance(fmt, str) and isinstance(version, int) and (fmt != FORMAT or version not in READ_VERSIONS):
+        raise fail("format", f"= {fmt!r} version {version!r} is invalid: this lmpcc reads "
+                   f"{FORMAT} versions {', '.join(map(str, READ_VERSIONS))}")
+    keys = MODEL_JSON_KEYS_V2 if version == 2 else MODEL_JSON_KEYS
+    unknown = sorted(set(meta) - set(keys))
     if unknown:
-        raise fail(unknown[0], f"is unknown (allowed: {', '.join(MODEL_JSON_KEYS)})")
-    missing = [k for k in MODEL_JSON_KEYS if k not in meta]
+        raise fail(unknown[0], f"is unknown (allowed: {', '.join(keys)})")
+    missing = [k for k in keys if k not in meta]
     if missing:
         raise fail(missing[0], "is missing")
-    for key, tp in MODEL_JSON_KEYS.items():
+    for key, tp in keys.items():
         if isinstance(meta[key], bool) or not isinstance(meta[key], tp):
             raise fail(key, f"= {meta[key]!r} has the wrong type: expected {tp.__name__}")
-    if meta["format"] != FORMAT or meta["version"] != FORMAT_VERSION:
+    if meta["format"] != FORMAT or meta["version"] not in READ_VERSIONS:
         raise fail("format", f"= {meta['format']!r} version {meta['version']!r} is invalid: this lmpcc reads "
-                   f"{FORMAT} version {FORMAT_VERSION}")
+                   f"{FORMAT} versions {', '.join(map(str, READ_VERSIONS))}")
+    for name, digest in meta.get("digests", {}).items():
+        if Path(name).name != name or name in ("", ".", "..") or not isinstance(digest, str):
+            raise fail(f"digests.{name}", "is invalid: a file name in the model folder and its SHA-256 (hex)")
     if Path(meta["model_file"]).name != meta["model_file"] or meta["model_file"] in ("", ".", ".."):
         raise fail("model_file", f"= {meta['model_file']!r} is invalid: a file name in the model folder")
     _finite_numbers({k: meta[k] for k in ("spec", "params", "features", "target_options", "records")}, "model.json")
@@ -849,16 +953,14 @@ def vehicle_params(value: str | None, paths: Sequence[Path] = ()) -> VehiclePara
 
 
 def check_model_out(out: Path) -> Path:
-    """``--out`` of ``train``: a new or empty folder, or a model folder (replaced as a whole by the new
-    model); never a file or a folder holding other things (they would be deleted)."""
-    from lmpcc.experiments.checks import check_output_dir
+    """``--out`` of ``train``: a new or empty folder, or a model folder an earlier ``train`` wrote (replaced as
+    a whole by the new model); never a file or a folder holding anything else -- a file merely called
+    ``model.json`` does not make a model folder (:func:`lmpcc.experiments.output.owned_names`)."""
+    from lmpcc.experiments.output import OutputFolder
 
-    if out.is_dir() and any(out.iterdir()) and not (out / "model.json").is_file():
-        raise ValueError(
-            f"--out = {str(out)!r} is invalid: the folder holds files and is not a model folder (no model.json); "
-            "the model folder is replaced as a whole, so give a new or empty folder"
-        )
-    return check_output_dir(out)
+    folder = OutputFolder(out, "train")
+    folder.check()
+    return folder.path
 
 
 def run(args: argparse.Namespace) -> int:
@@ -877,13 +979,23 @@ def run(args: argparse.Namespace) -> int:
     fspec = FeatureSpec(tuple(args.features))
     options = TargetOptions(input_profile=args.input_profile, state=args.state)
     out = Path(args.out) if args.out else Path("out") / "train" / args.model
-    check_model_out(out)
+    from lmpcc.experiments.output import OutputFolder
+
+    # checked (a new, empty or earlier train's folder) and locked before any data are read
+    with OutputFolder(out, "train") as folder:
+        return _run(args, spec, params, fspec, options, log_paths, folder, out, wall0)
+
+
+def _run(args: argparse.Namespace, spec: TrainSpec, params: VehicleParams, fspec: FeatureSpec,
+         options: TargetOptions, log_paths: list[Path], folder: Any, out: Path, wall0: float) -> int:
+    """:func:`run` with its output folder held: fit, then write the model folder and summary.json together
+    (built beside ``out`` and renamed into place: an interrupt, an error or a full disk leaves the old
+    folder as it was)."""
     ds, paths = load_dataset(args, params, fspec, options, "train", log_paths)
     print(f"lmpcc train: {spec.model} ({spec.kernel}) on {len(ds)} rows of {len(set(ds.run.tolist()))} run(s) "
           f"from {len(paths)} log file(s); "
           f"dropped {ds.dropped}")
     model = train(ds, spec, params, options, progress=not args.no_progress and sys.stderr.isatty())
-    model.save(out)
     failed = [name for name, rec in model.records.items() if rec.get("failed")]
     summary = {
         "command": "train",
@@ -899,10 +1011,12 @@ def run(args: argparse.Namespace) -> int:
         "channels": model.records,
         "wall_time": time.perf_counter() - wall0,
         "files": {"model": "model.pt", "model_json": "model.json", "train_set": "train.parquet",
-                  **{f"{c}_posterior": f"{c}.posterior.json" for c in model.channels}},
+                  **{f"{c}_posterior": f"{c}.posterior.json" for c in model.channels}, "summary": "summary.json"},
     }
     summary["failed_channels"] = failed
-    write_json(out / "summary.json", summary)
+    with folder.replace() as tmp:
+        model._write(tmp)
+        write_json(tmp / "summary.json", summary)
     print(f"lmpcc train: wrote {out} (summary.json, model.json) in {summary['wall_time']:.1f} s")
     if failed and not args.allow_failed:
         print(f"lmpcc train: channel(s) {', '.join(failed)} failed (see summary.json); exit 1 "

@@ -10,11 +10,16 @@ with ``torch.load(weights_only=True)``, so loading a file never runs code from i
   trainable, the training data (``train_x``, ``train_y``), the complete ``state_dict`` and the
   ``input_dim`` / ``num_data``;
 - ``meta``: lmpcc, torch and gpytorch versions and the save time (informative);
+- ``context`` (optional, :func:`save`'s ``context``): plain JSON data the caller binds to the model, e.g.
+  ``lmpcc train``'s ``model.json`` content, so that an edited ``model.json`` beside it is detected
+  (:func:`load_with_context`);
 - ``digest``: SHA-256 over everything above, so a flipped byte is detected even where the zip container
   does not notice.
 
 :func:`load` rebuilds the model from the descriptions, loads the state strictly and checks the digest;
-the file is written atomically (:func:`lmpcc.io.atomic_path`). Errors are typed:
+the file is written atomically (:func:`lmpcc.io.atomic_path`; the bytes are built in memory first, so a
+full disk is the ``OSError`` it is and not torch's zip-writer message). Only a regular file is read (a
+FIFO or a link to a device is named as what it is instead of blocking or reading for ever). Errors are typed:
 :class:`CorruptModelFileError` (unreadable, truncated, bad digest, missing keys, inconsistent shapes) and
 :class:`ModelMismatchError` (an unknown class or a class other than ``expected``); both derive from
 :class:`ModelFileError` (a ``ValueError``).
@@ -34,8 +39,10 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import hashlib
+import io
 import math
 import pickle
+import re
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -43,9 +50,10 @@ from typing import Any
 import gpytorch
 import torch
 
-from lmpcc.io import atomic_path
+from lmpcc.io import atomic_path, file_kind
 
-__all__ = ["FORMAT_VERSION", "CorruptModelFileError", "ModelFileError", "ModelMismatchError", "load", "save"]
+__all__ = ["FORMAT_VERSION", "CorruptModelFileError", "ModelFileError", "ModelMismatchError", "load",
+           "load_with_context", "save"]
 
 FORMAT = "lmpcc-model"
 FORMAT_VERSION = 1
@@ -392,10 +400,12 @@ def _digest(obj: Any, h=None) -> str:
     return h.hexdigest()
 
 
-def save(model, path: str | Path) -> Path:
+def save(model, path: str | Path, *, context: Any = None) -> Path:
     """Write ``model`` (a supported single-output model or an IndependentMultiOutput) to ``path`` atomically.
 
-    Raises ``ValueError`` for unsupported model classes, kernels, means or likelihoods (before writing).
+    ``context``: plain JSON data (dicts, lists, strings, numbers, None) stored with the model and covered by
+    its digest; :func:`load_with_context` returns it. Raises ``ValueError`` for unsupported model classes,
+    kernels, means or likelihoods (before writing).
     """
     import lmpcc
     from lmpcc.models.multi_output import IndependentMultiOutput
@@ -416,11 +426,23 @@ def save(model, path: str | Path) -> Path:
         "gpytorch": str(gpytorch.__version__),
         "saved_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     }
+    if context is not None:
+        body["context"] = context
     payload = {"body": body, "digest": _digest(body)}
     path = Path(path)
+    buffer = io.BytesIO()  # torch's zip writer reports a full disk as "unexpected pos": write the bytes ourselves
+    torch.save(payload, buffer)
     with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
+        tmp.write_bytes(buffer.getvalue())
     return path
+
+
+def _not_loadable(err: BaseException) -> str:
+    """One line for torch's refusal of a non-plain-data pickle (its text runs over several paragraphs)."""
+    text = str(err)
+    m = re.search(r"WeightsUnpickler error: ([^\n]*?\.)(\s|$)", text)
+    detail = m.group(1) if m else text.strip().splitlines()[0] if text.strip() else type(err).__name__
+    return re.sub(r"\x1b\[[0-9;]*m", "", detail)
 
 
 def load(path: str | Path, expected: type | None = None):
@@ -435,13 +457,29 @@ def load(path: str | Path, expected: type | None = None):
         CorruptModelFileError: unreadable, truncated, altered or inconsistent content.
         ModelMismatchError: another class than ``expected``, or an unknown class.
     """
+    model, _, _ = load_with_context(path, expected)
+    return model
+
+
+def load_with_context(path: str | Path, expected: type | None = None) -> tuple[Any, Any, str]:
+    """:func:`load` that also returns the ``context`` stored by :func:`save` (None when none was) and the
+    file's digest (hex): ``(model, context, digest)``."""
     path = Path(path)
-    if not path.is_file():
+    kind = file_kind(path)
+    if kind == "missing":
         raise FileNotFoundError(f"model file {path} does not exist")
+    if kind != "file":
+        raise CorruptModelFileError(f"model file {path} is not a regular file: it is {kind}")
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
-    except (RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile, pickle.UnpicklingError, KeyError) as err:
-        raise CorruptModelFileError(f"model file {path} is unreadable (corrupt or truncated): {err}") from err
+    except pickle.UnpicklingError as err:
+        if "weights_only" in str(err) or "WeightsUnpickler" in str(err):
+            raise CorruptModelFileError(
+                f"model file {path} is not an lmpcc model file: it holds Python objects other than plain data, "
+                f"which lmpcc does not load ({_not_loadable(err)})") from None
+        raise CorruptModelFileError(f"model file {path} is unreadable (corrupt or truncated): {err}") from None
+    except (RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile, KeyError) as err:
+        raise CorruptModelFileError(f"model file {path} is unreadable (corrupt or truncated): {err}") from None
     if not isinstance(payload, dict) or set(payload) != {"body", "digest"} or not isinstance(payload["body"], dict):
         raise CorruptModelFileError(f"model file {path} is not an lmpcc model file (unexpected top-level content)")
     body = payload["body"]
@@ -456,17 +494,19 @@ def load(path: str | Path, expected: type | None = None):
     cls_name = body.get("class")
     if expected is not None and cls_name != expected.__name__:
         raise ModelMismatchError(f"model file {path} holds a {cls_name}, not a {expected.__name__}")
+    context, digest = body.get("context"), str(payload["digest"])
     kind = body.get("kind")
     if kind == "single":
         model = _rebuild(body.get("model"), "model")
         if type(model).__name__ != cls_name:
             raise CorruptModelFileError(f"model file {path}: class {cls_name!r} disagrees with its model entry")
-        return model
+        return model, context, digest
     if kind == "multi":
         from lmpcc.models.multi_output import IndependentMultiOutput
 
         names, entries = body.get("names"), body.get("models")
         if not isinstance(names, list) or not isinstance(entries, dict) or list(entries) != names:
             raise CorruptModelFileError(f"model file {path}: multi-output names and models disagree")
-        return IndependentMultiOutput({n: _rebuild(entries[n], f"output {n!r}") for n in names}).eval()
+        multi = IndependentMultiOutput({n: _rebuild(entries[n], f"output {n!r}") for n in names}).eval()
+        return multi, context, digest
     raise CorruptModelFileError(f"model file {path}: unknown kind {kind!r}")
