@@ -25,8 +25,8 @@ import threading
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
-__all__ = ["DiskFullError", "atomic_dir", "atomic_path", "atomic_write_text", "atomic_write_bytes", "disk_full",
-           "file_kind", "plain_json", "umask", "write_json"]
+__all__ = ["DiskFullError", "atomic_dir", "atomic_path", "atomic_write_bytes", "atomic_write_many", "atomic_write_text",
+           "disk_full", "file_kind", "plain_json", "umask", "write_json"]
 
 DISK_FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT})
 """``errno`` values that mean "no room left": the device is full or the user's quota is used up."""
@@ -172,6 +172,46 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
     with atomic_path(path) as tmp:
         tmp.write_bytes(data)
     return Path(path)
+
+
+def atomic_write_many(files: dict[str | Path, bytes]) -> list[Path]:
+    """Write several files so that they change together: every file is written to a temporary beside its
+    target and flushed to disk first, and only then are all renamed into place. A full disk (or any error)
+    while writing leaves every target as it was (a rename needs no new space); for files that describe each
+    other, like a sweep's summary.json and table.txt."""
+    with contextlib.ExitStack() as stack:
+        tmps = []
+        for path, data in files.items():
+            tmp = stack.enter_context(_staged(Path(path)))
+            tmp.write_bytes(data)
+            tmps.append((tmp, Path(path)))
+        for tmp, path in tmps:
+            with open(tmp, "rb+") as fh:
+                os.fsync(fh.fileno())
+            os.chmod(tmp, 0o666 & ~umask())
+        for tmp, path in tmps:
+            os.replace(tmp, path)
+    return [Path(p) for p in files]
+
+
+@contextlib.contextmanager
+def _staged(path: Path) -> Iterator[Path]:
+    """A temporary file beside ``path``, removed at the end unless it was renamed away; full disk named."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = None
+    try:
+        fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp" + path.suffix, dir=path.parent)
+        os.close(fd)
+        tmp = Path(name)
+        yield tmp
+    except OSError as exc:
+        full = disk_full(exc, path)
+        if full is None:
+            raise
+        raise full from exc
+    finally:
+        if tmp is not None and tmp.exists():
+            tmp.unlink()
 
 
 def atomic_write_text(path: str | Path, text: str) -> Path:

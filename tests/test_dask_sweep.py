@@ -126,8 +126,10 @@ def test_unreachable_scheduler_is_a_named_error():
     assert address in str(err.value) and isinstance(err.value, ValueError)  # the CLI's one-line error, exit 2
 
 
-def test_a_cluster_without_workers_fails_the_runs_instead_of_hanging(tmp_path):
-    from lmpcc.experiments.runner import Runner
+def test_a_cluster_without_workers_is_refused_before_any_run(tmp_path):
+    """Used to wait 120 s, fail the runs as 'error' and report complete: true with the first speed as the first
+    failure: a run that never ran. Now a named error after the wait for a first worker, and no run."""
+    from lmpcc.experiments.runner import Runner, SchedulerError
     from lmpcc.experiments.simulate import SimulationSpec, simulate_task
 
     port = _free_port()
@@ -136,11 +138,13 @@ def test_a_cluster_without_workers_fails_the_runs_instead_of_hanging(tmp_path):
                               "--no-dashboard"], stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     try:
         notes: list[str] = []
-        with Runner(None, scheduler=f"tcp://127.0.0.1:{port}", connect_timeout=60, worker_timeout=2,
-                    log=notes.append) as runner:
-            (rec,) = runner.run([SimulationSpec(controller="pursuit", t_max=1.0)], simulate_task)
-        assert rec.state == "error" and "no Dask worker" in rec.error
-        assert any("0 worker(s)" in n for n in notes)
+        t0 = time.monotonic()
+        with pytest.raises(SchedulerError, match="no Dask worker joined within 2 s"):
+            with Runner(None, scheduler=f"tcp://127.0.0.1:{port}", connect_timeout=60, worker_timeout=2,
+                        log=notes.append) as runner:
+                runner.run([SimulationSpec(controller="pursuit", t_max=1.0)], simulate_task)
+        assert time.monotonic() - t0 < 60
+        assert any("has no worker yet: waiting up to 2 s" in n for n in notes)
     finally:
         _stop([sched])
         log.close()

@@ -722,6 +722,8 @@ def settings_from_args(args: argparse.Namespace) -> StudySettings:
         changes["seeds"] = tuple(parse_seeds(args.seeds))
     if args.solver is not None:
         changes["solver"] = args.solver
+    if getattr(args, "collect_solver", None) is not None:
+        changes["collect_solver"] = args.collect_solver
     if args.speeds is not None:
         changes["sweep_speeds_kmh"] = tuple(args.speeds)
     if args.resolution is not None:
@@ -761,6 +763,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                                  "--quick: 0)")
     p.add_argument("--solver", choices=SOLVER_CHOICES, default=None,
                    help="MPCC solver of the sweeps and closed-loop runs (default ipopt; --quick: rti)")
+    p.add_argument("--collect-solver", choices=SOLVER_CHOICES, default=None,
+                   help="solver of the baseline MPCC that collects the training and test logs (default ipopt)")
     p.add_argument("--speeds", type=_arg_type(parse_speeds), default=None, metavar="GRID",
                    help="the sweeps' speed grid in km/h, e.g. 60:75:5 or 60,65,70 (default 60:75:5; --quick: 55,65)")
     p.add_argument("--resolution", type=float, default=None, metavar="KMH",

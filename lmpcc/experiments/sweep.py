@@ -375,11 +375,14 @@ def run_sweep(
         "limits": _limits_over_seeds(results, scenarios, controllers),
     }
     if out_path is not None:
-        from lmpcc.io import atomic_write_text, write_json
+        import json
+
+        from lmpcc.io import atomic_write_many, plain_json
 
         summary["files"] = ["summary.json", "table.txt"]
-        write_json(out_path / "summary.json", summary)
-        atomic_write_text(out_path / "table.txt", format_table(summary) + "\n")
+        # both or neither: a full disk must not leave a new table beside the old summary
+        atomic_write_many({out_path / "summary.json": (json.dumps(plain_json(summary), indent=2) + "\n").encode(),
+                           out_path / "table.txt": (format_table(summary) + "\n").encode()})
     return summary
 
 
