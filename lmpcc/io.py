@@ -19,6 +19,7 @@ import json
 import math
 import os
 import shutil
+import signal
 import stat
 import tempfile
 import threading
@@ -153,8 +154,10 @@ def atomic_dir(path: str | Path, *, replace_if: Callable[[Path], bool] | None = 
             if replace_if is not None and any(path.iterdir()) and not replace_if(path):
                 raise FileExistsError(f"{str(path)!r} holds files that were not written here; it was not replaced")
             old = Path(tempfile.mkdtemp(prefix=f".{path.name}.old.", dir=path.parent))
-            os.replace(path, old / path.name)
-        os.replace(tmp, path)
+        with _signals_deferred():  # a Ctrl-C between the two renames would leave no folder at ``path``
+            if old is not None:
+                os.replace(path, old / path.name)
+            os.replace(tmp, path)
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
     except OSError as exc:
@@ -165,6 +168,22 @@ def atomic_dir(path: str | Path, *, replace_if: Callable[[Path], bool] | None = 
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def _signals_deferred() -> Iterator[None]:
+    """SIGINT and SIGTERM held back for the block (they arrive right after it): for a few renames that must
+    happen together."""
+    signals = {signal.SIGINT, signal.SIGTERM}
+    try:
+        previous = signal.pthread_sigmask(signal.SIG_BLOCK, signals)
+    except (AttributeError, OSError, ValueError):  # pragma: no cover -- no pthread_sigmask on this platform
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
@@ -189,8 +208,9 @@ def atomic_write_many(files: dict[str | Path, bytes]) -> list[Path]:
             with open(tmp, "rb+") as fh:
                 os.fsync(fh.fileno())
             os.chmod(tmp, 0o666 & ~umask())
-        for tmp, path in tmps:
-            os.replace(tmp, path)
+        with _signals_deferred():
+            for tmp, path in tmps:
+                os.replace(tmp, path)
     return [Path(p) for p in files]
 
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 from lmpcc.data.importer import import_log, load_column_map
 from lmpcc.data.log import write_log, write_summary
@@ -50,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
         return _run(args, folder)
 
 
-def _run(args: argparse.Namespace, folder: object) -> int:
+def _run(args: argparse.Namespace, folder: Any) -> int:
     columns, units = load_column_map(args.columns)
     meta = {"scenario": args.scenario, "speed_kmh": args.speed}
     log = import_log(args.file, columns, units, ts=args.ts, max_nan_run=args.max_nan_run, metadata=meta)
@@ -68,7 +69,7 @@ def _run(args: argparse.Namespace, folder: object) -> int:
         "speed_kmh": args.speed,
         "files": ["log.parquet", "summary.json"],
     }
-    with folder.replace() as tmp:  # type: ignore[attr-defined]
+    with folder.replace() as tmp:  # the old import's files are replaced together, or not at all
         write_log(tmp / "log.parquet", log.frame, log.metadata)
         write_summary(tmp / "summary.json", summary)
     src_dt = summary["resampled_from_dt"]

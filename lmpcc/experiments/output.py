@@ -194,6 +194,8 @@ def owned_names(folder: str | Path, command: str) -> set[str]:
         model = _model_files(folder)
         if model and (summary is None or command_of(summary) == "train"):
             names |= model | ({SUMMARY} if summary is not None else set())
+        elif (folder / "model.json").exists():
+            names -= set(FIXED_FILES["train"]) - {SUMMARY}  # a model.json that is not ours: nor are the rest
         ev = folder / "evaluation"
         if names and ev.is_dir() and not ev.is_symlink() and not foreign_entries(ev, "evaluate-models"):
             names.add("evaluation")

@@ -127,7 +127,7 @@ class StageGraph:
             return res
         self._notify(name, "running", None)
         t0 = time.perf_counter()
-        with atomic_dir(folder) as tmp:
+        with atomic_dir(folder, replace_if=lambda p: (p / SPEC_FILE).is_file()) as tmp:  # never a foreign folder
             result = fn(tmp)
             if not isinstance(result, dict):
                 raise TypeError(f"stage {name!r}: its function returned {type(result).__name__}, expected a dict")
