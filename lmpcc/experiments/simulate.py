@@ -14,9 +14,13 @@ Output folder:
 - ``run.png``: the trajectory with cones, lanes, edges, obstacles and the footprint at the first
   violation; speeds; steering and longitudinal forces.
 
+The folder must be new, empty or an earlier ``simulate`` run's (a model folder, a cache's run folder or a
+user's files are refused before the run: :class:`lmpcc.experiments.output.OutputFolder`), and it is
+replaced as a whole, so a rerun leaves only the new run's files.
+
 ``summary.json`` keys (SI units unless the key says ``_kmh``):
 
-- ``scenario``, ``controller``, ``plant``: names; ``vehicle``: the car's name (null: the plant's own;
+- ``command`` (``simulate``); ``scenario``, ``controller``, ``plant``: names; ``vehicle``: the car's name (null: the plant's own;
   ``custom``: a vehicle file), ``vehicle_params``: the nominal :class:`VehicleParams` every controller
   was given (``lmpcc train`` reads them from the logs); ``speed_kmh`` (entry speed as given), ``speed`` [m/s];
   ``seed``; ``mu`` (plant friction override or null); ``solver``; ``detection_range`` [m] (dlc-ca

@@ -42,8 +42,12 @@ Model directory (``--out``):
   ``--max-iter``), ``failed`` (the fit raised, or the objective is not finite or the Laplace mode search
   fails at the final hyperparameters), ``message``, ``note`` (``"≈ GP"`` when a Student-t nu ran to
   >= 1e3), ``trial_mode_failures`` (Laplace mode searches that failed at trial hyperparameters during the
-  fit; the optimiser rejects those points); ``failed_channels``; ``wall_time`` [s]. A failed channel makes ``train`` exit 1 unless
-  ``--allow-failed``; a channel whose fit raised is left out of the model.
+  fit; the optimiser rejects those points); ``failed_channels``; ``wall_time`` [s]; ``files`` (what it wrote). A
+  failed channel makes ``train`` exit 1 unless ``--allow-failed``; a channel whose fit raised is left out of the model.
+
+``--out`` must be new, empty or a model folder an earlier ``train`` wrote (a file merely called ``model.json``
+does not make one); the model folder and its summary.json are built beside it and replace it together, so
+Ctrl-C (exit 130, SIGTERM 143), an error or a full disk leave the old folder as it was.
 
 :class:`MismatchModel` loads a directory, predicts all channels at features z and builds the CasADi
 function ``(x, u) -> (mean, var)`` of the three mismatches that the MPC's hooks take.
