@@ -41,16 +41,23 @@ class DiskFullError(OSError):
     """
 
 
-def disk_full(exc: BaseException, target: str | Path, what: str = "") -> DiskFullError | None:
-    """The :class:`DiskFullError` for ``exc`` when it is a full-disk ``OSError`` (else None): ``target`` is
-    the file or folder that was being written, ``what`` an optional note on what is left."""
-    if isinstance(exc, DiskFullError):
-        return exc
+def disk_full(exc: BaseException, target: str | Path, staging: str | Path | None = None) -> DiskFullError | None:
+    """The :class:`DiskFullError` for ``exc`` when it is a full-disk ``OSError`` (else None), naming
+    ``target``, the file or folder being written. ``staging``: the temporary folder the target is built in;
+    a full disk reported for a file inside it is reported for ``target`` (the user's path, not ours), with
+    the file's name."""
     if not isinstance(exc, OSError) or exc.errno not in DISK_FULL_ERRNOS:
         return None
+    inner = getattr(exc, "filename", None)
+    part = ""
+    if staging is not None and inner:
+        with contextlib.suppress(ValueError):
+            part = f" ({Path(inner).relative_to(staging)})"
+    if isinstance(exc, DiskFullError) and not part:
+        return exc
     reason = "the disk is full" if exc.errno == errno.ENOSPC else "the disk quota is exceeded"
-    left = what or f"{str(target)!r} is as it was before"
-    err = DiskFullError(exc.errno, f"{reason} while writing {str(target)!r}; nothing was replaced: {left}")
+    err = DiskFullError(exc.errno, f"{reason} while writing {str(target)!r}{part}; nothing was replaced: "
+                                   f"{str(target)!r} is as it was before")
     err.filename = str(target)
     return err
 
@@ -161,7 +168,7 @@ def atomic_dir(path: str | Path, *, replace_if: Callable[[Path], bool] | None = 
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
     except OSError as exc:
-        full = disk_full(exc, path)
+        full = disk_full(exc, path, staging=tmp)
         if full is None:
             raise
         raise full from exc

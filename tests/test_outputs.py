@@ -691,7 +691,7 @@ def test_reproduce_end_to_end_smoke_study(tmp_path, capsys):
 
 FAULTS = {
     "A output folders owned": len(COMMANDS) + 4,
-    "B model folders bound": len(EDITS) + 3 + 9 + 2,
+    "B model folders bound": len(EDITS) + 3 + 9 + 2 + 1 + 1,
     "C schedulers": 2 + 1 + 1 + 1,
     "D shared folders": 4 + 1 + 1,
     "E full disk": len(FULL_DISK) + 1,
