@@ -11,6 +11,7 @@ import argparse
 import importlib
 import signal
 import sys
+import threading
 from typing import Sequence
 
 from lmpcc import __version__
@@ -62,9 +63,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
     except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM (interrupt.Interrupted), where no loop records it
         signum = getattr(exc, "signum", int(signal.SIGINT))
-        print(f"lmpcc {args.command}: stopped by {interrupt.signal_name(signum)}; what was being written was "
-              "discarded (the output folder is as it was)", file=sys.stderr)
+        print(f"lmpcc {args.command}: stopped by {interrupt.signal_name(signum)}; no output was left half-written "
+              "(the output folder is the old one, or the new one whole)", file=sys.stderr)
         return interrupt.exit_code(signum)
+    finally:
+        if argv is None and threading.current_thread() is threading.main_thread():
+            # the program (not a caller of main()) ends now: a signal during the interpreter's shutdown would
+            # only print a traceback of its threading module over a finished command
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, signal.SIG_IGN)
 
 
 if __name__ == "__main__":  # pragma: no cover

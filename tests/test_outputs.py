@@ -638,7 +638,7 @@ def test_train_stops_cleanly_on_a_signal_and_keeps_the_old_model(tmp_path, logs,
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
     assert proc.returncode == code, stderr[-600:]
-    assert "Traceback" not in stderr and f"stopped by {signal.Signals(sig).name}" in stderr
+    assert "Traceback" not in stderr and f"stopped by {signal.Signals(sig).name}; no output was left" in stderr
     assert _snapshot(out) == old
     assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".")]
 
