@@ -12,17 +12,19 @@ log, so ``train`` uses the same car. Output in ``--out``: ``log.parquet`` (the :
 schema; plant-truth and controller columns NaN, ``est_*`` from the causal estimator) and ``summary.json``
 with ``command``, ``source``, ``columns``, ``units``, ``signs``, ``vehicle`` (null: the sedan, as train
 assumes), ``n_rows``, ``duration`` [s], ``ts`` [s], ``resampled_from_dt`` [s] (null when the log was
-already at ``ts``), ``scenario``, ``speed_kmh``, ``checks`` (what each plausibility check found).
+already at ``ts``), ``scenario``, ``speed_kmh``, ``checks`` (what each plausibility check found), ``files``. The folder is replaced as a whole and must
+be new, empty or an earlier ``import-log``'s (:class:`lmpcc.experiments.output.OutputFolder`).
 """
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 from lmpcc.data.importer import import_log, load_column_map
 from lmpcc.data.log import write_log, write_summary
-from lmpcc.experiments.checks import check_input_file, check_output_dir
+from lmpcc.experiments.checks import check_input_file
 
 __all__ = ["register", "run"]
 
@@ -53,6 +55,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from lmpcc.experiments.output import OutputFolder
     from lmpcc.sim.vehicles import resolve_vehicle
 
     # everything that can be checked without reading the log, first
@@ -63,12 +66,15 @@ def run(args: argparse.Namespace) -> int:
     check_input_file(args.file, "import-log FILE")
     cmap = load_column_map(args.columns)
     params = resolve_vehicle(args.vehicle, "--vehicle")
-    check_output_dir(args.out)
+    with OutputFolder(args.out, "import-log") as folder:
+        return _run(args, folder, cmap, params)
+
+
+def _run(args: argparse.Namespace, folder: Any, cmap: Any, params: Any) -> int:
     meta = {"scenario": args.scenario, "speed_kmh": args.speed}
     log = import_log(args.file, cmap.columns, cmap.units, signs=cmap.signs, ts=args.ts, max_nan_run=args.max_nan_run,
                      max_nan_fraction=args.max_nan_fraction, params=params, metadata=meta)
     columns, units = cmap.columns, cmap.units
-    write_log(args.out / "log.parquet", log.frame, log.metadata)
     t = log.frame["t"].to_numpy()
     summary = {
         "command": "import-log",
@@ -84,8 +90,11 @@ def run(args: argparse.Namespace) -> int:
         "scenario": args.scenario,
         "speed_kmh": args.speed,
         "checks": log.metadata.get("checks", {}),
+        "files": ["log.parquet", "summary.json"],
     }
-    write_summary(args.out / "summary.json", summary)
+    with folder.replace() as tmp:  # the old import's files are replaced together, or not at all
+        write_log(tmp / "log.parquet", log.frame, log.metadata)
+        write_summary(tmp / "summary.json", summary)
     src_dt = summary["resampled_from_dt"]
     note = "" if src_dt is None else f", resampled from {src_dt:.4g} s"
     print(f"lmpcc import-log: {len(log.frame)} rows ({summary['duration']:.2f} s at {args.ts:g} s{note}) "
