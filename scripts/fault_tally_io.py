@@ -374,6 +374,19 @@ for label, edit, want in (
     case("B model folders", label)(fn)
 
 
+@case("B model folders", "train --logs a FIFO")
+def _():
+    fifo = W / "fifo.parquet"
+    if fifo.exists() or fifo.is_symlink():
+        fifo.unlink()
+    os.mkfifo(fifo)
+    try:
+        r = lmpcc("train", "--logs", fifo, "--out", W / "fifo-out", timeout=30)
+    finally:
+        fifo.unlink()
+    return refused_or(r) or "unclear", last_line(r)
+
+
 # ---- C: schedulers -------------------------------------------------------------------------------------
 def silent_server():
     s = socket.socket()

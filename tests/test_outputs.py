@@ -643,6 +643,46 @@ def test_train_stops_cleanly_on_a_signal_and_keeps_the_old_model(tmp_path, logs,
     assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".")]
 
 
+def test_a_log_that_is_a_fifo_is_named_not_read(tmp_path, capsys):
+    """Used to block for good (and, with SIGTERM raised as an exception, to ignore SIGTERM while blocked)."""
+    fifo = tmp_path / "drive.parquet"
+    os.mkfifo(fifo)
+    t0 = time.perf_counter()
+    assert main(["train", "--logs", str(fifo), "--out", str(tmp_path / "m")]) == 2
+    assert "is not a regular file: it is a FIFO" in _err(capsys) and time.perf_counter() - t0 < 5
+
+
+BLOCKED = """
+import sys
+import pyarrow.parquet as pq
+from lmpcc import interrupt
+with interrupt.raise_on_signals(grace=1.0):
+    print("blocking", flush=True)
+    pq.read_schema(sys.argv[1])  # a FIFO nobody writes: pyarrow retries the interrupted open in C
+"""
+
+
+def test_sigterm_is_obeyed_while_blocked_in_a_native_call(tmp_path):
+    """A Python-level handler cannot run while a native call blocks: the watchdog ends the process."""
+    fifo = tmp_path / "x.parquet"
+    os.mkfifo(fifo)
+    proc = subprocess.Popen([sys.executable, "-c", BLOCKED, str(fifo)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
+    try:
+        assert proc.stdout.readline().strip() == "blocking"
+        time.sleep(0.5)
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=20)
+        took = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 143 and took < 5, (proc.returncode, took, err)
+    assert "SIGTERM not handled within 1 s (blocked in a native call)" in err
+
+
 # ---- G. every command end to end through its CLI -----------------------------------------------------------
 def test_outlier_study_end_to_end(tmp_path, logs, capsys):
     out = tmp_path / "o"
@@ -695,7 +735,7 @@ FAULTS = {
     "C schedulers": 2 + 1 + 1 + 1,
     "D shared folders": 4 + 1 + 1,
     "E full disk": len(FULL_DISK) + 1,
-    "F options and commands": 1 + 1 + 1 + 4 + 2,
+    "F options and commands": 1 + 1 + 1 + 4 + 2 + 2,
     "G end to end": 3,
 }
 """Faults tried here per class (the tally of issue 20, round 3)."""

@@ -52,6 +52,12 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace, folder: Any) -> int:
+    from lmpcc.io import file_kind
+
+    for option, path in (("file", args.file), ("--columns", args.columns)):
+        kind = file_kind(path)
+        if kind not in ("file", "missing"):  # a FIFO would block the read for good
+            raise ValueError(f"{option} = {str(path)!r} is invalid: not a regular file (it is {kind})")
     columns, units = load_column_map(args.columns)
     meta = {"scenario": args.scenario, "speed_kmh": args.speed}
     log = import_log(args.file, columns, units, ts=args.ts, max_nan_run=args.max_nan_run, metadata=meta)

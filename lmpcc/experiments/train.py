@@ -826,7 +826,11 @@ def final_state_check(model: torch.nn.Module) -> tuple[bool, str]:
 
 
 def collect_logs(paths: Sequence[str | Path]) -> list[Path]:
-    """Log files from ``--logs`` arguments: files as given, directories searched for ``*.parquet``."""
+    """Log files from ``--logs`` arguments: files as given, directories searched for ``*.parquet``. Each must
+    be a regular file: a FIFO or a link to a device is named as what it is (reading one would block or never
+    end)."""
+    from lmpcc.io import file_kind
+
     out: list[Path] = []
     for p in paths:
         p = Path(p)
@@ -839,6 +843,10 @@ def collect_logs(paths: Sequence[str | Path]) -> list[Path]:
             out.append(p)
         else:
             raise FileNotFoundError(f"--logs: {str(p)!r} does not exist")
+    for p in out:
+        kind = file_kind(p)
+        if kind != "file":
+            raise ValueError(f"--logs: {str(p)!r} is not a regular file: it is {kind}")
     if not out:
         raise ValueError("--logs: give at least one run log")
     return out
