@@ -63,6 +63,12 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--max-nan-run = {args.max_nan_run!r} is invalid: must be >= 0")
     if not 0.0 <= args.max_nan_fraction <= 1.0:
         raise ValueError(f"--max-nan-fraction = {args.max_nan_fraction!r} is invalid: allowed [0, 1]")
+    from lmpcc.io import file_kind
+
+    for option, path in (("file", args.file), ("--columns", args.columns)):
+        kind = file_kind(path)
+        if kind not in ("file", "missing"):  # a FIFO would block the read for good
+            raise ValueError(f"{option} = {str(path)!r} is invalid: not a regular file (it is {kind})")
     check_input_file(args.file, "import-log FILE")
     cmap = load_column_map(args.columns)
     params = resolve_vehicle(args.vehicle, "--vehicle")
