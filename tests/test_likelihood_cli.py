@@ -57,11 +57,11 @@ def test_train_cli_with_a_robust_likelihood_records_it_and_the_model_predicts(li
     mean, var = model.casadi_function()(np.array([0.0, 0.0, 0.0, 15.0, 0.1, 0.05]), np.array([0.02, 0.0, 300.0]))
     mean, var = np.asarray(mean).ravel(), np.asarray(var).ravel()
     assert np.all(np.isfinite(mean)) and var[0] > 0 and var[2] > 0 and var[1] == 0  # no dfy_rear model
-    # model.json without the key (as written before it existed) reads as the default, student-t, which the
-    # loaded models contradict: a clear error naming the key
+    # an edited model.json (the likelihood key dropped) is refused, naming the key: the folder binds
+    # model.json to model.pt
     meta["spec"].pop("likelihood")
     (out / "model.json").write_text(json.dumps(meta))
-    with pytest.raises(ModelFileError, match=rf"has a {cls.__name__} but model.json key 'spec.likelihood' is 'student-t'"):
+    with pytest.raises(ModelFileError, match=r"spec\.likelihood = '<absent>' differs from what model.pt was saved with"):
         MismatchModel.load(out)
 
 

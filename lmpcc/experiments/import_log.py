@@ -65,14 +65,14 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--max-nan-fraction = {args.max_nan_fraction!r} is invalid: allowed [0, 1]")
     from lmpcc.io import file_kind
 
-    for option, path in (("file", args.file), ("--columns", args.columns)):
-        kind = file_kind(path)
-        if kind not in ("file", "missing"):  # a FIFO would block the read for good
-            raise ValueError(f"{option} = {str(path)!r} is invalid: not a regular file (it is {kind})")
-    check_input_file(args.file, "import-log FILE")
-    cmap = load_column_map(args.columns)
-    params = resolve_vehicle(args.vehicle, "--vehicle")
-    with OutputFolder(args.out, "import-log") as folder:
+    with OutputFolder(args.out, "import-log") as folder:  # --out first: a folder we may not write stops all
+        for option, path in (("file", args.file), ("--columns", args.columns)):
+            kind = file_kind(path)
+            if kind not in ("file", "missing"):  # a FIFO would block the read for good
+                raise ValueError(f"{option} = {str(path)!r} is invalid: not a regular file (it is {kind})")
+        check_input_file(args.file, "import-log FILE")
+        cmap = load_column_map(args.columns)
+        params = resolve_vehicle(args.vehicle, "--vehicle")
         return _run(args, folder, cmap, params)
 
 
