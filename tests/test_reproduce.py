@@ -110,7 +110,7 @@ def test_command_line_overrides_the_sweep_grid():
     register(parser.add_subparsers())
     args = parser.parse_args(["reproduce", "--out", "x", "--speeds", "60:70:5", "--resolution", "2"])
     s = settings_from_args(args)
-    assert s.sweep_speeds_kmh == (60.0, 65.0, 70.0) and s.resolution_kmh == 2.0 and s.stp_init == "gp"
+    assert s.sweep_speeds_kmh == (60.0, 65.0, 70.0) and s.resolution_kmh == 2.0 and s.stp_init == "both"
 
 
 def test_controllers_are_data():

@@ -147,10 +147,9 @@ class StudySettings:
         detection_range: DLC-CA obstacle detection range [m] (None: the scenario's 15 m).
         estimator: the controllers' state (``kf`` | ``ideal`` | ``raw``).
         stp_min_deg_free: lower bound of the STP's Student-t nu (>= 2; :class:`TrainSpec.min_deg_free`).
-        stp_init: start of the STP's hyperparameter fit (:attr:`TrainSpec.init`). Default ``"gp"``: on the
-            paper's logs (seed 0) it removed 25.0 / 19.1 / 12.9 % of the true mismatch at the estimate where
-            the fixed start (``"default"``) reached less on the front channel, and it drove the L-MPCC through
-            DLC-CA at 67 km/h at seeds 0, 1, 2 where the baseline failed.
+        stp_init: starts of the STP's hyperparameter fit (:attr:`TrainSpec.init`). Default ``"both"``, as
+            ``lmpcc train``: the GP's optimum and the fixed values, the higher log posterior kept
+            (docs/fitting.md; docs/results.md has the four-seed measurement behind it).
         vehicle: the car (:attr:`lmpcc.experiments.simulate.SimulationSpec.vehicle`): None (the plant's own),
             a name of :data:`lmpcc.sim.vehicles.VEHICLES` or :class:`VehicleParams`. ``bmw320i`` on the
             high-fidelity plant trains models that fit the commonroad plant's controller (the transfer study).
@@ -171,7 +170,7 @@ class StudySettings:
     detection_range: float | None = None
     estimator: str = "kf"
     stp_min_deg_free: float = 2.0
-    stp_init: str = "gp"
+    stp_init: str = "both"
     vehicle: Any = None
     t_max: float | None = None
 
