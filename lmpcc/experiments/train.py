@@ -148,7 +148,7 @@ class TrainSpec:
             the fit with the higher objective (log posterior under ``prior``); ``"gp"`` or ``"default"`` fit
             from that one start only. A start that reaches no finite objective is skipped.
         prior: ``"default"`` (MAP-II: :class:`lmpcc.models.priors.HyperPriors`, the weakly informative
-            priors on lengthscales, output scale, noise and nu) or ``"none"`` (ML-II).
+            priors on output scale, noise and nu; lengthscales flat) or ``"none"`` (ML-II).
         likelihood: the observation model, one of :data:`LIKELIHOODS`; ``None`` (default) takes the model's own
             (``stp``, ``svgp-t``: student-t; ``gp``, ``sgpr``: gaussian; ``tp``: none) and is replaced by it. With
             ``model="stp"`` any family gives a LaplaceGP with that likelihood (noise initialised as for the
@@ -1002,8 +1002,8 @@ def register(subparsers: Any) -> None:
                         "\"matern52[alpha_front,alpha_rear] + linear[vx]\"")
     p.add_argument("--n-dict", type=int, default=300, help="dictionary / inducing points per channel (default 300)")
     p.add_argument("--prior", choices=("default", "none"), default="default",
-                   help="hyperparameter priors: default (MAP-II: weakly informative priors on the lengthscales, "
-                        "output scale, noise and Student-t nu in the standardised space, lmpcc.models.priors) or "
+                   help="hyperparameter priors: default (MAP-II: weakly informative priors on the output scale, "
+                        "noise and Student-t nu in the standardised space, lengthscales flat; lmpcc.models.priors) or "
                         "none (ML-II: the log marginal likelihood alone)")
     p.add_argument("--init", choices=INITS, default="both",
                    help="Student-t models' starts: both (default: the exact GP's optimum and the fixed initial values, "
