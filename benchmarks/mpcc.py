@@ -34,6 +34,10 @@ machine may be shared: trust the ratio (the solvers run interleaved on the same 
 from __future__ import annotations
 
 import os
+import sys
+
+# benchmarks/lmpcc.py is named like the package: keep this folder off the import path
+sys.path[:] = [p for p in sys.path if os.path.abspath(p or ".") != os.path.dirname(os.path.abspath(__file__))]
 
 for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_v] = "1"

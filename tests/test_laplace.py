@@ -48,19 +48,15 @@ def _lml_cold(model):
         return float(model.log_marginal_likelihood())
 
 
-@pytest.mark.parametrize("gradient", ["analytic", "newton_step"])
-def test_gradient_matches_central_differences_with_negative_w(gradient):
-    x, y = outlier_data(n=60, d=2, frac=0.1)
-    model = stp(x, y, options=LaplaceOptions(gradient=gradient, warm_start=False))
-    lml = model.log_marginal_likelihood()
-    diag = model.diagnostics
-    assert diag.n_negative_w > 0, "the check needs W < 0 at the mode (LU / Woodbury branch)"
-    assert diag.converged and diag.positive_definite
-    lml.backward()
-    names = []
+def assert_lml_gradient_matches_fd(model, h: float = 1e-5) -> list[str]:
+    """Every entry of every trainable parameter: the backward-pass gradient of the log marginal likelihood
+    (the caller has run ``backward()``) against a central difference of cold-started evaluations. Returns
+    the parameter name of each entry checked."""
+    checked = []
     for name, p in model.named_parameters():
+        if not p.requires_grad:
+            continue
         for i in range(p.numel()):
-            h = 1e-5
             with torch.no_grad():
                 p.view(-1)[i] += h
             fp = _lml_cold(model)
@@ -72,7 +68,20 @@ def test_gradient_matches_central_differences_with_negative_w(gradient):
             fd = (fp - fm) / (2 * h)
             got = float(p.grad.view(-1)[i])
             assert got == pytest.approx(fd, rel=1e-5, abs=1e-7), f"{name}[{i}]: autograd {got} vs FD {fd}"
-            names.append(name)
+            checked.append(name)
+    return checked
+
+
+@pytest.mark.parametrize("gradient", ["analytic", "newton_step"])
+def test_gradient_matches_central_differences_with_negative_w(gradient):
+    x, y = outlier_data(n=60, d=2, frac=0.1)
+    model = stp(x, y, options=LaplaceOptions(gradient=gradient, warm_start=False))
+    lml = model.log_marginal_likelihood()
+    diag = model.diagnostics
+    assert diag.n_negative_w > 0, "the check needs W < 0 at the mode (LU / Woodbury branch)"
+    assert diag.converged and diag.positive_definite
+    lml.backward()
+    names = assert_lml_gradient_matches_fd(model)
     # every hyperparameter class was checked: 2 lengthscales, outputscale, nu, noise, constant mean
     assert any("lengthscale" in n for n in names) and names.count("covar_module.base_kernel.raw_lengthscale") == 2
     for key in ("raw_outputscale", "raw_deg_free", "raw_noise", "mean_module.raw_constant"):
@@ -346,18 +355,7 @@ def test_gradient_generic_kernel_path_matches_central_differences():
     lml = model.log_marginal_likelihood()
     assert model.diagnostics.n_negative_w > 0 and model.diagnostics.converged
     lml.backward()
-    for name, p in model.named_parameters():
-        h = 1e-5
-        with torch.no_grad():
-            p.view(-1)[0] += h
-        fp = _lml_cold(model)
-        with torch.no_grad():
-            p.view(-1)[0] -= 2 * h
-        fm = _lml_cold(model)
-        with torch.no_grad():
-            p.view(-1)[0] += h
-        fd = (fp - fm) / (2 * h)
-        assert float(p.grad.view(-1)[0]) == pytest.approx(fd, rel=1e-5, abs=1e-7), name
+    assert_lml_gradient_matches_fd(model)
 
 
 def test_log_predictive_density_gaussian_limit_and_outlier_robustness():

@@ -28,6 +28,7 @@ from lmpcc.models import (
 )
 from lmpcc.models import likelihoods as L
 from lmpcc.models.persistence import ModelMismatchError
+from test_laplace import assert_lml_gradient_matches_fd
 
 torch.set_default_dtype(torch.float64)
 
@@ -342,12 +343,6 @@ def test_laplace_mode_and_evidence_equal_dense_brute_force(family):
     assert -lml == pytest.approx(nlz, rel=0, abs=1e-8)
 
 
-def _lml_cold(model):
-    model._alpha_last = None
-    with torch.no_grad():
-        return float(model.log_marginal_likelihood())
-
-
 @pytest.mark.parametrize("family,gradient", [("logistic", "analytic"), ("contaminated", "analytic"),
                                              ("contaminated-autograd", "analytic"), ("user", "analytic"),
                                              ("user", "newton_step")])
@@ -368,23 +363,7 @@ def test_exact_lml_gradient_matches_finite_differences(family, gradient):
     if family.startswith("contaminated"):
         assert model.diagnostics.n_negative_w > 0
     lml.backward()
-    checked = []
-    for name, p in model.named_parameters():
-        if not p.requires_grad:
-            continue
-        h = 1e-5
-        with torch.no_grad():
-            p.view(-1)[0] += h
-        fp = _lml_cold(model)
-        with torch.no_grad():
-            p.view(-1)[0] -= 2 * h
-        fm = _lml_cold(model)
-        with torch.no_grad():
-            p.view(-1)[0] += h
-        fd = (fp - fm) / (2 * h)
-        got = float(p.grad.view(-1)[0])
-        assert got == pytest.approx(fd, rel=1e-5, abs=1e-7), f"{name}: autograd {got} vs FD {fd}"
-        checked.append(name)
+    checked = assert_lml_gradient_matches_fd(model)
     lik_params = [n for n in checked if n.startswith("likelihood.")]
     assert len(lik_params) == len(list(lik.parameters())) and any("raw_outputscale" in n for n in checked)
 

@@ -352,11 +352,9 @@ class OutputFolder:
         if fd is None:
             return
         lock = self.path / LOCK_NAME
-        try:
+        with contextlib.suppress(OSError):  # another process may have replaced or removed it already
             if os.stat(lock).st_ino == os.fstat(fd).st_ino:
                 os.unlink(lock)
-        except OSError:
-            pass
         os.close(fd)
         if self._created:
             with contextlib.suppress(OSError):

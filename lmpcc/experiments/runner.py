@@ -42,6 +42,7 @@ remaining runs could not be stored either.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import signal
@@ -263,10 +264,9 @@ class Runner:
             thread.join()
             client = box.get("client")
             if client is not None:
-                try:
+                # best effort: the connection being dropped is the state that brought us here
+                with contextlib.suppress(Exception):
                     client.close(timeout=2)
-                except Exception:  # noqa: BLE001
-                    pass
 
         threading.Thread(target=closer, daemon=True).start()
 

@@ -398,8 +398,8 @@ def fit(
         threads: torch intra-op threads during the fit: an integer, or ``"auto"`` (default): one thread
             up to :data:`SINGLE_THREAD_MAX_N` training points, torch's setting above. A Laplace or exact-GP
             evaluation at a few hundred points is a chain of small factorisations whose threads only
-            contend: on a busy 2-core machine a 150-point fit took 13x the CPU time with 2 threads.
-            The previous setting is restored afterwards.
+            contend (``benchmarks/models.py --threads-n`` times both). The previous setting is restored
+            afterwards.
 
     Returns:
         A :class:`FitRecord`; the model is left with the parameters of the best run, in its previous

@@ -33,8 +33,8 @@ outlier weight eps  Beta(1, 9) (mean 0.1)                              contamina
 =================  ================================================  ==========================================
 
 Each entry is a :class:`Prior1D`; ``None`` leaves that hyperparameter flat. The lengthscales are flat by
-default: with LogNormal(log 1.5, 1) on them the front-force STP pulled the v_x lengthscale from thousands
-(v_x switched off) to 0.64 and, at sensor seed 3, predicted the 60 km/h test runs 185 N off (docs/fitting.md). A hyperparameter is found by
+default because ARD switches an input off by a long lengthscale, and a prior that pulls it back makes an
+irrelevant input relevant (the measurement is in docs/fitting.md). A hyperparameter is found by
 its name on any submodule: ``lengthscale`` (every base kernel with one; ARD entries each), ``outputscale``
 (``ScaleKernel``), ``noise`` and ``deg_free`` / ``nu`` (likelihoods, and the Student-t process itself),
 ``outlier_weight``. Other kernel parameters (periods, RQ alpha, linear variances) stay flat.
