@@ -235,7 +235,7 @@ INITS: tuple[str, ...] = ("both", "gp", "default")
 """Starting points of the Student-t fits (:attr:`TrainSpec.init`)."""
 
 
-def _fit_student_t_aware(spec: TrainSpec, model: torch.nn.Module, dataset: Any, idx: np.ndarray, name: str,
+def _fit_from_starts(spec: TrainSpec, model: torch.nn.Module, dataset: Any, idx: np.ndarray, name: str,
                          inducing: np.ndarray | None, progress: bool) -> tuple[Any, Any, Any, int]:
     """Fit ``model`` from every start of ``spec.init`` and keep the one with the highest objective (the log
     posterior under ``spec.prior``, the log marginal likelihood without).
@@ -850,7 +850,7 @@ def train(dataset: MismatchDataset, spec: TrainSpec, params: VehicleParams, opti
         model = build_model(spec, dataset.features[idx], dataset.target(name)[idx], inducing,
                             feature_names=dataset.spec.names)
         try:
-            model, rec, warm, trial_failures = _fit_student_t_aware(spec, model, dataset, idx, name, inducing,
+            model, rec, warm, trial_failures = _fit_from_starts(spec, model, dataset, idx, name, inducing,
                                                                     progress)
         except (RuntimeError, ValueError, torch.linalg.LinAlgError) as exc:
             records[name] = {"n": int(idx.size), "n_available": int(valid.size), "converged": False,

@@ -43,7 +43,7 @@ its name on any submodule: ``lengthscale`` (every base kernel with one; ARD entr
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import torch
@@ -103,16 +103,6 @@ class Prior1D:
         return s if self.shift == 0 else f"{s} on v - {self.shift:g}"
 
 
-def _default(name: str) -> Prior1D | None:
-    return {
-        "lengthscale": None,
-        "outputscale": Prior1D("lognormal", math.log(0.5), 1.0),
-        "noise": Prior1D("lognormal", math.log(0.05), 1.5),
-        "deg_free": Prior1D("gamma", 2.0, 0.1),
-        "outlier_weight": Prior1D("beta", 1.0, 9.0),
-    }[name]
-
-
 @dataclass(frozen=True)
 class HyperPriors:
     """Priors of a MAP-II fit, in the standardised space (module docstring for the defaults and reasons).
@@ -121,10 +111,10 @@ class HyperPriors:
     """
 
     lengthscale: Prior1D | None = None
-    outputscale: Prior1D | None = field(default_factory=lambda: _default("outputscale"))
-    noise: Prior1D | None = field(default_factory=lambda: _default("noise"))
-    deg_free: Prior1D | None = field(default_factory=lambda: _default("deg_free"))
-    outlier_weight: Prior1D | None = field(default_factory=lambda: _default("outlier_weight"))
+    outputscale: Prior1D | None = Prior1D("lognormal", math.log(0.5), 1.0)
+    noise: Prior1D | None = Prior1D("lognormal", math.log(0.05), 1.5)
+    deg_free: Prior1D | None = Prior1D("gamma", 2.0, 0.1)
+    outlier_weight: Prior1D | None = Prior1D("beta", 1.0, 9.0)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready: ``{name: {family, a, b, shift} or None}``."""
