@@ -77,7 +77,7 @@ def test_stack_and_linearised_model():
     lin = linearised(f)
     p = lin.parameters(z0)[0]
     z = ca.SX.sym("z", 4)
-    P = ca.SX.sym("p", lin.parameter_size)
+    P = ca.SX.sym("p", lin.n_params)
     m_lin, v_lin = lin.symbolic(z, P)
     flin = ca.Function("flin", [z, P], [m_lin, v_lin])
     m0, v0 = (np.array(v).ravel() for v in flin(z0, p))

@@ -103,8 +103,11 @@ def test_train_cli_composite_kernel_exports_and_enters_the_mpcc(tmp_path):
     from lmpcc.control.path import ReferencePath
     from lmpcc.vehicle.single_track import SingleTrack
 
+    from lmpcc.control.learned import LMPCCOptions, learned_hook
+
+    hook = learned_hook(model, LMPCCOptions(export="closed_form", variance="none"))
     form = MPCCFormulation(SingleTrack(model.params), ReferencePath([0.0, 100.0], [0.0, 0.0]),
-                           MPCCParams(horizon=5, n_prob=5), mismatch=model.mismatch_hook())
+                           MPCCParams(horizon=5, n_prob=5), learned=hook)
     xa = np.concatenate([x[0], [float(x[0, 0]) + 1.0], u[0]])
     ua = np.concatenate([[0.0, 0.0, 0.0], [float(x[0, 3])]])
-    assert np.all(np.isfinite(np.asarray(form.stage_map(xa, ua, np.zeros(0))).ravel()))
+    assert np.all(np.isfinite(np.asarray(form.dynamics.stage_map(xa, ua, np.zeros(0))).ravel()))

@@ -181,10 +181,12 @@ def _check_linearised(f, model, z0):
     lin = linearised(f)
     p = lin.parameters(z0)[0]
     d = z0.size
+    parts = lin.split(p)
     pred0 = model.predict(torch.as_tensor(z0[None, :]))
-    assert p[d] == pytest.approx(float(pred0.mean[0]), rel=1e-9, abs=1e-12)
-    assert p[-1] == pytest.approx(float(pred0.observed_variance[0]), rel=1e-9, abs=1e-12)
-    J = p[d + 1 : d + 1 + d]
+    assert parts["mean"][0] == pytest.approx(float(pred0.mean[0]), rel=1e-9, abs=1e-12)
+    assert np.exp(parts["log_var"][0]) == pytest.approx(float(pred0.observed_variance[0]), rel=1e-9, abs=1e-12)
+    J = parts["mean_jac"][0]
+    assert J.shape == (d,)
     h = 1e-5
     fd = np.array([
         (float(model.predict(torch.as_tensor((z0 + h * e)[None, :])).mean[0])
@@ -193,7 +195,7 @@ def _check_linearised(f, model, z0):
     ])
     np.testing.assert_allclose(J, fd, rtol=1e-5, atol=1e-6 * (1.0 + np.abs(fd).max()))
     # first order: the affine model's error at z0 + t v shrinks like t^2
-    z, P = ca.SX.sym("z", d), ca.SX.sym("p", lin.parameter_size)
+    z, P = ca.SX.sym("z", d), ca.SX.sym("p", lin.n_params)
     flin = ca.Function("flin", [z, P], list(lin.symbolic(z, P)))
     v = np.array([0.3, -0.2, 0.25])
     errs = []

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from lmpcc.control.controller import MPCCController
-from lmpcc.control.learned import LearnedHook, LinearisedRefresh, closed_form_hook, linearised_hook
+from lmpcc.control.learned import LearnedHook, channel_linearisation, closed_form_hook, linearised_hook
 from lmpcc.control.params import MPCCParams
 from lmpcc.control.uncertainty import propagate
 from lmpcc.models.posterior import Posterior, stationary_spec
@@ -95,9 +95,9 @@ def test_linearised_equals_closed_form_at_the_expansion_point_and_to_first_order
     X, U = plan(12, np.random.default_rng(3))
     params = {}
     for jac in ("analytic", "fd", "casadi"):
-        ref = LinearisedRefresh(posteriors, slip_features, 2, jacobian=jac, exact=exact_z, n_var_stages=12)
-        hook = linearised_hook(ref, feat)
-        assert isinstance(hook, LearnedHook) and hook.export == "linearised" and ref.jacobian == jac
+        lin = channel_linearisation(posteriors, jacobian=jac, exact=exact_z, n_var_stages=12)
+        hook = linearised_hook(lin, feat, slip_features)
+        assert isinstance(hook, LearnedHook) and hook.export == "linearised" and lin.jacobian == jac
         params[jac] = P = hook.stage_parameters(X, U)
         for k in range(len(X)):
             x6, u3 = X[k, :6], X[k, 7:10]
@@ -199,7 +199,7 @@ def test_learned_mean_reduces_the_one_step_error_on_a_plant_with_a_tyre_error():
     posts = {"dfy_rear": gp_posterior(z, fr_plant - fr_model, noise=1e-3, ls=(2.0, 0.6))}
     x6s, u3s = ca.SX.sym("x", 6), ca.SX.sym("u", 3)
     feat = ca.Function("z", [x6s, u3s], [slip_features(x6s, u3s)])
-    hook = linearised_hook(LinearisedRefresh(posts, slip_features, 2, variance=False), feat)
+    hook = linearised_hook(channel_linearisation(posts, variance=False), feat, slip_features)
     prm = MPCCParams(horizon=20, n_prob=10)
     errors = {}
     for name, learned in (("mpcc", None), ("lmpcc", hook)):
@@ -221,7 +221,7 @@ def test_learned_mean_reduces_the_one_step_error_on_a_plant_with_a_tyre_error():
 
 def test_compatibility_check_names_the_field_and_both_values():
     from lmpcc.config import replace, to_dict
-    from lmpcc.experiments.learned_mpcc import ModelCompatibilityError, check_compatibility
+    from lmpcc.control.learned import ModelCompatibilityError, check_compatibility
 
     meta = {"params": to_dict(VEH), "features": {"names": ["alpha_front", "vx"]},
             "target_options": {"load_transfer": True, "substeps": 1, "input_profile": "linear"}}
@@ -246,7 +246,7 @@ def test_compatibility_check_names_the_field_and_both_values():
 
 
 def test_bad_selections_are_refused_with_the_alternatives():
-    from lmpcc.experiments.learned_mpcc import LMPCCOptions
+    from lmpcc.control import LMPCCOptions
     from lmpcc.experiments.simulate import SimulationSpec
 
     with pytest.raises(ValueError, match="needs a model directory"):
@@ -271,18 +271,18 @@ def test_affine_sigma_step_equals_the_exact_one_at_the_plan(posteriors):
 
     x6s, u3s = ca.SX.sym("x", 6), ca.SX.sym("u", 3)
     feat = ca.Function("z", [x6s, u3s], [slip_features(x6s, u3s)])
-    hook = linearised_hook(LinearisedRefresh(posteriors, slip_features, 2, n_var_stages=8), feat)
+    hook = linearised_hook(channel_linearisation(posteriors, n_var_stages=8), feat, slip_features)
     prm = MPCCParams(horizon=10, n_prob=8)
     f = MPCCFormulation(SingleTrack(VEH), ReferencePath([0.0, 300.0], [0.0, 0.0]), prm, learned=hook)
-    assert f.nx == 13 and f.n_sl > 0 and f.sigma_rows.sum() == 3 * prm.horizon
+    assert f.layout.nx == 13 and f.layout.n_sl > 0 and f.assembly.sigma_rows.sum() == 3 * prm.horizon
     X, U = plan(11, np.random.default_rng(5))
     pl = hook.stage_parameters(X[:-1], U[:-1])
     ps = f.sigma_parameters(X, U[:-1], pl)
     s = np.zeros(3)
     for k in range(prm.n_prob):
         xk = np.concatenate([X[k], s])
-        exact = np.asarray(f.stage_dynamics(xk, U[k], pl[k])).ravel()
-        affine = np.asarray(f.stage_dynamics_affine(xk, U[k], pl[k], ps[k])).ravel()
+        exact = np.asarray(f.dynamics.step(xk, U[k], pl[k])).ravel()
+        affine = np.asarray(f.dynamics.step_affine(xk, U[k], pl[k], ps[k])).ravel()
         np.testing.assert_allclose(affine, exact, rtol=1e-9, atol=1e-15)
         np.testing.assert_allclose(ps[k, -3:], s, rtol=1e-9, atol=1e-15)  # Sigma_bar is the exact Sigma
         s = exact[10:]
@@ -299,7 +299,7 @@ def test_compiled_sigma_maps_give_the_same_parameters(posteriors, tmp_path, monk
     monkeypatch.setenv("LMPCC_CODEGEN_CACHE", str(tmp_path))
     x6s, u3s = ca.SX.sym("x", 6), ca.SX.sym("u", 3)
     feat = ca.Function("z", [x6s, u3s], [slip_features(x6s, u3s)])
-    hook = linearised_hook(LinearisedRefresh(posteriors, slip_features, 2, n_var_stages=8), feat)
+    hook = linearised_hook(channel_linearisation(posteriors, n_var_stages=8), feat, slip_features)
     path = ReferencePath([0.0, 300.0], [0.0, 0.0])
     X, U = plan(11, np.random.default_rng(5))
     pl = hook.stage_parameters(X[:-1], U[:-1])
@@ -308,7 +308,7 @@ def test_compiled_sigma_maps_give_the_same_parameters(posteriors, tmp_path, monk
         prm = MPCCParams(horizon=10, n_prob=8, solver=SolverParams.rti(codegen=codegen, codegen_flags=("-O0",)))
         f = MPCCFormulation(SingleTrack(VEH), path, prm, learned=hook)
         out[codegen] = f.sigma_parameters(X, U[:-1], pl)
-        assert all(c.fn.is_a("External") == codegen for c in f._sigma_calls)
+        assert all(c.fn.is_a("External") == codegen for c in f.sigma.calls)
     np.testing.assert_allclose(out[True], out[False], rtol=1e-12, atol=1e-15)
 
 
@@ -350,7 +350,8 @@ def _whole_and_stage_derivatives(f, curvature):
     out = {}
     for kind in ("whole", "stage"):
         sp = SolverParams.rti(sqp_derivatives=kind)
-        s = NLPSolver(f.nlp, f.lbg, f.ubg, sp, f.structure, curvature_rows=curvature, stages=f.stage_problems)
+        a = f.assembly
+        s = NLPSolver(a.nlp, a.lbg, a.ubg, sp, a.structure, curvature_rows=curvature, stages=a.stage_problems)
         out[kind] = s.stage_sqp.derivatives
     return out
 
@@ -367,23 +368,24 @@ def test_stage_wise_derivatives_equal_the_whole_nlps(posteriors, learned):
     if learned:
         x6s, u3s = ca.SX.sym("x", 6), ca.SX.sym("u", 3)
         feat = ca.Function("z", [x6s, u3s], [slip_features(x6s, u3s)])
-        hook = linearised_hook(LinearisedRefresh(posteriors, slip_features, 2, n_var_stages=5), feat)
+        hook = linearised_hook(channel_linearisation(posteriors, n_var_stages=5), feat, slip_features)
     prm = MPCCParams(horizon=8, n_prob=5, max_obstacles=2)
     f = MPCCFormulation(SingleTrack(VEH), ReferencePath([0.0, 300.0], [0.0, 0.0]), prm, learned=hook)
-    assert f.has_sigma == learned
-    curvature = ~f.sigma_rows if learned else None
+    L, nlp = f.layout, f.assembly
+    assert L.has_sigma == learned
+    curvature = ~nlp.sigma_rows if learned else None
     d = _whole_and_stage_derivatives(f, curvature)
-    stages = f.stage_problems()
+    stages = nlp.stage_problems()
     assert len(stages) == prm.horizon + 1
     from lmpcc.control.stage_functions import StageDerivatives
 
-    sd = StageDerivatives(stages, f.n_w, f.n_p, f.n_g, ca.jacobian_sparsity(f.nlp["g"], f.nlp["x"]), curvature)
+    sd = StageDerivatives(stages, L.n_w, L.n_p, nlp.n_g, ca.jacobian_sparsity(nlp.nlp["g"], nlp.nlp["x"]), curvature)
     assert len(sd.kinds) <= 5 and sorted(k for kd in sd.kinds for k in kd.k) == list(range(prm.horizon + 1))
     rng = np.random.default_rng(2)
     for _ in range(3):
-        w = 0.3 * rng.normal(size=f.n_w)
-        p = 0.3 * rng.normal(size=f.n_p)
-        lam = rng.normal(size=f.n_g)
+        w = 0.3 * rng.normal(size=L.n_w)
+        p = 0.3 * rng.normal(size=L.n_p)
+        lam = rng.normal(size=nlp.n_g)
         a, b = d["whole"], d["stage"]
         fa, gfa, ga, ja = a.jac(w, p)
         fb, gfb, gb, jb = b.jac(w, p)

@@ -9,7 +9,9 @@ import pytest
 
 from lmpcc.control import costs
 from lmpcc.control.controller import ControllerFailure, MPCCController
-from lmpcc.control.mpcc import COST_TERMS, MismatchHook, MPCCFormulation, VarianceHook
+from lmpcc.control.learned import LearnedHook
+from lmpcc.control.mpcc import MPCCFormulation
+from lmpcc.control.ocp import COST_TERMS
 from lmpcc.control.params import MPCCParams, MPCCWeights, SolverParams
 from lmpcc.control.path import ReferencePath
 from lmpcc.scenarios import Edge, Obstacle, Scenario, StartState
@@ -159,13 +161,13 @@ def test_failed_or_late_solve_is_flagged(solver, prefix):
 def test_mismatch_hook_enters_the_prediction():
     d_const = np.array([800.0, -500.0, 0.01])
     xs, us = ca.SX.sym("x", 6), ca.SX.sym("u", 3)
-    hook = MismatchHook(ca.Function("d", [xs, us], [ca.DM(d_const)]))
+    hook = LearnedHook(ca.Function("d", [xs, us], [ca.DM(d_const)]))
     path = ReferencePath([0.0, 100.0], [0.0, 0.0])
     model = SingleTrack(VEH)
-    form = MPCCFormulation(model, path, MPCCParams(horizon=5, n_prob=5), mismatch=hook)
+    form = MPCCFormulation(model, path, MPCCParams(horizon=5, n_prob=5), learned=hook)
     x = np.array([1.0, 0.2, 0.05, 15.0, 0.3, 0.1, 61.0, 0.03, -200.0, 500.0])
     u = np.array([0.1, 100.0, -50.0, 15.0])
-    got = np.asarray(form.stage_map(x, u, np.zeros(0))).ravel()
+    got = np.asarray(form.dynamics.stage_map(x, u, np.zeros(0))).ravel()
     # reference: RK4 of the augmented model with the same constant mismatch
     # nominal a_x (the targets' loads) held over the stage; dr added to r at the end of the stage
     ax = model.longitudinal_acceleration(x[:6], x[7:10])
@@ -182,7 +184,7 @@ def test_mismatch_hook_enters_the_prediction():
     expect[5] += d_const[2]
     np.testing.assert_allclose(got, expect, rtol=1e-10, atol=1e-10)
     nominal = np.asarray(
-        MPCCFormulation(model, path, MPCCParams(horizon=5, n_prob=5)).stage_map(x, u, np.zeros(0))
+        MPCCFormulation(model, path, MPCCParams(horizon=5, n_prob=5)).dynamics.stage_map(x, u, np.zeros(0))
     ).ravel()
     assert abs(got[4] - nominal[4]) > 5e-4  # the lateral velocity sees the force offset
     assert abs(got[5] - nominal[5]) > 1e-2  # the yaw rate sees the forces and dr
@@ -193,19 +195,20 @@ def test_variance_hook_propagates_sigma():
     Jacobians of the stage map (checked by finite differences) and the cost penalises it over N_prob."""
     sig2 = np.array([4e4, 9e4])  # (200 N)^2, (300 N)^2
     xs, us = ca.SX.sym("x", 6), ca.SX.sym("u", 3)
-    hook = VarianceHook(ca.Function("v", [xs, us], [ca.DM(sig2)]))
+    hook = LearnedHook(ca.Function("v", [xs, us], [ca.DM.zeros(3), ca.DM(sig2)]), n_var=2)
     path = ReferencePath([0.0, 100.0], [0.0, 0.0])
     prm = MPCCParams(
         horizon=6, n_prob=4, weights=MPCCWeights(q_sigma_vy=1.0, q_sigma_r=2.0), sigma_jacobian="rk4",
         sigma_dynamics="exact",
     )
-    form = MPCCFormulation(SingleTrack(VEH), path, prm, uncertainty=hook)
+    form = MPCCFormulation(SingleTrack(VEH), path, prm, learned=hook)
     # the default linearised-RK4 Jacobians are close to the RK4 ones
-    euler = MPCCFormulation(SingleTrack(VEH), path, MPCCParams(horizon=6, n_prob=4), uncertainty=hook)
+    euler = MPCCFormulation(SingleTrack(VEH), path, MPCCParams(horizon=6, n_prob=4), learned=hook)
     xe = np.array([0.0, 0.0, 0.0, 15.0, 0.1, 0.05, 60.0, 0.02, 0.0, 0.0])
-    for a_rk, a_eu in zip(form.variance_jac(xe, np.zeros(4), np.zeros(0))[:2], euler.variance_jac(xe, np.zeros(4), np.zeros(0))[:2]):
+    for a_rk, a_eu in zip(form.sigma.variance_jac(xe, np.zeros(4), np.zeros(0))[:2],
+                          euler.sigma.variance_jac(xe, np.zeros(4), np.zeros(0))[:2]):
         np.testing.assert_allclose(np.asarray(a_eu), np.asarray(a_rk), rtol=0.05, atol=0.02 * np.abs(np.asarray(a_rk)).max())
-    assert form.nx == 13 and form.state_names[-3:] == ("sigma_vy_vy", "sigma_vy_r", "sigma_r_r")
+    assert form.layout.nx == 13 and form.layout.state_names[-3:] == ("sigma_vy_vy", "sigma_vy_r", "sigma_r_r")
     N = prm.horizon
     X = np.zeros((N + 1, 10))
     X[:, 3] = 15.0
@@ -225,20 +228,20 @@ def test_variance_hook_propagates_sigma():
                 e = np.zeros(10)
                 e[i] = h
                 A[:, j] = (
-                    np.asarray(form.stage_map(X[k] + e, U[k], np.zeros(0))).ravel()[idx]
-                    - np.asarray(form.stage_map(X[k] - e, U[k], np.zeros(0))).ravel()[idx]
+                    np.asarray(form.dynamics.stage_map(X[k] + e, U[k], np.zeros(0))).ravel()[idx]
+                    - np.asarray(form.dynamics.stage_map(X[k] - e, U[k], np.zeros(0))).ravel()[idx]
                 ) / (2 * h)
-            Bd = np.asarray(form.variance_jac(X[k], U[k], np.zeros(0))[1])
+            Bd = np.asarray(form.sigma.variance_jac(X[k], U[k], np.zeros(0))[1])
             S = A @ S @ A.T + Bd @ np.diag(sig2) @ Bd.T
             expect += 1.0 * S[0, 0] + 2.0 * S[1, 1]
         sig3.append(np.array([S[0, 0], S[0, 1], S[1, 1]]))
     Xf = np.hstack([X, np.array(sig3)])
     # the gap of the Sigma states is zero on this trajectory
     for k in range(N):
-        dyn = form.stage_dynamics if k < prm.n_prob else form.stage_dynamics_hold
+        dyn = form.dynamics.step if k < prm.n_prob else form.dynamics.step_hold
         got = np.asarray(dyn(Xf[k], U[k], np.zeros(0))).ravel()[10:]
         np.testing.assert_allclose(got, Xf[k + 1, 10:], rtol=1e-6, atol=1e-14)
-    w = form.pack(Xf, U)
+    w = form.layout.pack(Xf, U)
     weights = {n: float(getattr(prm.weights, n)) for n in MPCCWeights.__dataclass_fields__}
     p = form.parameters(
         X[0],
@@ -248,22 +251,22 @@ def test_variance_hook_propagates_sigma():
         costs.edge_slots((), X[:, 0], prm.max_edges, 2.4),
         theta_bar=X[:, 6],
     )
-    value = float(np.asarray(form.cost_terms(w, p)).ravel()[COST_TERMS.index("variance")])
+    value = float(np.asarray(form.assembly.cost_terms(w, p)).ravel()[COST_TERMS.index("variance")])
     assert value == pytest.approx(expect, rel=1e-5)
     # B_d is the sensitivity of the stage map to [dF_yF, dF_yR]: check it by finite differences of a
     # formulation whose mismatch is a per-stage parameter
     ps = ca.SX.sym("p", 3)
-    param_hook = MismatchHook(
+    param_hook = LearnedHook(
         ca.Function("d", [xs, us, ps], [ps]), n_params=3, parameters=lambda X, U: np.zeros((len(U), 3))
     )
-    form_d = MPCCFormulation(SingleTrack(VEH), path, MPCCParams(horizon=6, n_prob=4), mismatch=param_hook)
-    Bd0 = np.asarray(form.variance_jac(X[0], U[0], np.zeros(0))[1])
+    form_d = MPCCFormulation(SingleTrack(VEH), path, MPCCParams(horizon=6, n_prob=4), learned=param_hook)
+    Bd0 = np.asarray(form.sigma.variance_jac(X[0], U[0], np.zeros(0))[1])
     fd = np.zeros((2, 2))
     for j in range(2):
         e = np.zeros(3)
         e[j] = 1.0
-        hi = np.asarray(form_d.stage_map(X[0], U[0], e)).ravel()[idx]
-        lo = np.asarray(form_d.stage_map(X[0], U[0], -e)).ravel()[idx]
+        hi = np.asarray(form_d.dynamics.stage_map(X[0], U[0], e)).ravel()[idx]
+        lo = np.asarray(form_d.dynamics.stage_map(X[0], U[0], -e)).ravel()[idx]
         fd[:, j] = (hi - lo) / 2.0
     np.testing.assert_allclose(Bd0, fd, rtol=1e-6, atol=1e-12)
     assert Bd0[0, 1] == pytest.approx(TS / VEH.mass, rel=0.3)  # ~ T_s / m (vehicle-mpcc.md §8)
@@ -341,9 +344,9 @@ def test_bad_model_and_hooks_raise():
         MPCCFormulation(object(), path)
     xs = ca.SX.sym("x", 6)
     with pytest.raises(ValueError, match="inputs"):
-        MismatchHook(ca.Function("d", [xs], [ca.DM.zeros(3)]))
-    with pytest.raises(ValueError, match="return 3"):
-        MismatchHook(ca.Function("d", [xs, ca.SX.sym("u", 3)], [ca.DM.zeros(2)]))
+        LearnedHook(ca.Function("d", [xs], [ca.DM.zeros(3)]))
+    with pytest.raises(ValueError, match="return the 3 means"):
+        LearnedHook(ca.Function("d", [xs, ca.SX.sym("u", 3)], [ca.DM.zeros(2)]))
     with pytest.raises(ValueError, match="too many|obstacles"):
         costs.obstacle_slots([Obstacle("a", 0, 0, 1, 1)] * 3, 2, 4.8, 1.85, 0.3)
 
@@ -370,10 +373,10 @@ def _friction_use(friction_circle):
     """Largest (F_x^2 + (F_y + dF_y)^2) / (mu F_z)^2 over a plan in a too-tight turn with a +4 kN front mismatch."""
     d = np.array([4000.0, 0.0, 0.0])
     xs, us = ca.SX.sym("x", 6), ca.SX.sym("u", 3)
-    hook = MismatchHook(ca.Function("d", [xs, us], [ca.DM(d)]))
+    hook = LearnedHook(ca.Function("d", [xs, us], [ca.DM(d)]))
     model = SingleTrack(VEH)
     ctrl = MPCCController(
-        model, MPCCParams(horizon=10, n_prob=5, friction_circle=friction_circle), mismatch=hook
+        model, MPCCParams(horizon=10, n_prob=5, friction_circle=friction_circle), learned=hook
     )
     v = 16.0
     a = np.linspace(0.0, 1.2, 40)
@@ -405,9 +408,9 @@ def test_friction_circle_soft_constraint_holds_in_the_plan():
 def test_model_lateral_forces_include_the_learned_mean():
     d_const = np.array([800.0, -500.0, 0.0])
     xs, us = ca.SX.sym("x", 6), ca.SX.sym("u", 3)
-    hook = MismatchHook(ca.Function("d", [xs, us], [ca.DM(d_const)]))
+    hook = LearnedHook(ca.Function("d", [xs, us], [ca.DM(d_const)]))
     model = SingleTrack(VEH)
-    ctrl = MPCCController(model, MPCCParams(horizon=5, n_prob=5), mismatch=hook)
+    ctrl = MPCCController(model, MPCCParams(horizon=5, n_prob=5), learned=hook)
     x = np.array([0.0, 0.0, 0.0, 15.0, 0.2, 0.1])
     u = np.array([0.05, -100.0, 500.0])
     m = measurement(0.0, x, u)

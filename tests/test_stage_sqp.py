@@ -125,18 +125,18 @@ def test_gauss_newton_residuals_reproduce_the_least_squares_cost():
     ref = np.asarray(sc.reference, float)
     path = ReferencePath(ref[:, 0], ref[:, 1])
     form = MPCCFormulation(SingleTrack(plant.params, tyre="smooth"), path, MPCCParams(horizon=6, n_prob=4, max_obstacles=2))
-    nlp = form.nlp
-    r = ca.Function("r", [nlp["x"], nlp["p"]], [ca.sumsqr(form.gauss_newton_residuals)])
+    nlp = form.assembly.nlp
+    r = ca.Function("r", [nlp["x"], nlp["p"]], [ca.sumsqr(form.assembly.gauss_newton_residuals)])
     f = ca.Function("f", [nlp["x"], nlp["p"]], [nlp["f"]])
-    from lmpcc.control.mpcc import WEIGHT_NAMES
+    from lmpcc.control.ocp import WEIGHT_NAMES
 
-    assert not form.has_sigma
+    assert not form.layout.has_sigma
     rng = np.random.default_rng(1)
     for _ in range(3):
         w = rng.normal(size=nlp["x"].shape[0])
         p = np.abs(rng.normal(size=nlp["p"].shape[0]))  # weights and activations >= 0
         # without the linear slack weight (and without Sigma states) the cost is all least squares
-        p[form.layout["weights"].start + WEIGHT_NAMES.index("slack_linear")] = 0.0
+        p[form.layout.p_slices["weights"].start + WEIGHT_NAMES.index("slack_linear")] = 0.0
         assert float(f(w, p)) == pytest.approx(float(r(w, p)), rel=1e-10)
 
 
@@ -147,7 +147,8 @@ def test_gauss_newton_residuals_reproduce_the_least_squares_cost():
 def test_edge_slack_sharing(edge_slack, solver, expected):
     """MPCCParams.edge_slack: one slack for all edge rows of a stage (the fast path's default) or one per slot;
     every edge row of a stage depends on its slack with coefficient 1."""
-    from lmpcc.control.mpcc import NU, MPCCFormulation
+    from lmpcc.control.mpcc import MPCCFormulation
+    from lmpcc.control.ocp import NU
     from lmpcc.control.path import ReferencePath
     from lmpcc.experiments.simulate import make_plant
     from lmpcc.scenarios import get_scenario
@@ -157,13 +158,14 @@ def test_edge_slack_sharing(edge_slack, solver, expected):
     ref = np.asarray(get_scenario("dlc", 60 / 3.6, plant.params).reference, float)
     prm = MPCCParams(horizon=4, n_prob=2, max_obstacles=1, max_edges=4, edge_slack=edge_slack, solver=solver)
     form = MPCCFormulation(SingleTrack(plant.params, tyre="smooth"), ReferencePath(ref[:, 0], ref[:, 1]), prm)
-    assert form.n_es == expected and form.ns == form.n_obs + expected + form.n_fc
-    assert form.structure["nu"][0] == NU + form.ns
+    L, nlp = form.layout, form.assembly.nlp
+    assert L.n_es == expected and L.ns == L.n_obs + expected + L.n_fc
+    assert form.assembly.structure["nu"][0] == NU + L.ns
     # stage 1's edge rows: after its gap rows and 3 friction rows and the obstacle's disc rows
-    J = ca.Function("J", [form.nlp["x"], form.nlp["p"]], [ca.jacobian(form.nlp["g"], form.nlp["x"])])
-    jac = np.asarray(J(np.zeros(form.n_w), np.zeros(form.n_p)))
-    s1 = form.s_index(1)
-    edge_cols = jac[:, s1][:, form.n_obs : form.n_obs + form.n_es]
+    J = ca.Function("J", [nlp["x"], nlp["p"]], [ca.jacobian(nlp["g"], nlp["x"])])
+    jac = np.asarray(J(np.zeros(L.n_w), np.zeros(L.n_p)))
+    s1 = L.s_index(1)
+    edge_cols = jac[:, s1][:, L.n_obs : L.n_obs + L.n_es]
     rows_per_slack = (edge_cols != 0).sum(axis=0)
     assert edge_cols[edge_cols != 0].tolist() == [1.0] * int(rows_per_slack.sum())
     assert rows_per_slack.tolist() == ([2 * 4] if expected == 1 else [2] * 4)

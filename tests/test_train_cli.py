@@ -81,13 +81,16 @@ def test_train_cli_writes_a_model_that_loads_and_predicts(trained, logs):
                                    rtol=1e-6, atol=1e-6)
         np.testing.assert_allclose(np.asarray(var).ravel(), [pk[c]["observed_variance"][0] for c in model.channels],
                                    rtol=1e-5)
-    # The MPC hooks: the mean and the two force variances at (x, u).
-    mh, vh = model.mismatch_hook(), model.variance_hook()
+    # The MPC hook: the mean and the two force variances at (x, u).
+    from lmpcc.control.learned import LMPCCOptions, learned_hook
+
+    hook = learned_hook(model, LMPCCOptions(export="closed_form", variance="observed"))
     zk = features(xs[0], us[0], PARAMS)[None, :]
     pk = model.predict(zk)
-    np.testing.assert_allclose(np.asarray(mh.function(xs[0], us[0])).ravel(),
+    mean, var = hook.evaluate(xs[0], us[0])
+    np.testing.assert_allclose(np.asarray(mean).ravel(),
                                [pk[c]["mean"][0] for c in model.channels], rtol=1e-6, atol=1e-6)
-    np.testing.assert_allclose(np.asarray(vh.function(xs[0], us[0])).ravel(),
+    np.testing.assert_allclose(np.asarray(var).ravel(),
                                [pk[c]["observed_variance"][0] for c in ("dfy_front", "dfy_rear")], rtol=1e-5)
 
 

@@ -107,7 +107,7 @@ def test_logs_record_the_car_and_training_takes_it_from_them(tmp_path, capsys):
     meta = json.loads((out / "model.json").read_text())
     assert meta["params"]["mass"] == pytest.approx(bmw.mass)
     # the model fits the commonroad plant's controller, not the default car's
-    from lmpcc.experiments.learned_mpcc import ModelCompatibilityError, check_compatibility
+    from lmpcc.control.learned import ModelCompatibilityError, check_compatibility
 
     check_compatibility(meta, make_plant("commonroad").params, estimator="kf")
     with pytest.raises(ModelCompatibilityError, match=r"params\.\w+ = .* in the model"):

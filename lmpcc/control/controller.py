@@ -29,25 +29,10 @@ from typing import Any
 import numpy as np
 
 from lmpcc.control import costs
-from lmpcc.control.mpcc import (
-    COST_TERMS,
-    IDELTA,
-    IFXF,
-    IFXR,
-    IPSI,
-    ITHETA,
-    IVTHETA,
-    IVX,
-    IX,
-    IY,
-    NX,
-    STATE_NAMES,
-    WEIGHT_NAMES,
-    LearnedHook,
-    MismatchHook,
-    MPCCFormulation,
-    VarianceHook,
-)
+from lmpcc.control.learned import LearnedHook
+from lmpcc.control.mpcc import MPCCFormulation
+from lmpcc.control.ocp.layout import IDELTA, IFXF, IFXR, IPSI, ITHETA, IVTHETA, IVX, IX, IY, NX, STATE_NAMES, WEIGHT_NAMES
+from lmpcc.control.ocp.stage import COST_TERMS
 from lmpcc.control.params import MPCCParams
 from lmpcc.control.path import ReferencePath
 from lmpcc.control.solvers import NLPSolver, SolveOutput
@@ -166,11 +151,10 @@ class MPCCController:
     """Model predictive contouring controller over a scenario's reference path.
 
     Args:
-        model: prediction model (see :class:`lmpcc.control.mpcc.PredictionModel`).
+        model: prediction model (see :class:`lmpcc.control.ocp.dynamics.PredictionModel`).
         params: MPCC parameters (defaults: vehicle-mpcc.md §7).
-        mismatch, uncertainty: the older pair of L-MPCC hooks (None for the baseline).
-        learned: the learned door (:class:`lmpcc.control.learned.LearnedHook`) -- the L-MPCC; give it or the
-            pair, not both.
+        learned: the learned door (:class:`lmpcc.control.learned.LearnedHook`) -- the L-MPCC; None: the
+            baseline.
         name: label for logs.
         path_resolution: arc-length spacing of the reference spline [m].
         path_method: ``"pchip"`` (default; no overshoot between gate centres) or ``"cubic"``.
@@ -185,14 +169,12 @@ class MPCCController:
     def state_names(self) -> tuple[str, ...]:
         """Names of the predicted states (10, or 13 with the Sigma states)."""
         f = self.formulation
-        return f.state_names if f is not None else STATE_NAMES
+        return f.layout.state_names if f is not None else STATE_NAMES
 
     def __init__(
         self,
         model: Any,
         params: MPCCParams | None = None,
-        mismatch: MismatchHook | None = None,
-        uncertainty: VarianceHook | None = None,
         *,
         learned: LearnedHook | None = None,
         name: str = "mpcc",
@@ -212,8 +194,6 @@ class MPCCController:
                 f"MPCCController: path_method = {path_method!r} is invalid: allowed 'pchip', 'cubic'"
             )
         self.model = model
-        self.mismatch = mismatch
-        self.uncertainty = uncertainty
         self.learned = learned
         self.name = name
         self.path_resolution = path_resolution
@@ -232,21 +212,18 @@ class MPCCController:
 
     def build(self, path: ReferencePath) -> None:
         """Build the formulation and the solver for ``path`` (called by :meth:`reset`)."""
-        self.path = path
-        self.formulation = MPCCFormulation(
-            self.model, path, self.params, self.mismatch, self.uncertainty, learned=self.learned
-        )
-        self._mean_map = self.formulation.mismatch_function.map(self.formulation.N)
         from lmpcc.control.fastcall import BufferedCall
 
+        self.path = path
+        f = self.formulation = MPCCFormulation(self.model, path, self.params, learned=self.learned)
         # diagnostics after every step: numpy in and out without DM conversions
-        self._mean_call = BufferedCall(self._mean_map, squeeze=False)
-        self._terms_call = BufferedCall(self.formulation.cost_terms)
-        f = self.formulation
-        keep = None if self.params.solver.sigma_curvature else ~f.sigma_rows
+        self._mean_call = BufferedCall(f.dynamics.mismatch.map(f.layout.N), squeeze=False)
+        self._terms_call = BufferedCall(f.assembly.cost_terms)
+        nlp = f.assembly
+        keep = None if self.params.solver.sigma_curvature else ~nlp.sigma_rows
         self.solver = NLPSolver(
-            f.nlp, f.lbg, f.ubg, self.params.solver, f.structure, curvature_rows=keep, residuals=f.gauss_newton_residuals,
-            stages=f.stage_problems,
+            nlp.nlp, nlp.lbg, nlp.ubg, self.params.solver, nlp.structure, curvature_rows=keep,
+            residuals=nlp.gauss_newton_residuals, stages=nlp.stage_problems,
         )
 
     def reset(self, scenario: Any, measurement: Any) -> None:
@@ -293,8 +270,7 @@ class MPCCController:
         # and the Sigma maps (measured: 23-39 ms, against 2-3 ms per refresh after it); done here, it does
         # not count in the first control step.
         pl = self._learned_params(self._X, self._U)
-        if self.formulation.n_sl:
-            self.formulation.sigma_parameters(self._X, self._U, pl)
+        self.formulation.sigma_parameters(self._X, self._U, pl)
 
     # ------------------------------------------------------------------------------------------------
     def _initial_state(self, m: Any) -> np.ndarray:
@@ -347,14 +323,14 @@ class MPCCController:
         )
 
     def _initial_guess(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        f = self.formulation
-        N, ts = f.N, f.ts
+        L = self.formulation.layout
+        N, ts = L.N, L.ts
         v = max(x0[IVX], self.params.vx_min)
         th = np.clip(x0[ITHETA] + v * ts * np.arange(N + 1), 0.0, self.path.length)
         xr, yr = self.path.position(th)
         phi = self.path.heading(th)
         phi = phi + 2.0 * math.pi * np.round((x0[IPSI] - phi[0]) / (2.0 * math.pi))
-        Xg = np.zeros((N + 1, f.nx))
+        Xg = np.zeros((N + 1, L.nx))
         Xg[:, IX], Xg[:, IY], Xg[:, IPSI] = xr, yr, phi
         Xg[:, IVX] = v
         Xg[:, ITHETA] = th
@@ -368,15 +344,15 @@ class MPCCController:
         Xg[0, :NX] = x0
         Ug = np.zeros((N, 4))
         Ug[:, IVTHETA] = v
-        return Xg, Ug, np.zeros((N, f.ns))
+        return Xg, Ug, np.zeros((N, L.ns))
 
     def _shift(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The previous plan advanced by one stage; the last stage repeats the last input and is predicted
         with the last stage's learned parameters of the previous call (mean included)."""
-        f = self.formulation
+        L = self.formulation.layout
         X, U, S = self._X, self._U, self._S
-        pl = np.zeros(f.n_lp) if self._pl is None else self._pl[-1]
-        dyn = f.stage_dynamics if f.N - 1 < f.params.n_prob else f.stage_dynamics_hold
+        pl = np.zeros(L.n_lp) if self._pl is None else self._pl[-1]
+        dyn = self.formulation.dynamics.for_stage(L.N - 1)
         x_last = np.asarray(dyn(X[-1], U[-1], pl)).reshape(-1)
         Xs = np.vstack([X[1:], x_last[None, :]])
         Us = np.vstack([U[1:], U[-1:]])
@@ -386,19 +362,7 @@ class MPCCController:
     def _shift_duals(self) -> tuple[np.ndarray, np.ndarray] | None:
         if self._lam is None:
             return None
-        f = self.formulation
-        lam_x, lam_g = self._lam
-        ss, N = f.stage_size, f.N
-        stages = lam_x[: N * ss].reshape(N, ss)
-        lx = np.concatenate([stages[1:].reshape(-1), stages[-1], lam_x[N * ss :]])
-        # g = [gap_0, init, path_0, gap_1, path_1, ...]: drop the init block, shift, put it back
-        nx = f.nx
-        b = nx + f.ng_path
-        init = lam_g[nx : 2 * nx]
-        gst = np.concatenate([lam_g[:nx], lam_g[2 * nx :]]).reshape(N, b)
-        gst = np.vstack([gst[1:], gst[-1:]])
-        lg = np.concatenate([gst[0, :nx], init, gst[0, nx:], gst[1:].reshape(-1)])
-        return lx, lg
+        return self.formulation.assembly.shift_duals(*self._lam)
 
     def _weights(self, lam: float) -> dict[str, float]:
         w = self.params.weights
@@ -410,10 +374,7 @@ class MPCCController:
 
     def _learned_params(self, X: np.ndarray, U: np.ndarray) -> np.ndarray | None:
         """(N, n_lp) learned parameters at the stages of the plan X (N+1, nx), U (N, 4), or None."""
-        f = self.formulation
-        if f.hook is None or f.n_lp == 0:
-            return None
-        return f.hook.stage_parameters(X[:-1, :NX], U)
+        return self.formulation.learned_parameters(X[:-1, :NX], U)
 
     # ------------------------------------------------------------------------------------------------
     @property
@@ -454,19 +415,71 @@ class MPCCController:
         f, prm = self.formulation, self.params
         x0 = self._initial_state(measurement)
         Xs, Us, Ss = self._shift()
+        Xw, theta_bar, lam, ttc = self._warm_plan(x0, Xs)
+        veh = self.vehicle
+        edges = costs.edge_slots(self.edges, Xw[:, IX], prm.max_edges, 0.5 * veh.length)
+        t_hook = time.perf_counter()
+        pl, ps, hook_note = self._refresh(Xw, Us)
+        hook_time = time.perf_counter() - t_hook
+        p = f.parameters(x0, self.v_ref, self._weights(lam), self._obstacle_slots, edges, pl, theta_bar, ps)
+        lbw, ubw = f.bounds(self.v_ref, theta_bar)
+        w0 = np.clip(f.layout.pack(Xw, Us, Ss), lbw, ubw)
+        out, ok, status = self._run_solver(w0, p, lbw, ubw)
+        w_used = self._take_plan(out, ok, Xs, Us, Ss)
+        status += hook_note
+        self._last_status = status
+        cmd = self._command(self._X[1], x0)
+        self._last_command = cmd
+        latency = time.perf_counter() - t_call  # the command is ready; what follows is diagnostics
+        self._theta = float(self._X[1, ITHETA])
+        diagnostics = self._diagnostics(w_used, p, pl)
+        result = ControlResult(
+            command=Command(*(float(v) for v in cmd)),
+            status=status,
+            solve_time=float(out.solve_time) if out is not None else 0.0,
+            iterations=int(out.iterations) if out is not None else 0,
+            predicted=self._X.copy(),
+            fallback=not ok,
+            inputs=self._U.copy(),
+            theta=float(x0[ITHETA]),
+            e_con=float(self._e_con),
+            prioritisation=float(lam),
+            ttc=float(ttc),
+            consecutive_failures=self._failures,
+            solve_cpu_time=float(out.cpu_time) if out is not None else 0.0,
+            infeasibility=float(out.infeasibility) if out is not None else math.nan,
+            hook_time=hook_time,
+            latency=latency,
+            wall_time=time.perf_counter() - t_call,
+            **diagnostics,
+        )
+        if self._failures >= prm.solver.max_consecutive_failures:
+            raise ControllerFailure(
+                f"{self._failures} consecutive failed solves (limit {prm.solver.max_consecutive_failures}); "
+                f"last status: {status}",
+                t,
+            )
+        return result
+
+    def _warm_plan(self, x0: np.ndarray, Xs: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float]:
+        """The shifted plan started at the measurement (Sigma_0 = 0, theta re-anchored at the projection),
+        the local path model's expansion points theta_bar, the prioritisation lambda and the TTC."""
+        prm, veh = self.params, self.vehicle
         Xw = Xs.copy()
         Xw[0, :NX] = x0
-        if f.nx > NX:
+        if self.formulation.layout.nx > NX:
             Xw[0, NX:] = 0.0  # Sigma_0 = 0
-        veh = self.vehicle
         self._update_obstacles(float(x0[IX]))
         ttc = costs.time_to_collision(x0[IX], x0[IY], x0[IVX], self._known, veh.length, veh.width)
         lam = costs.prioritisation_lambda(ttc, prm.ttc_threshold, prm.ttc_scale) if self.prioritise else 0.0
         # Expansion points of the local path model: the shifted plan's theta, re-anchored at the projection.
         theta_bar = np.clip(Xs[:, ITHETA] - Xs[0, ITHETA] + x0[ITHETA], 0.0, self.path.length)
         Xw[:, ITHETA] = theta_bar
-        edges = costs.edge_slots(self.edges, Xw[:, IX], prm.max_edges, 0.5 * veh.length)
-        t_hook = time.perf_counter()
+        return Xw, theta_bar, lam, ttc
+
+    def _refresh(self, Xw: np.ndarray, Us: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None, str]:
+        """The learned and affine-Sigma parameters at the warm plan (a status note when the learned
+        refresh failed and the previous ones are kept); the plan's Sigma set to the propagated one."""
         hook_note = ""
         try:
             pl = self._learned_params(Xw, Us)
@@ -476,21 +489,21 @@ class MPCCController:
             pl = np.vstack([self._pl[1:], self._pl[-1:]])
             hook_note = f" (learned parameters kept from the last step: {type(exc).__name__}: {exc})"
         self._pl = pl
-        if f.n_sl:
-            ps = f.sigma_parameters(Xw, Us, pl)
+        ps = self.formulation.sigma_parameters(Xw, Us, pl)
+        if ps is not None:
             # warm start on the exactly propagated Sigma along the shifted plan (held after N_prob)
             nk = ps.shape[0]
             Xw[:nk, NX:] = ps[:, -3:]
             Xw[nk:, NX:] = ps[-1, :3]
-        else:
-            ps = None
-        hook_time = time.perf_counter() - t_hook
-        p = f.parameters(x0, self.v_ref, self._weights(lam), self._obstacle_slots, edges, pl, theta_bar, ps)
-        lbw, ubw = f.bounds(self.v_ref, theta_bar)
-        w0 = np.clip(f.pack(Xw, Us, Ss), lbw, ubw)
+        return pl, ps, hook_note
+
+    def _run_solver(self, w0: np.ndarray, p: np.ndarray, lbw: np.ndarray, ubw: np.ndarray
+                    ) -> tuple[SolveOutput | None, bool, str]:
+        """(output, success, status) of the solver from w0 and the shifted duals; a raising back-end or a
+        late solve is a failure."""
+        prm = self.params
         duals = self._shift_duals()
         out: SolveOutput | None = None
-        status = ""
         try:
             extra = prm.solver.event_calls if self._event_left > 0 else 0
             self._event_left = max(0, self._event_left - 1)
@@ -505,11 +518,16 @@ class MPCCController:
                 ok, status = False, f"late: {out.solve_time:.4f} s > {prm.solver.max_solve_time:g} s"
         except Exception as exc:  # noqa: BLE001 -- a raising back-end is one more failed solve
             ok, status = False, f"exception: {type(exc).__name__}: {exc}"
+        return out, ok, status
 
+    def _take_plan(self, out: SolveOutput | None, ok: bool, Xs: np.ndarray, Us: np.ndarray, Ss: np.ndarray
+                   ) -> np.ndarray:
+        """Keep the solution as the plan (its duals when sane) or, after a failure, the shifted previous
+        plan; returns the decision vector of the plan in use."""
+        layout = self.formulation.layout
         if ok:
             assert out is not None
-            X, U, S = f.unpack(out.w)
-            self._X, self._U, self._S = X, U, S
+            self._X, self._U, self._S = layout.unpack(out.w)
             # a QP solver that lost its way can return finite primal iterates with absurd multipliers;
             # warm starting from those would poison the next solves, so such duals are dropped
             lam_ok = all(
@@ -518,17 +536,17 @@ class MPCCController:
             )
             self._lam = (out.lam_x, out.lam_g) if lam_ok else None
             self._failures = 0
-            w_used = out.w
-        else:
-            self._failures += 1
-            self._X, self._U, self._S = Xs, Us, Ss
-            w_used = f.pack(Xs, Us, Ss)
-        status += hook_note
-        self._last_status = status
-        x1 = self._X[1]
-        lim = veh.limits
+            return out.w
+        self._failures += 1
+        self._X, self._U, self._S = Xs, Us, Ss
+        return layout.pack(Xs, Us, Ss)
+
+    def _command(self, x1: np.ndarray, x0: np.ndarray) -> np.ndarray:
+        """(delta, F_xF, F_xR) of the plan's x_1, through the inverse lag of a compensated actuator and
+        clipped to the limits."""
+        prm, lim = self.params, self.vehicle.limits
         ts = prm.ts
-        cmd = np.array(
+        return np.array(
             [
                 float(np.clip(lag_compensated_command(x1[IDELTA], x0[IDELTA], prm.steer_lag, ts),
                               -lim.steer_max, lim.steer_max)),
@@ -536,44 +554,21 @@ class MPCCController:
                 float(min(lag_compensated_command(x1[IFXR], x0[IFXR], prm.fx_lag, ts), lim.fx_rear_drive_max)),
             ]
         )
-        self._last_command = cmd
-        latency = time.perf_counter() - t_call  # the command is ready; what follows is diagnostics
-        self._theta = float(self._X[1, ITHETA])
+
+    def _diagnostics(self, w_used: np.ndarray, p: np.ndarray, pl: np.ndarray | None) -> dict[str, Any]:
+        """The cost terms, the learned means and the propagated Sigma of the plan in use."""
+        f = self.formulation
         terms = self._terms_call(w_used, p)[0].reshape(-1)
         learned_mean = np.zeros((0, 3))
         if f.hook is not None:
-            plm = np.zeros((f.N, 0)) if pl is None else pl
+            plm = np.zeros((f.layout.N, 0)) if pl is None else pl
             learned_mean = self._mean_call(self._X[:-1, :NX].T, plm.T)[0].T
-        sigma = self._X[:, NX:].copy() if f.nx > NX else np.zeros((0, 3))
-        result = ControlResult(
-            command=Command(*(float(v) for v in cmd)),
-            status=status,
-            solve_time=float(out.solve_time) if out is not None else 0.0,
-            iterations=int(out.iterations) if out is not None else 0,
-            predicted=self._X.copy(),
-            fallback=not ok,
-            cost_terms={n: float(v) for n, v in zip(COST_TERMS, terms)},
-            inputs=self._U.copy(),
-            theta=float(x0[ITHETA]),
-            e_con=float(self._e_con),
-            prioritisation=float(lam),
-            ttc=float(ttc),
-            consecutive_failures=self._failures,
-            wall_time=time.perf_counter() - t_call,
-            solve_cpu_time=float(out.cpu_time) if out is not None else 0.0,
-            infeasibility=float(out.infeasibility) if out is not None else math.nan,
-            learned_mean=learned_mean,
-            sigma=sigma,
-            hook_time=hook_time,
-            latency=latency,
-        )
-        if self._failures >= prm.solver.max_consecutive_failures:
-            raise ControllerFailure(
-                f"{self._failures} consecutive failed solves (limit {prm.solver.max_consecutive_failures}); "
-                f"last status: {status}",
-                t,
-            )
-        return result
+        sigma = self._X[:, NX:].copy() if f.layout.nx > NX else np.zeros((0, 3))
+        return {
+            "cost_terms": {n: float(v) for n, v in zip(COST_TERMS, terms)},
+            "learned_mean": learned_mean,
+            "sigma": sigma,
+        }
 
     # ------------------------------------------------------------------------------------------------
     def model_lateral_forces(self, measurement: Any, command: Any = None) -> tuple[float, float] | None:
@@ -601,11 +596,11 @@ class MPCCController:
         f = self.formulation
         if f is not None and f.hook is not None:
             # the learned mean as the NLP's stage 0 sees it (linearised: this call's stage-0 parameters)
-            p0 = None if not f.n_lp or self._pl is None else self._pl[0]
+            p0 = None if not f.layout.n_lp or self._pl is None else self._pl[0]
             mean, _ = f.hook.evaluate(x6, u3, p0)
             d = np.asarray(mean, dtype=float).reshape(-1)
         # the load transfer as the NLP computes it (the model's own a_x), not the measured a_x
-        ax = self.formulation._ax(x6, u3, d) if self.formulation is not None else None
+        ax = self.formulation.dynamics.ax(x6, u3, d) if self.formulation is not None else None
         fy_f, fy_r = fn(x6, u3, None if ax is None else float(ax))
         fy_f, fy_r = float(fy_f), float(fy_r)
         if d is not None:

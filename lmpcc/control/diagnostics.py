@@ -7,7 +7,7 @@ controller step, joined to the run log by ``step``:
 - ``t`` [s], ``step`` [-];
 - ``prioritisation`` [-]: lambda in [0, 1] of the collision-avoidance prioritisation; ``ttc`` [s] the time
   to collision it came from (inf: no obstacle ahead);
-- ``cost_<term>`` [-] for every term of :data:`lmpcc.control.mpcc.COST_TERMS` (contouring, lag, velocity,
+- ``cost_<term>`` [-] for every term of :data:`lmpcc.control.ocp.stage.COST_TERMS` (contouring, lag, velocity,
   steer_rate, fx_rate, obstacle, edge, slack, variance, v_theta, fx): the term's value summed over the
   horizon at the plan in use;
 - ``learned_dfy_front``, ``learned_dfy_rear`` [N], ``learned_dr`` [rad/s] (list<float64>, N values each):
@@ -30,7 +30,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.feather as feather
 
-from lmpcc.control.mpcc import COST_TERMS
+from lmpcc.control.ocp.stage import COST_TERMS
 from lmpcc.io import atomic_path
 
 __all__ = ["COST_TERM_COLUMNS", "LIST_COLUMNS", "controller_row", "read_controller_log", "write_controller_log"]

@@ -28,7 +28,7 @@ rigid-body equations. What it simplifies, because the MPCC's state has no room f
 The mismatch argument d = [dF_yF, dF_yR, dr] enters as in the single-track model (front force along the
 steered wheel, rear force; dr added to r at the end of each stage through :meth:`OracleModel.stage_correction`,
 the ``"stage"`` placement of :mod:`lmpcc.vehicle.single_track`), so the oracle satisfies the same
-:class:`lmpcc.control.mpcc.PredictionModel` protocol as :class:`lmpcc.vehicle.SingleTrack`:
+:class:`lmpcc.control.ocp.dynamics.PredictionModel` protocol as :class:`lmpcc.vehicle.SingleTrack`:
 ``rhs(x6, u3, d, ax)``, ``normal_loads(ax)``, ``lateral_forces(x6, u3, ax)``,
 ``longitudinal_acceleration(x6, u3, d, ax)`` and ``params``.
 """

@@ -14,7 +14,7 @@ measured actuator values u_k = [delta, F_x,F, F_x,R]_meas,k:
   model the optimiser actually sees.
 - **Normal loads as the MPC computes them** (:func:`model_normal_loads`): F_z from the *nominal* model's
   longitudinal specific force at (x_hat_k, u_k) with static loads inside, the value
-  :class:`lmpcc.control.mpcc.MPCCFormulation` holds over each stage. The measured a_x is not used: a
+  :class:`lmpcc.control.ocp.dynamics.StageDynamics` holds over each stage. The measured a_x is not used: a
   learned dF_y is then added to a force evaluated at the loads it was learned at.
 - **dr where the model adds it** (option (b) of §9, ``SingleTrack(dr_placement="stage")``): the MPC
   predicts x_k+1 = Phi(x_k, u_k, dF) + e_r dr_k, Phi one RK4 step of length T_k = t_k+1 - t_k with the

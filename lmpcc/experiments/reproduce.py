@@ -396,7 +396,7 @@ def _import_stage(study: Study, kind: str) -> StageResult:
     def fn(folder: Path) -> dict[str, Any]:
         import json
 
-        from lmpcc.experiments.learned_mpcc import ModelCompatibilityError, check_compatibility
+        from lmpcc.control.learned import ModelCompatibilityError, check_compatibility
         from lmpcc.experiments.simulate import make_plant
 
         shutil.copytree(src, folder / "model")

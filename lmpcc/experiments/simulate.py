@@ -38,7 +38,7 @@ replaced as a whole, so a rerun leaves only the new run's files.
   median/p95/max [s], fallbacks, mean speed in the manoeuvre section [m/s], model-mismatch RMS per
   channel [N, N, rad/s]).
 - ``model`` (``lmpcc`` only, else null): ``dir``, ``digest`` (``sha256:`` over model.json and model.pt),
-  ``kind`` (stp, gp, ...), ``options`` (:class:`lmpcc.experiments.learned_mpcc.LMPCCOptions`).
+  ``kind`` (stp, gp, ...), ``options`` (:class:`lmpcc.control.learned.LMPCCOptions`).
 - ``estimator`` (mode), ``sensors`` (every channel's noise settings and the seed,
   :class:`lmpcc.sim.SensorParams`); ``state_estimate``: the estimate's error against the plant's truth
   over the run, ``vx_rms``, ``vx_max``, ``vy_rms``, ``vy_max`` [m/s], ``r_rms``, ``r_max`` [rad/s].
@@ -111,7 +111,7 @@ class SimulationSpec:
             the vehicle's front [m]; ``None``: the scenario's default (15 m).
         model: ``lmpcc`` only (and required there): the trained model directory (``lmpcc train --out``).
         export: ``lmpcc`` only: how the learned terms enter the NLP, ``linearised`` (real time) or
-            ``closed_form`` (:mod:`lmpcc.experiments.learned_mpcc`).
+            ``closed_form`` (:mod:`lmpcc.control.learned`).
         variance: ``lmpcc`` only: the Gaussian conversion of the learned variance for the propagated-variance
             cost, ``latent`` | ``capped`` | ``observed`` | ``none`` (no variance cost).
         sensors: the plant's sensor settings (:class:`lmpcc.sim.SensorParams`; its seed is replaced by
@@ -161,7 +161,7 @@ class SimulationSpec:
             raise ValueError(
                 f"{o}.model = {self.model!r} is invalid for controller {self.controller!r}: only 'lmpcc' takes a model"
             )
-        from lmpcc.experiments.learned_mpcc import EXPORT_CHOICES, VARIANCE_MODES
+        from lmpcc.control.learned import EXPORT_CHOICES, VARIANCE_MODES
 
         if self.variance not in VARIANCE_MODES:
             raise ValueError(
@@ -368,7 +368,7 @@ def make_controller(
     fast path (:func:`fast_path_edge_slots`).
 
     ``lmpcc``: the L-MPCC with the trained ``model`` (a directory or a loaded ``MismatchModel``), built
-    by :func:`lmpcc.experiments.learned_mpcc.build_lmpcc` with ``export``; the model is checked against
+    by :func:`lmpcc.control.learned.build_lmpcc` with ``export``; the model is checked against
     the plant's nominal parameters (and ``estimator`` when given). ``codegen``: compiled NLP derivatives
     (:attr:`lmpcc.control.params.SolverParams.codegen`); ``max_failures``: failed solves in a row before the
     MPCC gives up (None: the solver default); ``solver_options``: further :class:`SolverParams` fields over
@@ -383,7 +383,7 @@ def make_controller(
 
         return MPCCController(SingleTrack(plant.params, tyre="smooth"), _mpcc_params(ts, solver, plant, max_obstacles, codegen, max_failures, solver_options, max_edges), name="mpcc")
     if name == "lmpcc":
-        from lmpcc.experiments.learned_mpcc import LMPCCOptions, build_lmpcc
+        from lmpcc.control.learned import LMPCCOptions, build_lmpcc
 
         if model is None:
             raise ValueError("controller = 'lmpcc' needs a model (--model DIR, a directory written by lmpcc train)")
@@ -759,7 +759,7 @@ def add_plant_and_solver_arguments(p: argparse.ArgumentParser) -> None:
 
 def add_model_arguments(p: argparse.ArgumentParser) -> None:
     """``--model`` and ``--export`` of the L-MPCC, shared by ``simulate`` and ``sweep``."""
-    from lmpcc.experiments.learned_mpcc import EXPORT_CHOICES
+    from lmpcc.control.learned import EXPORT_CHOICES
 
     p.add_argument(
         "--model",
@@ -774,7 +774,7 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
         help="lmpcc: learned terms in the NLP, linearised (real time, default) or closed_form (exact); "
         "callback is refused with the reason",
     )
-    from lmpcc.experiments.learned_mpcc import VARIANCE_MODES
+    from lmpcc.control.learned import VARIANCE_MODES
 
     p.add_argument(
         "--variance",

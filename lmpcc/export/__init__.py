@@ -1,12 +1,14 @@
-"""Export of trained models to CasADi: closed form, linearised (per-stage Taylor) and torch callback."""
+"""Export of trained models to CasADi: closed form, linearised (per-stage first-order model) and torch callback."""
 
-from lmpcc.export.casadi_export import (
-    LinearisedModel,
-    TorchCallback,
-    closed_form,
-    linearised,
-    smooth_floor,
-    stack_closed_form,
-)
+from lmpcc.export.casadi_export import TorchCallback, closed_form, smooth_floor, stack_closed_form
+from lmpcc.export.linearised import Linearisation, linearised, prior_variance
 
-__all__ = ["closed_form", "stack_closed_form", "linearised", "LinearisedModel", "TorchCallback", "smooth_floor"]
+__all__ = [
+    "Linearisation",
+    "TorchCallback",
+    "closed_form",
+    "linearised",
+    "prior_variance",
+    "smooth_floor",
+    "stack_closed_form",
+]

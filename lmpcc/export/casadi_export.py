@@ -6,12 +6,12 @@ the prediction terms) except the callback, which wraps any predictor:
 - :func:`closed_form`: the exact posterior mean and variance as a CasADi expression of the features,
   differentiable to any order and code-generable. Cost per call: O(M d) for the mean, O(M^2) for the
   variance (M training or inducing inputs).
-- :func:`linearised`: a first-order Taylor model ``mu(z) ~ mu(z0) + J (z - z0)`` (and the variance frozen at
-  ``z0``) whose ``z0, mu0, J, var0`` are *parameters*: the MPC refreshes them each step at the stages of the
-  previous plan and the NLP sees only affine terms (the real-time path, peers.md §11).
+- the linearised form (:mod:`lmpcc.export.linearised`): a first-order model around an expansion point whose
+  coefficients are *parameters*: the MPC refreshes them each step at the stages of the previous plan and the
+  NLP sees only affine terms (the real-time path, peers.md §11).
 - :class:`TorchCallback`: a ``casadi.Callback`` around a torch predictor with a Jacobian from autograd, for
-  models without a closed form. It cannot be code-generated and costs 50-90x the closed form in an
-  IPOPT solve; it is the fallback, not the real-time path.
+  models without a closed form. It cannot be code-generated and costs a Python call per evaluation; it
+  is the fallback, not the real-time path.
 
 Any kernel tree the frozen posterior holds (sums, products and scales of the registry's kernels with
 ``active_dims``, :mod:`lmpcc.models.kernel_forms`) and its Zero/Constant/Linear mean are exported by the same
@@ -33,8 +33,6 @@ from lmpcc.models.posterior import Posterior, kernel_diag, kernel_matrix
 __all__ = [
     "closed_form",
     "stack_closed_form",
-    "linearised",
-    "LinearisedModel",
     "TorchCallback",
     "smooth_floor",
 ]
@@ -121,52 +119,6 @@ def stack_closed_form(
         means.append(m)
         vars_.append(v)
     return ca.Function(name, [z], [ca.vertcat(*means), ca.vertcat(*vars_)], ["z"], ["mean", "var"])
-
-
-class LinearisedModel:
-    """Per-stage first-order Taylor form of a mismatch model, refreshed numerically each MPC step.
-
-    ``symbolic(z, p)`` gives ``mean = mu0 + J (z - z0)`` and ``var = var0`` where the parameter vector
-    ``p = [z0; mu0; vec(J); var0]`` of length ``parameter_size`` is supplied per stage. ``parameters(z0)``
-    evaluates those values at a numeric linearisation point from the exact closed form.
-    """
-
-    def __init__(self, exact: ca.Function):
-        self.exact = exact
-        self.d = int(exact.size1_in(0))
-        self.p_out = int(exact.size1_out(0))
-        z = ca.SX.sym("z", self.d)
-        mean, var = exact(z)
-        self._taylor = ca.Function("taylor", [z], [mean, ca.jacobian(mean, z), var])
-
-    @property
-    def parameter_size(self) -> int:
-        return self.d + self.p_out + self.p_out * self.d + self.p_out
-
-    def parameters(self, z0: np.ndarray) -> np.ndarray:
-        """Numeric parameter vector at ``z0`` (d,) or stacked for several stages (k, d) -> (k, P)."""
-        z0 = np.atleast_2d(np.asarray(z0, dtype=float))
-        if z0.shape[1] != self.d:
-            raise ValueError(f"linearisation point has {z0.shape[1]} features; the model takes {self.d}")
-        rows = []
-        for zk in z0:
-            mu, J, var = (np.asarray(v, dtype=float) for v in self._taylor(zk))
-            rows.append(np.concatenate([zk, mu.ravel(), J.ravel(order="F"), var.ravel()]))
-        return np.vstack(rows)
-
-    def symbolic(self, z, p):
-        """Affine mean and frozen variance as expressions of the stage features ``z`` and parameters ``p``."""
-        d, q = self.d, self.p_out
-        z0 = p[0:d]
-        mu0 = p[d : d + q]
-        J = ca.reshape(p[d + q : d + q + q * d], q, d)
-        var0 = p[d + q + q * d : d + q + q * d + q]
-        return mu0 + ca.mtimes(J, z - z0), var0
-
-
-def linearised(exact: ca.Function) -> LinearisedModel:
-    """Wrap an exact closed-form function (from :func:`closed_form`/:func:`stack_closed_form`)."""
-    return LinearisedModel(exact)
 
 
 class TorchCallback(ca.Callback):
