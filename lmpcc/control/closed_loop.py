@@ -246,53 +246,22 @@ def run(
         vehicle: parameters giving the footprint length and width; default ``plant.params``.
         estimator: a :class:`lmpcc.estimation.StateEstimator` (or its mode name); default ``"kf"``.
     """
-    from lmpcc.estimation import StateEstimator
-    from lmpcc.scenarios import check_footprint
-    from lmpcc.sim.plant import ActuatorCommand, PlantFailure, PlantInitialState
-
-    check_range("run", "ts", ts, 0.0, 1.0, unit="s")
-    check_range("run", "check_dt", check_dt, 0.0, ts, high_open=False, unit="s")
-    n_sub = int(round(ts / check_dt))
-    if abs(n_sub * check_dt - ts) > 1e-9 * ts:
-        raise ValueError(f"run: ts = {ts!r} s is not a multiple of check_dt = {check_dt!r} s")
-    t_max = _default_t_max(scenario) if t_max is None else t_max
-    check_range("run", "t_max", t_max, 0.0, 1e5, unit="s")
-    vehicle = vehicle if vehicle is not None else getattr(plant, "params", None)
-    if vehicle is None:
-        raise ValueError("run: vehicle is required when the plant has no .params (footprint size)")
-
-    if estimator is None or isinstance(estimator, str):
-        estimator = StateEstimator("kf" if estimator is None else estimator)
-    if not callable(getattr(estimator, "estimate", None)):
-        raise ValueError(f"run: estimator = {estimator!r} is invalid: expected a StateEstimator or a mode name")
+    n_sub, t_max, vehicle = _checked_timing(ts, check_dt, t_max, scenario, plant, vehicle)
+    estimator = _estimator(estimator)
     estimator.reset()
     wall0 = time.perf_counter()
-    if initial_state is None:
-        st = scenario.start
-        initial_state = PlantInitialState(X=st.X, Y=st.Y, psi=st.psi, vx=st.vx, vy=st.vy, r=st.r)
-    meas = plant.reset(initial_state, seed=seed)
+    meas = plant.reset(_initial_state(scenario) if initial_state is None else initial_state, seed=seed)
     est = estimator.estimate(meas, plant.true_state())
     controller.reset(scenario, est)
-
-    rows: list[dict[str, Any]] = []
-    ctrl_rows: list[dict[str, Any]] = []
-    traj: list[tuple[float, ...]] = []
-
-    def sample_truth() -> Any:
-        truth = plant.true_state()
-        traj.append(
-            (float(plant.time),) + tuple(_field(truth, n) for n in ("X", "Y", "psi", "vx", "vy", "r"))
-        )
-        return truth
-
-    truth = sample_truth()
-    status, reason = "timeout", f"t_max = {t_max:g} s reached before x_end = {float(scenario.x_end):g} m"
+    rec = _Recorder(plant)
+    truth = rec.sample_truth()
     n_steps = int(math.ceil(t_max / ts - 1e-9))
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=n_steps, desc=str(getattr(scenario, "name", "run")), unit="step", leave=False)
+    status, reason = "timeout", f"t_max = {t_max:g} s reached before x_end = {float(scenario.x_end):g} m"
     stops = interrupt.stop_on_signals()
     stops.__enter__()
     try:
@@ -301,61 +270,15 @@ def run(
                 status = "interrupted"
                 reason = f"{interrupt.signal_name(interrupt.requested())} received; stopped at t = {plant.time:.3f} s"
                 break
-            t = float(plant.time)
-            row: dict[str, Any] = {"t": t, "step": k}
-            row.update(_truth_row(truth))
-            row.update(_measurement_row(meas, est))
-            try:
-                result = controller.solve(est, t)
-            except Exception as exc:  # noqa: BLE001 -- any controller error ends the run, recorded
-                status, reason = "failed", f"controller raised {type(exc).__name__}: {exc}"
-                rows.append(_fill_failed(row, reason))
+            command, failure = rec.control_step(controller, k, float(plant.time), truth, meas, est)
+            if failure is not None:
+                status, reason = "failed", failure
                 break
-            command = getattr(result, "command", None)
-            if command is None:
-                status, reason = (
-                    "failed",
-                    f"controller returned no command (status {getattr(result, 'status', '?')!r})",
-                )
-                rows.append(_fill_failed(row, reason))
+            stepped = rec.hold(plant, command, n_sub, check_dt)
+            if isinstance(stepped, str):
+                status, reason = "loss_of_control", stepped
                 break
-            predicted = np.asarray(getattr(result, "predicted", np.zeros((0, 0))), dtype=float)
-            if predicted.ndim != 2:
-                predicted = predicted.reshape(0, 0)
-            fy_f, fy_r, r_next = _model_outputs(controller, est, result)
-            row.update(
-                cmd_delta=_field(command, "delta"),
-                cmd_fx_front=_field(command, "fx_front"),
-                cmd_fx_rear=_field(command, "fx_rear"),
-                predicted=predicted.ravel(),
-                predicted_nx=int(predicted.shape[1]) if predicted.size else 0,
-                model_fy_front=fy_f,
-                model_fy_rear=fy_r,
-                model_r_next=r_next,
-                status=str(getattr(result, "status", "")),
-                solve_time=float(getattr(result, "solve_time", math.nan)),
-                iterations=int(getattr(result, "iterations", 0) or 0),
-                fallback=bool(getattr(result, "fallback", False)),
-            )
-            rows.append(row)
-            ctrl_rows.append(controller_row(result, t, k))
-            # Any command type with delta / fx_front / fx_rear reaches the plant as an ActuatorCommand.
-            actuator = (
-                command
-                if isinstance(command, ActuatorCommand)
-                else ActuatorCommand(row["cmd_delta"], row["cmd_fx_front"], row["cmd_fx_rear"])
-            )
-            try:
-                for _ in range(n_sub):
-                    meas = plant.step(actuator, check_dt)
-                    truth = sample_truth()
-            except PlantFailure as exc:
-                status = "loss_of_control"
-                reason = (
-                    f"plant failure at t = {float(getattr(exc, 't', plant.time)):.3f} s: "
-                    f"{getattr(exc, 'reason', str(exc))}"
-                )
-                break
+            meas, truth = stepped
             est = estimator.estimate(meas, truth)
             if bar is not None:
                 bar.update(1)
@@ -366,42 +289,163 @@ def run(
         stops.__exit__(None, None, None)
         if bar is not None:
             bar.close()
+    return rec.result(controller, plant, scenario, vehicle, estimator, status, reason,
+                      {"ts": ts, "check_dt": check_dt}, metadata, time.perf_counter() - wall0)
 
-    trajectory = pd.DataFrame(traj, columns=["t", "X", "Y", "psi", "vx", "vy", "r"])
-    finite = trajectory.dropna(subset=["X", "Y", "psi"])
-    track = check_footprint(
-        scenario,
-        finite["X"].to_numpy(),
-        finite["Y"].to_numpy(),
-        finite["psi"].to_numpy(),
-        float(vehicle.length),
-        float(vehicle.width),
-    )
-    frame = pd.DataFrame(rows, columns=runlog.column_names()) if rows else runlog.empty_log()
-    meta = {
-        "scenario": getattr(scenario, "name", type(scenario).__name__),
-        "controller": getattr(controller, "name", type(controller).__name__),
-        "plant": getattr(plant, "name", type(plant).__name__),
-        "ts": ts,
-        "check_dt": check_dt,
-        "predicted_states": list(getattr(controller, "state_names", ()) or ()),
-        "estimator": estimator.to_dict() if hasattr(estimator, "to_dict") else str(estimator),
-        "sensors": _sensor_settings(plant),
-        "status": status,
-        "reason": reason,
-    }
-    meta.update(metadata or {})
-    return RunResult(
-        log=frame,
-        trajectory=trajectory,
-        status=status,
-        reason=reason,
-        t_end=float(plant.time),
-        track=track,
-        metadata=meta,
-        wall_time=time.perf_counter() - wall0,
-        controller_rows=ctrl_rows,
-    )
+
+def _checked_timing(ts: float, check_dt: float, t_max: float | None, scenario: Any, plant: Any, vehicle: Any
+                    ) -> tuple[int, float, Any]:
+    """(plant chunks per controller step, t_max, the footprint's vehicle) after checking them."""
+    check_range("run", "ts", ts, 0.0, 1.0, unit="s")
+    check_range("run", "check_dt", check_dt, 0.0, ts, high_open=False, unit="s")
+    n_sub = int(round(ts / check_dt))
+    if abs(n_sub * check_dt - ts) > 1e-9 * ts:
+        raise ValueError(f"run: ts = {ts!r} s is not a multiple of check_dt = {check_dt!r} s")
+    t_max = _default_t_max(scenario) if t_max is None else t_max
+    check_range("run", "t_max", t_max, 0.0, 1e5, unit="s")
+    vehicle = vehicle if vehicle is not None else getattr(plant, "params", None)
+    if vehicle is None:
+        raise ValueError("run: vehicle is required when the plant has no .params (footprint size)")
+    return n_sub, t_max, vehicle
+
+
+def _estimator(estimator: Any) -> Any:
+    from lmpcc.estimation import StateEstimator
+
+    if estimator is None or isinstance(estimator, str):
+        estimator = StateEstimator("kf" if estimator is None else estimator)
+    if not callable(getattr(estimator, "estimate", None)):
+        raise ValueError(f"run: estimator = {estimator!r} is invalid: expected a StateEstimator or a mode name")
+    return estimator
+
+
+def _initial_state(scenario: Any) -> Any:
+    """The plant's initial state at the scenario's start (pose and velocities)."""
+    from lmpcc.sim.plant import PlantInitialState
+
+    st = scenario.start
+    return PlantInitialState(X=st.X, Y=st.Y, psi=st.psi, vx=st.vx, vy=st.vy, r=st.r)
+
+
+class _Recorder:
+    """The log rows, controller rows and dense true trajectory of one run, and its two half-steps."""
+
+    def __init__(self, plant: Any) -> None:
+        self.plant = plant
+        self.rows: list[dict[str, Any]] = []
+        self.ctrl_rows: list[dict[str, Any]] = []
+        self.traj: list[tuple[float, ...]] = []
+
+    def sample_truth(self) -> Any:
+        truth = self.plant.true_state()
+        self.traj.append(
+            (float(self.plant.time),) + tuple(_field(truth, n) for n in ("X", "Y", "psi", "vx", "vy", "r"))
+        )
+        return truth
+
+    def control_step(self, controller: Any, k: int, t: float, truth: Any, meas: Any, est: Any
+                     ) -> tuple[Any, str | None]:
+        """Call the controller on the estimate and log the step: (command, None), or (None, why the run
+        failed) when it raised or returned no command (the step is logged either way)."""
+        row: dict[str, Any] = {"t": t, "step": k}
+        row.update(_truth_row(truth))
+        row.update(_measurement_row(meas, est))
+        try:
+            result = controller.solve(est, t)
+        except Exception as exc:  # noqa: BLE001 -- any controller error ends the run, recorded
+            reason = f"controller raised {type(exc).__name__}: {exc}"
+            self.rows.append(_fill_failed(row, reason))
+            return None, reason
+        command = getattr(result, "command", None)
+        if command is None:
+            reason = f"controller returned no command (status {getattr(result, 'status', '?')!r})"
+            self.rows.append(_fill_failed(row, reason))
+            return None, reason
+        predicted = np.asarray(getattr(result, "predicted", np.zeros((0, 0))), dtype=float)
+        if predicted.ndim != 2:
+            predicted = predicted.reshape(0, 0)
+        fy_f, fy_r, r_next = _model_outputs(controller, est, result)
+        row.update(
+            cmd_delta=_field(command, "delta"),
+            cmd_fx_front=_field(command, "fx_front"),
+            cmd_fx_rear=_field(command, "fx_rear"),
+            predicted=predicted.ravel(),
+            predicted_nx=int(predicted.shape[1]) if predicted.size else 0,
+            model_fy_front=fy_f,
+            model_fy_rear=fy_r,
+            model_r_next=r_next,
+            status=str(getattr(result, "status", "")),
+            solve_time=float(getattr(result, "solve_time", math.nan)),
+            iterations=int(getattr(result, "iterations", 0) or 0),
+            fallback=bool(getattr(result, "fallback", False)),
+        )
+        self.rows.append(row)
+        self.ctrl_rows.append(controller_row(result, t, k))
+        return command, None
+
+    def hold(self, plant: Any, command: Any, n_sub: int, check_dt: float) -> tuple[Any, Any] | str:
+        """Hold ``command`` on the plant for n_sub chunks of check_dt, sampling the truth after each:
+        (the last measurement, the last truth), or why the plant failed."""
+        from lmpcc.sim.plant import ActuatorCommand, PlantFailure
+
+        row = self.rows[-1]
+        # Any command type with delta / fx_front / fx_rear reaches the plant as an ActuatorCommand.
+        actuator = (
+            command
+            if isinstance(command, ActuatorCommand)
+            else ActuatorCommand(row["cmd_delta"], row["cmd_fx_front"], row["cmd_fx_rear"])
+        )
+        try:
+            for _ in range(n_sub):
+                meas = plant.step(actuator, check_dt)
+                truth = self.sample_truth()
+        except PlantFailure as exc:
+            return (
+                f"plant failure at t = {float(getattr(exc, 't', plant.time)):.3f} s: "
+                f"{getattr(exc, 'reason', str(exc))}"
+            )
+        return meas, truth
+
+    def result(self, controller: Any, plant: Any, scenario: Any, vehicle: Any, estimator: Any, status: str,
+               reason: str, timing: dict[str, float], metadata: dict[str, Any] | None, wall_time: float
+               ) -> RunResult:
+        """The :class:`RunResult`: the footprint check on the dense trajectory, the log and its metadata."""
+        from lmpcc.scenarios import check_footprint
+
+        trajectory = pd.DataFrame(self.traj, columns=["t", "X", "Y", "psi", "vx", "vy", "r"])
+        finite = trajectory.dropna(subset=["X", "Y", "psi"])
+        track = check_footprint(
+            scenario,
+            finite["X"].to_numpy(),
+            finite["Y"].to_numpy(),
+            finite["psi"].to_numpy(),
+            float(vehicle.length),
+            float(vehicle.width),
+        )
+        frame = pd.DataFrame(self.rows, columns=runlog.column_names()) if self.rows else runlog.empty_log()
+        meta = {
+            "scenario": getattr(scenario, "name", type(scenario).__name__),
+            "controller": getattr(controller, "name", type(controller).__name__),
+            "plant": getattr(plant, "name", type(plant).__name__),
+            **timing,
+            "predicted_states": list(getattr(controller, "state_names", ()) or ()),
+            "estimator": estimator.to_dict() if hasattr(estimator, "to_dict") else str(estimator),
+            "sensors": _sensor_settings(plant),
+            "status": status,
+            "reason": reason,
+        }
+        meta.update(metadata or {})
+        return RunResult(
+            log=frame,
+            trajectory=trajectory,
+            status=status,
+            reason=reason,
+            t_end=float(plant.time),
+            track=track,
+            metadata=meta,
+            wall_time=wall_time,
+            controller_rows=self.ctrl_rows,
+        )
 
 
 def _sensor_settings(plant: Any) -> Any:

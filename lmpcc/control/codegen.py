@@ -2,8 +2,8 @@
 
 The NLP's derivative functions (Hessian of the Lagrangian, constraint Jacobian, objective gradient) are
 SX graphs that CasADi's virtual machine interprets at every solver iteration. Generated as C and
-compiled, the same functions evaluate 3-5x faster (measured on the L-MPCC's N = 30 NLP: Hessian
-4.5 -> ~1 ms per call). Compiling a 15 MB source takes minutes, so the shared library is kept in a cache
+compiled, the same functions evaluate several times faster. Compiling the source of a long horizon takes
+minutes, so the shared library is kept in a cache
 folder under the SHA-256 of (C source, compiler, flags, CasADi version): every later controller with the
 same NLP structure -- parameters such as the speed, weights, obstacles and learned expansion points are
 NLP parameters, not constants -- loads it in milliseconds, across processes and runs.

@@ -31,7 +31,20 @@ import numpy as np
 from lmpcc.control import costs
 from lmpcc.control.learned import LearnedHook
 from lmpcc.control.mpcc import MPCCFormulation
-from lmpcc.control.ocp.layout import IDELTA, IFXF, IFXR, IPSI, ITHETA, IVTHETA, IVX, IX, IY, NX, STATE_NAMES, WEIGHT_NAMES
+from lmpcc.control.ocp.layout import (
+    IDELTA,
+    IFXF,
+    IFXR,
+    IPSI,
+    ITHETA,
+    IVTHETA,
+    IVX,
+    IX,
+    IY,
+    NX,
+    STATE_NAMES,
+    WEIGHT_NAMES,
+)
 from lmpcc.control.ocp.stage import COST_TERMS
 from lmpcc.control.params import MPCCParams
 from lmpcc.control.path import ReferencePath
@@ -267,8 +280,8 @@ class MPCCController:
         x0 = self._initial_state(measurement)
         self._X, self._U, self._S = self._initial_guess(x0)
         # The first refresh of the learned and Sigma parameters prepares the posteriors' prediction terms
-        # and the Sigma maps (measured: 23-39 ms, against 2-3 ms per refresh after it); done here, it does
-        # not count in the first control step.
+        # and the Sigma maps (several times a later refresh); done here, it does not count in the first
+        # control step.
         pl = self._learned_params(self._X, self._U)
         self.formulation.sigma_parameters(self._X, self._U, pl)
 

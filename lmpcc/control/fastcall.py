@@ -1,11 +1,10 @@
 """Calling CasADi functions on numpy arrays without DM conversions, for the per-step control path.
 
-A plain ``fn(numpy...)`` converts every argument to a ``casadi.DM`` and every result back, at about 70 ns per
-element (measured, CasADi 3.8: 0.34 ms for the L-MPCC's 4978 NLP parameters, 0.27 ms back for one vector
-of that length). A real-time-iteration step passes some 12 000 numbers into the NLP solver and 4 000 out,
-and the cost terms and the Sigma maps as many again: about 2 ms of a 12 ms step. :class:`BufferedCall` uses
-CasADi's buffer interface (``Function.buffer()``: the function reads and writes numpy memory in place),
-30 us for the same call.
+A plain ``fn(numpy...)`` converts every argument to a ``casadi.DM`` and every result back, element by
+element. A real-time-iteration step passes some 12 000 numbers into the NLP solver and 4 000 out, and the
+cost terms and the Sigma maps as many again, so the conversions are a noticeable part of a step.
+:class:`BufferedCall` uses CasADi's buffer interface (``Function.buffer()``: the function reads and writes
+numpy memory in place) instead.
 
 The values are the same as a plain call's: inputs are given dense (any shape, column-major like CasADi; a
 scalar fills the input, None gives the input's default) and scattered to the input's sparsity; outputs come
@@ -34,7 +33,7 @@ class BufferedCall:
         squeeze: return column outputs as 1-D arrays.
         nonzeros: sparse inputs and outputs as their nonzero vectors (module docstring).
         rebind: take a new buffer for every call. A ``conic`` (HPIPM, CasADi 3.8) evaluates only on the
-            first trigger of its buffer and returns that solution ever after (measured).
+            first trigger of its buffer and returns that solution ever after.
     """
 
     def __init__(self, fn: ca.Function, squeeze: bool = True, nonzeros: bool = False, rebind: bool = False) -> None:

@@ -39,9 +39,7 @@ SQP_DERIVATIVES = ("stage", "whole")
 EDGE_SLACKS = ("auto", "per_slot", "shared")
 RTI_REVISION = 3
 """Revision of the fast path's algorithm (``SolverParams.rti()`` and what ``auto`` settings give it), part of
-the cache key of every ``rti`` run and study stage: bumped when the same spec gives another result.
-1: CasADi sqpmethod (whole-Hessian shift); 2: the stage-wise SQP with shared edge slacks; 3: the road-edge
-slots sized to the scenario (``lmpcc.experiments.simulate.fast_path_edge_slots``)."""
+the cache key of every ``rti`` run and study stage: bumped when the same spec gives another result."""
 SQP_CONVEXIFY = ("regularize", "stage-clip", "stage-reflect")
 """``regularize``: CasADi sqpmethod's identity shift of the whole Hessian; ``stage-*``: lmpcc's own SQP
 (:mod:`lmpcc.control.sqp`) with stage-wise convexification."""
@@ -105,30 +103,22 @@ class SolverParams:
         acceptable_tol: IPOPT stops at "solved to acceptable level" after ``acceptable_iter`` iterations with
             a scaled NLP error below this [-]. When the horizon reaches a gate it cannot fully meet (soft
             constraints active), the exact optimum can take IPOPT hundreds of iterations while a plan
-            within 1e-2 is as good for control (measured on the 60 km/h DLC: with 1e-4, 1-10 of 270
-            solves hit 200 iterations).
+            within 1e-2 is as good for control.
         acceptable_iter: see ``acceptable_tol`` [-].
-        ipopt_mu_strategy: IPOPT's barrier update, ``"monotone"`` or ``"adaptive"``. Measured on the 60 km/h
-            DLC (270 warm-started solves, CPU time): adaptive 12.6 ms median but 1 solve stalled at 200
-            iterations (1.0 s) where the horizon first reaches the lane-3 gate; monotone with
-            ``ipopt_mu_init`` = 1e-2: 21.6 ms median, at most 39 iterations / 186 ms, no failure.
+        ipopt_mu_strategy: IPOPT's barrier update, ``"monotone"`` (default: with a small ``ipopt_mu_init``
+            a warm-started solve does not stall where the horizon first reaches a gate) or ``"adaptive"``.
         ipopt_mu_init: initial barrier parameter of a warm-started IPOPT solve [-].
         qpsol: QP solver of ``sqp``: ``"qrqp"``, ``"osqp"`` or ``"hpipm"``.
-        hpipm_mode: HPIPM's mode (``"speed_abs"``, ``"speed"``, ``"balance"``, ``"robust"``); measured on the
-            60 km/h DLC (RTI, CPU time per step): speed_abs 5.9 ms median / 8.1 ms max, speed 6.2 / 21 ms,
-            balance 6.4 / 24 ms, all passing the track.
+        hpipm_mode: HPIPM's mode (``"speed_abs"``, ``"speed"``, ``"balance"``, ``"robust"``).
         hpipm_tol: HPIPM's exit tolerance on the stationarity residual (the equality, inequality and
             complementarity residuals at a tenth of it); ``None`` keeps the mode's defaults. An RTI step
-            needs a QP solution only to the accuracy of its linearisation: measured on the L-MPCC+STP RTI,
-            DLC-CA 60 km/h (269 steps, CPU per solve, loaded machine), defaults 9.9 / 48.5 / 59.3 ms median /
-            p95 / max, 1e-4: 8.6 / 40.0 / 51.1, 1e-3: 8.1 / 37.8 / 49.9, the same 1.87 SQP iterations per
-            step and the course passed each time.
+            needs a QP solution only to the accuracy of its linearisation.
         hpipm_iter_max: HPIPM's interior-point iteration limit [-].
         sqp_hessian: ``"exact"`` -- the Hessian of the Lagrangian (default); ``"objective"`` -- the exact
-            Hessian of the cost only (constraint curvature dropped, Gauss-Newton-like; about 10x cheaper
-            to evaluate, but with 2 iterations it failed the 60 km/h DLC on the nominal plant: 154 of
-            280 solves rejected, measured; kept for experiments); ``"gauss-newton"`` -- 2 J_r^T J_r + eps I
-            from the cost's residuals (``MPCCFormulation.gauss_newton_residuals``), convex by construction.
+            Hessian of the cost only (constraint curvature dropped, Gauss-Newton-like: cheaper to evaluate,
+            but too poor a model for few iterations; kept for experiments); ``"gauss-newton"`` --
+            2 J_r^T J_r + eps I from the cost's residuals
+            (:attr:`lmpcc.control.ocp.assembly.AssembledNLP.gauss_newton_residuals`), convex by construction.
         gauss_newton_regularisation: eps of the Gauss-Newton Hessian (scaled units) [-].
         sqp_convexify: how ``sqp`` makes the QP convex: ``"regularize"`` -- CasADi ``sqpmethod``, one
             identity shift of the whole Hessian from its Gershgorin bound; ``"stage-clip"`` /
@@ -136,10 +126,8 @@ class SolverParams:
             each stage block's eigenvalues clipped at / mirrored to at least ``sqp_convexify_margin``.
         sqp_derivatives: how the stage-wise SQP evaluates f, g and their exact derivatives: ``"stage"`` --
             one compiled function per kind of stage, mapped over the horizon
-            (:mod:`lmpcc.control.stage_functions`; same values: measured equal to the last bit on the
-            L-MPCC's NLP); ``"whole"`` -- functions of the whole NLP. The whole NLP's Hessian is 662 000
-            instructions whose code leaves the caches between two calls: 1.6 ms per call in the closed
-            loop, against 0.46 ms for the mapped stage function [-].
+            (:mod:`lmpcc.control.stage_functions`; the same values); ``"whole"`` -- functions of the whole
+            NLP, whose long code leaves the caches between two calls [-].
         sqp_convexify_margin: smallest eigenvalue of a convexified stage block (scaled units) [-].
         sqp_line_search: the stage-wise SQP's step-halvings on the l1 merit function per iteration; 0 takes
             full steps (the classical real-time iteration) [-].
@@ -171,21 +159,18 @@ class SolverParams:
         event_calls: ``sqp`` only: extra solver calls (each up to ``max_iter`` more iterations, continued from
             the last iterate and its multipliers) allowed while a solve has not converged, during the
             ``event_steps`` steps after an obstacle becomes known: the real-time iteration's few iterations
-            cannot turn a plan round an obstacle that appears 15 m ahead (measured, DLC-CA 60 km/h: with 3
-            iterations every MPC hit O1; with 10 iterations at every step it passed but 77 of 267 steps
-            used all 10). 0: off [-].
+            cannot turn a plan round an obstacle that appears a short way ahead. 0: off [-].
         event_steps: steps after a newly known obstacle in which ``event_calls`` apply [-].
         rescue_calls: ``sqp`` only: extra solver calls at any step while a solve ends at its iteration limit
             with a constraint violation above ``sqp_max_infeasibility``, which would otherwise be a failed
-            solve and a fallback to the shifted plan. Measured (L-MPCC+STP with a 60-point model from RTI logs,
-            DLC-CA 65 km/h): five steps in a row ended at violations 0.106-0.235 after halving it at each of
-            their three iterations, and the MPCC gave up; with one rescue call they pass [-].
+            solve and a fallback to the shifted plan: a violation that halves at every iteration but ends
+            just above the threshold gets more iterations instead of a fallback [-].
         codegen: evaluate the NLP's derivatives (Hessian of the Lagrangian, constraint Jacobian, objective
             gradient) as compiled C instead of CasADi's interpreter (``ipopt`` and ``sqp``;
             :mod:`lmpcc.control.codegen`). The numbers are the same; the first build of an NLP structure
             compiles for minutes, later builds load the cached library [-].
-        codegen_flags: compiler flags of ``codegen`` (``-O1``: the measured optimum of compile time
-            against speed; ``-O0`` compiles ~7x faster and runs ~3x slower) [-].
+        codegen_flags: compiler flags of ``codegen`` (``-O1`` balances compile time against speed; ``-O0``
+            compiles faster and runs slower) [-].
     """
 
     name: str = "ipopt"
@@ -309,27 +294,16 @@ class SolverParams:
         an iterate with a violation up to 0.1 is accepted at the limit. With ``MPCCParams.edge_slack`` =
         ``"auto"`` the stage's edge rows share one slack (HPIPM's cost grows with the stage's controls).
 
-        Why not CasADi's sqpmethod (the fast path up to RTI revision 1): it shifts the whole Hessian by its
-        Gershgorin bound. After the second obstacle of DLC-CA at 69 km/h, with the soft constraints' large
-        multipliers, stage blocks reach eigenvalues of -5.5e4 (largest 2e4), the shift turns every QP step
-        into a short gradient step (|d| 0.07 where the stage-wise QP gives 8), the plan stops improving, and
-        the L-MPCC+STP left the right road edge by 2-15 mm at seeds 1 and 2 where IPOPT passes. With the
-        stage-wise SQP it passes at seeds 0, 1 and 2 (``stage-clip`` passed 1 of 2 of those seeds, full
-        steps without the line search failed at the first obstacle).
-
-        Older measurements that set the iteration rule (sqpmethod, nominal plant, 60 km/h DLC):
-        feasibility alone (``sqp_tol_du`` = 1e12) took 1.0 iterations but the plan was not converged where
-        the horizon reaches the offset lane and the car cut its end cone; a fixed single iteration let the
-        dynamics violation build up to 0.2 near that gate (24 of 280 calls rejected). The dual threshold
-        100 (was 30) takes the share of single-iteration steps at 69 km/h from 57 to 65 % with every
-        seed still passing.
+        Why not CasADi's sqpmethod: it shifts the whole Hessian by its Gershgorin bound, and where the soft
+        constraints carry large multipliers a few strongly indefinite stage blocks make that shift turn
+        every QP step into a short gradient step (:mod:`lmpcc.control.sqp`). The iteration rule -- the
+        feasibility test with a dual threshold -- converges the plan where the horizon reaches a gate, which
+        neither feasibility alone nor a fixed single iteration does.
 
         For the 10 steps after an obstacle becomes known one more call (up to 3 more iterations) is
-        allowed while a solve is at its limit (``event_calls``): on DLC-CA at 60 km/h on the high-fidelity
-        plant, with obstacles appearing 15 m ahead, the baseline hit O1 without it and passed with it
-        (20 of 268 steps used 6 iterations).
-
-        The QPs are solved to ``hpipm_tol`` = 1e-3 (see there: 18 % less solver CPU per step, same iterations).
+        allowed while a solve is at its limit (``event_calls``), so that the plan can turn round an obstacle
+        that appears a short way ahead. The QPs are solved to ``hpipm_tol`` = 1e-3 (the accuracy of the
+        linearisation).
         """
         opts = {
             "name": "sqp",
@@ -394,8 +368,7 @@ class MPCCParams:
             shared with the stage-wise SQP of the fast path (``SolverParams.sqp_convexify = "stage-*"``),
             per slot otherwise. The slacks are controls of the QP, and HPIPM's Riccati recursion costs
             O(N (n_x + n_u)^3): with the 6 edge slots, sharing takes n_u from 14 to 9 (4 inputs, 2
-            obstacle, 1 edge, 2 friction-circle slacks) and roughly halves the QP time (measured in
-            ``benchmarks/lmpcc.py``).
+            obstacle, 1 edge, 2 friction-circle slacks).
         ttc_threshold: TTC at which the prioritisation lambda = 0.5 [s].
         ttc_scale: width of the sigmoid in lambda [s].
         con_reduction: q_con,eff = q_con (1 - con_reduction lambda) [-].
@@ -411,8 +384,8 @@ class MPCCParams:
             channels are exact by default, as a steering-angle sensor and the brake/drive controllers are.
         sigma_jacobian: how A_k = d[v_y, r]_{k+1}/d[v_y, r]_k and B_k = d[v_y, r]_{k+1}/d[dF_yF, dF_yR] of the
             covariance propagation are taken: ``"rk4"`` -- the Jacobians of the RK4 stage map itself (exact
-            for the model the NLP predicts with; second derivatives of four tyre evaluations in the NLP,
-            measured 10 ms of Jacobian per RTI call); ``"linear_rk4"`` (default) -- RK4 of the system
+            for the model the NLP predicts with; second derivatives of four tyre evaluations in the NLP);
+            ``"linear_rk4"`` (default) -- RK4 of the system
             linearised at the stage start, A = sum_{i=0..4} (T_s J)^i / i!, B = T_s sum_{i=0..3} (T_s J)^i /
             (i+1)! B_c with J = df_s/ds, B_c = df_s/dd (one tyre evaluation; equal to the RK4 Jacobian for a
             linear model); ``"euler"`` -- A = I + T_s J, B = T_s B_c (poor where T_s times the lateral
@@ -422,8 +395,8 @@ class MPCCParams:
             Jacobians in x, u and Sigma, refreshed as NLP parameters each step, with Sigma along the plan
             propagated exactly): Sigma stays symbolic (affine) in the decision variables, so the variance
             cost pulls on the plan with its exact first-order sensitivity, while the gap rows are linear and
-            one QP step satisfies them (measured: the exact nonlinear rows made the real-time iteration
-            reject 3 % of its steps and leave the DLC-CA); ``"exact"`` -- the nonlinear f_Sigma in the NLP [-].
+            one QP step satisfies them (the nonlinear rows are not, for a real-time iteration); ``"exact"``
+            -- the nonlinear f_Sigma in the NLP [-].
         edge_slack_factor: the explicit obstacle-vs-road-edge rule: a road-edge slack costs this many times
             an obstacle slack of the same size (quadratic and linear weight), so when both soft constraints
             cannot hold the plan gives up obstacle margin (``obstacle_margin``, a buffer beyond the inflated

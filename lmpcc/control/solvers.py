@@ -113,7 +113,7 @@ class NLPSolver:
         self.solver = ca.nlpsol("mpcc_" + params.name, self._plugin(), nlp, self.options)
         from lmpcc.control.fastcall import BufferedCall
 
-        # numpy in and out without DM conversions (lmpcc.control.fastcall: ~1 ms per call at N = 30)
+        # numpy in and out without DM conversions (lmpcc.control.fastcall)
         self._call = BufferedCall(self.solver)
         self._in_names = list(self.solver.name_in())
         self._out_names = list(self.solver.name_out())
@@ -332,6 +332,58 @@ class NLPSolver:
         ]
         return float(max(np.max(v) if v.size else 0.0 for v in viol))
 
+    def _more_calls(self, sol: dict[str, Any], stats: dict[str, Any], args: dict[str, Any], extra_calls: int,
+                    deadline: float | None) -> tuple[dict[str, Any], dict[str, Any], int, bool]:
+        """The event and rescue calls of :meth:`solve` (sqp): (last solution, its statistics, iterations of
+        all calls, whether the time budget stopped them)."""
+        prm = self.params
+        iterations = int(stats.get("iter_count", 0) or 0)
+        calls = rescues = 0
+        budget_hit = str(stats.get("return_status")) == "Time_Budget_Exceeded"
+        while prm.name == "sqp" and str(stats.get("return_status")) == "Maximum_Iterations_Exceeded" \
+                and np.all(np.isfinite(sol["x"])):
+            if calls < extra_calls:
+                calls += 1
+            elif rescues < prm.rescue_calls and self.infeasibility(
+                    sol["x"], args["p"], args["lbx"], args["ubx"], g=np.asarray(sol["g"])) > prm.sqp_max_infeasibility:
+                rescues += 1
+            else:
+                break
+            if deadline is not None and time.perf_counter() + self.stage_sqp.iteration_time > deadline:
+                budget_hit = True
+                break
+            args.update({"x0": sol["x"], "lam_x0": sol["lam_x"], "lam_g0": sol["lam_g"]})
+            sol, stats = self._evaluate(args, deadline)
+            iterations += int(stats.get("iter_count", 0) or 0)
+            budget_hit = str(stats.get("return_status")) == "Time_Budget_Exceeded"
+        return sol, stats, iterations, budget_hit
+
+    def _verdict(self, stats: dict[str, Any], finite: bool, infeas: float, iterations: int, budget_hit: bool
+                 ) -> tuple[bool, str]:
+        """(success, status) of a solve: the solver's, with an iterate at the time budget or (sqp with
+        ``sqp_accept_max_iter``) at the iteration limit accepted when its violation is small enough."""
+        prm = self.params
+        status = str(stats.get("return_status", "unknown"))
+        success = bool(stats.get("success", False))
+        if budget_hit and not success:
+            if finite and infeas <= prm.sqp_max_infeasibility:
+                success, status = True, f"ok:time_budget ({iterations} iterations)"
+            else:
+                status = f"time budget: violation {infeas:.3g} after {iterations} iterations ({status})"
+        if (
+            not success
+            and finite
+            and prm.name == "sqp"
+            and prm.sqp_accept_max_iter
+            and prm.max_iter > 0
+            and iterations >= prm.max_iter and status == "Maximum_Iterations_Exceeded"
+            and infeas <= prm.sqp_max_infeasibility
+        ):
+            success, status = True, f"ok:max_iter ({status})"
+        if success and not finite:
+            success, status = False, f"non-finite solution ({status})"
+        return success, status
+
     def solve(
         self,
         w0: np.ndarray,
@@ -356,51 +408,15 @@ class NLPSolver:
         budget = self.params.time_budget
         deadline = None if budget is None else t0 + budget
         sol, stats = self._evaluate(args, deadline)
-        iterations = int(stats.get("iter_count", 0) or 0)
-        calls = rescues = 0
-        budget_hit = str(stats.get("return_status")) == "Time_Budget_Exceeded"
-        while self.params.name == "sqp" and str(stats.get("return_status")) == "Maximum_Iterations_Exceeded" \
-                and np.all(np.isfinite(sol["x"])):
-            if calls < extra_calls:
-                calls += 1
-            elif rescues < self.params.rescue_calls and self.infeasibility(
-                    sol["x"], p, lbw, ubw, g=np.asarray(sol["g"])) > self.params.sqp_max_infeasibility:
-                rescues += 1
-            else:
-                break
-            if deadline is not None and time.perf_counter() + self.stage_sqp.iteration_time > deadline:
-                budget_hit = True
-                break
-            args.update({"x0": sol["x"], "lam_x0": sol["lam_x"], "lam_g0": sol["lam_g"]})
-            sol, stats = self._evaluate(args, deadline)
-            iterations += int(stats.get("iter_count", 0) or 0)
-            budget_hit = str(stats.get("return_status")) == "Time_Budget_Exceeded"
+        sol, stats, iterations, budget_hit = self._more_calls(sol, stats, args, extra_calls, deadline)
         dt = time.perf_counter() - t0
         dc = time.process_time() - c0
         w = np.asarray(sol["x"]).reshape(-1)
         cost = float(np.asarray(sol["f"]).reshape(-1)[0])
-        status = str(stats.get("return_status", "unknown"))
-        success = bool(stats.get("success", False))
         finite = np.all(np.isfinite(w)) and np.isfinite(cost)
         # the solver's g is at its returned x: no second evaluation of the constraints
         infeas = self.infeasibility(w, p, lbw, ubw, g=np.asarray(sol["g"])) if finite else float("inf")
-        if budget_hit and not success:
-            if finite and infeas <= self.params.sqp_max_infeasibility:
-                success, status = True, f"ok:time_budget ({iterations} iterations)"
-            else:
-                status = f"time budget: violation {infeas:.3g} after {iterations} iterations ({status})"
-        if (
-            not success
-            and finite
-            and self.params.name == "sqp"
-            and self.params.sqp_accept_max_iter
-            and self.params.max_iter > 0
-            and iterations >= self.params.max_iter and status == "Maximum_Iterations_Exceeded"
-            and infeas <= self.params.sqp_max_infeasibility
-        ):
-            success, status = True, f"ok:max_iter ({status})"
-        if success and not finite:
-            success, status = False, f"non-finite solution ({status})"
+        success, status = self._verdict(stats, bool(finite), infeas, iterations, budget_hit)
         return SolveOutput(
             w=w,
             lam_x=np.asarray(sol["lam_x"]).reshape(-1),

@@ -2,12 +2,10 @@
 
 CasADi's ``sqpmethod`` makes the Hessian of the Lagrangian positive definite by adding one multiple of the
 identity to the whole matrix, sized from its Gershgorin bound. When the soft obstacle and road-edge
-constraints carry large multipliers (a plan that cannot meet them, e.g. the return after the second
-obstacle of DLC-CA at 69 km/h), the multiplier-weighted curvature of the dynamics makes a few stage blocks
-strongly indefinite (measured: smallest eigenvalue -5.5e4 against a largest of 2e4, scaled units), and the
-shift then damps *every* direction: the QP step becomes a short gradient step (|d| 0.07 against 8 with a
-stage-wise correction) and the real-time iteration stops improving its plan for many steps. Its
-eigenvalue strategies fail on this NLP (status lost after the first iteration, CasADi 3.8).
+constraints carry large multipliers (a plan that cannot meet them), the multiplier-weighted curvature of
+the dynamics makes a few stage blocks strongly indefinite, and the shift then damps *every* direction: the
+QP step becomes a short gradient step and the real-time iteration stops improving its plan for many
+steps.
 
 :class:`StageSQP` convexifies block by block instead. The Lagrangian of an OCP whose stages are coupled
 only through the dynamics gap has a block-diagonal Hessian, one dense block per stage ``[x_k, u_k, s_k]``
@@ -70,8 +68,7 @@ class StageSQP:
         max_ls: line-search halvings per iteration; the trial step with the lowest merit is taken when
             none is accepted.
         reset_penalty: start every call with mu = 0 (mu then grows with the QP multipliers within the call);
-            kept across calls, mu only grew (to 5.7e5 after the second obstacle), the merit then rejected
-            most full steps, and the RTI failed DLC-CA at 69 km/h at seed 1 (measured).
+            kept across calls, mu only grows, and the merit then rejects most full steps.
         keep_pr: at the iteration limit, when the last iterate violates the constraints by more than this
             (inf-norm) and an earlier one did not, the latest such earlier iterate is returned (the solver's
             acceptance threshold, ``SolverParams.sqp_max_infeasibility``).
@@ -160,7 +157,7 @@ class StageSQP:
     def _convexified(self, hnz: np.ndarray) -> tuple[np.ndarray, int]:
         """The Hessian nonzeros with every stage block made positive definite (module docstring), and the
         number of blocks that needed an eigen-decomposition. The N equal stage blocks are handled as one
-        (N, n, n) array (a Python loop over them cost 0.6 ms per iteration)."""
+        (N, n, n) array (one vectorised eigen-decomposition instead of a Python loop over the blocks)."""
         out = hnz  # the derivatives' fresh array, convexified in place
         decomposed = 0
         for lo, nb, s, ci, di in self._groups:
@@ -232,40 +229,20 @@ class StageSQP:
             if deadline is not None and it >= self.min_iter and t0 + (self._t_iter if it == 0 else (t0 - t_start) / it) > deadline:
                 status = "Time_Budget_Exceeded"
                 break
-            hnz, dec = self._convexified(self.derivatives.hess(w, p, lam_g))
-            n_dec += dec
-            t1 = time.perf_counter()
-            t_hess += t1 - t0
-            args = {"h": hnz, "g": gf, "a": jnz, "lba": self.lbg - g, "uba": self.ubg - g,
-                    "lbx": lbx - w, "ubx": ubx - w}
-            d, _, lam_a_qp, lam_x_qp = self._qp(*(args.get(k) for k in self._qp_in))
+            d, lam_a_qp, lam_x_qp, info = self._qp_step(w, p, lam_g, gf, g, jnz, lbx, ubx)
+            n_dec += info["blocks"]
             n_qp += 1
-            dt_qp = time.perf_counter() - t1
-            t_qp += dt_qp
-            qp_iter = int(self._qp.stats().get("iter_count", -1))
+            t_hess += info["t_hessian"]
+            t_qp += info["t_qp"]
             if not np.all(np.isfinite(d)):
                 status = "QP_Failed"
                 break
             # l1 merit: the penalty must exceed the QP's multipliers for d to be a descent direction
             self._mu = max(self._mu, 1.1 * float(np.abs(lam_a_qp).max(initial=0.0)))
-            v1 = float(viol.sum())
-            phi0 = f + self._mu * v1
-            slope = float(gf @ d) - self._mu * v1
-            alpha, best = 1.0, (np.inf, 1.0)
-            for _ in range(self.max_ls + 1):
-                f1, g1 = self.derivatives.fg(w + alpha * d, p)
-                n_ls += 1
-                phi1 = f1 + self._mu * float(self._violation(g1).sum())
-                if phi1 <= phi0 + 1e-4 * alpha * min(slope, 0.0):
-                    best = (phi1, alpha)
-                    break
-                best = min(best, (phi1, alpha))
-                alpha *= 0.5
-            # no trial accepted: the one with the lowest merit (the step is still a descent direction
-            # of the QP model; the next iteration or step continues from there)
-            alpha = best[1]
-            trace[-1].update({"step": float(np.abs(d).max(initial=0.0)), "alpha": alpha, "qp_iter": qp_iter,
-                              "t_qp": dt_qp, "t_hessian": t1 - t0})
+            alpha, trials = self._line_search(w, d, p, f, gf, viol)
+            n_ls += trials
+            trace[-1].update({"step": float(np.abs(d).max(initial=0.0)), "alpha": alpha, "qp_iter": info["qp_iter"],
+                              "t_qp": info["t_qp"], "t_hessian": info["t_hessian"]})
             w = np.clip(w + alpha * d, lbx, ubx)
             lam_g = lam_g + alpha * (lam_a_qp - lam_g)
             lam_x = lam_x + alpha * (lam_x_qp - lam_x)
@@ -283,6 +260,41 @@ class StageSQP:
             "t_wall_hessian": t_hess, "t_wall_QP": t_qp,
         }
         return {"x": w, "f": np.array([f]), "g": g, "lam_x": lam_x, "lam_g": lam_g, "lam_p": np.zeros(p.size)}
+
+    def _qp_step(self, w: np.ndarray, p: np.ndarray, lam_g: np.ndarray, gf: np.ndarray, g: np.ndarray,
+                 jnz: np.ndarray, lbx: np.ndarray, ubx: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        """The QP's step d and multipliers at w with the convexified Hessian, and ``blocks`` (decomposed),
+        ``qp_iter``, ``t_hessian``, ``t_qp`` [s]."""
+        t0 = time.perf_counter()
+        hnz, dec = self._convexified(self.derivatives.hess(w, p, lam_g))
+        t1 = time.perf_counter()
+        args = {"h": hnz, "g": gf, "a": jnz, "lba": self.lbg - g, "uba": self.ubg - g,
+                "lbx": lbx - w, "ubx": ubx - w}
+        d, _, lam_a_qp, lam_x_qp = self._qp(*(args.get(k) for k in self._qp_in))
+        dt_qp = time.perf_counter() - t1
+        qp_iter = int(self._qp.stats().get("iter_count", -1))
+        return d, lam_a_qp, lam_x_qp, {"blocks": dec, "qp_iter": qp_iter, "t_hessian": t1 - t0, "t_qp": dt_qp}
+
+    def _line_search(self, w: np.ndarray, d: np.ndarray, p: np.ndarray, f: float, gf: np.ndarray,
+                     viol: np.ndarray) -> tuple[float, int]:
+        """(step length, trials) of the backtracking (Armijo) search on the l1 merit f + mu |viol|_1."""
+        v1 = float(viol.sum())
+        phi0 = f + self._mu * v1
+        slope = float(gf @ d) - self._mu * v1
+        alpha, best, trials = 1.0, (np.inf, 1.0), 0
+        for _ in range(self.max_ls + 1):
+            f1, g1 = self.derivatives.fg(w + alpha * d, p)
+            trials += 1
+            phi1 = f1 + self._mu * float(self._violation(g1).sum())
+            if phi1 <= phi0 + 1e-4 * alpha * min(slope, 0.0):
+                best = (phi1, alpha)
+                break
+            best = min(best, (phi1, alpha))
+            alpha *= 0.5
+        # no trial accepted: the one with the lowest merit (the step is still a descent direction of the
+        # QP model; the next iteration or step continues from there)
+        return best[1], trials
 
     @property
     def iteration_time(self) -> float:

@@ -10,15 +10,12 @@ dynamics gap, linearly. So
 - the Hessian of the Lagrangian f + lambda^T g is block diagonal, block k = the Hessian of
   l_k + lambda_k^T g_k with respect to z_k (checked when the stages are built).
 
-Why not one function of the whole NLP (what ``nlpsol`` and :class:`lmpcc.control.sqp.StageSQP` used up to
-RTI revision 2): its compiled code is as long as the horizon. The exact Hessian of the L-MPCC's NLP (N = 30)
-is 662 000 instructions, several MB of machine code that leaves the processor's caches between two calls.
-Measured on this machine, compiled with ``-O1``: 0.43 ms per call in a tight loop, 1.7 ms after other work
-has run between two calls (1.6 ms in the closed loop); the same Hessian as one 22 000-instruction stage
-function mapped over 30 stages takes 0.32 ms and 0.46 ms. The stages of a horizon come in a few kinds (the
-first stage with its initial condition, the stages that propagate Sigma, those that hold it, the terminal
-stage); stages whose functions give identical values on a common random input are one kind, evaluated by
-one function.
+Why not one function of the whole NLP: its compiled code is as long as the horizon. The exact Hessian of
+the L-MPCC's NLP is several MB of machine code that leaves the processor's caches between two calls, while
+one stage function mapped over the stages is a few per cent of it and stays in them. The stages of a
+horizon come in a few kinds (the first stage with its initial condition, the stages that propagate Sigma,
+those that hold it, the terminal stage); stages whose functions give identical values on a common random
+input are one kind, evaluated by one function.
 """
 
 from __future__ import annotations

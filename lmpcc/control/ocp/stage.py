@@ -48,7 +48,6 @@ from lmpcc.control.ocp.layout import (
     IVX,
     IX,
     IY,
-    NU,
     NX,
     OCPLayout,
 )
