@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from lmpcc.control import costs
-from lmpcc.control.learned import LearnedHook
+from lmpcc.control.learned.hook import LearnedHook
 from lmpcc.control.mpcc import MPCCFormulation
 from lmpcc.control.ocp.layout import (
     IDELTA,

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from lmpcc.control.learned import LearnedHook
+from lmpcc.control.learned.hook import LearnedHook
 from lmpcc.control.ocp.assembly import AssembledNLP
 from lmpcc.control.ocp.dynamics import StageDynamics
 from lmpcc.control.ocp.layout import OCPLayout

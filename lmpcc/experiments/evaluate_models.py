@@ -258,7 +258,7 @@ def check_logs_vehicle(model: MismatchModel, paths: list[Path]) -> None:
     ``simulate`` refuse the same). Logs that record no vehicle (imported ones) are taken as they are."""
     from lmpcc import config
     from lmpcc.data.log import read_log_metadata
-    from lmpcc.control.learned import first_difference as _first_difference
+    from lmpcc.control.learned.compatibility import first_difference as _first_difference
 
     mine = config.to_dict(model.params)
     for path in paths:

@@ -649,7 +649,7 @@ def _sha256(path: Path) -> str:
 def _check_bound(path: Path, meta: dict[str, Any], context: Any) -> None:
     """Version 2: every file has the digest model.json records, and model.json is the one model.pt was saved
     with; otherwise :class:`~lmpcc.models.persistence.CorruptModelFileError` naming the file or the key."""
-    from lmpcc.control.learned import first_difference as _first_difference
+    from lmpcc.control.learned.compatibility import first_difference as _first_difference
     from lmpcc.models.persistence import CorruptModelFileError
 
     files = {"train.parquet", meta["model_file"], *(info["posterior"] for info in meta["channels"].values())}

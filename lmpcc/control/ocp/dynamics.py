@@ -13,7 +13,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import casadi as ca
 
-from lmpcc.control.learned import LearnedHook
+from lmpcc.control.learned.hook import LearnedHook
 from lmpcc.control.ocp.layout import IDDELTA, IDELTA, IDFXF, IDFXR, IFXF, IFXR, IVTHETA, NU, NX, OCPLayout
 from lmpcc.control.params import MPCCParams
 from lmpcc.vehicle.integrators import rk4_step
