@@ -8,10 +8,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from lmpcc.control.metrics import compute_metrics, mismatch_rms, polygon_distance
+from lmpcc.control.metrics import compute_metrics, mismatch_rms
 from lmpcc.control.path import ReferencePath
 from lmpcc.data import log as L
 from lmpcc.scenarios import check_footprint, dlc, dlc_ca
+from lmpcc.scenarios.geometry import polygon_distance
 
 
 def _log(n: int, **columns) -> pd.DataFrame:

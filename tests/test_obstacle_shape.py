@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from lmpcc.control import costs
-from lmpcc.control.metrics import polygon_distance
 from lmpcc.control.params import MPCCParams
+from lmpcc.scenarios.geometry import polygon_distance
 from lmpcc.scenarios.scenario import Obstacle
 from lmpcc.scenarios.track_check import footprint_corners
 
@@ -25,19 +25,15 @@ def _clear_by_model(X, Y, psi, n_discs, order, margin=0.0):
     )
 
 
-def _touches(X, Y, psi):
-    return polygon_distance(footprint_corners(X, Y, psi, L, W)[0], O1.corners()) == 0.0
-
-
 def _false_clears(n_discs, order):
     """Poses around O1 (yaw up to 0.3 rad) that the model calls clear although the body touches O1."""
-    bad = 0
-    for X in np.linspace(118.0, 144.0, 53):
-        for Y in np.linspace(0.5, 3.5, 31):
-            for psi in (-0.3, -0.15, 0.0, 0.15, 0.3):
-                if _clear_by_model(X, Y, psi, n_discs, order) and _touches(X, Y, psi):
-                    bad += 1
-    return bad
+    grid = np.meshgrid(
+        np.linspace(118.0, 144.0, 53), np.linspace(0.5, 3.5, 31), (-0.3, -0.15, 0.0, 0.15, 0.3), indexing="ij"
+    )
+    X, Y, psi = (g.ravel() for g in grid)
+    # every pose's footprint against O1 in one call; the model is asked only where the body touches
+    touches = polygon_distance(footprint_corners(X, Y, psi, L, W), O1.corners()) == 0.0
+    return sum(_clear_by_model(*pose, n_discs, order) for pose in zip(X[touches], Y[touches], psi[touches]))
 
 
 @pytest.mark.parametrize("order", [4, 6])

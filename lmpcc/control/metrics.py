@@ -11,7 +11,8 @@ Definitions (SI units; the log columns are documented in :mod:`lmpcc.data.log`):
   (e_Con as in :func:`lmpcc.control.path.contouring_lag`, at the projection of the CG).
 - ``max_contouring_error`` [m]: max |e_Con|.
 - ``min_obstacle_clearance`` [m]: smallest distance between the footprint rectangle and any obstacle
-  polygon over the trajectory (0 when they touch; NaN without obstacles).
+  polygon over the trajectory (:func:`lmpcc.scenarios.geometry.polygon_distance`; 0 when they touch;
+  NaN without obstacles).
 - ``solve_time_median`` / ``solve_time_p95`` / ``solve_time_max`` [s] over the controller steps.
 - ``n_fallbacks``: controller steps whose command was a fallback (failed solve); ``n_steps``.
 - ``mean_speed_dlc`` [m/s]: time average of v_x while the CG is inside the manoeuvre section
@@ -34,6 +35,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from lmpcc.scenarios.geometry import polygon_distance
 from lmpcc.scenarios.track_check import footprint_corners
 
 __all__ = [
@@ -42,7 +44,6 @@ __all__ = [
     "dlc_span",
     "mismatch_rms",
     "mismatch_series",
-    "polygon_distance",
     "scenario_metrics",
 ]
 
@@ -80,39 +81,6 @@ class RunMetrics:
     def to_dict(self) -> dict[str, Any]:
         """Plain dict (JSON-ready apart from NaN, which :func:`lmpcc.io.write_json` turns into null)."""
         return asdict(self)
-
-
-def _segment_point_distance(a: np.ndarray, b: np.ndarray, p: np.ndarray) -> float:
-    ab = b - a
-    den = float(ab @ ab)
-    u = 0.0 if den == 0.0 else min(max(float((p - a) @ ab) / den, 0.0), 1.0)
-    return float(np.linalg.norm(a + u * ab - p))
-
-
-def _separated(p: np.ndarray, q: np.ndarray) -> bool:
-    # Separating-axis test for convex polygons: some edge normal of either polygon separates them.
-    for poly in (p, q):
-        for i in range(len(poly)):
-            edge = poly[(i + 1) % len(poly)] - poly[i]
-            n = np.array([-edge[1], edge[0]])
-            a, b = p @ n, q @ n
-            if a.max() < b.min() or b.max() < a.min():
-                return True
-    return False
-
-
-def polygon_distance(p: np.ndarray, q: np.ndarray) -> float:
-    """Euclidean distance between two convex polygons (vertex arrays (n, 2)); 0 when they overlap."""
-    p, q = np.asarray(p, dtype=float), np.asarray(q, dtype=float)
-    if not _separated(p, q):
-        return 0.0
-    best = math.inf
-    for a, b in ((p, q), (q, p)):
-        for i in range(len(a)):
-            s0, s1 = a[i], a[(i + 1) % len(a)]
-            for v in b:
-                best = min(best, _segment_point_distance(s0, s1, v))
-    return best
 
 
 def _rms(values: np.ndarray) -> float:
@@ -207,8 +175,8 @@ def compute_metrics(
 
     clearance = math.nan
     if len(obstacles) and X.size:
-        corners = footprint_corners(X, Y, psi, length, width)
-        clearance = min(polygon_distance(c, np.asarray(o, float)) for o in obstacles for c in corners)
+        corners = footprint_corners(X, Y, psi, length, width)  # (n, 4, 2): all samples at once
+        clearance = float(min(np.min(polygon_distance(corners, np.asarray(o, float))) for o in obstacles))
 
     st = log["solve_time"].to_numpy(float) if len(log) else np.zeros(0)
     mean_speed = math.nan
