@@ -453,7 +453,9 @@ class MismatchDataset:
 
         ``method="fps"`` (default, §9): farthest-point subsampling, distances in z standardised with the
         channel's own rows (mean and std over the rows with a finite target); it covers the feature space
-        but also picks isolated points first, e.g. rows whose v_y estimate carries an outlier.
+        but also picks isolated points first, e.g. the few rows of a rare high-slip state. (The features
+        come from the state estimate; of the sensors behind it the gyro has outliers, the INS v_y has a
+        slowly varying Gauss-Markov error and none: :mod:`lmpcc.sim.sensors`.)
         ``method="random"``: a uniform random subset (``seed``), which follows the data density instead.
         Returns ``{channel: indices into this data set}`` (selection order for fps).
         """

@@ -95,9 +95,8 @@ class LaplaceOptions:
     Attributes:
         em_max_iter: iterations of the EM phase (0 skips it).
         em_tol: leave EM once ||alpha - dlp||_inf <= em_tol * max(1, ||dlp||_inf). The default 1e-2 is
-            looser than the reference's 1e-3: with the LDL^T Newton solver and its EM fallback, switching
-            earlier saved ~15 % of the factorisations with no loss of robustness on 60 outlier-heavy
-            300-point problems (cold starts from zero and from the Gaussian solution all converged).
+            looser than the reference's 1e-3: the exact-Newton phase with its LDL^T solver and its EM
+            fallback finishes from there, and the switch saves factorisations (docs/results.md).
         em_psi_tol: ... or once an EM step lowers Psi by less than this.
         em_expand: EM steps that succeed at s = 1 also try s = 2, ..., 2^em_expand (keep the lowest Psi);
             0 gives plain EM.
@@ -107,9 +106,8 @@ class LaplaceOptions:
             (which binds only for tiny sigma^2 and large alpha, where float64 cannot resolve 1e-8).
         fallback_limit: the Newton phase gives up after this many consecutive EM fallbacks (K^-1 + W
             indefinite at every iterate, or no descent along Newton): at such hyperparameters there is usually
-            no Laplace maximum to reach and the evaluation fails anyway. On outlier-heavy 400-point fits the
-            converged searches needed at most 13 in a row, the failed ones ran 35-50 (of 50) -- the limit
-            halves the cost of a failed evaluation. ``newton_max_iter`` disables it.
+            no Laplace maximum to reach and the evaluation fails anyway, so the limit ends a hopeless search
+            early (the default's measurement: docs/results.md). ``newton_max_iter`` disables it.
         w_floor: ``None`` (default) uses the exact, unclipped W for the Newton direction; a number uses
             max(W, w_floor) (GPML's ``irls_Wmin``; slower, linear convergence). The evidence, gradient and
             variance always use the unclipped W.
@@ -199,8 +197,8 @@ class LaplaceDiagnostics:
 def _chol_solve(Lf: torch.Tensor, V: torch.Tensor) -> torch.Tensor:
     """(L L^T)^-1 V for a lower Cholesky factor L (V of shape (n, r)).
 
-    Two triangular solves: the same arithmetic as ``torch.cholesky_solve``, which on one thread was ~9x
-    slower for a single right-hand side at n = 500 (0.45 ms against 0.05 ms).
+    Two triangular solves: the same arithmetic as ``torch.cholesky_solve``, which is much slower for a
+    single right-hand side on one thread (docs/results.md).
     """
     return torch.linalg.solve_triangular(Lf.mT, torch.linalg.solve_triangular(Lf, V, upper=False), upper=True)
 
@@ -290,8 +288,9 @@ class Curvature:
         # diag(Sigma+), Sigma+ = K - K Z+ K. From S+ (K Z+ K) S+ = (B - I) B^-1 (B - I) = B - 2I + B^-1,
         # Sigma+_ii = (1 - B^-1_ii) / W+_i wherever W+_i > 0: O(n) from B^-1. Where B^-1_ii > 0.99 the
         # difference would cancel (more than 7 bits lost; W+_i = 0 has no such form): there
-        # diag(K) - colsum(V o V) with V = L_B^-1 S+ K[:, J], O(n^2) per such column. (A bound of 1/2 sent
-        # 35-95 % of the columns of outlier-heavy fits, whose W+ K_ii is small, to that n^2 |J| solve.)
+        # diag(K) - colsum(V o V) with V = L_B^-1 S+ K[:, J], O(n^2) per such column. The bound sits close
+        # to 1 (at most 7 bits lost): outlier-heavy fits have many columns of small W+ K_ii, and a lower
+        # bound would send most of them to that solve (docs/results.md).
         Wp = self.sp * self.sp
         good = (Wp > 0) & (bd <= _BD_MAX)
         dS = torch.where(good, (1.0 - bd) / torch.where(good, Wp, torch.ones_like(Wp)), torch.zeros_like(Wp))
@@ -514,8 +513,8 @@ def _search(alpha0, start, K, m, y, lik, opt: LaplaceOptions, state: _State | No
 class _FrozenStudentT:
     """An lmpcc :class:`StudentTLikelihood` with nu and sigma^2 read once, for one mode search.
 
-    The search evaluates the per-point terms ~13 times per evidence evaluation; reading the constrained
-    parameters through gpytorch each time cost more than the terms themselves at n = 500. Same formula
+    The search evaluates the per-point terms many times per evidence evaluation, and reading the
+    constrained parameters through gpytorch each time costs more than the terms themselves. Same formula
     and inputs as ``likelihood.laplace_terms``, so the same numbers.
     """
 

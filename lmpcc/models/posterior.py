@@ -182,7 +182,7 @@ class Posterior:
         zs = self._check(z)
         Ku = kernel_matrix(self.kernel, self.inputs, zs)
         kss = kernel_diag(self.kernel, zs)
-        # (C K) o K summed over rows: a BLAS matrix product, ~20x faster than a 3-operand einsum
+        # (C K) o K summed over rows: a BLAS matrix product instead of a 3-operand einsum (docs/results.md)
         var = self.variance_scale * (kss - np.sum((self.C @ Ku) * Ku, axis=0))
         var = np.maximum(var, 0.0)
         if observed:

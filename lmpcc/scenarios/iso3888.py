@@ -178,11 +178,9 @@ def dlc_ca(
 
     ``detection_range`` [m]: the obstacles become known to the controller only when they are that close to
     the vehicle's front (``None``: known from the start). Known from the start, the wide corridor lets the
-    controller begin the swerve a whole horizon early and the baseline MPCC passed up to about 100 km/h,
-    even at mu = 0.8: not at the limit of handling. The default 15 m (an obstacle that appears 0.8 s ahead
-    at 65 km/h) makes the course an evasive manoeuvre. Measured on the high-fidelity plant (IPOPT, lags
-    compensated, ``lmpcc sweep --bisect --seeds 0,1,2``): the baseline MPCC's limit is 66 km/h at every
-    seed (off the road at 67 km/h), the oracle's 69-71 km/h. With 20 m the baseline passed up to 75 km/h.
+    controller begin the swerve a whole horizon early, and the course is no longer at the limit of
+    handling. The default 15 m (an obstacle that appears 0.8 s ahead at 65 km/h) makes it an evasive
+    manoeuvre; the limits measured with each range are in docs/results.md.
 
     Same layout as :func:`dlc`; O1 blocks lane 1 over the offset-lane section (x = 125.5-136.5 m at the
     default entry) and O2 blocks the offset lane over the exit-lane section (x = 149-161 m). The road

@@ -63,9 +63,9 @@ def actuator_lags(plant: Any) -> tuple[float, float]:
     """(steering, longitudinal-force) lag time constants [s] of ``plant``'s actuators, (0, 0) if it has none.
 
     A controller is given them as it is given the nominal vehicle parameters: an actuator's bandwidth is
-    a data-sheet value (:attr:`lmpcc.control.params.MPCCParams.steer_lag`). Uncompensated, the 50 ms
-    steering lag set the limit of every MPCC on the DLC: baseline and oracle alike left the offset lane
-    at 65 km/h at the same spot; compensated, the baseline passes 70 km/h.
+    a data-sheet value (:attr:`lmpcc.control.params.MPCCParams.steer_lag`). A controller that ignores
+    a first-order steering lag commands a wheel angle that arrives tau later, which near the limit is
+    enough to leave the offset lane (docs/results.md, "Measurements behind choices in the code").
     """
     act = getattr(getattr(plant, "config", None), "actuators", None)
     if act is None:
