@@ -21,8 +21,9 @@ Definitions (SI units; the log columns are documented in :mod:`lmpcc.data.log`):
   model's axle lateral force; ``rms_mismatch_r`` [rad/s]: RMS of r_meas(t_{k+1}) minus the model's
   one-step prediction from t_k. NaN when the controller logs no model prediction.
   ``medabs_mismatch_fy_front`` / ``_fy_rear`` [N] / ``_r`` [rad/s]: the median absolute value of the
-  same differences. The measurements carry 5 % outliers per channel (v_y too, which enters the
-  model's slip angles), so the RMS is dominated by them; the median shows the model error itself.
+  same differences. The force bearings carry 5 % outliers and the gyro 1 % (the INS v_y, which enters
+  the model's slip angles, has a Gauss-Markov error and no outliers), so the RMS of the measured
+  differences is dominated by the outliers; the median shows the model error itself.
 """
 
 from __future__ import annotations
