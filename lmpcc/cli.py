@@ -1,6 +1,6 @@
-"""The ``lmpcc`` command line: one subcommand per experiment module.
+"""The ``lmpcc`` command line: one subcommand per command module.
 
-Each module listed in :data:`COMMANDS` lives in :mod:`lmpcc.experiments` and provides
+Each module listed in :data:`COMMANDS` lives in :mod:`lmpcc.commands` and provides
 ``register(subparsers)``, which adds its parser and sets ``func`` (a callable taking the parsed
 arguments and returning an exit code). Speeds are given in km/h here and converted to SI at once.
 """
@@ -27,7 +27,7 @@ COMMANDS: tuple[str, ...] = (
     "outlier_study",
     "reproduce",
 )
-"""Experiment modules that contribute a subcommand, in the order ``--help`` lists them."""
+"""Command modules that contribute a subcommand, in the order ``--help`` lists them."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -38,7 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"lmpcc {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:
-        importlib.import_module(f"lmpcc.experiments.{name}").register(sub)
+        importlib.import_module(f"lmpcc.commands.{name}").register(sub)
     return parser
 
 

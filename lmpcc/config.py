@@ -43,6 +43,7 @@ __all__ = [
     "NestingDepthError",
     "check_plausible",
     "check_range",
+    "first_difference",
     "from_dict",
     "load",
     "load_mapping",
@@ -211,6 +212,33 @@ def to_dict(obj: Any) -> dict[str, Any]:
     if not (dataclasses.is_dataclass(obj) and not isinstance(obj, type)):
         raise TypeError(f"to_dict expects a dataclass instance, got {type(obj).__name__}")
     return plain(obj)
+
+
+def first_difference(a: Any, b: Any, path: str) -> tuple[str, Any, Any] | None:
+    """The first place where two plain-data trees (dicts, lists, numbers, strings) differ, as ``(key path,
+    value in a, value in b)`` (a key missing on one side is ``"<absent>"`` there), or None when they agree.
+    Numbers agree to a relative 1e-12, so a value that went through JSON and back still matches."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b)):
+            if k not in a or k not in b:
+                return (f"{path}.{k}", a.get(k, "<absent>"), b.get(k, "<absent>"))
+            diff = first_difference(a[k], b[k], f"{path}.{k}")
+            if diff is not None:
+                return diff
+        return None
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        if len(a) != len(b):
+            return (path, a, b)
+        for i, (x, y) in enumerate(zip(a, b)):
+            diff = first_difference(x, y, f"{path}[{i}]")
+            if diff is not None:
+                return diff
+        return None
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)) and not isinstance(a, bool):
+        if not math.isclose(float(a), float(b), rel_tol=1e-12, abs_tol=0.0):
+            return (path, a, b)
+        return None
+    return None if a == b else (path, a, b)
 
 
 def _suffix(path: Path) -> str:

@@ -1,4 +1,4 @@
-"""The L-MPCC: the MPCC with a trained :class:`~lmpcc.experiments.train.MismatchModel` behind its learned door.
+"""The L-MPCC: the MPCC with a trained :class:`~lmpcc.learn.mismatch_model.MismatchModel` behind its learned door.
 
 ``build_lmpcc(model_dir, vehicle, mpcc_params, options)`` loads a model directory written by
 ``lmpcc train``, checks that it fits the controller (:func:`check_compatibility`), and returns an
@@ -340,7 +340,7 @@ def build_lmpcc(
         ``lmpcc_options`` attributes (the digest is None for an in-memory model).
     """
     from lmpcc.control.controller import MPCCController
-    from lmpcc.experiments.train import MismatchModel
+    from lmpcc.learn.mismatch_model import MismatchModel
     from lmpcc.vehicle.single_track import SingleTrack
 
     options = LMPCCOptions() if options is None else options

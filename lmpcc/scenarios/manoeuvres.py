@@ -1,6 +1,6 @@
 """Model-check manoeuvres: steady-state circular driving and step steer (input programmes).
 
-These describe *what* to drive; :mod:`lmpcc.experiments.compare_models` drives them on the nominal
+These describe *what* to drive; :mod:`lmpcc.study.compare_models` drives them on the nominal
 model and on the plants.
 
 - Steady-state circular driving (after ISO 4138). A sequence of :class:`SteadyStateTarget` operating

@@ -1,4 +1,4 @@
-"""Build a plant by name, as experiments and the CLI ask for one."""
+"""Build a plant by name, as the simulation specs and the CLI ask for one."""
 
 from __future__ import annotations
 

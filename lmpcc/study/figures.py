@@ -1,7 +1,7 @@
 """The study's figures: ``fig1.png`` (the paper's Fig. 1), ``mismatch.png`` and ``limits.png``.
 
 Each function takes plain data (run logs as DataFrames, prediction frames, the limits dict of
-:func:`lmpcc.experiments.report.limits_from_sweeps`), so they are tested on small synthetic inputs.
+:func:`lmpcc.study.report.limits_from_sweeps`), so they are tested on small synthetic inputs.
 Controllers have fixed colours (:data:`STYLE`) in every figure.
 """
 
@@ -159,7 +159,7 @@ def plot_mismatch(frames: Mapping[str, Any], path: str | Path) -> Path:
 def plot_limits(limits: Mapping[str, Mapping[str, Any]], path: str | Path, *, grid_kmh: Sequence[float] = (),
                 headline_kmh: float | None = 65.0) -> Path:
     """Highest passing speed per controller (x) and course (panel): one dot per seed, a bar at the median;
-    controllers not run say "n/a". ``limits``: :func:`lmpcc.experiments.report.limits_from_sweeps`."""
+    controllers not run say "n/a". ``limits``: :func:`lmpcc.study.report.limits_from_sweeps`."""
     from lmpcc.plotting import new_figure, save_figure
 
     courses = (("dlc", "DLC (ISO 3888-2)"), ("dlc-ca", "DLC-CA (obstacles)"))
@@ -241,8 +241,8 @@ def study_figures(context: Mapping[str, Any], rows: Sequence[Mapping[str, Any]],
             reason = str(r.get("reason") or "").replace("controller raised ", "")
             outcomes[label] = f"{r.get('status')}: {reason}" if reason else str(r.get("status"))
     # the course and the footprints of the study's car (ISO 3888-2 lane widths follow the car's width)
-    from lmpcc.experiments.report import plant_title
-    from lmpcc.experiments.simulate import make_plant
+    from lmpcc.study.report import plant_title
+    from lmpcc.simulation.plants import make_plant
 
     settings = context["settings"]
     params = make_plant(context["plant"], vehicle=getattr(settings, "vehicle", None)).params

@@ -1,27 +1,21 @@
-"""``lmpcc outlier-study``: how the learned means of the GP and the STP degrade as the bearings' outliers grow.
-
-Example::
-
-    lmpcc outlier-study --logs data/paper --split paper --rates 0,5,10,20 --out results/outliers
-    lmpcc outlier-study --logs data/paper --models gp --likelihoods gaussian student-t logistic contaminated \
-        --out results/outlier-likelihoods
+"""How the learned means of the GP and the STP degrade as the bearings' outliers grow (``lmpcc outlier-study``).
 
 For each outlier rate p, the bearing channels of every log (``meas_fy_front``, ``meas_fy_rear``) are drawn
-again from the plant's truth, reproducibly (seed ``--seed``, the rate and the run)::
+again from the plant's truth, reproducibly (``seed``, the rate and the run)::
 
     F_y,meas = F_y,true + sigma n + o,    o = +-U(outlier_min, outlier_max) sigma with probability p
 
 with sigma and the outlier magnitudes of the logs' sensor settings (default 150 N, 5-15 sigma), so p = 0
 gives Gaussian bearings and every rate sees the same trajectories; only simulated logs (with ``true_*``
-columns) can be used. Then each model of ``--models`` (default ``gp stp``) and each likelihood family of
-``--likelihoods`` (default none; a GP prior with that likelihood under Laplace inference, i.e. ``lmpcc train
+columns) can be used. Then each model of ``models`` (default ``gp stp``) and each likelihood family of
+``likelihoods`` (default none; a GP prior with that likelihood under Laplace inference, i.e. ``lmpcc train
 --model stp --likelihood NAME``, so the families differ only in the likelihood) is trained on the training runs
 and scored against the **true** mismatch at the state estimate on the test runs
-(:func:`lmpcc.experiments.evaluate_models.evaluate`). A family that repeats a model (``student-t`` is ``stp``)
+(:func:`lmpcc.learn.evaluation.evaluate`). A family that repeats a model (``student-t`` is ``stp``)
 is trained once, under the model's label. Everything else (features, state estimate, the dr definition) is the
 pipeline's default.
 
-Output in ``--out``: ``outliers.png`` (true-mismatch RMS against the outlier rate per channel, one line
+Output of ``lmpcc outlier-study`` in its ``--out``: ``outliers.png`` (:func:`plot`) (true-mismatch RMS against the outlier rate per channel, one line
 per model or family, the nominal model's RMS dashed), a table on stdout (a row per rate and variant), and
 ``summary.json``: ``command``, ``logs``, ``split``, ``rates`` [fraction], ``models``, ``likelihoods``,
 ``variants`` (``label``, ``model``, ``likelihood`` of each curve), ``channels``, ``seed``, ``n_dict``,
@@ -30,13 +24,12 @@ per model or family, the nominal model's RMS dashed), a table on stdout (a row p
 ``reduction_true_pct``, ``rmse``, ``mpld``, ``coverage_2sigma``, ``fit``, ...); ``rise``: per variant label and
 channel the true-mismatch RMS at the highest rate minus the one at the lowest; ``files``; ``wall_time`` [s]. The
 folder is replaced as a whole and must be new, empty or an earlier ``outlier-study``'s
-(:class:`lmpcc.experiments.output.OutputFolder`).
+(:class:`lmpcc.output_folder.OutputFolder`).
 """
+
 
 from __future__ import annotations
 
-import argparse
-import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -44,14 +37,14 @@ from typing import Any
 import numpy as np
 
 from lmpcc.data.dataset import PAPER_TEST_RUNS, PAPER_TRAIN_RUNS, MismatchDataset
-from lmpcc.data.log import RunLog, read_log
+from lmpcc.data.log import RunLog
 from lmpcc.data.targets import TARGET_NAMES, TargetOptions
-from lmpcc.experiments.evaluate_models import evaluate
-from lmpcc.experiments.train import INITS, LIKELIHOODS, MODEL_KINDS, TrainSpec, collect_logs, train
-from lmpcc.io import write_json
+from lmpcc.learn.evaluation import evaluate
+from lmpcc.learn.spec import LIKELIHOODS, MODEL_KINDS, TrainSpec
+from lmpcc.learn.training import train
 from lmpcc.vehicle.params import VehicleParams
 
-__all__ = ["inject_bearing_outliers", "outlier_study", "register", "run", "study_variants"]
+__all__ = ["format_table", "inject_bearing_outliers", "outlier_study", "parse_rates", "plot", "study_variants"]
 
 _BEARINGS = ("fy_front", "fy_rear")
 
@@ -181,6 +174,7 @@ def plot(summary: dict[str, Any], path: Path) -> Path:
 
 
 def format_table(summary: dict[str, Any]) -> str:
+    """A row per rate and variant: each channel's true-mismatch RMS and its reduction."""
     chans = [c for c in TARGET_NAMES if c in summary["results"][0]["channels"]]
     head = f"{'rate':>6s} {'model':>12s} | " + " | ".join(f"{c + ' true RMS (red.)':>26s}" for c in chans)
     lines = [head, "-" * len(head)]
@@ -193,7 +187,8 @@ def format_table(summary: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _parse_rates(text: str) -> list[float]:
+def parse_rates(text: str) -> list[float]:
+    """``--rates`` (percentages, ``"0,5,10,20"``) as sorted fractions in [0, 1)."""
     try:
         rates = sorted({float(p) / 100.0 for p in text.split(",") if p.strip()})
     except ValueError:
@@ -201,58 +196,3 @@ def _parse_rates(text: str) -> list[float]:
     if not rates or min(rates) < 0 or max(rates) >= 1:
         raise ValueError(f"--rates = {text!r} is invalid: percentages in [0, 100)")
     return rates
-
-
-def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
-        "outlier-study",
-        help="true-mismatch RMS of GP and STP (and of likelihood families) as the bearing outlier rate grows "
-             "(0, 5, 10, 20 %%)",
-        description=__doc__.split("\n\n")[0] + " Keys of summary.json in lmpcc.experiments.outlier_study.",
-    )
-    p.add_argument("--logs", nargs="+", required=True, metavar="PATH", help="simulated run logs or folders")
-    p.add_argument("--split", choices=("paper",), default="paper", help="train/test runs (the paper's)")
-    p.add_argument("--rates", default="0,5,10,20", help="bearing outlier rates [%%] (default 0,5,10,20)")
-    p.add_argument("--models", nargs="+", choices=MODEL_KINDS, default=["gp", "stp"], help="models (default gp stp)")
-    p.add_argument("--likelihoods", nargs="+", choices=LIKELIHOODS, default=[], metavar="NAME",
-                   help="likelihood families to compare, each a GP + that likelihood + Laplace "
-                        f"({', '.join(LIKELIHOODS)}; default none); a family that repeats a model is trained once")
-    p.add_argument("--channels", nargs="+", choices=TARGET_NAMES, default=list(TARGET_NAMES),
-                   help="mismatch channels (default all)")
-    p.add_argument("--n-dict", type=int, default=300, help="dictionary size per channel (default 300)")
-    p.add_argument("--max-iter", type=int, default=100, help="optimiser iterations (default 100)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the injected noise (default 0)")
-    p.add_argument("--init", choices=INITS, default="default",
-                   help="Student-t start (as lmpcc train --init): default, gp or both")
-    p.add_argument("--out", type=Path, required=True, help="output folder")
-    p.set_defaults(func=run)
-
-
-def run(args: argparse.Namespace) -> int:
-    from lmpcc.experiments.output import OutputFolder
-
-    rates = _parse_rates(args.rates)
-    with OutputFolder(args.out, "outlier-study") as folder:
-        return _run(args, rates, folder)
-
-
-def _run(args: argparse.Namespace, rates: list[float], folder: Any) -> int:
-    paths = collect_logs(args.logs)
-    logs = [read_log(p) for p in paths]
-    wall0 = time.perf_counter()
-    print(f"lmpcc outlier-study: {len(logs)} logs, rates {[round(100 * r) for r in rates]} %, models {args.models}"
-          + (f", likelihoods {args.likelihoods}" if args.likelihoods else ""))
-    summary = outlier_study(logs, [str(p) for p in paths], rates=rates, models=args.models,
-                            likelihoods=args.likelihoods, channels=args.channels, seed=args.seed,
-                            init=args.init, n_dict=args.n_dict, max_iter=args.max_iter)
-    summary = {"command": "outlier-study", "logs": [str(p) for p in paths], **summary,
-               "figure": "outliers.png", "files": ["outliers.png", "summary.json"],
-               "wall_time": time.perf_counter() - wall0}
-    with folder.replace() as tmp:  # the old study's files are replaced together, or not at all
-        plot(summary, tmp / "outliers.png")
-        write_json(tmp / "summary.json", summary)
-    print(format_table(summary))
-    for kind, rise in summary["rise"].items():
-        print(f"  rise {kind}: " + ", ".join(f"{c} {v:+.4g}" for c, v in rise.items()))
-    print(f"lmpcc outlier-study: wrote {args.out}")
-    return 0

@@ -1,4 +1,4 @@
-"""``lmpcc compare-models``: where the nominal single-track model agrees with the plants, and where not.
+"""Where the nominal single-track model agrees with the plants, and where not (``lmpcc compare-models``).
 
 The MPC predicts with the single-track model of eq. (1) (:class:`lmpcc.vehicle.single_track.SingleTrack`,
 Fiala tyres). The plants add what it leaves out (double track, load transfer, Magic Formula tyres with
@@ -30,7 +30,7 @@ Manoeuvres (:mod:`lmpcc.scenarios.manoeuvres`):
    time (10 % -> 90 % of steady), response time (50 % steering -> 90 % yaw rate) and peak time (50 %
    steering -> peak; ``null`` when the overshoot is below 0.5 %, i.e. there is no distinct peak).
 
-Outputs in ``--out`` (default ``results/compare-models``), written atomically:
+Outputs in ``out`` (``lmpcc compare-models --out``, default ``results/compare-models``), written atomically:
 
 - ``compare_models.png``: per plant a row of panels: front and rear axle lateral force against slip
   angle (nominal Fiala curve at static load, nominal steady states, plant steady states), yaw rate against
@@ -69,7 +69,6 @@ Outputs in ``--out`` (default ``results/compare-models``), written atomically:
 
 from __future__ import annotations
 
-import argparse
 import math
 import re
 import time
@@ -88,7 +87,8 @@ from lmpcc.vehicle import tyres
 from lmpcc.vehicle.params import GRAVITY, VehicleParams
 from lmpcc.vehicle.single_track import SingleTrack, steady_state, steady_state_for_lateral_acceleration
 
-__all__ = ["PLANTS", "CompareSettings", "compare_models", "format_report", "register", "run", "step_response_metrics"]
+__all__ = ["DEFAULT_OUT", "FIGURE_NAME", "PLANTS", "CompareSettings", "compare_models", "format_report",
+           "step_response_metrics"]
 
 PLANTS: tuple[str, ...] = ("highfidelity", "commonroad")
 """Plant names accepted by ``--plant`` (``all`` runs every one)."""
@@ -721,11 +721,11 @@ def compare_models(
     ``settings`` are :class:`CompareSettings` fields (``mu``, ``ay_levels``, ``hold_time``, ...).
     Returns the summary (the content of ``summary.json``) with the printed tables under ``"report"``.
     ``out=None`` writes nothing. ``out`` is checked and locked before the comparison and replaced as a whole
-    (:class:`lmpcc.experiments.output.OutputFolder`): it must be new, empty or an earlier comparison's.
+    (:class:`lmpcc.output_folder.OutputFolder`): it must be new, empty or an earlier comparison's.
     """
     if out is None:
         return _compare_models(speed, plants, None, progress, settings)
-    from lmpcc.experiments.output import OutputFolder
+    from lmpcc.output_folder import OutputFolder
 
     with OutputFolder(out, "compare-models") as folder:
         return _compare_models(speed, plants, folder, progress, settings)
@@ -758,43 +758,3 @@ def _compare_models(speed: float, plants: Sequence[str], folder: Any, progress: 
             _figure(results, s, tmp / FIGURE_NAME)
             write_json(tmp / "summary.json", summary)
     return summary
-
-
-# ----------------------------------------------------------------------------------------------------
-# CLI
-def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
-        "compare-models",
-        help="compare the nominal single-track model with the plants (steady-state circle, step steer)",
-        description=(
-            "Drive the nominal single-track model and each plant through a constant-speed steady-state circle "
-            "(a_y from 0.1 g up to the plant's limit, found by a closed-loop driver) and a step steer at the "
-            "chosen speed; print where they agree and diverge (axle lateral forces, yaw rate, slip angles, "
-            "step-steer yaw-rate peak, overshoot and rise time) and write a figure and summary.json."
-        ),
-    )
-    p.add_argument("--speed", type=float, required=True, help="test speed [km/h]")
-    p.add_argument("--plant", choices=(*PLANTS, "all"), default="highfidelity",
-                   help="plant to compare with (default: highfidelity; commonroad is slow)")
-    p.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output folder (default: {DEFAULT_OUT})")
-    p.add_argument("--mu", type=float, default=None, help="road friction for plant and model (default: nominal)")
-    p.add_argument("--tyre", choices=("smooth", "exact"), default="smooth",
-                   help="nominal Fiala form (default: smooth, the optimiser's)")
-    p.add_argument("--ay-step", type=float, default=0.1, help="spacing of the steady-state levels [g] (default 0.1)")
-    p.add_argument("--hold-time", type=float, default=3.0, help="time per steady-state level [s] (default 3)")
-    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    p.set_defaults(func=run)
-
-
-def run(args: argparse.Namespace) -> int:
-    check_range("compare-models", "speed", args.speed, 10.0, 200.0, high_open=False, unit="km/h")
-    plants = PLANTS if args.plant == "all" else (args.plant,)
-    summary = compare_models(
-        args.speed / 3.6, plants, args.out, progress=not args.no_progress, mu=args.mu, tyre=args.tyre,
-        ay_step_g=args.ay_step, hold_time=args.hold_time,
-    )
-    print(summary["report"])
-    print(f"\nwrote {Path(args.out) / FIGURE_NAME} and {Path(args.out) / 'summary.json'}")
-    return 0
-
-

@@ -1,7 +1,7 @@
 """A study as a graph of cached stages: each stage's folder is keyed by a hash of its inputs.
 
 A *stage* is a named step of a study (collect, train-stp, sweep-mpcc, ...) with JSON-able ``params`` and
-the stages it depends on. Its key is :func:`lmpcc.experiments.cache.spec_key` of a :class:`StageSpec`
+the stages it depends on. Its key is :func:`lmpcc.study.cache.spec_key` of a :class:`StageSpec`
 holding its name, a version, its params and the *keys* of its inputs, so a change anywhere upstream
 changes every key downstream (a Merkle chain) and nothing else::
 
@@ -12,7 +12,7 @@ changes every key downstream (a Merkle chain) and nothing else::
 A stage function ``fn(folder: Path) -> dict`` writes whatever it produces into ``folder`` (a fresh
 temporary folder) and returns a JSON-able result; the folder then replaces ``<root>/stages/<name>-<key12>/``
 as a whole (:func:`lmpcc.io.atomic_dir`), with ``spec.json`` and ``result.json`` (written last) as in
-:class:`lmpcc.experiments.cache.RunCache`, whose :meth:`~RunCache.get` reads it back. A stage whose
+:class:`lmpcc.study.cache.RunCache`, whose :meth:`~RunCache.get` reads it back. A stage whose
 function raises :class:`StageIncomplete` (stopped by a signal, a sweep that did not finish) or any other
 exception leaves no folder: the next run of the study redoes it, and the stage functions with run-level
 caches of their own (collect, sweeps, closed-loop runs keep theirs under ``<root>/runs``) continue where
@@ -25,9 +25,9 @@ import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
-from lmpcc.experiments.cache import RESULT_FILE, SPEC_FILE, RunCache, _type_name, canonical, spec_key
+from lmpcc.study.cache import RESULT_FILE, SPEC_FILE, RunCache, _type_name, canonical, spec_key
 from lmpcc.io import atomic_dir, write_json
 
 __all__ = ["StageGraph", "StageIncomplete", "StageResult", "StageSpec"]
@@ -46,6 +46,11 @@ class StageSpec:
     version: int
     params: Any
     inputs: tuple[tuple[str, str], ...] = ()
+
+    CACHE_TYPE_NAME: ClassVar[str] = "lmpcc.experiments.stages.StageSpec"
+    """The type name every stage key holds (:func:`lmpcc.study.cache.spec_key`): the module this class was
+    defined in when studies were first cached. A key, not an import path: it stays, so stages cached before
+    the class moved are still found."""
 
 
 @dataclass

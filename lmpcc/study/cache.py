@@ -1,8 +1,8 @@
 """A folder per run, keyed by a hash of the run's full spec: what makes studies resumable.
 
-A *spec* is a dataclass instance (e.g. :class:`lmpcc.experiments.simulate.SimulationSpec`) that fully
-defines one unit of work. :func:`spec_key` hashes its type and every field (SHA-256 of canonical JSON;
-``60`` and ``60.0`` hash alike), so a field added to the dataclass later enters the key by itself. A spec
+A *spec* is a dataclass instance (e.g. :class:`lmpcc.simulation.spec.SimulationSpec`) that fully
+defines one unit of work. :func:`spec_key` hashes its type (:func:`_type_name`) and every field (SHA-256
+of canonical JSON; ``60`` and ``60.0`` hash alike), so a field added to the dataclass later enters the key by itself. A spec
 may add inputs that its fields only point to (the content of a model folder named by a path) through a
 method ``cache_inputs() -> JSON-able``, which is hashed with the fields.
 
@@ -91,8 +91,10 @@ def canonical(obj: Any) -> Any:
 
 
 def _type_name(spec: Any) -> str:
+    """The spec's type as its key holds it: the class's own ``CACHE_TYPE_NAME`` when it sets one (the name its
+    runs were cached under before the class moved to another module), else its module and name."""
     t = type(spec)
-    return f"{t.__module__}.{t.__qualname__}"
+    return vars(t).get("CACHE_TYPE_NAME") or f"{t.__module__}.{t.__qualname__}"
 
 
 def spec_key(spec: Any) -> str:

@@ -1,6 +1,6 @@
 """The study's results table, the paper's claims against our numbers, and the report files.
 
-Everything here works on plain data (the stage results of :mod:`lmpcc.experiments.reproduce`), so it is
+Everything here works on plain data (the stage results of :mod:`lmpcc.study.reproduce`), so it is
 tested on synthetic numbers. SI inside; km/h and degrees only in the Markdown.
 
 Closed-loop rows (:data:`RESULT_COLUMNS`, also ``results.csv``): ``controller``, ``case`` (``paper``: the
@@ -34,7 +34,7 @@ __all__ = [
     "RESULT_COLUMNS",
     "VERDICTS",
     "add_reductions",
-    "build_outputs",
+    "assemble_rows",
     "claims",
     "closed_loop_row",
     "format_report",
@@ -250,43 +250,51 @@ def _where(r: Mapping[str, Any]) -> str:
     return f"failed ({reason[:100]})" if reason else f"failed ({r.get('status')})"
 
 
+_MISSING = ("L-MPCC not run (not in this build, its model failed to train, or the model is for another "
+            "vehicle: see results.md)")
+
+
 def claims(rows: Sequence[Mapping[str, Any]], limits: Mapping[str, Any], case: str = "critical",
            speed_kmh: float | None = None) -> list[dict[str, Any]]:
     """The paper's claims 1-6 (vehicle-mpcc.md §10) against the closed-loop rows of ``case`` and the
     sweeps' limits: one record per claim with ``ours``, ``verdict`` (:data:`VERDICTS`) and ``reason``."""
     at = f" at {speed_kmh:g} km/h" if speed_kmh is not None else ""
     base, gp, stp = (_row(rows, c, case) for c in ("mpcc", "lmpcc-gp", "lmpcc-stp"))
-    missing = ("L-MPCC not run (not in this build, its model failed to train, or the model is for another "
-               "vehicle: see results.md)")
-    out = []
+    return [_claim_1(base, gp, stp, at), *_claims_2_3(base, gp, stp, at), _claim_4(gp, stp), _claim_5(limits),
+            _claim_6(base, gp, stp)]
 
-    # 1 -- pass / fail and where
+
+def _claim_1(base: Mapping[str, Any] | None, gp: Mapping[str, Any] | None, stp: Mapping[str, Any] | None,
+             at: str) -> dict[str, Any]:
+    """Pass / fail and where."""
     if base is None:
-        out.append(_claim(1, "baseline not run", "not tested", "no baseline run"))
+        return _claim(1, "baseline not run", "not tested", "no baseline run")
+    b = _where(base)
+    right_130 = (not base["passed"] and base.get("side") == "right" and base.get("x_first_m") is not None
+                 and abs(base["x_first_m"] - 130.0) <= 15.0)
+    if gp is None or stp is None:
+        part = "matches" if right_130 else "differs" if not base["passed"] else "does not hold"
+        return _claim(1, f"MPCC{at}: {b}", "not tested", _MISSING + "; the baseline part " + part)
+    ours = f"MPCC{at}: {b}; L-MPCC+GP: {_where(gp)}; L-MPCC+STP: {_where(stp)}"
+    learned_pass = [bool(gp["passed"]), bool(stp["passed"])]
+    if not base["passed"] and all(learned_pass):
+        verdict = "holds" if right_130 else "partly holds"
+        reason = "" if right_130 else "the baseline fails, but not on the right at ≈ 130 m"
+    elif not base["passed"] and any(learned_pass):
+        verdict, reason = "partly holds", "only one of the learned controllers passes"
     else:
-        b = _where(base)
-        right_130 = (not base["passed"] and base.get("side") == "right" and base.get("x_first_m") is not None
-                     and abs(base["x_first_m"] - 130.0) <= 15.0)
-        if gp is None or stp is None:
-            out.append(_claim(1, f"MPCC{at}: {b}", "not tested", missing + (
-                "; the baseline part " + ("matches" if right_130 else "differs" if not base["passed"] else "does not hold"))))
-        else:
-            ours = f"MPCC{at}: {b}; L-MPCC+GP: {_where(gp)}; L-MPCC+STP: {_where(stp)}"
-            learned_pass = [bool(gp["passed"]), bool(stp["passed"])]
-            if not base["passed"] and all(learned_pass):
-                verdict = "holds" if right_130 else "partly holds"
-                reason = "" if right_130 else "the baseline fails, but not on the right at ≈ 130 m"
-            elif not base["passed"] and any(learned_pass):
-                verdict, reason = "partly holds", "only one of the learned controllers passes"
-            else:
-                verdict = "does not hold"
-                reason = "the baseline passes" if base["passed"] else "neither learned controller passes"
-            out.append(_claim(1, ours, verdict, reason))
+        verdict = "does not hold"
+        reason = "the baseline passes" if base["passed"] else "neither learned controller passes"
+    return _claim(1, ours, verdict, reason)
 
-    # 2, 3 -- true-mismatch RMS reductions
+
+def _claims_2_3(base: Mapping[str, Any] | None, gp: Mapping[str, Any] | None, stp: Mapping[str, Any] | None,
+                at: str) -> list[dict[str, Any]]:
+    """The true-mismatch RMS reductions of the STP against the baseline (2) and the GP (3)."""
+    out = []
     for n, ref, tag in ((2, base, "mpcc"), (3, gp, "gp")):
         if stp is None or ref is None:
-            out.append(_claim(n, "-", "not tested", missing))
+            out.append(_claim(n, "-", "not tested", _MISSING))
             continue
         reds = [stp.get(f"red_true_{c}_vs_{tag}_pct") for c in CHANNELS]
         ours = ", ".join(f"{name} {'-' if v is None else f'{-v:+.1f} %'}"
@@ -303,30 +311,34 @@ def claims(rows: Sequence[Mapping[str, Any]], limits: Mapping[str, Any], case: s
         else:
             verdict, reason = "does not hold", "no channel reduced" if known else "no mismatch RMS"
         out.append(_claim(n, ours + f" (true mismatch, each in its own closed loop{at})", verdict, reason))
+    return out
 
-    # 4 -- peak v_y / sideslip vs GP at a higher speed
+
+def _claim_4(gp: Mapping[str, Any] | None, stp: Mapping[str, Any] | None) -> dict[str, Any]:
+    """Peak v_y and sideslip against the GP, at a higher speed."""
     if stp is None or gp is None:
-        out.append(_claim(4, "-", "not tested", missing))
+        return _claim(4, "-", "not tested", _MISSING)
+    vals = {k: (stp.get(k), gp.get(k)) for k in ("peak_sideslip_rad", "peak_vy_mps", "mean_speed_dlc_mps")}
+    red = {k: _reduction(a, b) for k, (a, b) in vals.items() if k != "mean_speed_dlc_mps"}
+    faster = None if None in vals["mean_speed_dlc_mps"] else vals["mean_speed_dlc_mps"][0] > vals["mean_speed_dlc_mps"][1]
+    lower = [v is not None and v > 0 for v in red.values()]
+    pct = {k: ("-" if v is None else f"{-v:+.0f} %") for k, v in red.items()}
+    ours = (f"peak abs(β) {_deg(vals['peak_sideslip_rad'][0])} vs {_deg(vals['peak_sideslip_rad'][1])} "
+            f"({pct['peak_sideslip_rad']}), peak abs(v_y) {pct['peak_vy_mps']}; "
+            f"mean speed in the DLC {_kmh(vals['mean_speed_dlc_mps'][0])} vs {_kmh(vals['mean_speed_dlc_mps'][1])}")
+    if all(lower) and faster:
+        verdict, reason = "holds", "lower peaks at a higher mean speed"
+    elif any(lower) or faster:
+        verdict = "partly holds"
+        reason = "lower peaks but not faster" if all(lower) else ("faster, peaks not lower" if faster and not any(lower)
+                                                                      else "mixed")
     else:
-        vals = {k: (stp.get(k), gp.get(k)) for k in ("peak_sideslip_rad", "peak_vy_mps", "mean_speed_dlc_mps")}
-        red = {k: _reduction(a, b) for k, (a, b) in vals.items() if k != "mean_speed_dlc_mps"}
-        faster = None if None in vals["mean_speed_dlc_mps"] else vals["mean_speed_dlc_mps"][0] > vals["mean_speed_dlc_mps"][1]
-        lower = [v is not None and v > 0 for v in red.values()]
-        pct = {k: ("-" if v is None else f"{-v:+.0f} %") for k, v in red.items()}
-        ours = (f"peak abs(β) {_deg(vals['peak_sideslip_rad'][0])} vs {_deg(vals['peak_sideslip_rad'][1])} "
-                f"({pct['peak_sideslip_rad']}), peak abs(v_y) {pct['peak_vy_mps']}; "
-                f"mean speed in the DLC {_kmh(vals['mean_speed_dlc_mps'][0])} vs {_kmh(vals['mean_speed_dlc_mps'][1])}")
-        if all(lower) and faster:
-            verdict, reason = "holds", "lower peaks at a higher mean speed"
-        elif any(lower) or faster:
-            verdict = "partly holds"
-            reason = "lower peaks but not faster" if all(lower) else ("faster, peaks not lower" if faster and not any(lower)
-                                                                          else "mixed")
-        else:
-            verdict, reason = "does not hold", "higher peaks and not faster"
-        out.append(_claim(4, ours, verdict, reason))
+        verdict, reason = "does not hold", "higher peaks and not faster"
+    return _claim(4, ours, verdict, reason)
 
-    # 5 -- limit speed gain on DLC-CA
+
+def _claim_5(limits: Mapping[str, Any]) -> dict[str, Any]:
+    """The limit-speed gain on DLC-CA."""
     lim_b = (limits.get("mpcc") or {}).get("dlc-ca") or {}
     lim_s = (limits.get("lmpcc-stp") or {}).get("dlc-ca") or {}
     vb, vs = _num(lim_b.get("limit_kmh_median")), _num(lim_s.get("limit_kmh_median"))
@@ -337,48 +349,48 @@ def claims(rows: Sequence[Mapping[str, Any]], limits: Mapping[str, Any], case: s
             low = lim.get("lowest_tested_kmh")
             return f"< {low:g} km/h" if low is not None else "-"
 
-        out.append(_claim(5, f"median limit on DLC-CA: MPCC {_lim(vb, lim_b)}"
-                             + (f", L-MPCC+STP {_lim(vs, lim_s)}" if lim_s.get("available") else ""),
-                          "not tested", missing if not lim_s.get("available") else
-                          "a controller failed at the lowest tested speed: lower the sweep's speeds"))
+        return _claim(5, f"median limit on DLC-CA: MPCC {_lim(vb, lim_b)}"
+                         + (f", L-MPCC+STP {_lim(vs, lim_s)}" if lim_s.get("available") else ""),
+                      "not tested", _MISSING if not lim_s.get("available") else
+                      "a controller failed at the lowest tested speed: lower the sweep's speeds")
+    gain = 100.0 * (vs / vb - 1.0)
+    ours = f"median limit on DLC-CA: L-MPCC+STP {vs:g} km/h vs MPCC {vb:g} km/h ({gain:+.1f} %)"
+    if gain >= 4.0:
+        verdict, reason = "holds", "a gain of at least half the paper's"
+    elif gain > 0:
+        verdict, reason = "partly holds", "a smaller gain than the paper's"
     else:
-        gain = 100.0 * (vs / vb - 1.0)
-        ours = f"median limit on DLC-CA: L-MPCC+STP {vs:g} km/h vs MPCC {vb:g} km/h ({gain:+.1f} %)"
-        if gain >= 4.0:
-            verdict, reason = "holds", "a gain of at least half the paper's"
-        elif gain > 0:
-            verdict, reason = "partly holds", "a smaller gain than the paper's"
-        else:
-            verdict, reason = "does not hold", "no gain"
-        out.append(_claim(5, ours, verdict, reason))
+        verdict, reason = "does not hold", "no gain"
+    return _claim(5, ours, verdict, reason)
 
-    # 6 -- a_x when regaining speed
+
+def _claim_6(base: Mapping[str, Any] | None, gp: Mapping[str, Any] | None,
+             stp: Mapping[str, Any] | None) -> dict[str, Any]:
+    """The longitudinal acceleration when regaining speed after the manoeuvre."""
     if stp is None or base is None or gp is None:
-        out.append(_claim(6, "-", "not tested", missing))
+        return _claim(6, "-", "not tested", _MISSING)
+    a = {k: r.get("peak_ax_after_mps2") for k, r in (("stp", stp), ("mpcc", base), ("gp", gp))}
+    names = {"mpcc": "MPCC", "gp": "GP"}
+    others = [k for k in ("mpcc", "gp") if a[k] is not None]
+    if a["stp"] is None or not others:
+        text = ("L-MPCC+STP did not reach the run-out" if a["stp"] is None
+                else "neither MPCC nor L-MPCC+GP reached the run-out")
+        return _claim(6, text, "not tested", "a run ended before the last gate")
     else:
-        a = {k: r.get("peak_ax_after_mps2") for k, r in (("stp", stp), ("mpcc", base), ("gp", gp))}
-        names = {"mpcc": "MPCC", "gp": "GP"}
-        others = [k for k in ("mpcc", "gp") if a[k] is not None]
-        if a["stp"] is None or not others:
-            text = ("L-MPCC+STP did not reach the run-out" if a["stp"] is None
-                    else "neither MPCC nor L-MPCC+GP reached the run-out")
-            out.append(_claim(6, text, "not tested", "a run ended before the last gate"))
+        # the controllers that reached the run-out: a car that left the track has no speed to regain
+        ours = (f"peak a_x after the manoeuvre: STP {a['stp']:.2f}, "
+                + ", ".join(f"{names[k]} {a[k]:.2f}" for k in others) + " m/s²"
+                + "".join(f"; {names[k]} did not reach the run-out" for k in ("mpcc", "gp") if k not in others))
+        # lower by more than AX_TOLERANCE: a car that hardly brakes regains ~0.01 m/s^2 either way
+        n_lower = sum(a["stp"] < a[k] - AX_TOLERANCE for k in others)
+        if len(others) == 2:
+            verdict = {2: "holds", 1: "partly holds", 0: "does not hold"}[n_lower]
+            reason = "" if n_lower == 2 else f"lower than {n_lower} of the 2 others (by > {AX_TOLERANCE:g} m/s²)"
         else:
-            # the controllers that reached the run-out: a car that left the track has no speed to regain
-            ours = (f"peak a_x after the manoeuvre: STP {a['stp']:.2f}, "
-                    + ", ".join(f"{names[k]} {a[k]:.2f}" for k in others) + " m/s²"
-                    + "".join(f"; {names[k]} did not reach the run-out" for k in ("mpcc", "gp") if k not in others))
-            # lower by more than AX_TOLERANCE: a car that hardly brakes regains ~0.01 m/s^2 either way
-            n_lower = sum(a["stp"] < a[k] - AX_TOLERANCE for k in others)
-            if len(others) == 2:
-                verdict = {2: "holds", 1: "partly holds", 0: "does not hold"}[n_lower]
-                reason = "" if n_lower == 2 else f"lower than {n_lower} of the 2 others (by > {AX_TOLERANCE:g} m/s²)"
-            else:
-                verdict = "partly holds" if n_lower else "does not hold"
-                reason = (f"compared with {names[others[0]]} only"
-                          + ("" if n_lower else f"; not lower by > {AX_TOLERANCE:g} m/s²"))
-            out.append(_claim(6, ours, verdict, reason))
-    return out
+            verdict = "partly holds" if n_lower else "does not hold"
+            reason = (f"compared with {names[others[0]]} only"
+                      + ("" if n_lower else f"; not lower by > {AX_TOLERANCE:g} m/s²"))
+        return _claim(6, ours, verdict, reason)
 
 
 AX_TOLERANCE = 0.05
@@ -540,46 +552,3 @@ def assemble_rows(context: Mapping[str, Any]) -> list[dict[str, Any]]:
                 why = (context.get("unavailable") or {}).get(label, NOT_AVAILABLE)
                 rows.append(unavailable_row(label, case, "dlc-ca", v, why))
     return add_reductions(rows)
-
-
-def build_outputs(context: Mapping[str, Any]) -> dict[str, Any]:
-    """Write the figures, results.md/.csv and report.md into ``context['out']``; return the summary data."""
-    from dataclasses import asdict
-
-    from lmpcc.experiments import figures
-    from lmpcc.io import atomic_write_text
-
-    out = Path(context["out"])
-    rows = assemble_rows(context)
-    limits = limits_from_sweeps(context["sweeps"], list(context["controllers"]))
-    add_limits(rows, limits)
-    speeds = context["closed_loop"].get("speeds_kmh", {})
-    case = "critical" if "critical" in speeds else "paper"
-    claim_list = claims(rows, limits, case=case, speed_kmh=speeds.get(case))
-    atomic_write_text(out / "results.md", format_results_md(rows, context["evaluated"], limits, context))
-    atomic_write_text(out / "results.csv", results_csv(rows))
-    atomic_write_text(out / "report.md", format_report(claim_list, context, speeds.get(case)))
-    figs = figures.study_figures(context, rows, limits, case)
-    evaluation = {k: (v.get("metrics") if not v.get("failed") else None) for k, v in context["evaluated"].items()}
-    return {
-        "quick": bool(context.get("quick")),
-        "settings": asdict(context["settings"]),
-        "plant": context["plant"],
-        "vehicle": context.get("vehicle"),
-        "models_from": context.get("models_from"),
-        "lmpcc_available": bool(context.get("lmpcc_available")),
-        "controllers": list(context["controllers"]),
-        "bound": context["bound"],
-        "models": {k: {"folder": context["model_folders"].get(k), "failed": bool(v.get("failed")),
-                       "error": v.get("error")} for k, v in context["trained"].items()},
-        "evaluation": evaluation,
-        "critical_speed_kmh": context.get("critical_speed_kmh"),
-        "headline_speed_kmh": context.get("headline_speed_kmh"),
-        "claims_case": case,
-        "closed_loop": rows,
-        "limits": limits,
-        "claims": claim_list,
-        "setup_differences": list(SETUP_DIFFERENCES),
-        "files": ["fig1.png", "mismatch.png", "limits.png", "results.md", "results.csv", "report.md",
-                  "summary.json"] + [f for f in figs if f not in ("fig1.png", "mismatch.png", "limits.png")],
-    }

@@ -1,23 +1,24 @@
-"""``lmpcc collect``: drive the paper's training and test manoeuvres and write a data folder of run logs.
+"""Drive the paper's training and test manoeuvres and write a data folder of run logs.
 
-Example::
+::
 
-    lmpcc collect --out data/paper                       # the paper's 5 runs, baseline MPCC, high-fidelity plant
-    lmpcc collect --runs dlc:55 dlc:65 dlc-ca:58 --plant commonroad --seeds 0,1 --out data/more
+    from lmpcc.study.collect import PAPER_RUNS, collect
 
-Every (manoeuvre, seed) is one :func:`lmpcc.experiments.simulate.simulate` run with the baseline MPCC (or
-``--controller``), through the study runner (:mod:`lmpcc.experiments.runner`): in parallel worker
-processes (``--jobs``) or on an existing Dask cluster (``--scheduler``), each run's folder keyed by a hash
-of its full spec, so a rerun reuses the runs it has (``--force`` redoes them) and an interrupted collection
-resumes. A run that fails (leaves the track, loses control) is kept: its log up to the end is training
-data like any other and its summary says how it ended; a run that raised is listed with status ``error``.
-The folder is what ``lmpcc train --logs DIR --split paper`` and ``lmpcc evaluate-models --logs DIR --split
-paper`` take as it is:
+    summary = collect("data/paper", PAPER_RUNS, seeds=(0, 1))
+
+Every (manoeuvre, seed) is one :func:`lmpcc.simulation.runs.simulate` run with the baseline MPCC (or the
+``base`` spec's controller), through the study runner (:mod:`lmpcc.study.runner`): in parallel worker
+processes (``jobs``) or on an existing Dask cluster (``scheduler``), each run's folder keyed by a hash of its
+full spec, so a rerun reuses the runs it has (``force`` redoes them) and an interrupted collection resumes. A
+run that fails (leaves the track, loses control) is kept: its log up to the end is training data like any
+other and its summary says how it ended; a run that raised is listed with status ``error``. The folder is
+what ``lmpcc train --logs DIR --split paper`` and ``lmpcc evaluate-models --logs DIR --split paper`` take as
+it is:
 
 - ``<scenario>_<speed>kmh[_seed<k>]-<key>/log.parquet``, ``summary.json``, ``run.png`` per run;
-- ``summary.json``: ``command``, ``plant``, ``vehicle`` (name or null), ``controller``, ``solver``, ``estimator``, ``sensors`` (the
-  sensor settings), ``seeds``, ``runs`` (per run ``scenario``, ``speed_kmh``, ``seed``, ``folder``,
-  ``status``, ``passed``, ``reason``, ``state_estimate`` (estimator error against the plant) and
+- ``summary.json``: ``command``, ``plant``, ``vehicle`` (name or null), ``controller``, ``solver``, ``estimator``,
+  ``sensors`` (the sensor settings), ``seeds``, ``runs`` (per run ``scenario``, ``speed_kmh``, ``seed``,
+  ``folder``, ``status``, ``passed``, ``reason``, ``state_estimate`` (estimator error against the plant) and
   ``n_steps``, ``cached``), ``complete`` (false when stopped by a signal or when runs could not run),
   ``n_complete`` (runs with a result), ``stopped`` (the signal or why runs could not run; null),
   ``wall_time`` [s], ``files`` (``["summary.json"]``: what it wrote at the folder's top).
@@ -26,17 +27,13 @@ Default manoeuvres (:data:`PAPER_RUNS`): the paper's training set (DLC 55 and 80
 test set (DLC 60 km/h, DLC-CA 60 km/h).
 
 The controller of a collection run gives up only after :data:`COLLECT_MAX_FAILURES` failed solves in a row
-(``--max-failures``; a closed-loop study keeps the solver default, 5). At the limit the data after the first
-failures are the high-slip data the models need: measured at sensor seed 1, the baseline's DLC 80 km/h run
-ended at t = 5.75 s on five IPOPT iteration limits with the default; with 40 it drove on to the end of the
-course, and the STP trained on the paper split went from -34.5 / 2.0 / 4.8 % to 23.0 / 18.2 / 4.4 % reduction
-of the true mismatch (front / rear / dr; the GP from -344 / -40 / -1.9 % to 17.1 / -23.2 / -10.3 %); at seed 2
-the STP went from -52.5 / 9.6 / 5.2 % to 2.2 / 19.6 / -8.6 %.
+(a closed-loop study keeps the solver default, 5). At the limit the data after the first failures are the
+high-slip data the models need: with the default a run at the limit can end on a few iteration limits where
+the car would have driven on to the end of the course.
 """
 
 from __future__ import annotations
 
-import argparse
 import os
 import time
 from collections.abc import Sequence
@@ -45,20 +42,13 @@ from pathlib import Path
 from typing import Any
 
 from lmpcc.data.dataset import PAPER_TEST_RUNS, PAPER_TRAIN_RUNS, RunKey
-from lmpcc.experiments.simulate import (
-    CONTROLLERS,
-    PLANTS,
-    SCENARIOS,
-    SimulationSpec,
-    add_plant_and_solver_arguments,
-)
 from lmpcc.io import write_json
+from lmpcc.simulation.spec import SCENARIOS, SimulationSpec
 
-__all__ = ["COLLECT_MAX_FAILURES", "PAPER_RUNS", "collect", "parse_runs", "register", "run"]
+__all__ = ["COLLECT_MAX_FAILURES", "PAPER_RUNS", "collect", "format_table", "parse_runs"]
 
 COLLECT_MAX_FAILURES = 40
 """Failed MPCC solves in a row before a collection run's controller gives up (module docstring)."""
-
 PAPER_RUNS: tuple[RunKey, ...] = PAPER_TRAIN_RUNS + PAPER_TEST_RUNS
 """The paper's training and test manoeuvres."""
 
@@ -123,10 +113,10 @@ def collect(
     """Run every manoeuvre of ``runs`` at every seed with the settings of ``base`` (controller, plant,
     solver, sensors, estimator; its scenario, speed and seed are replaced) and write the data folder
     ``out`` (module docstring). Returns the summary."""
-    from lmpcc.experiments.cache import RunCache
-    from lmpcc.experiments.output import OutputFolder
-    from lmpcc.experiments.runner import Runner
-    from lmpcc.experiments.simulate import simulate_task
+    from lmpcc.output_folder import OutputFolder
+    from lmpcc.simulation.runs import simulate_task
+    from lmpcc.study.cache import RunCache
+    from lmpcc.study.runner import Runner
 
     base = SimulationSpec(max_failures=COLLECT_MAX_FAILURES) if base is None else base
     seeds = sorted({int(s) for s in seeds})
@@ -182,6 +172,7 @@ def _sensor_dict(spec: SimulationSpec) -> dict[str, Any]:
 
 
 def format_table(summary: dict[str, Any]) -> str:
+    """The collection as a text table: a line per run with its status and the state estimate's v_y error."""
     lines = [f"{'run':40s} {'status':16s} {'passed':>6s} {'v_y est. RMS':>13s}  reason", "-" * 90]
     for r in summary["runs"]:
         est = r.get("state_estimate") or {}
@@ -191,66 +182,3 @@ def format_table(summary: dict[str, Any]) -> str:
             f"{'-' if vy is None else f'{1e3 * vy:9.1f} mm/s':>13s}  {r['reason']}"
         )
     return "\n".join(lines)
-
-
-def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
-        "collect",
-        help="drive the paper's training and test manoeuvres (or --runs) and write a data folder of run logs",
-        description=__doc__.split("\n\n")[0] + " Keys of summary.json in lmpcc.experiments.collect.",
-    )
-    p.add_argument("--runs", nargs="+", default=None, metavar="SCENARIO:KMH",
-                   help="manoeuvres (default: the paper's dlc:55 dlc:80 dlc-ca:55 dlc:60 dlc-ca:60)")
-    p.add_argument("--controller", choices=CONTROLLERS, default="mpcc", help="controller (default: the baseline mpcc)")
-    p.add_argument("--plant", choices=PLANTS, default="highfidelity", help="plant (default: highfidelity)")
-    p.add_argument("--seeds", default="0", help="sensor-noise seeds, comma-separated (default 0)")
-    p.add_argument("--jobs", type=int, default=None, help="worker processes (default: all cores)")
-    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                   help="run on an existing Dask cluster (tcp://HOST:8786) instead of local processes")
-    p.add_argument("--force", action="store_true", help="redo runs that are already in the folder")
-    p.add_argument("--ts", type=float, default=0.05, help="controller sampling time [s] (default: 0.05)")
-    add_plant_and_solver_arguments(p)
-    p.add_argument("--out", type=Path, required=True, help="data folder")
-    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    p.set_defaults(func=run)
-
-
-def run(args: argparse.Namespace) -> int:
-    from lmpcc.experiments.simulate import sensors_from_args, vehicle_from_args
-    from lmpcc.experiments.sweep import parse_seeds
-
-    runs = parse_runs(args.runs) if args.runs is not None else PAPER_RUNS
-    base = SimulationSpec(
-        controller=args.controller,
-        plant=args.plant,
-        ts=args.ts,
-        mu=args.mu,
-        solver=args.solver,
-        detection_range=None,
-        sensors=sensors_from_args(args),
-        estimator=args.estimator,
-        codegen=args.codegen,
-        max_failures=COLLECT_MAX_FAILURES if args.max_failures is None else args.max_failures,
-        vehicle=vehicle_from_args(args),
-        time_budget_ms=args.time_budget,
-    )
-    if args.detection_range is not None:
-        base = replace(base, scenario="dlc-ca", detection_range=args.detection_range)
-        if any(k.scenario != "dlc-ca" for k in runs):
-            raise ValueError("--detection-range is invalid here: it applies to dlc-ca only, and --runs has dlc runs")
-    import sys
-
-    from lmpcc import interrupt
-
-    with interrupt.stop_on_signals():
-        summary = collect(args.out, runs, base=base, seeds=parse_seeds(args.seeds), jobs=args.jobs,
-                          scheduler=args.scheduler, force=args.force, progress=not args.no_progress,
-                          log=lambda text: print(f"lmpcc collect: {text}", file=sys.stderr, flush=True))
-    print(format_table(summary))
-    n, done = len(summary["runs"]), summary["n_complete"]
-    if summary["complete"]:
-        print(f"lmpcc collect: wrote {args.out} ({n} runs) in {summary['wall_time']:.0f} s")
-        return 0
-    print(f"lmpcc collect: INCOMPLETE: {done} of {n} runs complete in {args.out} ({summary['stopped']}); "
-          "rerun the same command to continue", file=sys.stderr)
-    return interrupt.exit_code() or 1

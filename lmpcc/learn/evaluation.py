@@ -1,4 +1,4 @@
-"""``lmpcc evaluate-models``: test a trained mismatch model (``lmpcc train``) on run logs, against the truth.
+"""A trained mismatch model scored on run logs, against the truth: the library of ``lmpcc evaluate-models``.
 
 The test logs go through the same features as the training logs (the vehicle parameters and feature spec
 stored in the model directory). The targets are computed with the *evaluation* options (``--state``,
@@ -28,37 +28,38 @@ force / yaw rate minus the nominal model at the estimate, the error the controll
   what the estimate's own error costs (it shifts the features and the nominal force alike, and no model
   of z can remove it).
 
-Figures (``--out``): ``mismatch_<run>.png`` per test run: per channel the measured target, the true
+Figures (:func:`plot_runs`): ``mismatch_<run>.png`` per test run: per channel the measured target, the true
 mismatch and the predicted mean with its 2 sigma band over time.
 
-``summary.json`` (in ``--out``, default ``<model>/evaluation``) holds ``command``, ``model_dir``, ``model``,
+``summary.json`` of ``lmpcc evaluate-models`` (:func:`evaluation_summary`; in ``--out``, default
+``<model>/evaluation``) holds ``command``, ``model_dir``, ``model``,
 ``kernel``, ``logs``, ``split``, ``signals``, ``state``, ``dataset`` (:meth:`MismatchDataset.summary`),
 ``channels.<name>`` with the keys above, ``channel_order``, ``figures``, ``files`` and ``wall_time`` [s].
 The folder is replaced as a whole and must be new, empty or an earlier evaluation's
-(:class:`lmpcc.experiments.output.OutputFolder`); logs that record another vehicle than the model's are
+(:class:`lmpcc.output_folder.OutputFolder`); logs that record another vehicle than the model's are
 refused.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import math
-import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from lmpcc.data.dataset import MismatchDataset
-from lmpcc.data.targets import STATE_SOURCES, TARGET_NAMES
-from lmpcc.experiments.train import MismatchModel, add_common_arguments, load_dataset
-from lmpcc.io import write_json
+from lmpcc.data.targets import TARGET_NAMES
+from lmpcc.learn.logs import load_dataset
+from lmpcc.learn.mismatch_model import MismatchModel
 
 if TYPE_CHECKING:
     import torch
 
-__all__ = ["evaluate", "format_table", "register", "run"]
+__all__ = ["check_logs_vehicle", "evaluate", "evaluate_logs", "evaluation_summary", "fit_status", "format_number",
+           "format_table", "plot_runs"]
 
 _UNITS = {"dfy_front": "N", "dfy_rear": "N", "dr": "rad/s"}
 
@@ -164,7 +165,8 @@ def fit_status(record: dict[str, Any]) -> dict[str, Any]:
     return {"converged": converged, "message": message, "failed": failed, "note": note, "flags": flags}
 
 
-def _fmt(v: float | None, spec: str) -> str:
+def format_number(v: float | None, spec: str) -> str:
+    """``v`` in ``spec``, or ``-`` when it is missing or not finite."""
     return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, spec)
 
 
@@ -182,10 +184,10 @@ def format_table(metrics: dict[str, dict[str, Any]]) -> str:
         if fit.get("note"):
             flag += f" {fit['note']}"
         lines.append(
-            f"{name:10s} {m['unit']:>5s} {m['n']:6d} | {_fmt(m['rms_nominal_true'], '13.4g')} "
-            f"{_fmt(m['rmse_true'], '9.4g')} {_fmt(m['reduction_true_pct'], '8.1f')}% | "
-            f"{_fmt(m['rms_nominal'], '13.4g')} {_fmt(m['rmse'], '9.4g')} {_fmt(m['rmse_reduction_pct'], '8.1f')}% | "
-            f"{_fmt(m['mpld'], '8.3f')} {_fmt(m['coverage_2sigma'], '8.3f')} {flag:>12s}"
+            f"{name:10s} {m['unit']:>5s} {m['n']:6d} | {format_number(m['rms_nominal_true'], '13.4g')} "
+            f"{format_number(m['rmse_true'], '9.4g')} {format_number(m['reduction_true_pct'], '8.1f')}% | "
+            f"{format_number(m['rms_nominal'], '13.4g')} {format_number(m['rmse'], '9.4g')} {format_number(m['rmse_reduction_pct'], '8.1f')}% | "
+            f"{format_number(m['mpld'], '8.3f')} {format_number(m['coverage_2sigma'], '8.3f')} {flag:>12s}"
         )
     return "\n".join(lines)
 
@@ -235,37 +237,19 @@ def plot_runs(model: MismatchModel, dataset: MismatchDataset, out: Path) -> list
     return names
 
 
-def register(subparsers: Any) -> None:
-    p = subparsers.add_parser(
-        "evaluate-models",
-        help="test RMSE, mean predictive log density and 2-sigma coverage of a trained mismatch model",
-        description="Evaluate a model directory written by 'lmpcc train' on run logs; prints a table per "
-        "channel and writes summary.json (keys in lmpcc.experiments.evaluate_models).",
-    )
-    p.add_argument("--model", required=True, metavar="DIR", help="model directory written by 'lmpcc train'")
-    add_common_arguments(p)
-    p.add_argument("--state", choices=STATE_SOURCES, default="smoothed",
-                   help="state estimate of the evaluation targets and features (the same for every model): "
-                        "smoothed (default), logged (the causal estimate the controller had), measured")
-    p.add_argument("--no-figures", action="store_true", help="skip the per-run mismatch figures")
-    p.add_argument("--out", metavar="DIR", help="output directory (default <model>/evaluation)")
-    p.set_defaults(func=run)
-
-
 def check_logs_vehicle(model: MismatchModel, paths: list[Path]) -> None:
     """Refuse logs that record another nominal vehicle than the model's: a model is the mismatch of one car's
     nominal model, and its features and targets on another car's logs mean nothing (``train`` and
     ``simulate`` refuse the same). Logs that record no vehicle (imported ones) are taken as they are."""
     from lmpcc import config
     from lmpcc.data.log import read_log_metadata
-    from lmpcc.experiments.learned_mpcc import _first_difference
 
     mine = config.to_dict(model.params)
     for path in paths:
         data = read_log_metadata(path).get("vehicle_params")
         if data is None:
             continue
-        diff = _first_difference(mine, data, "params")
+        diff = config.first_difference(mine, data, "params")
         if diff is not None:
             key, have, logged = diff
             raise ValueError(
@@ -273,60 +257,39 @@ def check_logs_vehicle(model: MismatchModel, paths: list[Path]) -> None:
                 f"{have!r} in the model; evaluate a model on logs of the car it was trained for")
 
 
-def run(args: argparse.Namespace) -> int:
-    from lmpcc.experiments.checks import check_input_dir
-    from lmpcc.experiments.output import OutputFolder
-    from lmpcc.experiments.train import collect_logs
+def evaluate_logs(model: MismatchModel, paths: Sequence[Path], *, state: str = "smoothed", split: str = "all",
+                  signals: str = "measured") -> tuple[dict[str, dict[str, Any]], MismatchDataset]:
+    """The per-channel metrics (:func:`evaluate`) of ``model`` on the logs ``paths`` and the test data set.
 
-    wall0 = time.perf_counter()
-    check_input_dir(args.model, "--model")
-    model = MismatchModel.load(args.model)
-    out = Path(args.out) if args.out else Path(args.model) / "evaluation"
-    paths = collect_logs(args.logs)
-    check_logs_vehicle(model, paths)
-    with OutputFolder(out, "evaluate-models") as folder:
-        return _run(args, model, paths, folder, out, wall0)
-
-
-def _run(args: argparse.Namespace, model: MismatchModel, paths: list[Path], folder: Any, out: Path,
-         wall0: float) -> int:
-    options = dataclasses.replace(model.target_options, state=args.state)
-    ds, paths = load_dataset(args, model.params, model.feature_spec, options, "test", paths)
+    Targets and features at the evaluation ``state`` (the same for every model, so their reductions
+    compare), the model's other target options; ``split="paper"`` keeps the paper's test runs. Logs of a
+    simulated plant are also read at its true state for ``at_true_state``."""
+    options = dataclasses.replace(model.target_options, state=state)
+    args = (model.params, model.feature_spec, options)
+    ds = load_dataset(paths, *args, signals=signals, split=split, part="test")
     truth = None
-    if args.signals == "measured" and np.isfinite(ds.true_targets).any():
-        truth_args = argparse.Namespace(**{**vars(args), "signals": "true"})
-        truth, _ = load_dataset(truth_args, model.params, model.feature_spec, options, "test", paths)
-    metrics = evaluate(model, ds, truth)
-    print(f"lmpcc evaluate-models: {model.spec.model} ({model.spec.kernel}) from {args.model} on {len(ds)} rows "
-          f"of {len(set(ds.run.tolist()))} run(s) ({args.signals} signals)")
-    print(format_table(metrics))
-    at_truth = {c: m["at_true_state"] for c, m in metrics.items() if m.get("at_true_state")}
-    if at_truth:
-        print("at the plant's true state (the learned function, without the estimate's error): " + ", ".join(
-            f"{c} {_fmt(v['rms_nominal'], '.4g')} -> {_fmt(v['rmse'], '.4g')} ({_fmt(v['reduction_pct'], '.1f')} %)"
-            for c, v in at_truth.items()))
-    with folder.replace() as tmp:  # the old evaluation's files are replaced together, or not at all
-        figures = [] if args.no_figures else plot_runs(model, ds, tmp)
-        _write_summary(tmp, args, model, paths, ds, figures, metrics, wall0)
-    print(f"lmpcc evaluate-models: wrote {out / 'summary.json'}")
-    return 0
+    if signals == "measured" and np.isfinite(ds.true_targets).any():
+        truth = load_dataset(paths, *args, signals="true", split=split, part="test")
+    return evaluate(model, ds, truth), ds
 
 
-def _write_summary(tmp: Path, args: argparse.Namespace, model: MismatchModel, paths: list[Path], ds: Any,
-                   figures: list[str], metrics: dict[str, Any], wall0: float) -> None:
-    write_json(tmp / "summary.json", {
+def evaluation_summary(model: MismatchModel, model_dir: str | Path, paths: Sequence[Path], dataset: MismatchDataset,
+                       metrics: dict[str, Any], figures: list[str], *, split: str, signals: str, state: str,
+                       wall_time: float) -> dict[str, Any]:
+    """``summary.json`` of an evaluation folder (module docstring)."""
+    return {
         "command": "evaluate-models",
-        "model_dir": str(args.model),
+        "model_dir": str(model_dir),
         "model": model.spec.model,
         "kernel": model.spec.kernel,
         "logs": [str(p) for p in paths],
-        "split": args.split,
-        "signals": args.signals,
-        "state": args.state,
-        "dataset": ds.summary(),
+        "split": split,
+        "signals": signals,
+        "state": state,
+        "dataset": dataset.summary(),
         "figures": figures,
         "channels": metrics,
         "channel_order": [c for c in TARGET_NAMES if c in metrics],
-        "wall_time": time.perf_counter() - wall0,
+        "wall_time": wall_time,
         "files": ["summary.json", *figures],
-    })
+    }

@@ -90,7 +90,7 @@ _PATTERNS: dict[str, re.Pattern[str]] = {
 """Families of file names a command writes (the per-run figures of ``evaluate-models``)."""
 
 # Our own temporary names: lmpcc.io.atomic_path's ``.<name>.<8 random>.tmp<suffix>``, the write probe of
-# lmpcc.experiments.checks, and the lock.
+# lmpcc.path_checks, and the lock.
 _OWN_HIDDEN = re.compile(r"^(\.lmpcc\.lock|\.lmpcc-write-check\..+|\..+\.[A-Za-z0-9_]{8}\.tmp(\..*)?)$")
 
 _MAX_SUMMARY_BYTES = 64 << 20
@@ -155,7 +155,7 @@ def _listed(value: Any) -> set[str]:
 
 
 def _model_files(folder: Path) -> set[str]:
-    """The files of a model folder written by :meth:`lmpcc.experiments.train.MismatchModel.save`, when its
+    """The files of a model folder written by :meth:`lmpcc.learn.mismatch_model.MismatchModel.save`, when its
     ``model.json`` says so (format ``lmpcc-mismatch-model``); else nothing."""
     path = folder / "model.json"
     try:
@@ -270,7 +270,7 @@ class OutputFolder:
     # ---- checks
     def check(self) -> None:
         """Refuse, before any work, what this command must not use as its folder (module docstring)."""
-        from lmpcc.experiments.checks import check_output_dir
+        from lmpcc.path_checks import check_output_dir
 
         if self.whole and (self.given.is_symlink() or self.given.exists()):
             # a symlinked --out: the folder it points to is the output (the link itself stays)

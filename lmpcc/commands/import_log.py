@@ -13,7 +13,7 @@ schema; plant-truth and controller columns NaN, ``est_*`` from the causal estima
 with ``command``, ``source``, ``columns``, ``units``, ``signs``, ``vehicle`` (null: the sedan, as train
 assumes), ``n_rows``, ``duration`` [s], ``ts`` [s], ``resampled_from_dt`` [s] (null when the log was
 already at ``ts``), ``scenario``, ``speed_kmh``, ``checks`` (what each plausibility check found), ``files``. The folder is replaced as a whole and must
-be new, empty or an earlier ``import-log``'s (:class:`lmpcc.experiments.output.OutputFolder`).
+be new, empty or an earlier ``import-log``'s (:class:`lmpcc.output_folder.OutputFolder`).
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from typing import Any
 
 from lmpcc.data.importer import import_log, load_column_map
 from lmpcc.data.log import write_log, write_summary
-from lmpcc.experiments.checks import check_input_file
+from lmpcc.path_checks import check_input_file
 
 __all__ = ["register", "run"]
 
@@ -55,7 +55,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from lmpcc.experiments.output import OutputFolder
+    from lmpcc.output_folder import OutputFolder
     from lmpcc.sim.vehicles import resolve_vehicle
 
     # everything that can be checked without reading the log, first

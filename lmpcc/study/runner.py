@@ -2,9 +2,9 @@
 
 ::
 
-    from lmpcc.experiments.cache import RunCache
-    from lmpcc.experiments.runner import Runner
-    from lmpcc.experiments.simulate import SimulationSpec, simulate_task
+    from lmpcc.study.cache import RunCache
+    from lmpcc.study.runner import Runner
+    from lmpcc.simulation import SimulationSpec, simulate_task
 
     with Runner(RunCache("runs/study"), jobs=2) as runner:          # or scheduler="tcp://host:8786"
         records = runner.run([SimulationSpec(speed_kmh=v) for v in (50, 60)], simulate_task)
@@ -12,7 +12,7 @@
         print(r.state, r.folder, r.result["passed"] if r.result else r.error)
 
 A *task* is a top-level (importable, picklable) function ``task(spec) -> TaskOutput``. For each spec the
-runner first asks the cache (:class:`lmpcc.experiments.cache.RunCache`): a complete run with the same
+runner first asks the cache (:class:`lmpcc.study.cache.RunCache`): a complete run with the same
 spec key is not redone (``force=True`` redoes it). The others run
 
 - in this process, one after the other, when ``jobs == 1`` and no scheduler is given;
@@ -55,7 +55,7 @@ from pathlib import Path
 from typing import Any
 
 from lmpcc import interrupt
-from lmpcc.experiments.cache import RunCache, TaskOutput, spec_key
+from lmpcc.study.cache import RunCache, TaskOutput, spec_key
 from lmpcc.io import DiskFullError
 
 __all__ = ["STATES", "RunRecord", "Runner", "SchedulerError"]

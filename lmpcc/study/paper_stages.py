@@ -1,0 +1,327 @@
+"""The stages of the paper's study (:mod:`lmpcc.study.reproduce`), each one cached stage of a
+:class:`~lmpcc.study.stages.StageGraph`.
+
+1. ``collect``: the paper's training (DLC 55 / 80, DLC-CA 55 km/h) and test (DLC 60, DLC-CA 60 km/h) runs
+   with the baseline MPCC (:func:`lmpcc.study.collect.collect`); with ``--models`` only the test runs;
+2. ``train-gp``, ``train-stp``: the exact GP (L-MPCC+GP) and the paper's STP on the training runs
+   (:func:`lmpcc.learn.train`); with ``--models FROM`` instead ``import-gp``, ``import-stp``: the model folders
+   of another study (or of a folder holding ``gp/`` and ``stp/``) copied in, keyed by content;
+3. ``evaluate-gp``, ``evaluate-stp``: on the test runs, against the true mismatch at the state estimate
+   (:func:`lmpcc.learn.evaluation.evaluate`), with the predictions for ``mismatch.png``;
+4. ``sweep-<controller>``: the bisected speed sweep on both courses over the seeds
+   (:func:`lmpcc.study.sweep.run_sweep`) for each controller and the ``oracle`` bound;
+5. ``closed-loop``: every controller on DLC-CA at the paper's 65 km/h and at the *critical speed*, seed = the
+   first seed; runs the sweep of the same controller made are taken from its cache.
+
+Closed-loop and sweep runs live under ``<out>/runs/`` (one folder per run, keyed by its spec hash), so an
+interrupted stage resumes at the run where it stopped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import shutil
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from lmpcc.simulation.spec import SimulationSpec
+from lmpcc.study.settings import (
+    HEADLINE_SCENARIO,
+    SCENARIOS,
+    StudySettings,
+    controller_fields,
+    sim_spec,
+)
+from lmpcc.study.stages import StageGraph, StageIncomplete, StageResult
+
+__all__ = [
+    "Study",
+    "check_stop",
+    "closed_loop_stage",
+    "collect_stage",
+    "evaluate_stage",
+    "import_stage",
+    "key_extras",
+    "sweep_stage",
+    "train_stage",
+]
+
+
+@dataclass
+class Study:
+    """State shared by the stage functions of one :func:`reproduce` call."""
+
+    out: Path
+    settings: StudySettings
+    jobs: int
+    scheduler: str | None
+    log: Callable[[str], None]
+    graph: StageGraph
+    models_from: Path | None = None
+    model_dirs: dict[str, Path | None] = field(default_factory=dict)
+
+    @property
+    def runs(self) -> Path:
+        return self.out / "runs"
+
+    def rel(self, path: Path) -> str:
+        return os.path.relpath(Path(path), self.out)
+
+
+def check_stop() -> None:
+    """Raise :class:`StageIncomplete` when SIGINT / SIGTERM asked the study to stop."""
+    from lmpcc import interrupt
+
+    if interrupt.requested() is not None:
+        raise StageIncomplete(f"stopped by {interrupt.signal_name(interrupt.requested())}")
+
+
+def collect_stage(study: Study) -> StageResult:
+    """The study's logs: the paper's runs (only the test runs when the models are imported) at sensor seed 0."""
+    from lmpcc.data.dataset import PAPER_TEST_RUNS
+    from lmpcc.study.collect import PAPER_RUNS, collect
+
+    s = study.settings
+    runs = PAPER_TEST_RUNS if study.models_from is not None else PAPER_RUNS
+    # The study collects at sensor seed 0, where the baseline's DLC 80 km/h run reaches the end with the
+    # solver's default failure limit; `lmpcc collect`'s higher limit (COLLECT_MAX_FAILURES) would give the
+    # same logs under another cache key and invalidate every study cached before it.
+    base = SimulationSpec(plant=s.plant, solver=s.collect_solver, estimator=s.estimator, vehicle=s.vehicle,
+                          t_max=s.t_max)
+    specs = [dataclasses.replace(base, scenario=k.scenario, speed_kmh=k.speed_kmh, seed=0) for k in runs]
+    work = study.runs / "collect"
+
+    def fn(folder: Path) -> dict[str, Any]:
+        summary = collect(work, runs, base=base, seeds=(0,), jobs=study.jobs, scheduler=study.scheduler,
+                          progress=False, log=study.log)
+        check_stop()
+        if not summary["complete"]:
+            raise StageIncomplete("collect did not complete")
+        logs = []
+        for r in summary["runs"]:
+            f = work / r["folder"] / "log.parquet" if r.get("folder") else None
+            logs.append({**{k: r[k] for k in ("scenario", "speed_kmh", "seed", "status", "passed", "reason")},
+                         "log": study.rel(f) if f is not None and f.is_file() else None})
+        return {"runs": logs, "wall_time": summary["wall_time"]}
+
+    return study.graph.stage("collect", {"specs": specs, **key_extras(s)}, fn)
+
+
+def _logs_of(study: Study, collected: StageResult, keys: Sequence[Any]) -> list[Path]:
+    """The collected logs of the runs ``keys`` (scenario, speed)."""
+    want = {(k.scenario, float(k.speed_kmh)) for k in keys}
+    return [study.out / r["log"] for r in collected.result["runs"]
+            if r["log"] and (r["scenario"], float(r["speed_kmh"])) in want]
+
+
+def train_stage(study: Study, kind: str, collected: StageResult) -> StageResult:
+    """The ``kind`` model (``gp`` / ``stp``) trained on the collected training runs; a failed fit is a row."""
+    from lmpcc.data.dataset import PAPER_TRAIN_RUNS
+    from lmpcc.learn.spec import TrainSpec
+
+    s = study.settings
+    extra = {"min_deg_free": s.stp_min_deg_free, "init": s.stp_init} if kind == "stp" else {}
+    spec = TrainSpec(model=kind, n_dict=s.n_dict, max_iter=s.max_iter, **extra)
+
+    def fn(folder: Path) -> dict[str, Any]:
+        from lmpcc.data.dataset import MismatchDataset
+        from lmpcc.data.features import FeatureSpec
+        from lmpcc.data.targets import TargetOptions
+        from lmpcc.learn.training import train
+        from lmpcc.simulation.plants import make_plant
+
+        paths = _logs_of(study, collected, PAPER_TRAIN_RUNS)
+        try:
+            if not paths:
+                raise ValueError("no training log was collected")
+            # the nominal vehicle the study's controllers are given (commonroad: its BMW 320i)
+            params, options = make_plant(s.plant, vehicle=s.vehicle).params, TargetOptions()
+            ds = MismatchDataset.from_logs_of(paths, params, FeatureSpec(), options).select_runs(PAPER_TRAIN_RUNS)
+            model = train(ds, spec, params, options, log=study.log)
+        except (ValueError, RuntimeError) as exc:  # a failed fit is a row of the study, not a crash
+            return {"failed": True, "error": f"{type(exc).__name__}: {exc}", "model": None, "records": {}}
+        model.save(folder / "model")
+        return {"failed": False, "error": None, "model": "model", "records": model.records, "n_rows": len(ds)}
+
+    return study.graph.stage(f"train-{kind}", {"spec": asdict(spec), **key_extras(s)}, fn,
+                             deps={"collect": collected})
+
+
+def key_extras(s: StudySettings) -> dict[str, Any]:
+    """What enters a stage's key only when it applies, so that stages cached before it existed keep their
+    keys: the car when set, and the fast path's revision (:data:`lmpcc.control.params.RTI_REVISION`) when a
+    solver is ``rti``."""
+    from lmpcc.control.params import RTI_REVISION
+
+    out: dict[str, Any] = {} if s.vehicle is None else {"vehicle": s.vehicle}
+    if s.t_max is not None:
+        out["t_max"] = s.t_max
+    if "rti" in (s.solver, s.collect_solver):
+        out["rti_revision"] = RTI_REVISION
+    return out
+
+
+def _find_model(source: Path, kind: str) -> Path:
+    """The ``kind`` model folder in ``--models``: a study folder (its summary.json names them) or a folder
+    holding ``<kind>/model.json``."""
+    import json
+
+    summary = source / "summary.json"
+    if summary.is_file():
+        try:
+            folder = (json.loads(summary.read_text()).get("models") or {}).get(kind, {}).get("folder")
+        except (ValueError, AttributeError):
+            folder = None
+        if folder and (source / folder / "model.json").is_file():
+            return source / folder
+    for cand in (source / kind, source / kind / "model"):
+        if (cand / "model.json").is_file():
+            return cand
+    raise FileNotFoundError(f"--models = {str(source)!r}: no {kind!r} model (a study folder written by lmpcc "
+                            f"reproduce, or a folder holding {kind}/model.json)")
+
+
+def import_stage(study: Study, kind: str) -> StageResult:
+    """The ``kind`` model of another study copied in, keyed by its content, checked against this plant."""
+    from lmpcc.study.cache import content_digest
+
+    assert study.models_from is not None
+    src = _find_model(study.models_from, kind)
+
+    s = study.settings
+
+    def fn(folder: Path) -> dict[str, Any]:
+        import json
+
+        from lmpcc.experiments.learned_mpcc import ModelCompatibilityError, check_compatibility
+        from lmpcc.simulation.plants import make_plant
+
+        shutil.copytree(src, folder / "model")
+        # a model is the nominal model's mismatch for one vehicle: on a plant with another vehicle its
+        # L-MPCC cannot run (the controller would refuse it at every run); say so once, as the row's reason
+        try:
+            meta = json.loads((folder / "model" / "model.json").read_text())
+            check_compatibility(meta, make_plant(s.plant, vehicle=s.vehicle).params, estimator=s.estimator,
+                                source=str(src))
+        except ModelCompatibilityError as exc:
+            return {"failed": True, "error": f"the {kind} model does not fit the {s.plant} plant's controller "
+                    f"({exc}); train on this plant instead (omit --models), or train on the high-fidelity plant "
+                    "with this plant's car (--vehicle)", "model": "model", "source": str(src)}
+        return {"failed": False, "error": None, "model": "model", "source": str(src)}
+
+    return study.graph.stage(f"import-{kind}", {"digest": content_digest(src), "plant": s.plant,
+                                                "estimator": s.estimator, **key_extras(s)}, fn)
+
+
+def evaluate_stage(study: Study, kind: str, trained: StageResult, collected: StageResult) -> StageResult:
+    """The ``kind`` model's metrics on the test runs, and its predictions for ``mismatch.png``."""
+    from lmpcc.data.dataset import PAPER_TEST_RUNS
+
+    def fn(folder: Path) -> dict[str, Any]:
+        import numpy as np
+        import pandas as pd
+
+        from lmpcc.data.dataset import MismatchDataset
+        from lmpcc.learn.evaluation import evaluate
+        from lmpcc.learn.mismatch_model import MismatchModel
+
+        if trained.result.get("failed") or not trained.result.get("model"):
+            return {"failed": True, "error": trained.result.get("error"), "metrics": {}, "predictions": None}
+        model = MismatchModel.load(trained.path(trained.result["model"]))
+        paths = _logs_of(study, collected, PAPER_TEST_RUNS)
+        if not paths:
+            return {"failed": True, "error": "no test log was collected", "metrics": {}, "predictions": None}
+        args = (model.params, model.feature_spec, model.target_options)
+        try:
+            ds = MismatchDataset.from_logs_of(paths, *args).select_runs(PAPER_TEST_RUNS)
+            truth = MismatchDataset.from_logs_of(paths, *args, signals="true").select_runs(PAPER_TEST_RUNS)
+            metrics = evaluate(model, ds, truth)
+        except (ValueError, RuntimeError, OSError) as exc:  # e.g. a log refused on reading: a row, not a crash
+            return {"failed": True, "error": f"{type(exc).__name__}: {exc}", "metrics": {}, "predictions": None}
+        pred = model.predict(ds.features)
+        info = {r.run: r for r in ds.runs}
+        frame = {"run": ds.run, "t": ds.t,
+                 "scenario": [info[int(k)].scenario for k in ds.run],
+                 "speed_kmh": [info[int(k)].speed_kmh for k in ds.run]}
+        for name in model.channels:
+            frame[f"{name}_target"] = ds.target(name)
+            frame[f"{name}_true"] = ds.true_target(name)
+            frame[f"{name}_mean"] = pred[name]["mean"]
+            frame[f"{name}_var"] = pred[name]["variance"]
+        pd.DataFrame(frame).to_parquet(folder / "predictions.parquet")
+        return {"failed": False, "error": None, "metrics": metrics, "predictions": "predictions.parquet",
+                "channels": list(model.channels), "n_rows": int(np.size(ds.t))}
+
+    return study.graph.stage(f"evaluate-{kind}", {}, fn, deps={"model": trained, "collect": collected})
+
+
+def sweep_stage(study: Study, label: str, deps: Mapping[str, StageResult]) -> StageResult:
+    """The bisected sweep of controller ``label`` on both courses over the study's seeds."""
+    from lmpcc.study.sweep import run_sweep
+
+    s = study.settings
+    fields = controller_fields(label, study.model_dirs)
+    kwargs: dict[str, Any] = {"controllers": [fields["controller"]]}
+    if "model" in fields:
+        kwargs["model"] = fields["model"]
+    work = study.runs / f"sweep-{label}"
+    params = {"scenarios": SCENARIOS, "speeds": s.sweep_speeds_kmh, "resolution": s.resolution_kmh,
+              "seeds": s.seeds, "plant": s.plant, "solver": s.solver, "estimator": s.estimator,
+              "detection_range": s.detection_range, **kwargs, **key_extras(s)}
+    base = SimulationSpec(scenario=HEADLINE_SCENARIO, plant=s.plant, vehicle=s.vehicle, t_max=s.t_max, solver=s.solver,
+                          detection_range=s.detection_range, estimator=s.estimator, **fields)
+
+    def fn(folder: Path) -> dict[str, Any]:
+        summary = run_sweep(base, s.sweep_speeds_kmh, scenarios=SCENARIOS, controllers=[fields["controller"]],
+                            seeds=list(s.seeds), bisect=True, resolution=s.resolution_kmh, jobs=study.jobs, out=work,
+                            progress=False, scheduler=study.scheduler, log=study.log)
+        check_stop()
+        if not summary["complete"]:
+            raise StageIncomplete(f"sweep of {label} did not complete")
+        keep = ("results", "limits", "runs_cached", "runs_done", "runs_error", "wall_time")
+        return {"label": label, "folder": study.rel(work), **{k: summary[k] for k in keep}}
+
+    return study.graph.stage(f"sweep-{label}", params, fn, deps=deps)
+
+
+def closed_loop_stage(study: Study, labels: Sequence[str], speeds: Mapping[str, float],
+                       deps: Mapping[str, StageResult]) -> StageResult:
+    """Every controller of ``labels`` on DLC-CA at each speed of ``speeds`` (case -> km/h), first seed."""
+    from lmpcc.simulation.runs import simulate_task
+    from lmpcc.study import sweep as sweep_mod
+    from lmpcc.study.cache import RunCache
+    from lmpcc.study.report import closed_loop_row
+    from lmpcc.study.runner import Runner
+
+    s = study.settings
+    seed = s.seeds[0]
+    cases = [(label, case, speed) for label in labels for case, speed in speeds.items()]
+    specs = [sim_spec(label, HEADLINE_SCENARIO, speed, seed, s, study.model_dirs) for label, _, speed in cases]
+
+    def fn(folder: Path) -> dict[str, Any]:
+        # a run the sweep of the same controller already made is taken from its cache
+        rows: list[dict[str, Any] | None] = [None] * len(cases)
+        todo = []
+        for i, ((label, case, speed), spec) in enumerate(zip(cases, specs)):
+            cache = RunCache(study.runs / f"sweep-{label}", layout=sweep_mod._layout)
+            stored = cache.get(spec)
+            if stored is not None:
+                rows[i] = closed_loop_row(label, case, spec, stored, cache.folder(spec), study.out, "cached")
+            else:
+                todo.append(i)
+        cache = RunCache(study.runs / "closed-loop", layout=sweep_mod._layout)
+        with Runner(cache, jobs=study.jobs, scheduler=study.scheduler, log=study.log) as runner:
+            records = runner.run([specs[i] for i in todo], simulate_task)
+        for i, rec in zip(todo, records):
+            label, case, _ = cases[i]
+            if rec.state in ("interrupted", "not_run"):
+                raise StageIncomplete("closed-loop runs stopped")
+            rows[i] = closed_loop_row(label, case, specs[i], rec.result, rec.folder, study.out, rec.state, rec.error)
+        check_stop()
+        return {"speeds_kmh": dict(speeds), "seed": seed, "rows": rows}
+
+    return study.graph.stage("closed-loop", {"specs": specs, "cases": [c[:2] for c in cases], **key_extras(s)}, fn,
+                             deps=deps)
