@@ -861,7 +861,7 @@ def _():
     d = fresh("save-into-user")
     user_folder(d)
     code = f"""
-from lmpcc.experiments.train import MismatchModel
+from lmpcc.learn import MismatchModel
 m = MismatchModel.load("{ROOT / 'gp_a'}")
 m.save("{d}")
 """

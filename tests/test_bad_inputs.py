@@ -114,14 +114,15 @@ def test_sweep_refuses_bad_options_before_any_run(tmp_path, capsys, extra, messa
 
 
 def test_big_grids_run_with_yes(monkeypatch):
-    from lmpcc.experiments import sweep
+    from lmpcc.simulation import SimulationSpec
+    from lmpcc.study import sweep
 
     monkeypatch.setattr(sweep, "MAX_RUNS_WITHOUT_YES", 2)
     with pytest.raises(ValueError, match="pass --yes"):
-        sweep.run_sweep(["dlc"], ["pursuit"], [40, 50, 60], jobs=1, progress=False)
-    from lmpcc.experiments.cache import TaskOutput
+        sweep.run_sweep(SimulationSpec(controller="pursuit"), [40, 50, 60], jobs=1, progress=False)
+    from lmpcc.study.cache import TaskOutput
 
-    out = sweep.run_sweep(["dlc"], ["pursuit"], [40, 50, 60], jobs=1, progress=False, yes=True,
+    out = sweep.run_sweep(SimulationSpec(controller="pursuit"), [40, 50, 60], jobs=1, progress=False, yes=True,
                           task=lambda s: TaskOutput({"speed_kmh": s.speed_kmh, "passed": True, "status": "completed"}))
     assert out["runs_done"] == 3
 
@@ -320,7 +321,7 @@ MODEL_BAD = [
 
 @pytest.mark.parametrize("edit, message", MODEL_BAD, ids=[e.__name__ for e, _ in MODEL_BAD])
 def test_model_json_is_checked_against_its_schema(tmp_path, model_dir, logs, capsys, edit, message):
-    from lmpcc.experiments.train import MismatchModel
+    from lmpcc.learn import MismatchModel
     from lmpcc.models.persistence import ModelFileError
 
     d = tmp_path / "model"
@@ -336,7 +337,7 @@ def test_model_json_is_checked_against_its_schema(tmp_path, model_dir, logs, cap
 def test_non_finite_hyperparameters_in_the_model_file_are_refused(tmp_path, model_dir):
     import torch
 
-    from lmpcc.experiments.train import MismatchModel
+    from lmpcc.learn import MismatchModel
     from lmpcc.models.persistence import ModelFileError
     from lmpcc.models.persistence import load as load_model
     from lmpcc.models.persistence import save as save_model
@@ -352,7 +353,7 @@ def test_non_finite_hyperparameters_in_the_model_file_are_refused(tmp_path, mode
 
 
 def test_invalid_model_json_text_is_a_model_file_error(tmp_path, model_dir):
-    from lmpcc.experiments.train import MismatchModel
+    from lmpcc.learn import MismatchModel
     from lmpcc.models.persistence import ModelFileError
 
     d = tmp_path / "model"
@@ -380,7 +381,7 @@ def test_retraining_replaces_the_model_folder_as_a_whole(tmp_path, logs):
 
 @pytest.mark.parametrize("mask", [0o022, 0o027])
 def test_output_files_follow_the_umask(tmp_path, mask):
-    from lmpcc.experiments.simulate import SimulationSpec, simulate
+    from lmpcc.simulation import SimulationSpec, simulate
 
     old = os.umask(mask)
     try:

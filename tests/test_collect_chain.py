@@ -60,7 +60,7 @@ def test_collect_rerun_reuses_the_runs(data, capsys):
 
 
 def test_injected_bearing_outliers_are_reproducible_and_at_the_rate(data):
-    from lmpcc.experiments.outlier_study import inject_bearing_outliers
+    from lmpcc.study.outlier_study import inject_bearing_outliers
 
     dlc = next(r for r in json.loads((data / "summary.json").read_text())["runs"] if r["scenario"] == "dlc")
     log = read_log(data / dlc["folder"] / "log.parquet")

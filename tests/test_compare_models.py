@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from lmpcc.cli import main
-from lmpcc.experiments.compare_models import CompareSettings, compare_models, step_response_metrics
+from lmpcc.study.compare_models import CompareSettings, compare_models, step_response_metrics
 from lmpcc.scenarios import StepSteer
 
 V60 = 60 / 3.6

@@ -17,7 +17,9 @@ import pytest
 
 pytest.importorskip("distributed")
 
-SWEEP = dict(scenarios=["dlc"], controllers=["pursuit"], speeds=[40, 80, 120], seed=[0, 1], t_max=4.0)
+from lmpcc.simulation import SimulationSpec  # noqa: E402
+
+SWEEP = dict(base=SimulationSpec(controller="pursuit", t_max=4.0), speeds=[40, 80, 120], seeds=[0, 1])
 
 
 def _free_port() -> int:
@@ -81,7 +83,7 @@ def _runs(summary: dict) -> list[tuple]:
 
 
 def test_dask_cluster_sweep_matches_embedded_and_survives_a_lost_worker(tmp_path, dask_cluster):
-    from lmpcc.experiments.sweep import format_table, run_sweep
+    from lmpcc.study.sweep import format_table, run_sweep
 
     address, workers = dask_cluster
     embedded = run_sweep(**SWEEP, jobs=2, out=tmp_path / "embedded", progress=False)
@@ -116,8 +118,8 @@ def test_dask_cluster_sweep_matches_embedded_and_survives_a_lost_worker(tmp_path
 
 
 def test_unreachable_scheduler_is_a_named_error():
-    from lmpcc.experiments.runner import Runner, SchedulerError
-    from lmpcc.experiments.simulate import SimulationSpec, simulate_task
+    from lmpcc.study.runner import Runner, SchedulerError
+    from lmpcc.simulation import SimulationSpec, simulate_task
 
     address = f"tcp://127.0.0.1:{_free_port()}"
     with pytest.raises(SchedulerError, match="cannot connect") as err:
@@ -129,8 +131,8 @@ def test_unreachable_scheduler_is_a_named_error():
 def test_a_cluster_without_workers_is_refused_before_any_run(tmp_path):
     """Used to wait 120 s, fail the runs as 'error' and report complete: true with the first speed as the first
     failure: a run that never ran. Now a named error after the wait for a first worker, and no run."""
-    from lmpcc.experiments.runner import Runner, SchedulerError
-    from lmpcc.experiments.simulate import SimulationSpec, simulate_task
+    from lmpcc.study.runner import Runner, SchedulerError
+    from lmpcc.simulation import SimulationSpec, simulate_task
 
     port = _free_port()
     log = open(tmp_path / "dask.log", "w")

@@ -134,7 +134,7 @@ SI_MAP = {s: s for s in SIGNALS}
 def simulated(tmp_path_factory):
     """Two simulated logs in SI: the nominal model's (100 Hz, a steering sweep and a brake pulse) and a
     closed-loop run of the pursuit controller on the double-track plant through the DLC (20 Hz)."""
-    from lmpcc.experiments.simulate import SimulationSpec, simulate
+    from lmpcc.simulation import SimulationSpec, simulate
 
     run = tmp_path_factory.mktemp("run")
     simulate(SimulationSpec(controller="pursuit", speed_kmh=60, t_max=9.5), run, progress=False, figure=False)

@@ -87,7 +87,7 @@ class _StopAt:
 
 def test_closed_loop_stops_at_the_next_step_and_keeps_the_log():
     from lmpcc.control.closed_loop import STATUSES, run
-    from lmpcc.experiments.simulate import make_controller, make_plant
+    from lmpcc.simulation import make_controller, make_plant
     from lmpcc.scenarios import get_scenario
 
     plant = make_plant("highfidelity")

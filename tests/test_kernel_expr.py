@@ -12,7 +12,7 @@ from test_targets import known_mismatch, synthetic_log
 from lmpcc.cli import main
 from lmpcc.data.features import DEFAULT_FEATURES, features
 from lmpcc.data.log import write_log
-from lmpcc.experiments.train import MismatchModel, TrainSpec
+from lmpcc.learn import MismatchModel, TrainSpec
 from lmpcc.models import kernel_spec
 from lmpcc.models.kernel_expr import build, parse
 

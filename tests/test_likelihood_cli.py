@@ -11,7 +11,7 @@ from test_targets import PARAMS, known_mismatch, synthetic_log
 from lmpcc.cli import main
 from lmpcc.data.dataset import MismatchDataset
 from lmpcc.data.log import write_log
-from lmpcc.experiments.train import MismatchModel, TrainSpec
+from lmpcc.learn import MismatchModel, TrainSpec
 from lmpcc.models import ContaminatedGaussianLikelihood, LaplaceGP, LogisticLikelihood
 from lmpcc.models.persistence import ModelFileError
 
@@ -83,7 +83,7 @@ def test_likelihood_and_model_combinations_are_checked(logs, tmp_path, capsys):
 
 
 def test_outlier_study_compares_the_likelihood_families(logs, tmp_path, capsys):
-    from lmpcc.experiments.outlier_study import study_variants
+    from lmpcc.study.outlier_study import study_variants
 
     assert [v["label"] for v in study_variants(["gp", "stp"], ["student-t", "logistic"])] == ["gp", "stp", "logistic"]
     with pytest.raises(ValueError, match="likelihood = 'cauchy' is invalid"):

@@ -247,7 +247,7 @@ def test_compatibility_check_names_the_field_and_both_values():
 
 def test_bad_selections_are_refused_with_the_alternatives():
     from lmpcc.experiments.learned_mpcc import LMPCCOptions
-    from lmpcc.experiments.simulate import SimulationSpec
+    from lmpcc.simulation import SimulationSpec
 
     with pytest.raises(ValueError, match="needs a model directory"):
         SimulationSpec(controller="lmpcc")
@@ -318,7 +318,7 @@ def test_lmpcc_drives_the_dlc_ca_with_a_model_from_baseline_logs(tmp_path):
     (fast path); the run completes, the summary records the model's digest and the controller log holds
     the learned means, sigma^2 along the horizon and the cost terms."""
     from lmpcc.control.diagnostics import read_controller_log
-    from lmpcc.experiments.simulate import SimulationSpec, simulate
+    from lmpcc.simulation import SimulationSpec, simulate
 
     for scen, v in (("dlc", 55.0), ("dlc-ca", 55.0)):
         simulate(SimulationSpec(scenario=scen, speed_kmh=v, solver="rti"), tmp_path / "runs" / f"{scen}{v:g}",

@@ -472,7 +472,7 @@ def test_the_fast_path_sizes_the_edge_slots_to_what_the_road_fills(scenario, nee
     """Along the whole course no more than ``needed`` slots are ever filled (so the slots the fast path drops
     are constant rows), and the fast path's NLP has that many."""
     from lmpcc.control import costs
-    from lmpcc.experiments.simulate import fast_path_edge_slots, make_plant
+    from lmpcc.simulation import fast_path_edge_slots, make_plant
     from lmpcc.scenarios import get_scenario
 
     plant = make_plant("highfidelity", seed=0)

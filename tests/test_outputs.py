@@ -133,8 +133,8 @@ def test_a_model_folder_is_not_a_simulate_out(tmp_path, models, capsys):
     assert "it is not a run folder" in err and "lmpcc train's" in err
     assert _snapshot(d) == before
     # the library call refuses it as well, and a cache folder (spec.json, result.json) is no run folder either
-    from lmpcc.experiments.output import ForeignFilesError
-    from lmpcc.experiments.simulate import SimulationSpec, simulate
+    from lmpcc.output_folder import ForeignFilesError
+    from lmpcc.simulation import SimulationSpec, simulate
 
     with pytest.raises(ForeignFilesError):
         simulate(SimulationSpec(controller="pursuit", speed_kmh=40, t_max=0.2), d, progress=False)
@@ -147,8 +147,8 @@ def test_the_current_folder_is_never_replaced(tmp_path, monkeypatch, capsys):
 
 
 def test_the_run_cache_keeps_a_folder_it_did_not_write(tmp_path):
-    from lmpcc.experiments.cache import RunCache, TaskOutput
-    from lmpcc.experiments.simulate import SimulationSpec
+    from lmpcc.study.cache import RunCache, TaskOutput
+    from lmpcc.simulation import SimulationSpec
 
     cache = RunCache(tmp_path)
     spec = SimulationSpec(controller="pursuit")
@@ -188,7 +188,7 @@ EDITS = [
 @pytest.mark.parametrize("edit, message", EDITS, ids=["model", "kernel", "mass", "features", "target_options",
                                                       "rows", "digests"])
 def test_an_edited_model_json_is_refused_naming_the_key(tmp_path, models, logs, capsys, edit, message):
-    from lmpcc.experiments.train import MismatchModel
+    from lmpcc.learn import MismatchModel
     from lmpcc.models.persistence import ModelFileError
 
     d = _edited(models, tmp_path, edit)
@@ -202,7 +202,7 @@ def test_an_edited_model_json_is_refused_naming_the_key(tmp_path, models, logs, 
 
 @pytest.mark.parametrize("name", ["model.pt", "train.parquet", "dr.posterior.json"])
 def test_another_models_file_is_refused_naming_it(tmp_path, models, name):
-    from lmpcc.experiments.train import MismatchModel
+    from lmpcc.learn import MismatchModel
     from lmpcc.models.persistence import ModelFileError
 
     d = tmp_path / "model"
@@ -232,7 +232,7 @@ def _folder(p: Path) -> None:
                          ids=["fifo", "dev-zero", "folder"])
 def test_a_model_file_that_is_not_a_regular_file_says_what_it_is(tmp_path, models, capsys, name, make, kind):
     """A FIFO or a link to /dev/zero read "does not exist" (model.pt) or blocked for ever (model.json)."""
-    from lmpcc.experiments.train import MismatchModel
+    from lmpcc.learn import MismatchModel
     from lmpcc.models.persistence import ModelFileError
 
     d = tmp_path / "model"
@@ -269,7 +269,7 @@ def test_a_pickle_of_other_objects_is_one_line(tmp_path, models, logs, capsys):
 
 
 def test_a_version_1_model_folder_still_loads_with_the_checks_model_pt_allows(tmp_path, models):
-    from lmpcc.experiments.train import MismatchModel
+    from lmpcc.learn import MismatchModel
     from lmpcc.models.persistence import ModelFileError
 
     def v1(m):
@@ -321,8 +321,8 @@ class _Server:
 def test_a_port_that_is_not_dask_is_a_named_error_in_bounded_time(reply, message):
     """Used to hang > 300 s (silent), or to end in a traceback (a peer answering garbage: a 3 EiB allocation)."""
     pytest.importorskip("distributed")
-    from lmpcc.experiments.runner import Runner, SchedulerError
-    from lmpcc.experiments.simulate import SimulationSpec, simulate_task
+    from lmpcc.study.runner import Runner, SchedulerError
+    from lmpcc.simulation import SimulationSpec, simulate_task
 
     server = _Server(reply)
     try:
@@ -379,7 +379,7 @@ def no_worker_scheduler():
 def test_a_scheduler_without_workers_is_refused_not_reported_complete(tmp_path, monkeypatch, capsys,
                                                                         no_worker_scheduler):
     """Used to end in complete: true with the first speed as the first failure: a run that never ran."""
-    from lmpcc.experiments.runner import Runner
+    from lmpcc.study.runner import Runner
 
     monkeypatch.setitem(Runner.__init__.__kwdefaults__, "worker_timeout", 1.0)
     out = tmp_path / "s"
@@ -415,9 +415,10 @@ class _LostCluster:
 
 
 def test_runs_of_a_cluster_that_lost_its_workers_are_not_run_not_failed(tmp_path):
-    from lmpcc.experiments.cache import TaskOutput
-    from lmpcc.experiments.runner import Runner
-    from lmpcc.experiments.sweep import run_sweep
+    from lmpcc.simulation import SimulationSpec
+    from lmpcc.study.cache import TaskOutput
+    from lmpcc.study.runner import Runner
+    from lmpcc.study.sweep import run_sweep
 
     runner_init = Runner.__init__
 
@@ -428,7 +429,7 @@ def test_runs_of_a_cluster_that_lost_its_workers_are_not_run_not_failed(tmp_path
     import unittest.mock
 
     with unittest.mock.patch.object(Runner, "__init__", init):
-        summary = run_sweep(["dlc"], ["pursuit"], [40, 50], bisect=True, scheduler="tcp://127.0.0.1:1",
+        summary = run_sweep(SimulationSpec(controller="pursuit"), [40, 50], bisect=True, scheduler="tcp://127.0.0.1:1",
                             out=tmp_path, progress=False, task=lambda s: TaskOutput({}))
     assert summary["complete"] is False and summary["interrupted"] is None
     assert "every Dask worker" in summary["stopped"]
@@ -439,7 +440,7 @@ def test_runs_of_a_cluster_that_lost_its_workers_are_not_run_not_failed(tmp_path
 # ---- D. shared output folders ---------------------------------------------------------------------------
 @pytest.mark.parametrize("command", ["simulate", "train", "sweep", "evaluate-models"])
 def test_a_folder_another_process_writes_is_refused_naming_it(tmp_path, logs, models, capsys, command):
-    from lmpcc.experiments.output import OutputFolder
+    from lmpcc.output_folder import OutputFolder
 
     out = tmp_path / "busy"
     other = "sweep" if command == "sweep" else command
@@ -467,7 +468,7 @@ def test_two_concurrent_simulate_runs_into_one_folder(tmp_path):
 
 def test_a_rerun_leaves_only_the_new_runs_files(tmp_path):
     """A pursuit run into an MPCC run's folder used to leave the MPCC's controller.arrow beside it."""
-    from lmpcc.experiments.simulate import SimulationSpec, simulate
+    from lmpcc.simulation import SimulationSpec, simulate
 
     out = tmp_path / "run"
     simulate(SimulationSpec(controller="pursuit", speed_kmh=40, t_max=0.3), out, progress=False, figure=False)
@@ -565,16 +566,16 @@ def test_evaluate_models_refuses_logs_of_another_vehicle(tmp_path, models, logs,
 
 
 def _stand_in(spec):
-    from lmpcc.experiments.cache import TaskOutput
+    from lmpcc.study.cache import TaskOutput
 
     return TaskOutput({"status": "completed", "passed": True, "reason": "", "state_estimate": None,
                        "metrics": {"n_steps": 1}, "time_budget_ms": spec.time_budget_ms})
 
 
 def test_collect_passes_the_time_budget_to_its_runs(tmp_path, monkeypatch):
-    from lmpcc.experiments import simulate
+    from lmpcc.simulation import runs
 
-    monkeypatch.setattr(simulate, "simulate_task", _stand_in)
+    monkeypatch.setattr(runs, "simulate_task", _stand_in)
     assert main(["collect", "--runs", "dlc:40", "--solver", "rti", "--time-budget", "30", "--jobs", "1",
                  "--no-progress", "--out", str(tmp_path)]) == 0
     (result,) = tmp_path.glob("*/result.json")
@@ -588,9 +589,9 @@ def _stop_at_once(spec):
 
 def test_an_interrupted_collect_does_not_claim_its_runs(tmp_path, monkeypatch, capsys):
     """Used to print "wrote ... (3 runs)" when none had completed."""
-    from lmpcc.experiments import simulate
+    from lmpcc.simulation import runs
 
-    monkeypatch.setattr(simulate, "simulate_task", _stop_at_once)
+    monkeypatch.setattr(runs, "simulate_task", _stop_at_once)
     assert main(["collect", "--runs", "dlc:40", "dlc:45", "dlc:50", "--jobs", "1", "--no-progress", "--out",
                  str(tmp_path)]) == 130
     out = capsys.readouterr()

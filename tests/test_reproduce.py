@@ -14,8 +14,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from lmpcc.experiments import figures, report
-from lmpcc.experiments.reproduce import (
+from lmpcc.study import figures, report
+from lmpcc.study.settings import (
     BOUND,
     CONTROLLERS,
     QUICK,
@@ -25,7 +25,7 @@ from lmpcc.experiments.reproduce import (
     lmpcc_available,
     sim_spec,
 )
-from lmpcc.experiments.stages import StageGraph, StageIncomplete
+from lmpcc.study.stages import StageGraph, StageIncomplete
 
 
 # ---- stage graph ------------------------------------------------------------------------------------
@@ -104,7 +104,7 @@ def test_settings_refuse_bad_values_naming_the_field():
 def test_command_line_overrides_the_sweep_grid():
     import argparse
 
-    from lmpcc.experiments.reproduce import register, settings_from_args
+    from lmpcc.commands.reproduce import register, settings_from_args
 
     parser = argparse.ArgumentParser()
     register(parser.add_subparsers())

@@ -10,9 +10,9 @@ import time
 
 import pytest
 
-from lmpcc.experiments.cache import RunCache, TaskOutput, spec_key
-from lmpcc.experiments.runner import Runner
-from lmpcc.experiments.simulate import SimulationSpec
+from lmpcc.study.cache import RunCache, TaskOutput, spec_key
+from lmpcc.study.runner import Runner
+from lmpcc.simulation import SimulationSpec
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,7 +49,7 @@ def test_fields_added_later_keep_the_old_keys_until_set():
     import hashlib
     import json
 
-    from lmpcc.experiments.cache import CACHE_VERSION, _type_name, canonical
+    from lmpcc.study.cache import CACHE_VERSION, _type_name, canonical
 
     a = SimulationSpec(speed_kmh=60)
     fields = {k: v for k, v in canonical(a).items()}
@@ -60,7 +60,7 @@ def test_fields_added_later_keep_the_old_keys_until_set():
     assert spec_key(dataclasses.replace(a, max_failures=40)) != old
     with pytest.raises(ValueError, match="max_failures = 0 is invalid"):
         SimulationSpec(max_failures=0)
-    from lmpcc.experiments.simulate import make_controller, make_plant
+    from lmpcc.simulation import make_controller, make_plant
 
     ctrl = make_controller("mpcc", make_plant("highfidelity"), max_failures=40)
     assert ctrl.params.solver.max_consecutive_failures == 40
@@ -121,22 +121,23 @@ def test_runner_refuses_bad_jobs():
 
 
 def test_rerun_of_a_finished_three_seed_sweep_takes_under_5_percent(tmp_path):
-    from lmpcc.experiments.sweep import format_table, run_sweep
+    from lmpcc.study.sweep import format_table, run_sweep
 
-    kw = dict(seed=[0, 1, 2], t_max=2.0, jobs=1, out=tmp_path, progress=False, bisect=True, resolution=10.0)
+    base = SimulationSpec(controller="pursuit", t_max=2.0)
+    kw = dict(seeds=[0, 1, 2], jobs=1, out=tmp_path, progress=False, bisect=True, resolution=10.0)
     t0 = time.perf_counter()
-    first = run_sweep(["dlc"], ["pursuit"], [30, 50], **kw)
+    first = run_sweep(base, [30, 50], **kw)
     t_first = time.perf_counter() - t0
     notes: list[str] = []
     t0 = time.perf_counter()
-    second = run_sweep(["dlc"], ["pursuit"], [30, 50], log=notes.append, **kw)
+    second = run_sweep(base, [30, 50], log=notes.append, **kw)
     t_second = time.perf_counter() - t0
     assert first["runs_done"] == 6 and second["runs_done"] == 0 and second["runs_cached"] == 6
     assert format_table(first) == format_table(second)
     print(f"rerun wall time {t_second:.3f} s / first {t_first:.2f} s = {t_second / t_first:.4f}")
     assert t_second < 0.05 * t_first, (t_first, t_second)
     assert any("6 of 6 run(s) already complete" in n for n in notes)
-    forced = run_sweep(["dlc"], ["pursuit"], [30], **{**kw, "seed": 0}, force=True)
+    forced = run_sweep(base, [30], **{**kw, "seeds": 0}, force=True)
     assert forced["runs_done"] == 1
 
 
@@ -157,17 +158,17 @@ def limit_62_task(spec: SimulationSpec) -> TaskOutput:
 
 def test_interrupted_bisection_resumes_from_the_runs_it_has(tmp_path):
     from lmpcc import interrupt
-    from lmpcc.experiments.sweep import run_sweep
+    from lmpcc.study.sweep import run_sweep
 
     SWEEP_CALLS.clear()
     kw = dict(bisect=True, resolution=1.0, jobs=1, out=tmp_path, progress=False, task=limit_62_task)
     with interrupt.stop_on_signals():
-        part = run_sweep(["dlc"], ["mpcc"], [50, 60, 70, 80], **kw)
+        part = run_sweep(SimulationSpec(), [50, 60, 70, 80], **kw)
     assert part["complete"] is False and part["runs_done"] == 2  # the third run was stopped: not kept
     assert [m["speed_kmh"] for m in part["runs_incomplete"]] == [70, 80]
     assert json.loads((tmp_path / "summary.json").read_text())["complete"] is False
     with interrupt.stop_on_signals():
-        full = run_sweep(["dlc"], ["mpcc"], [50, 60, 70, 80], **kw)
+        full = run_sweep(SimulationSpec(), [50, 60, 70, 80], **kw)
     assert full["complete"] is True and full["results"][0]["limit_kmh"] == 62
     assert full["runs_cached"] == 2
     # every speed ran once, apart from the one that was stopped mid-run (70 km/h)
@@ -179,7 +180,7 @@ class WithModel:
     model: str
 
     def cache_inputs(self):
-        from lmpcc.experiments.cache import content_digest
+        from lmpcc.study.cache import content_digest
 
         return {"model": content_digest(self.model)}
 

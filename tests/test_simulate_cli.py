@@ -8,7 +8,7 @@ import pytest
 
 from lmpcc.cli import main
 from lmpcc.data.log import read_log
-from lmpcc.experiments.sweep import limit_speed, parse_speeds
+from lmpcc.study.sweep import limit_speed, parse_speeds
 
 
 def test_simulate_short_pursuit_run_writes_log_summary_and_figure(tmp_path, capsys):
@@ -59,7 +59,7 @@ def test_simulate_refuses_bad_input(tmp_path, capsys):
         == 2
     )
     assert "mu = 0.8 is invalid for plant 'commonroad'" in capsys.readouterr().err
-    from lmpcc.experiments.simulate import SimulationSpec
+    from lmpcc.simulation import SimulationSpec
 
     with pytest.raises(ValueError, match="SimulationSpec.solver = 'fast' is invalid"):
         SimulationSpec(solver="fast")
@@ -114,7 +114,7 @@ def test_sweep_bisects_the_pursuit_limit(tmp_path, capsys):
 
 
 def test_detection_range_only_for_the_obstacle_course():
-    from lmpcc.experiments.simulate import SimulationSpec
+    from lmpcc.simulation import SimulationSpec
 
     assert SimulationSpec(scenario="dlc-ca", detection_range=25.0).detection_range == 25.0
     with pytest.raises(ValueError, match=r"detection_range = 25\.0 is invalid for scenario 'dlc'"):
@@ -122,8 +122,9 @@ def test_detection_range_only_for_the_obstacle_course():
 
 
 def test_sweep_over_seeds_reports_the_limit_per_seed_and_its_spread(tmp_path):
-    from lmpcc.experiments.cache import TaskOutput
-    from lmpcc.experiments.sweep import format_table, parse_seeds, run_sweep
+    from lmpcc.simulation import SimulationSpec
+    from lmpcc.study.cache import TaskOutput
+    from lmpcc.study.sweep import format_table, parse_seeds, run_sweep
 
     assert parse_seeds("2,0,2") == [0, 2] and parse_seeds("0:3") == [0, 1, 2, 3]
     with pytest.raises(ValueError, match="--seeds"):
@@ -135,7 +136,7 @@ def test_sweep_over_seeds_reports_the_limit_per_seed_and_its_spread(tmp_path):
         return TaskOutput({"speed_kmh": spec.speed_kmh, "passed": ok, "status": "completed",
                            "x_first": None if ok else 130.0})
 
-    summary = run_sweep(["dlc"], ["mpcc"], [55, 60, 65, 70], bisect=True, resolution=1.0, jobs=1, seed=[0, 1, 2],
+    summary = run_sweep(SimulationSpec(), [55, 60, 65, 70], bisect=True, resolution=1.0, jobs=1, seeds=[0, 1, 2],
                         out=tmp_path, progress=False, task=fake)
     by_seed = {r["seed"]: r["limit_kmh"] for r in summary["results"]}
     assert by_seed == limits
@@ -150,8 +151,8 @@ def test_sweep_over_seeds_reports_the_limit_per_seed_and_its_spread(tmp_path):
 
 def test_a_time_budget_is_for_the_fast_path_and_keys_only_when_set(tmp_path, capsys):
     """--time-budget: rti only (a named error otherwise); a run without it keeps its cache key."""
-    from lmpcc.experiments.cache import spec_key
-    from lmpcc.experiments.simulate import SimulationSpec
+    from lmpcc.study.cache import spec_key
+    from lmpcc.simulation import SimulationSpec
 
     assert main(["simulate", "--speed", "50", "--solver", "ipopt", "--time-budget", "40", "--out", str(tmp_path)]) == 2
     assert "time_budget_ms = 40.0 is invalid with solver = 'ipopt'" in capsys.readouterr().err

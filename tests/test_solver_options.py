@@ -9,8 +9,8 @@ from lmpcc.control.closed_loop import run
 from lmpcc.control.codegen import CodegenError, compile_function
 from lmpcc.control.controller import MPCCController
 from lmpcc.control.params import MPCCParams, SolverParams
-from lmpcc.experiments.cache import spec_key
-from lmpcc.experiments.simulate import SimulationSpec, make_plant
+from lmpcc.study.cache import spec_key
+from lmpcc.simulation import SimulationSpec, make_plant
 from lmpcc.scenarios import get_scenario
 from lmpcc.vehicle.single_track import SingleTrack
 

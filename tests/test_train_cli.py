@@ -14,8 +14,8 @@ from lmpcc.data.dataset import MismatchDataset
 from lmpcc.data.features import features
 from lmpcc.data.log import write_log
 from lmpcc.data.targets import TargetOptions
-from lmpcc.experiments.evaluate_models import evaluate
-from lmpcc.experiments.train import MismatchModel, TrainSpec, train
+from lmpcc.learn import evaluate
+from lmpcc.learn import MismatchModel, TrainSpec, train
 from lmpcc.models import IndependentMultiOutput, LaplaceGP
 from lmpcc.models.persistence import load as load_model
 from lmpcc.models.posterior import Posterior
@@ -205,7 +205,7 @@ def test_paper_protocol_on_closed_loop_logs_of_the_high_fidelity_plant(tmp_path)
     plant's true mismatch at the state estimate. With the realistic sensors the measured targets are mostly
     sensor noise (their RMSE falls by 3 %), so they cannot show the gain; the truth does (measured: front
     -23.6 %, rear +3.8 %, the pursuit driver's logs exciting the rear axle little)."""
-    from lmpcc.experiments.simulate import SimulationSpec, simulate
+    from lmpcc.simulation import SimulationSpec, simulate
 
     for i, (scen, v) in enumerate([("dlc", 55.0), ("dlc", 80.0), ("dlc-ca", 55.0), ("dlc", 60.0), ("dlc-ca", 60.0)]):
         simulate(SimulationSpec(scenario=scen, speed_kmh=v, controller="pursuit", seed=i),

@@ -12,9 +12,9 @@ from test_targets import known_mismatch, synthetic_log
 from lmpcc.cli import main
 from lmpcc.config import to_dict
 from lmpcc.data.log import read_log_metadata, write_log
-from lmpcc.experiments.cache import spec_key
-from lmpcc.experiments.reproduce import StudySettings
-from lmpcc.experiments.simulate import SimulationSpec, make_plant
+from lmpcc.study.cache import spec_key
+from lmpcc.study.settings import StudySettings
+from lmpcc.simulation import SimulationSpec, make_plant
 from lmpcc.sim import SensorParams
 from lmpcc.sim.plant import ActuatorCommand, PlantInitialState
 from lmpcc.sim.vehicles import VEHICLES, commonroad_id, resolve_vehicle, vehicle_label, vehicle_preset
@@ -124,7 +124,7 @@ def test_logs_record_the_car_and_training_takes_it_from_them(tmp_path, capsys):
 
 
 def test_a_run_records_its_car(tmp_path):
-    from lmpcc.experiments.simulate import simulate
+    from lmpcc.simulation import simulate
 
     spec = SimulationSpec(scenario="dlc", speed_kmh=40.0, controller="pursuit", vehicle="bmw320i", t_max=2.0)
     summary = simulate(spec, tmp_path / "run", progress=False, figure=False)
