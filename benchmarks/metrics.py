@@ -58,7 +58,7 @@ import numpy as np
 import lmpcc.control.metrics as metrics_module
 from lmpcc.control.closed_loop import run as closed_loop
 from lmpcc.estimation import StateEstimator
-from lmpcc.experiments.simulate import SimulationSpec, fast_path_edge_slots, make_controller, make_plant
+from lmpcc.simulation import SimulationSpec, fast_path_edge_slots, make_controller, make_plant
 from lmpcc.io import write_json
 from lmpcc.scenarios import get_scenario
 from lmpcc.scenarios.geometry import polygon_distance

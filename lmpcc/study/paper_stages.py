@@ -139,7 +139,7 @@ def train_stage(study: Study, kind: str, collected: StageResult) -> StageResult:
                 raise ValueError("no training log was collected")
             # the nominal vehicle the study's controllers are given (commonroad: its BMW 320i)
             params, options = make_plant(s.plant, vehicle=s.vehicle).params, TargetOptions()
-            ds = MismatchDataset.from_logs_of(paths, params, FeatureSpec(), options).select_runs(PAPER_TRAIN_RUNS)
+            ds = MismatchDataset.from_logs(paths, params, FeatureSpec(), options).select_runs(PAPER_TRAIN_RUNS)
             model = train(ds, spec, params, options, log=study.log)
         except (ValueError, RuntimeError) as exc:  # a failed fit is a row of the study, not a crash
             return {"failed": True, "error": f"{type(exc).__name__}: {exc}", "model": None, "records": {}}
@@ -236,8 +236,8 @@ def evaluate_stage(study: Study, kind: str, trained: StageResult, collected: Sta
             return {"failed": True, "error": "no test log was collected", "metrics": {}, "predictions": None}
         args = (model.params, model.feature_spec, model.target_options)
         try:
-            ds = MismatchDataset.from_logs_of(paths, *args).select_runs(PAPER_TEST_RUNS)
-            truth = MismatchDataset.from_logs_of(paths, *args, signals="true").select_runs(PAPER_TEST_RUNS)
+            ds = MismatchDataset.from_logs(paths, *args).select_runs(PAPER_TEST_RUNS)
+            truth = MismatchDataset.from_logs(paths, *args, signals="true").select_runs(PAPER_TEST_RUNS)
             metrics = evaluate(model, ds, truth)
         except (ValueError, RuntimeError, OSError) as exc:  # e.g. a log refused on reading: a row, not a crash
             return {"failed": True, "error": f"{type(exc).__name__}: {exc}", "metrics": {}, "predictions": None}
