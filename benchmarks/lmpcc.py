@@ -79,8 +79,8 @@ def run_config(name: str, model: str | None, export: str, solver: str, args: arg
                codegen: bool = False, rti_sqp: str = "stage", budget_ms: float | None = None) -> dict[str, Any]:
     """One closed-loop DLC-CA run of a configuration; the measured numbers."""
     from lmpcc.control.closed_loop import run
-    from lmpcc.simulation import fast_path_edge_slots, make_controller, make_plant
     from lmpcc.scenarios import get_scenario
+    from lmpcc.simulation import fast_path_edge_slots, make_controller, make_plant
 
     plant = make_plant("highfidelity", seed=args.seed)
     extra = {} if args.detection_range is None else {"detection_range": args.detection_range}

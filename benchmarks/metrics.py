@@ -58,11 +58,11 @@ import numpy as np
 import lmpcc.control.metrics as metrics_module
 from lmpcc.control.closed_loop import run as closed_loop
 from lmpcc.estimation import StateEstimator
-from lmpcc.simulation import SimulationSpec, fast_path_edge_slots, make_controller, make_plant
 from lmpcc.io import write_json
 from lmpcc.scenarios import get_scenario
 from lmpcc.scenarios.geometry import polygon_distance
 from lmpcc.scenarios.track_check import footprint_corners
+from lmpcc.simulation import SimulationSpec, fast_path_edge_slots, make_controller, make_plant
 
 ROOT = Path(__file__).resolve().parent.parent
 

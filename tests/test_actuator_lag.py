@@ -10,9 +10,9 @@ import pytest
 from lmpcc.control.closed_loop import run
 from lmpcc.control.controller import MPCCController, lag_compensated_command
 from lmpcc.control.params import MPCCParams
-from lmpcc.simulation import make_controller, make_plant
-from lmpcc.sim import actuator_lags
 from lmpcc.scenarios import get_scenario
+from lmpcc.sim import actuator_lags
+from lmpcc.simulation import make_controller, make_plant
 from lmpcc.vehicle.single_track import SingleTrack
 
 

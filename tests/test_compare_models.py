@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from lmpcc.cli import main
-from lmpcc.study.compare_models import CompareSettings, compare_models, step_response_metrics
 from lmpcc.scenarios import StepSteer
+from lmpcc.study.compare_models import CompareSettings, compare_models, step_response_metrics
 
 V60 = 60 / 3.6
 

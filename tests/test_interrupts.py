@@ -87,8 +87,8 @@ class _StopAt:
 
 def test_closed_loop_stops_at_the_next_step_and_keeps_the_log():
     from lmpcc.control.closed_loop import STATUSES, run
-    from lmpcc.simulation import make_controller, make_plant
     from lmpcc.scenarios import get_scenario
+    from lmpcc.simulation import make_controller, make_plant
 
     plant = make_plant("highfidelity")
     scenario = get_scenario("dlc", 30 / 3.6, plant.params)

@@ -472,8 +472,8 @@ def test_the_fast_path_sizes_the_edge_slots_to_what_the_road_fills(scenario, nee
     """Along the whole course no more than ``needed`` slots are ever filled (so the slots the fast path drops
     are constant rows), and the fast path's NLP has that many."""
     from lmpcc.control import costs
-    from lmpcc.simulation import fast_path_edge_slots, make_plant
     from lmpcc.scenarios import get_scenario
+    from lmpcc.simulation import fast_path_edge_slots, make_plant
 
     plant = make_plant("highfidelity", seed=0)
     sc = get_scenario(scenario, 60 / 3.6, plant.params)

@@ -147,8 +147,8 @@ def test_the_current_folder_is_never_replaced(tmp_path, monkeypatch, capsys):
 
 
 def test_the_run_cache_keeps_a_folder_it_did_not_write(tmp_path):
-    from lmpcc.study.cache import RunCache, TaskOutput
     from lmpcc.simulation import SimulationSpec
+    from lmpcc.study.cache import RunCache, TaskOutput
 
     cache = RunCache(tmp_path)
     spec = SimulationSpec(controller="pursuit")
@@ -321,8 +321,8 @@ class _Server:
 def test_a_port_that_is_not_dask_is_a_named_error_in_bounded_time(reply, message):
     """Used to hang > 300 s (silent), or to end in a traceback (a peer answering garbage: a 3 EiB allocation)."""
     pytest.importorskip("distributed")
-    from lmpcc.study.runner import Runner, SchedulerError
     from lmpcc.simulation import SimulationSpec, simulate_task
+    from lmpcc.study.runner import Runner, SchedulerError
 
     server = _Server(reply)
     try:

@@ -10,9 +10,9 @@ import time
 
 import pytest
 
+from lmpcc.simulation import SimulationSpec
 from lmpcc.study.cache import RunCache, TaskOutput, spec_key
 from lmpcc.study.runner import Runner
-from lmpcc.simulation import SimulationSpec
 
 
 @dataclasses.dataclass(frozen=True)

@@ -151,8 +151,8 @@ def test_sweep_over_seeds_reports_the_limit_per_seed_and_its_spread(tmp_path):
 
 def test_a_time_budget_is_for_the_fast_path_and_keys_only_when_set(tmp_path, capsys):
     """--time-budget: rti only (a named error otherwise); a run without it keeps its cache key."""
-    from lmpcc.study.cache import spec_key
     from lmpcc.simulation import SimulationSpec
+    from lmpcc.study.cache import spec_key
 
     assert main(["simulate", "--speed", "50", "--solver", "ipopt", "--time-budget", "40", "--out", str(tmp_path)]) == 2
     assert "time_budget_ms = 40.0 is invalid with solver = 'ipopt'" in capsys.readouterr().err
@@ -161,3 +161,52 @@ def test_a_time_budget_is_for_the_fast_path_and_keys_only_when_set(tmp_path, cap
     plain = SimulationSpec(solver="rti")
     assert spec_key(plain) == spec_key(SimulationSpec(solver="rti", time_budget_ms=None))
     assert spec_key(plain) != spec_key(SimulationSpec(solver="rti", time_budget_ms=40.0))
+
+
+def test_simulate_run_is_the_run_simulate_writes(tmp_path):
+    """In memory or in a folder: one run, one summary (the folder adds only its file list)."""
+    from lmpcc.simulation import SimulationSpec, simulate, simulate_run
+
+    spec = SimulationSpec(scenario="dlc-ca", speed_kmh=50, controller="pursuit", t_max=1.0)
+    run = simulate_run(spec, progress=False)
+    written = simulate(spec, tmp_path / "run", progress=False)
+    assert set(written["files"]) == {"log", "figure", "summary"} and run.summary["files"] == {}
+    for key in set(written) - {"wall_time", "files", "metrics"}:
+        assert run.summary[key] == written[key], key
+    timing = [k for k in written["metrics"] if k.startswith("solve_time")]
+    a, b = run.summary["metrics"], written["metrics"]
+    assert timing and all(a[k] == b[k] or (a[k] != a[k] and b[k] != b[k]) for k in set(b) - set(timing))  # NaN: NaN
+    log = read_log(tmp_path / "run" / "log.parquet").frame
+    assert run.result.log["true_X"].tolist() == log["true_X"].tolist()
+
+
+def test_sweep_runs_are_the_base_spec_at_each_grid_point(tmp_path):
+    """Every run is the base spec with the grid's scenario, controller, seed and speed; the model goes to the
+    L-MPCC runs only, the detection range to the obstacle course only."""
+    from lmpcc.simulation import SimulationSpec
+    from lmpcc.study.cache import TaskOutput
+    from lmpcc.study.sweep import run_sweep
+
+    model = tmp_path / "model"
+    model.mkdir()
+    (model / "model.json").write_text("{}")
+    seen: list[SimulationSpec] = []
+
+    def record(spec: SimulationSpec) -> TaskOutput:
+        seen.append(spec)
+        return TaskOutput({"speed_kmh": spec.speed_kmh, "passed": True, "status": "completed"})
+
+    base = SimulationSpec(scenario="dlc-ca", controller="lmpcc", model=str(model), detection_range=25.0, t_max=3.0,
+                          solver="rti", estimator="ideal")
+    summary = run_sweep(base, [40, 50], scenarios=["dlc", "dlc-ca"], controllers=["mpcc", "lmpcc"], seeds=[1],
+                        jobs=1, progress=False, task=record)
+    assert summary["runs_done"] == 8 and summary["model"] == str(model) and summary["seed"] == 1
+    for spec in seen:
+        assert (spec.t_max, spec.solver, spec.estimator, spec.seed) == (3.0, "rti", "ideal", 1)
+        assert spec.model == (str(model) if spec.controller == "lmpcc" else None)
+        assert spec.detection_range == (25.0 if spec.scenario == "dlc-ca" else None)
+    assert {(s.scenario, s.controller, s.speed_kmh) for s in seen} == {
+        (sc, c, v) for sc in ("dlc", "dlc-ca") for c in ("mpcc", "lmpcc") for v in (40.0, 50.0)}
+    # the base's own scenario, controller and seed when the grid names none
+    one = run_sweep(SimulationSpec(controller="pursuit", seed=2), [40], jobs=1, progress=False, task=record)
+    assert (one["scenarios"], one["controllers"], one["seeds"]) == (["dlc"], ["pursuit"], [2])

@@ -9,9 +9,9 @@ from lmpcc.control.closed_loop import run
 from lmpcc.control.codegen import CodegenError, compile_function
 from lmpcc.control.controller import MPCCController
 from lmpcc.control.params import MPCCParams, SolverParams
-from lmpcc.study.cache import spec_key
-from lmpcc.simulation import SimulationSpec, make_plant
 from lmpcc.scenarios import get_scenario
+from lmpcc.simulation import SimulationSpec, make_plant
+from lmpcc.study.cache import spec_key
 from lmpcc.vehicle.single_track import SingleTrack
 
 needs_cc = pytest.mark.needs_cc  # tests/conftest.py: skipped without a compiler, a failure in CI

@@ -116,8 +116,8 @@ def test_gauss_newton_residuals_reproduce_the_least_squares_cost():
     """f = |r|^2 + the linear slack and variance terms, at any w and p (the Gauss-Newton Hessian's source)."""
     from lmpcc.control.mpcc import MPCCFormulation
     from lmpcc.control.path import ReferencePath
-    from lmpcc.simulation import make_plant
     from lmpcc.scenarios import get_scenario
+    from lmpcc.simulation import make_plant
     from lmpcc.vehicle.single_track import SingleTrack
 
     plant = make_plant("highfidelity", seed=0)
@@ -149,8 +149,8 @@ def test_edge_slack_sharing(edge_slack, solver, expected):
     every edge row of a stage depends on its slack with coefficient 1."""
     from lmpcc.control.mpcc import NU, MPCCFormulation
     from lmpcc.control.path import ReferencePath
-    from lmpcc.simulation import make_plant
     from lmpcc.scenarios import get_scenario
+    from lmpcc.simulation import make_plant
     from lmpcc.vehicle.single_track import SingleTrack
 
     plant = make_plant("highfidelity", seed=0)

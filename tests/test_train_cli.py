@@ -14,8 +14,7 @@ from lmpcc.data.dataset import MismatchDataset
 from lmpcc.data.features import features
 from lmpcc.data.log import write_log
 from lmpcc.data.targets import TargetOptions
-from lmpcc.learn import evaluate
-from lmpcc.learn import MismatchModel, TrainSpec, train
+from lmpcc.learn import MismatchModel, TrainSpec, evaluate, train
 from lmpcc.models import IndependentMultiOutput, LaplaceGP
 from lmpcc.models.persistence import load as load_model
 from lmpcc.models.posterior import Posterior
@@ -89,6 +88,35 @@ def test_train_cli_writes_a_model_that_loads_and_predicts(trained, logs):
                                [pk[c]["mean"][0] for c in model.channels], rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(np.asarray(vh.function(xs[0], us[0])).ravel(),
                                [pk[c]["observed_variance"][0] for c in ("dfy_front", "dfy_rear")], rtol=1e-5)
+
+
+def test_train_from_logs_is_lmpcc_train_in_python(trained, logs, tmp_path):
+    """The library entry does what the command does: the same model folder (up to fit times) and summary.json."""
+    from lmpcc.learn import train_from_logs
+
+    out = tmp_path / "stp"
+    lines: list[str] = []
+    model = train_from_logs(logs[:3], TrainSpec(model="stp", n_dict=100, max_iter=25, min_deg_free=2.5), out=out,
+                            log=lines.append)
+    assert lines[0].startswith("lmpcc train: stp (matern52, likelihood student-t) on 243 rows of 3 run(s)")
+    cli, api = (json.loads((d / "summary.json").read_text()) for d in (trained, out))
+    assert set(api) == set(cli)
+    timing = {"wall_time", "fit_time"}
+    for key in set(cli) - {"wall_time", "channels"}:
+        assert api[key] == cli[key], key
+    for name in cli["channels"]:
+        assert {k: v for k, v in api["channels"][name].items() if k not in timing} == {
+            k: v for k, v in cli["channels"][name].items() if k not in timing}
+    z = MismatchDataset.from_logs([logs[3]], PARAMS).features
+    a, b = MismatchModel.load(out).predict(z), MismatchModel.load(trained).predict(z)
+    for name in model.channels:
+        for key in ("mean", "variance", "observed_variance"):
+            np.testing.assert_array_equal(a[name][key], b[name][key])
+    # without out nothing is written; a kernel over features the model does not take is refused first
+    assert train_from_logs(logs[:1], TrainSpec(model="gp", n_dict=20, max_iter=2, channels=("dr",)),
+                           log=lambda *_: None).channels == ("dr",)
+    with pytest.raises(ValueError, match="kernel = 'rbf\\[vx\\]' does not fit the features"):
+        train_from_logs(logs[:1], TrainSpec(kernel="rbf[vx]"), features=("alpha_front", "alpha_rear"))
 
 
 def test_log_state_helper_matches_dataset_rows(logs):

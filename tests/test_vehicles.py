@@ -12,12 +12,12 @@ from test_targets import known_mismatch, synthetic_log
 from lmpcc.cli import main
 from lmpcc.config import to_dict
 from lmpcc.data.log import read_log_metadata, write_log
-from lmpcc.study.cache import spec_key
-from lmpcc.study.settings import StudySettings
-from lmpcc.simulation import SimulationSpec, make_plant
 from lmpcc.sim import SensorParams
 from lmpcc.sim.plant import ActuatorCommand, PlantInitialState
 from lmpcc.sim.vehicles import VEHICLES, commonroad_id, resolve_vehicle, vehicle_label, vehicle_preset
+from lmpcc.simulation import SimulationSpec, make_plant
+from lmpcc.study.cache import spec_key
+from lmpcc.study.settings import StudySettings
 from lmpcc.vehicle import single_track as st
 from lmpcc.vehicle.params import GRAVITY, VehicleParams
 
