@@ -9,6 +9,9 @@ leave them 0600 / 0700).
 A full disk (``ENOSPC``, or a quota: ``EDQUOT``) while writing raises :class:`DiskFullError`, a one-line
 error naming the target, after the temporary file or folder is removed: the target is then exactly as it
 was before the write (the old content, or nothing).
+
+:func:`content_digest` hashes what a file or folder holds, so that a cached result that depends on a model
+folder or a config file named by its path is redone when the content under that path changes.
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 __all__ = ["DiskFullError", "atomic_dir", "atomic_path", "atomic_write_bytes", "atomic_write_many", "atomic_write_text",
-           "disk_full", "file_kind", "plain_json", "umask", "write_json"]
+           "content_digest", "disk_full", "file_kind", "plain_json", "umask", "write_json"]
 
 DISK_FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT})
 """``errno`` values that mean "no room left": the device is full or the user's quota is used up."""
@@ -282,3 +285,25 @@ def plain_json(data: Any, *, default: Callable[[Any], Any] | None = None) -> Any
 def write_json(path: str | Path, data: Any, *, default: Callable[[Any], Any] | None = None) -> Path:
     """Write ``data`` as indented JSON atomically; non-finite floats become ``null``."""
     return atomic_write_text(path, json.dumps(plain_json(data, default=default), indent=2) + "\n")
+
+
+def content_digest(path: str | Path) -> str:
+    """SHA-256 of a file's bytes, or of a folder's files (relative names and bytes, sorted; hidden files
+    skipped): for a spec's ``cache_inputs()`` when a field names a model folder or a config file, so that
+    new content under the same path is a new run."""
+    import hashlib
+
+    path = Path(path)
+    h = hashlib.sha256()
+    if path.is_file():
+        h.update(path.read_bytes())
+        return h.hexdigest()
+    if not path.is_dir():
+        raise FileNotFoundError(f"content_digest: {str(path)!r} does not exist")
+    for p in sorted(q for q in path.rglob("*") if q.is_file()):
+        rel = p.relative_to(path)
+        if any(part.startswith(".") for part in rel.parts):
+            continue
+        h.update(str(rel).encode("utf-8") + b"\0")
+        h.update(hashlib.sha256(p.read_bytes()).digest())
+    return h.hexdigest()

@@ -118,7 +118,8 @@ def test_dask_cluster_sweep_matches_embedded_and_survives_a_lost_worker(tmp_path
 
 
 def test_unreachable_scheduler_is_a_named_error():
-    from lmpcc.simulation import SimulationSpec, simulate_task
+    from lmpcc.simulation import SimulationSpec
+    from lmpcc.study.tasks import simulate_task
     from lmpcc.study.runner import Runner, SchedulerError
 
     address = f"tcp://127.0.0.1:{_free_port()}"
@@ -131,7 +132,8 @@ def test_unreachable_scheduler_is_a_named_error():
 def test_a_cluster_without_workers_is_refused_before_any_run(tmp_path):
     """Used to wait 120 s, fail the runs as 'error' and report complete: true with the first speed as the first
     failure: a run that never ran. Now a named error after the wait for a first worker, and no run."""
-    from lmpcc.simulation import SimulationSpec, simulate_task
+    from lmpcc.simulation import SimulationSpec
+    from lmpcc.study.tasks import simulate_task
     from lmpcc.study.runner import Runner, SchedulerError
 
     port = _free_port()

@@ -321,7 +321,8 @@ class _Server:
 def test_a_port_that_is_not_dask_is_a_named_error_in_bounded_time(reply, message):
     """Used to hang > 300 s (silent), or to end in a traceback (a peer answering garbage: a 3 EiB allocation)."""
     pytest.importorskip("distributed")
-    from lmpcc.simulation import SimulationSpec, simulate_task
+    from lmpcc.simulation import SimulationSpec
+    from lmpcc.study.tasks import simulate_task
     from lmpcc.study.runner import Runner, SchedulerError
 
     server = _Server(reply)
@@ -573,9 +574,9 @@ def _stand_in(spec):
 
 
 def test_collect_passes_the_time_budget_to_its_runs(tmp_path, monkeypatch):
-    from lmpcc.simulation import runs
+    from lmpcc.study import tasks
 
-    monkeypatch.setattr(runs, "simulate_task", _stand_in)
+    monkeypatch.setattr(tasks, "simulate_task", _stand_in)
     assert main(["collect", "--runs", "dlc:40", "--solver", "rti", "--time-budget", "30", "--jobs", "1",
                  "--no-progress", "--out", str(tmp_path)]) == 0
     (result,) = tmp_path.glob("*/result.json")
@@ -589,9 +590,9 @@ def _stop_at_once(spec):
 
 def test_an_interrupted_collect_does_not_claim_its_runs(tmp_path, monkeypatch, capsys):
     """Used to print "wrote ... (3 runs)" when none had completed."""
-    from lmpcc.simulation import runs
+    from lmpcc.study import tasks
 
-    monkeypatch.setattr(runs, "simulate_task", _stop_at_once)
+    monkeypatch.setattr(tasks, "simulate_task", _stop_at_once)
     assert main(["collect", "--runs", "dlc:40", "dlc:45", "dlc:50", "--jobs", "1", "--no-progress", "--out",
                  str(tmp_path)]) == 130
     out = capsys.readouterr()

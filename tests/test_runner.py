@@ -180,7 +180,7 @@ class WithModel:
     model: str
 
     def cache_inputs(self):
-        from lmpcc.study.cache import content_digest
+        from lmpcc.io import content_digest
 
         return {"model": content_digest(self.model)}
 

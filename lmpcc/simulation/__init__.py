@@ -13,14 +13,15 @@
 - :mod:`lmpcc.simulation.controllers`: :func:`make_controller` and the fast path's sizing
   (:func:`fast_path_edge_slots`, :func:`mpcc_params`);
 - :mod:`lmpcc.simulation.runs`: :func:`simulate` (summary, run folder), :func:`simulate_run` (in memory),
-  :func:`simulate_task` (for the study runner); summary.json's keys;
+  :func:`write_run`; summary.json's keys (:func:`lmpcc.study.tasks.simulate_task` runs them for the study
+  runner);
 - :mod:`lmpcc.simulation.plot`: :func:`plot_run`.
 """
 
 from lmpcc.simulation.controllers import fast_path_edge_slots, make_controller, mpcc_params
 from lmpcc.simulation.plants import make_plant
 from lmpcc.simulation.plot import plot_run
-from lmpcc.simulation.runs import SimulatedRun, simulate, simulate_run, simulate_task
+from lmpcc.simulation.runs import SimulatedRun, simulate, simulate_run, write_run
 from lmpcc.simulation.spec import (
     CONTROLLERS,
     PLANTS,
@@ -47,5 +48,5 @@ __all__ = [
     "plot_run",
     "simulate",
     "simulate_run",
-    "simulate_task",
+    "write_run",
 ]

@@ -63,7 +63,7 @@ from lmpcc.simulation.controllers import fast_path_edge_slots, make_controller
 from lmpcc.simulation.plants import make_plant
 from lmpcc.simulation.spec import SimulationSpec
 
-__all__ = ["SimulatedRun", "simulate", "simulate_run", "simulate_task"]
+__all__ = ["SimulatedRun", "simulate", "simulate_run", "write_run"]
 
 
 @dataclass
@@ -236,12 +236,13 @@ def _simulate(spec: SimulationSpec, destination: Any, *, progress: bool, figure:
     run = simulate_run(spec, progress=progress)
     if destination is not None:
         with destination() as out:
-            _write_run(out, run, spec, figure)
+            write_run(out, run, spec, figure=figure)
     return run.summary
 
 
-def _write_run(out: Path, run: SimulatedRun, spec: SimulationSpec, figure: bool) -> None:
-    """The run's files in ``out``; ``summary["files"]`` lists them (the folder's ownership marker)."""
+def write_run(out: Path, run: SimulatedRun, spec: SimulationSpec, *, figure: bool = True) -> None:
+    """The run's files in the folder ``out`` (module docstring); ``run.summary["files"]`` lists them (the
+    folder's ownership marker)."""
     from lmpcc.data.log import write_log, write_summary
 
     summary, result, plant = run.summary, run.result, run.plant
@@ -268,18 +269,3 @@ def _write_run(out: Path, run: SimulatedRun, spec: SimulationSpec, figure: bool)
         summary["files"]["figure"] = "run.png"
     summary["files"]["summary"] = "summary.json"
     write_summary(out / "summary.json", summary)
-
-
-def simulate_task(spec: SimulationSpec) -> Any:
-    """:func:`simulate` as a runner task (:mod:`lmpcc.study.runner`): the run is written to a
-    temporary folder on whichever machine runs it, and its files come back as bytes with the summary
-    (:class:`lmpcc.study.cache.TaskOutput`)."""
-    import contextlib
-    import tempfile
-
-    from lmpcc.study.cache import TaskOutput
-
-    with tempfile.TemporaryDirectory(prefix="lmpcc-run-") as tmp:
-        summary = _simulate(spec, lambda: contextlib.nullcontext(Path(tmp)), progress=False, figure=True)
-        files = {p.name: p.read_bytes() for p in sorted(Path(tmp).iterdir()) if p.is_file()}
-    return TaskOutput(result=summary, files=files)

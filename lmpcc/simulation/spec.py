@@ -219,7 +219,7 @@ class SimulationSpec:
 
             out["rti_revision"] = RTI_REVISION
         if self.model:
-            from lmpcc.study.cache import content_digest
+            from lmpcc.io import content_digest
 
             out["model"] = content_digest(self.model)
         return out or None

@@ -2,6 +2,7 @@
 
 - :mod:`lmpcc.study.cache`: run folders keyed by a hash of the run's spec;
 - :mod:`lmpcc.study.runner`: many specs in this process, local Dask workers or a Dask cluster;
+  :mod:`lmpcc.study.tasks` the tasks it runs (a closed-loop run whose files travel back);
 - :mod:`lmpcc.study.stages`: a study as a graph of cached stages;
 - :mod:`lmpcc.study.sweep`: the highest passing speed per controller (:func:`~lmpcc.study.sweep.run_sweep`);
 - :mod:`lmpcc.study.collect`: the paper's manoeuvres as a data folder of run logs;

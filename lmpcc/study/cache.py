@@ -3,8 +3,9 @@
 A *spec* is a dataclass instance (e.g. :class:`lmpcc.simulation.spec.SimulationSpec`) that fully
 defines one unit of work. :func:`spec_key` hashes its type (:func:`_type_name`) and every field (SHA-256
 of canonical JSON; ``60`` and ``60.0`` hash alike), so a field added to the dataclass later enters the key by itself. A spec
-may add inputs that its fields only point to (the content of a model folder named by a path) through a
-method ``cache_inputs() -> JSON-able``, which is hashed with the fields.
+may add inputs that its fields only point to (the content of a model folder named by a path,
+:func:`lmpcc.io.content_digest`) through a method ``cache_inputs() -> JSON-able``, which is hashed with the
+fields.
 
 :class:`RunCache` keeps one folder per key under a root::
 
@@ -34,7 +35,7 @@ import numpy as np
 
 from lmpcc.io import atomic_dir, write_json
 
-__all__ = ["CACHE_VERSION", "RunCache", "TaskOutput", "canonical", "content_digest", "spec_key"]
+__all__ = ["CACHE_VERSION", "RunCache", "TaskOutput", "canonical", "spec_key"]
 
 CACHE_VERSION = 1
 """Enters every key: bump it when a cached result's meaning changes for the same spec."""
@@ -107,26 +108,6 @@ def spec_key(spec: Any) -> str:
         doc["inputs"] = canonical(extra)
     text = json.dumps(doc, sort_keys=True, separators=(",", ":"), allow_nan=False)
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
-
-
-def content_digest(path: str | Path) -> str:
-    """SHA-256 of a file's bytes, or of a folder's files (relative names and bytes, sorted; hidden files
-    skipped): for a spec's ``cache_inputs()`` when a field names a model folder or a config file, so that
-    new content under the same path is a new run."""
-    path = Path(path)
-    h = hashlib.sha256()
-    if path.is_file():
-        h.update(path.read_bytes())
-        return h.hexdigest()
-    if not path.is_dir():
-        raise FileNotFoundError(f"content_digest: {str(path)!r} does not exist")
-    for p in sorted(q for q in path.rglob("*") if q.is_file()):
-        rel = p.relative_to(path)
-        if any(part.startswith(".") for part in rel.parts):
-            continue
-        h.update(str(rel).encode("utf-8") + b"\0")
-        h.update(hashlib.sha256(p.read_bytes()).digest())
-    return h.hexdigest()
 
 
 _SAFE = re.compile(r"[^A-Za-z0-9._+=@-]+")

@@ -114,9 +114,9 @@ def collect(
     solver, sensors, estimator; its scenario, speed and seed are replaced) and write the data folder
     ``out`` (module docstring). Returns the summary."""
     from lmpcc.output_folder import OutputFolder
-    from lmpcc.simulation.runs import simulate_task
     from lmpcc.study.cache import RunCache
     from lmpcc.study.runner import Runner
+    from lmpcc.study.tasks import simulate_task
 
     base = SimulationSpec(max_failures=COLLECT_MAX_FAILURES) if base is None else base
     seeds = sorted({int(s) for s in seeds})

@@ -186,7 +186,7 @@ def _find_model(source: Path, kind: str) -> Path:
 
 def import_stage(study: Study, kind: str) -> StageResult:
     """The ``kind`` model of another study copied in, keyed by its content, checked against this plant."""
-    from lmpcc.study.cache import content_digest
+    from lmpcc.io import content_digest
 
     assert study.models_from is not None
     src = _find_model(study.models_from, kind)
@@ -290,11 +290,11 @@ def sweep_stage(study: Study, label: str, deps: Mapping[str, StageResult]) -> St
 def closed_loop_stage(study: Study, labels: Sequence[str], speeds: Mapping[str, float],
                        deps: Mapping[str, StageResult]) -> StageResult:
     """Every controller of ``labels`` on DLC-CA at each speed of ``speeds`` (case -> km/h), first seed."""
-    from lmpcc.simulation.runs import simulate_task
     from lmpcc.study import sweep as sweep_mod
     from lmpcc.study.cache import RunCache
     from lmpcc.study.report import closed_loop_row
     from lmpcc.study.runner import Runner
+    from lmpcc.study.tasks import simulate_task
 
     s = study.settings
     seed = s.seeds[0]

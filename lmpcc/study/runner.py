@@ -2,9 +2,10 @@
 
 ::
 
+    from lmpcc.simulation import SimulationSpec
     from lmpcc.study.cache import RunCache
     from lmpcc.study.runner import Runner
-    from lmpcc.simulation import SimulationSpec, simulate_task
+    from lmpcc.study.tasks import simulate_task
 
     with Runner(RunCache("runs/study"), jobs=2) as runner:          # or scheduler="tcp://host:8786"
         records = runner.run([SimulationSpec(speed_kmh=v) for v in (50, 60)], simulate_task)

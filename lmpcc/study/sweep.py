@@ -309,12 +309,12 @@ def run_sweep(
     through :class:`lmpcc.study.runner.Runner` with the cache in ``out``: a run already complete there with
     the same spec is reused (``force`` redoes it). ``scheduler`` sends the runs to a Dask cluster; otherwise
     ``jobs`` local processes (default: all cores; 1: in this process). ``task`` replaces
-    :func:`~lmpcc.simulation.runs.simulate_task` (tests). Every spec is built, and so checked, before the
+    :func:`~lmpcc.study.tasks.simulate_task` (tests). Every spec is built, and so checked, before the
     first run.
     """
-    from lmpcc.simulation.runs import simulate_task
     from lmpcc.study.cache import RunCache
     from lmpcc.study.runner import Runner
+    from lmpcc.study.tasks import simulate_task
 
     scenarios = [base.scenario] if scenarios is None else list(scenarios)
     controllers = [base.controller] if controllers is None else list(controllers)
