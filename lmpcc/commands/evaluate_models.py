@@ -68,8 +68,9 @@ def _run(args: argparse.Namespace, model: MismatchModel, paths: list[Path], fold
     print(format_table(metrics))
     at_truth = {c: m["at_true_state"] for c, m in metrics.items() if m.get("at_true_state")}
     if at_truth:
+        f = format_number
         print("at the plant's true state (the learned function, without the estimate's error): " + ", ".join(
-            f"{c} {format_number(v['rms_nominal'], '.4g')} -> {format_number(v['rmse'], '.4g')} ({format_number(v['reduction_pct'], '.1f')} %)"
+            f"{c} {f(v['rms_nominal'], '.4g')} -> {f(v['rmse'], '.4g')} ({f(v['reduction_pct'], '.1f')} %)"
             for c, v in at_truth.items()))
     with folder.replace() as tmp:  # the old evaluation's files are replaced together, or not at all
         figures = [] if args.no_figures else plot_runs(model, ds, tmp)

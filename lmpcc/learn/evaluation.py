@@ -178,16 +178,17 @@ def format_table(metrics: dict[str, dict[str, Any]]) -> str:
         f"{'meas: nominal':>13s} {'learned':>9s} {'reduction':>9s} | {'MPLD':>8s} {'2σ cover':>8s} {'fit':>12s}"
     )
     lines = [head, "-" * len(head)]
+    fmt = format_number
     for name, m in metrics.items():
         fit = m.get("fit") or {}
         flag = "FAILED" if fit.get("failed") else ("ok" if fit.get("converged") else "not conv.")
         if fit.get("note"):
             flag += f" {fit['note']}"
         lines.append(
-            f"{name:10s} {m['unit']:>5s} {m['n']:6d} | {format_number(m['rms_nominal_true'], '13.4g')} "
-            f"{format_number(m['rmse_true'], '9.4g')} {format_number(m['reduction_true_pct'], '8.1f')}% | "
-            f"{format_number(m['rms_nominal'], '13.4g')} {format_number(m['rmse'], '9.4g')} {format_number(m['rmse_reduction_pct'], '8.1f')}% | "
-            f"{format_number(m['mpld'], '8.3f')} {format_number(m['coverage_2sigma'], '8.3f')} {flag:>12s}"
+            f"{name:10s} {m['unit']:>5s} {m['n']:6d} | {fmt(m['rms_nominal_true'], '13.4g')} "
+            f"{fmt(m['rmse_true'], '9.4g')} {fmt(m['reduction_true_pct'], '8.1f')}% | "
+            f"{fmt(m['rms_nominal'], '13.4g')} {fmt(m['rmse'], '9.4g')} {fmt(m['rmse_reduction_pct'], '8.1f')}% | "
+            f"{fmt(m['mpld'], '8.3f')} {fmt(m['coverage_2sigma'], '8.3f')} {flag:>12s}"
         )
     return "\n".join(lines)
 

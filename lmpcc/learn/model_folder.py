@@ -363,7 +363,8 @@ def _check_channels_and_records(meta: dict[str, Any], spec: TrainSpec, where: st
                 raise _key_error(where, f"records.{name}.hyperparameters.{k}", "is not finite (null)")
 
 
-def check_model_json(meta: Any, where: str = "model.json") -> tuple[TrainSpec, VehicleParams, FeatureSpec, TargetOptions]:
+def check_model_json(meta: Any,
+                     where: str = "model.json") -> tuple[TrainSpec, VehicleParams, FeatureSpec, TargetOptions]:
     """Check ``model.json`` content against :data:`MODEL_JSON_KEYS` and the dataclasses it describes;
     return (spec, vehicle params, feature spec, target options). Raises
     :class:`lmpcc.models.persistence.ModelFileError` naming the key: unknown or missing keys, wrong

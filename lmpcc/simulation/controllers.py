@@ -63,7 +63,8 @@ def fast_path_edge_slots(scenario: Any, plant: Any) -> int:
     from lmpcc.control.params import MPCCParams
 
     n_max = MPCCParams().max_edges
-    return max(1, costs.edge_slots_needed(tuple(getattr(scenario, "edges", ()) or ()), 0.5 * plant.params.length, n_max))
+    edges = tuple(getattr(scenario, "edges", ()) or ())
+    return max(1, costs.edge_slots_needed(edges, 0.5 * plant.params.length, n_max))
 
 
 def make_controller(

@@ -2,8 +2,8 @@
 
 A *spec* is a dataclass instance (e.g. :class:`lmpcc.simulation.spec.SimulationSpec`) that fully
 defines one unit of work. :func:`spec_key` hashes its type (:func:`_type_name`) and every field (SHA-256
-of canonical JSON; ``60`` and ``60.0`` hash alike), so a field added to the dataclass later enters the key by itself. A spec
-may add inputs that its fields only point to (the content of a model folder named by a path,
+of canonical JSON; ``60`` and ``60.0`` hash alike), so a field added to the dataclass later enters the key
+by itself. A spec may add inputs that its fields only point to (the content of a model folder named by a path,
 :func:`lmpcc.io.content_digest`) through a method ``cache_inputs() -> JSON-able``, which is hashed with the
 fields.
 
