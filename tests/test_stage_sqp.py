@@ -116,8 +116,8 @@ def test_gauss_newton_residuals_reproduce_the_least_squares_cost():
     """f = |r|^2 + the linear slack and variance terms, at any w and p (the Gauss-Newton Hessian's source)."""
     from lmpcc.control.mpcc import MPCCFormulation
     from lmpcc.control.path import ReferencePath
-    from lmpcc.experiments.simulate import make_plant
     from lmpcc.scenarios import get_scenario
+    from lmpcc.simulation import make_plant
     from lmpcc.vehicle.single_track import SingleTrack
 
     plant = make_plant("highfidelity", seed=0)
@@ -150,8 +150,8 @@ def test_edge_slack_sharing(edge_slack, solver, expected):
     from lmpcc.control.mpcc import MPCCFormulation
     from lmpcc.control.ocp import NU
     from lmpcc.control.path import ReferencePath
-    from lmpcc.experiments.simulate import make_plant
     from lmpcc.scenarios import get_scenario
+    from lmpcc.simulation import make_plant
     from lmpcc.vehicle.single_track import SingleTrack
 
     plant = make_plant("highfidelity", seed=0)
@@ -174,7 +174,7 @@ def test_edge_slack_sharing(edge_slack, solver, expected):
 
 
 def test_solver_options_select_the_rti_sqp():
-    from lmpcc.experiments.simulate import make_controller, make_plant
+    from lmpcc.simulation import make_controller, make_plant
 
     plant = make_plant("highfidelity", seed=0)
     ctrl = make_controller("mpcc", plant, solver="rti", solver_options={"sqp_convexify": "regularize"})

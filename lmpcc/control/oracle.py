@@ -22,7 +22,7 @@ rigid-body equations. What it simplifies, because the MPCC's state has no room f
   forces;
 - **no actuator lag in the model**: delta and F_x are the MPCC's actuator states; the plant's 50 / 100 ms
   lags are inverted by the controller instead (``MPCCParams.steer_lag`` / ``fx_lag``, which
-  :func:`lmpcc.experiments.simulate.make_controller` sets from the plant for the baseline and the
+  :func:`lmpcc.simulation.controllers.make_controller` sets from the plant for the baseline and the
   oracle alike, so the gap between them is the vehicle model alone).
 
 The mismatch argument d = [dF_yF, dF_yR, dr] enters as in the single-track model (front force along the

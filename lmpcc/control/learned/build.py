@@ -30,7 +30,7 @@ __all__ = ["build_lmpcc"]
 def _load_checked(model: Any, vehicle: Any, estimator: str | None) -> tuple[Any, str | None, Path | None]:
     """(MismatchModel, digest, directory) of a model directory or an in-memory model, checked against the
     controller's vehicle and estimator."""
-    from lmpcc.experiments.train import MismatchModel
+    from lmpcc.learn import MismatchModel
 
     if isinstance(model, (str, Path)):
         model_dir = Path(model)

@@ -1,15 +1,14 @@
 """The one place where a trained mismatch model becomes MPC terms: posteriors, hook and variance weights.
 
-:func:`learned_hook` turns a :class:`~lmpcc.experiments.train.MismatchModel` into the
+:func:`learned_hook` turns a :class:`~lmpcc.learn.MismatchModel` into the
 :class:`~lmpcc.control.learned.hook.LearnedHook` of the chosen export (:mod:`lmpcc.control.learned.options`):
 the model's frozen posteriors with their observation variance converted to the Gaussian variance the
 propagation takes (:func:`converted_posteriors`), stacked in the channel order of the hook
 (:func:`exact_terms`) and composed with the model's own feature map. :func:`sigma_weights` sets the
 variance cost's weights from the posteriors' prior variances.
 
-What the older ``MismatchModel.mismatch_hook()`` / ``variance_hook()`` pair gave is one hook here:
-``learned_hook(model, LMPCCOptions(export="closed_form", variance="none"))`` (the mean alone) and
-``variance="observed"`` (mean and the observed force variances).
+The mean alone in the exact form is ``learned_hook(model, LMPCCOptions(export="closed_form",
+variance="none"))``; ``variance="observed"`` adds the observed force variances.
 """
 
 from __future__ import annotations

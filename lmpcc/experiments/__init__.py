@@ -1,1 +1,0 @@
-"""lmpcc.experiments."""
