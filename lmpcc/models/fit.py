@@ -29,10 +29,11 @@ Example::
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import torch
@@ -165,29 +166,7 @@ def _lbfgs(
         if float(g.abs().max()) <= gtol:
             converged, msg = True, f"gradient below gtol = {gtol:g}"
             break
-        # two-loop recursion for d = -H g
-        q = g.clone()
-        alphas = []
-        for s, y in zip(reversed(S), reversed(Y)):
-            rho = 1.0 / float(y @ s)
-            a = rho * float(s @ q)
-            alphas.append((rho, a))
-            q -= a * y
-        if S:
-            gamma = float(S[-1] @ Y[-1]) / float(Y[-1] @ Y[-1])
-        else:
-            gamma = lr / max(1.0, float(g.abs().max()))
-        r = gamma * q
-        for (s, y), (rho, a) in zip(zip(S, Y), reversed(alphas)):
-            b = rho * float(y @ r)
-            r += (a - b) * s
-        d = -r
-        slope = float(g @ d)
-        if not slope < 0:
-            S.clear()
-            Y.clear()
-            d = -g * (lr / max(1.0, float(g.abs().max())))
-            slope = float(g @ d)
+        d, slope = _lbfgs_direction(g, S, Y, lr)
         # Steepest-descent steps (no curvature memory yet) change no raw parameter by more than max_step;
         # quasi-Newton steps start at t = 1 unscaled: a parameter running off towards a flat limit (an
         # irrelevant input's lengthscale -> inf) needs long steps, and capping the whole step would
@@ -195,40 +174,8 @@ def _lbfgs(
         dmax = max(float(d.abs().max()), 1e-300)
         t = min(1.0, max_step / dmax) if not S else 1.0
         t_max = max(t, max_expand / dmax)
-        accepted = False
-        noise = 1e-12 * (1.0 + abs(f))  # round-off level of the objective
-        flat = False
-        # weak Wolfe line search by bracketing (Lewis & Overton): a step that satisfies Armijo but along
-        # which the objective still falls steeply is expanded (x2), one that fails Armijo or is
-        # non-finite shrinks the bracket; a sufficient-decrease point found on the way is kept.
-        lo, hi = 0.0, math.inf
-        best_trial = None
-        for _ in range(30):
-            if t * abs(slope) < noise:
-                flat = best_trial is None  # the predicted decrease is below round-off
-                break
-            x_new = x + t * d
-            f_new, g_new = obj(x_new)
-            if g_new is None or not f_new <= f + 1e-4 * t * slope:
-                hi = t
-                if g_new is not None and math.isfinite(f_new) and best_trial is None:
-                    # quadratic interpolation of the minimiser along d, safeguarded inside the bracket
-                    denom = 2.0 * (f_new - f - slope * t)
-                    t_q = -slope * t * t / denom if denom > 0 else 0.5 * t
-                    t = min(max(t_q, lo + 0.1 * (hi - lo)), lo + 0.5 * (hi - lo))
-                else:
-                    t = 0.5 * (lo + hi)
-                continue
-            if best_trial is None or f_new < best_trial[1]:
-                best_trial = (x_new, f_new, g_new)
-            if float(g_new @ d) >= 0.9 * slope or t >= t_max:
-                break  # curvature condition met (or the expansion limit reached)
-            lo = t
-            t = 2.0 * t if math.isinf(hi) else 0.5 * (lo + hi)
-        if best_trial is not None:
-            accepted = True
-            x_new, f_new, g_new = best_trial
-        if not accepted:
+        best_trial, flat = _wolfe_search(obj, x, f, d, slope, t, t_max)
+        if best_trial is None:
             if S:
                 S.clear()
                 Y.clear()
@@ -242,14 +189,9 @@ def _lbfgs(
                 msg = "line search failed along steepest descent"
                 converged = float(g.abs().max()) <= 1e3 * gtol
             break
+        x_new, f_new, g_new = best_trial
         it += 1
-        s_vec, y_vec = x_new - x, g_new - g
-        if float(s_vec @ y_vec) > 1e-12 * float(s_vec @ s_vec):
-            S.append(s_vec)
-            Y.append(y_vec)
-            if len(S) > 10:
-                S.pop(0)
-                Y.pop(0)
+        _remember_curvature(S, Y, x_new - x, g_new - g)
         improvement = best_f - f_new
         x, f, g = x_new, f_new, g_new
         history.append(-f)
@@ -264,6 +206,90 @@ def _lbfgs(
         else:
             stall = 0
     return history, best_x, best_f, converged, msg, it
+
+
+def _lbfgs_direction(
+    g: torch.Tensor, S: list[torch.Tensor], Y: list[torch.Tensor], lr: float
+) -> tuple[torch.Tensor, float]:
+    """Search direction ``d = -H g`` by the two-loop recursion over the memory (S, Y), and its slope g.d.
+
+    When d is no descent direction the memory is forgotten (S and Y cleared in place) and d is the
+    steepest descent scaled so that its largest entry is at most ``lr``."""
+    q = g.clone()
+    alphas = []
+    for s, y in zip(reversed(S), reversed(Y)):
+        rho = 1.0 / float(y @ s)
+        a = rho * float(s @ q)
+        alphas.append((rho, a))
+        q -= a * y
+    if S:
+        gamma = float(S[-1] @ Y[-1]) / float(Y[-1] @ Y[-1])
+    else:
+        gamma = lr / max(1.0, float(g.abs().max()))
+    r = gamma * q
+    for (s, y), (rho, a) in zip(zip(S, Y), reversed(alphas)):
+        b = rho * float(y @ r)
+        r += (a - b) * s
+    d = -r
+    slope = float(g @ d)
+    if not slope < 0:
+        S.clear()
+        Y.clear()
+        d = -g * (lr / max(1.0, float(g.abs().max())))
+        slope = float(g @ d)
+    return d, slope
+
+
+def _wolfe_search(
+    obj: _Objective, x: torch.Tensor, f: float, d: torch.Tensor, slope: float, t: float, t_max: float
+) -> tuple[tuple[torch.Tensor, float, torch.Tensor] | None, bool]:
+    """Weak Wolfe line search along ``d`` from ``x`` (loss ``f``, slope ``g.d``), first trial step ``t``.
+
+    Returns the best sufficient-decrease point ``(x, f, g)`` found (None: none), and whether the search
+    stopped without one because the predicted decrease fell below the round-off level of the objective."""
+    noise = 1e-12 * (1.0 + abs(f))  # round-off level of the objective
+    flat = False
+    # weak Wolfe line search by bracketing (Lewis & Overton): a step that satisfies Armijo but along
+    # which the objective still falls steeply is expanded (x2), one that fails Armijo or is
+    # non-finite shrinks the bracket; a sufficient-decrease point found on the way is kept.
+    lo, hi = 0.0, math.inf
+    best_trial = None
+    for _ in range(30):
+        if t * abs(slope) < noise:
+            flat = best_trial is None  # the predicted decrease is below round-off
+            break
+        x_new = x + t * d
+        f_new, g_new = obj(x_new)
+        if g_new is None or not f_new <= f + 1e-4 * t * slope:
+            hi = t
+            if g_new is not None and math.isfinite(f_new) and best_trial is None:
+                # quadratic interpolation of the minimiser along d, safeguarded inside the bracket
+                denom = 2.0 * (f_new - f - slope * t)
+                t_q = -slope * t * t / denom if denom > 0 else 0.5 * t
+                t = min(max(t_q, lo + 0.1 * (hi - lo)), lo + 0.5 * (hi - lo))
+            else:
+                t = 0.5 * (lo + hi)
+            continue
+        if best_trial is None or f_new < best_trial[1]:
+            best_trial = (x_new, f_new, g_new)
+        if float(g_new @ d) >= 0.9 * slope or t >= t_max:
+            break  # curvature condition met (or the expansion limit reached)
+        lo = t
+        t = 2.0 * t if math.isinf(hi) else 0.5 * (lo + hi)
+    return best_trial, flat
+
+
+def _remember_curvature(
+    S: list[torch.Tensor], Y: list[torch.Tensor], s_vec: torch.Tensor, y_vec: torch.Tensor
+) -> None:
+    """Append the step and the gradient change to the memory (at most 10 pairs) when their curvature is
+    positive."""
+    if float(s_vec @ y_vec) > 1e-12 * float(s_vec @ s_vec):
+        S.append(s_vec)
+        Y.append(y_vec)
+        if len(S) > 10:
+            S.pop(0)
+            Y.pop(0)
 
 
 def _adam(
@@ -409,6 +435,70 @@ def fit(
         ValueError: unknown optimiser or invalid settings.
         RuntimeError: no run reached a finite objective.
     """
+    settings = _settings(optimizer, max_iter, lr, patience, restarts, tol, gtol)
+    params = [p for p in model.parameters() if p.requires_grad]
+    if not params:
+        raise ValueError("fit: the model has no trainable parameters (requires_grad)")
+    prior_obj = resolve_prior(prior)
+    n_threads = _fit_threads(model, threads)
+    was_training = model.training
+    model.train()
+    generator = torch.Generator().manual_seed(int(seed) if seed is not None else 0)
+    initial_state = copy.deepcopy(model.state_dict())
+    obj = _Objective(model, params, prior_obj)
+    t0 = time.perf_counter()
+    with _torch_threads(n_threads):
+        best, restart_values, histories = _runs(model, obj, settings, initial_state, generator, progress)
+        elapsed = time.perf_counter() - t0
+    if best is None:
+        model.load_state_dict(initial_state)
+        model.train(was_training)
+        raise RuntimeError(
+            "fit: no run reached a finite log marginal likelihood; check the data and the initial hyperparameters"
+        )
+    model.load_state_dict(best.state)
+    lml, lp = _split_objective(model, prior_obj)
+    model.train(was_training)
+    return FitRecord(
+        history=best.history, best_value=-best.loss, iterations=best.iterations, evaluations=obj.evaluations,
+        time=elapsed, restarts=settings.restarts, restart_values=restart_values, best_restart=best.index,
+        converged=best.converged, rejected=obj.rejected, optimizer=settings.optimizer, message=best.message,
+        histories=histories, log_marginal_likelihood=lml, log_prior=lp,
+        prior=None if prior_obj is None else prior_obj.to_dict(), threads=n_threads,
+    )
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int) -> Iterator[None]:
+    """Run the block on ``n`` torch intra-op threads; the previous setting is restored afterwards."""
+    previous = torch.get_num_threads()
+    if n != previous:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        if torch.get_num_threads() != previous:
+            torch.set_num_threads(previous)
+
+
+@dataclass(frozen=True)
+class _Settings:
+    """The optimiser settings of :func:`fit`, defaults filled in and checked."""
+
+    optimizer: str
+    max_iter: int
+    lr: float
+    tol: float
+    gtol: float
+    patience: int
+    restarts: int
+
+
+def _settings(
+    optimizer: str, max_iter: int | None, lr: float | None, patience: int | None, restarts: int, tol: float,
+    gtol: float,
+) -> _Settings:
+    """:func:`fit`'s arguments with the optimiser's defaults; a ValueError names an invalid one."""
     opt = str(optimizer).lower()
     if opt not in ("lbfgs", "adam"):
         raise ValueError(f"fit: optimizer = {optimizer!r} is invalid: allowed 'lbfgs' or 'adam'")
@@ -426,80 +516,61 @@ def fit(
         raise ValueError(f"fit: patience = {patience!r} is invalid: allowed integers >= 1")
     if int(restarts) < 0:
         raise ValueError(f"fit: restarts = {restarts!r} is invalid: allowed integers >= 0")
-    params = [p for p in model.parameters() if p.requires_grad]
-    if not params:
-        raise ValueError("fit: the model has no trainable parameters (requires_grad)")
+    return _Settings(opt, int(max_iter), float(lr), float(tol), float(gtol), int(patience), int(restarts))
 
-    prior_obj = resolve_prior(prior)
-    n_threads = _fit_threads(model, threads)
-    previous_threads = torch.get_num_threads()
-    was_training = model.training
-    model.train()
-    generator = torch.Generator().manual_seed(int(seed) if seed is not None else 0)
-    initial_state = copy.deepcopy(model.state_dict())
-    obj = _Objective(model, params, prior_obj)
-    run = _lbfgs if opt == "lbfgs" else _adam
-    t0 = time.perf_counter()
-    if n_threads != previous_threads:
-        torch.set_num_threads(n_threads)
 
+@dataclass
+class _Run:
+    """The best point of one optimiser run: run index, loss (-objective), the model's state there, and the
+    run's history, stopping verdict, message and iterations."""
+
+    index: int
+    loss: float
+    state: dict
+    history: list[float]
+    converged: bool
+    message: str
+    iterations: int
+
+
+def _runs(
+    model: torch.nn.Module,
+    obj: _Objective,
+    settings: _Settings,
+    initial_state: dict,
+    generator: torch.Generator,
+    progress: bool,
+) -> tuple[_Run | None, list[float], list[list[float]]]:
+    """Run the optimiser from the initial values and from ``settings.restarts`` re-initialisations.
+
+    Returns the best run with a finite loss (None: no run reached one), every run's best objective, and
+    every run's history."""
+    from tqdm.auto import tqdm
+
+    run = _lbfgs if settings.optimizer == "lbfgs" else _adam
     best = None
     restart_values: list[float] = []
     histories: list[list[float]] = []
-    try:
-        from tqdm.auto import tqdm
+    for r in range(settings.restarts + 1):
+        if r > 0:
+            model.load_state_dict(initial_state)
+            randomize_hyperparameters(model, generator)
+        desc = f"fit {settings.optimizer} run {r}"
+        with tqdm(total=settings.max_iter, disable=not progress, desc=desc, leave=False) as pbar:
 
-        for r in range(int(restarts) + 1):
-            if r > 0:
-                model.load_state_dict(initial_state)
-                randomize_hyperparameters(model, generator)
-            with tqdm(total=int(max_iter), disable=not progress, desc=f"fit {opt} run {r}", leave=False) as pbar:
+            def bar(v: float) -> None:
+                pbar.update(1)
+                pbar.set_postfix(lml=f"{v:.6g}")
 
-                def bar(v: float) -> None:
-                    pbar.update(1)
-                    pbar.set_postfix(lml=f"{v:.6g}")
-
-                hist, x_best, f_best, conv, msg, its = run(
-                    obj, int(max_iter), float(lr), float(tol), float(gtol), int(patience), bar
-                )
-            histories.append(hist)
-            restart_values.append(-f_best)
-            if math.isfinite(f_best) and (best is None or f_best < best[1]):
-                obj.set(x_best)
-                best = (r, f_best, copy.deepcopy(model.state_dict()), hist, conv, msg, its)
-    finally:
-        elapsed = time.perf_counter() - t0
-        if torch.get_num_threads() != previous_threads:
-            torch.set_num_threads(previous_threads)
-    if best is None:
-        model.load_state_dict(initial_state)
-        model.train(was_training)
-        raise RuntimeError(
-            "fit: no run reached a finite log marginal likelihood; check the data and the initial hyperparameters"
-        )
-    r, f_best, state, hist, conv, msg, its = best
-    model.load_state_dict(state)
-    lml, lp = _split_objective(model, prior_obj)
-    model.train(was_training)
-    return FitRecord(
-        history=hist,
-        best_value=-f_best,
-        iterations=its,
-        evaluations=obj.evaluations,
-        time=elapsed,
-        restarts=int(restarts),
-        restart_values=restart_values,
-        best_restart=r,
-        converged=conv,
-        rejected=obj.rejected,
-        optimizer=opt,
-        message=msg,
-        histories=histories,
-        log_marginal_likelihood=lml,
-        log_prior=lp,
-        prior=None if prior_obj is None else prior_obj.to_dict(),
-        threads=n_threads,
-    )
+            hist, x_best, f_best, conv, msg, its = run(
+                obj, settings.max_iter, settings.lr, settings.tol, settings.gtol, settings.patience, bar
+            )
+        histories.append(hist)
+        restart_values.append(-f_best)
+        if math.isfinite(f_best) and (best is None or f_best < best.loss):
+            obj.set(x_best)
+            best = _Run(r, f_best, copy.deepcopy(model.state_dict()), hist, conv, msg, its)
+    return best, restart_values, histories
 
 
 SINGLE_THREAD_MAX_N = 2000
