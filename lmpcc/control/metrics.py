@@ -141,12 +141,7 @@ def compute_metrics(
         dlc_span: (x_in, x_out) of the manoeuvre section for the mean speed [m].
         length, width: vehicle footprint [m].
     """
-    if trajectory is None or len(trajectory) == 0:
-        trajectory = pd.DataFrame(
-            {k: log[f"true_{k}"].to_numpy(float) for k in ("X", "Y", "psi", "vx", "vy")}
-        )
-        trajectory["t"] = log["t"].to_numpy(float)
-    traj = trajectory.dropna(subset=["X", "Y", "psi"])
+    traj = _pose_trajectory(log, trajectory)
     X, Y, psi = (traj[k].to_numpy(float) for k in ("X", "Y", "psi"))
     vx, vy = traj["vx"].to_numpy(float), traj["vy"].to_numpy(float)
 
@@ -158,33 +153,10 @@ def compute_metrics(
     beta = np.arctan2(vy, vx)
     peak_beta = _nan_stat(np.abs(beta), np.max)
     peak_ay = _nan_stat(np.abs(log["true_ay"].to_numpy(float)), np.max)
-
-    rms_con = max_con = math.nan
-    if reference is not None and len(log):
-        lx, ly = log["true_X"].to_numpy(float), log["true_Y"].to_numpy(float)
-        e = []
-        theta = None
-        for x, y in zip(lx, ly):
-            if not (np.isfinite(x) and np.isfinite(y)):
-                continue
-            proj = reference.project(float(x), float(y), theta)
-            theta = proj.theta
-            e.append(proj.e_con)
-        e_arr = np.asarray(e)
-        rms_con = _rms(e_arr)
-        max_con = _nan_stat(np.abs(e_arr), np.max)
-
-    clearance = math.nan
-    if len(obstacles) and X.size:
-        corners = footprint_corners(X, Y, psi, length, width)  # (n, 4, 2): all samples at once
-        clearance = float(min(np.min(polygon_distance(corners, np.asarray(o, float))) for o in obstacles))
-
+    rms_con, max_con = _contouring_errors(log, reference)
+    clearance = _obstacle_clearance(X, Y, psi, obstacles, length, width)
     st = log["solve_time"].to_numpy(float) if len(log) else np.zeros(0)
-    mean_speed = math.nan
-    if dlc_span is not None and X.size:
-        inside = (X >= dlc_span[0]) & (X <= dlc_span[1])
-        if inside.any():
-            mean_speed = float(np.mean(vx[inside]))
+    mean_speed = _mean_speed(X, vx, dlc_span)
 
     nan3 = {"fy_front": math.nan, "fy_rear": math.nan, "r": math.nan}
     mm = mismatch_rms(log) if len(log) else nan3
@@ -216,6 +188,51 @@ def compute_metrics(
         medabs_mismatch_fy_rear=med["fy_rear"],
         medabs_mismatch_r=med["r"],
     )
+
+
+def _pose_trajectory(log: pd.DataFrame, trajectory: pd.DataFrame | None) -> pd.DataFrame:
+    """The dense true pose (default the log's true columns), rows without a pose left out."""
+    if trajectory is None or len(trajectory) == 0:
+        trajectory = pd.DataFrame(
+            {k: log[f"true_{k}"].to_numpy(float) for k in ("X", "Y", "psi", "vx", "vy")}
+        )
+        trajectory["t"] = log["t"].to_numpy(float)
+    return trajectory.dropna(subset=["X", "Y", "psi"])
+
+
+def _contouring_errors(log: pd.DataFrame, reference: Any) -> tuple[float, float]:
+    """(RMS, max |e_Con|) [m] of the log's true CG against ``reference`` (NaN without one); each
+    projection starts from the previous one's path parameter."""
+    if reference is None or not len(log):
+        return math.nan, math.nan
+    lx, ly = log["true_X"].to_numpy(float), log["true_Y"].to_numpy(float)
+    e = []
+    theta = None
+    for x, y in zip(lx, ly):
+        if not (np.isfinite(x) and np.isfinite(y)):
+            continue
+        proj = reference.project(float(x), float(y), theta)
+        theta = proj.theta
+        e.append(proj.e_con)
+    e_arr = np.asarray(e)
+    return _rms(e_arr), _nan_stat(np.abs(e_arr), np.max)
+
+
+def _obstacle_clearance(X: np.ndarray, Y: np.ndarray, psi: np.ndarray, obstacles: Sequence[np.ndarray],
+                        length: float, width: float) -> float:
+    """Smallest footprint-to-obstacle distance [m] over the trajectory (NaN without obstacles or poses)."""
+    if not (len(obstacles) and X.size):
+        return math.nan
+    corners = footprint_corners(X, Y, psi, length, width)  # (n, 4, 2): all samples at once
+    return float(min(np.min(polygon_distance(corners, np.asarray(o, float))) for o in obstacles))
+
+
+def _mean_speed(X: np.ndarray, vx: np.ndarray, span: tuple[float, float] | None) -> float:
+    """Mean v_x [m/s] over the samples whose CG x lies in ``span`` (NaN: no span or no sample inside)."""
+    if span is None or not X.size:
+        return math.nan
+    inside = (X >= span[0]) & (X <= span[1])
+    return float(np.mean(vx[inside])) if inside.any() else math.nan
 
 
 def dlc_span(scenario: Any) -> tuple[float, float] | None:

@@ -187,6 +187,100 @@ def _speed_kmh(metadata: dict[str, Any]) -> float:
     return math.nan
 
 
+def _open_log(item: RunLog | str | Path, i: int, sources: Sequence[str] | None) -> tuple[RunLog, str, str]:
+    """``logs[i]`` of :meth:`MismatchDataset.from_logs` read, its source name, and how messages name it."""
+    if isinstance(item, (str, Path)):
+        log = read_log(item)
+        source = str(item)
+    elif isinstance(item, RunLog):
+        log = item
+        source = f"run{i}"
+    else:
+        raise ValueError(
+            f"MismatchDataset.from_logs: logs[{i}] = {type(item).__name__} is invalid: "
+            "expected a path or RunLog"
+        )
+    if sources is not None:
+        source = str(sources[i])
+    where = f"log file {source!r}" if isinstance(item, (str, Path)) else f"log {source!r}"
+    return log, source, where
+
+
+@dataclass
+class _AdmittedLogs:
+    """The logs of one data set so far: their row fingerprints and sampling intervals [s], by source."""
+
+    seen: dict[str, str] = field(default_factory=dict)
+    steps: dict[str, float] = field(default_factory=dict)
+
+    def admit(self, log: RunLog, source: str, where: str) -> None:
+        """Refuse a log holding the rows of one admitted before, or sampled at another interval than the
+        first (the yaw-rate target is a one-step error)."""
+        frame = log.frame
+        digest = _fingerprint(frame)
+        if digest in self.seen:
+            raise DuplicateLogError(
+                f"MismatchDataset.from_logs: {where} holds the same rows as {self.seen[digest]!r}: "
+                "a log given twice would weigh double in the fit; give each log once"
+            )
+        self.seen[digest] = source
+        dt = float(np.median(np.diff(frame["t"].to_numpy(dtype=float)))) if len(frame) > 1 else math.nan
+        first = next(iter(self.steps.items()), None)
+        if first is not None and math.isfinite(dt) and abs(dt - first[1]) > 0.01 * first[1]:
+            raise SamplingMismatchError(
+                f"MismatchDataset.from_logs: {where} is sampled every {dt:g} s, "
+                f"{first[0]!r} every {first[1]:g} s: the yaw-rate target is a one-step error, so one data set "
+                "takes logs of one sampling time (import-log --ts resamples a log)"
+            )
+        self.steps.setdefault(source, dt)
+
+
+def _log_rows(
+    log: RunLog, params: VehicleParams, spec: FeatureSpec, options: TargetOptions, signals: str, where: str
+) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray]:
+    """One log checked and turned into rows: the frame the rows come from (state estimate or the plant's
+    truth), its features, targets and true targets (NaN where the log has no truth)."""
+    prefix = "meas_" if signals == "measured" else "true_"
+    if signals == "measured" or np.isfinite(log.frame.get("true_vx", np.full(1, np.nan))).any():
+        plausibility.check_log(log.frame, params, where=where, prefix=prefix)
+    frame = estimated_frame(log.frame, options) if signals == "measured" else true_signal_frame(log.frame)
+    z = features_from_log(frame, params, spec, options)
+    all_targets = compute_targets(frame, params, options)
+    tg = all_targets[list(TARGET_NAMES)].to_numpy(dtype=float)
+    if all(c in all_targets.columns for c in TRUE_TARGET_NAMES):
+        tt = all_targets[list(TRUE_TARGET_NAMES)].to_numpy(dtype=float)
+    else:
+        tt = np.full(tg.shape, np.nan)
+    return frame, z, tg, tt
+
+
+@dataclass
+class _Rows:
+    """The rows of a data set collected run by run, and the counts of the rows dropped by reason."""
+
+    features: list[np.ndarray] = field(default_factory=list)
+    targets: list[np.ndarray] = field(default_factory=list)
+    true_targets: list[np.ndarray] = field(default_factory=list)
+    run: list[np.ndarray] = field(default_factory=list)
+    t: list[np.ndarray] = field(default_factory=list)
+    runs: list[RunInfo] = field(default_factory=list)
+    dropped: dict[str, int] = field(default_factory=lambda: {"nonfinite_features": 0, "no_target": 0})
+
+    def add(self, i: int, t: np.ndarray, z: np.ndarray, tg: np.ndarray, tt: np.ndarray) -> int:
+        """Keep the rows of run ``i`` with finite features and at least one target; returns how many."""
+        ok_z = np.all(np.isfinite(z), axis=1)
+        ok_y = np.any(np.isfinite(tg), axis=1)
+        self.dropped["nonfinite_features"] += int((~ok_z).sum())
+        self.dropped["no_target"] += int((ok_z & ~ok_y).sum())
+        keep = ok_z & ok_y
+        self.features.append(z[keep])
+        self.targets.append(tg[keep])
+        self.true_targets.append(tt[keep])
+        self.run.append(np.full(int(keep.sum()), i, dtype=np.int64))
+        self.t.append(t[keep])
+        return int(keep.sum())
+
+
 @dataclass
 class MismatchDataset:
     """Features, targets and provenance of the mismatch learning problem.
@@ -279,63 +373,15 @@ class MismatchDataset:
             raise ValueError("MismatchDataset.from_logs: logs is empty: give at least one run log")
         if sources is not None and len(sources) != len(logs):
             raise ValueError(f"MismatchDataset.from_logs: {len(sources)} sources for {len(logs)} logs")
-        zs, ys, yts, rs, ts, runs = [], [], [], [], [], []
-        dropped = {"nonfinite_features": 0, "no_target": 0}
-        seen: dict[str, str] = {}
-        steps: dict[str, float] = {}
+        rows = _Rows()
+        admitted = _AdmittedLogs()
         for i, item in enumerate(logs):
-            if isinstance(item, (str, Path)):
-                log = read_log(item)
-                source = str(item)
-            elif isinstance(item, RunLog):
-                log = item
-                source = f"run{i}"
-            else:
-                raise ValueError(
-                    f"MismatchDataset.from_logs: logs[{i}] = {type(item).__name__} is invalid: expected a path or RunLog"
-                )
-            if sources is not None:
-                source = str(sources[i])
-            where = f"log file {source!r}" if isinstance(item, (str, Path)) else f"log {source!r}"
-            digest = _fingerprint(log.frame)
-            if digest in seen:
-                raise DuplicateLogError(
-                    f"MismatchDataset.from_logs: {where} holds the same rows as {seen[digest]!r}: a log given twice "
-                    "would weigh double in the fit; give each log once"
-                )
-            seen[digest] = source
-            dt = float(np.median(np.diff(log.frame["t"].to_numpy(dtype=float)))) if len(log.frame) > 1 else math.nan
-            first = next(iter(steps.items()), None)
-            if first is not None and math.isfinite(dt) and abs(dt - first[1]) > 0.01 * first[1]:
-                raise SamplingMismatchError(
-                    f"MismatchDataset.from_logs: {where} is sampled every {dt:g} s, {first[0]!r} every {first[1]:g} s: "
-                    "the yaw-rate target is a one-step error, so one data set takes logs of one sampling time "
-                    "(import-log --ts resamples a log)"
-                )
-            steps.setdefault(source, dt)
-            prefix = "meas_" if signals == "measured" else "true_"
-            if signals == "measured" or np.isfinite(log.frame.get("true_vx", np.full(1, np.nan))).any():
-                plausibility.check_log(log.frame, params, where=where, prefix=prefix)
-            frame = estimated_frame(log.frame, options) if signals == "measured" else true_signal_frame(log.frame)
-            z = features_from_log(frame, params, spec, options)
-            all_targets = compute_targets(frame, params, options)
-            tg = all_targets[list(TARGET_NAMES)].to_numpy(dtype=float)
-            if all(c in all_targets.columns for c in TRUE_TARGET_NAMES):
-                tt = all_targets[list(TRUE_TARGET_NAMES)].to_numpy(dtype=float)
-            else:
-                tt = np.full(tg.shape, np.nan)
-            ok_z = np.all(np.isfinite(z), axis=1)
-            ok_y = np.any(np.isfinite(tg), axis=1)
-            dropped["nonfinite_features"] += int((~ok_z).sum())
-            dropped["no_target"] += int((ok_z & ~ok_y).sum())
-            keep = ok_z & ok_y
-            zs.append(z[keep])
-            ys.append(tg[keep])
-            yts.append(tt[keep])
-            rs.append(np.full(int(keep.sum()), i, dtype=np.int64))
-            ts.append(frame["t"].to_numpy(dtype=float)[keep])
+            log, source, where = _open_log(item, i, sources)
+            admitted.admit(log, source, where)
+            frame, z, tg, tt = _log_rows(log, params, spec, options, signals, where)
+            n_kept = rows.add(i, frame["t"].to_numpy(dtype=float), z, tg, tt)
             md = log.metadata or {}
-            runs.append(
+            rows.runs.append(
                 RunInfo(
                     run=i,
                     source=source,
@@ -344,14 +390,15 @@ class MismatchDataset:
                     plant=str(md.get("plant", "")),
                     speed_kmh=_speed_kmh(md),
                     n_rows=len(frame),
-                    n_kept=int(keep.sum()),
+                    n_kept=n_kept,
                 )
             )
         meta = {"params": config.to_dict(params), "target_options": asdict(options), "version": DATASET_VERSION,
                 "signals": signals}
         return cls(
-            np.concatenate(zs), np.concatenate(ys), np.concatenate(rs), np.concatenate(ts), spec, tuple(runs),
-            dropped, meta, np.concatenate(yts),
+            np.concatenate(rows.features), np.concatenate(rows.targets), np.concatenate(rows.run),
+            np.concatenate(rows.t), spec, tuple(rows.runs), rows.dropped, meta,
+            np.concatenate(rows.true_targets),
         )
 
     # ------------------------------------------------------------------------------------------------

@@ -330,47 +330,10 @@ def import_log(
         raise ValueError(f"import_log: max_nan_run = {max_nan_run!r} is invalid: expected an integer >= 0")
     check_column_map(columns, units, signs)
     vehicle = VehicleParams() if params is None else params
-    table = _read_table(path)
-    for sig, col in columns.items():
-        if col not in table.columns:
-            raise MissingColumnError(
-                f"import-log: signal {sig!r} maps to column {col!r}, which {str(path)!r} does not have "
-                f"(it has {', '.join(map(str, table.columns[:20]))}{' ...' if len(table.columns) > 20 else ''})"
-            )
-    t, time_read = _time_seconds(table[columns["t"]], columns["t"], units.get("t"))
-    values: dict[str, np.ndarray] = {}
-    for sig, col in columns.items():
-        if sig == "t":
-            continue
-        unit = units.get(sig, next(iter(UNITS[KIND[sig]])))
-        values[sig] = _numeric(table[col], col, sig) * UNITS[KIND[sig]][unit] * signs.get(sig, 1)
+    t, time_read, values = _read_signals(path, columns, units, signs)
     _check_time(t, path)
-    dt_log = plausibility.check_sampling(
-        t, where=f"import-log: {str(path)!r}", max_gap_samples=max_nan_run,
-        unit="s" if time_read == "date-time" else units.get("t", "s"), fix=_fix)
-    if dt_log > 1.01 * ts:
-        raise plausibility.SamplingError(
-            f"import-log: {str(path)!r} samples every {dt_log:g} s (median), more coarsely than ts = {ts:g} s: "
-            f"resampling would make up {1 - ts / dt_log:.0%} of the rows; allowed a log at 1/ts = {1 / ts:g} Hz or "
-            f"faster (or give --ts {dt_log:g})"
-        )
-    for sig, v in values.items():
-        n_bad, start = _longest_nonfinite_run(v)
-        if n_bad > max_nan_run:
-            raise NonFiniteStretchError(
-                f"import-log: signal {sig!r} is NaN/inf for {n_bad} consecutive samples from t = {t[start]:.3f} s "
-                f"(allowed {max_nan_run})"
-            )
-        n_nan = int(np.sum(~np.isfinite(v)))
-        if n_nan > max_nan_fraction * len(v):
-            first = int(np.flatnonzero(~np.isfinite(v))[0])
-            raise SparseSignalError(
-                f"import-log: signal {sig!r} (column {columns[sig]!r}) is NaN/inf in {n_nan} of {len(v)} samples "
-                f"({n_nan / len(v):.0%}, the first at t = {t[first]:.3f} s): allowed {max_nan_fraction:.0%}; more "
-                "would be made up by interpolation (a signal logged at a lower rate? resample it yourself)"
-            )
-        if n_nan:
-            values[sig] = _interp(t, t, v)
+    dt_log = _check_rate(t, path, ts, time_read, units, max_nan_run)
+    _fill_gaps(values, t, columns, max_nan_run, max_nan_fraction)
     # Resample to the controller's step when the log's own rate is finer (the dr target is per step).
     dt = np.diff(t)
     resampled = abs(dt_log - ts) > 0.01 * ts or float(np.max(np.abs(dt - ts))) > 0.01 * ts
@@ -378,21 +341,7 @@ def import_log(
         grid = t[0] + ts * np.arange(int(math.floor((t[-1] - t[0]) / ts + 1e-9)) + 1)
         values = {k: _interp(grid, t, v) for k, v in values.items()}
         t = grid
-    n = len(t)
-    frame = pd.DataFrame({"t": t - t[0], "step": np.arange(n, dtype=np.int64)})
-    for c in runlog.LOG_COLUMNS:
-        if c.name in frame.columns:
-            continue
-        if c.name.startswith("meas_"):
-            sig = c.name[5:]
-            frame[c.name] = values.get(sig, np.zeros(n) if sig in OPTIONAL else np.full(n, np.nan))
-        elif c.dtype == "float64":
-            frame[c.name] = np.nan
-    frame["predicted"] = [np.zeros(0)] * n
-    frame["predicted_nx"] = 0
-    frame["status"] = "imported"
-    frame["iterations"] = 0
-    frame["fallback"] = False
+    frame = _log_frame(t, values)
     where = f"import-log: {str(path)!r}"
     declared = {s: units.get(s, next(iter(UNITS[KIND[s]]))) for s in columns if s != "t"}
     labels = {s: f"{plausibility.NAMES[s]} (column {c!r})" for s, c in columns.items()}
@@ -421,6 +370,87 @@ def import_log(
         meta["vehicle_params"] = config.to_dict(params)
     meta.update(metadata or {})
     return runlog.RunLog(frame=frame, metadata=meta)
+
+
+def _read_signals(
+    path: Path, columns: dict[str, str], units: dict[str, str], signs: dict[str, int]
+) -> tuple[np.ndarray, str, dict[str, np.ndarray]]:
+    """The file's time [s], how it was read (``"date-time"`` or a unit), and each mapped signal in SI with
+    the sign convention of ISO 8855 (the declared unit's factor and ``signs`` applied)."""
+    table = _read_table(path)
+    for sig, col in columns.items():
+        if col not in table.columns:
+            raise MissingColumnError(
+                f"import-log: signal {sig!r} maps to column {col!r}, which {str(path)!r} does not have "
+                f"(it has {', '.join(map(str, table.columns[:20]))}{' ...' if len(table.columns) > 20 else ''})"
+            )
+    t, time_read = _time_seconds(table[columns["t"]], columns["t"], units.get("t"))
+    values: dict[str, np.ndarray] = {}
+    for sig, col in columns.items():
+        if sig == "t":
+            continue
+        unit = units.get(sig, next(iter(UNITS[KIND[sig]])))
+        values[sig] = _numeric(table[col], col, sig) * UNITS[KIND[sig]][unit] * signs.get(sig, 1)
+    return t, time_read, values
+
+
+def _check_rate(t: np.ndarray, path: Path, ts: float, time_read: str, units: dict[str, str],
+                max_nan_run: int) -> float:
+    """The log's median sampling interval [s]; a gap, or a rate coarser than 1/ts, is an error."""
+    dt_log = plausibility.check_sampling(
+        t, where=f"import-log: {str(path)!r}", max_gap_samples=max_nan_run,
+        unit="s" if time_read == "date-time" else units.get("t", "s"), fix=_fix)
+    if dt_log > 1.01 * ts:
+        raise plausibility.SamplingError(
+            f"import-log: {str(path)!r} samples every {dt_log:g} s (median), more coarsely than ts = {ts:g} s: "
+            f"resampling would make up {1 - ts / dt_log:.0%} of the rows; allowed a log at 1/ts = {1 / ts:g} Hz or "
+            f"faster (or give --ts {dt_log:g})"
+        )
+    return dt_log
+
+
+def _fill_gaps(values: dict[str, np.ndarray], t: np.ndarray, columns: dict[str, str], max_nan_run: int,
+               max_nan_fraction: float) -> None:
+    """Interpolate the isolated NaN/inf samples of each signal (in place); a stretch longer than
+    ``max_nan_run`` or more than ``max_nan_fraction`` of a signal missing is an error."""
+    for sig, v in values.items():
+        n_bad, start = _longest_nonfinite_run(v)
+        if n_bad > max_nan_run:
+            raise NonFiniteStretchError(
+                f"import-log: signal {sig!r} is NaN/inf for {n_bad} consecutive samples from t = {t[start]:.3f} s "
+                f"(allowed {max_nan_run})"
+            )
+        n_nan = int(np.sum(~np.isfinite(v)))
+        if n_nan > max_nan_fraction * len(v):
+            first = int(np.flatnonzero(~np.isfinite(v))[0])
+            raise SparseSignalError(
+                f"import-log: signal {sig!r} (column {columns[sig]!r}) is NaN/inf in {n_nan} of {len(v)} samples "
+                f"({n_nan / len(v):.0%}, the first at t = {t[first]:.3f} s): allowed {max_nan_fraction:.0%}; more "
+                "would be made up by interpolation (a signal logged at a lower rate? resample it yourself)"
+            )
+        if n_nan:
+            values[sig] = _interp(t, t, v)
+
+
+def _log_frame(t: np.ndarray, values: dict[str, np.ndarray]) -> pd.DataFrame:
+    """The run-log columns of an imported log: time from 0, the signals as ``meas_*`` (an absent optional
+    one 0, others NaN), no controller: every other float column NaN."""
+    n = len(t)
+    frame = pd.DataFrame({"t": t - t[0], "step": np.arange(n, dtype=np.int64)})
+    for c in runlog.LOG_COLUMNS:
+        if c.name in frame.columns:
+            continue
+        if c.name.startswith("meas_"):
+            sig = c.name[5:]
+            frame[c.name] = values.get(sig, np.zeros(n) if sig in OPTIONAL else np.full(n, np.nan))
+        elif c.dtype == "float64":
+            frame[c.name] = np.nan
+    frame["predicted"] = [np.zeros(0)] * n
+    frame["predicted_nx"] = 0
+    frame["status"] = "imported"
+    frame["iterations"] = 0
+    frame["fallback"] = False
+    return frame
 
 
 def _fix(sig: str, unit: str) -> str:

@@ -381,6 +381,16 @@ def validate_units(frame: pd.DataFrame, where: str = "log", ts: float | None = N
     """Each signal within :data:`PLAUSIBLE` of its SI unit, measured and true values of one signal in the
     same unit, no jump by a unit factor inside a column, and (with ``ts``) the sampling interval of the
     metadata; else :class:`LogUnitError` naming the column, the row and the unit suspected."""
+    _check_plausible_values(frame, where)
+    _check_unit_factors(frame, where)
+    t = _numeric(frame, "t")
+    _check_speed_against_positions(frame, t, where)
+    if ts is not None and len(frame) > 2:
+        _check_time_unit(t, ts, where)
+
+
+def _check_plausible_values(frame: pd.DataFrame, where: str) -> None:
+    """Each ``true_*``, ``meas_*`` and ``cmd_*`` signal within :data:`PLAUSIBLE` of its SI unit."""
     for sig, limit in PLAUSIBLE.items():
         for prefix in ("true_", "meas_", "cmd_"):
             x = _numeric(frame, prefix + sig)
@@ -395,6 +405,11 @@ def validate_units(frame: pd.DataFrame, where: str = "log", ts: float | None = N
                     f"{where}: column {prefix + sig!r} = {x[k]:g} at row {k} is invalid: |value| <= {limit:g} "
                     f"{_SI[sig]} expected ({over.size} row(s) beyond); {other} instead of {_SI[sig]}?"
                 )
+
+
+def _check_unit_factors(frame: pd.DataFrame, where: str) -> None:
+    """Measured and true values of a signal not a unit factor apart, and no jump by a unit factor inside a
+    column that persists (a unit switch)."""
     for sig, (factor, other) in _UNIT_FACTORS.items():
         true, meas = _numeric(frame, "true_" + sig), _numeric(frame, "meas_" + sig)
         if true is None or meas is None:
@@ -426,7 +441,10 @@ def validate_units(frame: pd.DataFrame, where: str = "log", ts: float | None = N
                     f"{where}: column {prefix + sig!r} jumps from {a[k]:g} to {b[k]:g} between rows {k} and {k + 1}: "
                     f"a factor {r[k]:.3g}, mixed units ({other} and {_SI[sig]}); expected {_SI[sig]} throughout"
                 )
-    t = _numeric(frame, "t")
+
+
+def _check_speed_against_positions(frame: pd.DataFrame, t: np.ndarray | None, where: str) -> None:
+    """The speed of the velocity columns matches the speed of the positions over time (true and measured)."""
     for prefix in ("true_", "meas_"):
         cols = [_numeric(frame, prefix + n) for n in ("X", "Y", "vx", "vy")]
         if t is None or any(c is None for c in cols) or len(frame) < 5:
@@ -450,14 +468,17 @@ def validate_units(frame: pd.DataFrame, where: str = "log", ts: float | None = N
                 f"{where}: columns {prefix}vx/{prefix}vy give {ratio:.3g} x the speed of the positions "
                 f"{prefix}X/{prefix}Y over time t{hint}: expected m/s, m and s throughout"
             )
-    if ts is not None and len(frame) > 2:
-        if t is not None and np.all(np.isfinite(t)):
-            dt = float(np.median(np.diff(t)))
-            if not (0.5 * ts <= dt <= 2.0 * ts):
-                raise LogUnitError(
-                    f"{where}: time t advances by {dt:g} per row (median) but the metadata's ts = {ts:g} s: "
-                    "expected t in seconds"
-                )
+
+
+def _check_time_unit(t: np.ndarray | None, ts: float, where: str) -> None:
+    """The median step of t is within a factor 2 of the metadata's ``ts`` (t in seconds)."""
+    if t is not None and np.all(np.isfinite(t)):
+        dt = float(np.median(np.diff(t)))
+        if not (0.5 * ts <= dt <= 2.0 * ts):
+            raise LogUnitError(
+                f"{where}: time t advances by {dt:g} per row (median) but the metadata's ts = {ts:g} s: "
+                "expected t in seconds"
+            )
 
 
 def validate_finite(frame: pd.DataFrame, where: str = "log", min_stretch: int = 2) -> None:

@@ -548,7 +548,25 @@ def check_signals(
         )
     med = check_sampling(t, where=where, max_gap_samples=max_gap_samples, unit=declared["t"], fix=fix)
     report["sampling"] = f"median interval {med:g} s, no gap"
-    vx = np.asarray(signals["vx"], dtype=float)
+    _check_driving_forward(np.asarray(signals["vx"], dtype=float), n, where, label, flip)
+    S = _Signals(t, signals)
+    candidates = {s: _alternatives(s, declared[s]) for s in KIND if s in S.s and s != "t"}
+    rels = _relations(S, params)  # first the kinematics, then the forces against the signals it verified
+    _diagnose(rels, S, candidates, where, label, declared, fix, flip)
+    steer = next((r for r in rels if r.name == "steering"), None)
+    rels += _force_relations(S, params, use_delta=steer is not None and steer.decisive)
+    for r in rels:
+        report[r.name] = r.summary()
+    _diagnose(rels, S, candidates, where, label, declared, fix, flip)
+    used = [r for r in rels if r.decisive]
+    _check_ranges(S, params, where, label, declared, fix)
+    _check_relation_fits(rels, used, where, label)
+    return report
+
+
+def _check_driving_forward(vx: np.ndarray, n: int, where: str, label: Mapping[str, str],
+                           flip: Callable[[str], str]) -> None:
+    """Enough rows of driving (|vx| above :data:`MOVING_SPEED`), and forwards."""
     moving = int(np.sum(np.abs(vx[np.isfinite(vx)]) > MOVING_SPEED))
     if moving < MIN_LOG_ROWS:
         raise SignalRangeError(
@@ -561,17 +579,12 @@ def check_signals(
             f"{where}: {label['vx']} is negative in {int(np.sum(vx < 0))} of {n} rows (median {forward:.3g} "
             f"{SI['vx']}): allowed vx > 0, the models describe a car driving forward; {flip('vx')}"
         )
-    S = _Signals(t, signals)
-    candidates = {s: _alternatives(s, declared[s]) for s in KIND if s in S.s and s != "t"}
-    rels = _relations(S, params)  # first the kinematics, then the forces against the signals it verified
-    _diagnose(rels, S, candidates, where, label, declared, fix, flip)
-    steer = next((r for r in rels if r.name == "steering"), None)
-    rels += _force_relations(S, params, use_delta=steer is not None and steer.decisive)
-    for r in rels:
-        report[r.name] = r.summary()
-    _diagnose(rels, S, candidates, where, label, declared, fix, flip)
-    used = [r for r in rels if r.decisive]
-    _check_ranges(S, params, where, label, declared, fix)
+
+
+def _check_relation_fits(rels: list[_Relation], used: list[_Relation], where: str,
+                         label: Mapping[str, str]) -> None:
+    """Each relation's two sides move together (else a dead, stuck or foreign signal), and each decisive
+    relation in ``used`` holds within its :data:`TOLERANCE` factor."""
     for r in rels:
         if r.n >= 6 and math.isfinite(r.fit) and r.fit < UNRELATED:
             raise PhysicsMismatchError(
@@ -588,7 +601,6 @@ def check_signals(
                 f"{TOLERANCE[r.name]:g} (a wrong column, a wrong vehicle, or a sensor fault?"
                 f"{' a steering-wheel angle instead of the road-wheel angle?' if r.name == 'steering' else ''})"
             )
-    return report
 
 
 def _diagnose(rels: list[_Relation], S: _Signals, candidates: dict[str, dict[str, float]], where: str,

@@ -52,6 +52,7 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass, field
+from typing import Any
 
 import torch
 
@@ -613,90 +614,129 @@ def find_mode(
         K = K.detach()
         m = m.detach()
         y = y.detach()
-        n = y.shape[0]
         if _FrozenStudentT.applies(likelihood):
             likelihood = _FrozenStudentT(likelihood)
         elif _SearchView.applies(likelihood):
             likelihood = _SearchView(likelihood)
+        search = _ModeSearch(K, m, y, likelihood, options)
+        warm = search.warm_start(alpha_init, memory) if options.warm_start else None
+        candidates = search.candidates(warm)
+        best = None
+        for name, st0 in candidates:
+            best = _better_mode(search.run(st0, name), best)
+        if not best.ok and candidates[0][0] == "warm":
+            for name, a in search.colds():  # a warm start that fails is retried cold
+                best = _better_mode(search.run(search.state(a), name), best)
+        return best.state.alpha, best.curv, _mode_diagnostics(best, options)
+
+
+@dataclass
+class _Mode:
+    """The end of one mode search: its state, the search's report (start, iterations, message), the
+    curvature K^-1 + W there, and whether it converged to a maximum."""
+
+    state: _State
+    info: dict
+    curv: Curvature
+    ok: bool
+
+
+@dataclass
+class _ModeSearch:
+    """The mode searches of one :func:`find_mode` call on the prior (K, m), the data y and the likelihood."""
+
+    K: torch.Tensor
+    m: torch.Tensor
+    y: torch.Tensor
+    likelihood: Any
+    options: LaplaceOptions
+    _colds: list = field(default_factory=list, init=False, repr=False)
+
+    def state(self, alpha: torch.Tensor) -> _State:
+        return _make_state(alpha, self.K, self.m, self.y, self.likelihood)
+
+    def colds(self) -> list[tuple[str, torch.Tensor]]:
+        """The cold starts (name, alpha_0) of ``options.start``, computed at most once and only when
+        needed."""
+        if not self._colds:
+            K, m, y, lik = self.K, self.m, self.y, self.likelihood
+            self._colds.extend((name, _cold_start(name, K, m, y, lik)) for name in self.options.start)
+        return self._colds
+
+    def warm_start(self, alpha_init: torch.Tensor | None, memory: ModeMemory | None) -> _State | None:
+        """The lower-Psi finite state of the previous alpha and the mode continued from ``memory`` (None:
+        neither is given, fits the data's size, or is finite)."""
+        n = self.y.shape[0]
+        inits = []
+        if alpha_init is not None and alpha_init.shape == (n,):
+            inits.append(alpha_init.detach().to(self.K.dtype))
+        if memory is not None and memory.alpha.shape == (n,) and memory.K.shape == self.K.shape:
+            inits.append(continue_mode(memory, self.K, self.m, self.y, self.likelihood))
         warm = None
-        if options.warm_start:
-            inits = []
-            if alpha_init is not None and alpha_init.shape == (n,):
-                inits.append(alpha_init.detach().to(K.dtype))
-            if memory is not None and memory.alpha.shape == (n,) and memory.K.shape == K.shape:
-                inits.append(continue_mode(memory, K, m, y, likelihood))
-            for a0 in inits:
-                if not bool(torch.isfinite(a0).all()):
-                    continue
-                st0 = _make_state(a0, K, m, y, likelihood)
-                if math.isfinite(st0.psi) and (warm is None or st0.psi < warm.psi):
-                    warm = st0
-        cold_cache: list = []
+        for a0 in inits:
+            if not bool(torch.isfinite(a0).all()):
+                continue
+            st0 = self.state(a0)
+            if math.isfinite(st0.psi) and (warm is None or st0.psi < warm.psi):
+                warm = st0
+        return warm
 
-        def colds():
-            if not cold_cache:  # the cold starts, computed at most once and only when needed
-                cold_cache.extend((name, _cold_start(name, K, m, y, likelihood)) for name in options.start)
-            return cold_cache
-
-        if warm is not None and warm.resid <= options.em_tol * warm.scale:
+    def candidates(self, warm: _State | None) -> list[tuple[str, _State]]:
+        """The starts to search from: the warm start alone, or the cold starts."""
+        if warm is not None and warm.resid <= self.options.em_tol * warm.scale:
             # the warm start is already in the Newton region of a mode (the EM phase would not run from
             # it): the hyperparameters moved little, and comparing it with the cold starts (a Cholesky and
             # a solve each) would only confirm it
-            candidates = [("warm", warm)]
+            return [("warm", warm)]
+        cold_states = [self.state(a) for _, a in self.colds()]
+        if warm is not None and warm.psi < min(st.psi for st in cold_states):
+            # the warm start replaces the cold starts only when it is better than all of them at the start
+            return [("warm", warm)]
+        return [(name, st) for (name, _), st in zip(self.colds(), cold_states)]
+
+    def run(self, st0: _State, start: str) -> _Mode:
+        """One search from ``st0`` (EM phase skipped from a warm start unless ``options.warm_em``)."""
+        opt = self.options
+        st, inf = _search(st0.alpha, start, self.K, self.m, self.y, self.likelihood, opt, state=st0,
+                          em=opt.warm_em or start != "warm")
+        curv = Curvature(self.K, -st.d2lp)
+        ok = st.resid <= st.target(opt.newton_tol) and curv.positive_definite
+        return _Mode(st, inf, curv, ok)
+
+
+def _better_mode(new: _Mode, old: _Mode | None) -> _Mode:
+    """A converged search beats a failed one; between two of a kind the lower Psi wins (``old`` on a tie)."""
+    if old is None:
+        return new
+    if new.ok != old.ok:
+        return new if new.ok else old
+    return new if new.state.psi < old.state.psi else old
+
+
+def _mode_diagnostics(best: _Mode, options: LaplaceOptions) -> LaplaceDiagnostics:
+    st, inf, curv, ok = best.state, best.info, best.curv, best.ok
+    msg = inf["message"]
+    if not ok and not msg:
+        if not curv.positive_definite:
+            msg = "the returned point is not a maximum (K^-1 + W is not positive definite)"
         else:
-            cold_states = [_make_state(a, K, m, y, likelihood) for _, a in colds()]
-            candidates = [(name, st) for (name, _), st in zip(colds(), cold_states)]
-            if warm is not None and warm.psi < min(st.psi for st in cold_states):
-                # the warm start replaces the cold starts only when it is better than all of them at the start
-                candidates = [("warm", warm)]
-
-        def run(st0, s):
-            st, inf = _search(st0.alpha, s, K, m, y, likelihood, options, state=st0, em=options.warm_em or s != "warm")
-            curv = Curvature(K, -st.d2lp)
-            ok = st.resid <= st.target(options.newton_tol) and curv.positive_definite
-            return st, inf, curv, ok
-
-        def better(new, old):
-            if old is None:
-                return True
-            if new[3] != old[3]:
-                return new[3]  # a converged search beats a failed one
-            return new[0].psi < old[0].psi
-
-        best = None
-        for name, a in candidates:
-            out = run(a, name)
-            if better(out, best):
-                best = out
-        if not best[3] and candidates[0][0] == "warm":
-            for name, a in colds():  # a warm start that fails is retried cold
-                out = run(_make_state(a, K, m, y, likelihood), name)
-                if better(out, best):
-                    best = out
-        st, inf, curv, ok = best
-        msg = inf["message"]
-        if not ok and not msg:
-            if not curv.positive_definite:
-                msg = "the returned point is not a maximum (K^-1 + W is not positive definite)"
-            else:
-                msg = (
-                    f"no convergence: residual {st.resid:.3g} > {st.target(options.newton_tol):.3g} after "
-                    f"{inf['em']} EM and {inf['newton']} Newton iterations"
-                )
-        diag = LaplaceDiagnostics(
-            start=inf["start"],
-            em_iterations=inf["em"],
-            newton_iterations=inf["newton"],
-            em_fallbacks=inf["fallbacks"],
-            psi=st.psi,
-            residual=st.resid,
-            n_negative_w=curv.k,
-            positive_definite=curv.positive_definite,
-            converged=bool(ok),
-            log_det=curv.half_logdet,
-            message="" if ok else msg,
-        )
-        return st.alpha, curv, diag
+            msg = (
+                f"no convergence: residual {st.resid:.3g} > {st.target(options.newton_tol):.3g} after "
+                f"{inf['em']} EM and {inf['newton']} Newton iterations"
+            )
+    return LaplaceDiagnostics(
+        start=inf["start"],
+        em_iterations=inf["em"],
+        newton_iterations=inf["newton"],
+        em_fallbacks=inf["fallbacks"],
+        psi=st.psi,
+        residual=st.resid,
+        n_negative_w=curv.k,
+        positive_definite=curv.positive_definite,
+        converged=bool(ok),
+        log_det=curv.half_logdet,
+        message="" if ok else msg,
+    )
 
 
 def _cold_start(name: str, K, m, y, likelihood) -> torch.Tensor:

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import dataclass, field
 
 import gpytorch
 import numpy as np
@@ -517,50 +518,26 @@ def train_minibatch(
     n = model.num_data
     b = min(int(batch_size), n)
     jac = model.transform.log_jacobian(n)
-    history: list[float] = []
-    rejected = evaluations = 0
+    run = _MinibatchRun()
     t0 = time.perf_counter()
-    msg, converged, stall, best = "epochs reached", False, 0, -math.inf
-    epoch = 0
     try:
         from tqdm.auto import tqdm
 
         bar = tqdm(total=int(epochs), disable=not progress, desc="SVGP minibatch", leave=False)
         for epoch in range(1, int(epochs) + 1):
+            run.epoch = epoch
             if variational_updates:
                 model.update_variational()
-            perm = torch.randperm(n, generator=gen)
-            total, count = 0.0, 0
-            for i in range(0, n, b):
-                idx = perm[i:i + b]
-                opt.zero_grad()
-                evaluations += 1
-                try:
-                    loss = -model.elbo(idx)
-                except (RuntimeError, torch.linalg.LinAlgError):
-                    loss = torch.tensor(math.nan)
-                if not torch.isfinite(loss):
-                    rejected += 1
-                    for g in opt.param_groups:
-                        g["lr"] *= 0.5
-                    continue
-                loss.backward()
-                opt.step()
-                total += float(loss.detach())
-                count += 1
-            value = -total / max(count, 1) + jac
-            history.append(value)
+            value = _minibatch_epoch(model, opt, torch.randperm(n, generator=gen), b, run) + jac
+            run.history.append(value)
             bar.update(1)
             bar.set_postfix(elbo=f"{value:.6g}")
-            if not math.isfinite(best) or value > best + tol * max(1.0, abs(best)):
-                best, stall = value, 0
-            else:
-                stall += 1
-                if stall >= patience and epoch < int(epochs):
-                    converged, msg = True, f"epoch-mean ELBO did not improve by tol for {patience} epochs"
-                    break
+            if run.stalled(value, tol, patience) and epoch < int(epochs):
+                run.converged = True
+                run.message = f"epoch-mean ELBO did not improve by tol for {patience} epochs"
+                break
             if max_time is not None and time.perf_counter() - t0 > max_time:
-                msg = f"max_time = {max_time:g} s reached"
+                run.message = f"max_time = {max_time:g} s reached"
                 break
         bar.close()
     finally:
@@ -569,7 +546,58 @@ def train_minibatch(
         model.update_variational()
     with torch.no_grad():
         final = float(model.log_marginal_likelihood())
-    return FitRecord(history=history, best_value=final, iterations=epoch, evaluations=evaluations,
+    return FitRecord(history=run.history, best_value=final, iterations=run.epoch, evaluations=run.evaluations,
                      time=time.perf_counter() - t0, restarts=0, restart_values=[final], best_restart=0,
-                     converged=converged, rejected=rejected, optimizer="adam-minibatch", message=msg,
-                     histories=[history])
+                     converged=run.converged, rejected=run.rejected, optimizer="adam-minibatch",
+                     message=run.message, histories=[run.history])
+
+
+@dataclass
+class _MinibatchRun:
+    """What :func:`train_minibatch` carries from epoch to epoch: the epoch-mean ELBOs, the best one, the
+    stalled epochs, the evaluation counts and why the run stopped."""
+
+    history: list[float] = field(default_factory=list)
+    best: float = -math.inf
+    stall: int = 0
+    evaluations: int = 0
+    rejected: int = 0
+    epoch: int = 0
+    converged: bool = False
+    message: str = "epochs reached"
+
+    def stalled(self, value: float, tol: float, patience: int) -> bool:
+        """Record the epoch-mean ELBO ``value``; True once ``patience`` epochs in a row have not improved the
+        best by ``tol * max(1, |best|)``."""
+        if not math.isfinite(self.best) or value > self.best + tol * max(1.0, abs(self.best)):
+            self.best, self.stall = value, 0
+            return False
+        self.stall += 1
+        return self.stall >= patience
+
+
+def _minibatch_epoch(
+    model: SVGP, opt: torch.optim.Optimizer, perm: torch.Tensor, b: int, run: _MinibatchRun
+) -> float:
+    """One Adam step per minibatch of ``b`` points in the order ``perm``; returns the mean of -loss (the
+    minibatch ELBO estimates) over the accepted steps. A non-finite loss skips its step and halves the
+    learning rate."""
+    total, count = 0.0, 0
+    for i in range(0, model.num_data, b):
+        idx = perm[i:i + b]
+        opt.zero_grad()
+        run.evaluations += 1
+        try:
+            loss = -model.elbo(idx)
+        except (RuntimeError, torch.linalg.LinAlgError):
+            loss = torch.tensor(math.nan)
+        if not torch.isfinite(loss):
+            run.rejected += 1
+            for g in opt.param_groups:
+                g["lr"] *= 0.5
+            continue
+        loss.backward()
+        opt.step()
+        total += float(loss.detach())
+        count += 1
+    return -total / max(count, 1)
