@@ -714,6 +714,7 @@ def _better_mode(new: _Mode, old: _Mode | None) -> _Mode:
 
 
 def _mode_diagnostics(best: _Mode, options: LaplaceOptions) -> LaplaceDiagnostics:
+    """The :class:`LaplaceDiagnostics` of the kept search, with what went wrong when it failed."""
     st, inf, curv, ok = best.state, best.info, best.curv, best.ok
     msg = inf["message"]
     if not ok and not msg:
