@@ -91,7 +91,7 @@ def _rms(values: np.ndarray) -> float:
 
 
 def mismatch_series(log: pd.DataFrame) -> dict[str, np.ndarray]:
-    """Measured minus the controller model's prediction per channel (F_y,F, F_y,R [N]; r [rad/s]).
+    """The measurement minus the controller model's prediction per channel (F_y,F, F_y,R [N]; r [rad/s]).
 
     The r channel pairs the model's one-step prediction made at row k with the measurement at row
     k + 1 (one value fewer); entries where either is missing are NaN.

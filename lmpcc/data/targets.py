@@ -169,7 +169,7 @@ def measured_state(frame: pd.DataFrame) -> np.ndarray:
 
 
 def measured_inputs(frame: pd.DataFrame) -> np.ndarray:
-    """Measured actuator values u (n, 3) = [delta [rad], F_x,F [N], F_x,R [N]] of each log row."""
+    """The measured actuator values u (n, 3) = [delta [rad], F_x,F [N], F_x,R [N]] of each log row."""
     return _columns(frame, _INPUT_COLUMNS, "measured_inputs")
 
 
