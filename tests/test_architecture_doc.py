@@ -2,14 +2,20 @@
 
 The pages are README.md, docs/*.md and notebooks/README.md. A dotted name is resolved as a reader would:
 the longest prefix that imports as a module, then attributes of it (``lmpcc.models.save``,
-``lmpcc.control.params.SolverParams.codegen``). A renamed module, class or field without the docs
+``lmpcc.control.params.SolverParams.codegen``). A member cited on a bare class name (``SolverParams.rti``,
+``MPCCFormulation.assembly.stage_problems``) is checked on every lmpcc class of that name: a class
+attribute, a dataclass field or an attribute its methods assign (``self.assembly = ...``; the chain ends
+there, since the attribute's type is not known). A renamed module, class or field without the docs
 following it fails here with the page, the line and the name.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import importlib
+import inspect
+import pkgutil
 import re
 from pathlib import Path
 
@@ -78,6 +84,54 @@ def resolve(name: str) -> str | None:
 
 NAMES = cited(DOTTED)
 PATHS = cited(PATH)
+BARE = re.compile(r"(?<![\w./-])[A-Z]\w*(?:\.[A-Za-z_]\w*)+")
+
+
+@functools.cache
+def lmpcc_classes() -> dict[str, list[type]]:
+    """Every class defined in an lmpcc module, by its name."""
+    import lmpcc
+
+    found: dict[str, list[type]] = {}
+    for info in pkgutil.walk_packages(lmpcc.__path__, "lmpcc."):
+        if info.name == "lmpcc.__main__":
+            continue
+        module = importlib.import_module(info.name)
+        for name, obj in vars(module).items():
+            if inspect.isclass(obj) and obj.__module__ == info.name:
+                found.setdefault(name, []).append(obj)
+    return found
+
+
+def _assigned(cls: type, attr: str) -> bool:
+    """Whether a method of ``cls`` (or of an lmpcc base class) assigns ``self.<attr>``."""
+    pattern = re.compile(rf"self\.{attr}\s*(?::[^=\n]+)?=(?!=)")
+    for base in cls.__mro__:
+        if base.__module__.startswith("lmpcc") and pattern.search(inspect.getsource(base)):
+            return True
+    return False
+
+
+def resolve_member(cls: type, chain: list[str]) -> str | None:
+    """None when ``cls.<chain>`` exists (module docstring); else what is missing."""
+    obj: object = cls
+    for j, attr in enumerate(chain):
+        if _has(obj, attr):
+            obj = getattr(obj, attr, None)
+            continue
+        if j == 0 and _assigned(cls, attr):
+            return None
+        return f"{'.'.join([cls.__name__, *chain[:j]])} has no {attr!r}"
+    return None
+
+
+def bare_cited() -> list[tuple[str, int, str]]:
+    """The cited names that start with the name of an lmpcc class."""
+    classes = lmpcc_classes()
+    return [(p, n, name) for p, n, name in cited(BARE) if name.split(".")[0] in classes]
+
+
+BARE_NAMES = bare_cited()
 
 
 def test_the_pages_cite_names():
@@ -91,6 +145,13 @@ def test_cited_name_exists(page, line, name):
     assert missing is None, f"{page}:{line}: `{name}` does not exist ({missing})"
 
 
+@pytest.mark.parametrize("page,line,name", BARE_NAMES, ids=[f"{p}:{n}" for p, _, n in BARE_NAMES])
+def test_cited_member_of_a_class_exists(page, line, name):
+    first, *chain = name.split(".")
+    missing = [resolve_member(cls, chain) for cls in lmpcc_classes()[first]]
+    assert None in missing, f"{page}:{line}: `{name}` does not exist ({'; '.join(missing)})"
+
+
 @pytest.mark.parametrize("page,line,path", PATHS, ids=[f"{p}:{n}" for p, _, n in PATHS])
 def test_cited_path_exists(page, line, path):
     assert (ROOT / path).exists(), f"{page}:{line}: `{path}` does not exist"
@@ -102,3 +163,14 @@ def test_resolve_names_what_is_missing():
     assert resolve("lmpcc.sim.plant.PlantTruth") is None
     assert "no 'TrueState'" in resolve("lmpcc.sim.plant.TrueState")
     assert "lmpcc.models has no 'export'" in resolve("lmpcc.models.export")
+
+
+def test_resolve_member_names_what_is_missing():
+    from lmpcc.control.mpcc import MPCCFormulation
+    from lmpcc.control.params import SolverParams
+
+    assert resolve_member(SolverParams, ["rti"]) is None
+    assert resolve_member(SolverParams, ["codegen"]) is None            # a dataclass field
+    assert resolve_member(MPCCFormulation, ["assembly", "stage_problems"]) is None  # assigned in __init__
+    assert "MPCCFormulation has no 'stage_problems'" in resolve_member(MPCCFormulation, ["stage_problems"])
+    assert len(BARE_NAMES) > 20, "the pattern no longer finds the class members the docs cite"
