@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import importlib
+import importlib.util
 import inspect
 import pkgutil
 import re
@@ -174,3 +175,90 @@ def test_resolve_member_names_what_is_missing():
     assert resolve_member(MPCCFormulation, ["assembly", "stage_problems"]) is None  # assigned in __init__
     assert "MPCCFormulation has no 'stage_problems'" in resolve_member(MPCCFormulation, ["stage_problems"])
     assert len(BARE_NAMES) > 20, "the pattern no longer finds the class members the docs cite"
+
+
+# ---- the package table of docs/architecture.md against the imports in the source ---------------------
+ARCHITECTURE = ROOT / "docs" / "architecture.md"
+
+
+def _code_metrics():
+    spec = importlib.util.spec_from_file_location("lmpcc_code_metrics", ROOT / "scripts" / "code_metrics.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def documented_packages() -> list[tuple[tuple[str, ...], set[str]]]:
+    """(packages of the row, the lmpcc packages it imports) of each row of the package table, in order."""
+    rows, inside = [], False
+    for line in ARCHITECTURE.read_text(encoding="utf-8").splitlines():
+        if line.startswith("| package | holds | imports |"):
+            inside = True
+            continue
+        if inside and not line.startswith("|"):
+            break
+        if inside and not line.startswith("|---"):
+            cells = [c.strip() for c in line.strip("|").split("|")]
+            packages = tuple(DOTTED.findall(cells[0]))
+            rows.append((packages, set(DOTTED.findall(cells[-1]))))
+    return rows
+
+
+def _dynamic_imports(tree) -> set[str]:
+    """Modules named to ``importlib.import_module`` by a string, or by an f-string's constant prefix."""
+    import ast
+
+    out = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Call) and getattr(node.func, "attr", None) == "import_module" and node.args:
+            arg = node.args[0]
+            if isinstance(arg, ast.Constant) and isinstance(arg.value, str):
+                out.add(arg.value)
+            elif isinstance(arg, ast.JoinedStr) and arg.values and isinstance(arg.values[0], ast.Constant):
+                out.add(arg.values[0].value.rstrip("."))
+    return out
+
+
+def actual_package_imports(rows: list[tuple[str, ...]]) -> dict[tuple[str, ...], set[str]]:
+    """Per row, the row packages its modules import (every import, deferred ones too; ``TYPE_CHECKING``
+    blocks left out, as ``scripts/code_metrics.py`` counts them)."""
+    import ast
+
+    metrics = _code_metrics()
+    mods = {n: p for n, p in metrics.modules(ROOT).items() if n not in ("lmpcc", "lmpcc.__main__")}
+
+    def row_of(module: str) -> tuple[str, ...]:
+        best = max((pkg for row in rows for pkg in row if module == pkg or module.startswith(pkg + ".")),
+                   key=len, default=None)
+        assert best is not None, f"module {module} belongs to no row of the package table in {ARCHITECTURE.name}"
+        return next(row for row in rows if best in row)
+
+    found: dict[tuple[str, ...], set[str]] = {row: set() for row in rows}
+    for name, path in mods.items():
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        deps = metrics.imports(tree, name, path.name == "__init__.py") | _dynamic_imports(tree)
+        here = row_of(name)
+        for dep in deps:
+            while dep not in mods and "." in dep:
+                dep = dep.rsplit(".", 1)[0]
+            if dep in mods and row_of(dep) != here:
+                found[here].add(row_of(dep)[0])
+    return found
+
+
+def test_the_package_table_names_every_import():
+    rows = documented_packages()
+    assert len(rows) >= 15, f"the package table of {ARCHITECTURE.name} was not found"
+    actual = actual_package_imports([packages for packages, _ in rows])
+    for packages, documented in rows:
+        assert documented == actual[packages], (
+            f"{ARCHITECTURE.name}: row {', '.join(packages)} documents the imports {sorted(documented)}, the "
+            f"source has {sorted(actual[packages])}")
+
+
+def test_imports_go_one_way_down_the_table():
+    rows = documented_packages()
+    order = {pkg: k for k, (packages, _) in enumerate(rows) for pkg in packages}
+    for k, (packages, documented) in enumerate(rows):
+        upward = sorted(pkg for pkg in documented if order[pkg] >= k)
+        assert not upward, f"{', '.join(packages)} imports {upward}, which are not above it in the table"
