@@ -262,3 +262,33 @@ def test_imports_go_one_way_down_the_table():
     for k, (packages, documented) in enumerate(rows):
         upward = sorted(pkg for pkg in documented if order[pkg] >= k)
         assert not upward, f"{', '.join(packages)} imports {upward}, which are not above it in the table"
+
+
+def _module_imports(prefix: str) -> dict[str, set[str]]:
+    """Every import (top-level names of third-party packages, dotted names of lmpcc's) of each module under
+    ``prefix``."""
+    import ast
+
+    metrics = _code_metrics()
+    out = {}
+    for name, path in metrics.modules(ROOT).items():
+        if name == prefix or name.startswith(prefix + "."):
+            tree = ast.parse(path.read_text(encoding="utf-8"))
+            out[name] = metrics.imports(tree, name, path.name == "__init__.py") | _dynamic_imports(tree)
+    return out
+
+
+def test_models_know_neither_casadi_nor_cars():
+    """architecture.md: lmpcc.models imports neither CasADi nor lmpcc.vehicle."""
+    for name, deps in _module_imports("lmpcc.models").items():
+        bad = sorted(d for d in deps if d.split(".")[0] == "casadi" or d.startswith(("lmpcc.vehicle", "lmpcc.sim")))
+        assert not bad, f"{name} imports {bad}"
+
+
+def test_only_the_learned_door_of_control_imports_learn_and_export():
+    """architecture.md: lmpcc.control.learned alone of lmpcc.control imports lmpcc.learn and lmpcc.export."""
+    for name, deps in _module_imports("lmpcc.control").items():
+        if name.startswith("lmpcc.control.learned"):
+            continue
+        bad = sorted(d for d in deps if d.startswith(("lmpcc.learn", "lmpcc.export")))
+        assert not bad, f"{name} imports {bad}"
