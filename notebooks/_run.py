@@ -13,7 +13,9 @@ The plain run joins the code cells into one script (what ``tests/test_notebooks.
 records per cell what Jupyter would show: printed text (``stream``), the value of a last bare expression
 (``execute_result``, with an HTML form when the value has one, e.g. a pandas DataFrame) and every figure
 drawn (``display_data`` PNG, at ``plt.show()`` and at the end of the cell). A notebook is written back
-only when every cell ran; a failing cell leaves the file as it was and the command exits 1. This needs
+only when every cell ran; a failing cell leaves the file as it was and the command exits 1. A notebook runs in
+its own process group: past ``--timeout`` it is stopped together with every process it started (notebook 04's
+study and its workers) and reported as failed. This needs
 neither Jupyter nor IPython: only the standard library and matplotlib.
 
 Only plain Python is supported in code cells (no ``%magics`` or ``!shell`` lines), so the notebooks
@@ -25,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -97,6 +100,36 @@ def _environment() -> dict[str, str]:
     return env
 
 
+def _run_child(cmd: list[str], workdir: Path, timeout: float) -> tuple[int, str, str]:
+    """(exit code, stdout, stderr) of ``cmd`` in its own process group. At the timeout, or when this process is
+    interrupted, the whole group ends (SIGTERM, then SIGKILL after 30 s): a notebook's own subprocesses (the
+    study of 04 and its workers) must not outlive it. A timeout is exit code 124 with the reason in stderr."""
+    proc = subprocess.Popen(cmd, cwd=workdir, env=_environment(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
+
+    def end_group() -> tuple[str, str]:
+        for sig, wait in ((signal.SIGTERM, 30.0), (signal.SIGKILL, None)):
+            try:
+                os.killpg(proc.pid, sig)
+            except ProcessLookupError:
+                break
+            try:
+                return proc.communicate(timeout=wait)
+            except subprocess.TimeoutExpired:
+                continue
+        return proc.communicate()
+
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        out, err = end_group()
+        return 124, out, f"{err}\ntimed out after {timeout:.0f} s (--timeout)\n"
+    except BaseException:
+        end_group()
+        raise
+    return proc.returncode, out, err
+
+
 def execute(path: str | Path, workdir: str | Path, *, timeout: float = 900.0) -> Execution:
     """Run the notebook's code cells as one script in a fresh interpreter, ``workdir`` its cwd."""
     path, workdir = Path(path), Path(workdir)
@@ -104,9 +137,8 @@ def execute(path: str | Path, workdir: str | Path, *, timeout: float = 900.0) ->
     script = workdir / f"{path.stem}.py"
     script.write_text(as_script(path), encoding="utf-8")
     t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, str(script)], cwd=workdir, env=_environment(), capture_output=True,
-                          text=True, timeout=timeout)
-    return Execution(proc.returncode, time.perf_counter() - t0, proc.stdout, proc.stderr, script)
+    code, out, err = _run_child([sys.executable, str(script)], workdir, timeout)
+    return Execution(code, time.perf_counter() - t0, out, err, script)
 
 
 def execute_cells(path: str | Path, workdir: str | Path, *, timeout: float = 900.0) -> Execution:
@@ -116,11 +148,11 @@ def execute_cells(path: str | Path, workdir: str | Path, *, timeout: float = 900
     workdir.mkdir(parents=True, exist_ok=True)
     result = workdir / f"{path.stem}.outputs.json"
     t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--worker", str(path), str(result)],
-                          cwd=workdir, env=_environment(), capture_output=True, text=True, timeout=timeout)
+    code, out, err = _run_child([sys.executable, str(Path(__file__).resolve()), "--worker", str(path), str(result)],
+                                workdir, timeout)
     elapsed = time.perf_counter() - t0
     outputs = json.loads(result.read_text(encoding="utf-8")) if result.is_file() else None
-    return Execution(proc.returncode, elapsed, proc.stdout, proc.stderr, path, outputs)
+    return Execution(code, elapsed, out, err, path, outputs)
 
 
 def _lines(text: str) -> list[str]:

@@ -215,3 +215,38 @@ def test_a_failing_cell_is_reported_and_nothing_is_stored(tmp_path):
     assert res.returncode == 1 and "RuntimeError: boom" in res.stderr
     assert len(res.outputs) == 2 and res.outputs[-1][-1]["output_type"] == "error"
     assert res.outputs[-1][-1]["ename"] == "RuntimeError"
+
+
+def _alive(pid: int) -> bool:
+    """Whether process ``pid`` runs (a zombie, ended but not yet reaped, does not)."""
+    import os
+
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    stat = Path(f"/proc/{pid}/stat")
+    return not (stat.is_file() and stat.read_text().rsplit(")", 1)[1].split()[0] == "Z")
+
+
+def test_a_timeout_ends_the_notebook_and_its_subprocesses(tmp_path):
+    import time
+
+    runner = _runner()
+    nb = json.loads(json.dumps(SMALL))
+    nb["cells"][2]["source"] = ["import subprocess, sys, time\n",
+                                "child = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(120)'])\n",
+                                "open('child.pid', 'w').write(str(child.pid))\n",
+                                "time.sleep(120)"]
+    path = tmp_path / "slow.ipynb"
+    path.write_text(json.dumps(nb), encoding="utf-8")
+    work = tmp_path / "work"
+    t0 = time.perf_counter()
+    res = runner.execute_cells(path, work, timeout=5)
+    assert res.returncode == 124 and "timed out after 5 s" in res.stderr
+    assert time.perf_counter() - t0 < 60
+    pid = int((work / "child.pid").read_text())
+    deadline = time.perf_counter() + 10
+    while _alive(pid) and time.perf_counter() < deadline:
+        time.sleep(0.1)
+    assert not _alive(pid), "the notebook's subprocess outlived the timeout"
