@@ -13,10 +13,10 @@ The plain run joins the code cells into one script (what ``tests/test_notebooks.
 records per cell what Jupyter would show: printed text (``stream``), the value of a last bare expression
 (``execute_result``, with an HTML form when the value has one, e.g. a pandas DataFrame) and every figure
 drawn (``display_data`` PNG, at ``plt.show()`` and at the end of the cell). A notebook is written back
-only when every cell ran; a failing cell leaves the file as it was and the command exits 1. A notebook runs in
-its own process group: past ``--timeout`` it is stopped together with every process it started (notebook 04's
-study and its workers) and reported as failed. This needs
-neither Jupyter nor IPython: only the standard library and matplotlib.
+only when every cell ran; a failing cell leaves the file as it was and the command exits 1. A notebook
+runs in its own process group: past ``--timeout`` it is stopped together with every process it started
+(notebook 04's study and its workers) and reported as failed. This needs neither Jupyter nor IPython: only
+the standard library and matplotlib.
 
 Only plain Python is supported in code cells (no ``%magics`` or ``!shell`` lines), so the notebooks
 run the same in Jupyter and here.
