@@ -77,6 +77,7 @@ def make_controller(
     model: str | Path | Any = None,
     export: str = "linearised",
     variance: str = "latent",
+    mean: str = "learned",
     estimator: str | None = None,
     codegen: bool = False,
     max_failures: int | None = None,
@@ -113,7 +114,7 @@ def make_controller(
 
         if model is None:
             raise ValueError("controller = 'lmpcc' needs a model (--model DIR, a directory written by lmpcc train)")
-        return build_lmpcc(model, plant.params, params(), LMPCCOptions(export=export, variance=variance),
+        return build_lmpcc(model, plant.params, params(), LMPCCOptions(export=export, variance=variance, mean=mean),
                            estimator=estimator)
     if name == "oracle":
         from lmpcc.control.oracle import oracle_controller

@@ -154,6 +154,7 @@ def simulate_run(spec: SimulationSpec, *, progress: bool = True) -> SimulatedRun
         model=spec.model,
         export=spec.export,
         variance=spec.variance,
+        mean=spec.mean,
         estimator=spec.estimator,
         codegen=spec.codegen,
         max_failures=spec.max_failures,

@@ -56,6 +56,8 @@ class SimulationSpec:
             ``closed_form`` (:mod:`lmpcc.control.learned`).
         variance: ``lmpcc`` only: the Gaussian conversion of the learned variance for the propagated-variance
             cost, ``latent`` | ``capped`` | ``observed`` | ``none`` (no variance cost).
+        mean: ``lmpcc`` only: ``learned`` (the model's mean in the prediction) or ``zero`` (the variance cost
+            only: the study's ablation, :attr:`lmpcc.control.learned.LMPCCOptions.mean`).
         sensors: the plant's sensor settings (:class:`lmpcc.sim.SensorParams`; its seed is replaced by
             ``seed``); ``None``: the test-vehicle defaults.
         estimator: the state the controller gets (:data:`lmpcc.estimation.ESTIMATORS`): ``kf`` (causal
@@ -91,6 +93,7 @@ class SimulationSpec:
     max_failures: int | None = field(default=None, metadata={"cache_key": "non_default"})
     vehicle: Any = field(default=None, metadata={"cache_key": "non_default"})
     time_budget_ms: float | None = field(default=None, metadata={"cache_key": "non_default"})
+    mean: str = field(default="learned", metadata={"cache_key": "non_default"})
 
     CACHE_TYPE_NAME: ClassVar[str] = "lmpcc.experiments.simulate.SimulationSpec"
     """The type name every run's cache key holds (:func:`lmpcc.study.cache.spec_key`): the module this class
@@ -114,12 +117,19 @@ class SimulationSpec:
             raise ValueError(
                 f"{o}.model = {self.model!r} is invalid for controller {self.controller!r}: only 'lmpcc' takes a model"
             )
-        from lmpcc.control.learned import EXPORT_CHOICES, VARIANCE_MODES
+        from lmpcc.control.learned import EXPORT_CHOICES, MEAN_MODES, VARIANCE_MODES
 
         if self.variance not in VARIANCE_MODES:
             raise ValueError(
                 f"{o}.variance = {self.variance!r} is invalid: allowed {', '.join(map(repr, VARIANCE_MODES))}"
             )
+        if self.mean not in MEAN_MODES:
+            raise ValueError(f"{o}.mean = {self.mean!r} is invalid: allowed {', '.join(map(repr, MEAN_MODES))}")
+        if self.mean != "learned" and self.controller != "lmpcc":
+            raise ValueError(f"{o}.mean = {self.mean!r} is invalid for controller {self.controller!r}: only 'lmpcc' "
+                             "has a learned mean")
+        if self.mean == "zero" and self.variance == "none":
+            raise ValueError(f"{o}.mean = 'zero' is invalid with variance = 'none': nothing learned would be left")
         if self.export not in EXPORT_CHOICES:
             raise ValueError(f"{o}.export = {self.export!r} is invalid: allowed {', '.join(map(repr, EXPORT_CHOICES))}")
 

@@ -25,12 +25,13 @@ from lmpcc.control.learned.hook import (
     linearised_hook,
     refuse_callback,
 )
-from lmpcc.control.learned.options import EXPORT_CHOICES, VARIANCE_MODES, LMPCCOptions
-from lmpcc.control.learned.terms import converted_posteriors, exact_terms, learned_hook, sigma_weights
+from lmpcc.control.learned.options import EXPORT_CHOICES, MEAN_MODES, VARIANCE_MODES, LMPCCOptions
+from lmpcc.control.learned.terms import converted_posteriors, exact_terms, learned_hook, sigma_weights, zero_mean
 
 __all__ = [
     "CHANNELS",
     "EXPORT_CHOICES",
+    "MEAN_MODES",
     "VARIANCE_MODES",
     "LMPCCOptions",
     "LearnedHook",
@@ -48,4 +49,5 @@ __all__ = [
     "model_digest",
     "refuse_callback",
     "sigma_weights",
+    "zero_mean",
 ]

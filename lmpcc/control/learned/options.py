@@ -20,6 +20,11 @@ predictive distribution to a Gaussian variance:
   Gaussian variance", kept finite;
 - ``observed``: sigma^2_f* + the posterior's observation variance as trained (refused when infinite);
 - ``none``: no variance cost (mean only).
+
+The learned mean (``LMPCCOptions.mean``): ``learned`` (default) adds the model's posterior mean to the
+nominal model; ``zero`` leaves the nominal model as it is and keeps only the variance cost -- the
+"variance only" ablation of the study (:mod:`lmpcc.study.ablation`), with ``variance="none"`` its "mean only"
+counterpart. The two together would leave nothing learned and are refused.
 """
 
 from __future__ import annotations
@@ -29,10 +34,11 @@ from dataclasses import dataclass
 
 from lmpcc import config
 
-__all__ = ["EXPORT_CHOICES", "VARIANCE_MODES", "LMPCCOptions"]
+__all__ = ["EXPORT_CHOICES", "MEAN_MODES", "VARIANCE_MODES", "LMPCCOptions"]
 
 EXPORT_CHOICES = ("linearised", "closed_form", "callback")
 VARIANCE_MODES = ("latent", "capped", "observed", "none")
+MEAN_MODES = ("learned", "zero")
 
 
 @dataclass(frozen=True)
@@ -53,6 +59,7 @@ class LMPCCOptions:
             is ``sigma_budget`` x q_obs, half from each term: the variance cost then stays below the
             obstacle cost at the inflated obstacle boundary (q_obs e_Obs^2 = q_obs) [-].
         q_sigma: explicit (q_sigma_vy [s^2/m^2], q_sigma_r [s^2/rad^2]) instead of the budget rule.
+        mean: ``learned`` | ``zero`` (the variance cost only) -- see the module docstring.
     """
 
     export: str = "linearised"
@@ -63,12 +70,17 @@ class LMPCCOptions:
     variance_order: int = 1
     sigma_budget: float = 0.2
     q_sigma: tuple[float, float] | None = None
+    mean: str = "learned"
 
     def __post_init__(self) -> None:
         o = type(self).__name__
-        for name, allowed in (("export", EXPORT_CHOICES), ("variance", VARIANCE_MODES), ("jacobian", ("analytic", "fd", "casadi"))):
+        for name, allowed in (("export", EXPORT_CHOICES), ("variance", VARIANCE_MODES),
+                              ("jacobian", ("analytic", "fd", "casadi")), ("mean", MEAN_MODES)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{o}.{name} = {getattr(self, name)!r} is invalid: allowed {', '.join(allowed)}")
+        if self.mean == "zero" and self.variance == "none":
+            raise ValueError(f"{o}.mean = 'zero' is invalid with variance = 'none': nothing learned would be left "
+                             "(use the baseline MPCC)")
         config.check_range(o, "nu_floor", self.nu_floor, 2.0, 1e3)
         if self.variance_order not in (0, 1):
             raise ValueError(f"{o}.variance_order = {self.variance_order!r} is invalid: allowed 0, 1")

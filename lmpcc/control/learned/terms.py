@@ -7,6 +7,9 @@ propagation takes (:func:`converted_posteriors`), stacked in the channel order o
 (:func:`exact_terms`) and composed with the model's own feature map. :func:`sigma_weights` sets the
 variance cost's weights from the posteriors' prior variances.
 
+With ``LMPCCOptions(mean="zero")`` the posteriors' means are set to zero (:func:`zero_mean`) before either
+export is built: the nominal model is then left as it is and only the variance cost is learned.
+
 The mean alone in the exact form is ``learned_hook(model, LMPCCOptions(export="closed_form",
 variance="none"))``; ``variance="observed"`` adds the observed force variances.
 """
@@ -31,7 +34,7 @@ from lmpcc.control.learned.hook import (
 )
 from lmpcc.control.learned.options import LMPCCOptions
 
-__all__ = ["converted_posteriors", "exact_terms", "learned_hook", "sigma_weights"]
+__all__ = ["converted_posteriors", "exact_terms", "learned_hook", "sigma_weights", "zero_mean"]
 
 
 def converted_posteriors(model: Any, mode: str, nu_floor: float = 4.0) -> tuple[dict[str, Any], bool]:
@@ -64,6 +67,14 @@ def converted_posteriors(model: Any, mode: str, nu_floor: float = 4.0) -> tuple[
     return out, True
 
 
+def zero_mean(posts: dict[str, Any]) -> dict[str, Any]:
+    """The posteriors with a mean of zero everywhere and their variance unchanged: the mean is
+    shift + scale (m(z) + k(z)^T a), so a = 0, m = 0 (no constant, no linear weights) and shift = 0 zero it,
+    while the variance depends on the kernel, C, the scales and the observation term only."""
+    return {c: dataclasses.replace(p, a=np.zeros_like(p.a), mean_constant=0.0, mean_weights=None, output_shift=0.0)
+            for c, p in posts.items()}
+
+
 def exact_terms(posts: dict[str, Any], observed: bool, d: int) -> ca.Function:
     """``learned_exact(z[d]) -> (mean (3), var (2))``: the stacked closed-form posteriors in the order of
     :data:`CHANNELS` (a channel without a posterior: 0)."""
@@ -89,6 +100,8 @@ def learned_hook(model: Any, options: LMPCCOptions | None = None, n_prob: int | 
         refuse_callback()
     variance = options.variance != "none"
     posts, observed = converted_posteriors(model, options.variance, options.nu_floor)
+    if options.mean == "zero":
+        posts = zero_mean(posts)
     if variance and not all(c in posts for c in CHANNELS[:N_VAR]):
         raise ValueError(
             f"variance = {options.variance!r} needs models of {CHANNELS[0]} and {CHANNELS[1]}; the model has "
