@@ -109,14 +109,17 @@ def collect(
     force: bool = False,
     progress: bool = True,
     log: Any = None,
+    figures: bool = True,
+    tracker: Any = None,
 ) -> dict[str, Any]:
     """Run every manoeuvre of ``runs`` at every seed with the settings of ``base`` (controller, plant,
     solver, sensors, estimator; its scenario, speed and seed are replaced) and write the data folder
-    ``out`` (module docstring). Returns the summary."""
+    ``out`` (module docstring). Returns the summary. ``figures``: a ``run.png`` per run; ``tracker``
+    (:class:`lmpcc.study.progress.RunTracker`): told of the runs expected and of each as it ends."""
     from lmpcc.output_folder import OutputFolder
     from lmpcc.study.cache import RunCache
     from lmpcc.study.runner import Runner
-    from lmpcc.study.tasks import simulate_task
+    from lmpcc.study.tasks import simulate_task, simulate_task_without_figure
 
     base = SimulationSpec(max_failures=COLLECT_MAX_FAILURES) if base is None else base
     seeds = sorted({int(s) for s in seeds})
@@ -129,11 +132,13 @@ def collect(
     specs = [replace(base, scenario=k.scenario, speed_kmh=k.speed_kmh, seed=s) for k in runs for s in seeds]
     wall0 = time.perf_counter()
     runner = Runner(RunCache(out, layout=_layout), jobs=int(jobs or os.cpu_count() or 1), scheduler=scheduler,
-                    force=force, progress=progress, desc="collect", log=log)
+                    force=force, progress=progress, desc="collect", log=log, tracker=tracker)
+    if tracker is not None:
+        tracker.expect(len(specs))
     # the folder is checked (a summary.json there must be a collection's) and locked before any run
     with OutputFolder(out, "collect", whole=False):
         with runner:
-            records = runner.run(specs, simulate_task)
+            records = runner.run(specs, simulate_task if figures else simulate_task_without_figure)
         return _summary(out, base, seeds, records, runner, wall0)
 
 

@@ -109,6 +109,8 @@ class Runner:
         worker_timeout: with ``scheduler``: seconds to wait for a first worker before any run
             (:class:`SchedulerError`), and for one to come back when all are lost mid-run (the runs not done
             are then ``not_run``, :attr:`lost` says why) instead of waiting for ever.
+        tracker: told of each run as it ends (``tracker.record(record)``: cached ones when found, the others
+            as they finish or fail; :class:`lmpcc.study.progress.RunTracker`); None: nobody.
     """
 
     def __init__(
@@ -123,6 +125,7 @@ class Runner:
         log: Callable[[str], None] | None = None,
         connect_timeout: float = 20.0,
         worker_timeout: float = 120.0,
+        tracker: Any = None,
     ) -> None:
         if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
             raise ValueError(f"--jobs = {jobs!r} is invalid: expected an integer >= 1")
@@ -135,6 +138,7 @@ class Runner:
         self.log = log
         self.connect_timeout = connect_timeout
         self.worker_timeout = worker_timeout
+        self.tracker = tracker
         self.interrupted: int | None = None
         self.lost: str | None = None
         self._client: Any = None
@@ -318,6 +322,9 @@ class Runner:
             by_key[key] = rec
             records.append(rec)
         n_cached = len(by_key) - len(todo)
+        for rec in by_key.values():
+            if rec.state == "cached":
+                self._tell(rec)
         if n_cached:
             self._note(f"{n_cached} of {len(by_key)} run(s) already complete in {self.cache.root} (same spec): "
                        "skipped (--force redoes them)")
@@ -347,6 +354,10 @@ class Runner:
             self.cache.put(rec.spec, out, rec.key)
         rec.state, rec.result = "done", out.result
 
+    def _tell(self, rec: RunRecord) -> None:
+        if self.tracker is not None:
+            self.tracker.record(rec)
+
     def _run_inline(self, todo: list[RunRecord], task: Callable[[Any], TaskOutput], bar: Any) -> None:
         for rec in todo:
             if interrupt.requested() is not None:
@@ -365,6 +376,7 @@ class Runner:
                     raise
                 except Exception as exc:  # noqa: BLE001 -- e.g. a foreign folder where the run would go
                     rec.state, rec.error = "error", f"{type(exc).__name__}: {exc}"
+            self._tell(rec)
             if bar is not None:
                 bar.update(1)
         self.interrupted = interrupt.requested()
@@ -425,6 +437,7 @@ class Runner:
                         except Exception as err:  # noqa: BLE001 -- cancelled futures raise here
                             rec.error = f"{type(err).__name__}: {err}"
                         rec.state = "error"
+                    self._tell(rec)
                     if bar is not None:
                         bar.update(1)
         finally:

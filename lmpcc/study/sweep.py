@@ -20,6 +20,13 @@ rerun reuses every run that completed with the same spec (``force`` redoes them)
 bisection included, resumes where it stopped. SIGINT / SIGTERM stop the workers and write the partial
 summary (``complete`` false).
 
+A *window* (``window=(low, high)``, with ``bisect``) makes the grid a set of start speeds: a cell (scenario,
+controller, seed) that has no failure yet steps up from its highest pass, one that has no pass yet steps down
+from its lowest failure, by 1, 1, 2, 4, ... x ``resolution`` and never past the window's edges, until it has a
+pass below a failure; then it bisects as above (:func:`next_speed`). Started near the limit, a cell costs two
+runs; started far from it, a few more, with the same answer when pass / fail is monotone in speed. A cell that
+passes at ``high`` has the limit ``high`` (at least), one that fails at ``low`` has none (below the window).
+
 Near the limit, pass or fail can turn on millimetres and so on the sensor noise; ``seeds`` runs every speed
 (and bisection) at each seed and reports the limit per seed and its spread.
 
@@ -32,7 +39,8 @@ Limit speed. Passing need not be monotone in speed, so two numbers are reported 
 - ``highest_pass_kmh``: the highest speed that passed anywhere in the sweep.
 
 ``summary.json`` keys: ``scenarios``, ``controllers``, ``plant``, ``vehicle`` (the car's name or null),
-``speeds_kmh`` (the grid), ``bisect``, ``resolution_kmh``, ``seed`` (null with several), ``seeds``, ``mu``,
+``speeds_kmh`` (the grid, or with a window the start speeds), ``bisect``, ``resolution_kmh``, ``window_kmh``
+([low, high] or null), ``seed`` (null with several), ``seeds``, ``mu``,
 ``solver``, ``model`` (the L-MPCC's model directory or null), ``export``, ``variance``, ``estimator``,
 ``sensors`` (the sensor settings, :class:`lmpcc.sim.SensorParams`), ``detection_range``, ``jobs``,
 ``scheduler`` (address or null), ``complete`` (false when stopped by a signal, or when runs could not run:
@@ -58,7 +66,7 @@ import dataclasses
 import math
 import os
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -73,7 +81,7 @@ MAX_RUNS_WITHOUT_YES = 1000
 MAX_SPEEDS = 1_000_000
 """``--speeds`` lists longer than this are refused outright."""
 
-__all__ = ["format_table", "limit_speed", "parse_seeds", "parse_speeds", "run_sweep"]
+__all__ = ["format_table", "limit_speed", "next_speed", "parse_seeds", "parse_speeds", "remaining_runs", "run_sweep"]
 
 
 def parse_speeds(text: str) -> list[float]:
@@ -123,6 +131,47 @@ def limit_speed(passed: dict[float, bool]) -> tuple[float | None, float | None, 
             break
     passing = [s for s in speeds if passed[s]]
     return limit, first_fail, (max(passing) if passing else None)
+
+
+def next_speed(passed: Mapping[float, bool], resolution: float,
+               window: tuple[float, float] | None = None) -> float | None:
+    """The next speed [km/h] to run in one cell with the results ``passed`` ({speed: passed}), or None when
+    the cell is done (module docstring).
+
+    With a pass below a failure (:func:`limit_speed`'s limit and first failure) the midpoint, on the
+    ``resolution`` grid from the limit, until the two are ``resolution`` apart. Without one: None, unless a
+    ``window`` lets the cell step outward: up from the highest pass when nothing failed, down from the lowest
+    failure when the lowest speed failed, by max(``resolution``, the span tested so far), clamped to the
+    window; None once the cell stands at the window's edge."""
+    limit, first_fail, _ = limit_speed(dict(passed))
+    if limit is not None and first_fail is not None:
+        if first_fail - limit <= resolution + 1e-9:
+            return None
+        mid = limit + resolution * math.floor((first_fail - limit) / (2 * resolution) + 0.5)
+        mid = round(min(max(mid, limit + resolution), first_fail - resolution), 6)
+        return None if mid in passed else mid
+    if window is None or not passed:
+        return None
+    lo, hi = window
+    speeds = sorted(passed)
+    span = speeds[-1] - speeds[0]
+    if first_fail is None:  # every tested speed passed: up
+        top = speeds[-1]
+        return None if top >= hi - 1e-9 else round(min(top + max(resolution, span), hi), 6)
+    bottom = speeds[0]  # the lowest tested speed failed: down
+    return None if bottom <= lo + 1e-9 else round(max(bottom - max(resolution, span), lo), 6)
+
+
+def remaining_runs(passed: Mapping[float, bool], resolution: float,
+                   window: tuple[float, float] | None = None) -> int:
+    """An estimate of the runs one cell still needs (the progress display's): the bisection's steps between
+    its limit and first failure, or, when it still steps outward in a window, two (one step and one
+    bisection)."""
+    limit, first_fail, _ = limit_speed(dict(passed))
+    if limit is not None and first_fail is not None:
+        gap = (first_fail - limit) / resolution
+        return 0 if gap <= 1 + 1e-9 else math.ceil(math.log2(gap) - 1e-9)
+    return 2 if next_speed(passed, resolution, window) is not None else 0
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -230,21 +279,22 @@ class _Grid:
             else:
                 self.incomplete.append({"scenario": s, "controller": c, "seed": k, "speed_kmh": v, "state": rec.state})
 
-    def bisection_round(self, resolution: float) -> list[tuple[str, str, int, float]]:
-        """The next speed of every cell whose limit is not yet within ``resolution`` of its first failure.
-        All cells run together, one speed each; runs already in the cache come back from it, so an
-        interrupted bisection resumes where it was."""
+    def passed(self, key: tuple[str, str, int]) -> dict[float, bool]:
+        return {v: r["passed"] for v, r in self.runs[key].items()}
+
+    def next_round(self, resolution: float, window: tuple[float, float] | None) -> list[tuple[str, str, int, float]]:
+        """The next speed of every cell not yet done (:func:`next_speed`). All cells run together, one speed
+        each; runs already in the cache come back from it, so an interrupted search resumes where it was."""
         pending = []
-        for key, by_speed in self.runs.items():
-            limit, first_fail, _ = limit_speed({v: r["passed"] for v, r in by_speed.items()})
-            if limit is None or first_fail is None or first_fail - limit <= resolution + 1e-9:
-                continue
-            mid = limit + resolution * math.floor((first_fail - limit) / (2 * resolution) + 0.5)
-            mid = min(max(mid, limit + resolution), first_fail - resolution)
-            if mid in by_speed:
-                continue
-            pending.append((key[0], key[1], key[2], round(mid, 6)))
+        for key in self.runs:
+            v = next_speed(self.passed(key), resolution, window)
+            if v is not None:
+                pending.append((key[0], key[1], key[2], v))
         return pending
+
+    def runs_left(self, resolution: float, window: tuple[float, float] | None) -> int:
+        """The runs the cells still need, estimated (:func:`remaining_runs`)."""
+        return sum(remaining_runs(self.passed(key), resolution, window) for key in self.runs)
 
     def results(self) -> list[dict[str, Any]]:
         results = []
@@ -301,8 +351,14 @@ def run_sweep(
     yes: bool = False,
     log: Callable[[str], None] | None = None,
     task: Callable[[SimulationSpec], Any] | None = None,
+    window: tuple[float, float] | None = None,
+    tracker: Any = None,
 ) -> dict[str, Any]:
     """Run the grid (and the bisections) and return the sweep summary (module docstring keys).
+
+    ``window=(low, high)`` [km/h] (with ``bisect``): the grid's speeds are where each cell starts, and the
+    cells step outward inside the window (module docstring). ``tracker`` (:class:`lmpcc.study.progress.RunTracker`)
+    is told the runs expected (revised after every round) and each run as it ends.
 
     ``base`` holds every run's settings; each run replaces its scenario, controller, seed and speed with a
     point of the grid (``scenarios``, ``controllers`` and ``seeds`` default to the base's own). Runs go
@@ -320,21 +376,33 @@ def run_sweep(
     controllers = [base.controller] if controllers is None else list(controllers)
     grid, seed_list, jobs = _checked_grid(speeds, scenarios, controllers, base.seed if seeds is None else seeds,
                                           resolution, jobs, yes)
+    window = _checked_window(window, grid, bisect)
     out_path = Path(out) if out is not None else None
     cells = _Grid(base, scenarios, controllers, seed_list, out_path)
     grid_keys = [(s, c, k, v) for s in scenarios for c in controllers for k in seed_list for v in grid]
     grid_specs = [cells.spec(*key) for key in grid_keys]  # refuses a bad option before any run
     wall0 = time.perf_counter()
     cache = RunCache(out_path, layout=_layout) if out_path is not None else None
-    runner = Runner(cache, jobs=jobs, scheduler=scheduler, force=force, progress=progress, desc="sweep", log=log)
+    runner = Runner(cache, jobs=jobs, scheduler=scheduler, force=force, progress=progress, desc="sweep", log=log,
+                    tracker=tracker)
+    n_runs = len(grid_keys)
     with runner:
+        if tracker is not None:
+            # before any result: the grid, and with a window a step and a bisection per cell
+            tracker.expect(n_runs + (2 * len(cells.runs) if window is not None else 0))
         cells.execute(runner, task or simulate_task, grid_keys, grid_specs)
         while bisect and runner.interrupted is None and runner.lost is None:
-            pending = cells.bisection_round(resolution)
+            pending = cells.next_round(resolution, window)
             if not pending:
                 break
+            n_runs += len(pending)
+            if tracker is not None:
+                tracker.expect(n_runs + max(0, cells.runs_left(resolution, window) - len(pending)))
             cells.execute(runner, task or simulate_task, pending)
+    if tracker is not None:
+        tracker.expect(n_runs)
     summary = _summary(cells, runner, grid, bisect, resolution, jobs, scheduler, wall0)
+    summary["window_kmh"] = None if window is None else list(window)
     if out_path is not None:
         import json
 
@@ -345,6 +413,24 @@ def run_sweep(
         atomic_write_many({out_path / "summary.json": (json.dumps(plain_json(summary), indent=2) + "\n").encode(),
                            out_path / "table.txt": (format_table(summary) + "\n").encode()})
     return summary
+
+
+def _checked_window(window: Any, grid: list[float], bisect: bool) -> tuple[float, float] | None:
+    """``window`` as (low, high) after its checks: a search (``bisect``) whose start speeds lie inside it."""
+    if window is None:
+        return None
+    try:
+        lo, hi = (float(v) for v in window)
+    except (TypeError, ValueError):
+        raise ValueError(f"window = {window!r} is invalid: expected (low, high) in km/h") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+        raise ValueError(f"window = {window!r} is invalid: expected low < high in km/h")
+    if not bisect:
+        raise ValueError("window is invalid without bisect: the window bounds the search for each limit")
+    outside = [v for v in grid if not lo <= v <= hi]
+    if outside:
+        raise ValueError(f"--speeds: {outside[0]:g} km/h is outside the window [{lo:g}, {hi:g}] km/h")
+    return lo, hi
 
 
 def _summary(cells: _Grid, runner: Any, grid: list[float], bisect: bool, resolution: float, jobs: int,
