@@ -715,15 +715,19 @@ def test_reproduce_end_to_end_smoke_study(tmp_path, capsys):
     """The whole study on the smallest settings (one speed, 1 s runs, 20-point models, the fast path for the
     logs too): about 50 s of CPU (80 s on a shared two-core machine); the rerun is taken from the cache."""
     out = tmp_path / "study"
-    argv = ["reproduce", "--quick", "--collect-solver", "rti", "--speeds", "65", "--t-max", "1", "--n-dict", "20",
-            "--max-iter", "5", "--jobs", "1", "--no-progress", "--out", str(out)]
+    argv = ["reproduce", "--quick", "--seeds", "0", "--collect-solver", "rti", "--speeds", "65", "--t-max", "1",
+            "--n-dict", "20", "--max-iter", "5", "--jobs", "1", "--no-progress", "--out", str(out)]
     assert main(argv) == 0
     for name in ("fig1.png", "mismatch.png", "limits.png", "results.md", "results.csv", "report.md", "summary.json"):
         assert (out / name).is_file(), name
     s = json.loads((out / "summary.json").read_text())
     assert s["command"] == "reproduce" and s["complete"] and len(s["claims"]) == 6
     assert s["settings"]["t_max"] == 1.0
-    assert {r["controller"] for r in s["closed_loop"]} == {"mpcc", "lmpcc-gp", "lmpcc-stp", "oracle"}
+    # --quick: the oracle not run; the ablations at the critical speed (every 1 s run fails: 65 km/h)
+    assert {r["controller"] for r in s["closed_loop"] if r["available"]} == {
+        "mpcc", "lmpcc-gp", "lmpcc-stp", "lmpcc-gp-mean", "lmpcc-gp-var", "lmpcc-stp-mean", "lmpcc-stp-var"}
+    assert [r["status"] for r in s["closed_loop"] if r["controller"] == "oracle"] == [
+        "not run: this study leaves the bound out"]
     assert "lmpcc reproduce: wrote" in capsys.readouterr().out
     t0 = time.perf_counter()
     assert main(argv) == 0

@@ -96,7 +96,7 @@ def test_settings_refuse_bad_values_naming_the_field():
         StudySettings(n_dict=1)
     with pytest.raises(ValueError, match="speed_kmh"):
         StudySettings(sweep_speeds_kmh=(5.0,))
-    assert QUICK.seeds == (0,) and QUICK.solver == "rti"
+    assert QUICK.seeds == (0, 1, 2) and QUICK.solver == "rti"
     with pytest.raises(ValueError, match="stp_init = 'warm' is invalid"):
         StudySettings(stp_init="warm")
 
@@ -209,11 +209,14 @@ def test_markdown_tables_name_unavailable_controllers():
     limits = {"mpcc": {"dlc": {"available": True, "limit_kmh_min": 66, "limit_kmh_median": 67, "limit_kmh_max": 70},
                        "dlc-ca": {"available": True, "limit_kmh_min": 66, "limit_kmh_median": 66, "limit_kmh_max": 66}},
               "lmpcc-stp": {"dlc": {"available": False}, "dlc-ca": {"available": False}}}
-    ctx = {"settings": QUICK, "plant": "highfidelity", "quick": True, "critical_speed_kmh": 66.0,
-           "lmpcc_available": False}
+    ctx = {"settings": StudySettings(solver="rti"), "plant": "highfidelity", "quick": False,
+           "critical_speed_kmh": 66.0, "lmpcc_available": False}
     md = report.format_results_md(rows, {"stp": {"failed": True, "error": "boom"}}, limits, ctx)
     assert "66 / 67 / 70" in md and report.NOT_AVAILABLE in md and "failed: boom" in md
     assert "left at x = 125 m" in md
+    # --quick sweeps DLC-CA only: its DLC column says so
+    md = report.format_results_md(rows, {}, limits, {**ctx, "settings": QUICK, "quick": True})
+    assert "| MPCC | not swept (no claim needs it) | 66 / 66 / 66 |" in md
     text = report.format_report(report.claims(rows, limits), ctx, 66.0)
     assert "**not tested**" in text and "Set-up differences" in text
 
@@ -278,7 +281,10 @@ def test_cli_registers_reproduce_and_refuses_bad_input(tmp_path, capsys):
 # ---- the study end to end -------------------------------------------------------------------------------
 @pytest.mark.slow
 def test_quick_study_writes_every_output_and_reruns_from_the_cache(tmp_path):
+    """README's main job end to end: every output, the six claims compared with docs/results.md, the
+    ablations read, what the quick study leaves out named; the rerun comes from the cache."""
     from lmpcc.cli import main
+    from lmpcc.study.settings import ABLATIONS
 
     out = tmp_path / "quick"
     t0 = time.perf_counter()
@@ -287,14 +293,22 @@ def test_quick_study_writes_every_output_and_reruns_from_the_cache(tmp_path):
     for name in ("fig1.png", "mismatch.png", "limits.png", "results.md", "results.csv", "report.md", "summary.json"):
         assert (out / name).is_file(), name
     s = json.loads((out / "summary.json").read_text())
-    assert s["complete"] and len(s["claims"]) == 6
-    assert {r["controller"] for r in s["closed_loop"]} == set(CONTROLLERS) | {BOUND}
+    assert s["complete"] and len(s["claims"]) == 6 and s["settings"]["seeds"] == [0, 1, 2]
+    assert s["critical_status"] == "found" and 64 < s["critical_speed_kmh"] <= 74 and s["claims_case"] == "critical"
+    assert {r["controller"] for r in s["closed_loop"]} == set(CONTROLLERS) | set(ABLATIONS)
+    assert {r["case"] for r in s["closed_loop"]} == {"critical"}
+    assert all(s["limits"]["mpcc"]["dlc-ca"][k] is not None for k in ("limit_kmh_min", "limit_kmh_median"))
+    assert [a["controller"] for a in s["ablations"]] == ["lmpcc-gp", "lmpcc-stp"]
+    assert s["reference"]["found"] and s["reference"]["same"] in (True, False)
+    report_md = (out / "report.md").read_text()
+    assert "## Against the full study" in report_md and "leaves out or does otherwise" in report_md
+    assert "<!-- lmpcc:verdicts study=quick" in report_md
     t0 = time.perf_counter()
     assert main(["reproduce", "--quick", "--jobs", "2", "--no-progress", "--out", str(out)]) == 0
     again = time.perf_counter() - t0
     s2 = json.loads((out / "summary.json").read_text())
     assert all(st["state"] == "cached" for st in s2["stages"].values())
-    assert again < 60 and again < first
+    assert s2["claims"] == s["claims"] and again < 60 and again < first
 
 
 def test_share_of_the_oracle_gap_closed():

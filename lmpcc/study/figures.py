@@ -257,6 +257,6 @@ def study_figures(context: Mapping[str, Any], rows: Sequence[Mapping[str, Any]],
         if not ev.get("failed") and ev.get("predictions"):
             frames[kind] = pd.read_parquet(Path(folder) / ev["predictions"])
     plot_mismatch(frames, out / "mismatch.png")
-    plot_limits(limits, out / "limits.png", grid_kmh=context["settings"].sweep_speeds_kmh,
+    plot_limits(limits, out / "limits.png", grid_kmh=context["settings"].searched_kmh,
                 headline_kmh=context.get("headline_speed_kmh"))
     return ["fig1.png", "mismatch.png", "limits.png"]

@@ -8,10 +8,14 @@
    of another study (or of a folder holding ``gp/`` and ``stp/``) copied in, keyed by content;
 3. ``evaluate-gp``, ``evaluate-stp``: on the test runs, against the true mismatch at the state estimate
    (:func:`lmpcc.learn.evaluation.evaluate`), with the predictions for ``mismatch.png``;
-4. ``sweep-<controller>``: the bisected speed sweep on both courses over the seeds
-   (:func:`lmpcc.study.sweep.run_sweep`) for each controller and the ``oracle`` bound;
+4. ``sweep-<controller>``: the bisected speed sweep on the study's courses over the seeds
+   (:func:`lmpcc.study.sweep.run_sweep`; the grid, or the window search of ``--quick``) for each controller
+   and the ``oracle`` bound;
 5. ``closed-loop``: every controller on DLC-CA at the paper's 65 km/h and at the *critical speed*, seed = the
-   first seed; runs the sweep of the same controller made are taken from its cache.
+   first seed, and the ablations (:data:`lmpcc.study.settings.ABLATIONS`) where the claims are judged; runs
+   the sweep of the same controller made are taken from its cache.
+
+The sweeps and the collected runs draw no ``run.png`` (nobody looks at them one by one); the closed loops do.
 
 Closed-loop and sweep runs live under ``<out>/runs/`` (one folder per run, keyed by its spec hash), so an
 interrupted stage resumes at the run where it stopped.
@@ -30,7 +34,6 @@ from typing import Any
 from lmpcc.simulation.spec import SimulationSpec
 from lmpcc.study.settings import (
     HEADLINE_SCENARIO,
-    SCENARIOS,
     StudySettings,
     controller_fields,
     sim_spec,
@@ -45,6 +48,7 @@ __all__ = [
     "evaluate_stage",
     "import_stage",
     "key_extras",
+    "sweep_speeds",
     "sweep_stage",
     "train_stage",
 ]
@@ -62,6 +66,12 @@ class Study:
     graph: StageGraph
     models_from: Path | None = None
     model_dirs: dict[str, Path | None] = field(default_factory=dict)
+    progress: Any = None
+    """:class:`lmpcc.study.progress.StudyProgress` (its trackers count each stage's runs); None: none."""
+
+    def tracker(self, stage: str) -> Any:
+        """The run tracker of ``stage``, or None without a progress display."""
+        return None if self.progress is None else self.progress.tracker(stage)
 
     @property
     def runs(self) -> Path:
@@ -96,7 +106,7 @@ def collect_stage(study: Study) -> StageResult:
 
     def fn(folder: Path) -> dict[str, Any]:
         summary = collect(work, runs, base=base, seeds=(0,), jobs=study.jobs, scheduler=study.scheduler,
-                          progress=False, log=study.log)
+                          progress=False, log=study.log, figures=False, tracker=study.tracker("collect"))
         check_stop()
         if not summary["complete"]:
             raise StageIncomplete("collect did not complete")
@@ -258,9 +268,15 @@ def evaluate_stage(study: Study, kind: str, trained: StageResult, collected: Sta
     return study.graph.stage(f"evaluate-{kind}", {}, fn, deps={"model": trained, "collect": collected})
 
 
+def sweep_speeds(s: StudySettings, label: str) -> tuple[float, ...]:
+    """The speeds a sweep of ``label`` starts from: the grid, or with a window its start speed."""
+    return s.sweep_speeds_kmh if s.window_kmh is None else (s.start_for(label),)
+
+
 def sweep_stage(study: Study, label: str, deps: Mapping[str, StageResult]) -> StageResult:
-    """The bisected sweep of controller ``label`` on both courses over the study's seeds."""
+    """The bisected sweep (or window search) of controller ``label`` on the study's courses over its seeds."""
     from lmpcc.study.sweep import run_sweep
+    from lmpcc.study.tasks import simulate_task_without_figure
 
     s = study.settings
     fields = controller_fields(label, study.model_dirs)
@@ -268,28 +284,35 @@ def sweep_stage(study: Study, label: str, deps: Mapping[str, StageResult]) -> St
     if "model" in fields:
         kwargs["model"] = fields["model"]
     work = study.runs / f"sweep-{label}"
-    params = {"scenarios": SCENARIOS, "speeds": s.sweep_speeds_kmh, "resolution": s.resolution_kmh,
+    speeds = sweep_speeds(s, label)
+    # the window enters the key only when set, so that the full study's sweeps keep their keys
+    window = {} if s.window_kmh is None else {"window": s.window_kmh}
+    params = {"scenarios": s.scenarios, "speeds": speeds, **window, "resolution": s.resolution_kmh,
               "seeds": s.seeds, "plant": s.plant, "solver": s.solver, "estimator": s.estimator,
               "detection_range": s.detection_range, **kwargs, **key_extras(s)}
-    base = SimulationSpec(scenario=HEADLINE_SCENARIO, plant=s.plant, vehicle=s.vehicle, t_max=s.t_max, solver=s.solver,
-                          detection_range=s.detection_range, estimator=s.estimator, **fields)
+    base = SimulationSpec(scenario=HEADLINE_SCENARIO, plant=s.plant, vehicle=s.vehicle, t_max=s.t_max,
+                          solver=s.solver, detection_range=s.detection_range, estimator=s.estimator, **fields)
 
     def fn(folder: Path) -> dict[str, Any]:
-        summary = run_sweep(base, s.sweep_speeds_kmh, scenarios=SCENARIOS, controllers=[fields["controller"]],
-                            seeds=list(s.seeds), bisect=True, resolution=s.resolution_kmh, jobs=study.jobs, out=work,
-                            progress=False, scheduler=study.scheduler, log=study.log)
+        summary = run_sweep(base, speeds, scenarios=s.scenarios, controllers=[fields["controller"]],
+                            seeds=list(s.seeds), bisect=True, resolution=s.resolution_kmh, jobs=study.jobs,
+                            out=work, progress=False, scheduler=study.scheduler, log=study.log,
+                            task=simulate_task_without_figure, window=s.window_kmh,
+                            tracker=study.tracker(f"sweep-{label}"))
         check_stop()
         if not summary["complete"]:
             raise StageIncomplete(f"sweep of {label} did not complete")
-        keep = ("results", "limits", "runs_cached", "runs_done", "runs_error", "wall_time")
+        keep = ("results", "limits", "runs_cached", "runs_done", "runs_error", "wall_time", "window_kmh")
         return {"label": label, "folder": study.rel(work), **{k: summary[k] for k in keep}}
 
     return study.graph.stage(f"sweep-{label}", params, fn, deps=deps)
 
 
 def closed_loop_stage(study: Study, labels: Sequence[str], speeds: Mapping[str, float],
-                       deps: Mapping[str, StageResult]) -> StageResult:
-    """Every controller of ``labels`` on DLC-CA at each speed of ``speeds`` (case -> km/h), first seed."""
+                       deps: Mapping[str, StageResult], ablations: Sequence[str] = (),
+                       ablation_case: str | None = None) -> StageResult:
+    """Every controller of ``labels`` on DLC-CA at each speed of ``speeds`` (case -> km/h), first seed; the
+    ``ablations`` (labels of :data:`lmpcc.study.settings.ABLATIONS`) at the case ``ablation_case`` only."""
     from lmpcc.study import sweep as sweep_mod
     from lmpcc.study.cache import RunCache
     from lmpcc.study.report import closed_loop_row
@@ -299,9 +322,16 @@ def closed_loop_stage(study: Study, labels: Sequence[str], speeds: Mapping[str, 
     s = study.settings
     seed = s.seeds[0]
     cases = [(label, case, speed) for label in labels for case, speed in speeds.items()]
+    if ablation_case in speeds:
+        cases += [(label, ablation_case, speeds[ablation_case]) for label in ablations]
     specs = [sim_spec(label, HEADLINE_SCENARIO, speed, seed, s, study.model_dirs) for label, _, speed in cases]
 
     def fn(folder: Path) -> dict[str, Any]:
+        from lmpcc.study.runner import RunRecord
+
+        tracker = study.tracker("closed-loop")
+        if tracker is not None:
+            tracker.expect(len(cases))
         # a run the sweep of the same controller already made is taken from its cache
         rows: list[dict[str, Any] | None] = [None] * len(cases)
         todo = []
@@ -310,10 +340,12 @@ def closed_loop_stage(study: Study, labels: Sequence[str], speeds: Mapping[str, 
             stored = cache.get(spec)
             if stored is not None:
                 rows[i] = closed_loop_row(label, case, spec, stored, cache.folder(spec), study.out, "cached")
+                if tracker is not None:
+                    tracker.record(RunRecord(spec, "", cache.folder(spec), "cached"))
             else:
                 todo.append(i)
         cache = RunCache(study.runs / "closed-loop", layout=sweep_mod._layout)
-        with Runner(cache, jobs=study.jobs, scheduler=study.scheduler, log=study.log) as runner:
+        with Runner(cache, jobs=study.jobs, scheduler=study.scheduler, log=study.log, tracker=tracker) as runner:
             records = runner.run([specs[i] for i in todo], simulate_task)
         for i, rec in zip(todo, records):
             label, case, _ = cases[i]

@@ -62,7 +62,9 @@ RESULT_COLUMNS: tuple[str, ...] = (
     + ("folder",)
 )
 
-LABEL = {"mpcc": "MPCC", "lmpcc-gp": "L-MPCC+GP", "lmpcc-stp": "L-MPCC+STP", "oracle": "oracle MPCC"}
+LABEL = {"mpcc": "MPCC", "lmpcc-gp": "L-MPCC+GP", "lmpcc-stp": "L-MPCC+STP", "oracle": "oracle MPCC",
+         "lmpcc-gp-mean": "L-MPCC+GP, mean only", "lmpcc-gp-var": "L-MPCC+GP, variance only",
+         "lmpcc-stp-mean": "L-MPCC+STP, mean only", "lmpcc-stp-var": "L-MPCC+STP, variance only"}
 
 
 def _num(v: Any) -> float | None:
@@ -172,8 +174,11 @@ def add_limits(rows: list[dict[str, Any]], limits: Mapping[str, Mapping[str, Any
                 row[f"limit_{tag}_kmh_{s}"] = _num(lim.get(f"limit_kmh_{s}"))
 
 
-def limits_from_sweeps(sweeps: Mapping[str, Mapping[str, Any]], labels: Sequence[str]) -> dict[str, Any]:
-    """``{controller: {course: {limit_kmh_by_seed, limit_kmh_min/median/max, available}}}``."""
+def limits_from_sweeps(sweeps: Mapping[str, Mapping[str, Any]], labels: Sequence[str],
+                       top_kmh: float | None = None) -> dict[str, Any]:
+    """``{controller: {course: {limit_kmh_by_seed, limit_kmh_min/median/max, available, lowest_tested_kmh,
+    median_at_top, gap_closed_pct}}}``; ``median_at_top``: the median is ``top_kmh``, the highest speed the
+    search could test (the grid's or the window's top), so it is a lower bound."""
     out: dict[str, Any] = {}
     for label in labels:
         res = sweeps.get(label)
@@ -186,6 +191,9 @@ def limits_from_sweeps(sweeps: Mapping[str, Mapping[str, Any]], labels: Sequence
                                   "lowest_tested_kmh": min(tested) if tested else None,
                                   **{k: (agg or {}).get(k) for k in ("limit_kmh_by_seed", "limit_kmh_min",
                                                                      "limit_kmh_median", "limit_kmh_max")}}
+            med = _num(out[label][course]["limit_kmh_median"])
+            out[label][course]["median_at_top"] = bool(top_kmh is not None and med is not None
+                                                       and med >= top_kmh - 1e-9)
     add_gap_closed(out)
     return out
 
@@ -355,6 +363,16 @@ def _claim_5(limits: Mapping[str, Any]) -> dict[str, Any]:
                       "a controller failed at the lowest tested speed: lower the sweep's speeds")
     gain = 100.0 * (vs / vb - 1.0)
     ours = f"median limit on DLC-CA: L-MPCC+STP {vs:g} km/h vs MPCC {vb:g} km/h ({gain:+.1f} %)"
+    # a median at the top of the searched speeds is a lower bound: the gain is then only bounded
+    if lim_b.get("median_at_top"):
+        return _claim(5, ours.replace(f"MPCC {vb:g}", f"MPCC ≥ {vb:g}"), "not tested",
+                      "the baseline's median limit is the highest speed searched: raise the sweep's speeds")
+    if lim_s.get("median_at_top"):
+        ours = (ours.replace(f"STP {vs:g} km/h", f"STP ≥ {vs:g} km/h")
+                .replace(f"({gain:+.1f} %)", f"(≥ {gain:+.1f} %)"))
+        if gain < 4.0:
+            return _claim(5, ours, "not tested", "L-MPCC+STP's median limit is the highest speed searched and "
+                                                 "the gain up to it is below the rule's 4 %: raise the speeds")
     if gain >= 4.0:
         verdict, reason = "holds", "a gain of at least half the paper's"
     elif gain > 0:
@@ -464,14 +482,16 @@ def format_results_md(rows: Sequence[Mapping[str, Any]], evaluation: Mapping[str
         cells = []
         for course, _ in COURSES:
             lim = by_course.get(course) or {}
-            if not lim.get("available"):
+            if course not in s.scenarios:
+                cells.append("not swept (no claim needs it)")
+            elif not lim.get("available"):
                 cells.append((context.get("unavailable") or {}).get(label, NOT_AVAILABLE))
             elif lim.get("limit_kmh_median") is None and lim.get("lowest_tested_kmh") is not None:
                 cells.append(f"< {lim['lowest_tested_kmh']:g} (failed at the lowest tested speed)")
             else:
                 text = " / ".join(_f(lim.get(f"limit_kmh_{k}"), "g") for k in ("min", "median", "max"))
-                if _num(lim.get("limit_kmh_max")) is not None and lim["limit_kmh_max"] >= max(s.sweep_speeds_kmh):
-                    text += " (top of the grid reached: at least this)"
+                if _num(lim.get("limit_kmh_max")) is not None and lim["limit_kmh_max"] >= s.searched_kmh[1]:
+                    text += " (top of the searched speeds reached: at least this)"
                 cells.append(text)
         lines.append(f"| {LABEL.get(label, label)} | {cells[0]} | {cells[1]} |")
     gaps = [(label, [((by_course.get(course) or {}).get("gap_closed_pct")) for course, _ in COURSES])
@@ -483,8 +503,9 @@ def format_results_md(rows: Sequence[Mapping[str, Any]], evaluation: Mapping[str
                   "lower bound; where the oracle's median is within a few km/h of the baseline's the share is "
                   "large and says little):", "", "| controller | DLC | DLC-CA |", "|---|---|---|"]
         lines += [f"| {LABEL.get(label, label)} | {_f(g[0], '.0f')} | {_f(g[1], '.0f')} |" for label, g in gaps]
-    lines += ["", f"Sweep grid {', '.join(f'{v:g}' for v in s.sweep_speeds_kmh)} km/h, bisected to "
-              f"{s.resolution_kmh:g} km/h; the oracle MPCC predicts with the plant's own physics (the bound).",
+    search = search_text(s)
+    lines += ["", f"{search[0].upper()}{search[1:]}; the oracle MPCC predicts with the plant's own physics (the "
+              "bound).",
               "", "## Mismatch models on the test runs (DLC 60, DLC-CA 60 km/h; offline)", "",
               "| model | channel | RMS true, nominal | RMS true, learned | reduction [%] | RMS measured, nominal "
               "| learned | reduction [%] | 2σ coverage |", "|---|---|---|---|---|---|---|---|---|"]
@@ -500,8 +521,26 @@ def format_results_md(rows: Sequence[Mapping[str, Any]], evaluation: Mapping[str
     return "\n".join(lines) + "\n"
 
 
-def format_report(claim_list: Sequence[Mapping[str, Any]], context: Mapping[str, Any], case_speed: float | None) -> str:
-    """``report.md``: each claim beside our numbers, with its verdict and reason, and the set-up differences."""
+def search_text(s: Any) -> str:
+    """How the sweeps searched the limits, in words."""
+    if s.window_kmh is not None:
+        lo, hi = s.window_kmh
+        starts = ", ".join(f"{LABEL.get(k, k)} {v:g}" for k, v in s.start_kmh)
+        return (f"limits searched on {', '.join(c.upper() for c in s.scenarios)} inside {lo:g}-{hi:g} km/h to "
+                f"{s.resolution_kmh:g} km/h" + (f", starting at {starts} km/h" if starts else ""))
+    return (f"sweep grid {', '.join(f'{v:g}' for v in s.sweep_speeds_kmh)} km/h on "
+            f"{', '.join(c.upper() for c in s.scenarios)}, bisected to {s.resolution_kmh:g} km/h")
+
+
+def format_report(claim_list: Sequence[Mapping[str, Any]], context: Mapping[str, Any], case_speed: float | None,
+                  *, scope: Mapping[str, Sequence[str]] | None = None, sections: Sequence[Sequence[str]] = (),
+                  block: str | None = None) -> str:
+    """``report.md``: each claim beside our numbers, with its verdict and reason, and the set-up differences.
+
+    ``scope``: ``left_out`` (what the study does not do that the full study does) and ``edge_notes`` (where
+    its window search could not place a speed; :mod:`lmpcc.study.scope`); ``sections``: further sections
+    (the comparison with the full study, the ablations) as lines; ``block``: the machine-readable verdicts
+    (:func:`lmpcc.study.reference.verdict_block`), last."""
     lines = [f"# The paper's claims against this study ({plant_title(context)}"
              f"{', models from ' + str(context['models_from']) if context.get('models_from') else ''})", ""]
     at = '' if case_speed is None else f' ({case_speed:g} km/h)'
@@ -516,15 +555,24 @@ def format_report(claim_list: Sequence[Mapping[str, Any]], context: Mapping[str,
                  "pass/fail) is expected, not matching digits.")
     s = context["settings"]
     lines += ["", f"Study settings: seeds {', '.join(map(str, s.seeds))}; MPCC solver {s.solver} (logs collected "
-              f"with {s.collect_solver}); sweep grid {', '.join(f'{v:g}' for v in s.sweep_speeds_kmh)} km/h bisected "
-              f"to {s.resolution_kmh:g} km/h; dictionaries of {s.n_dict} points, {s.max_iter} optimiser iterations."]
-    if context.get("quick"):
-        lines += ["", "**Quick study**: one seed, a coarse sweep grid and the real-time-iteration solver (the "
-                  "full study's logs and models); indicative only."]
+              f"with {s.collect_solver}); {search_text(s)}; dictionaries of {s.n_dict} points, {s.max_iter} "
+              "optimiser iterations."]
+    scope = scope or {}
+    for note in scope.get("edge_notes") or ():
+        lines += ["", f"**Outside the window:** {note}"]
+    if scope.get("left_out"):
+        what = "The quick study" if context.get("quick") else "This study"
+        lines += ["", f"{what} leaves out or does otherwise than the full study (`lmpcc reproduce`):", ""]
+        lines += [f"- {item};" for item in scope["left_out"]]
+        lines[-1] = lines[-1][:-1] + "."
     lines += ["", "| # | paper | ours | verdict | reason |", "|---|---|---|---|---|"]
     for c in claim_list:
         lines.append(f"| {c['number']} | {c['paper']} | {c['ours']} | **{c['verdict']}** | {c['reason'] or '-'} |")
+    for section in sections:
+        lines += [""] + list(section)
     lines += ["", "## Set-up differences that matter", ""] + [f"- {d}" for d in SETUP_DIFFERENCES]
+    if block:
+        lines += ["", "## Verdicts (machine-readable, lmpcc.study.reference)", "", block]
     return "\n".join(lines) + "\n"
 
 
@@ -539,15 +587,19 @@ def results_csv(rows: Sequence[Mapping[str, Any]]) -> str:
 
 
 def assemble_rows(context: Mapping[str, Any]) -> list[dict[str, Any]]:
-    """The closed-loop rows of every controller and case, unavailable ones included, in table order."""
+    """The closed-loop rows of every controller and case, unavailable ones included, in table order; the
+    ablations (``context['ablations']``) where they ran, after the controllers."""
     closed = context["closed_loop"]
     speeds = closed.get("speeds_kmh", {})
     got = {(r["controller"], r["case"]): r for r in closed.get("rows", []) if r is not None}
     rows = []
-    for label in context["controllers"]:
+    ablations = list(context.get("ablations") or ())
+    for label in list(context["controllers"]) + ablations:
         for case, v in speeds.items():
             if (label, case) in got:
                 rows.append(dict(got[(label, case)]))
+            elif label in ablations:
+                continue
             else:
                 why = (context.get("unavailable") or {}).get(label, NOT_AVAILABLE)
                 rows.append(unavailable_row(label, case, "dlc-ca", v, why))

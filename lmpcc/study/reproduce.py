@@ -11,10 +11,11 @@ Stages (:mod:`lmpcc.study.paper_stages`; each keyed by a hash of its settings an
 (:mod:`lmpcc.study.stages`), reused when still valid, redone with ``redo``): collect, train (or import) and
 evaluate the GP and the STP, a bisected sweep per controller and the oracle bound, the closed-loop runs at the
 paper's 65 km/h and at the *critical speed* (the lowest speed at which the baseline fails at every seed: the
-highest first-failing speed of its DLC-CA sweeps, pass/fail taken as monotone in speed as the bisection does),
-then the outputs below, rebuilt from the stage results every time (seconds). The controllers and settings are
-:mod:`lmpcc.study.settings`'. SIGINT / SIGTERM stop the study after the run(s) in flight and a rerun of the
-same call continues.
+highest first-failing speed of its DLC-CA sweeps, pass/fail taken as monotone in speed as the bisection does)
+with the ablations of each L-MPCC there, then the outputs below, rebuilt from the stage results every time
+(seconds). The controllers and settings are :mod:`lmpcc.study.settings`' (``--quick``: :data:`QUICK`, the
+same questions with fewer runs). SIGINT / SIGTERM stop the study after the run(s) in flight and a rerun of
+the same call continues. Progress (runs done / total, time left; :mod:`lmpcc.study.progress`) goes to stderr.
 
 Outputs in ``out``: ``fig1.png`` (the paper's Fig. 1 at the critical speed), ``mismatch.png``,
 ``limits.png``, ``results.md``, ``results.csv`` (:mod:`lmpcc.study.report`), ``report.md`` (the paper's claims
@@ -33,11 +34,26 @@ Outputs in ``out``: ``fig1.png`` (the paper's Fig. 1 at the critical speed), ``m
   ``rmse_true``, ``reduction_true_pct``, ``rms_nominal``, ``rmse``, ``rmse_reduction_pct``, ``mpld``,
   ``coverage_2sigma``, ... in N, N, rad/s);
 - ``critical_speed_kmh`` (null when the baseline passed every tested speed at some seed),
+  ``critical_status`` (``found``; ``above``: some seed passed every speed it tested; ``at or below``: the seed
+  that sets it failed at every speed it tested; ``none``: :func:`lmpcc.study.settings.critical_speed_status`),
   ``headline_speed_kmh`` (65); ``claims_case`` (``critical``, or ``paper`` without a critical speed);
-- ``closed_loop``: rows per (controller, ``case`` ``paper`` / ``critical``) -- the columns of
-  ``results.csv`` (:data:`lmpcc.study.report.RESULT_COLUMNS`);
+- ``closed_loop``: rows per (controller, ``case`` ``paper`` / ``critical``), the ablations' rows
+  (``lmpcc-gp-mean``, ``lmpcc-gp-var``, ``lmpcc-stp-mean``, ``lmpcc-stp-var``) at the claims' case -- the
+  columns of ``results.csv`` (:data:`lmpcc.study.report.RESULT_COLUMNS`);
+- ``ablations``: per L-MPCC the reading of :func:`lmpcc.study.ablation.read_ablations` (``controller``,
+  ``passed`` and ``peak_sideslip_rad`` of the whole / mean-only / variance-only controller, ``sideslip_share_pct``,
+  ``source`` -- ``learned mean`` / ``variance cost`` / ``both together`` / ``either part`` / ``no gain`` /
+  ``not run`` -- and ``reading``); empty without ablations;
+- ``reference``: the comparison with the full study's verdicts in ``docs/results.md``
+  (:func:`lmpcc.study.reference.compare`: ``file``, ``found``, ``error``, ``attrs``, ``same``,
+  ``differences`` (per claim ``claim``, ``ours``, ``reference``), ``critical_speed_kmh``,
+  ``reference_critical_speed_kmh``);
+- ``scope``: ``left_out`` (what this study does not do that the full study does, as text;
+  :func:`lmpcc.study.scope.left_out`) and ``edge_notes`` (where a window search could not place the critical
+  speed or a limit);
 - ``limits``: per controller and course ``limit_kmh_by_seed``, ``limit_kmh_min`` / ``_median`` / ``_max``
-  (null: not available, or the lowest tested speed failed), ``lowest_tested_kmh``, ``available`` and
+  (null: not available, or the lowest tested speed failed), ``lowest_tested_kmh``, ``available``,
+  ``median_at_top`` (the median is the highest speed searched: a lower bound) and
   ``gap_closed_pct`` (the share of the baseline-to-oracle gap of the median limits the controller closes,
   100 (L - B) / (O - B); null for the baseline, the oracle, or without both medians);
 - ``claims``: per claim ``number``, ``claim``, ``paper``, ``ours``, ``verdict`` (``holds`` / ``partly holds``
@@ -47,8 +63,8 @@ Outputs in ``out``: ``fig1.png`` (the paper's Fig. 1 at the critical speed), ``m
 
 from __future__ import annotations
 
+import math
 import os
-import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -64,42 +80,45 @@ from lmpcc.study.paper_stages import (
     sweep_stage,
     train_stage,
 )
-from lmpcc.study.settings import BOUND, CONTROLLERS, FULL, MODEL_OF, MODELS, StudySettings, critical_speed, lmpcc_available
+from lmpcc.study.settings import (
+    ABLATIONS,
+    BOUND,
+    CONTROLLERS,
+    FULL,
+    MODEL_OF,
+    MODELS,
+    StudySettings,
+    critical_speed_status,
+    lmpcc_available,
+)
+from lmpcc.study.reference import DEFAULT_REFERENCE
 from lmpcc.study.stages import StageGraph, StageIncomplete, StageResult
 
-__all__ = ["reproduce", "stage_names"]
+__all__ = ["planned_runs", "reproduce", "stage_names"]
 
 
-class _Progress:
-    """The study's one progress display: a bar over the stages (``enabled``), a line per stage."""
+def planned_runs(settings: StudySettings, labels: Sequence[str], *, imported: bool = False) -> dict[str, int]:
+    """The runs each stage is expected to need before it starts (the progress display's plan;
+    :mod:`lmpcc.study.progress`): the collected manoeuvres, per sweep its courses x seeds cells (the grid and
+    about as many bisection steps as halve the grid's step to the resolution, or with a window three runs per
+    cell: the start, one step, one bisection), and the closed loops' cases and ablations."""
+    from lmpcc.data.dataset import PAPER_TEST_RUNS
+    from lmpcc.study.collect import PAPER_RUNS
 
-    def __init__(self, total: int, enabled: bool) -> None:
-        self.bar = None
-        self.enabled = enabled
-        if enabled:
-            from tqdm import tqdm
-
-            self.bar = tqdm(total=total, desc="reproduce", unit="stage", file=sys.stderr)
-
-    def write(self, text: str) -> None:
-        if self.bar is not None:
-            self.bar.write(text, file=sys.stderr)
-        else:  # without the bar (--no-progress) the stage lines still say what happens
-            print(text, file=sys.stderr, flush=True)
-
-    def __call__(self, name: str, state: str, res: StageResult | None) -> None:
-        if state == "running":
-            if self.bar is not None:
-                self.bar.set_postfix_str(f"{name} running")
-            return
-        took = f" in {res.wall_time:.0f} s" if res is not None and state == "done" else ""
-        self.write(f"lmpcc reproduce: stage {name}: {state}{took}" + (f" ({res.key[:12]})" if res else ""))
-        if self.bar is not None:
-            self.bar.update(1)
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
+    s = settings
+    cells = len(s.scenarios) * len(s.seeds)
+    if s.window_kmh is not None:
+        per_cell = 3
+    else:
+        grid = sorted(s.sweep_speeds_kmh)
+        step = max([b - a for a, b in zip(grid, grid[1:])] or [s.resolution_kmh])
+        per_cell = len(grid) + max(0, math.ceil(math.log2(max(step / s.resolution_kmh, 1.0))))
+    sweeps = list(labels) + ([BOUND] if s.bound and s.plant == "highfidelity" else [])
+    n_cases = 1 if not s.paper_case else 2
+    n_closed = len(sweeps) * n_cases + (sum(1 for a, (p, _) in ABLATIONS.items() if p in labels)
+                                        if s.ablations else 0)
+    return {"collect": len(PAPER_TEST_RUNS if imported else PAPER_RUNS),
+            **{f"sweep-{label}": cells * per_cell for label in sweeps}, "closed-loop": n_closed}
 
 
 def stage_names(models_from: str | Path | None = None) -> tuple[str, ...]:
@@ -121,8 +140,14 @@ def reproduce(
     redo: Sequence[str] = (),
     progress: bool = True,
     stop_after: str | None = None,
+    reference: str | Path | None = DEFAULT_REFERENCE,
 ) -> dict[str, Any]:
     """Run (or resume) the study in ``out`` and write its outputs; returns ``summary.json``'s content.
+
+    ``progress``: runs done / total and the time left on stderr (:mod:`lmpcc.study.progress`); the stage
+    lines are written either way. ``reference``: the Markdown file whose full-study verdict block
+    (:mod:`lmpcc.study.reference`) ``report.md`` compares itself with (default ``docs/results.md``; None: no
+    comparison).
 
     ``stop_after="evaluate"`` runs only collect, train (or import) and evaluate and returns
     ``{"complete": False, "stopped_after": "evaluate", "stages", "evaluation"}`` without writing the outputs:
@@ -150,22 +175,24 @@ def reproduce(
     with OutputFolder(out, "reproduce", whole=False) as folder:
         return _reproduce(folder.path, settings, quick=quick, models_path=models_path,
                           jobs=int(jobs or os.cpu_count() or 1), scheduler=scheduler, redo=redo, progress=progress,
-                          stop_after=stop_after)
+                          stop_after=stop_after, reference=reference)
 
 
 def _reproduce(out: Path, settings: StudySettings, *, quick: bool, models_path: Path | None, jobs: int,
-               scheduler: str | None, redo: Sequence[str], progress: bool, stop_after: str | None) -> dict[str, Any]:
+               scheduler: str | None, redo: Sequence[str], progress: bool, stop_after: str | None,
+               reference: str | Path | None) -> dict[str, Any]:
     """:func:`reproduce` after its checks."""
     from lmpcc import interrupt
     from lmpcc.io import write_json
+    from lmpcc.study.progress import StudyProgress
 
     wall0 = time.perf_counter()
     available = lmpcc_available()
     labels = [c for c in CONTROLLERS if c == "mpcc" or available]
-    n_stages = 1 + 2 * len(MODELS) + len(labels) + 1 + 1
-    display = _Progress(n_stages, progress)
-    graph = StageGraph(out, force=frozenset(redo), on_stage=display)
-    study = Study(out, settings, jobs, scheduler, display.write, graph, models_path)
+    plan = planned_runs(settings, labels, imported=models_path is not None)
+    display = StudyProgress(plan if stop_after is None else {"collect": plan["collect"]}, enabled=progress)
+    graph = StageGraph(out, force=frozenset(redo), on_stage=display.on_stage)
+    study = Study(out, settings, jobs, scheduler, display.write, graph, models_path, progress=display)
     try:
         with interrupt.stop_on_signals():
             done = _run_stages(study, labels, stop_after)
@@ -184,7 +211,7 @@ def _reproduce(out: Path, settings: StudySettings, *, quick: bool, models_path: 
     display.write("lmpcc reproduce: writing figures, results and report")
     from lmpcc.study.outputs import build_outputs
 
-    summary = build_outputs(_outputs_context(study, done, quick=quick, available=available))
+    summary = build_outputs(_outputs_context(study, done, quick=quick, available=available, reference=reference))
     display.close()
     summary.update({"command": "reproduce", "complete": True, "interrupted": None, "stages": _stages(study),
                     "wall_time": time.perf_counter() - wall0})
@@ -207,21 +234,34 @@ def _run_stages(study: Study, labels: list[str], stop_after: str | None) -> dict
         return done
     runnable = [c for c in labels if c not in MODEL_OF or study.model_dirs.get(MODEL_OF[c]) is not None]
     # the oracle predicts with the double-track plant's own physics: no bound on another plant
-    bound = [BOUND] if settings.plant == "highfidelity" else []
+    bound = [BOUND] if settings.bound and settings.plant == "highfidelity" else []
     sweeps: dict[str, StageResult] = {}
     for label in runnable + bound:
         deps = {"model": trained[MODEL_OF[label]]} if label in MODEL_OF else {}
         sweeps[label] = sweep_stage(study, label, deps)
-    crit = critical_speed(sweeps["mpcc"].result)
-    speeds = {"paper": float(settings.headline_kmh)}
-    if crit is not None and crit != settings.headline_kmh:
-        speeds["critical"] = crit
-    closed = closed_loop_stage(study, runnable + bound, speeds, {f"model-{k}": v for k, v in trained.items()})
+    crit, status = critical_speed_status(sweeps["mpcc"].result)
+    speeds = closed_loop_speeds(settings, crit)
+    ablations = [a for a, (parent, _) in ABLATIONS.items() if parent in runnable] if settings.ablations else []
+    claims_case = "critical" if "critical" in speeds else "paper"
+    closed = closed_loop_stage(study, runnable + bound, speeds, {f"model-{k}": v for k, v in trained.items()},
+                               ablations=ablations, ablation_case=claims_case)
     check_stop()
-    return {**done, "runnable": runnable, "bound": bound, "sweeps": sweeps, "critical": crit, "closed": closed}
+    return {**done, "runnable": runnable, "bound": bound, "sweeps": sweeps, "critical": crit,
+            "critical_status": status, "ablations": ablations, "closed": closed}
 
 
-def _outputs_context(study: Study, done: dict[str, Any], *, quick: bool, available: bool) -> dict[str, Any]:
+def closed_loop_speeds(settings: StudySettings, critical: float | None) -> dict[str, float]:
+    """The closed loops' cases (case -> km/h): the critical speed, and the paper's headline speed when the
+    settings ask for it (``paper_case``) or there is no critical speed (then the claims are judged there)."""
+    headline = float(settings.headline_kmh)
+    speeds = {"paper": headline} if settings.paper_case or critical is None else {}
+    if critical is not None and (critical != headline or "paper" not in speeds):
+        speeds["critical"] = critical
+    return speeds
+
+
+def _outputs_context(study: Study, done: dict[str, Any], *, quick: bool, available: bool,
+                     reference: str | Path | None) -> dict[str, Any]:
     """What :func:`lmpcc.study.outputs.build_outputs` reads: the stage results and the study's settings."""
     from lmpcc.sim.vehicles import vehicle_label
 
@@ -240,7 +280,9 @@ def _outputs_context(study: Study, done: dict[str, Any], *, quick: bool, availab
             **{c: ("not available in this build" if not available
                    else f"not run: {trained[MODEL_OF[c]].result.get('error') or 'its model failed to train'}")
                for c in CONTROLLERS if c not in runnable},
-            **({} if done["bound"] else {BOUND: f"not run: the oracle needs the double-track plant, not {settings.plant}"}),
+            **({} if done["bound"] else {BOUND: (
+                f"not run: the oracle needs the double-track plant, not {settings.plant}" if settings.bound
+                else "not run: this study leaves the bound out")}),
         },
         "bound": BOUND,
         "trained": {k: v.result for k, v in trained.items()},
@@ -249,6 +291,9 @@ def _outputs_context(study: Study, done: dict[str, Any], *, quick: bool, availab
         "evaluated_folders": {k: v.folder for k, v in done["evaluated"].items()},
         "sweeps": {k: v.result for k, v in done["sweeps"].items()},
         "critical_speed_kmh": done["critical"],
+        "critical_status": done["critical_status"],
+        "ablations": list(done["ablations"]),
+        "reference": reference,
         "headline_speed_kmh": float(settings.headline_kmh),
         "closed_loop": done["closed"].result,
     }
