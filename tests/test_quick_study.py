@@ -391,3 +391,26 @@ def test_summary_keys_of_the_comparison_are_plain_json():
     cmp = reference.compare(_claims(["holds"] * 6), reference.DEFAULT_REFERENCE, plant="highfidelity",
                             critical_kmh=67.0)
     assert json.loads(json.dumps(cmp))["differences"] == [{"claim": 1, "ours": "holds", "reference": "partly holds"}]
+
+
+def test_the_studys_stages_share_one_embedded_cluster(tmp_path):
+    """With jobs > 1 and no --scheduler, every stage's runner connects to the study's one cluster (started on
+    first need, its workers kept from stage to stage) and the study closes it."""
+    from lmpcc.simulation import SimulationSpec
+    from lmpcc.study.paper_stages import Study
+    from lmpcc.study.stages import StageGraph
+    from lmpcc.study.sweep import run_sweep
+
+    notes = []
+    study = Study(tmp_path, QUICK, 2, None, notes.append, StageGraph(tmp_path))
+    try:
+        address = study.workers()
+        assert address.startswith("tcp://") and study.workers() == address
+        for seeds in ([0], [1]):  # two "stages" on the same workers
+            out = run_sweep(SimulationSpec(scenario="dlc-ca"), [66.0], seeds=seeds, bisect=True, window=(64, 74),
+                            progress=False, scheduler=address, task=_stand_in_task, jobs=2)
+            assert out["complete"] and out["scheduler"] == address
+    finally:
+        study.close()
+    assert study._cluster is None and notes == ["started 2 local worker process(es) for the study"]
+    assert Study(tmp_path, QUICK, 1, None, notes.append, StageGraph(tmp_path)).workers() is None

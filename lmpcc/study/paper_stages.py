@@ -23,6 +23,7 @@ interrupted stage resumes at the run where it stopped.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import shutil
@@ -68,6 +69,27 @@ class Study:
     model_dirs: dict[str, Path | None] = field(default_factory=dict)
     progress: Any = None
     """:class:`lmpcc.study.progress.StudyProgress` (its trackers count each stage's runs); None: none."""
+    _cluster: Any = None
+
+    def workers(self) -> str | None:
+        """Where the stages' runs go: the user's ``scheduler``; else, with ``jobs`` > 1, one embedded cluster
+        for the whole study, started on first need (its workers keep their imports and built controllers from
+        stage to stage; :meth:`close` ends it); None: in this process."""
+        if self.scheduler is not None or self.jobs == 1:
+            return self.scheduler
+        if self._cluster is None:
+            from lmpcc.study.runner import start_local_cluster
+
+            self._cluster = start_local_cluster(self.jobs)
+            self.log(f"started {self.jobs} local worker process(es) for the study")
+        return self._cluster.scheduler_address
+
+    def close(self) -> None:
+        """End the study's embedded cluster (its worker processes exit)."""
+        cluster, self._cluster = self._cluster, None
+        if cluster is not None:
+            with contextlib.suppress(Exception):  # closing must not mask the study's result
+                cluster.close(timeout=10)
 
     def tracker(self, stage: str) -> Any:
         """The run tracker of ``stage``, or None without a progress display."""
@@ -105,7 +127,7 @@ def collect_stage(study: Study) -> StageResult:
     work = study.runs / "collect"
 
     def fn(folder: Path) -> dict[str, Any]:
-        summary = collect(work, runs, base=base, seeds=(0,), jobs=study.jobs, scheduler=study.scheduler,
+        summary = collect(work, runs, base=base, seeds=(0,), jobs=study.jobs, scheduler=study.workers(),
                           progress=False, log=study.log, figures=False, tracker=study.tracker("collect"))
         check_stop()
         if not summary["complete"]:
@@ -296,7 +318,7 @@ def sweep_stage(study: Study, label: str, deps: Mapping[str, StageResult]) -> St
     def fn(folder: Path) -> dict[str, Any]:
         summary = run_sweep(base, speeds, scenarios=s.scenarios, controllers=[fields["controller"]],
                             seeds=list(s.seeds), bisect=True, resolution=s.resolution_kmh, jobs=study.jobs,
-                            out=work, progress=False, scheduler=study.scheduler, log=study.log,
+                            out=work, progress=False, scheduler=study.workers(), log=study.log,
                             task=simulate_task_without_figure, window=s.window_kmh,
                             tracker=study.tracker(f"sweep-{label}"))
         check_stop()
@@ -345,7 +367,7 @@ def closed_loop_stage(study: Study, labels: Sequence[str], speeds: Mapping[str, 
             else:
                 todo.append(i)
         cache = RunCache(study.runs / "closed-loop", layout=sweep_mod._layout)
-        with Runner(cache, jobs=study.jobs, scheduler=study.scheduler, log=study.log, tracker=tracker) as runner:
+        with Runner(cache, jobs=study.jobs, scheduler=study.workers(), log=study.log, tracker=tracker) as runner:
             records = runner.run([specs[i] for i in todo], simulate_task)
         for i, rec in zip(todo, records):
             label, case, _ = cases[i]

@@ -195,7 +195,10 @@ def _reproduce(out: Path, settings: StudySettings, *, quick: bool, models_path: 
     study = Study(out, settings, jobs, scheduler, display.write, graph, models_path, progress=display)
     try:
         with interrupt.stop_on_signals():
-            done = _run_stages(study, labels, stop_after)
+            try:
+                done = _run_stages(study, labels, stop_after)
+            finally:
+                study.close()
     except StageIncomplete as exc:
         display.close()
         summary = {"command": "reproduce", "complete": False,

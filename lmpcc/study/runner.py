@@ -59,7 +59,7 @@ from lmpcc import interrupt
 from lmpcc.study.cache import RunCache, TaskOutput, spec_key
 from lmpcc.io import DiskFullError
 
-__all__ = ["STATES", "RunRecord", "Runner", "SchedulerError"]
+__all__ = ["STATES", "RunRecord", "Runner", "SchedulerError", "start_local_cluster"]
 
 STATES = ("cached", "done", "error", "interrupted", "not_run")
 """Values of :attr:`RunRecord.state`."""
@@ -187,7 +187,7 @@ class Runner:
         if self._client is not None:
             return self._client
         try:
-            from distributed import Client, LocalCluster
+            from distributed import Client
         except ImportError as exc:  # pragma: no cover -- a dependency of lmpcc
             raise SchedulerError(f"Dask is not installed ({exc}); pip install 'dask[distributed]'") from None
         if self.scheduler is not None:
@@ -200,26 +200,7 @@ class Runner:
                 return None
             self._note(f"connected to {self.scheduler} ({n} worker(s))")
             return self._client
-        # Single-threaded numerics in each worker; workers ignore a terminal's Ctrl-C (this process
-        # handles it and closes them).
-        for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-            os.environ.setdefault(var, "1")
-        previous = signal.getsignal(signal.SIGINT) if _main_thread() else None
-        if previous is not None:
-            signal.signal(signal.SIGINT, signal.SIG_IGN)
-        try:
-            self._cluster = LocalCluster(
-                n_workers=self.jobs,
-                threads_per_worker=1,
-                processes=True,
-                dashboard_address=None,
-                # no dashboard; the scheduler's small HTTP server on a free port, not a busy 8787
-                scheduler_kwargs={"dashboard": False, "dashboard_address": ":0"},
-                silence_logs=logging.ERROR,
-            )
-        finally:
-            if previous is not None:
-                signal.signal(signal.SIGINT, previous)
+        self._cluster = start_local_cluster(self.jobs)
         self._client = Client(self._cluster)
         self._note(f"started {self.jobs} local worker process(es)")
         return self._client
@@ -453,6 +434,35 @@ class Runner:
                 # Stop the embedded workers now (their runs are abandoned); a remote cluster keeps its
                 # workers, the cancelled futures are released there.
                 self.close()
+
+
+def start_local_cluster(jobs: int) -> Any:
+    """An embedded Dask ``LocalCluster`` of ``jobs`` single-threaded worker processes (the runner's, or one
+    a caller keeps for several runners and passes on as ``scheduler=cluster.scheduler_address``, so that the
+    workers, their imports and their built controllers live across them; the caller closes it).
+
+    Single-threaded numerics in each worker; the workers ignore a terminal's Ctrl-C (this process handles it
+    and closes them)."""
+    from distributed import LocalCluster
+
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    previous = signal.getsignal(signal.SIGINT) if _main_thread() else None
+    if previous is not None:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        return LocalCluster(
+            n_workers=jobs,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=None,
+            # no dashboard; the scheduler's small HTTP server on a free port, not a busy 8787
+            scheduler_kwargs={"dashboard": False, "dashboard_address": ":0"},
+            silence_logs=logging.ERROR,
+        )
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
 
 
 def _main_thread() -> bool:
