@@ -50,8 +50,8 @@ def test_quick_settings_select_the_critical_speed_region():
     # the window brackets the full study's critical speed (docs/results.md) with room on both sides
     crit = FULL_STUDY.critical_kmh
     assert crit is not None and lo + 3 <= crit <= hi - 3
-    # each controller starts inside it, at its limit on the fast path (docs/results.md: 66 / 67 / 69)
-    assert [QUICK.start_for(c) for c in CONTROLLERS] == [66.0, 67.0, 69.0]
+    # each controller starts inside it, at its median limit on the fast path (docs/results.md: 66 / 69 / 69)
+    assert [QUICK.start_for(c) for c in CONTROLLERS] == [66.0, 69.0, 69.0]
     assert QUICK.start_for("oracle") == 69.0  # not listed: the window's centre
     # the full study keeps its grid search on both courses, the bound and the 65 km/h case
     assert FULL.window_kmh is None and FULL.scenarios == ("dlc", "dlc-ca") and FULL.bound and FULL.paper_case
@@ -145,8 +145,8 @@ def test_the_command_line_moves_or_drops_the_window():
     def settings(*argv):
         return settings_from_args(parser.parse_args(["reproduce", "--out", "x", "--quick", *argv]))
 
-    s = settings("--window", "68:80")
-    assert s.window_kmh == (68.0, 80.0) and dict(s.start_kmh) == {"lmpcc-stp": 69.0}
+    s = settings("--window", "67:80")
+    assert s.window_kmh == (67.0, 80.0) and dict(s.start_kmh) == {"lmpcc-gp": 69.0, "lmpcc-stp": 69.0}
     assert settings("--speeds", "60,65").window_kmh is None
     assert settings("--no-ablations").ablations is False
     with pytest.raises(ValueError, match="exclusive"):

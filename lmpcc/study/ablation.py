@@ -24,7 +24,8 @@ RULE = ("At the critical speed the baseline fails, so an L-MPCC's gain is its pa
         "the reverse case, from **both together** when neither passes alone, and from **either part** when each "
         "passes alone; then the part with the larger sideslip share carries more of it. When the whole L-MPCC "
         "fails there is **no gain** to attribute. Sideslip share = (β_MPCC − β_part) / (β_MPCC − β_whole), "
-        "β the peak sideslip of the closed loop.")
+        "β the peak sideslip of the closed loop; shares that add up to less than 90 % say that the parts work "
+        "together (the whole does more than the two alone).")
 """The rule of :func:`read_ablations`, as ``report.md`` states it."""
 
 _PARTS = (("whole", ""), ("mean", "-mean"), ("var", "-var"))
@@ -72,7 +73,7 @@ def _verdict(name: str, passed: Mapping[str, bool | None], share: Mapping[str, f
     if not passed["whole"]:
         return "no gain", f"{name} fails at this speed: no gain to attribute"
     pct = {p: ("-" if v is None else f"{v:.0f} %") for p, v in share.items()}
-    kept = f"sideslip share: mean only {pct['mean']}, variance only {pct['var']}"
+    kept = f"sideslip share: mean only {pct['mean']}, variance only {pct['var']}{_sum_note(share)}"
     if passed["mean"] and not passed["var"]:
         return "learned mean", (f"{name}: the gain comes from the learned mean (mean only passes, variance only "
                                 f"fails; {kept})")
@@ -85,6 +86,14 @@ def _verdict(name: str, passed: Mapping[str, bool | None], share: Mapping[str, f
     more = "" if m is None or v is None or m == v else ("; the mean carries more" if m > v else
                                                         "; the variance cost carries more")
     return "either part", f"{name}: either part alone passes ({kept}{more})"
+
+
+def _sum_note(share: Mapping[str, float | None]) -> str:
+    """What the two shares say together: below 100 % the whole does more than its parts."""
+    m, v = share["mean"], share["var"]
+    if m is None or v is None:
+        return ""
+    return f"; the shares add up to {m + v:.0f} %" + (" (the parts work together)" if m + v < 90 else "")
 
 
 def format_ablations(reading: Sequence[Mapping[str, Any]], speed_kmh: float | None, seed: int,

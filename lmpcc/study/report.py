@@ -525,7 +525,7 @@ def search_text(s: Any) -> str:
     """How the sweeps searched the limits, in words."""
     if s.window_kmh is not None:
         lo, hi = s.window_kmh
-        starts = ", ".join(f"{LABEL.get(k, k)} {v:g}" for k, v in s.start_kmh)
+        starts = ", ".join(f"{LABEL.get(k, k)} {v:g}" for k, v in _in_table_order(s.start_kmh))
         return (f"limits searched on {', '.join(c.upper() for c in s.scenarios)} inside {lo:g}-{hi:g} km/h to "
                 f"{s.resolution_kmh:g} km/h" + (f", starting at {starts} km/h" if starts else ""))
     return (f"sweep grid {', '.join(f'{v:g}' for v in s.sweep_speeds_kmh)} km/h on "
@@ -604,3 +604,11 @@ def assemble_rows(context: Mapping[str, Any]) -> list[dict[str, Any]]:
                 why = (context.get("unavailable") or {}).get(label, NOT_AVAILABLE)
                 rows.append(unavailable_row(label, case, "dlc-ca", v, why))
     return add_reductions(rows)
+
+
+def _in_table_order(pairs: Any) -> list[tuple[str, float]]:
+    """(controller, value) pairs in the order of the tables (:data:`lmpcc.study.settings.CONTROLLERS`)."""
+    from lmpcc.study.settings import BOUND, CONTROLLERS
+
+    order = list(CONTROLLERS) + [BOUND]
+    return sorted(pairs, key=lambda kv: order.index(kv[0]) if kv[0] in order else len(order))

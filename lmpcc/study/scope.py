@@ -25,7 +25,7 @@ LABEL = {"mpcc": "MPCC", "lmpcc-gp": "L-MPCC+GP", "lmpcc-stp": "L-MPCC+STP", "or
 def _grid(s: StudySettings) -> str:
     if s.window_kmh is not None:
         lo, hi = s.window_kmh
-        starts = ", ".join(f"{LABEL.get(k, k)} {v:g}" for k, v in s.start_kmh)
+        starts = ", ".join(f"{LABEL.get(k, k)} {v:g}" for k, v in _in_table_order(s.start_kmh))
         return (f"the limits searched at {s.resolution_kmh:g} km/h inside {lo:g}-{hi:g} km/h"
                 + (f" from each controller's start ({starts} km/h)" if starts else ""))
     return (f"the sweep grid {', '.join(f'{v:g}' for v in s.sweep_speeds_kmh)} km/h bisected to "
@@ -112,3 +112,11 @@ def censor_claims(claim_list: Sequence[Mapping[str, Any]], s: StudySettings,
             c["reason"] = f"the critical speed lies {where} the search window {lo:g}-{hi:g} km/h: not judged{at}"
             c["verdict"] = "not tested"
     return out
+
+
+def _in_table_order(pairs: Any) -> list[tuple[str, float]]:
+    """(controller, value) pairs in the order of the tables (:data:`lmpcc.study.settings.CONTROLLERS`)."""
+    from lmpcc.study.settings import BOUND, CONTROLLERS
+
+    order = list(CONTROLLERS) + [BOUND]
+    return sorted(pairs, key=lambda kv: order.index(kv[0]) if kv[0] in order else len(order))

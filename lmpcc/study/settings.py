@@ -259,17 +259,17 @@ QUICK = StudySettings(
     solver="rti",
     scenarios=(HEADLINE_SCENARIO,),
     window_kmh=(64.0, 74.0),
-    start_kmh=(("mpcc", 66.0), ("lmpcc-gp", 67.0), ("lmpcc-stp", 69.0)),
+    start_kmh=(("mpcc", 66.0), ("lmpcc-gp", 69.0), ("lmpcc-stp", 69.0)),
     bound=False,
     paper_case=False,
 )
 """``--quick``: the questions of the full study with the fewest runs. Three seeds and the real-time-iteration
 solver; only the DLC-CA sweeps (the critical speed and claim 5 are on DLC-CA), each limit searched at 1 km/h
 inside 64-74 km/h, around the full study's critical speed of 69 km/h (docs/results.md). Each search starts at
-the controller's DLC-CA limit on the fast path in docs/results.md (MPCC 66, L-MPCC+GP 67, L-MPCC+STP
-69 km/h): when the limits reproduce, a search costs two runs per seed (the limit passes, 1 km/h more fails);
-when they do not, it steps outward and bisects, so the answer does not depend on the start (pass / fail taken
-as monotone in speed, as the bisection does). The closed loops run at the critical speed only, for every
+the controller's median DLC-CA limit on the fast path with this version's models (MPCC 66, L-MPCC+GP 69,
+L-MPCC+STP 69 km/h; docs/results.md, the quick main job): when the limits reproduce, a search costs two runs
+per seed (the limit passes, 1 km/h more fails); when they do not, it steps outward and bisects, so the answer
+does not depend on the start (pass / fail taken as monotone in speed, as the bisection does). The closed loops run at the critical speed only, for every
 controller and the ablations; no oracle bound, no DLC sweeps, no 65 km/h case. A critical speed or a limit at
 a window edge is reported as outside the window, and the claims it decides as not tested. The data and the
 models are the full study's (IPOPT logs, 300-point dictionaries, 100 optimiser iterations): smaller models
