@@ -190,8 +190,8 @@ def plot_limits(limits: Mapping[str, Mapping[str, Any]], path: str | Path, *, gr
                         label="median over seeds" if i == 0 else None)
                 ax.annotate(f"{med:g}", (i + 0.27, med), va="center", fontsize=9, color=st["color"])
         if grid_kmh:
-            ax.axhline(max(grid_kmh), color="0.6", ls=":", lw=1.2,
-                       label="top of the grid (every tested speed passed)" if course == "dlc" else None)
+            top = "top of the searched speeds (every tested speed passed)"
+            ax.axhline(max(grid_kmh), color="0.6", ls=":", lw=1.2, label=top if course == "dlc" else None)
         if headline_kmh is not None and course == "dlc-ca":
             ax.axhline(headline_kmh, color="tab:red", ls="--", lw=0.8, label=f"paper's headline {headline_kmh:g} km/h")
         ax.set_xticks(range(len(labels)), [_style(lb)["label"].replace(" (bound)", "\n(bound)") for lb in labels],
