@@ -295,7 +295,9 @@ def test_quick_study_writes_every_output_and_reruns_from_the_cache(tmp_path):
     s = json.loads((out / "summary.json").read_text())
     assert s["complete"] and len(s["claims"]) == 6 and s["settings"]["seeds"] == [0, 1, 2]
     assert s["critical_status"] == "found" and 64 < s["critical_speed_kmh"] <= 74 and s["claims_case"] == "critical"
-    assert {r["controller"] for r in s["closed_loop"]} == set(CONTROLLERS) | set(ABLATIONS)
+    assert {r["controller"] for r in s["closed_loop"] if r["available"]} == set(CONTROLLERS) | set(ABLATIONS)
+    assert [r["status"] for r in s["closed_loop"] if r["controller"] == BOUND] == [
+        "not run: this study leaves the bound out"]
     assert {r["case"] for r in s["closed_loop"]} == {"critical"}
     assert all(s["limits"]["mpcc"]["dlc-ca"][k] is not None for k in ("limit_kmh_min", "limit_kmh_median"))
     assert [a["controller"] for a in s["ablations"]] == ["lmpcc-gp", "lmpcc-stp"]
