@@ -59,7 +59,7 @@ from lmpcc import interrupt
 from lmpcc.study.cache import RunCache, TaskOutput, spec_key
 from lmpcc.io import DiskFullError
 
-__all__ = ["STATES", "RunRecord", "Runner", "SchedulerError"]
+__all__ = ["STATES", "RunRecord", "Runner", "SchedulerError", "start_local_cluster"]
 
 STATES = ("cached", "done", "error", "interrupted", "not_run")
 """Values of :attr:`RunRecord.state`."""
@@ -109,6 +109,8 @@ class Runner:
         worker_timeout: with ``scheduler``: seconds to wait for a first worker before any run
             (:class:`SchedulerError`), and for one to come back when all are lost mid-run (the runs not done
             are then ``not_run``, :attr:`lost` says why) instead of waiting for ever.
+        tracker: told of each run as it ends (``tracker.record(record)``: cached ones when found, the others
+            as they finish or fail; :class:`lmpcc.study.progress.RunTracker`); None: nobody.
     """
 
     def __init__(
@@ -123,6 +125,7 @@ class Runner:
         log: Callable[[str], None] | None = None,
         connect_timeout: float = 20.0,
         worker_timeout: float = 120.0,
+        tracker: Any = None,
     ) -> None:
         if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
             raise ValueError(f"--jobs = {jobs!r} is invalid: expected an integer >= 1")
@@ -135,6 +138,7 @@ class Runner:
         self.log = log
         self.connect_timeout = connect_timeout
         self.worker_timeout = worker_timeout
+        self.tracker = tracker
         self.interrupted: int | None = None
         self.lost: str | None = None
         self._client: Any = None
@@ -183,7 +187,7 @@ class Runner:
         if self._client is not None:
             return self._client
         try:
-            from distributed import Client, LocalCluster
+            from distributed import Client
         except ImportError as exc:  # pragma: no cover -- a dependency of lmpcc
             raise SchedulerError(f"Dask is not installed ({exc}); pip install 'dask[distributed]'") from None
         if self.scheduler is not None:
@@ -196,26 +200,7 @@ class Runner:
                 return None
             self._note(f"connected to {self.scheduler} ({n} worker(s))")
             return self._client
-        # Single-threaded numerics in each worker; workers ignore a terminal's Ctrl-C (this process
-        # handles it and closes them).
-        for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-            os.environ.setdefault(var, "1")
-        previous = signal.getsignal(signal.SIGINT) if _main_thread() else None
-        if previous is not None:
-            signal.signal(signal.SIGINT, signal.SIG_IGN)
-        try:
-            self._cluster = LocalCluster(
-                n_workers=self.jobs,
-                threads_per_worker=1,
-                processes=True,
-                dashboard_address=None,
-                # no dashboard; the scheduler's small HTTP server on a free port, not a busy 8787
-                scheduler_kwargs={"dashboard": False, "dashboard_address": ":0"},
-                silence_logs=logging.ERROR,
-            )
-        finally:
-            if previous is not None:
-                signal.signal(signal.SIGINT, previous)
+        self._cluster = start_local_cluster(self.jobs)
         self._client = Client(self._cluster)
         self._note(f"started {self.jobs} local worker process(es)")
         return self._client
@@ -318,6 +303,9 @@ class Runner:
             by_key[key] = rec
             records.append(rec)
         n_cached = len(by_key) - len(todo)
+        for rec in by_key.values():
+            if rec.state == "cached":
+                self._tell(rec)
         if n_cached:
             self._note(f"{n_cached} of {len(by_key)} run(s) already complete in {self.cache.root} (same spec): "
                        "skipped (--force redoes them)")
@@ -347,6 +335,10 @@ class Runner:
             self.cache.put(rec.spec, out, rec.key)
         rec.state, rec.result = "done", out.result
 
+    def _tell(self, rec: RunRecord) -> None:
+        if self.tracker is not None:
+            self.tracker.record(rec)
+
     def _run_inline(self, todo: list[RunRecord], task: Callable[[Any], TaskOutput], bar: Any) -> None:
         for rec in todo:
             if interrupt.requested() is not None:
@@ -365,6 +357,7 @@ class Runner:
                     raise
                 except Exception as exc:  # noqa: BLE001 -- e.g. a foreign folder where the run would go
                     rec.state, rec.error = "error", f"{type(exc).__name__}: {exc}"
+            self._tell(rec)
             if bar is not None:
                 bar.update(1)
         self.interrupted = interrupt.requested()
@@ -425,6 +418,7 @@ class Runner:
                         except Exception as err:  # noqa: BLE001 -- cancelled futures raise here
                             rec.error = f"{type(err).__name__}: {err}"
                         rec.state = "error"
+                    self._tell(rec)
                     if bar is not None:
                         bar.update(1)
         finally:
@@ -440,6 +434,35 @@ class Runner:
                 # Stop the embedded workers now (their runs are abandoned); a remote cluster keeps its
                 # workers, the cancelled futures are released there.
                 self.close()
+
+
+def start_local_cluster(jobs: int) -> Any:
+    """An embedded Dask ``LocalCluster`` of ``jobs`` single-threaded worker processes (the runner's, or one
+    a caller keeps for several runners and passes on as ``scheduler=cluster.scheduler_address``, so that the
+    workers, their imports and their built controllers live across them; the caller closes it).
+
+    Single-threaded numerics in each worker; the workers ignore a terminal's Ctrl-C (this process handles it
+    and closes them)."""
+    from distributed import LocalCluster
+
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    previous = signal.getsignal(signal.SIGINT) if _main_thread() else None
+    if previous is not None:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        return LocalCluster(
+            n_workers=jobs,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=None,
+            # no dashboard; the scheduler's small HTTP server on a free port, not a busy 8787
+            scheduler_kwargs={"dashboard": False, "dashboard_address": ":0"},
+            silence_logs=logging.ERROR,
+        )
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
 
 
 def _main_thread() -> bool:
