@@ -92,7 +92,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "ablations at the critical speed; no DLC sweeps, oracle or 65 km/h case")
     p.add_argument("--seeds", default=None, help="sensor-noise seeds of the sweeps, e.g. 0,1,2 (default: 0,1,2)")
     p.add_argument("--solver", choices=SOLVER_CHOICES, default=None,
-                   help="MPCC solver of the sweeps and closed-loop runs (default ipopt; --quick: rti)")
+                   help="MPCC solver of the sweeps and closed-loop runs (default rti, the fast path; ipopt: the paper's solver)")
     p.add_argument("--collect-solver", choices=SOLVER_CHOICES, default=None,
                    help="solver of the baseline MPCC that collects the training and test logs (default ipopt)")
     p.add_argument("--speeds", type=arg_type(parse_speeds), default=None, metavar="GRID",

@@ -100,7 +100,8 @@ class StudySettings:
     Attributes:
         plant: ``highfidelity`` or ``commonroad``.
         seeds: sensor-noise seeds of the sweeps (the closed-loop runs use the first).
-        solver: MPCC solver of the sweeps and closed-loop runs (``ipopt`` | ``rti`` | ...).
+        solver: MPCC solver of the sweeps and closed-loop runs (``rti``, the fast path, by default; ``ipopt``
+            the paper's reference solver; ...).
         collect_solver: solver of the baseline MPCC that collects the training and test logs.
         headline_kmh: the paper's headline speed on DLC-CA (65 km/h).
         sweep_speeds_kmh: the sweeps' speed grid; refined by bisection to ``resolution_kmh``.
@@ -132,7 +133,7 @@ class StudySettings:
 
     plant: str = "highfidelity"
     seeds: tuple[int, ...] = (0, 1, 2)
-    solver: str = "ipopt"
+    solver: str = "rti"
     collect_solver: str = "ipopt"
     headline_kmh: float = 65.0
     sweep_speeds_kmh: tuple[float, ...] = (60.0, 65.0, 70.0, 75.0)
@@ -252,7 +253,9 @@ class StudySettings:
 
 
 FULL = StudySettings()
-"""The full study: three seeds, 5 km/h grid bisected to 1 km/h, IPOPT, 300-point dictionaries."""
+"""The full study: three seeds, 5 km/h grid bisected to 1 km/h, the fast path (RTI; ``--solver ipopt`` runs
+the paper's solver, whose verdicts docs/results.md compares), 300-point dictionaries, logs collected with
+IPOPT."""
 
 
 QUICK = StudySettings(
