@@ -1,8 +1,12 @@
-"""Shared test set-up: float64 torch, single BLAS thread, no display."""
+"""Shared test set-up: float64 torch, single BLAS thread, no display, no compiling unless a test asks."""
 
 import os
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+# codegen = "auto" runs the interpreter here (lmpcc.control.codegen): the suite builds dozens of NLP
+# structures, and compiling each (minutes for an IPOPT horizon) would dominate it; the tests of compiled
+# derivatives set codegen=True and are marked needs_cc
+os.environ.setdefault("LMPCC_CODEGEN", "off")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 

@@ -1,5 +1,6 @@
 """Solver options: compiled NLP derivatives (SolverParams.codegen: the same closed loop as the interpreter,
-cached, refused cleanly without a compiler) and the RTI's extra call after an obstacle appears."""
+cached, on by default where a compiler is, refused cleanly or skipped with one warning without one) and the
+RTI's extra call after an obstacle appears."""
 
 
 import numpy as np
@@ -36,7 +37,8 @@ def test_compiled_derivatives_give_the_same_closed_loop(solver, tmp_path, monkey
         ["sqp_fg", "sqp_hess", "sqp_jac_fg"] if solver == "rti" else ["nlp_grad_f", "nlp_hess_l", "nlp_jac_g"]
     )
     cols = ["cmd_delta", "cmd_fx_front", "cmd_fx_rear", "true_X", "true_Y", "true_vy", "true_r", "iterations"]
-    np.testing.assert_allclose(cg[cols].to_numpy(float), ref[cols].to_numpy(float), rtol=1e-9, atol=1e-9)
+    # the compiled code does the interpreter's floating-point operations in its order: the same bits
+    np.testing.assert_array_equal(cg[cols].to_numpy(float), ref[cols].to_numpy(float))
     built = {p: p.stat().st_mtime_ns for p in tmp_path.glob("*.so")}
     _loop(solver, True)  # the second build loads the cached libraries
     assert {p: p.stat().st_mtime_ns for p in tmp_path.glob("*.so")} == built
@@ -53,12 +55,59 @@ def test_missing_compiler_is_a_named_error(tmp_path, monkeypatch):
 
 def test_codegen_is_an_execution_option():
     a = SimulationSpec(scenario="dlc", speed_kmh=60, solver="rti")
-    b = SimulationSpec(scenario="dlc", speed_kmh=60, solver="rti", codegen=True)
-    assert spec_key(a) == spec_key(b)
+    assert a.codegen == "auto" and SolverParams().codegen == "auto"
+    for other in ({"codegen": True}, {"codegen": False}, {"figure": False}):
+        assert spec_key(a) == spec_key(SimulationSpec(scenario="dlc", speed_kmh=60, solver="rti", **other))
     with pytest.raises(ValueError, match="codegen = True is invalid with solver 'fatrop'"):
         SimulationSpec(solver="fatrop", codegen=True)
+    assert SimulationSpec(solver="fatrop").codegen == "auto" and not SolverParams(name="fatrop").compiles
+    for bad in (1, "yes", None):
+        with pytest.raises(ValueError, match="codegen = .* is invalid: expected True, False or 'auto'"):
+            SimulationSpec(codegen=bad)
+        with pytest.raises(ValueError, match="codegen = .* is invalid: expected True, False or 'auto'"):
+            SolverParams(codegen=bad)
+    with pytest.raises(ValueError, match="figure = 'no' is invalid"):
+        SimulationSpec(figure="no")
     with pytest.raises(ValueError, match="codegen_flags"):
         SolverParams(codegen_flags=("O1",))
+
+
+def test_auto_codegen_compiles_where_the_compiler_is_and_says_once_where_it_is_not(monkeypatch):
+    import warnings
+
+    from lmpcc.control import codegen
+    from lmpcc.simulation import make_plant, mpcc_params
+
+    monkeypatch.setenv("LMPCC_CODEGEN", "off")  # as tests/conftest.py sets it: the interpreter, quietly
+    assert codegen.resolve("auto") is False
+    monkeypatch.delenv("LMPCC_CODEGEN")
+    monkeypatch.setenv("CC", "cc")
+    assert codegen.resolve("auto") is (codegen.compiler() is not None)
+    assert codegen.resolve(False) is False and codegen.resolve(True) is True
+    monkeypatch.setenv("CC", "no-such-cc-lmpcc")
+    monkeypatch.setattr(codegen, "_warned", __import__("threading").Event())
+    with pytest.warns(codegen.CodegenWarning, match="no-such-cc-lmpcc.*interpreter.*--no-codegen"):
+        assert codegen.resolve("auto") is False
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # said once per process: no second warning
+        assert codegen.resolve("auto") is False
+        assert not SolverParams.rti().compiles
+        # the run's parameters say what runs
+        assert mpcc_params(0.05, "rti", make_plant("highfidelity")).solver.codegen is False
+    with pytest.raises(CodegenError, match="not found"):
+        compile_function(__import__("casadi").Function("f", [], []))
+
+
+def test_codegen_options_of_the_commands():
+    from lmpcc.cli import build_parser
+
+    parser = build_parser()
+    base = ["simulate", "--speed", "60", "--out", "x"]
+    assert parser.parse_args(base).codegen == "auto"
+    assert parser.parse_args(base + ["--codegen"]).codegen is True
+    assert parser.parse_args(base + ["--no-codegen"]).codegen is False
+    with pytest.raises(SystemExit):
+        parser.parse_args(base + ["--codegen", "--no-codegen"])
 
 
 def test_extra_calls_continue_an_sqp_solve_at_its_limit():

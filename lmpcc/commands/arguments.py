@@ -104,12 +104,24 @@ def add_plant_and_solver_arguments(p: argparse.ArgumentParser) -> None:
         default="ipopt",
         help="MPCC solver: ipopt (reference), rti (adaptive real-time iteration), sqp, fatrop",
     )
-    p.add_argument(
+    codegen = p.add_mutually_exclusive_group()
+    codegen.add_argument(
         "--codegen",
-        action="store_true",
-        help="evaluate the MPCC's NLP derivatives as compiled C (ipopt, sqp, rti; needs a C compiler): the same "
-        "numbers, faster solves; the first build of an NLP compiles for minutes, later ones load the cache "
-        "($LMPCC_CODEGEN_CACHE, default ~/.cache/lmpcc/codegen)",
+        dest="codegen",
+        action="store_const",
+        const=True,
+        default="auto",
+        help="evaluate the MPCC's NLP derivatives as compiled C (ipopt, sqp, rti; the default when a C compiler "
+        "is found, else the interpreter after a warning): the same closed loop, faster solves; the first build "
+        "of an NLP structure compiles for up to a minute or two, later ones load the cache "
+        "($LMPCC_CODEGEN_CACHE, default ~/.cache/lmpcc/codegen). --codegen without a compiler is an error",
+    )
+    codegen.add_argument(
+        "--no-codegen",
+        dest="codegen",
+        action="store_const",
+        const=False,
+        help="evaluate the NLP derivatives in CasADi's interpreter (no compiler needed; slower solves)",
     )
     p.add_argument(
         "--time-budget",

@@ -167,8 +167,10 @@ class SolverParams:
             just above the threshold gets more iterations instead of a fallback [-].
         codegen: evaluate the NLP's derivatives (Hessian of the Lagrangian, constraint Jacobian, objective
             gradient) as compiled C instead of CasADi's interpreter (``ipopt`` and ``sqp``;
-            :mod:`lmpcc.control.codegen`). The numbers are the same; the first build of an NLP structure
-            compiles for minutes, later builds load the cached library [-].
+            :mod:`lmpcc.control.codegen`): ``True``, ``False`` or ``"auto"`` (default: compiled when a C
+            compiler is found, else the interpreter after one warning per process; ``fatrop`` never compiles).
+            The closed loops are the same; the first build of an NLP structure compiles for up to a minute or
+            two, later builds, in any process, load the cached library (:attr:`compiles`) [-].
         codegen_flags: compiler flags of ``codegen`` (``-O1`` balances compile time against speed; ``-O0``
             compiles faster and runs slower) [-].
     """
@@ -204,18 +206,19 @@ class SolverParams:
     event_calls: int = 0
     rescue_calls: int = 0
     event_steps: int = 10
-    codegen: bool = False
+    codegen: bool | str = "auto"
     codegen_flags: tuple[str, ...] = ("-O1",)
 
     def __post_init__(self) -> None:
         o = type(self).__name__
-        if not isinstance(self.codegen, bool):
-            raise ValueError(f"{o}.codegen = {self.codegen!r} is invalid: expected True or False")
+        from lmpcc.control.codegen import check_setting
+
+        check_setting(o, self.codegen)
         flags = (self.codegen_flags,) if isinstance(self.codegen_flags, str) else tuple(self.codegen_flags)
         if not all(isinstance(f, str) and f.startswith("-") for f in flags):
             raise ValueError(f"{o}.codegen_flags = {self.codegen_flags!r} is invalid: expected compiler flags such as ('-O1',)")
         object.__setattr__(self, "codegen_flags", flags)
-        if self.codegen and self.name == "fatrop":
+        if self.codegen is True and self.name == "fatrop":
             raise ValueError(f"{o}.codegen = True is invalid for name = 'fatrop': allowed with 'ipopt' and 'sqp'")
         if self.name not in SOLVERS:
             raise ValueError(f"{o}.name = {self.name!r} is invalid: allowed {', '.join(SOLVERS)}")
@@ -279,6 +282,14 @@ class SolverParams:
         _check_int(o, "event_calls", self.event_calls, 0, 100)
         _check_int(o, "event_steps", self.event_steps, 0, 100000)
         _check_int(o, "rescue_calls", self.rescue_calls, 0, 100)
+
+    @property
+    def compiles(self) -> bool:
+        """Whether the NLP's derivatives are compiled: ``codegen`` resolved
+        (:func:`lmpcc.control.codegen.resolve`: ``"auto"`` looks for the compiler); never with ``fatrop``."""
+        from lmpcc.control.codegen import resolve
+
+        return self.name != "fatrop" and resolve(self.codegen)
 
     @property
     def stage_sqp(self) -> bool:

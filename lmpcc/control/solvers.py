@@ -118,6 +118,12 @@ class NLPSolver:
         self._in_names = list(self.solver.name_in())
         self._out_names = list(self.solver.name_out())
 
+    def reset(self) -> None:
+        """Start afresh for a new closed loop (:meth:`lmpcc.control.sqp.StageSQP.reset`; the other back-ends
+        keep nothing between calls but what each call is given)."""
+        if self.stage_sqp is not None:
+            self.stage_sqp.reset()
+
     def _evaluate(self, args: dict[str, Any], deadline: float | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         """One solver call on numpy arguments by name (omitted ones: CasADi's defaults); (solution, stats).
         ``deadline``: the stage-wise SQP's (``SolverParams.time_budget``)."""
@@ -141,7 +147,7 @@ class NLPSolver:
         """:class:`lmpcc.control.sqp.StageSQP` on this NLP with the Hessian of ``sqp_hessian``."""
         p = self.params
         compile_fn = None
-        if p.codegen:
+        if p.compiles:
             from lmpcc.control.codegen import compile_function
 
             def compile_fn(fn: ca.Function) -> ca.Function:
@@ -271,7 +277,7 @@ class NLPSolver:
                     }
                 )
             opts = {**common, "ipopt": ipopt}
-            return self._compiled(opts) if p.codegen else opts
+            return self._compiled(opts) if p.compiles else opts
         if p.name == "sqp":
             qp_opts: dict[str, Any] = {"error_on_fail": False}
             if p.qpsol == "qrqp":
@@ -309,7 +315,7 @@ class NLPSolver:
                 "min_iter": p.sqp_min_iter,
                 "min_step_size": 1e-12,
             }
-            return self._compiled(opts) if p.codegen else opts
+            return self._compiled(opts) if p.compiles else opts
         return {
             **common,
             "structure_detection": "auto",

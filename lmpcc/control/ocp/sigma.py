@@ -44,7 +44,7 @@ class SigmaPropagation:
         sigma_map: ``(x, u, p_learned, S (3)) -> S_next (3)``.
         sigma_taylor: ``(x, u, p_learned, S) -> (S_next, dS_next/dx, dS_next/du, dS_next/dS)``.
         calls: the mapped, buffered (and with ``codegen`` compiled) Jacobian and Taylor maps of
-            :meth:`parameters`, built at its first call (None before).
+            :meth:`parameters`, built by :meth:`prepare` or at its first call (None before).
     """
 
     def __init__(self, dynamics: Any, params: MPCCParams, layout: OCPLayout) -> None:
@@ -119,7 +119,7 @@ class SigmaPropagation:
         if self.calls is None:
             maps = (self.variance_jac.map(n), self.sigma_taylor.map(n))
             sp = self.params.solver
-            if sp.codegen:  # on the control path every step: compiled with the NLP
+            if sp.compiles:  # on the control path every step: compiled with the NLP
                 from lmpcc.control.codegen import compile_function
 
                 maps = tuple(compile_function(m, sp.codegen_flags) for m in maps)
@@ -127,6 +127,11 @@ class SigmaPropagation:
 
             self.calls = tuple(BufferedCall(m, squeeze=False) for m in maps)
         return self.calls
+
+    def prepare(self) -> None:
+        """Build :attr:`calls` now (with codegen: compile them), not at the first :meth:`parameters`."""
+        if self.layout.n_sl:
+            self._mapped_calls(self.layout.n_prob_sl)
 
     def parameters(self, X: np.ndarray, U: np.ndarray, p_learned: np.ndarray | None = None) -> np.ndarray | None:
         """(N_prob, n_sl) parameters of the affine Sigma step around the plan X (N+1, nx or 10), U (N, 4):
