@@ -210,3 +210,30 @@ def test_sweep_runs_are_the_base_spec_at_each_grid_point(tmp_path):
     # the base's own scenario, controller and seed when the grid names none
     one = run_sweep(SimulationSpec(controller="pursuit", seed=2), [40], jobs=1, progress=False, task=record)
     assert (one["scenarios"], one["controllers"], one["seeds"]) == (["dlc"], ["pursuit"], [2])
+
+
+def test_sweep_runs_draw_their_figure_only_when_asked():
+    """``lmpcc sweep`` runs carry ``figure`` = ``--figures`` (off by default; not in the cache key);
+    ``lmpcc simulate`` draws."""
+    from lmpcc.cli import build_parser
+    from lmpcc.commands.sweep import base_spec
+    from lmpcc.study.cache import spec_key
+
+    parser = build_parser()
+    argv = ["sweep", "--speeds", "50,60", "--out", "x"]
+    quiet, drawn = (base_spec(parser.parse_args(argv + extra)) for extra in ([], ["--figures"]))
+    assert quiet.figure is False and drawn.figure is True
+    assert spec_key(quiet) == spec_key(drawn)
+    assert base_spec(parser.parse_args(argv)).codegen == "auto"
+    assert base_spec(parser.parse_args(argv + ["--no-codegen"])).codegen is False
+
+
+def test_a_run_without_its_figure_writes_the_rest(tmp_path):
+    from lmpcc.simulation import SimulationSpec, simulate
+
+    spec = SimulationSpec(scenario="dlc", speed_kmh=50, controller="pursuit", t_max=0.5, figure=False)
+    summary = simulate(spec, tmp_path / "run", progress=False)
+    assert set(summary["files"]) == {"log", "summary"}
+    assert sorted(p.name for p in (tmp_path / "run").iterdir()) == ["log.parquet", "summary.json"]
+    drawn = simulate(spec, tmp_path / "drawn", progress=False, figure=True)  # the call's choice over the spec's
+    assert (tmp_path / "drawn" / "run.png").is_file() and "figure" in drawn["files"]

@@ -59,6 +59,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="run on an existing Dask cluster, e.g. tcp://HOST:8786 ('dask scheduler', 'dask worker ADDRESS'); "
         "results come back here and are written to --out (default: local processes)",
     )
+    p.add_argument("--figures", action="store_true",
+                   help="draw every run's run.png (default: none; drawing takes about as long as a run's solves)")
     p.add_argument("--force", action="store_true", help="redo runs already complete in --out")
     p.add_argument("--yes", action="store_true", help=f"run grids of more than {MAX_RUNS_WITHOUT_YES} runs")
     seed = p.add_mutually_exclusive_group()
@@ -97,6 +99,7 @@ def base_spec(args: argparse.Namespace) -> SimulationSpec:
         export=args.export,
         variance=args.variance,
         codegen=args.codegen,
+        figure=args.figures,
         max_failures=args.max_failures,
         vehicle=vehicle_from_args(args),
         time_budget_ms=args.time_budget,

@@ -175,7 +175,8 @@ class MPCCController:
 
     The NLP and its solver are built in the first :meth:`reset`. With the local path model (default) they
     do not depend on the path, so later resets, on any scenario, reuse them; with the global model a new
-    reference path means a rebuild.
+    reference path means a rebuild. A reset leaves nothing of the previous run: the closed loop after it is
+    the one a new controller would drive (:mod:`lmpcc.simulation.controller_pool` reuses controllers so).
     """
 
     @property
@@ -224,7 +225,9 @@ class MPCCController:
         return self.model.params
 
     def build(self, path: ReferencePath) -> None:
-        """Build the formulation and the solver for ``path`` (called by :meth:`reset`)."""
+        """Build the formulation and the solver for ``path`` (called by :meth:`reset`); a first compile of the
+        derivatives (``SolverParams.codegen``) is announced on stderr (:func:`lmpcc.control.codegen.announced`)."""
+        from lmpcc.control.codegen import announced
         from lmpcc.control.fastcall import BufferedCall
 
         self.path = path
@@ -234,10 +237,13 @@ class MPCCController:
         self._terms_call = BufferedCall(f.assembly.cost_terms)
         nlp = f.assembly
         keep = None if self.params.solver.sigma_curvature else ~nlp.sigma_rows
-        self.solver = NLPSolver(
-            nlp.nlp, nlp.lbg, nlp.ubg, self.params.solver, nlp.structure, curvature_rows=keep,
-            residuals=nlp.gauss_newton_residuals, stages=nlp.stage_problems,
-        )
+        with announced(f"{self.name}'s NLP ({f.layout.N} stages)"):
+            self.solver = NLPSolver(
+                nlp.nlp, nlp.lbg, nlp.ubg, self.params.solver, nlp.structure, curvature_rows=keep,
+                residuals=nlp.gauss_newton_residuals, stages=nlp.stage_problems,
+            )
+            if f.sigma is not None:
+                f.sigma.prepare()
 
     def reset(self, scenario: Any, measurement: Any) -> None:
         """Start a run: (re)build for the scenario's reference if needed, initialise the plan."""
@@ -273,6 +279,7 @@ class MPCCController:
         )
         self._failures = 0
         self._last_status = ""
+        self.solver.reset()
         self._lam: tuple[np.ndarray, np.ndarray] | None = None
         self._theta: float | None = None
         self._X = None

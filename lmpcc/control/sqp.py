@@ -296,6 +296,12 @@ class StageSQP:
         # QP model; the next iteration or step continues from there)
         return best[1], trials
 
+    def reset(self) -> None:
+        """Forget what earlier calls left (the merit penalty, the mean iteration time): a new closed loop
+        on the same solver starts as on a new one."""
+        self._mu = 0.0
+        self._t_iter = 0.0
+
     @property
     def iteration_time(self) -> float:
         """Running mean wall time of one iteration over the previous calls [s] (0 before the first)."""

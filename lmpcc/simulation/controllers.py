@@ -17,11 +17,12 @@ __all__ = ["fast_path_edge_slots", "make_controller", "mpcc_params"]
 
 
 def mpcc_params(ts: float, solver: str, plant: Any = None, max_obstacles: int | None = None,
-                codegen: bool = False, max_failures: int | None = None,
+                codegen: bool | str = "auto", max_failures: int | None = None,
                 solver_options: Mapping[str, Any] | None = None, max_edges: int | None = None) -> Any:
     """The :class:`~lmpcc.control.params.MPCCParams` of an MPCC at sampling time ``ts`` with the solver
     settings ``solver`` (:data:`SOLVER_CHOICES`): the plant's actuator lags, ``max_obstacles`` /
-    ``max_edges`` slots (None: the defaults), ``codegen``, ``max_failures`` and further
+    ``max_edges`` slots (None: the defaults), ``codegen`` (``"auto"`` resolved here, so the parameters say
+    what runs: :func:`lmpcc.control.codegen.resolve`), ``max_failures`` and further
     :class:`~lmpcc.control.params.SolverParams` fields ``solver_options`` (unknown ones refused)."""
     import dataclasses
 
@@ -36,6 +37,10 @@ def mpcc_params(ts: float, solver: str, plant: Any = None, max_obstacles: int | 
     if unknown:
         raise ValueError(f"solver_options = {dict(solver_options or {})!r} is invalid: {', '.join(unknown)} "
                          f"not a SolverParams field (allowed: {', '.join(sorted(allowed))})")
+    if codegen == "auto" and isinstance(codegen, str):
+        from lmpcc.control.codegen import resolve
+
+        codegen = solver != "fatrop" and resolve(codegen)
     sp: dict[str, Any] = {"codegen": codegen, **dict(solver_options or {})}
     if max_failures is not None:
         sp["max_consecutive_failures"] = int(max_failures)
@@ -78,7 +83,7 @@ def make_controller(
     export: str = "linearised",
     variance: str = "latent",
     estimator: str | None = None,
-    codegen: bool = False,
+    codegen: bool | str = "auto",
     max_failures: int | None = None,
     solver_options: Mapping[str, Any] | None = None,
     max_edges: int | None = None,

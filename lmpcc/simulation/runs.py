@@ -14,8 +14,9 @@ What ``lmpcc simulate`` runs. Output folder:
   the learned means and the propagated sigma^2_vy, sigma^2_r along the horizon, timings
   (:mod:`lmpcc.control.diagnostics`);
 - ``summary.json``: the keys below;
-- ``run.png``: the trajectory with cones, lanes, edges, obstacles and the footprint at the first
-  violation; speeds; steering and longitudinal forces.
+- ``run.png`` (``SimulationSpec.figure``, on by default; ``lmpcc sweep`` only with ``--figures``): the
+  trajectory with cones, lanes, edges, obstacles and the footprint at the first violation; speeds;
+  steering and longitudinal forces.
 
 The folder must be new, empty or an earlier ``simulate`` run's (a model folder, a cache's run folder or a
 user's files are refused before the run: :class:`lmpcc.output_folder.OutputFolder`), and it is
@@ -55,11 +56,13 @@ from __future__ import annotations
 
 import math
 import platform
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from lmpcc.simulation.controllers import fast_path_edge_slots, make_controller
+from lmpcc.simulation.controller_pool import POOL, structure_key
+from lmpcc.simulation.controllers import fast_path_edge_slots, make_controller, mpcc_params
 from lmpcc.simulation.plants import make_plant
 from lmpcc.simulation.spec import SimulationSpec
 
@@ -118,9 +121,11 @@ def _controller_params(controller: Any) -> dict[str, Any] | None:
 
 
 def simulate(
-    spec: SimulationSpec, out: str | Path | None = None, *, progress: bool = True, figure: bool = True
+    spec: SimulationSpec, out: str | Path | None = None, *, progress: bool = True, figure: bool | None = None,
+    reuse: bool = True,
 ) -> dict[str, Any]:
-    """Run ``spec``; with ``out`` write log.parquet, summary.json and run.png there. Returns the summary.
+    """Run ``spec``; with ``out`` write log.parquet, summary.json and run.png there (``figure``: None follows
+    ``spec.figure``). Returns the summary. ``reuse``: :func:`simulate_run`'s.
 
     ``out`` is checked and locked before the run (:class:`lmpcc.output_folder.OutputFolder`): a folder
     holding files ``simulate`` did not write (a model folder, a user's files) is refused, and so is one
@@ -128,15 +133,19 @@ def simulate(
     (say a pursuit run into an MPCC run's folder) leaves only the new run's files, and a full disk or an
     error while writing leaves the old folder as it was."""
     if out is None:
-        return _simulate(spec, None, progress=progress, figure=figure)
+        return _simulate(spec, None, progress=progress, figure=figure, reuse=reuse)
     from lmpcc.output_folder import OutputFolder
 
     with OutputFolder(out, "simulate") as folder:
-        return _simulate(spec, folder.replace, progress=progress, figure=figure)
+        return _simulate(spec, folder.replace, progress=progress, figure=figure, reuse=reuse)
 
 
-def simulate_run(spec: SimulationSpec, *, progress: bool = True) -> SimulatedRun:
-    """Build the plant, scenario and controller of ``spec`` and run the closed loop (nothing is written)."""
+def simulate_run(spec: SimulationSpec, *, progress: bool = True, reuse: bool = True) -> SimulatedRun:
+    """Build the plant, scenario and controller of ``spec`` and run the closed loop (nothing is written).
+
+    ``reuse``: take the controller from :data:`lmpcc.simulation.controller_pool.POOL`, where an earlier run of
+    this process with the same NLP structure left it (the same closed loop, without building it again);
+    False builds a new one and keeps nothing."""
     from lmpcc.control.closed_loop import run as closed_loop
     from lmpcc.estimation import StateEstimator
     from lmpcc.scenarios import get_scenario
@@ -144,35 +153,47 @@ def simulate_run(spec: SimulationSpec, *, progress: bool = True) -> SimulatedRun
     plant = make_plant(spec.plant, mu=spec.mu, seed=spec.seed, sensors=spec.sensors, vehicle=spec.vehicle)
     extra = {} if spec.detection_range is None else {"detection_range": spec.detection_range}
     scenario = get_scenario(spec.scenario, spec.speed, plant.params, **extra)
-    controller = make_controller(
-        spec.controller,
-        plant,
+    key, build = _controller_recipe(spec, plant, scenario)
+    with POOL.lease(key if reuse else None, build) as controller:
+        run_fields = _run_fields(spec, plant, scenario, controller)
+        meta = {**run_fields, "versions": _versions()}
+        result = closed_loop(
+            controller,
+            plant,
+            scenario,
+            ts=spec.ts,
+            t_max=spec.t_max,
+            seed=spec.seed,
+            progress=progress,
+            metadata=meta,
+            estimator=StateEstimator(spec.estimator),
+        )
+    return SimulatedRun(result, _summary(spec, run_fields, meta["versions"], result, scenario, plant), scenario, plant)
+
+
+def _controller_recipe(spec: SimulationSpec, plant: Any, scenario: Any) -> tuple[str | None, Callable[[], Any]]:
+    """(structure key, builder) of the run's controller (:mod:`lmpcc.simulation.controller_pool`)."""
+    options = dict(
         ts=spec.ts,
         solver=spec.solver,
         max_obstacles=len(scenario.obstacles),
         max_edges=fast_path_edge_slots(scenario, plant) if spec.solver == "rti" else None,
-        model=spec.model,
-        export=spec.export,
-        variance=spec.variance,
-        estimator=spec.estimator,
         codegen=spec.codegen,
         max_failures=spec.max_failures,
         solver_options=None if spec.time_budget_ms is None else {"time_budget": spec.time_budget_ms / 1e3},
     )
-    run_fields = _run_fields(spec, plant, scenario, controller)
-    meta = {**run_fields, "versions": _versions()}
-    result = closed_loop(
-        controller,
-        plant,
-        scenario,
-        ts=spec.ts,
-        t_max=spec.t_max,
-        seed=spec.seed,
-        progress=progress,
-        metadata=meta,
-        estimator=StateEstimator(spec.estimator),
-    )
-    return SimulatedRun(result, _summary(spec, run_fields, meta["versions"], result, scenario, plant), scenario, plant)
+    learned = dict(model=spec.model, export=spec.export, variance=spec.variance, estimator=spec.estimator)
+    key = None
+    if spec.controller != "pursuit":
+        params = mpcc_params(options["ts"], options["solver"], plant, options["max_obstacles"], options["codegen"],
+                             options["max_failures"], options["solver_options"], options["max_edges"])
+        key = structure_key(spec.controller, plant, params, **learned)
+        options["codegen"] = params.solver.codegen  # resolved once: the key and the build agree
+
+    def build() -> Any:
+        return make_controller(spec.controller, plant, **options, **learned)
+
+    return key, build
 
 
 def _run_fields(spec: SimulationSpec, plant: Any, scenario: Any, controller: Any) -> dict[str, Any]:
@@ -231,20 +252,23 @@ def _summary(spec: SimulationSpec, run_fields: dict[str, Any], versions: dict[st
     return summary
 
 
-def _simulate(spec: SimulationSpec, destination: Any, *, progress: bool, figure: bool) -> dict[str, Any]:
+def _simulate(spec: SimulationSpec, destination: Any, *, progress: bool, figure: bool | None, reuse: bool
+              ) -> dict[str, Any]:
     """:func:`simulate`; ``destination()`` (when given) is a context that yields the folder to write into."""
-    run = simulate_run(spec, progress=progress)
+    run = simulate_run(spec, progress=progress, reuse=reuse)
     if destination is not None:
         with destination() as out:
             write_run(out, run, spec, figure=figure)
     return run.summary
 
 
-def write_run(out: Path, run: SimulatedRun, spec: SimulationSpec, *, figure: bool = True) -> None:
+def write_run(out: Path, run: SimulatedRun, spec: SimulationSpec, *, figure: bool | None = None) -> None:
     """The run's files in the folder ``out`` (module docstring); ``run.summary["files"]`` lists them (the
-    folder's ownership marker)."""
+    folder's ownership marker). ``figure``: draw run.png (None: ``spec.figure``); drawing takes about as
+    long as the solves of a run, so sweeps draw only when asked."""
     from lmpcc.data.log import write_log, write_summary
 
+    figure = spec.figure if figure is None else bool(figure)
     summary, result, plant = run.summary, run.result, run.plant
     write_log(out / "log.parquet", result.log, result.metadata)
     summary["files"]["log"] = "log.parquet"

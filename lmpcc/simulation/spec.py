@@ -61,8 +61,13 @@ class SimulationSpec:
         estimator: the state the controller gets (:data:`lmpcc.estimation.ESTIMATORS`): ``kf`` (causal
             kinematic Kalman filter, default), ``ideal`` (the plant's true v_x, v_y, r) or ``raw``.
         codegen: the MPCC's NLP derivatives as compiled C (:attr:`lmpcc.control.params.SolverParams.codegen`;
-            ``ipopt`` / ``sqp`` / ``rti``). An execution option: the same numbers, so it is not part of the
-            run's cache key.
+            ``ipopt`` / ``sqp`` / ``rti``): ``"auto"`` (default: compiled when a C compiler is found, else the
+            interpreter after one warning), ``True`` or ``False``. An execution option: the same closed loop,
+            so it is not part of the run's cache key.
+        figure: draw ``run.png`` when the run is written (:func:`lmpcc.simulation.runs.write_run`). An output
+            option, not part of the cache key: ``lmpcc simulate`` draws (a person looks at one run),
+            ``lmpcc sweep`` only with ``--figures``; a run found in a cache keeps the files it was written
+            with.
         max_failures: failed or late MPCC solves in a row after which the controller gives up (a terminal
             failure ends the run); ``None``: :attr:`lmpcc.control.params.SolverParams.max_consecutive_failures`
             (5). Data collection at the limit may want more: the shifted previous plan drives through the
@@ -87,7 +92,8 @@ class SimulationSpec:
     variance: str = "latent"
     sensors: Any = None
     estimator: str = "kf"
-    codegen: bool = field(default=False, metadata={"cache_key": False})
+    codegen: bool | str = field(default="auto", metadata={"cache_key": False})
+    figure: bool = field(default=True, metadata={"cache_key": False})
     max_failures: int | None = field(default=None, metadata={"cache_key": "non_default"})
     vehicle: Any = field(default=None, metadata={"cache_key": "non_default"})
     time_budget_ms: float | None = field(default=None, metadata={"cache_key": "non_default"})
@@ -161,8 +167,11 @@ class SimulationSpec:
             or not 1 <= self.max_failures <= 100000
         ):
             raise ValueError(f"{o}.max_failures = {self.max_failures!r} is invalid: expected None or an integer in [1, 100000]")
-        if not isinstance(self.codegen, bool):
-            raise ValueError(f"{o}.codegen = {self.codegen!r} is invalid: expected True or False")
+        from lmpcc.control.codegen import check_setting
+
+        check_setting(o, self.codegen)
+        if not isinstance(self.figure, bool):
+            raise ValueError(f"{o}.figure = {self.figure!r} is invalid: expected True or False")
         if self.time_budget_ms is not None:
             if isinstance(self.time_budget_ms, bool) or not isinstance(self.time_budget_ms, (int, float)) \
                     or not 0 < self.time_budget_ms < math.inf:
@@ -170,7 +179,7 @@ class SimulationSpec:
             if self.solver != "rti":
                 raise ValueError(f"{o}.time_budget_ms = {self.time_budget_ms!r} is invalid with solver = {self.solver!r}: "
                                  "allowed with solver 'rti' only")
-        if self.codegen and self.solver == "fatrop":
+        if self.codegen is True and self.solver == "fatrop":
             raise ValueError(f"{o}.codegen = True is invalid with solver 'fatrop': allowed with 'ipopt', 'sqp', 'rti'")
 
     def _check_vehicle(self, o: str) -> None:
