@@ -10,6 +10,10 @@ differs.
 
 A behaviour change that is meant (a better default, a fixed bug) rewrites the file with ``--write`` in
 the same commit, and the commit message says why.
+
+The runs take the default ``codegen = "auto"``, which the suite's ``LMPCC_CODEGEN=off`` (tests/conftest.py)
+turns into the interpreter: the test guards the refactoring, not the compiler. Compiled derivatives give
+the same bits (``tests/test_solver_options.py`` compares compiled and interpreted closed loops).
 """
 
 from __future__ import annotations
@@ -76,6 +80,7 @@ if __name__ == "__main__":
 
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # as tests/conftest.py
         os.environ[var] = "1"
+    os.environ.setdefault("LMPCC_CODEGEN", "off")
     import torch
 
     torch.set_num_threads(1)

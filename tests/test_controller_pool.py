@@ -43,6 +43,10 @@ def test_another_structure_is_another_controller():
     keys.add(structure_key("mpcc", plant, mpcc_params(0.05, "ipopt", plant, 3, False)))
     keys.add(structure_key("oracle", plant, mpcc_params(0.05, "ipopt", plant, 3, False)))
     assert len(keys) == 4
+    # the sensors' seed is no part of a structure, the road's friction (the oracle's physics) is
+    oracle = [structure_key("oracle", make_plant("highfidelity", seed=k, mu=mu), mpcc_params(0.05, "rti", plant))
+              for k, mu in ((0, None), (5, None), (0, 0.8))]
+    assert oracle[0] == oracle[1] != oracle[2]
     assert structure_key("pursuit", plant, None) is None
     assert structure_key("lmpcc", plant, mpcc_params(0.05, "rti", plant), model=object()) is None
 

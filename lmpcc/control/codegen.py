@@ -140,7 +140,7 @@ class _Batch:
 
     def ended(self) -> None:
         if self.n:
-            _say(f"compiled {self.label} ({self.n} functions) in {time.perf_counter() - self.t0:.1f} s")
+            _say(f"compiled the {self.n} functions of {self.label} in {time.perf_counter() - self.t0:.1f} s")
 
 
 _local = threading.local()
@@ -183,6 +183,10 @@ def _build(cc: str, flags: list[str], src: str, tmp: Path, lib: Path, fn_name: s
                           capture_output=True, text=True)
     if proc.returncode != 0:
         part.unlink(missing_ok=True)
+        if proc.returncode < 0:  # the compiler got the user's Ctrl-C (or a SIGTERM): stop as the signal asks
+            from lmpcc.interrupt import Interrupted
+
+            raise Interrupted(-proc.returncode)
         raise CodegenError(f"compiling {fn_name!r} with {cc} {' '.join(flags)} failed "
                            f"(exit {proc.returncode}): {proc.stderr.strip()[-2000:]}")
     os.replace(part, lib)

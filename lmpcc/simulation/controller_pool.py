@@ -21,6 +21,7 @@ does not give its controller back. The pool keeps the :data:`MAX_STRUCTURES` mos
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import threading
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
@@ -43,7 +44,10 @@ def structure_key(name: str, plant: Any, params: Any, *, model: Any = None, expo
         return None
     parts: list[Any] = [name, to_dict(plant.params), repr(params)]
     if name == "oracle":
-        parts.append(repr(getattr(plant, "config", None)))
+        config = getattr(plant, "config", None)
+        if dataclasses.is_dataclass(config):  # the physics the oracle predicts with, not the sensors' seed
+            config = {f.name: getattr(config, f.name) for f in dataclasses.fields(config) if f.name != "sensors"}
+        parts.append(repr(config))
     if name == "lmpcc":
         if not isinstance(model, str):
             return None
