@@ -171,3 +171,14 @@ def test_hpipm_tolerance_reaches_the_qp_and_a_looser_one_keeps_the_plan():
     a, b = logs[None], logs[1e-3]
     assert not a["fallback"].any() and not b["fallback"].any()
     np.testing.assert_allclose(b["cmd_delta"].to_numpy(), a["cmd_delta"].to_numpy(), atol=2e-3)
+
+
+def test_codegen_asked_for_without_a_compiler_is_one_line_of_error(tmp_path, monkeypatch, capsys):
+    from lmpcc.cli import main
+
+    monkeypatch.setenv("CC", "no-such-cc-lmpcc")
+    argv = ["simulate", "--speed", "50", "--solver", "rti", "--t-max", "0.1", "--out", str(tmp_path / "run"),
+            "--no-progress", "--codegen"]
+    assert main(argv) == 2
+    assert "lmpcc simulate: error: codegen needs a C compiler: 'no-such-cc-lmpcc'" in capsys.readouterr().err
+    assert not (tmp_path / "run" / "summary.json").exists()

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from pathlib import Path
 
 from lmpcc.commands.arguments import (
@@ -73,9 +74,14 @@ def run(args: argparse.Namespace) -> int:
         time_budget_ms=args.time_budget,
     )
     from lmpcc import interrupt
+    from lmpcc.control.codegen import CodegenError
 
-    with interrupt.stop_on_signals():
-        summary = simulate(spec, args.out, progress=not args.no_progress)
+    try:
+        with interrupt.stop_on_signals():
+            summary = simulate(spec, args.out, progress=not args.no_progress)
+    except CodegenError as exc:  # --codegen without a (working) compiler: one line, not a traceback
+        print(f"lmpcc simulate: error: {exc}", file=sys.stderr)
+        return 2
     m = summary["metrics"]
     tr = summary["track"]
     where = (

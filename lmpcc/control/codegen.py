@@ -109,12 +109,12 @@ def resolve(setting: bool | str) -> bool:
         return True
     if not _warned.is_set():
         _warned.set()
-        warnings.warn(
+        # no file and line: the message is about this machine, not about a line of the caller's code
+        warnings.warn_explicit(
             f"no C compiler {os.environ.get('CC', 'cc')!r} (from $CC, default 'cc') on PATH: the MPCC's NLP "
             "derivatives run in CasADi's interpreter (slower solves); install gcc or clang for compiled "
             "derivatives, or pass --no-codegen (SolverParams.codegen = False) to choose the interpreter",
-            CodegenWarning,
-            stacklevel=2,
+            CodegenWarning, "lmpcc codegen", 0,
         )
     return False
 
