@@ -12,6 +12,8 @@
 - :mod:`lmpcc.simulation.plants`: :func:`make_plant`;
 - :mod:`lmpcc.simulation.controllers`: :func:`make_controller` and the fast path's sizing
   (:func:`fast_path_edge_slots`, :func:`mpcc_params`);
+- :mod:`lmpcc.simulation.controller_pool`: the built controllers a process keeps per NLP structure, so the
+  runs of a sweep build each structure once;
 - :mod:`lmpcc.simulation.runs`: :func:`simulate` (summary, run folder), :func:`simulate_run` (in memory),
   :func:`write_run`; summary.json's keys (:func:`lmpcc.study.tasks.simulate_task` runs them for the study
   runner);
