@@ -12,10 +12,11 @@ from lmpcc.study.cache import TaskOutput
 __all__ = ["simulate_task", "simulate_task_without_figure"]
 
 
-def simulate_task(spec: SimulationSpec, *, figure: bool = True) -> TaskOutput:
+def simulate_task(spec: SimulationSpec, *, figure: bool | None = None) -> TaskOutput:
     """One closed-loop run (:func:`lmpcc.simulation.runs.simulate_run`) as a runner task: the run is written to
     a temporary folder on whichever machine runs it, and its files come back as bytes with the summary.
-    ``figure``: draw ``run.png`` (seconds per run; the study's sweeps and logs go without)."""
+    ``figure``: draw ``run.png`` (None: as ``spec.figure`` says; seconds per run, so the study's sweeps and
+    logs go without)."""
     with tempfile.TemporaryDirectory(prefix="lmpcc-run-") as tmp:
         run = simulate_run(spec, progress=False)
         write_run(Path(tmp), run, spec, figure=figure)
