@@ -115,9 +115,12 @@ def test_outside_the_window_the_closed_loop_claims_are_not_tested_and_the_report
 
 def test_the_report_says_what_the_quick_study_leaves_out():
     text = " ".join(scope.left_out(QUICK))
-    for part in ("rti", "DLC sweeps", "64-74 km/h", "oracle", "65 km/h"):
+    for part in ("DLC sweeps", "64-74 km/h", "oracle", "65 km/h"):
         assert part in text, part
+    assert "solver" not in text  # both on the fast path
     assert scope.left_out(FULL) == []
+    assert "the ipopt solver in the sweeps and closed loops instead of rti" in scope.left_out(
+        StudySettings(solver="ipopt"))
     assert "ablations" in " ".join(scope.left_out(StudySettings(ablations=False)))
 
 
