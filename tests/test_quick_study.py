@@ -391,9 +391,11 @@ def test_no_progress_hides_the_progress_lines_but_not_the_stage_lines():
 
 
 def test_summary_keys_of_the_comparison_are_plain_json():
-    cmp = reference.compare(_claims(["holds"] * 6), reference.DEFAULT_REFERENCE, plant="highfidelity",
-                            critical_kmh=67.0)
-    assert json.loads(json.dumps(cmp))["differences"] == [{"claim": 1, "ours": "holds", "reference": "partly holds"}]
+    documented = [FULL_STUDY.verdicts[n] for n in range(1, 7)]
+    ours = ["does not hold" if n == 2 else v for n, v in enumerate(documented, start=1)]
+    cmp = reference.compare(_claims(ours), reference.DEFAULT_REFERENCE, plant="highfidelity", critical_kmh=67.0)
+    assert json.loads(json.dumps(cmp))["differences"] == [
+        {"claim": 2, "ours": "does not hold", "reference": documented[1]}]
 
 
 def test_the_studys_stages_share_one_embedded_cluster(tmp_path):

@@ -268,7 +268,7 @@ QUICK = StudySettings(
 )
 """``--quick``: the questions of the full study with the fewest runs. Three seeds and the real-time-iteration
 solver; only the DLC-CA sweeps (the critical speed and claim 5 are on DLC-CA), each limit searched at 1 km/h
-inside 64-74 km/h, around the full study's critical speed of 69 km/h (docs/results.md). Each search starts at
+inside 64-74 km/h, around the full study's critical speed (67 km/h on the fast path, 69 with IPOPT: docs/results.md). Each search starts at
 the controller's median DLC-CA limit on the fast path with this version's models (MPCC 66, L-MPCC+GP 69,
 L-MPCC+STP 69 km/h; docs/results.md, the quick main job): when the limits reproduce, a search costs two runs
 per seed (the limit passes, 1 km/h more fails); when they do not, it steps outward and bisects, so the answer
