@@ -13,7 +13,6 @@ from lmpcc.control.learned.build import build_lmpcc
 from lmpcc.control.learned.compatibility import (
     ModelCompatibilityError,
     check_compatibility,
-    first_difference,
     model_digest,
 )
 from lmpcc.control.learned.hook import (
@@ -43,7 +42,6 @@ __all__ = [
     "closed_form_hook",
     "converted_posteriors",
     "exact_terms",
-    "first_difference",
     "learned_hook",
     "linearised_hook",
     "model_digest",

@@ -12,13 +12,12 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import math
 from pathlib import Path
 from typing import Any
 
 from lmpcc import config
 
-__all__ = ["TARGET_FIELDS_CHECKED", "ModelCompatibilityError", "check_compatibility", "first_difference", "model_digest"]
+__all__ = ["TARGET_FIELDS_CHECKED", "ModelCompatibilityError", "check_compatibility", "model_digest"]
 
 TARGET_FIELDS_CHECKED = ("load_transfer", "substeps", "input_profile")
 """Target options that define what the learned mismatch means to the MPC's prediction."""
@@ -56,32 +55,6 @@ def model_digest(model_dir: str | Path) -> str:
     return "sha256:" + h.hexdigest()
 
 
-def first_difference(a: Any, b: Any, path: str) -> tuple[str, Any, Any] | None:
-    """(dotted path, a's value, b's value) of the first difference between two nested dicts / lists of
-    plain values (numbers equal to a relative 1e-12), or None when they agree."""
-    if isinstance(a, dict) and isinstance(b, dict):
-        for k in sorted(set(a) | set(b)):
-            if k not in a or k not in b:
-                return (f"{path}.{k}", a.get(k, "<absent>"), b.get(k, "<absent>"))
-            diff = first_difference(a[k], b[k], f"{path}.{k}")
-            if diff is not None:
-                return diff
-        return None
-    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
-        if len(a) != len(b):
-            return (path, a, b)
-        for i, (x, y) in enumerate(zip(a, b)):
-            diff = first_difference(x, y, f"{path}[{i}]")
-            if diff is not None:
-                return diff
-        return None
-    if isinstance(a, (int, float)) and isinstance(b, (int, float)) and not isinstance(a, bool):
-        if not math.isclose(float(a), float(b), rel_tol=1e-12, abs_tol=0.0):
-            return (path, a, b)
-        return None
-    return None if a == b else (path, a, b)
-
-
 def check_compatibility(
     meta: dict[str, Any],
     vehicle: Any,
@@ -99,7 +72,7 @@ def check_compatibility(
     from lmpcc.data.features import FeatureSpec
     from lmpcc.data.targets import TargetOptions
 
-    diff = first_difference(meta.get("params"), config.to_dict(vehicle), "params")
+    diff = config.first_difference(meta.get("params"), config.to_dict(vehicle), "params")
     if diff is not None:
         raise ModelCompatibilityError(*diff, source=source)
     try:
