@@ -26,6 +26,7 @@ the sentence of ``report.md``: "the same verdicts as docs/results.md", or each d
 
 from __future__ import annotations
 
+import contextlib
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -194,9 +195,7 @@ def _kmh(v: float | None) -> str:
 
 def _shown_name(name: str) -> str:
     """``docs/results.md`` for the source tree's own file, else the path as given."""
-    try:
+    with contextlib.suppress(OSError):  # an unresolvable path is shown as given
         if Path(name).resolve() == DEFAULT_REFERENCE:
             return "docs/results.md"
-    except OSError:
-        pass
     return name
