@@ -14,11 +14,14 @@
 - :mod:`lmpcc.learn.training`: :func:`train` on a :class:`~lmpcc.data.dataset.MismatchDataset`, the fit policy;
 - :mod:`lmpcc.learn.pipeline`: :func:`train_from_logs`, logs -> model folder, as ``lmpcc train``;
 - :mod:`lmpcc.learn.mismatch_model`: :class:`MismatchModel`; :mod:`lmpcc.learn.model_folder` its files;
+- :mod:`lmpcc.learn.calibration`: the calibrated variance (the latent one plus the plant's share of the
+  noise) that the L-MPCC propagates by default;
 - :mod:`lmpcc.learn.evaluation`: the truth-scored test metrics of ``lmpcc evaluate-models``;
 - :mod:`lmpcc.learn.logs`: which log files, which car, which rows.
 """
 
 from lmpcc.learn.build import build_model
+from lmpcc.learn.calibration import ChannelCalibration, calibrate, target_sensor_noise
 from lmpcc.learn.evaluation import evaluate, evaluate_logs
 from lmpcc.learn.logs import collect_logs, load_dataset
 from lmpcc.learn.mismatch_model import MismatchModel
@@ -28,6 +31,7 @@ from lmpcc.learn.spec import INITS, KERNELS, LIKELIHOODS, MODEL_KINDS, TrainSpec
 from lmpcc.learn.training import hyperparameters, train
 
 __all__ = [
+    "ChannelCalibration",
     "INITS",
     "KERNELS",
     "LIKELIHOODS",
@@ -35,12 +39,14 @@ __all__ = [
     "MismatchModel",
     "TrainSpec",
     "build_model",
+    "calibrate",
     "check_model_json",
     "collect_logs",
     "evaluate",
     "evaluate_logs",
     "hyperparameters",
     "load_dataset",
+    "target_sensor_noise",
     "train",
     "train_from_logs",
 ]

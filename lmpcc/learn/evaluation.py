@@ -18,8 +18,12 @@ force / yaw rate minus the nominal model at the estimate, the error the controll
   density the MPC's variance propagation uses; ``mpld_likelihood``: the same with the model's own
   predictive (non-Gaussian likelihoods: Student-t, logistic, contaminated, ...; Gauss-Hermite); null otherwise;
 - ``coverage_2sigma``: fraction of |y_i - mu_i| <= 2 s_i; ``coverage_2sigma_true``: the same for y*;
-  ``coverage_2sigma_true_latent``: the same for y* with the latent standard deviation sigma_f*(z) alone (the
-  variance the L-MPCC propagates by default, ``LMPCCOptions.variance = "latent"``);
+  ``coverage_2sigma_true_latent``: the same for y* with the latent standard deviation sigma_f*(z) alone;
+  ``coverage_2sigma_true_calibrated``: the same for y* with the calibrated variance sigma^2_f* + sigma^2_p
+  (:mod:`lmpcc.learn.calibration`; the variance the L-MPCC propagates by default,
+  ``LMPCCOptions.variance = "calibrated"``; null for a model without calibration) -- the one that should be
+  near 0.95; ``coverage_2sigma_calibrated``: the calibrated band against the measured targets (below
+  ``coverage_2sigma_true_calibrated``: the sensors' noise is left out of it on purpose);
 - ``mean_std``: mean predicted standard deviation s_i; ``n``: m;
 - ``fit``: the channel's fit record from training (``converged``, ``message``, ``failed``, ``note``);
 - ``at_true_state``: ``rms_nominal``, ``rmse``, ``reduction_pct`` with features *and* mismatch taken at the
@@ -130,15 +134,21 @@ def evaluate(
             "coverage_2sigma_true": float(np.mean(np.abs(yt - mu)[has_truth] <= 2.0 * sd[has_truth]))
             if has_truth.any()
             else None,
-            "coverage_2sigma_true_latent": float(
-                np.mean(np.abs(yt - mu)[has_truth] <= 2.0 * np.sqrt(np.maximum(pred["variance"], 0))[has_truth]))
-            if has_truth.any()
-            else None,
+            "coverage_2sigma_true_latent": _coverage(yt - mu, pred["variance"], has_truth),
+            "coverage_2sigma_true_calibrated": _coverage(yt - mu, pred.get("calibrated_variance"), has_truth),
+            "coverage_2sigma_calibrated": _coverage(err, pred.get("calibrated_variance"), np.isfinite(err)),
             "mean_std": float(np.mean(sd)) if finite.all() else math.inf,
             "fit": fit_status(model.records.get(name, {})),
             "at_true_state": _at_true_state(model, true_state, name),
         }
     return out
+
+
+def _coverage(err: np.ndarray, var: np.ndarray | None, rows: np.ndarray) -> float | None:
+    """Fraction of ``rows`` with |err| <= 2 sqrt(var); None without rows or variance."""
+    if var is None or not rows.any():
+        return None
+    return float(np.mean(np.abs(err)[rows] <= 2.0 * np.sqrt(np.maximum(var, 0.0))[rows]))
 
 
 def _at_true_state(model: MismatchModel, ds: MismatchDataset | None, name: str) -> dict[str, Any] | None:
@@ -172,10 +182,12 @@ def format_number(v: float | None, spec: str) -> str:
 
 def format_table(metrics: dict[str, dict[str, Any]]) -> str:
     """The metrics as a fixed-width text table, one row per channel: against the true mismatch (headline)
-    and against the measured targets."""
+    and against the measured targets; "2σ cover" is the observed band against the measured targets, "2σ cal."
+    the calibrated band against the true mismatch (``-`` without truth or calibration)."""
     head = (
         f"{'channel':10s} {'unit':>5s} {'n':>6s} | {'true: nominal':>13s} {'learned':>9s} {'reduction':>9s} | "
-        f"{'meas: nominal':>13s} {'learned':>9s} {'reduction':>9s} | {'MPLD':>8s} {'2σ cover':>8s} {'fit':>12s}"
+        f"{'meas: nominal':>13s} {'learned':>9s} {'reduction':>9s} | {'MPLD':>8s} {'2σ cover':>8s} "
+        f"{'2σ cal.':>7s} {'fit':>12s}"
     )
     lines = [head, "-" * len(head)]
     fmt = format_number
@@ -188,7 +200,8 @@ def format_table(metrics: dict[str, dict[str, Any]]) -> str:
             f"{name:10s} {m['unit']:>5s} {m['n']:6d} | {fmt(m['rms_nominal_true'], '13.4g')} "
             f"{fmt(m['rmse_true'], '9.4g')} {fmt(m['reduction_true_pct'], '8.1f')}% | "
             f"{fmt(m['rms_nominal'], '13.4g')} {fmt(m['rmse'], '9.4g')} {fmt(m['rmse_reduction_pct'], '8.1f')}% | "
-            f"{fmt(m['mpld'], '8.3f')} {fmt(m['coverage_2sigma'], '8.3f')} {flag:>12s}"
+            f"{fmt(m['mpld'], '8.3f')} {fmt(m['coverage_2sigma'], '8.3f')} "
+            f"{fmt(m.get('coverage_2sigma_true_calibrated'), '7.3f')} {flag:>12s}"
         )
     return "\n".join(lines)
 

@@ -18,7 +18,7 @@ from lmpcc.data.features import FeatureSpec
 from lmpcc.data.targets import TargetOptions
 from lmpcc.vehicle.params import VehicleParams
 
-__all__ = ["SPLITS", "collect_logs", "load_dataset", "logs_vehicle", "vehicle_for_logs"]
+__all__ = ["SPLITS", "collect_logs", "load_dataset", "logs_vehicle", "split_part", "vehicle_for_logs"]
 
 SPLITS = ("all", "paper")
 """``all``: every log; ``paper``: the paper's runs (train: DLC 55/80 + DLC-CA 55 km/h, test: DLC 60 + DLC-CA 60)."""
@@ -102,7 +102,11 @@ def load_dataset(paths: Sequence[Path], params: VehicleParams, spec: FeatureSpec
     """The data set of the logs ``paths`` (:func:`collect_logs`); ``split="paper"`` keeps the paper's ``part``
     (``train`` or ``test``) runs; ``signals``: ``measured`` (the meas_* columns, what the controller sees) or
     ``true`` (the simulated plant's true_* columns)."""
-    ds = MismatchDataset.from_logs(list(paths), params, spec, options, signals=signals)
+    return split_part(MismatchDataset.from_logs(list(paths), params, spec, options, signals=signals), split, part)
+
+
+def split_part(ds: MismatchDataset, split: str, part: str = "train") -> MismatchDataset:
+    """``ds`` itself for ``split="all"``; the paper's ``part`` (``train`` or ``test``) runs for ``"paper"``."""
     if split == "paper":
-        ds = ds.select_runs(PAPER_TRAIN_RUNS if part == "train" else PAPER_TEST_RUNS)
+        return ds.select_runs(PAPER_TRAIN_RUNS if part == "train" else PAPER_TEST_RUNS)
     return ds

@@ -52,8 +52,17 @@ class MismatchModel:
     def channels(self) -> tuple[str, ...]:
         return tuple(self.models)
 
+    def process_variance(self, channel: str) -> float | None:
+        """sigma^2_p of ``channel``'s calibrated variance (:mod:`lmpcc.learn.calibration`), ``None`` for a
+        model folder written before the calibration existed."""
+        cal = self.records.get(channel, {}).get("calibration")
+        return None if cal is None else float(cal["process_variance"])
+
     def predict(self, z: np.ndarray) -> dict[str, dict[str, np.ndarray]]:
-        """``{channel: {"mean", "variance", "observed_variance"}}`` (physical units) at features z (q, d)."""
+        """``{channel: {"mean", "variance", "observed_variance", "calibrated_variance"}}`` (physical units) at
+        features z (q, d). ``variance`` is the latent sigma^2_f*, ``observed_variance`` adds the likelihood's
+        noise and ``calibrated_variance`` the plant's share of it, sigma^2_p (:mod:`lmpcc.learn.calibration`;
+        missing for a model without calibration)."""
         z = np.asarray(z, dtype=float)
         if z.ndim != 2 or z.shape[1] != self.feature_spec.dim:
             raise ValueError(
@@ -71,6 +80,9 @@ class MismatchModel:
                 "variance": p.variance.detach().numpy().astype(float),
                 "observed_variance": p.observed_variance.detach().numpy().astype(float),
             }
+            pv = self.process_variance(name)
+            if pv is not None:
+                out[name]["calibrated_variance"] = out[name]["variance"] + pv
         return out
 
     def posteriors(self) -> dict[str, Any]:

@@ -354,6 +354,13 @@ def _check_channels_and_records(meta: dict[str, Any], spec: TrainSpec, where: st
     for name, rec in meta["records"].items():
         if not isinstance(rec, dict):
             raise _key_error(where, f"records.{name}", "has the wrong type: expected an object")
+        if "calibration" in rec:
+            from lmpcc.learn.calibration import ChannelCalibration
+
+            try:
+                ChannelCalibration.from_dict(rec["calibration"], where=f"records.{name}.calibration")
+            except ValueError as err:
+                raise _key_error(where, f"records.{name}.calibration", f"is invalid: {err}") from None
         hp = rec.get("hyperparameters", {})
         if not isinstance(hp, dict):
             raise _key_error(where, f"records.{name}.hyperparameters", "has the wrong type: expected an object")

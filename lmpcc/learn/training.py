@@ -13,8 +13,9 @@ nats), ``fit_time`` [s], ``iterations``, ``converged`` (the optimiser met its st
 ``max_iter``), ``failed`` (the fit raised, or the objective is not finite or the Laplace mode search fails at
 the final hyperparameters), ``message``, ``note`` (``"≈ GP"`` when a Student-t nu ran to >= 1e3), ``flags``,
 ``trial_mode_failures`` (Laplace mode searches that failed at trial hyperparameters during the fit; the
-optimiser rejects those points), ``starts``, ``log_posterior``, ``log_prior``, ``prior``. A channel whose fit
-raised is left out of the model.
+optimiser rejects those points), ``starts``, ``log_posterior``, ``log_prior``, ``prior``, ``calibration`` (the calibrated variance's
+terms, :class:`lmpcc.learn.calibration.ChannelCalibration`). A channel whose fit raised is left out of the
+model.
 """
 
 from __future__ import annotations
@@ -39,10 +40,15 @@ __all__ = ["final_state_check", "hyperparameters", "train", "warm_start_from_gp"
 
 
 def train(dataset: MismatchDataset, spec: TrainSpec, params: VehicleParams, options: TargetOptions,
-          *, log: Any = print, progress: bool = False) -> MismatchModel:
-    """Fit one model per channel of ``spec.channels`` on ``dataset`` (module docstring).
+          *, log: Any = print, progress: bool = False,
+          sensor_noise: dict[str, np.ndarray] | None = None) -> MismatchModel:
+    """Fit one model per channel of ``spec.channels`` on ``dataset`` (module docstring) and calibrate its
+    variance (:func:`lmpcc.learn.calibration.calibrate`).
 
-    ``log`` receives one line per fitted channel; ``progress`` shows the optimiser's progress bar."""
+    ``log`` receives one line per fitted channel; ``progress`` shows the optimiser's progress bar;
+    ``sensor_noise``: samples of the targets' sensor noise per channel
+    (:func:`lmpcc.learn.calibration.target_sensor_noise`; ``None``: unknown, the calibration then counts
+    the whole held-out residual as the plant's)."""
     import torch
 
     if len(dataset) == 0:
@@ -77,7 +83,11 @@ def train(dataset: MismatchDataset, spec: TrainSpec, params: VehicleParams, opti
         log(_fit_line(name, idx.size, rec, warm, records[name]))
     if not models:
         raise ValueError("train: every channel's fit failed: " + "; ".join(r["message"] for r in records.values()))
-    return MismatchModel(models, spec, params, dataset.spec, options, dataset, rows, records)
+    from lmpcc.learn.calibration import calibrate
+
+    model = MismatchModel(models, spec, params, dataset.spec, options, dataset, rows, records)
+    calibrate(model, sensor_noise)
+    return model
 
 
 def _channel_record(model: torch.nn.Module, rec: Any, starts: dict[str, Any], trial_failures: int, n: int,

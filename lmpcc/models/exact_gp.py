@@ -156,6 +156,13 @@ class ExactGP(ProbabilisticModel):
         t = self.transform
         return t.untransform_prediction(mean, var, var + noise)
 
+    def loo_mean(self) -> torch.Tensor:
+        """Exact leave-one-out means E[f_i | y_-i] at the training inputs (physical units), at the current
+        hyperparameters: y_i - [K_y^-1 (y - m)]_i / [K_y^-1]_ii (Rasmussen and Williams 2006, eq. 5.12)."""
+        a, C = self._terms()
+        with torch.no_grad():
+            return self.transform.untransform_mean(self.gp.train_targets - a / torch.diagonal(C))
+
     def gpytorch_predict(self, x: torch.Tensor) -> Prediction:
         """The same moments through gpytorch's exact prediction strategy (Cholesky, no fast_pred_var)."""
         xq = check_inputs(x, self.input_dim)

@@ -52,6 +52,7 @@ from lmpcc.models.kernels import (
 )
 from lmpcc.models.laplace import LaplaceDiagnostics, LaplaceOptions, LaplaceResult, laplace_evidence
 from lmpcc.models.likelihoods import StudentTLikelihood, log_predictive_density, observation_variance
+from lmpcc.models.likelihoods import laplace_terms as likelihood_terms
 from lmpcc.models.posterior import Posterior
 from lmpcc.models.transforms import Standardize, as_transform, check_inputs, check_training_data
 
@@ -250,6 +251,34 @@ class LaplaceGP(ProbabilisticModel):
             obs = observation_variance(self.likelihood, allow_inf=True)
             t = self.transform
             return t.untransform_prediction(mean, var, var + obs)
+
+    def loo_mean(self) -> torch.Tensor:
+        """Approximate leave-one-out means E[f_i | y_-i] at the training inputs (physical units): LA-LOO.
+
+        The Laplace posterior is Gaussian, q(f) = N(f_hat, Sigma) with Sigma = K - K (K + W^-1)^-1 K, and
+        each likelihood term enters it as a Gaussian site of precision W_i and linear term W_i f_hat_i + g_i
+        (g = dlog p / df at the mode = alpha). Removing site i from the marginal q(f_i) leaves the cavity
+
+            mu_-i = f_hat_i - g_i Sigma_ii / (1 - W_i Sigma_ii),
+
+        the approximate LOO mean of Vehtari et al. (2016, JMLR 17, "Bayesian leave-one-out cross-validation
+        approximations for Gaussian latent variable models", LA-LOO). W_i < 0 (a Student-t outlier) is
+        allowed; a point whose cavity precision 1/Sigma_ii - W_i is not positive gets NaN. With a Gaussian
+        likelihood it is the exact LOO mean y_i - [K_y^-1 r]_i / [K_y^-1]_ii. No refit, O(n^2) after the
+        cached posterior.
+        """
+        alpha, Z, xs = self._terms()
+        with torch.no_grad():
+            _, ys = self._xy_std()
+            K, m = self._prior(xs)
+            f = K @ alpha + m
+            W = -likelihood_terms(self.likelihood, ys, f)[2]
+            S = torch.diagonal(K) - ((K @ Z) * K).sum(1)
+            denom = 1.0 - W * S
+            ok = (S > 0) & (denom > 1e-12 * torch.clamp(W.abs() * S, min=1.0))
+            mu = torch.where(ok, f - alpha * S / torch.where(ok, denom, torch.ones_like(denom)),
+                             torch.full_like(f, math.nan))
+            return self.transform.untransform_mean(mu)
 
     def log_predictive_density(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """Per-point log p(y_i* | data) at physical (x, y): 20-point Gauss-Hermite over the latent Gaussian

@@ -249,6 +249,15 @@ class StudentTProcess(ProbabilisticModel):
             obs = var + t["scale"] * t["noise"]
             return self.transform.untransform_prediction(mean, var, obs)
 
+    def loo_mean(self) -> torch.Tensor:
+        """Exact leave-one-out means at the training inputs (physical units). The Student-t process's
+        predictive mean is the GP's with K_y (Shah et al. 2014), so its LOO mean is
+        y_i - [K_y^-1 r]_i / [K_y^-1]_ii as for the exact GP."""
+        t = self._terms()
+        with torch.no_grad():
+            ys = self.transform.transform_outputs(self.train_y)
+            return self.transform.untransform_mean(ys - t["a"] / torch.diagonal(t["C"]))
+
     def variance_scale(self) -> float:
         """The factor (nu + beta - 2)/(nu + n - 2) of the predictive covariance at the current state."""
         return float(self._terms()["scale"])

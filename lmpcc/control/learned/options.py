@@ -10,11 +10,15 @@ Exports (``LMPCCOptions.export``, :mod:`lmpcc.control.learned.hook`):
 Variance Sigma_d fed to the propagation (``LMPCCOptions.variance``), the conversion of the learned
 predictive distribution to a Gaussian variance:
 
-- ``latent`` (default): sigma^2_f*(z), the posterior variance of the mismatch function itself. It is
-  finite for every likelihood (the Student-t nu may run to its bound 2, where sigma^2 nu/(nu-2) explodes),
-  it is what varies with z (large away from the training data: the cost can push the plan away from
-  regions the model does not know), and it is the uncertainty of the *plant's* forces -- the observation
-  term is the sensors' noise and outliers, which do not act on the vehicle;
+- ``calibrated`` (default): sigma^2_f*(z) + sigma^2_p, the posterior variance of the mismatch function plus
+  the part of the likelihood's noise that acts on the plant (:mod:`lmpcc.learn.calibration`: the robust
+  variance of the held-out training residuals less the sensors' noise in the targets, which does not act
+  on the vehicle). Its 2 sigma band covers the *true* mismatch of the test runs at 0.90-0.99 on every
+  channel and sensor seed measured (``docs/results.md``), where the latent band covers 0.39-0.84 and the
+  observed one 0.98-1.00. It is finite for every likelihood and varies with z as the latent one does;
+- ``latent``: sigma^2_f*(z) alone, the uncertainty of the function (large away from the training data, so
+  the cost can push the plan away from regions the model does not know), without the plant's unexplained
+  part: it under-covers;
 - ``capped``: sigma^2_f* + sigma^2 nu_c/(nu_c - 2) with nu_c = max(nu, ``nu_floor``) (default 4, so the
   noise term is at most 2 sigma^2): the paper's "variance and degrees of freedom transformed into a
   Gaussian variance", kept finite;
@@ -37,7 +41,7 @@ from lmpcc import config
 __all__ = ["EXPORT_CHOICES", "MEAN_MODES", "VARIANCE_MODES", "LMPCCOptions"]
 
 EXPORT_CHOICES = ("linearised", "closed_form", "callback")
-VARIANCE_MODES = ("latent", "capped", "observed", "none")
+VARIANCE_MODES = ("calibrated", "latent", "capped", "observed", "none")
 MEAN_MODES = ("learned", "zero")
 
 
@@ -47,7 +51,8 @@ class LMPCCOptions:
 
     Attributes:
         export: ``linearised`` | ``closed_form`` (``callback`` is refused) -- see the module docstring.
-        variance: Gaussian conversion of the learned variance: ``latent`` | ``capped`` | ``observed`` | ``none``.
+        variance: Gaussian conversion of the learned variance: ``calibrated`` | ``latent`` | ``capped`` |
+            ``observed`` | ``none``.
         nu_floor: nu_c = max(nu, nu_floor) of the ``capped`` conversion (> 2) [-].
         jacobian: the linearised export's Jacobians: ``analytic`` (vectorised kernel slopes, default), ``fd``
             (vectorised forward differences) or ``casadi`` (:mod:`lmpcc.export.linearised`).
@@ -63,7 +68,7 @@ class LMPCCOptions:
     """
 
     export: str = "linearised"
-    variance: str = "latent"
+    variance: str = "calibrated"
     nu_floor: float = 4.0
     jacobian: str = "analytic"
     friction_circle: bool = True

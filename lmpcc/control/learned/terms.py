@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from typing import Any
 
 import casadi as ca
@@ -34,7 +35,7 @@ from lmpcc.control.learned.hook import (
 )
 from lmpcc.control.learned.options import LMPCCOptions
 
-__all__ = ["converted_posteriors", "exact_terms", "learned_hook", "sigma_weights", "zero_mean"]
+__all__ = ["UncalibratedModelWarning", "calibrated_posteriors", "converted_posteriors", "exact_terms", "learned_hook", "sigma_weights", "zero_mean"]
 
 
 def converted_posteriors(model: Any, mode: str, nu_floor: float = 4.0) -> tuple[dict[str, Any], bool]:
@@ -44,6 +45,8 @@ def converted_posteriors(model: Any, mode: str, nu_floor: float = 4.0) -> tuple[
     posts = model.posteriors()
     if mode in ("latent", "none"):
         return posts, False
+    if mode == "calibrated":
+        return calibrated_posteriors(model, posts)
     if mode == "observed":
         bad = [c for c, p in posts.items() if not math.isfinite(p.observation_variance)]
         if bad:
@@ -65,6 +68,25 @@ def converted_posteriors(model: Any, mode: str, nu_floor: float = 4.0) -> tuple[
             raise ValueError(f"variance = 'capped': channel {c!r} records neither nu and sigma^2 nor a finite noise")
         out[c] = dataclasses.replace(p, observation_variance=obs)
     return out, True
+
+
+def calibrated_posteriors(model: Any, posts: dict[str, Any]) -> tuple[dict[str, Any], bool]:
+    """The posteriors with their observation variance replaced by the calibration's sigma^2_p
+    (:mod:`lmpcc.learn.calibration`): sigma^2_f* + sigma^2_p is then what the propagation takes. A model
+    without calibration (a folder written before it existed) keeps the latent variance, with one
+    :class:`UncalibratedModelWarning` that says so."""
+    missing = [c for c in posts if model.process_variance(c) is None]
+    if missing:
+        warnings.warn(
+            f"variance = 'calibrated': the model has no calibration for {', '.join(missing)} (its folder was "
+            "written before lmpcc calibrated variances); the MPC uses the latent variance. Retrain it, or pass "
+            "variance='latent' to say so", UncalibratedModelWarning, stacklevel=3)
+        return posts, False
+    return {c: dataclasses.replace(p, observation_variance=model.process_variance(c)) for c, p in posts.items()}, True
+
+
+class UncalibratedModelWarning(UserWarning):
+    """A model without a calibrated variance was given to ``variance="calibrated"``."""
 
 
 def zero_mean(posts: dict[str, Any]) -> dict[str, Any]:
