@@ -119,6 +119,11 @@ def test_the_sensors_share_of_the_force_targets_is_the_bearings_noise(logs):
     # a log without sensor metadata: unknown
     p = write_log(logs[0].parent / "plain.parquet", read_log(logs[0]).frame, {"scenario": "dlc"})
     assert target_sensor_noise([p], PARAMS, TargetOptions(), MismatchDataset.from_logs([p], PARAMS)) is None
+    # exact sensors: known to add nothing
+    exact = write_log(logs[0].parent / "exact.parquet", read_log(logs[0]).frame,
+                      {"scenario": "dlc", "sensors": {"fy_front": {"sigma": 0.0}}})
+    zeros = target_sensor_noise([exact], PARAMS, TargetOptions(), MismatchDataset.from_logs([exact], PARAMS))
+    assert all(np.all(v[np.isfinite(v)] == 0.0) for v in zeros.values())
 
 
 def test_the_calibrated_band_covers_the_true_mismatch(logs, tmp_path):

@@ -249,16 +249,17 @@ def target_sensor_noise(paths: Sequence[Path], params: VehicleParams, options: T
                         ) -> dict[str, np.ndarray] | None:
     """Samples of e_s per channel (module docstring) at the rows of ``dataset`` (built from the logs
     ``paths``, in that order), ``draws`` noise draws pooled; ``None`` if a log behind it lacks the ``sensors``
-    metadata."""
+    metadata (a log whose sensors are all exact gives zeros)."""
     from lmpcc.data.log import read_log
 
     rng = np.random.default_rng(seed)
     runs = []
     for run in sorted({int(r) for r in dataset.run}):
         log = read_log(paths[run])
-        noise = _noise_models((log.metadata or {}).get("sensors") or {})
-        if not noise:
+        meta = (log.metadata or {}).get("sensors")
+        if not isinstance(meta, Mapping):
             return None
+        noise = _noise_models(meta)  # empty: exact sensors, e_s = 0
         t = log.frame["t"].to_numpy(dtype=float)
         rows = np.clip(np.searchsorted(t, dataset.t[dataset.run == run]), 0, max(t.size - 1, 0))
         runs.append((log.frame, noise, rows))
