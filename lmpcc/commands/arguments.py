@@ -172,10 +172,10 @@ def add_model_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--variance",
         choices=VARIANCE_MODES,
-        default="calibrated",
-        help="lmpcc: variance for the propagated-variance cost: calibrated (latent sigma_f^2 + the plant's share "
-        "of the noise, default), latent sigma_f^2, capped (+ Student-t noise with nu >= 4), observed (as "
-        "trained) or none (no variance cost)",
+        default="latent",
+        help="lmpcc: variance for the propagated-variance cost: latent sigma_f^2 (default), calibrated (latent + "
+        "the plant's share of the noise: covers the true mismatch, docs/fitting.md), capped (+ Student-t noise "
+        "with nu >= 4), observed (as trained) or none (no variance cost)",
     )
 
 

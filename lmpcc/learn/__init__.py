@@ -14,8 +14,8 @@
 - :mod:`lmpcc.learn.training`: :func:`train` on a :class:`~lmpcc.data.dataset.MismatchDataset`, the fit policy;
 - :mod:`lmpcc.learn.pipeline`: :func:`train_from_logs`, logs -> model folder, as ``lmpcc train``;
 - :mod:`lmpcc.learn.mismatch_model`: :class:`MismatchModel`; :mod:`lmpcc.learn.model_folder` its files;
-- :mod:`lmpcc.learn.calibration`: the calibrated variance (the latent one plus the plant's share of the
-  noise) that the L-MPCC propagates by default;
+- :mod:`lmpcc.learn.calibration`: the calibrated variance, the latent one plus the plant's share of the
+  noise (``evaluate-models`` reports its coverage; ``--variance calibrated`` hands it to the L-MPCC);
 - :mod:`lmpcc.learn.evaluation`: the truth-scored test metrics of ``lmpcc evaluate-models``;
 - :mod:`lmpcc.learn.logs`: which log files, which car, which rows.
 """

@@ -18,11 +18,11 @@ force / yaw rate minus the nominal model at the estimate, the error the controll
   density the MPC's variance propagation uses; ``mpld_likelihood``: the same with the model's own
   predictive (non-Gaussian likelihoods: Student-t, logistic, contaminated, ...; Gauss-Hermite); null otherwise;
 - ``coverage_2sigma``: fraction of |y_i - mu_i| <= 2 s_i; ``coverage_2sigma_true``: the same for y*;
-  ``coverage_2sigma_true_latent``: the same for y* with the latent standard deviation sigma_f*(z) alone;
+  ``coverage_2sigma_true_latent``: the same for y* with the latent standard deviation sigma_f*(z) alone (the
+  variance the L-MPCC propagates by default);
   ``coverage_2sigma_true_calibrated``: the same for y* with the calibrated variance sigma^2_f* + sigma^2_p
-  (:mod:`lmpcc.learn.calibration`; the variance the L-MPCC propagates by default,
-  ``LMPCCOptions.variance = "calibrated"``; null for a model without calibration) -- the one that should be
-  near 0.95; ``coverage_2sigma_calibrated``: the calibrated band against the measured targets (below
+  (:mod:`lmpcc.learn.calibration`; ``LMPCCOptions.variance = "calibrated"``; null for a model without
+  calibration) -- the one that should be near 0.95; ``coverage_2sigma_calibrated``: the calibrated band against the measured targets (below
   ``coverage_2sigma_true_calibrated``: the sensors' noise is left out of it on purpose);
 - ``mean_std``: mean predicted standard deviation s_i; ``n``: m;
 - ``fit``: the channel's fit record from training (``converged``, ``message``, ``failed``, ``note``);

@@ -87,7 +87,7 @@ def make_controller(
     max_obstacles: int | None = None,
     model: str | Path | Any = None,
     export: str = "linearised",
-    variance: str = "calibrated",
+    variance: str = "latent",
     mean: str = "learned",
     estimator: str | None = None,
     codegen: bool | str = "auto",

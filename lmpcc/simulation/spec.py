@@ -55,7 +55,7 @@ class SimulationSpec:
         export: ``lmpcc`` only: how the learned terms enter the NLP, ``linearised`` (real time) or
             ``closed_form`` (:mod:`lmpcc.control.learned`).
         variance: ``lmpcc`` only: the Gaussian conversion of the learned variance for the propagated-variance
-            cost, ``calibrated`` (default) | ``latent`` | ``capped`` | ``observed`` | ``none`` (no variance cost).
+            cost, ``latent`` (default) | ``calibrated`` | ``capped`` | ``observed`` | ``none`` (no variance cost).
         mean: ``lmpcc`` only: ``learned`` (the model's mean in the prediction) or ``zero`` (the variance cost
             only: the study's ablation, :attr:`lmpcc.control.learned.LMPCCOptions.mean`).
         sensors: the plant's sensor settings (:class:`lmpcc.sim.SensorParams`; its seed is replaced by
@@ -91,7 +91,7 @@ class SimulationSpec:
     detection_range: float | None = None
     model: str | None = None
     export: str = "linearised"
-    variance: str = "calibrated"
+    variance: str = "latent"
     sensors: Any = None
     estimator: str = "kf"
     codegen: bool | str = field(default="auto", metadata={"cache_key": False})

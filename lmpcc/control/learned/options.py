@@ -10,15 +10,18 @@ Exports (``LMPCCOptions.export``, :mod:`lmpcc.control.learned.hook`):
 Variance Sigma_d fed to the propagation (``LMPCCOptions.variance``), the conversion of the learned
 predictive distribution to a Gaussian variance:
 
-- ``calibrated`` (default): sigma^2_f*(z) + sigma^2_p, the posterior variance of the mismatch function plus
-  the part of the likelihood's noise that acts on the plant (:mod:`lmpcc.learn.calibration`: the robust
-  variance of the held-out training residuals less the sensors' noise in the targets, which does not act
-  on the vehicle). Its 2 sigma band covers the *true* mismatch of the test runs at 0.90-0.99 on every
-  channel and sensor seed measured (``docs/results.md``), where the latent band covers 0.39-0.84 and the
-  observed one 0.98-1.00. It is finite for every likelihood and varies with z as the latent one does;
-- ``latent``: sigma^2_f*(z) alone, the uncertainty of the function (large away from the training data, so
-  the cost can push the plan away from regions the model does not know), without the plant's unexplained
-  part: it under-covers;
+- ``latent`` (default): sigma^2_f*(z), the posterior variance of the mismatch function itself. It is
+  finite for every likelihood (the Student-t nu may run to its bound 2, where sigma^2 nu/(nu-2) explodes)
+  and it is what varies with z (large away from the training data: the cost can push the plan away from
+  regions the model does not know). It under-covers the plant's true mismatch (its 2 sigma band holds
+  0.39-0.84 of it on the test runs, ``docs/results.md``);
+- ``calibrated``: sigma^2_f*(z) + sigma^2_p, the latent variance plus the part of the likelihood's noise
+  that acts on the plant (:mod:`lmpcc.learn.calibration`: from the held-out training residuals less the
+  sensors' noise in the targets). Its 2 sigma band covers 0.90-0.99 of the true mismatch on every channel
+  and sensor seed measured. It is not the default because the closed loop is worse with it: at the
+  critical 69 km/h (IPOPT) the L-MPCC+STP with the models of sensor seeds 1 and 2 fails DLC-CA at 3 of 3
+  closed-loop seeds, where with ``latent`` it passes at 3 of 3 (``docs/results.md``, "Closed loop with the
+  default models"): the constant sigma^2_p adds a variance cost that only the dynamics (A) can lower;
 - ``capped``: sigma^2_f* + sigma^2 nu_c/(nu_c - 2) with nu_c = max(nu, ``nu_floor``) (default 4, so the
   noise term is at most 2 sigma^2): the paper's "variance and degrees of freedom transformed into a
   Gaussian variance", kept finite;
@@ -41,7 +44,7 @@ from lmpcc import config
 __all__ = ["EXPORT_CHOICES", "MEAN_MODES", "VARIANCE_MODES", "LMPCCOptions"]
 
 EXPORT_CHOICES = ("linearised", "closed_form", "callback")
-VARIANCE_MODES = ("calibrated", "latent", "capped", "observed", "none")
+VARIANCE_MODES = ("latent", "calibrated", "capped", "observed", "none")
 MEAN_MODES = ("learned", "zero")
 
 
@@ -51,7 +54,7 @@ class LMPCCOptions:
 
     Attributes:
         export: ``linearised`` | ``closed_form`` (``callback`` is refused) -- see the module docstring.
-        variance: Gaussian conversion of the learned variance: ``calibrated`` | ``latent`` | ``capped`` |
+        variance: Gaussian conversion of the learned variance: ``latent`` | ``calibrated`` | ``capped`` |
             ``observed`` | ``none``.
         nu_floor: nu_c = max(nu, nu_floor) of the ``capped`` conversion (> 2) [-].
         jacobian: the linearised export's Jacobians: ``analytic`` (vectorised kernel slopes, default), ``fd``
@@ -68,7 +71,7 @@ class LMPCCOptions:
     """
 
     export: str = "linearised"
-    variance: str = "calibrated"
+    variance: str = "latent"
     nu_floor: float = 4.0
     jacobian: str = "analytic"
     friction_circle: bool = True
