@@ -161,3 +161,22 @@ def test_an_edited_calibration_is_refused(logs, tmp_path):
     meta["records"]["dfy_front"]["calibration"]["process_variance"] = -1.0
     with pytest.raises(ModelFileError, match="records.dfy_front.calibration"):
         check_model_json(meta)
+
+
+def test_the_mpc_takes_the_calibrated_variance_when_asked(logs, tmp_path):
+    """``variance="calibrated"``: the posteriors carry sigma_p^2 as their observation variance; a model
+    without calibration (an older folder) keeps the latent variance with a warning that says so."""
+    from lmpcc.control.learned import converted_posteriors
+    from lmpcc.control.learned.terms import UncalibratedModelWarning
+
+    spec = TrainSpec(model="gp", n_dict=60, max_iter=5)
+    model = train_from_logs(logs[:2], spec, log=lambda *_: None)
+    posts, observed = converted_posteriors(model, "calibrated")
+    assert observed
+    for c, p in posts.items():
+        assert p.observation_variance == pytest.approx(model.process_variance(c))
+    for rec in model.records.values():
+        rec.pop("calibration")
+    with pytest.warns(UncalibratedModelWarning, match="latent variance"):
+        posts, observed = converted_posteriors(model, "calibrated")
+    assert not observed
