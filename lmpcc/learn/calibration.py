@@ -1,4 +1,4 @@
-"""The calibrated variance of a learned mismatch: what the MPC should believe about the *plant*, not the sensors.
+"""The calibrated variance of a learned mismatch: the uncertainty about the *plant*, not about the sensors.
 
 A channel's training target is y = d(z) + e_p + e_s: the mismatch function d, the part of the plant's
 mismatch the features cannot explain (e_p, e.g. the effect of the INS's slowly varying v_y error on the
@@ -31,9 +31,11 @@ that of the held-out residuals r:
   normal draws) rather than taken as the difference of two spreads, which over-states it where e_s has
   outliers.
 
-Robust variances, because the Student-t likelihood is there for the bearings' outliers: they must not set
-the variance of a quantity they do not touch. The record (``records.<channel>.calibration`` of model.json
-and summary.json) holds sigma^2_p, V_res, V_s, the row count and where each came from.
+The record (``records.<channel>.calibration`` of model.json and summary.json) holds sigma^2_p, the two
+spreads V_res (residuals) and V_s (sensor samples), the row count and where each came from.
+``evaluate-models`` reports the calibrated band's coverage; the L-MPCC propagates it with
+``LMPCCOptions(variance="calibrated")`` (its default stays the latent variance: ``docs/fitting.md``,
+"Variance", has the closed-loop measurement that decided it).
 """
 
 from __future__ import annotations
