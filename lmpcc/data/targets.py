@@ -60,6 +60,7 @@ __all__ = [
     "INPUT_PROFILES",
     "STATE_SOURCES",
     "TARGET_NAMES",
+    "TARGET_UNITS",
     "TRUE_TARGET_NAMES",
     "TargetOptions",
     "compute_targets",
@@ -75,6 +76,9 @@ __all__ = [
 TARGET_NAMES: tuple[str, ...] = MISMATCH_NAMES
 """Target channels, in the order of the model mismatch d = [dF_y,F, dF_y,R, dr]: ``dfy_front`` [N],
 ``dfy_rear`` [N], ``dr`` [rad/s]."""
+
+TARGET_UNITS: dict[str, str] = {"dfy_front": "N", "dfy_rear": "N", "dr": "rad/s"}
+"""SI unit of each target channel."""
 
 TRUE_TARGET_NAMES: tuple[str, ...] = tuple(f"{n}_true" for n in MISMATCH_NAMES)
 """Columns of :func:`true_mismatch`: the true mismatch at the estimate, per target channel."""

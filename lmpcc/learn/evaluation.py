@@ -55,7 +55,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from lmpcc.data.dataset import MismatchDataset
-from lmpcc.data.targets import TARGET_NAMES
+from lmpcc.data.targets import TARGET_NAMES, TARGET_UNITS
 from lmpcc.learn.logs import load_dataset
 from lmpcc.learn.mismatch_model import MismatchModel
 
@@ -65,7 +65,7 @@ if TYPE_CHECKING:
 __all__ = ["check_logs_vehicle", "evaluate", "evaluate_logs", "evaluation_summary", "fit_status", "format_number",
            "format_table", "plot_runs"]
 
-_UNITS = {"dfy_front": "N", "dfy_rear": "N", "dr": "rad/s"}
+_UNITS = TARGET_UNITS
 
 
 def _likelihood_lpd(model: torch.nn.Module, y: np.ndarray, mean: np.ndarray, var: np.ndarray) -> float | None:

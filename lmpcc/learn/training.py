@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from lmpcc.data.dataset import MismatchDataset
-from lmpcc.data.targets import TargetOptions
+from lmpcc.data.targets import TARGET_UNITS, TargetOptions
 from lmpcc.learn.build import build_model
 from lmpcc.learn.mismatch_model import MismatchModel
 from lmpcc.learn.spec import SPARSE_KINDS, TrainSpec
@@ -86,7 +86,11 @@ def train(dataset: MismatchDataset, spec: TrainSpec, params: VehicleParams, opti
     from lmpcc.learn.calibration import calibrate
 
     model = MismatchModel(models, spec, params, dataset.spec, options, dataset, rows, records)
-    calibrate(model, sensor_noise)
+    cal = calibrate(model, sensor_noise)
+    if cal:
+        log("  calibrated variance sigma_f^2 + sigma_p^2: " + ", ".join(
+            f"{c} sigma_p = {c_.process_variance ** 0.5:.3g} {TARGET_UNITS[c]}" for c, c_ in cal.items())
+            + ("" if sensor_noise is not None else " (no sensor model in the logs: the whole residual counted)"))
     return model
 
 
