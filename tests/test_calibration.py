@@ -14,7 +14,13 @@ from lmpcc.data.dataset import MismatchDataset
 from lmpcc.data.log import read_log, write_log
 from lmpcc.data.targets import TargetOptions
 from lmpcc.learn import MismatchModel, TrainSpec, evaluate, train_from_logs
-from lmpcc.learn.calibration import ChannelCalibration, held_out_residuals, robust_variance, target_sensor_noise
+from lmpcc.learn.calibration import (
+    ChannelCalibration,
+    held_out_residuals,
+    process_std,
+    robust_variance,
+    target_sensor_noise,
+)
 from lmpcc.models import ExactGP, GaussianLikelihood, LaplaceGP, StudentTLikelihood
 from lmpcc.models.student_t_process import StudentTProcess
 
@@ -67,6 +73,25 @@ def test_la_loo_of_the_student_t_model_is_close_to_the_refit():
     # and it is not the in-sample mean: the outlier's LOO residual is the larger
     fit = model.predict(x).mean.numpy()
     assert abs(y[5] - loo[5]) > abs(y[5] - fit[5])
+
+
+def test_process_std_solves_for_the_plants_share():
+    """sigma_p from residuals = sensor noise (with outliers) + a Gaussian of known spread; no sensor noise
+    leaves the residuals' own spread; sensors that spread as widely as the residuals leave none."""
+    rng = np.random.default_rng(1)
+    n = 40000
+    e = 150.0 * rng.standard_normal(n)
+    hit = rng.random(n) < 0.05
+    e[hit] += rng.choice([-1.0, 1.0], hit.sum()) * rng.uniform(5, 15, hit.sum()) * 150.0
+    res = e + 110.0 * rng.standard_normal(n)
+    sensor = 150.0 * rng.standard_normal(n)
+    hit = rng.random(n) < 0.05
+    sensor[hit] += rng.choice([-1.0, 1.0], hit.sum()) * rng.uniform(5, 15, hit.sum()) * 150.0
+    assert process_std(res, sensor) == pytest.approx(110.0, rel=0.05)
+    naive = np.sqrt(robust_variance(res) - robust_variance(sensor))
+    assert naive > process_std(res, sensor)  # what a subtraction of spreads would say
+    assert process_std(res, np.zeros(1)) == pytest.approx(np.sqrt(robust_variance(res)))
+    assert process_std(0.5 * sensor, sensor) == 0.0
 
 
 def test_robust_variance_ignores_outliers():

@@ -723,6 +723,10 @@ def test_reproduce_end_to_end_smoke_study(tmp_path, capsys):
     s = json.loads((out / "summary.json").read_text())
     assert s["command"] == "reproduce" and s["complete"] and len(s["claims"]) == 6
     assert s["settings"]["t_max"] == 1.0
+    # the study's models carry the calibrated variance, its sensor share from the collected logs
+    for kind, ev in s["evaluation"].items():
+        for c, m in ev.items():
+            assert m["coverage_2sigma_true_calibrated"] is not None, (kind, c)
     # --quick: the oracle not run; the ablations at the critical speed (every 1 s run fails: 65 km/h)
     assert {r["controller"] for r in s["closed_loop"] if r["available"]} == {
         "mpcc", "lmpcc-gp", "lmpcc-stp", "lmpcc-gp-mean", "lmpcc-gp-var", "lmpcc-stp-mean", "lmpcc-stp-var"}

@@ -62,6 +62,7 @@ __all__ = [
     "held_out_residuals",
     "robust_variance",
     "process_std",
+    "sensor_noise_of",
     "target_sensor_noise",
 ]
 
@@ -143,8 +144,8 @@ def process_std(residuals: np.ndarray, sensor: np.ndarray, *, seed: int = 0) -> 
     if r.size == 0:
         return float("nan")
     target = float(np.sqrt(robust_variance(r)))
-    if e.size == 0:
-        return target
+    if e.size == 0 or not np.any(e):
+        return target  # no sensor noise: the residuals' spread is the plant's
     z = np.random.default_rng(seed).standard_normal(e.size)
 
     def spread(sd: float) -> float:
@@ -153,8 +154,12 @@ def process_std(residuals: np.ndarray, sensor: np.ndarray, *, seed: int = 0) -> 
     if spread(0.0) >= target:
         return 0.0
     lo, hi = 0.0, 2.0 * target
-    while spread(hi) < target:
+    for _ in range(60):
+        if spread(hi) >= target:
+            break
         hi *= 2.0
+    else:
+        return float("nan")  # too few sensor samples to reach the residuals' spread
     for _ in range(60):
         mid = 0.5 * (lo + hi)
         lo, hi = (mid, hi) if spread(mid) < target else (lo, mid)
@@ -270,3 +275,13 @@ def target_sensor_noise(paths: Sequence[Path], params: VehicleParams, options: T
     d = np.concatenate([_target_noise(f, nz, params, options, rng)[rows]
                         for _ in range(draws) for f, nz, rows in runs])
     return {c: d[:, i] for i, c in enumerate(TARGET_NAMES)}
+
+
+def sensor_noise_of(paths: Sequence[Path], params: VehicleParams, options: TargetOptions, dataset: MismatchDataset,
+                    *, signals: str = "measured", seed: int = 0) -> dict[str, np.ndarray] | None:
+    """The ``sensor_noise`` argument of :func:`lmpcc.learn.training.train` for a data set built from the logs
+    ``paths``: :func:`target_sensor_noise` for the measured signals, zeros for the plant's true ones (they
+    carry no sensor noise)."""
+    if signals == "true":
+        return {c: np.zeros(1) for c in TARGET_NAMES}
+    return target_sensor_noise(paths, params, options, dataset, seed=seed)

@@ -90,12 +90,9 @@ def _fit(paths: list[Path], spec: TrainSpec, params: VehicleParams, fspec: Featu
     ds = load_dataset(paths, params, fspec, options, signals=signals, split=split, part="train")
     log(f"lmpcc train: {spec.model} ({spec.kernel}, likelihood {spec.likelihood}) on {len(ds)} rows of "
         f"{len(set(ds.run.tolist()))} run(s) from {len(paths)} log file(s); dropped {ds.dropped}")
-    import numpy as np
+    from lmpcc.learn.calibration import sensor_noise_of
 
-    from lmpcc.learn.calibration import target_sensor_noise
-
-    sensor = (target_sensor_noise(paths, params, options, ds, seed=spec.seed) if signals == "measured"
-              else {c: np.zeros(1) for c in spec.channels})  # the plant's own signals carry no sensor noise
+    sensor = sensor_noise_of(paths, params, options, ds, signals=signals, seed=spec.seed)
     return train(ds, spec, params, options, log=log, progress=progress, sensor_noise=sensor), ds
 
 

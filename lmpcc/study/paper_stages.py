@@ -162,6 +162,7 @@ def train_stage(study: Study, kind: str, collected: StageResult) -> StageResult:
         from lmpcc.data.dataset import MismatchDataset
         from lmpcc.data.features import FeatureSpec
         from lmpcc.data.targets import TargetOptions
+        from lmpcc.learn.calibration import sensor_noise_of
         from lmpcc.learn.training import train
         from lmpcc.simulation.plants import make_plant
 
@@ -172,13 +173,15 @@ def train_stage(study: Study, kind: str, collected: StageResult) -> StageResult:
             # the nominal vehicle the study's controllers are given (commonroad: its BMW 320i)
             params, options = make_plant(s.plant, vehicle=s.vehicle).params, TargetOptions()
             ds = MismatchDataset.from_logs(paths, params, FeatureSpec(), options).select_runs(PAPER_TRAIN_RUNS)
-            model = train(ds, spec, params, options, log=study.log)
+            sensor = sensor_noise_of(paths, params, options, ds, seed=spec.seed)
+            model = train(ds, spec, params, options, log=study.log, sensor_noise=sensor)
         except (ValueError, RuntimeError) as exc:  # a failed fit is a row of the study, not a crash
             return {"failed": True, "error": f"{type(exc).__name__}: {exc}", "model": None, "records": {}}
         model.save(folder / "model")
         return {"failed": False, "error": None, "model": "model", "records": model.records, "n_rows": len(ds)}
 
-    return study.graph.stage(f"train-{kind}", {"spec": asdict(spec), **key_extras(s)}, fn,
+    # "calibration": models from before the calibrated variance (lmpcc.learn.calibration) lack its record
+    return study.graph.stage(f"train-{kind}", {"spec": asdict(spec), "calibration": 1, **key_extras(s)}, fn,
                              deps={"collect": collected})
 
 
