@@ -67,12 +67,12 @@ def test_the_pool_lends_a_controller_to_one_run_at_a_time():
         raise RuntimeError("a run that raised")
     assert len(pool) == 2 and len(made) == 3  # the failed run's controller is not given back
     for key in ("c", "d"):
-        with pool.lease(key, build):
-            pass
-    assert len(pool) == 2  # "a" (least recently used) was dropped
-    with pool.lease(None, build):
-        pass
-    assert len(pool) == 2
+        with pool.lease(key, build) as fresh:
+            assert fresh is made[-1]  # a new structure: built, not taken from the pool
+    assert len(pool) == 2 and len(made) == 5  # "a" (least recently used) was dropped
+    with pool.lease(None, build) as unpooled:
+        assert unpooled is made[-1]  # no key: always built
+    assert len(pool) == 2 and len(made) == 6
 
     seen = []
 

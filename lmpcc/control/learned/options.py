@@ -13,15 +13,14 @@ predictive distribution to a Gaussian variance:
 - ``latent`` (default): sigma^2_f*(z), the posterior variance of the mismatch function itself. It is
   finite for every likelihood (the Student-t nu may run to its bound 2, where sigma^2 nu/(nu-2) explodes)
   and it is what varies with z (large away from the training data: the cost can push the plan away from
-  regions the model does not know). It under-covers the plant's true mismatch (its 2 sigma band holds
-  0.39-0.84 of it on the test runs, ``docs/results.md``);
+  regions the model does not know). It leaves out the plant's unexplained share of the noise, so its band
+  under-covers the true mismatch;
 - ``calibrated``: sigma^2_f*(z) + sigma^2_p, the latent variance plus the part of the likelihood's noise
   that acts on the plant (:mod:`lmpcc.learn.calibration`: from the held-out training residuals less the
-  sensors' noise in the targets). Its 2 sigma band covers 0.90-0.99 of the true mismatch on every channel
-  and sensor seed measured. It is not the default because the closed loop is worse with it: at the
-  critical 69 km/h (IPOPT) the L-MPCC+STP with the models of sensor seeds 1 and 2 fails DLC-CA at 3 of 3
-  closed-loop seeds, where with ``latent`` it passes at 3 of 3 (``docs/results.md``, "Closed loop with the
-  default models"): the constant sigma^2_p adds a variance cost that only the dynamics (A) can lower;
+  sensors' noise in the targets), the band that covers the true mismatch. sigma^2_p is the same at every z,
+  so it says nothing about where the model is unsure; the plan can lower its cost only through the
+  dynamics (A), and near the critical speed the closed loop is worse with it: it is not the default
+  (``docs/fitting.md``, "Variance", has the closed-loop measurement);
 - ``capped``: sigma^2_f* + sigma^2 nu_c/(nu_c - 2) with nu_c = max(nu, ``nu_floor``) (default 4, so the
   noise term is at most 2 sigma^2): the paper's "variance and degrees of freedom transformed into a
   Gaussian variance", kept finite;
