@@ -36,6 +36,39 @@ def test_collect_writes_a_data_folder(data):
         assert json.loads((data / r["folder"] / "spec.json").read_text())["spec"]["max_failures"] == 40
 
 
+def test_every_collected_run_draws_its_own_noise(data):
+    # runs of one seed that repeated each other's noise draw for draw would let a test run score a model on
+    # the training runs' noise
+    from lmpcc.sim.sensors import run_noise_seed
+
+    s = json.loads((data / "summary.json").read_text())
+    assert s["noise_stream"] == "run"
+    errors = []
+    for r in s["runs"]:
+        assert r["sensor_seed"] == run_noise_seed(0, r["scenario"], r["speed_kmh"]) != 0
+        log = read_log(data / r["folder"] / "log.parquet")
+        assert log.metadata["sensors"]["seed"] == r["sensor_seed"] and log.metadata["noise_stream"] == "run"
+        errors.append((log.frame["meas_vy"] - log.frame["true_vy"]).to_numpy())
+    n = min(len(e) for e in errors)
+    assert abs(np.corrcoef(errors[0][:n], errors[1][:n])[0, 1]) < 0.3
+
+
+def test_run_noise_seeds_are_reproducible_distinct_and_checked():
+    from lmpcc.sim.sensors import run_noise_seed
+    from lmpcc.simulation import SimulationSpec
+
+    seeds = {run_noise_seed(s, sc, v) for s in (0, 1) for sc in ("dlc", "dlc-ca") for v in (55, 60, 80)}
+    assert len(seeds) == 12 and all(0 <= x < 2**31 for x in seeds)
+    assert run_noise_seed(3, "dlc", 60) == run_noise_seed(3, "dlc", 60.0)
+    assert run_noise_seed(3, "dlc", 60, "seed") == 3
+    assert SimulationSpec(seed=3).sensor_seed == 3  # sweeps keep common random numbers
+    assert SimulationSpec(seed=3, speed_kmh=60, noise_stream="run").sensor_seed == run_noise_seed(3, "dlc", 60)
+    with pytest.raises(ValueError, match="noise_stream = 'x' is invalid: allowed 'seed', 'run'"):
+        SimulationSpec(noise_stream="x")
+    with pytest.raises(SystemExit):
+        main(["collect", "--noise-stream", "x", "--out", "unused"])
+
+
 def test_train_and_evaluate_on_collected_logs(data, tmp_path):
     model = tmp_path / "gp"
     folder = {r["scenario"]: data / r["folder"] for r in json.loads((data / "summary.json").read_text())["runs"]}

@@ -32,6 +32,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--controller", choices=CONTROLLERS, default="mpcc", help="controller (default: the baseline mpcc)")
     p.add_argument("--plant", choices=PLANTS, default="highfidelity", help="plant (default: highfidelity)")
     p.add_argument("--seeds", default="0", help="sensor-noise seeds, comma-separated (default 0)")
+    p.add_argument("--noise-stream", choices=("run", "seed"), default="run",
+                   help="run: every run its own sensor-noise stream from its seed, manoeuvre and speed (default); "
+                        "seed: every run of a seed the same stream")
     p.add_argument("--jobs", type=int, default=None, help="worker processes (default: all cores)")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="run on an existing Dask cluster (tcp://HOST:8786) instead of local processes")
@@ -73,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
     with interrupt.stop_on_signals():
         summary = collect(args.out, runs, base=base, seeds=parse_seeds(args.seeds), jobs=args.jobs,
                           scheduler=args.scheduler, force=args.force, progress=not args.no_progress,
+                          noise_stream=args.noise_stream,
                           log=lambda text: print(f"lmpcc collect: {text}", file=sys.stderr, flush=True))
     print(format_table(summary))
     n, done = len(summary["runs"]), summary["n_complete"]

@@ -42,6 +42,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--plant", choices=PLANTS, default="highfidelity", help="plant (default: highfidelity)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--seed", type=int, default=0, help="sensor-noise seed (default: 0)")
+    p.add_argument("--noise-stream", choices=("seed", "run"), default="seed",
+                   help="seed: the seed's own noise stream, the same at every manoeuvre and speed (default); "
+                        "run: a stream per seed, manoeuvre and speed, as lmpcc collect draws it")
     p.add_argument(
         "--t-max", type=float, default=None, help="simulated-time limit [s] (default: from the course)"
     )
@@ -58,6 +61,7 @@ def run(args: argparse.Namespace) -> int:
         controller=args.controller,
         plant=args.plant,
         seed=args.seed,
+        noise_stream=args.noise_stream,
         t_max=args.t_max,
         ts=args.ts,
         mu=args.mu,

@@ -48,7 +48,31 @@ from lmpcc import config
 from lmpcc.config import check_range
 from lmpcc.sim.plant import SIGNALS, Measurement
 
-__all__ = ["MAX_ERROR", "ChannelNoise", "SensorParams", "Sensors", "load_sensor_params", "with_overrides"]
+__all__ = ["MAX_ERROR", "NOISE_STREAMS", "ChannelNoise", "SensorParams", "Sensors", "load_sensor_params", "run_noise_seed",
+           "with_overrides"]
+
+NOISE_STREAMS: tuple[str, ...] = ("seed", "run")
+"""Which noise stream a run draws (:func:`run_noise_seed`): ``"seed"``, the stream of the seed itself, the same
+for every manoeuvre and speed (common random numbers: controllers and speeds compared under the same
+noise); ``"run"``, a stream of its own per (seed, manoeuvre, speed), as separate drives of a test vehicle
+have (data collection: training and test runs must not share their noise)."""
+
+
+def run_noise_seed(seed: int, scenario: str, speed_kmh: float, stream: str = "run") -> int:
+    """The seed of a run's sensor-noise stream (:data:`NOISE_STREAMS`).
+
+    ``stream="run"`` derives it from (seed, scenario, speed) through ``numpy.random.SeedSequence``, so that
+    the runs of one seed draw independent noise and every run is still reproducible from its seed alone;
+    ``stream="seed"`` returns ``seed``. The result is an integer in [0, 2^31)."""
+    if stream not in NOISE_STREAMS:
+        raise ValueError(f"noise_stream = {stream!r} is invalid: allowed {', '.join(map(repr, NOISE_STREAMS))}")
+    if stream == "seed":
+        return int(seed)
+    import zlib
+
+    tag = zlib.crc32(f"{scenario}:{float(speed_kmh):g}".encode())
+    return int(np.random.SeedSequence([int(seed), tag]).generate_state(1)[0] % (2**31))
+
 
 MAX_ERROR: dict[str, tuple[float, str]] = {
     "X": (10.0, "m"), "Y": (10.0, "m"), "psi": (0.5, "rad"),

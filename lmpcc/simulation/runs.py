@@ -27,7 +27,8 @@ replaced as a whole, so a rerun leaves only the new run's files.
 - ``command`` (``simulate``); ``scenario``, ``controller``, ``plant``: names; ``vehicle``: the car's name (null: the plant's own;
   ``custom``: a vehicle file), ``vehicle_params``: the nominal :class:`VehicleParams` every controller
   was given (``lmpcc train`` reads them from the logs); ``speed_kmh`` (entry speed as given), ``speed`` [m/s];
-  ``seed``; ``mu`` (plant friction override or null); ``solver``; ``detection_range`` [m] (dlc-ca
+  ``seed``; ``noise_stream`` (``seed`` or ``run``: :attr:`SimulationSpec.noise_stream`; the sensors' own
+  ``seed`` under ``sensors`` is the stream's); ``mu`` (plant friction override or null); ``solver``; ``detection_range`` [m] (dlc-ca
   override or null); ``obstacle_detection_range`` [m] (the one used; null: obstacles known from the
   start, or no obstacles); ``controller_params`` (the controller's parameters, e.g. every
   :class:`lmpcc.control.params.MPCCParams` field incl. ``steer_lag``/``fx_lag`` [s] and the solver);
@@ -150,7 +151,7 @@ def simulate_run(spec: SimulationSpec, *, progress: bool = True, reuse: bool = T
     from lmpcc.estimation import StateEstimator
     from lmpcc.scenarios import get_scenario
 
-    plant = make_plant(spec.plant, mu=spec.mu, seed=spec.seed, sensors=spec.sensors, vehicle=spec.vehicle)
+    plant = make_plant(spec.plant, mu=spec.mu, seed=spec.sensor_seed, sensors=spec.sensors, vehicle=spec.vehicle)
     extra = {} if spec.detection_range is None else {"detection_range": spec.detection_range}
     scenario = get_scenario(spec.scenario, spec.speed, plant.params, **extra)
     key, build = _controller_recipe(spec, plant, scenario)
@@ -163,7 +164,7 @@ def simulate_run(spec: SimulationSpec, *, progress: bool = True, reuse: bool = T
             scenario,
             ts=spec.ts,
             t_max=spec.t_max,
-            seed=spec.seed,
+            seed=spec.sensor_seed,
             progress=progress,
             metadata=meta,
             estimator=StateEstimator(spec.estimator),
@@ -211,6 +212,7 @@ def _run_fields(spec: SimulationSpec, plant: Any, scenario: Any, controller: Any
         "speed_kmh": spec.speed_kmh,
         "speed": spec.speed,
         "seed": spec.seed,
+        "noise_stream": spec.noise_stream,
         "mu": spec.mu,
         "solver": spec.solver,
         "detection_range": spec.detection_range,

@@ -45,6 +45,11 @@ class SimulationSpec:
         controller: ``mpcc``, ``lmpcc``, ``pursuit`` or ``oracle`` (:data:`CONTROLLERS`).
         plant: ``highfidelity`` (the project's double-track plant) or ``commonroad`` (multi-body).
         seed: sensor-noise seed.
+        noise_stream: which noise the seed gives (:data:`lmpcc.sim.sensors.NOISE_STREAMS`): ``"seed"``
+            (default: the seed's own stream, the same for every manoeuvre and speed, so controllers and speeds
+            are compared under common random numbers) or ``"run"`` (a stream per seed, manoeuvre and speed,
+            :func:`lmpcc.sim.sensors.run_noise_seed`: what ``lmpcc collect`` uses, so that training and test
+            runs do not share their noise). :attr:`sensor_seed` is the seed the sensors get.
         t_max: simulated-time limit [s]; ``None``: 1.5 x the course length at the entry speed + 5 s.
         ts: controller sampling time [s].
         mu: tyre-road friction of the plant; ``None`` keeps the plant's default.
@@ -100,6 +105,7 @@ class SimulationSpec:
     vehicle: Any = field(default=None, metadata={"cache_key": "non_default"})
     time_budget_ms: float | None = field(default=None, metadata={"cache_key": "non_default"})
     mean: str = field(default="learned", metadata={"cache_key": "non_default"})
+    noise_stream: str = field(default="seed", metadata={"cache_key": "non_default"})
 
     CACHE_TYPE_NAME: ClassVar[str] = "lmpcc.experiments.simulate.SimulationSpec"
     """The type name every run's cache key holds (:func:`lmpcc.study.cache.spec_key`): the module this class
@@ -115,6 +121,13 @@ class SimulationSpec:
         self._check_solver(o)
         self._check_vehicle(o)
         self._check_times_and_road(o)
+
+    @property
+    def sensor_seed(self) -> int:
+        """The seed of this run's sensor-noise stream (:attr:`noise_stream`)."""
+        from lmpcc.sim.sensors import run_noise_seed
+
+        return run_noise_seed(self.seed, self.scenario, self.speed_kmh, self.noise_stream)
 
     def _check_model(self, o: str) -> None:
         if self.controller == "lmpcc" and not self.model:
@@ -145,6 +158,12 @@ class SimulationSpec:
 
         if self.sensors is not None and not isinstance(self.sensors, SensorParams):
             raise ValueError(f"{o}.sensors = {self.sensors!r} is invalid: expected SensorParams or None")
+        from lmpcc.sim.sensors import NOISE_STREAMS
+
+        if self.noise_stream not in NOISE_STREAMS:
+            raise ValueError(
+                f"{o}.noise_stream = {self.noise_stream!r} is invalid: allowed {', '.join(map(repr, NOISE_STREAMS))}"
+            )
         if self.estimator not in ESTIMATORS:
             raise ValueError(
                 f"{o}.estimator = {self.estimator!r} is invalid: allowed {', '.join(map(repr, ESTIMATORS))}"

@@ -17,7 +17,9 @@ it is:
 
 - ``<scenario>_<speed>kmh[_seed<k>]-<key>/log.parquet``, ``summary.json``, ``run.png`` per run;
 - ``summary.json``: ``command``, ``plant``, ``vehicle`` (name or null), ``controller``, ``solver``, ``estimator``,
-  ``sensors`` (the sensor settings), ``seeds``, ``runs`` (per run ``scenario``, ``speed_kmh``, ``seed``,
+  ``sensors`` (the sensor settings), ``seeds``, ``noise_stream`` (``run``: a noise stream per run, the
+  default; ``seed``: one per seed), ``runs`` (per run ``scenario``, ``speed_kmh``, ``seed``, ``sensor_seed``
+  (the seed of its noise stream),
   ``folder``, ``status``, ``passed``, ``reason``, ``state_estimate`` (estimator error against the plant) and
   ``n_steps``, ``cached``), ``complete`` (false when stopped by a signal or when runs could not run),
   ``n_complete`` (runs with a result), ``stopped`` (the signal or why runs could not run; null),
@@ -81,6 +83,7 @@ def _layout(spec: SimulationSpec) -> str:
 def _row(rec: Any, out: Path) -> dict[str, Any]:
     spec = rec.spec
     row: dict[str, Any] = {"scenario": spec.scenario, "speed_kmh": spec.speed_kmh, "seed": spec.seed,
+                           "sensor_seed": spec.sensor_seed,
                            "folder": os.path.relpath(rec.folder, out) if rec.folder is not None else None,
                            "cached": rec.state == "cached"}
     s = rec.result
@@ -111,17 +114,26 @@ def collect(
     log: Any = None,
     figures: bool = True,
     tracker: Any = None,
+    noise_stream: str = "run",
 ) -> dict[str, Any]:
     """Run every manoeuvre of ``runs`` at every seed with the settings of ``base`` (controller, plant,
     solver, sensors, estimator; its scenario, speed and seed are replaced) and write the data folder
     ``out`` (module docstring). Returns the summary. ``figures``: a ``run.png`` per run; ``tracker``
-    (:class:`lmpcc.study.progress.RunTracker`): told of the runs expected and of each as it ends."""
+    (:class:`lmpcc.study.progress.RunTracker`): told of the runs expected and of each as it ends.
+    ``noise_stream``: ``"run"`` (default) gives every run its own sensor-noise stream, derived from its seed,
+    manoeuvre and speed (:func:`lmpcc.sim.sensors.run_noise_seed`), as separate drives of a test vehicle
+    have; ``"seed"`` gives every run of a seed the same stream, so that the test runs would repeat the
+    training runs' noise draw for draw (docs/results.md, "Mismatch models over sensor seeds")."""
     from lmpcc.output_folder import OutputFolder
     from lmpcc.study.cache import RunCache
     from lmpcc.study.runner import Runner
     from lmpcc.study.tasks import simulate_task, simulate_task_without_figure
 
     base = SimulationSpec(max_failures=COLLECT_MAX_FAILURES) if base is None else base
+    from lmpcc.sim.sensors import NOISE_STREAMS
+
+    if noise_stream not in NOISE_STREAMS:
+        raise ValueError(f"--noise-stream = {noise_stream!r} is invalid: allowed {', '.join(NOISE_STREAMS)}")
     seeds = sorted({int(s) for s in seeds})
     if not seeds or min(seeds) < 0:
         raise ValueError(f"--seeds = {seeds!r} is invalid: expected integers >= 0")
@@ -129,7 +141,8 @@ def collect(
         raise ValueError(f"--jobs = {jobs!r} is invalid: must be >= 1")
 
     out = Path(out)
-    specs = [replace(base, scenario=k.scenario, speed_kmh=k.speed_kmh, seed=s) for k in runs for s in seeds]
+    specs = [replace(base, scenario=k.scenario, speed_kmh=k.speed_kmh, seed=s, noise_stream=noise_stream)
+             for k in runs for s in seeds]
     wall0 = time.perf_counter()
     runner = Runner(RunCache(out, layout=_layout), jobs=int(jobs or os.cpu_count() or 1), scheduler=scheduler,
                     force=force, progress=progress, desc="collect", log=log, tracker=tracker)
@@ -159,6 +172,7 @@ def _summary(out: Path, base: SimulationSpec, seeds: list[int], records: list[An
         "estimator": base.estimator,
         "sensors": _sensor_dict(base),
         "seeds": seeds,
+        "noise_stream": records[0].spec.noise_stream if records else base.noise_stream,
         "runs": rows,
         "complete": all(r["status"] not in ("interrupted", "not_run") for r in rows),
         "n_complete": sum(1 for rec in records if rec.complete),
