@@ -53,6 +53,14 @@ def test_every_collected_run_draws_its_own_noise(data):
     assert abs(np.corrcoef(errors[0][:n], errors[1][:n])[0, 1]) < 0.3
 
 
+def test_the_order_of_the_log_arguments_does_not_change_the_data_set(data):
+    from lmpcc.learn import collect_logs
+
+    folders = sorted(p for p in data.iterdir() if p.is_dir())
+    assert len(folders) == 2
+    assert collect_logs(folders) == collect_logs(folders[::-1]) == collect_logs([data])
+
+
 def test_run_noise_seeds_are_reproducible_distinct_and_checked():
     from lmpcc.sim.sensors import run_noise_seed
     from lmpcc.simulation import SimulationSpec

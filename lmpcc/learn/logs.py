@@ -25,9 +25,13 @@ SPLITS = ("all", "paper")
 
 
 def collect_logs(paths: Sequence[str | Path]) -> list[Path]:
-    """Log files from ``--logs`` arguments: files as given, directories searched for ``*.parquet``. Each must
-    be a regular file: a FIFO or a link to a device is named as what it is (reading one would block or never
-    end)."""
+    """Log files from ``--logs`` arguments: files as given, directories searched for ``*.parquet``, in the
+    order of their paths whatever the order of the arguments. Each must be a regular file: a FIFO or a link
+    to a device is named as what it is (reading one would block or never end).
+
+    Why sorted: the data set's rows follow the logs' order, and so do a model's dictionary rows. The fit is
+    not invariant to that order in floating point: the same five logs read in another order turned a
+    rear-force fit from +17 % into -150 % (docs/results.md, "Round 5")."""
     from lmpcc.io import file_kind
 
     out: list[Path] = []
@@ -50,7 +54,7 @@ def collect_logs(paths: Sequence[str | Path]) -> list[Path]:
         raise ValueError("--logs: give at least one run log")
     from lmpcc.data.dataset import unique_log_paths
 
-    out, repeats = unique_log_paths(out)  # a log given twice would weigh double in the fit
+    out, repeats = unique_log_paths(sorted(out, key=lambda q: str(q)))  # a log given twice would weigh double in the fit
     for again, first in repeats:
         what = "given twice" if str(again) == str(first) else f"the file {str(first)!r} again"
         print(f"lmpcc: --logs: {str(again)!r} is {what}; used once", file=sys.stderr)
