@@ -47,7 +47,8 @@ def test_every_collected_run_draws_its_own_noise(data):
     for r in s["runs"]:
         assert r["sensor_seed"] == run_noise_seed(0, r["scenario"], r["speed_kmh"]) != 0
         log = read_log(data / r["folder"] / "log.parquet")
-        assert log.metadata["sensors"]["seed"] == r["sensor_seed"] and log.metadata["noise_stream"] == "run"
+        assert log.metadata["sensors"]["seed"] == log.metadata["sensor_seed"] == r["sensor_seed"]
+        assert log.metadata["noise_stream"] == "run"
         errors.append((log.frame["meas_vy"] - log.frame["true_vy"]).to_numpy())
     n = min(len(e) for e in errors)
     assert abs(np.corrcoef(errors[0][:n], errors[1][:n])[0, 1]) < 0.3
@@ -73,8 +74,18 @@ def test_run_noise_seeds_are_reproducible_distinct_and_checked():
     assert SimulationSpec(seed=3, speed_kmh=60, noise_stream="run").sensor_seed == run_noise_seed(3, "dlc", 60)
     with pytest.raises(ValueError, match="noise_stream = 'x' is invalid: allowed 'seed', 'run'"):
         SimulationSpec(noise_stream="x")
-    with pytest.raises(SystemExit):
+
+
+def test_the_noise_stream_reaches_the_spec_from_the_command_line(capsys):
+    from lmpcc.cli import build_parser
+
+    with pytest.raises(SystemExit) as exc:
         main(["collect", "--noise-stream", "x", "--out", "unused"])
+    assert exc.value.code == 2 and "invalid choice: 'x'" in capsys.readouterr().err
+    args = build_parser().parse_args(["simulate", "--speed", "60", "--noise-stream", "run", "--out", "unused"])
+    assert args.noise_stream == "run"
+    assert build_parser().parse_args(["collect", "--out", "unused"]).noise_stream == "run"
+    assert build_parser().parse_args(["simulate", "--speed", "60", "--out", "unused"]).noise_stream == "seed"
 
 
 def test_train_and_evaluate_on_collected_logs(data, tmp_path):

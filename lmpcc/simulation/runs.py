@@ -27,8 +27,8 @@ replaced as a whole, so a rerun leaves only the new run's files.
 - ``command`` (``simulate``); ``scenario``, ``controller``, ``plant``: names; ``vehicle``: the car's name (null: the plant's own;
   ``custom``: a vehicle file), ``vehicle_params``: the nominal :class:`VehicleParams` every controller
   was given (``lmpcc train`` reads them from the logs); ``speed_kmh`` (entry speed as given), ``speed`` [m/s];
-  ``seed``; ``noise_stream`` (``seed`` or ``run``: :attr:`SimulationSpec.noise_stream`; the sensors' own
-  ``seed`` under ``sensors`` is the stream's); ``mu`` (plant friction override or null); ``solver``; ``detection_range`` [m] (dlc-ca
+  ``seed``; ``noise_stream`` (``seed`` or ``run``: :attr:`SimulationSpec.noise_stream`) and ``sensor_seed``,
+  the seed of the run's noise stream (also ``sensors.seed``); ``mu`` (plant friction override or null); ``solver``; ``detection_range`` [m] (dlc-ca
   override or null); ``obstacle_detection_range`` [m] (the one used; null: obstacles known from the
   start, or no obstacles); ``controller_params`` (the controller's parameters, e.g. every
   :class:`lmpcc.control.params.MPCCParams` field incl. ``steer_lag``/``fx_lag`` [s] and the solver);
@@ -213,6 +213,7 @@ def _run_fields(spec: SimulationSpec, plant: Any, scenario: Any, controller: Any
         "speed": spec.speed,
         "seed": spec.seed,
         "noise_stream": spec.noise_stream,
+        "sensor_seed": spec.sensor_seed,
         "mu": spec.mu,
         "solver": spec.solver,
         "detection_range": spec.detection_range,

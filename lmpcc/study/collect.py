@@ -117,7 +117,7 @@ def collect(
     noise_stream: str = "run",
 ) -> dict[str, Any]:
     """Run every manoeuvre of ``runs`` at every seed with the settings of ``base`` (controller, plant,
-    solver, sensors, estimator; its scenario, speed and seed are replaced) and write the data folder
+    solver, sensors, estimator; its scenario, speed, seed and noise stream are replaced) and write the data folder
     ``out`` (module docstring). Returns the summary. ``figures``: a ``run.png`` per run; ``tracker``
     (:class:`lmpcc.study.progress.RunTracker`): told of the runs expected and of each as it ends.
     ``noise_stream``: ``"run"`` (default) gives every run its own sensor-noise stream, derived from its seed,
@@ -133,7 +133,7 @@ def collect(
     from lmpcc.sim.sensors import NOISE_STREAMS
 
     if noise_stream not in NOISE_STREAMS:
-        raise ValueError(f"--noise-stream = {noise_stream!r} is invalid: allowed {', '.join(NOISE_STREAMS)}")
+        raise ValueError(f"--noise-stream = {noise_stream!r} is invalid: allowed {', '.join(map(repr, NOISE_STREAMS))}")
     seeds = sorted({int(s) for s in seeds})
     if not seeds or min(seeds) < 0:
         raise ValueError(f"--seeds = {seeds!r} is invalid: expected integers >= 0")
@@ -152,11 +152,11 @@ def collect(
     with OutputFolder(out, "collect", whole=False):
         with runner:
             records = runner.run(specs, simulate_task if figures else simulate_task_without_figure)
-        return _summary(out, base, seeds, records, runner, wall0)
+        return _summary(out, base, seeds, records, runner, wall0, noise_stream)
 
 
 def _summary(out: Path, base: SimulationSpec, seeds: list[int], records: list[Any], runner: Any,
-             wall0: float) -> dict[str, Any]:
+             wall0: float, noise_stream: str) -> dict[str, Any]:
     """The collection's summary.json (module docstring), written to ``out``."""
     from lmpcc import interrupt
     from lmpcc.sim.vehicles import vehicle_label
@@ -172,7 +172,7 @@ def _summary(out: Path, base: SimulationSpec, seeds: list[int], records: list[An
         "estimator": base.estimator,
         "sensors": _sensor_dict(base),
         "seeds": seeds,
-        "noise_stream": records[0].spec.noise_stream if records else base.noise_stream,
+        "noise_stream": noise_stream,
         "runs": rows,
         "complete": all(r["status"] not in ("interrupted", "not_run") for r in rows),
         "n_complete": sum(1 for rec in records if rec.complete),
