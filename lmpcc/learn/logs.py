@@ -30,8 +30,8 @@ def collect_logs(paths: Sequence[str | Path]) -> list[Path]:
     to a device is named as what it is (reading one would block or never end).
 
     Why sorted: the data set's rows follow the logs' order, and so do a model's dictionary rows. The fit is
-    not invariant to that order in floating point: the same five logs read in another order turned a
-    rear-force fit from +17 % into -150 % (docs/results.md, "Round 5")."""
+    not invariant to that order in floating point, so the same files must give the same rows in the same
+    order (docs/results.md, "Round 5", has the measured difference)."""
     from lmpcc.io import file_kind
 
     out: list[Path] = []

@@ -125,13 +125,14 @@ def collect_stage(study: Study) -> StageResult:
                           t_max=s.t_max)
     # every run its own noise stream (lmpcc.sim.sensors.run_noise_seed): the test runs must not repeat the
     # training runs' noise draw for draw
-    specs = [dataclasses.replace(base, scenario=k.scenario, speed_kmh=k.speed_kmh, seed=0, noise_stream="run")
+    stream = "run"
+    specs = [dataclasses.replace(base, scenario=k.scenario, speed_kmh=k.speed_kmh, seed=0, noise_stream=stream)
              for k in runs]
     work = study.runs / "collect"
 
     def fn(folder: Path) -> dict[str, Any]:
         summary = collect(work, runs, base=base, seeds=(0,), jobs=study.jobs, scheduler=study.workers(),
-                          noise_stream="run", progress=False, log=study.log, figures=False, tracker=study.tracker("collect"))
+                          noise_stream=stream, progress=False, log=study.log, figures=False, tracker=study.tracker("collect"))
         check_stop()
         if not summary["complete"]:
             raise StageIncomplete("collect did not complete")
