@@ -146,10 +146,10 @@ def test_save_load_round_trip(paper_logs, tmp_path):
 
 
 def test_construction_validates_shapes():
-    with pytest.raises(ValueError, match="expected \\(n, 7\\)"):
+    with pytest.raises(ValueError, match="expected \\(n, 6\\)"):
         MismatchDataset(np.zeros((3, 2)), np.zeros((3, 3)), np.zeros(3), np.zeros(3))
     with pytest.raises(ValueError, match="without a RunInfo"):
-        MismatchDataset(np.zeros((3, 7)), np.zeros((3, 3)), np.zeros(3), np.zeros(3))
+        MismatchDataset(np.zeros((3, 6)), np.zeros((3, 3)), np.zeros(3), np.zeros(3))
     with pytest.raises(ValueError, match="logs is empty"):
         MismatchDataset.from_logs([], PARAMS)
 

@@ -77,8 +77,8 @@ def test_train_cli_composite_kernel_exports_and_enters_the_mpcc(tmp_path):
                         scenario="dlc", speed_kmh=54.0)
     path = write_log(tmp_path / "run.parquet", log.frame, log.metadata)
     out = tmp_path / "model"
-    expr = "matern52[alpha_front,alpha_rear] + linear[vx]"
-    assert {"alpha_front", "alpha_rear", "vx"} <= set(DEFAULT_FEATURES)
+    expr = "matern52[alpha_front,alpha_rear] + linear[r]"
+    assert {"alpha_front", "alpha_rear", "r"} <= set(DEFAULT_FEATURES)
     code = main(["train", "--logs", str(path), "--model", "stp", "--kernel", expr, "--channels", "dfy_front",
                  "--n-dict", "40", "--max-iter", "8", "--no-progress", "--out", str(out)])
     assert code == 0

@@ -256,7 +256,7 @@ def test_features_from_log_marks_nonfinite_rows():
 
 
 def test_feature_spec_validation():
-    assert FeatureSpec().dim == 7
+    assert FeatureSpec().dim == 6
     with pytest.raises(ValueError, match="'slip'"):
         FeatureSpec(("vx", "slip"))
     with pytest.raises(ValueError, match="more than once"):

@@ -48,7 +48,7 @@ def register(subparsers: Any) -> None:
                         "with an output scale): kernels matern12, matern32, matern52, rbf, rq, periodic, linear, "
                         "poly1..poly9, constant; '+' and '*' and parentheses; [a,b] selects features (default all); "
                         "each summand gets one output scale, e.g. "
-                        "\"matern52[alpha_front,alpha_rear] + linear[vx]\"")
+                        "\"matern52[alpha_front,alpha_rear] + linear[r]\"")
     p.add_argument("--n-dict", type=int, default=300, help="dictionary / inducing points per channel (default 300)")
     p.add_argument("--prior", choices=("default", "none"), default="default",
                    help="hyperparameter priors: default (MAP-II: weakly informative priors on the output scale, "

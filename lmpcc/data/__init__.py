@@ -5,6 +5,7 @@ from lmpcc.data.dataset import PAPER_TEST_RUNS, PAPER_TRAIN_RUNS, MismatchDatase
 from lmpcc.data.features import (
     DEFAULT_FEATURES,
     FEATURES,
+    REFERENCE_FEATURES,
     FeatureSpec,
     feature_function,
     features,
@@ -19,6 +20,7 @@ __all__ = [
     "FEATURES",
     "PAPER_TEST_RUNS",
     "PAPER_TRAIN_RUNS",
+    "REFERENCE_FEATURES",
     "TARGET_NAMES",
     "FeatureSpec",
     "MismatchDataset",

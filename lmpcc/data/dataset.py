@@ -68,7 +68,7 @@ DICTIONARY_METHODS = ("fps", "random")
 _META_KEY = b"lmpcc_dataset"
 
 MIN_TRAIN_ROWS = plausibility.MIN_LOG_ROWS
-"""Fewest finite targets a channel needs to be fitted: a kernel over seven features has nine or more
+"""Fewest finite targets a channel needs to be fitted: a kernel over the six default features has eight or more
 hyperparameters, and a fit on a few rows fixes none of them."""
 
 

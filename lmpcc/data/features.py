@@ -1,8 +1,8 @@
 """Feature vector z of the mismatch models, one definition for logs (numpy) and the MPC (CasADi).
 
-Default (``shared/reference/vehicle-mpcc.md`` §9; the paper does not list its features):
+Default (the paper does not list its features):
 
-    z = [alpha_F, alpha_R, v_x, r, delta, F_x,F, F_x,R]
+    z = [alpha_F, alpha_R, r, delta, F_x,F, F_x,R]
 
 with the slip angles of the single-track model from the (estimated) lateral velocity,
 
@@ -11,6 +11,14 @@ with the slip angles of the single-track model from the (estimated) lateral velo
 computed by :meth:`lmpcc.vehicle.single_track.SingleTrack.slip_angles`, the same function the MPC's tyre
 model uses. A :class:`FeatureSpec` selects and orders any of the named features in :data:`FEATURES`
 (the minimal alternative of §9 is e.g. ``FeatureSpec(("alpha_front", "vx", "r"))``).
+
+The reference design (``shared/reference/vehicle-mpcc.md`` §9) also has v_x. It is left out by default
+because the speed reaches the mismatch through the slip angles already, and as an input of its own it is
+a label of the training runs: with the paper's split (55 and 80 km/h training runs, 60 km/h test runs)
+the model interpolates along v_x between two runs, and a short v_x lengthscale turns that into a
+function the test speed never supported. ``FeatureSpec(REFERENCE_FEATURES)`` (``--features alpha_front
+alpha_rear vx r delta fx_front fx_rear``) gives the reference's vector; docs/fitting.md, "Features", says
+what was compared.
 
 :func:`features` takes the model state x = [X, Y, psi, v_x, v_y, r] and input u = [delta, F_x,F, F_x,R]
 in the layout of :class:`~lmpcc.vehicle.single_track.SingleTrack`: numpy ``(6,)``/``(N, 6)`` arrays give a
@@ -35,6 +43,7 @@ from lmpcc.vehicle.single_track import DELTA, FXF, FXR, VX, VY, R, SingleTrack
 __all__ = [
     "DEFAULT_FEATURES",
     "FEATURES",
+    "REFERENCE_FEATURES",
     "FEATURE_UNITS",
     "FeatureSpec",
     "feature_function",
@@ -57,7 +66,9 @@ FEATURE_UNITS: dict[str, str] = {
 beta = atan2(v_y, v_x), road-wheel angle, axle longitudinal forces."""
 
 FEATURES: tuple[str, ...] = tuple(FEATURE_UNITS)
-DEFAULT_FEATURES: tuple[str, ...] = ("alpha_front", "alpha_rear", "vx", "r", "delta", "fx_front", "fx_rear")
+DEFAULT_FEATURES: tuple[str, ...] = ("alpha_front", "alpha_rear", "r", "delta", "fx_front", "fx_rear")
+REFERENCE_FEATURES: tuple[str, ...] = ("alpha_front", "alpha_rear", "vx", "r", "delta", "fx_front", "fx_rear")
+"""The reference design's z (``shared/reference/vehicle-mpcc.md`` §9), with v_x."""
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,7 @@ the ``stp`` equivalent (GP prior + that likelihood + Laplace).
 
 Kernel (:attr:`TrainSpec.kernel`): an expression over the feature names (:mod:`lmpcc.models.kernel_expr`), e.g.
 ``matern52`` (the paper's ARD Matern 5/2 with an output scale over all features, default), ``rbf``,
-``"matern52[alpha_front,alpha_rear] + linear[vx]"`` or ``"rbf[vx] * periodic[r] + constant"``: kernels
+``"matern52[alpha_front,alpha_rear] + linear[r]"`` or ``"rbf[delta] * periodic[r] + constant"``: kernels
 matern12/32/52, rbf, rq, periodic, linear, poly1..poly9, constant; ``+`` and ``*``, brackets select features
 (default all), each summand gets one output scale. Every such kernel exports to CasADi.
 """
