@@ -158,13 +158,15 @@ def train_stage(study: Study, kind: str, collected: StageResult) -> StageResult:
     from lmpcc.data.dataset import PAPER_TRAIN_RUNS
     from lmpcc.learn.spec import TrainSpec
 
+    from lmpcc.data.features import FeatureSpec
+
     s = study.settings
     extra = {"min_deg_free": s.stp_min_deg_free, "init": s.stp_init} if kind == "stp" else {}
     spec = TrainSpec(model=kind, n_dict=s.n_dict, max_iter=s.max_iter, **extra)
+    features = FeatureSpec()
 
     def fn(folder: Path) -> dict[str, Any]:
         from lmpcc.data.dataset import MismatchDataset
-        from lmpcc.data.features import FeatureSpec
         from lmpcc.data.targets import TargetOptions
         from lmpcc.learn.calibration import sensor_noise_of
         from lmpcc.learn.training import train
@@ -176,7 +178,7 @@ def train_stage(study: Study, kind: str, collected: StageResult) -> StageResult:
                 raise ValueError("no training log was collected")
             # the nominal vehicle the study's controllers are given (commonroad: its BMW 320i)
             params, options = make_plant(s.plant, vehicle=s.vehicle).params, TargetOptions()
-            ds = MismatchDataset.from_logs(paths, params, FeatureSpec(), options).select_runs(PAPER_TRAIN_RUNS)
+            ds = MismatchDataset.from_logs(paths, params, features, options).select_runs(PAPER_TRAIN_RUNS)
             sensor = sensor_noise_of(paths, params, options, ds, seed=spec.seed)
             model = train(ds, spec, params, options, log=study.log, sensor_noise=sensor)
         except (ValueError, RuntimeError) as exc:  # a failed fit is a row of the study, not a crash
@@ -184,8 +186,11 @@ def train_stage(study: Study, kind: str, collected: StageResult) -> StageResult:
         model.save(folder / "model")
         return {"failed": False, "error": None, "model": "model", "records": model.records, "n_rows": len(ds)}
 
-    # "calibration": models from before the calibrated variance (lmpcc.learn.calibration) lack its record
-    return study.graph.stage(f"train-{kind}", {"spec": asdict(spec), "calibration": 1, **key_extras(s)}, fn,
+    # "calibration": models from before the calibrated variance (lmpcc.learn.calibration) lack its record;
+    # "features": the default z changed (lmpcc.data.features), and a model cached with another z must not
+    # be reused for it
+    return study.graph.stage(f"train-{kind}", {"spec": asdict(spec), "calibration": 1,
+                                               "features": list(features.names), **key_extras(s)}, fn,
                              deps={"collect": collected})
 
 
