@@ -15,7 +15,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from lmpcc.data.features import FeatureSpec, feature_function, features, features_from_log
+from lmpcc.data.features import DEFAULT_FEATURES, FeatureSpec, feature_function, features, features_from_log
 from lmpcc.data.log import RunLog, column_names, validate_log
 from lmpcc.data.targets import TARGET_NAMES, TargetOptions, compute_targets, estimated_frame
 from lmpcc.vehicle.params import VehicleParams
@@ -232,7 +232,7 @@ def test_features_same_function_for_numpy_and_casadi():
     x = np.column_stack([rng.normal(size=(6, 3)), 15 + 5 * rng.random(6), rng.normal(0, 0.5, 6), rng.normal(0, 0.3, 6)])
     u = np.column_stack([rng.normal(0, 0.1, 6), -1000 * rng.random(6), 1000 * rng.random(6)])
     z = features(x, u, PARAMS)
-    assert z.shape == (6, 7)
+    assert z.shape == (6, len(DEFAULT_FEATURES))
     fn = feature_function(PARAMS)
     for i in range(6):
         np.testing.assert_allclose(np.asarray(fn(x[i], u[i])).ravel(), z[i], rtol=1e-13, atol=1e-13)
@@ -241,11 +241,11 @@ def test_features_same_function_for_numpy_and_casadi():
     assert expr.shape == (3, 1)
     f2 = ca.Function("f", [xs, us], [expr])
     np.testing.assert_allclose(np.asarray(f2(x[0], u[0])).ravel(), features(x[0], u[0], PARAMS, FeatureSpec(("alpha_rear", "vx", "beta"))))
-    # Physical meaning of the default order [alpha_F, alpha_R, vx, r, delta, FxF, FxR].
+    # Physical meaning of the default order [alpha_F, alpha_R, r, delta, FxF, FxR].
     a_f, a_r = SingleTrack(PARAMS).slip_angles(x, u[:, 0])
     np.testing.assert_allclose(z[:, 0], a_f)
     np.testing.assert_allclose(z[:, 1], a_r)
-    np.testing.assert_allclose(z[:, 2:], np.column_stack([x[:, 3], x[:, 5], u]))
+    np.testing.assert_allclose(z[:, 2:], np.column_stack([x[:, 5], u]))
 
 
 def test_features_from_log_marks_nonfinite_rows():

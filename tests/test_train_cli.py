@@ -11,7 +11,7 @@ from test_targets import PARAMS, known_mismatch, synthetic_log
 
 from lmpcc.cli import main
 from lmpcc.data.dataset import MismatchDataset
-from lmpcc.data.features import features
+from lmpcc.data.features import DEFAULT_FEATURES, features
 from lmpcc.data.log import write_log
 from lmpcc.data.targets import TargetOptions
 from lmpcc.learn import MismatchModel, TrainSpec, evaluate, train
@@ -51,7 +51,7 @@ def test_train_cli_writes_a_model_that_loads_and_predicts(trained, logs):
         assert ch["n"] == 100 and ch["n_available"] >= 240
         assert np.isfinite(ch["log_marginal_likelihood"]) and ch["fit_time"] > 0
         hp = ch["hyperparameters"]
-        assert len(hp["lengthscale"]) == 7 and hp["deg_free"] >= 2.5 and hp["noise"] > 0
+        assert len(hp["lengthscale"]) == len(DEFAULT_FEATURES) and hp["deg_free"] >= 2.5 and hp["noise"] > 0
     model = MismatchModel.load(trained)
     assert model.channels == ("dfy_front", "dfy_rear", "dr")
     # model.pt is an ordinary lmpcc model file: the three channel models as one IndependentMultiOutput.

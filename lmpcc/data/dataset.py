@@ -68,8 +68,8 @@ DICTIONARY_METHODS = ("fps", "random")
 _META_KEY = b"lmpcc_dataset"
 
 MIN_TRAIN_ROWS = plausibility.MIN_LOG_ROWS
-"""Fewest finite targets a channel needs to be fitted: a kernel over the six default features has eight or more
-hyperparameters, and a fit on a few rows fixes none of them."""
+"""Fewest finite targets a channel needs to be fitted: a kernel over d features has d + 2 or more
+hyperparameters (d lengthscales, an output scale, the noise), and a fit on a few rows fixes none of them."""
 
 
 class DuplicateLogError(ValueError):

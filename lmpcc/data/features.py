@@ -10,11 +10,12 @@ with the slip angles of the single-track model from the (estimated) lateral velo
 
 computed by :meth:`lmpcc.vehicle.single_track.SingleTrack.slip_angles`, the same function the MPC's tyre
 model uses. A :class:`FeatureSpec` selects and orders any of the named features in :data:`FEATURES`
-(the minimal alternative of §9 is e.g. ``FeatureSpec(("alpha_front", "vx", "r"))``).
+(the reference design's minimal alternative is e.g. ``FeatureSpec(("alpha_front", "vx", "r"))``).
 
 The reference design (``shared/reference/vehicle-mpcc.md`` §9) also has v_x. It is left out by default
-because the speed reaches the mismatch through the slip angles already, and as an input of its own it is
-a label of the training runs: with the paper's split (55 and 80 km/h training runs, 60 km/h test runs)
+because the speed acts on the tyre forces mainly through the slip angles (the lateral load transfer,
+with a_y ~ r v_x, is then seen through r alone), and as an input of its own it is a label of the
+training runs: with the paper's split (55 and 80 km/h training runs, 60 km/h test runs)
 the model interpolates along v_x between two runs, and a short v_x lengthscale turns that into a
 function the test speed never supported. ``FeatureSpec(REFERENCE_FEATURES)`` (``--features alpha_front
 alpha_rear vx r delta fx_front fx_rear``) gives the reference's vector; docs/fitting.md, "Features", says
@@ -67,6 +68,7 @@ beta = atan2(v_y, v_x), road-wheel angle, axle longitudinal forces."""
 
 FEATURES: tuple[str, ...] = tuple(FEATURE_UNITS)
 DEFAULT_FEATURES: tuple[str, ...] = ("alpha_front", "alpha_rear", "r", "delta", "fx_front", "fx_rear")
+"""z of every model unless a :class:`FeatureSpec` says otherwise (module docstring: why without v_x)."""
 REFERENCE_FEATURES: tuple[str, ...] = ("alpha_front", "alpha_rear", "vx", "r", "delta", "fx_front", "fx_rear")
 """The reference design's z (``shared/reference/vehicle-mpcc.md`` §9), with v_x."""
 

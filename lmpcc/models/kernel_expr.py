@@ -1,4 +1,4 @@
-"""A small kernel expression language over named features, e.g. ``"matern52[alpha_front,alpha_rear] + linear[vx]"``.
+"""A small kernel expression language over named features, e.g. ``"matern52[alpha_front,alpha_rear] + linear[r]"``.
 
 Grammar (whitespace is free)::
 
@@ -19,8 +19,8 @@ Kernels (ARD over the selected features, gpytorch initial values):
 
 Scales: every summand (a product of factors, or a single kernel) gets one ``ScaleKernel``, except a single
 ``linear`` or ``constant``, which carry their own variance; so ``"matern52"`` is the paper's
-``ScaleKernel(MaternKernel(nu=2.5, ard_num_dims=d))`` and ``"rbf[vx] * periodic[r] + linear"`` is
-``ScaleKernel(RBF[vx] * Periodic[r]) + Linear``. A selection of all features in their order is the same as
+``ScaleKernel(MaternKernel(nu=2.5, ard_num_dims=d))`` and ``"rbf[delta] * periodic[r] + linear"`` is
+``ScaleKernel(RBF[delta] * Periodic[r]) + Linear``. A selection of all features in their order is the same as
 no selection (no ``active_dims``; the training fast path applies).
 
 :func:`parse` checks the syntax and the feature names without gpytorch; :func:`build` makes the gpytorch
@@ -50,8 +50,8 @@ class KernelDepthError(ValueError):
 
 
 MAX_KERNELS = 64
-"""Most kernels (names) an expression may hold. Each brings its own hyperparameters (an ARD Matern over seven
-features eight of them), so 64 kernels are some 500 hyperparameters on a dictionary of 300 points, more than
+"""Most kernels (names) an expression may hold. Each brings its own hyperparameters (an ARD Matern over d
+features d + 1 of them), so 64 kernels are some 500 hyperparameters on a dictionary of 300 points, more than
 the data identify; thousands of summands build for seconds and cannot be fitted at all."""
 
 
@@ -184,7 +184,7 @@ class _Parser:
 def parse(text: str, features: Sequence[str]) -> KernelExpr:
     """Parse ``text`` against the feature names (in the order of the model's inputs)."""
     if not isinstance(text, str) or not text.strip():
-        raise ValueError(f"kernel expression {text!r} is invalid: expected e.g. 'matern52' or 'rbf[vx] + linear'")
+        raise ValueError(f"kernel expression {text!r} is invalid: expected e.g. 'matern52' or 'rbf[r] + linear'")
     if not features:
         raise ValueError("kernel expression: no feature names given")
     p = _Parser(text, features)

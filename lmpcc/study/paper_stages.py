@@ -156,9 +156,8 @@ def _logs_of(study: Study, collected: StageResult, keys: Sequence[Any]) -> list[
 def train_stage(study: Study, kind: str, collected: StageResult) -> StageResult:
     """The ``kind`` model (``gp`` / ``stp``) trained on the collected training runs; a failed fit is a row."""
     from lmpcc.data.dataset import PAPER_TRAIN_RUNS
-    from lmpcc.learn.spec import TrainSpec
-
     from lmpcc.data.features import FeatureSpec
+    from lmpcc.learn.spec import TrainSpec
 
     s = study.settings
     extra = {"min_deg_free": s.stp_min_deg_free, "init": s.stp_init} if kind == "stp" else {}
@@ -187,8 +186,7 @@ def train_stage(study: Study, kind: str, collected: StageResult) -> StageResult:
         return {"failed": False, "error": None, "model": "model", "records": model.records, "n_rows": len(ds)}
 
     # "calibration": models from before the calibrated variance (lmpcc.learn.calibration) lack its record;
-    # "features": the default z changed (lmpcc.data.features), and a model cached with another z must not
-    # be reused for it
+    # "features": the z the models are fitted on; a model cached for another z is not this stage's result
     return study.graph.stage(f"train-{kind}", {"spec": asdict(spec), "calibration": 1,
                                                "features": list(features.names), **key_extras(s)}, fn,
                              deps={"collect": collected})
