@@ -615,9 +615,17 @@ def test_reproduce_refuses_bad_options_before_any_stage(tmp_path, capsys, extra,
     assert not (tmp_path / "s" / "stages").exists()
 
 
+def _default_sigint() -> None:
+    # A child inherits an ignored SIGINT (POSIX), and Python then leaves it ignored, as a background job of a
+    # non-interactive shell is meant to: these tests are about a terminal's Ctrl-C, whatever the test
+    # process's own disposition is.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _start(argv: list[str]) -> subprocess.Popen:
     return subprocess.Popen(LMPCC + argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"}, start_new_session=True)
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"}, start_new_session=True,
+                            preexec_fn=_default_sigint)
 
 
 @pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["SIGINT", "SIGTERM"])
