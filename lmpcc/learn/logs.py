@@ -54,7 +54,8 @@ def collect_logs(paths: Sequence[str | Path]) -> list[Path]:
         raise ValueError("--logs: give at least one run log")
     from lmpcc.data.dataset import unique_log_paths
 
-    out, repeats = unique_log_paths(sorted(out, key=lambda q: str(q.resolve())))  # a log given twice would weigh double in the fit
+    # a log given twice would weigh double in the fit
+    out, repeats = unique_log_paths(sorted(out, key=lambda q: str(q.resolve())))
     for again, first in repeats:
         what = "given twice" if str(again) == str(first) else f"the file {str(first)!r} again"
         print(f"lmpcc: --logs: {str(again)!r} is {what}; used once", file=sys.stderr)

@@ -132,7 +132,8 @@ def collect_stage(study: Study) -> StageResult:
 
     def fn(folder: Path) -> dict[str, Any]:
         summary = collect(work, runs, base=base, seeds=(0,), jobs=study.jobs, scheduler=study.workers(),
-                          noise_stream=stream, progress=False, log=study.log, figures=False, tracker=study.tracker("collect"))
+                          noise_stream=stream, progress=False, log=study.log, figures=False,
+                          tracker=study.tracker("collect"))
         check_stop()
         if not summary["complete"]:
             raise StageIncomplete("collect did not complete")
